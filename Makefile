@@ -1,0 +1,20 @@
+# Two commands do everything: `make demo` and `make test` (each sets up first).
+PY := .venv/bin/python
+OUT ?= outputs/demo
+
+.PHONY: setup demo test bench clean
+setup:
+	@scripts/setup.sh
+
+demo: setup
+	$(PY) apps/demo.py --out $(OUT)
+
+test: setup
+	$(PY) -m pytest tests
+
+bench: setup
+	PERFCEPTION_EXTRAS=test,bench scripts/setup.sh
+	for b in bench/*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf outputs .venv

@@ -1,0 +1,86 @@
+"""One entry point for every capture format: :func:`open_scene`.
+
+The format is detected from the folder (see :func:`detect_format`); each
+reader returns a :class:`~perfception.geometry.scene.Scene` whose cameras are
+camera-to-world in OpenCV axes and whose depth maps are float32 metres.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+from ...errors import InputError
+from ..scene import Scene
+from . import co3d, nerf, scannet, sens, sevenscenes, tum
+from .common import DepthEncoding, parse_depth_encoding
+
+FORMATS = ("scannet", "scannet-sens", "7scenes", "nerf", "co3d", "tum")
+
+_WHAT = (
+    "a ScanNet export (color/ pose/ intrinsic/), a ScanNet .sens file, a 7-Scenes/3DMatch folder "
+    "(frame-XXXXXX.color.png ...), transforms*.json (NeRF/instant-ngp/nerfstudio), a CO3D sequence "
+    "(frame_annotations.jgz) or a TUM RGB-D sequence (rgb.txt depth.txt groundtruth.txt)"
+)
+
+
+def detect_format(path) -> str:
+    """Name the format of a folder (or file), or raise :class:`InputError`."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "does not exist", "check the path")
+    if sens.find_sens(path) is not None:
+        return "scannet-sens"
+    if path.is_dir() and scannet.looks_like(path):
+        return "scannet"
+    if nerf.looks_like(path):
+        return "nerf"
+    if co3d.looks_like(path):
+        return "co3d"
+    if path.is_dir() and tum.looks_like(path):
+        return "tum"
+    if path.is_dir() and sevenscenes.looks_like(path):
+        return "7scenes"
+    raise InputError(path, "is not a capture format perfception reads", f"point it at {_WHAT}")
+
+
+def open_scene(
+    path,
+    format: Optional[str] = None,
+    depth_encoding="mm",
+    split: Optional[str] = None,
+    sequence: Optional[str] = None,
+) -> Scene:
+    """Open a capture, detecting its format unless ``format`` is given.
+
+    Args:
+        path: the scene folder (or a ``.sens`` / ``transforms*.json`` file).
+        format: one of :data:`FORMATS`, or None to detect.
+        depth_encoding: 7-Scenes-style folders only: ``"mm"`` (value / 1000,
+            default) or ``"sun3d"`` ((value >> 3) / 10000, label-fusion, 3DMatch).
+        split: NeRF only: read just ``transforms_<split>.json``.
+        sequence: CO3D only: the sequence name when ``path`` is a category folder.
+    Returns:
+        The lazily read :class:`Scene`.
+    """
+    path = Path(path)
+    fmt = format or detect_format(path)
+    if fmt == "scannet":
+        return scannet.read(path)
+    if fmt == "scannet-sens":
+        found = sens.find_sens(path)
+        if found is None:
+            raise InputError(path, "holds no .sens file", "point it at a ScanNet .sens file")
+        return sens.read(found)
+    if fmt == "7scenes":
+        return sevenscenes.read(path, parse_depth_encoding(depth_encoding))
+    if fmt == "nerf":
+        return nerf.read(path, split)
+    if fmt == "co3d":
+        return co3d.read(path, sequence)
+    if fmt == "tum":
+        return tum.read(path)
+    raise InputError(path, f"unknown format {fmt!r}", f"use one of {', '.join(FORMATS)}")
+
+
+__all__ = ["open_scene", "detect_format", "FORMATS", "DepthEncoding", "parse_depth_encoding"]

@@ -1,0 +1,90 @@
+"""The loader shared by every format that stores one image file per frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+import cv2
+import numpy as np
+
+from ...errors import InputError
+from ..frame import Frame
+from ..scene import FrameRecord
+from .common import DepthEncoding, check_same_size, read_color, read_depth_png, read_gray_u8
+
+DepthReader = Callable[[Path], np.ndarray]
+
+
+@dataclass(frozen=True)
+class ImageFrameSource:
+    """How to read one frame's image files (``FrameRecord.source``).
+
+    Attributes:
+        depth_encoding: decoding of 16-bit depth PNGs (ignored with ``depth_reader``).
+        depth_reader: a custom depth decoder returning float32 metres (CO3D).
+        resize_color_to_depth: ScanNet records colour at 1296x968 and depth at
+            640x480 from nearly the same viewpoint; the colour image is
+            resized to the depth resolution and both use the depth intrinsics
+            (the registration ScanNet's own tools and PeRFception use).
+        alpha_as_mask: an RGBA colour image's alpha becomes ``Frame.mask``.
+        mask_threshold: mask/alpha values above this (in [0, 1]) are foreground.
+    """
+
+    depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES
+    depth_reader: Optional[DepthReader] = None
+    resize_color_to_depth: bool = False
+    alpha_as_mask: bool = False
+    mask_threshold: float = 0.5
+
+
+def load_image_frame(index: int, rec: FrameRecord) -> Frame:
+    """Read and validate a record's colour, depth, mask and label images."""
+    src: ImageFrameSource = rec.source or ImageFrameSource()
+    files = rec.files
+    color, alpha = read_color(files.color, with_alpha=src.alpha_as_mask)
+    depth = None
+    if files.depth is not None:
+        depth = src.depth_reader(files.depth) if src.depth_reader else read_depth_png(files.depth, src.depth_encoding)
+        if src.resize_color_to_depth and color.shape[:2] != depth.shape:
+            _check_aspect(color.shape, depth.shape, files.color)
+            color = cv2.resize(color, (depth.shape[1], depth.shape[0]), interpolation=cv2.INTER_AREA)
+        check_same_size(color.shape, depth.shape, files.depth)
+    h, w = color.shape[:2]
+    if (w, h) != rec.camera.size:
+        raise InputError(
+            files.color,
+            f"the image is {w}x{h} but its intrinsics are for {rec.camera.width}x{rec.camera.height}",
+            "make the intrinsics match the images (or resize the images)",
+        )
+    mask = None
+    if alpha is not None:
+        mask = alpha > src.mask_threshold
+    if files.mask is not None:
+        m = read_gray_u8(files.mask, "mask image")
+        mask = _to_size(m, w, h).astype(np.float32) / (65535.0 if m.dtype == np.uint16 else 255.0) > src.mask_threshold
+    labels = None
+    if files.labels is not None:
+        lab = read_gray_u8(files.labels, "label image")
+        if lab.shape != (h, w):
+            raise InputError(files.labels, f"the label image is {lab.shape[1]}x{lab.shape[0]}, the frame {w}x{h}", "labels must be registered to the colour image")
+        labels = lab.astype(np.int32)
+    return Frame(index, rec.name, rec.camera, color, depth, mask, labels, files, alpha=alpha)
+
+
+def _check_aspect(color_shape, depth_shape, path: Path) -> None:
+    ac = color_shape[1] / color_shape[0]
+    ad = depth_shape[1] / depth_shape[0]
+    if abs(ac - ad) / ad > 0.05:
+        raise InputError(
+            path,
+            f"colour is {color_shape[1]}x{color_shape[0]} and depth {depth_shape[1]}x{depth_shape[0]}: aspect ratios differ too much to register by resizing",
+            "export colour and depth with the same field of view",
+        )
+
+
+def _to_size(img: np.ndarray, w: int, h: int) -> np.ndarray:
+    if img.shape[:2] == (h, w):
+        return img
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)

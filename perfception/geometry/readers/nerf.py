@@ -1,0 +1,194 @@
+"""NeRF / instant-ngp / nerfstudio ``transforms*.json``.
+
+Read: ``camera_angle_x`` (and ``camera_angle_y``) or ``fl_x fl_y cx cy w h``,
+at the top level or per frame; distortion ``k1 k2 (k3) p1 p2``; per frame
+``file_path`` (extension optional, ``.png`` tried), ``transform_matrix``
+camera-to-world in OpenGL/Blender axes, optional ``depth_file_path`` (uint16
+millimetres) and ``mask_path``; an RGBA image's alpha becomes the mask.
+
+Conversions, done here once: poses to OpenCV axes (y and z flipped), and the
+principal point from corner-origin pixel coordinates (nerfstudio's) to
+centre-origin ones (ours), i.e. ``cx_ours = cx - 0.5``. Frames whose image is
+missing are skipped and counted.
+
+The writer (:func:`write_transforms`) does the inverse and is what the
+synthetic object scenes and ``apps/render.py`` camera files use.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ...errors import InputError
+from ..camera import Camera, Distortion
+from ..conventions import opencv_to_opengl, opengl_to_opencv
+from ..frame import FrameFiles
+from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
+from .common import DepthEncoding, check_pose, require_valid_pose
+from .image_loader import ImageFrameSource, load_image_frame
+from .util import finish_scene
+
+SPLITS = ("train", "val", "test")
+IMAGE_EXTS = ("", ".png", ".jpg", ".jpeg", ".PNG", ".JPG")
+
+
+def transforms_files(root: Path, split: Optional[str] = None) -> list[tuple[str, Path]]:
+    """The ``(split, file)`` pairs to read: ``transforms.json`` alone, or the per-split files."""
+    root = Path(root)
+    if root.is_file() and root.suffix == ".json":
+        name = root.stem
+        return [(name.split("_", 1)[1] if "_" in name else "all", root)]
+    single = root / "transforms.json"
+    if single.is_file() and split is None:
+        return [("all", single)]
+    wanted = [split] if split else list(SPLITS)
+    return [(s, root / f"transforms_{s}.json") for s in wanted if (root / f"transforms_{s}.json").is_file()]
+
+
+def looks_like(root: Path) -> bool:
+    return bool(transforms_files(root))
+
+
+def _load_json(path: Path) -> dict:
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})", "fix or regenerate the file") from None
+    if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
+        raise InputError(path, "has no 'frames' list", "a transforms file needs a 'frames' list of {file_path, transform_matrix}")
+    return data
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(path, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
+    return img.shape[1], img.shape[0]
+
+
+def _intrinsics(d: dict, top: dict, size: tuple[int, int], path: Path) -> tuple[float, float, float, float, Optional[Distortion]]:
+    def get(key):
+        return d.get(key, top.get(key))
+
+    w, h = size
+    if get("fl_x") is not None:
+        fx = float(get("fl_x"))
+        fy = float(get("fl_y") if get("fl_y") is not None else fx)
+    elif get("camera_angle_x") is not None:
+        fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
+        fy = 0.5 * h / math.tan(0.5 * float(get("camera_angle_y"))) if get("camera_angle_y") is not None else fx
+    else:
+        raise InputError(path, "no focal length: neither fl_x nor camera_angle_x is given", "add camera_angle_x or fl_x/fl_y/cx/cy")
+    cx = float(get("cx")) if get("cx") is not None else w / 2.0
+    cy = float(get("cy")) if get("cy") is not None else h / 2.0
+    model = get("camera_model")
+    if model not in (None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        raise InputError(path, f"camera model {model!r} is not supported", "use a pinhole or OPENCV (radial-tangential) camera")
+    dist = Distortion(*(float(get(k) or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")))
+    return fx, fy, cx - 0.5, cy - 0.5, dist
+
+
+def _resolve_image(base: Path, file_path: str) -> Optional[Path]:
+    p = base / file_path
+    for ext in IMAGE_EXTS:
+        q = Path(str(p) + ext)
+        if q.is_file():
+            return q
+    return None
+
+
+def read(root: Path, split: Optional[str] = None) -> Scene:
+    root = Path(root)
+    files = transforms_files(root, split)
+    if not files:
+        raise InputError(root, f"no transforms{'_' + split if split else ''}.json here", "point the reader at the folder holding transforms*.json")
+    records, skipped, splits = [], [], []
+    size_cache: dict = {}
+    for split_name, tf in files:
+        top = _load_json(tf)
+        base = tf.parent
+        for i, fr in enumerate(top["frames"]):
+            fp = fr.get("file_path")
+            if fp is None or "transform_matrix" not in fr:
+                raise InputError(tf, f"frame {i} lacks file_path or transform_matrix", "every frame needs both")
+            name = Path(fp).stem if split_name == "all" else f"{split_name}/{Path(fp).stem}"
+            img = _resolve_image(base, fp)
+            if img is None:
+                skipped.append(SkippedFrame(name, f"image {fp} is missing", SKIP_MISSING))
+                continue
+            m = np.array(fr["transform_matrix"], dtype=np.float64)
+            if m.shape == (3, 4):
+                m = np.vstack([m, [0, 0, 0, 1]])
+            if m.shape != (4, 4):
+                raise InputError(tf, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices")
+            check = check_pose(m)
+            if not check.ok and "finite" in check.reason:
+                skipped.append(SkippedFrame(name, check.reason, SKIP_BAD_POSE))
+                continue
+            require_valid_pose(m, tf)
+            w = fr.get("w", top.get("w"))
+            h = fr.get("h", top.get("h"))
+            if w is None or h is None:
+                key = img.parent
+                if key not in size_cache:
+                    size_cache[key] = _image_size(img)
+                w, h = size_cache[key]
+            fx, fy, cx, cy, dist = _intrinsics(fr, top, (int(w), int(h)), tf)
+            cam = Camera(int(w), int(h), fx, fy, cx, cy, opengl_to_opencv(m), dist)
+            depth = fr.get("depth_file_path")
+            mask = fr.get("mask_path")
+            ffiles = FrameFiles(
+                color=img,
+                depth=(base / depth) if depth else None,
+                mask=(base / mask) if mask else None,
+                pose=tf,
+            )
+            records.append(FrameRecord(name, cam, ffiles, depth is not None, ImageFrameSource(DepthEncoding.MILLIMETRES, alpha_as_mask=True)))
+            splits.append(split_name)
+    meta = {
+        "transforms_files": [str(f) for _, f in files],
+        "splits": splits,
+        "source_convention": "camera-to-world in OpenGL axes, corner-origin principal point (converted)",
+    }
+    if any(r.has_depth for r in records):
+        meta["depth_units"] = DEPTH_CONVENTION + " (stored as uint16 millimetres)"
+    return finish_scene(root, "nerf", records, load_image_frame, skipped, meta)
+
+
+def camera_to_json(cam: Camera) -> dict:
+    """One camera's entries in the nerfstudio form (OpenGL axes, corner-origin)."""
+    d = {
+        "w": cam.width,
+        "h": cam.height,
+        "fl_x": cam.fx,
+        "fl_y": cam.fy,
+        "cx": cam.cx + 0.5,
+        "cy": cam.cy + 0.5,
+        "transform_matrix": opencv_to_opengl(cam.c2w).tolist(),
+    }
+    if cam.distortion is not None:
+        d.update(dict(zip(("k1", "k2", "p1", "p2", "k3"), cam.distortion.as_array().tolist())))
+        d["camera_model"] = "OPENCV"
+    return d
+
+
+def write_transforms(path: Path, cameras: Sequence[Camera], file_paths: Sequence[str], extra: Optional[Sequence[dict]] = None) -> None:
+    """Write cameras as a nerfstudio-style ``transforms.json`` (per-frame intrinsics)."""
+    frames = []
+    for i, (cam, fp) in enumerate(zip(cameras, file_paths)):
+        fr = {"file_path": fp, **camera_to_json(cam)}
+        if extra is not None:
+            fr.update(extra[i])
+        frames.append(fr)
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"frames": frames}, indent=1))
+    tmp.replace(path)

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Sets up everything perfception needs, once: the system library Open3D loads
+# (libusb-1.0-0, Debian/Ubuntu), a virtual environment in .venv, the CPU build
+# of torch 2.13.0 and the package itself (editable, with the test extra).
+# Re-running is cheap: it only reinstalls when setup.cfg or this script changed.
+#
+# Environment:
+#   VENV                    where the virtual environment goes (default .venv)
+#   PYTHON                  the interpreter that creates it (default python3)
+#   PERFCEPTION_TORCH_INDEX a pip index for torch, e.g. https://download.pytorch.org/whl/cpu
+#                           on machines where PyPI's torch==2.13.0 would be a CUDA build
+#   PERFCEPTION_EXTRAS      extras to install (default "test"; "test,bench" adds spconv)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3}
+EXTRAS=${PERFCEPTION_EXTRAS:-test}
+
+say() { echo "[setup] $*" >&2; }
+
+have_libusb() { ldconfig -p 2>/dev/null | grep -q 'libusb-1\.0\.so\.0'; }
+if ! have_libusb; then
+    say "Open3D needs the system library libusb-1.0-0; installing it with apt-get"
+    SUDO=""
+    if [ "$(id -u)" -ne 0 ]; then
+        command -v sudo >/dev/null || { say "error: not root and no sudo: install the package libusb-1.0-0 yourself, then re-run"; exit 1; }
+        SUDO=sudo
+    fi
+    command -v apt-get >/dev/null || { say "error: no apt-get here: install libusb-1.0 with your package manager, then re-run"; exit 1; }
+    $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 \
+        || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+    have_libusb || { say "error: libusb-1.0-0 is still missing after apt-get"; exit 1; }
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+    say "creating the virtual environment $VENV"
+    "$PYTHON" -m venv "$VENV"
+fi
+
+stamp="$VENV/.perfception-installed"
+want=$(cat setup.cfg pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)-$EXTRAS
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
+    exit 0
+fi
+PIP=("$VENV/bin/python" -m pip install -q --disable-pip-version-check)
+say "installing torch==2.13.0 (CPU build)"
+if [ -n "${PERFCEPTION_TORCH_INDEX:-}" ]; then
+    "${PIP[@]}" torch==2.13.0 --index-url "$PERFCEPTION_TORCH_INDEX"
+else
+    "${PIP[@]}" torch==2.13.0
+fi
+say "installing perfception and its dependencies ($EXTRAS extras)"
+"${PIP[@]}" -e ".[$EXTRAS]"
+"$VENV/bin/python" -c "import open3d, torch, cv2, skimage, scipy" \
+    || { say "error: the installed packages do not import (see above)"; exit 1; }
+echo "$want" > "$stamp"
+say "ready: $VENV"
