@@ -172,35 +172,57 @@ def _read_binary_element(f, el: PlyElement, end: str, path: Path):
     return rows
 
 
-def write_labelled_ply(path, points: np.ndarray, colors: np.ndarray, labels: np.ndarray, faces: Optional[np.ndarray] = None) -> None:
-    """Write ScanNet's ``labels.ply`` layout (binary little endian)."""
+_PLY_NAMES = {np.dtype(v): k for k, v in _TYPES.items() if k in ("char", "uchar", "short", "ushort", "int", "uint", "float", "double")}
+
+
+def write_ply(path, points: np.ndarray, colors: Optional[np.ndarray] = None, properties: Optional[dict] = None, faces: Optional[np.ndarray] = None) -> None:
+    """Write a binary little-endian PLY point cloud or mesh, atomically.
+
+    Args:
+        points: (N, 3) positions, stored as float32 ``x y z``.
+        colors: (N, 3) uint8 RGB as ``red green blue``, or None.
+        properties: more per-vertex scalars, name -> (N,) array (its dtype is
+            kept: uint16 becomes ``ushort``, float32 ``float``, ...).
+        faces: (M, 3) triangles as ``list uchar int vertex_indices``, or None.
+    Unlike Open3D's writer this accepts an empty cloud.
+    """
     path = Path(path)
     n = len(points)
-    vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1"), ("label", "<u2")])
-    v = np.empty(n, dtype=vdt)
-    v["x"], v["y"], v["z"] = points[:, 0], points[:, 1], points[:, 2]
-    c = np.asarray(colors, dtype=np.uint8).reshape(n, 3)
-    v["red"], v["green"], v["blue"], v["alpha"] = c[:, 0], c[:, 1], c[:, 2], 255
-    lab = np.asarray(labels)
-    if lab.min(initial=0) < 0 or lab.max(initial=0) > 65535:
-        raise ValueError("labels must fit an unsigned 16-bit integer")
-    v["label"] = lab
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    props = {k: np.asarray(v) for k, v in (properties or {}).items()}
+    fields += [(k, v.dtype.newbyteorder("<").str) for k, v in props.items()]
+    v = np.empty(n, dtype=np.dtype(fields))
+    p = np.asarray(points).reshape(n, 3)
+    v["x"], v["y"], v["z"] = p[:, 0], p[:, 1], p[:, 2]
+    if colors is not None:
+        c = np.asarray(colors, dtype=np.uint8).reshape(n, 3)
+        v["red"], v["green"], v["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    for k, a in props.items():
+        v[k] = a
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
-    header += [f"property float {k}" for k in "xyz"]
-    header += [f"property uchar {k}" for k in ("red", "green", "blue", "alpha")]
-    header += ["property ushort label"]
-    m = 0 if faces is None else len(faces)
+    header += [f"property {_PLY_NAMES[np.dtype(t).newbyteorder('=')]} {name}" for name, t in fields]
     if faces is not None:
-        header += [f"element face {m}", "property list uchar int vertex_indices"]
+        header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
     header += ["end_header"]
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))
         f.write(v.tobytes())
         if faces is not None:
-            fdt = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
-            fa = np.empty(m, dtype=fdt)
+            fa = np.empty(len(faces), dtype=np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
             fa["n"] = 3
             fa["v"] = faces
             f.write(fa.tobytes())
     tmp.replace(path)
+
+
+def write_labelled_ply(path, points: np.ndarray, colors: np.ndarray, labels: np.ndarray, faces: Optional[np.ndarray] = None) -> None:
+    """Write ScanNet's ``labels.ply`` layout: ``x y z red green blue alpha``
+    and a ``ushort label`` per vertex, then the faces."""
+    lab = np.asarray(labels)
+    if lab.min(initial=0) < 0 or lab.max(initial=0) > 65535:
+        raise ValueError("labels must fit an unsigned 16-bit integer")
+    alpha = np.full(len(points), 255, np.uint8)
+    write_ply(path, points, colors, {"alpha": alpha, "label": lab.astype(np.uint16)}, faces)

@@ -101,6 +101,36 @@ class Scene(Sequence[Frame]):
         for i in range(len(self)):
             yield self[i]
 
+    def iter_frames(self, indices: Optional[Sequence[int]] = None, workers: int = 2, lookahead: int = 4) -> Iterator[tuple[int, Any]]:
+        """Yield ``(index, frame_or_error)`` in order, reading ahead on threads.
+
+        Image decoding releases the GIL, so ``workers`` threads overlap reading
+        with whatever the caller does with each frame. A frame that fails to
+        load is yielded as its exception (an :class:`InputError`), in its
+        place, so the caller decides whether to skip or stop.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
+        idx = list(range(len(self))) if indices is None else [int(i) for i in indices]
+
+        def load(i):
+            try:
+                return self[i]
+            except Exception as e:  # handed to the caller in order
+                return e
+
+        if workers <= 1:
+            for i in idx:
+                yield i, load(i)
+            return
+        with ThreadPoolExecutor(workers) as pool:
+            pending = [pool.submit(load, i) for i in idx[:lookahead]]
+            for k, i in enumerate(idx):
+                if k + lookahead < len(idx):
+                    pending.append(pool.submit(load, idx[k + lookahead]))
+                yield i, pending[k].result()
+                pending[k] = None
+
     @property
     def cameras(self) -> list[Camera]:
         """Every frame's camera, without reading any image."""

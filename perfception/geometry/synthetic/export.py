@@ -8,17 +8,14 @@ never leaves a half-written scene behind.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
-from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
-from typing import Iterator, Optional, Sequence
+from typing import Optional, Sequence
 
 import cv2
 import numpy as np
 
+from ...io import atomic_folder
 from ..camera import Camera
 from ..classes import nyu40_to_scannet20, palette_colors
 from ..ply import write_labelled_ply
@@ -30,31 +27,6 @@ from .objects import ObjectConfig, make_object_world, sphere_cameras
 from .raycast import Raycaster, View
 from .room import RoomConfig, make_room, room_trajectory
 from .world import World
-
-
-@contextmanager
-def atomic_folder(out: Path) -> Iterator[Path]:
-    """Yield a temporary folder that replaces ``out`` when the block succeeds."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the result should not be
-    try:
-        yield tmp
-        if out.exists():
-            old = out.with_name(f".{out.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def _write_rgb(path: Path, rgb: np.ndarray) -> None:

@@ -1,0 +1,264 @@
+"""RGB-D scan -> clean initial voxel grid (PeRFception's ScanNet initialisation).
+
+An outward-looking handheld scan leaves most of space seen by few cameras,
+and a Plenoxel started from a dense grid fills it with floaters. PeRFception
+therefore starts from the voxels the depth maps touch, after removing depth
+outliers by connected components. The stages, in order:
+
+1. select at most ``max_frames`` frames uniformly (frames with non-finite
+   poses were already skipped by the reader and are counted here);
+2. drop blurry frames (variance of the Laplacian below ``blur_threshold``),
+   and call the scene defective if fewer than ``min_frames`` remain;
+3. resize to ``image_size`` (intrinsics scaled);
+4. unproject depth with Open3D, ``points_per_frame`` points per frame;
+5. voxel-downsample at ``voxel_size`` (Open3D);
+6. keep the largest 26-connected component of those voxels (and any other
+   component of at least ``keep_components_min`` voxels);
+7. normalise: a similarity transform mapping the kept points into [-1, 1]^3;
+8. occupancy: the grid voxels that raw points of kept voxels fall in, dilated.
+
+:func:`run_init` is a pure function of the scene and the config; the
+outputs are written into one folder at once (see :func:`write_outputs`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..errors import DefectiveSceneError, InputError
+from ..io import atomic_folder, write_json_atomic
+from ..progress import Progress
+from .blur import laplacian_variance
+from .normalization import Normalization
+from .occupancy import OccupancyGrid
+from .pointcloud import PointCloud, unproject_frame, write_point_cloud
+from .readers.common import EmptyDepthError
+from .scene import SKIP_BAD_POSE, Scene
+from .tsdf import SurfaceAgreement, TsdfConfig, TsdfIntegrator, compare_points
+from .voxels import connected_components, voxel_downsample
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    """Every option of the stage (defaults follow PeRFception's ScanNet recipe).
+
+    Attributes:
+        max_frames: at most this many frames, uniformly sampled.
+        blur_threshold: variance-of-Laplacian below which a frame is blurry.
+        min_frames: fewer sharp frames than this make the scene defective.
+        image_size: (width, height) frames are resized to, or None to keep theirs.
+        max_depth, min_depth: depth outside (min, max] metres is ignored.
+        points_per_frame: unprojection budget per frame.
+        voxel_size: outlier-filter voxel edge in metres.
+        keep_components_min: also keep components with at least this many
+            voxels (0: the largest component only).
+        grid_resolution: R of the R^3 occupancy grid.
+        dilate: 26-neighbour dilations of the occupancy.
+        margin: extra room around the kept points in the unit cube (fraction).
+        seed: seeds the per-frame point sampling.
+        tsdf_check: also integrate a VoxelBlockGrid TSDF and compare.
+        tsdf: the TSDF's settings.
+        agreement_threshold_m: distance for the TSDF precision/recall.
+        warn_below: precision or recall under this prints a warning.
+        io_workers: threads that read frames ahead (results do not depend on it).
+    """
+
+    max_frames: int = 1500
+    blur_threshold: float = 10.0
+    min_frames: int = 10
+    image_size: Optional[tuple] = (640, 480)
+    max_depth: float = 6.0
+    min_depth: float = 0.0
+    points_per_frame: int = 5000
+    voxel_size: float = 0.05
+    keep_components_min: int = 0
+    grid_resolution: int = 256
+    dilate: int = 1
+    margin: float = 0.05
+    seed: int = 0
+    tsdf_check: bool = False
+    tsdf: TsdfConfig = field(default_factory=TsdfConfig)
+    agreement_threshold_m: float = 0.05
+    warn_below: float = 0.8
+    io_workers: int = 2
+
+
+@dataclass
+class InitResult:
+    """What the stage produced: the clouds, the grid and the summary counts."""
+
+    kept: PointCloud
+    removed: PointCloud
+    grid: Optional[OccupancyGrid]
+    summary: dict
+    warnings: list = field(default_factory=list)
+
+
+def select_frames(n: int, max_frames: int) -> np.ndarray:
+    """Indices of at most ``max_frames`` of ``n`` frames, evenly spread, in order."""
+    if n <= max_frames:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, max_frames)).astype(np.int64))
+
+
+def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: bool = True) -> InitResult:
+    """Run the stage on a scene (see the module docstring).
+
+    Raises:
+        InputError: no depth in the scene, or no frame with valid depth.
+        DefectiveSceneError: too few sharp frames; ``err.summary`` holds the counts.
+    """
+    t0 = time.perf_counter()
+    if not scene.has_depth:
+        raise InputError(scene.root, "the scene has no depth maps", "init from depth needs an RGB-D capture")
+    rng = np.random.default_rng(config.seed)
+    chosen = select_frames(len(scene), config.max_frames)
+    summary = {
+        "scene": str(scene.root),
+        "format": scene.format,
+        "frames_total": len(scene) + len(scene.skipped),
+        "frames_selected": int(len(chosen)),
+        "frames_bad_pose": scene.skipped_count(SKIP_BAD_POSE),
+        "frames_skipped_by_reader": len(scene.skipped),
+        "frames_blurry": 0,
+        "frames_no_depth": 0,
+        "frames_used": 0,
+    }
+    tsdf = TsdfIntegrator(TsdfConfig(**{**asdict(config.tsdf), "max_depth": config.max_depth})) if config.tsdf_check else None
+    clouds, blur_scores, first_empty = [], [], None
+    bar = Progress(len(chosen), "init: frames", enabled=show_progress)
+    for i, frame in scene.iter_frames(chosen, workers=config.io_workers):
+        if isinstance(frame, EmptyDepthError):
+            summary["frames_no_depth"] += 1
+            first_empty = first_empty or frame
+            bar.update()
+            continue
+        if isinstance(frame, Exception):
+            raise frame
+        score = laplacian_variance(frame.color)
+        blur_scores.append(score)
+        if score < config.blur_threshold:
+            summary["frames_blurry"] += 1
+            bar.update()
+            continue
+        if config.image_size is not None:
+            frame = frame.resized(*config.image_size)
+        clouds.append(unproject_frame(frame, config.max_depth, config.points_per_frame, rng, config.min_depth))
+        if tsdf is not None:
+            tsdf.integrate(frame)
+        summary["frames_used"] += 1
+        bar.update(postfix=f"{summary['frames_blurry']} blurry")
+    bar.close()
+    if blur_scores:
+        summary["blur_score_median"] = float(np.median(blur_scores))
+    if summary["frames_used"] == 0 and summary["frames_no_depth"] == len(chosen):
+        raise InputError(first_empty.path if first_empty else scene.root, "no selected frame has valid depth (all depth maps are zero)", "check the depth export of this scene")
+    if summary["frames_used"] < config.min_frames:
+        summary["seconds"] = time.perf_counter() - t0
+        reason = (
+            f"only {summary['frames_used']} usable frames of {len(chosen)} selected "
+            f"({summary['frames_blurry']} blurry below {config.blur_threshold}, {summary['frames_no_depth']} without depth); "
+            f"at least {config.min_frames} are needed"
+        )
+        summary["defective"] = reason
+        err = DefectiveSceneError(scene.root, reason)
+        err.summary = summary
+        raise err
+
+    raw = PointCloud.concatenate(clouds)
+    if len(raw) == 0:
+        raise InputError(scene.root, f"no depth within {config.min_depth}-{config.max_depth} m in any used frame", "check --max-depth/--min-depth and the depth unit")
+    vox = voxel_downsample(raw, config.voxel_size)
+    comp = connected_components(vox.coords)
+    sizes = np.bincount(comp)
+    keep_comp = np.arange(len(sizes)) == 0
+    if config.keep_components_min > 0:
+        keep_comp |= sizes >= config.keep_components_min
+    keep_vox = keep_comp[comp]
+    kept, removed = vox.points.select(keep_vox), vox.points.select(~keep_vox)
+
+    # Occupancy from the raw points of kept voxels (denser than the voxel means).
+    raw_keep = _rows_in(vox.index_of(raw.positions), vox.coords[keep_vox])
+    kept_raw = raw.positions[raw_keep]
+    norm = Normalization.fit(kept_raw, config.margin)
+    grid = OccupancyGrid.from_points(kept_raw, norm, config.grid_resolution, config.voxel_size).dilated(config.dilate)
+
+    summary.update(
+        points_raw=len(raw),
+        voxels=len(vox),
+        points_kept=len(kept),
+        points_removed=len(removed),
+        raw_points_kept=int(raw_keep.sum()),
+        components=int(len(sizes)),
+        largest_component=int(sizes[0]),
+        components_kept=int(keep_comp.sum()),
+        occupied_voxels=len(grid),
+        grid_resolution=config.grid_resolution,
+        grid_voxel_m=grid.voxel_size_m,
+        normalization={"center": norm.center.tolist(), "radius": norm.radius},
+    )
+    warnings = []
+    if tsdf is not None:
+        surface = tsdf.surface_points()
+        agree: SurfaceAgreement = compare_points(kept_raw, surface, config.agreement_threshold_m, seed=config.seed)
+        summary["tsdf_check"] = {
+            **asdict(agree),
+            "tsdf_seconds": tsdf.seconds,
+            "tsdf_frames": tsdf.frames,
+            "tsdf_voxel_m": config.tsdf.voxel_size,
+            "compared": "raw points of kept voxels vs. TSDF surface points",
+        }
+        if min(agree.precision, agree.recall) < config.warn_below:
+            warnings.append(
+                f"warning: the depth points and the TSDF surface disagree (precision {agree.precision:.2f}, "
+                f"recall {agree.recall:.2f} at {agree.threshold_m * 100:.0f} cm, Chamfer {agree.chamfer_m * 100:.1f} cm): "
+                "check the poses and the depth unit"
+            )
+    summary["seconds"] = time.perf_counter() - t0
+    return InitResult(kept, removed, grid, summary, warnings)
+
+
+def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Which rows of ``rows`` (N, 3) int appear in ``table`` (M, 3) int."""
+    if len(table) == 0 or len(rows) == 0:
+        return np.zeros(len(rows), bool)
+    lo = np.minimum(rows.min(0), table.min(0))
+    span = np.maximum(rows.max(0), table.max(0)) - lo + 1
+
+    def key(a):
+        a = a - lo
+        return (a[:, 0] * span[1] + a[:, 1]) * span[2] + a[:, 2]
+
+    return np.isin(key(rows), key(table))
+
+
+def config_to_json(config: InitConfig, scene: Optional[Scene] = None) -> dict:
+    d = asdict(config)
+    if scene is not None:
+        d["scene"] = str(scene.root)
+        d["format"] = scene.format
+    return d
+
+
+def write_outputs(out: Path, result: InitResult, config_json: dict) -> None:
+    """Write ``init.ply``, ``removed.ply``, ``grid.npz``, ``summary.json`` and
+    ``config.json`` into ``out`` at once (a previous run there is replaced
+    only when everything has been written)."""
+    with atomic_folder(out) as tmp:
+        write_point_cloud(tmp / "init.ply", result.kept)
+        write_point_cloud(tmp / "removed.ply", result.removed)
+        result.grid.save(tmp / "grid.npz")
+        write_json_atomic(tmp / "summary.json", result.summary)
+        write_json_atomic(tmp / "config.json", config_json)
+
+
+def write_defective(out: Path, summary: dict, config_json: dict) -> None:
+    """A defective scene's folder: ``summary.json`` (with ``defective``: why) and ``config.json``."""
+    with atomic_folder(out) as tmp:
+        write_json_atomic(tmp / "summary.json", summary)
+        write_json_atomic(tmp / "config.json", config_json)
