@@ -1,0 +1,219 @@
+#!/usr/bin/env python3
+"""Sparse convolution speed: our engine against spconv 2.3.8 and Open3D-ML.
+
+    python bench/sparse_conv.py [--json] [--repeats N]
+
+One scene of about 100k surface voxels on a 256^3 grid (planes and
+spheres). For each engine, in its own child process (so peak memory is its
+own): a 3x3x3 submanifold convolution 32 -> 32, forward with the kernel map
+already built, forward + backward, and a Res16UNet34C forward + backward.
+Times are medians of N runs after a warm-up. Peak memory is the child's
+peak resident set minus its resident set after setup (MB).
+
+Threads: ours and Open3D-ML use all cores (torch.get_num_threads()); spconv
+runs with torch.set_num_threads(1), the only setting where its CPU build is
+correct, and its CPU backward needs spconv.pytorch.ops.get_current_stream
+replaced by a function returning 0 (done here). spconv is in the optional
+``bench`` extra: ``PERFCEPTION_EXTRAS=test,bench scripts/setup.sh``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+from _common import peak_rss_mb
+
+ENGINES = ("ours", "spconv", "open3d")
+
+
+def scene_coords(seed: int = 0) -> np.ndarray:
+    """About 100k unique voxels (x, y, z) of planes and sphere shells in 256^3."""
+    rng = np.random.default_rng(seed)
+    R = 256
+    g = np.arange(R)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    parts = [np.stack([X.ravel(), Y.ravel(), np.full(X.size, 10)], 1)]
+    parts.append(np.stack([X.ravel()[:15000], np.full(15000, 30), Y.ravel()[:15000]], 1))
+    for c, r in (((128, 128, 128), 40), ((60, 180, 100), 25)):
+        n = int(40 * r * r)
+        th, ph = rng.uniform(0, 2 * np.pi, n), np.arccos(rng.uniform(-1, 1, n))
+        p = np.stack([c[0] + r * np.sin(ph) * np.cos(th), c[1] + r * np.sin(ph) * np.sin(th), c[2] + r * np.cos(ph)], 1)
+        parts.append(np.floor(p).astype(np.int64))
+    P = np.unique(np.concatenate(parts), axis=0)
+    return P[(P >= 0).all(1) & (P < R).all(1)]
+
+
+def median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1000)
+    return statistics.median(times)
+
+
+def run_ours(P, repeats, unet_repeats):
+    import torch
+
+    from perfception.learn.models import res16unet
+    from perfception.learn.sparse import SparseConv3d, SparseTensor
+
+    coords = torch.cat([torch.zeros(len(P), 1, dtype=torch.int32), torch.from_numpy(P).int()], 1)
+    feats = torch.randn(len(P), 32)
+    conv = SparseConv3d(32, 32, 3)
+    x = SparseTensor.from_coords(coords, feats)
+    conv(x)  # builds and caches the kernel map
+    base = peak_rss_mb()
+
+    def fwd():
+        with torch.no_grad():
+            conv(x)
+
+    def fwd_bwd():
+        f = feats.clone().requires_grad_(True)
+        conv(x.replace(f)).feats.sum().backward()
+
+    net = res16unet("Res16UNet34C", 32, 20)
+
+    def unet():
+        xx = SparseTensor.from_coords(coords, feats)  # a new batch: maps are built inside
+        net(xx).feats.sum().backward()
+
+    return {
+        "conv_fwd_ms": median_ms(fwd, repeats),
+        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
+        "unet34c_fwd_bwd_ms": median_ms(unet, unet_repeats),
+        "threads": torch.get_num_threads(),
+    }, base
+
+
+def run_spconv(P, repeats, unet_repeats):
+    import torch
+
+    torch.set_num_threads(1)
+    import spconv.pytorch as spconv
+    import spconv.pytorch.ops as ops
+
+    ops.get_current_stream = lambda: 0
+    from _spconv_unet import SpconvRes16UNet34C
+
+    idx = torch.cat([torch.zeros(len(P), 1, dtype=torch.int32), torch.from_numpy(P).int()], 1)
+    feats = torch.randn(len(P), 32)
+    conv = spconv.SubMConv3d(32, 32, 3, bias=False, indice_key="subm1")
+    x = spconv.SparseConvTensor(feats, idx, [256, 256, 256], 1)
+    y = conv(x)  # builds the indice pairs, cached in y.indice_dict
+    base = peak_rss_mb()
+
+    def with_cached(f):
+        t = x.replace_feature(f)
+        t.indice_dict = y.indice_dict
+        return conv(t)
+
+    def fwd():
+        with torch.no_grad():
+            with_cached(feats)
+
+    def fwd_bwd():
+        with_cached(feats.clone().requires_grad_(True)).features.sum().backward()
+
+    net = SpconvRes16UNet34C(32, 20)
+
+    def unet():
+        net(spconv.SparseConvTensor(feats, idx, [256, 256, 256], 1)).features.sum().backward()
+
+    return {
+        "conv_fwd_ms": median_ms(fwd, repeats),
+        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
+        "unet34c_fwd_bwd_ms": median_ms(unet, unet_repeats),
+        "threads": torch.get_num_threads(),
+    }, base
+
+
+def run_open3d(P, repeats, unet_repeats):
+    import torch
+    import open3d.ml.torch as ml3d
+
+    pos = torch.from_numpy(P).float() + 0.5
+    feats = torch.randn(len(P), 32)
+    conv = ml3d.layers.SparseConv(in_channels=32, filters=32, kernel_size=[3, 3, 3], use_bias=False)
+    conv(feats, pos, pos, 1.0)  # neighbour search done once; reuse it below
+    values = dict(conv._conv_values)
+    base = peak_rss_mb()
+
+    def call(f):
+        return ml3d.ops.continuous_conv(**{**values, "inp_features": f, "filters": conv.kernel})
+
+    def fwd():
+        with torch.no_grad():
+            call(feats)
+
+    def fwd_bwd():
+        call(feats.clone().requires_grad_(True)).sum().backward()
+
+    return {
+        "conv_fwd_ms": median_ms(fwd, repeats),
+        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
+        "unet34c_fwd_bwd_ms": None,  # Open3D-ML has no Res16UNet; not comparable layer for layer
+        "threads": torch.get_num_threads(),
+    }, base
+
+
+def child(engine: str, repeats: int, unet_repeats: int) -> None:
+    P = scene_coords()
+    try:
+        fn = {"ours": run_ours, "spconv": run_spconv, "open3d": run_open3d}[engine]
+        res, base = fn(P, repeats, unet_repeats)
+        res["peak_mb"] = peak_rss_mb() - base
+        res["voxels"] = int(len(P))
+    except ImportError as e:
+        res = {"error": f"{engine} is not installed ({e})", "conv_fwd_ms": None, "conv_fwd_bwd_ms": None, "unet34c_fwd_bwd_ms": None, "peak_mb": None}
+    print(json.dumps(res))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--unet-repeats", type=int, default=2)
+    ap.add_argument("--engine", choices=ENGINES, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.engine:
+        child(args.engine, args.repeats, args.unet_repeats)
+        return
+    results = {}
+    for e in ENGINES:
+        out = subprocess.run([sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats)], capture_output=True, text=True)
+        lines = [l for l in out.stdout.splitlines() if l.startswith("{")]
+        results[e] = json.loads(lines[-1]) if lines else {"error": out.stderr.strip()[-500:], "conv_fwd_ms": None, "conv_fwd_bwd_ms": None, "unet34c_fwd_bwd_ms": None, "peak_mb": None}
+    ours = results["ours"]
+    ratios = {}
+    for e in ("spconv", "open3d"):
+        for k in ("conv_fwd_ms", "conv_fwd_bwd_ms", "unet34c_fwd_bwd_ms"):
+            if ours.get(k) and results[e].get(k):
+                ratios[f"{e}_over_ours_{k[:-3]}"] = results[e][k] / ours[k]
+    results["ratios"] = ratios
+    if args.json:
+        print(json.dumps(results, indent=1))
+        return
+    print(f"{ours.get('voxels', '?')} voxels, 3x3x3 submanifold conv 32->32 (kernel map cached), Res16UNet34C fwd+bwd; median of {args.repeats} ({args.unet_repeats} for the UNet)")
+    print(f"{'engine':8} {'threads':>7} {'fwd ms':>9} {'fwd+bwd ms':>11} {'UNet34C ms':>11} {'peak MB':>8}")
+    for e in ENGINES:
+        r = results[e]
+        if "error" in r:
+            print(f"{e:8} unavailable: {r['error'][:120]}")
+            continue
+        fmt = lambda v: f"{v:.1f}" if v is not None else "n/a"
+        print(f"{e:8} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}")
+    for k, v in ratios.items():
+        print(f"  {k}: {v:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Residual blocks on sparse tensors (MinkowskiEngine's BasicBlock and Bottleneck)."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+from torch import nn
+
+from ..sparse import SparseBatchNorm, SparseConv3d, SparseReLU, SparseTensor, add
+
+
+def conv_bn_relu(c_in: int, c_out: int, kernel_size: int = 3, stride: int = 1, transposed: bool = False, bn_momentum: float = 0.1) -> nn.Sequential:
+    return nn.Sequential(SparseConv3d(c_in, c_out, kernel_size, stride, transposed=transposed), SparseBatchNorm(c_out, momentum=bn_momentum), SparseReLU())
+
+
+class BasicBlock(nn.Module):
+    """Two 3^3 submanifold convolutions with batch norm, and a residual
+    connection (a 1^3 convolution + batch norm where channels change)."""
+
+    expansion = 1
+
+    def __init__(self, c_in: int, planes: int, bn_momentum: float = 0.1):
+        super().__init__()
+        c_out = planes * self.expansion
+        self.conv1 = SparseConv3d(c_in, planes, 3)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv2 = SparseConv3d(planes, c_out, 3)
+        self.norm2 = SparseBatchNorm(c_out, momentum=bn_momentum)
+        self.relu = SparseReLU()
+        self.downsample: Optional[nn.Module] = None
+        if c_in != c_out:
+            self.downsample = nn.Sequential(SparseConv3d(c_in, c_out, 1), SparseBatchNorm(c_out, momentum=bn_momentum))
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.relu(self.norm1(self.conv1(x)))
+        out = self.norm2(self.conv2(out))
+        res = x if self.downsample is None else self.downsample(x)
+        return self.relu(add(out, res))
+
+
+class Bottleneck(nn.Module):
+    """1^3 reduce, 3^3, 1^3 expand (x4), with a residual connection."""
+
+    expansion = 4
+
+    def __init__(self, c_in: int, planes: int, bn_momentum: float = 0.1):
+        super().__init__()
+        c_out = planes * self.expansion
+        self.conv1 = SparseConv3d(c_in, planes, 1)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv2 = SparseConv3d(planes, planes, 3)
+        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv3 = SparseConv3d(planes, c_out, 1)
+        self.norm3 = SparseBatchNorm(c_out, momentum=bn_momentum)
+        self.relu = SparseReLU()
+        self.downsample: Optional[nn.Module] = None
+        if c_in != c_out:
+            self.downsample = nn.Sequential(SparseConv3d(c_in, c_out, 1), SparseBatchNorm(c_out, momentum=bn_momentum))
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.relu(self.norm1(self.conv1(x)))
+        out = self.relu(self.norm2(self.conv2(out)))
+        out = self.norm3(self.conv3(out))
+        res = x if self.downsample is None else self.downsample(x)
+        return self.relu(add(out, res))
+
+
+def make_layer(block, c_in: int, planes: int, blocks: int, bn_momentum: float = 0.1) -> tuple[nn.Sequential, int]:
+    """``blocks`` residual blocks; returns the layer and its output channels."""
+    layers = []
+    for _ in range(blocks):
+        layers.append(block(c_in, planes, bn_momentum))
+        c_in = planes * block.expansion
+    return nn.Sequential(*layers), c_in

@@ -1,0 +1,31 @@
+"""Coordinate-hash sparse convolution in PyTorch (MinkowskiEngine's design):
+coordinates hashed once, kernel maps built once per (coordinates, kernel,
+stride) and cached in a shared manager, features moved by gather - GEMM -
+scatter with a hand-written backward. Runs on CPU and CUDA; no extension."""
+
+from .conv import SparseConvFunction, conv_backward, conv_forward, sparse_conv
+from .coords import CoordinateSet, pack, unique_coordinates, unpack
+from .kernel_map import KernelMap, kernel_offsets
+from .manager import CoordinateManager
+from .ops import (
+    GlobalPool,
+    SparseBatchNorm,
+    SparseConv3d,
+    SparseDropout,
+    SparseLinear,
+    SparseReLU,
+    add,
+    cat,
+    global_avg_pool,
+    global_max_pool,
+)
+from .tensor import SparseTensor, batch_coordinates
+from .voxelize import Voxelization, devoxelize, majority_label, voxelize
+
+__all__ = [
+    "SparseConvFunction", "conv_backward", "conv_forward", "sparse_conv",
+    "CoordinateSet", "pack", "unique_coordinates", "unpack", "KernelMap", "kernel_offsets",
+    "CoordinateManager", "GlobalPool", "SparseBatchNorm", "SparseConv3d", "SparseDropout",
+    "SparseLinear", "SparseReLU", "add", "cat", "global_avg_pool", "global_max_pool",
+    "SparseTensor", "batch_coordinates", "Voxelization", "devoxelize", "majority_label", "voxelize",
+]

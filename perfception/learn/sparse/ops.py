@@ -1,0 +1,142 @@
+"""Layers on sparse tensors (thin ``nn.Module`` wrappers over the functional core)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .conv import sparse_conv
+from .tensor import SparseTensor
+
+
+class SparseConv3d(nn.Module):
+    """A 3D convolution on a sparse tensor.
+
+    * ``kernel_size=3, stride=1``: submanifold (the output sites are the input's);
+    * ``kernel_size=1``: a per-voxel linear map;
+    * ``stride=2`` (kernel 2 or 3): onto the input's downsampled sites (tensor stride x 2);
+    * ``transposed=True, stride=2, kernel_size=2``: back onto exactly the finer
+      sites the input was downsampled from.
+
+    The weight is (K, C_in, C_out) with offsets ordered as in
+    :mod:`.kernel_map`; initialised like MinkowskiEngine (Kaiming normal on
+    fan-out).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, bias: bool = False, transposed: bool = False):
+        super().__init__()
+        if stride not in (1, 2):
+            raise ValueError("stride must be 1 or 2")
+        if transposed and (stride != 2 or kernel_size != 2):
+            raise ValueError("transposed convolutions are kernel 2, stride 2")
+        if stride == 1 and kernel_size not in (1, 3):
+            raise ValueError("stride-1 convolutions are kernel 1 or 3 (submanifold)")
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.stride, self.transposed = kernel_size, stride, transposed
+        volume = kernel_size**3
+        self.weight = nn.Parameter(torch.empty(volume, in_channels, out_channels))
+        nn.init.normal_(self.weight, std=math.sqrt(2.0 / (out_channels * volume)))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+
+    def extra_repr(self) -> str:
+        kind = "transposed" if self.transposed else ("submanifold" if self.stride == 1 and self.kernel_size == 3 else f"stride {self.stride}")
+        return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, {kind}, bias={self.bias is not None}"
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        m = x.manager
+        if self.kernel_size == 1:
+            out_feats, out_coords = x.feats @ self.weight[0], x.coords
+        elif self.transposed:
+            if x.coords.parent is None:
+                raise ValueError("a transposed convolution needs a tensor that was downsampled by a stride-2 convolution")
+            out_coords = x.coords.parent
+            out_feats = sparse_conv(x.feats, self.weight, m.transposed_map(x.coords, out_coords, self.kernel_size))
+        elif self.stride == 2:
+            out_coords, _ = m.downsample(x.coords)
+            out_feats = sparse_conv(x.feats, self.weight, m.strided_map(x.coords, out_coords, self.kernel_size))
+        else:
+            out_coords = x.coords
+            out_feats = sparse_conv(x.feats, self.weight, m.submanifold_map(x.coords, self.kernel_size))
+        if self.bias is not None:
+            out_feats = out_feats + self.bias
+        return SparseTensor(out_feats, out_coords, m)
+
+
+class SparseBatchNorm(nn.BatchNorm1d):
+    """Batch norm over all voxels of the batch, per channel."""
+
+    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        return x.replace(super().forward(x.feats))
+
+
+class SparseReLU(nn.Module):
+    def __init__(self, inplace: bool = True):
+        super().__init__()
+        self.inplace = inplace
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        return x.replace(torch.relu_(x.feats) if self.inplace else torch.relu(x.feats))
+
+
+class SparseDropout(nn.Dropout):
+    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        return x.replace(super().forward(x.feats))
+
+
+class SparseLinear(nn.Linear):
+    """A per-voxel linear layer (a 1x1x1 convolution with bias)."""
+
+    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
+        return x.replace(super().forward(x.feats))
+
+
+def cat(*tensors: SparseTensor) -> SparseTensor:
+    """Concatenate features of tensors on the same voxels (skip connections)."""
+    first = tensors[0]
+    for t in tensors[1:]:
+        if t.coords is not first.coords:
+            raise ValueError("cat needs tensors on the same coordinate set")
+    return first.replace(torch.cat([t.feats for t in tensors], 1))
+
+
+def add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
+    """Sum features of tensors on the same voxels (residual connections)."""
+    if a.coords is not b.coords:
+        raise ValueError("add needs tensors on the same coordinate set")
+    return a.replace(a.feats + b.feats)
+
+
+def global_avg_pool(x: SparseTensor) -> torch.Tensor:
+    """(B, C): mean of each batch element's voxel features."""
+    b = x.batch_index
+    n = x.batch_size
+    s = x.feats.new_zeros(n, x.feats.shape[1]).index_add_(0, b, x.feats)
+    cnt = torch.bincount(b, minlength=n).clamp_(min=1).to(x.feats.dtype)
+    return s / cnt[:, None]
+
+
+def global_max_pool(x: SparseTensor) -> torch.Tensor:
+    """(B, C): channel-wise max over each batch element's voxels."""
+    b = x.batch_index
+    n = x.batch_size
+    out = x.feats.new_full((n, x.feats.shape[1]), float("-inf"))
+    return out.scatter_reduce(0, b[:, None].expand_as(x.feats), x.feats, reduce="amax", include_self=True)
+
+
+class GlobalPool(nn.Module):
+    """Global pooling per batch element: ``"avg"``, ``"max"`` or ``"avg+max"`` (concatenated)."""
+
+    def __init__(self, mode: str = "avg"):
+        super().__init__()
+        if mode not in ("avg", "max", "avg+max"):
+            raise ValueError(f"unknown pooling {mode!r}")
+        self.mode = mode
+
+    def forward(self, x: SparseTensor) -> torch.Tensor:
+        if self.mode == "avg":
+            return global_avg_pool(x)
+        if self.mode == "max":
+            return global_max_pool(x)
+        return torch.cat([global_avg_pool(x), global_max_pool(x)], 1)

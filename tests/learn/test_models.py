@@ -1,0 +1,113 @@
+"""The networks: the paper's architecture, and that they learn."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from perfception.geometry.classes import IGNORE_LABEL, nyu40_to_scannet20
+from perfception.geometry.synthetic import RoomConfig, make_room
+from perfception.learn.models import UNET_CONFIGS, Res16UNet, parameter_count, res16unet, resnet3d
+from perfception.learn.sparse import SparseConv3d, SparseTensor, batch_coordinates, voxelize
+
+
+def test_res16unet_follows_table_a3():
+    for name, (layers, planes) in UNET_CONFIGS.items():
+        net = res16unet(name, 28, 20)
+        assert [len(l) for l in net.enc] + [len(l) for l in net.dec] == list(layers)
+        ups = [m[0] for m in net.up]
+        assert all(isinstance(u, SparseConv3d) and u.transposed and u.kernel_size == 2 for u in ups)
+        assert [u.out_channels for u in ups] == list(planes[4:])
+        downs = [m[0] for m in net.down]
+        assert [d.out_channels for d in downs] == [32, 32, 64, 128] and all(d.kernel_size == 2 and d.stride == 2 for d in downs)
+        assert net.conv0[0].kernel_size == 3 and net.final.out_channels == 20 and net.final.bias is not None
+        # Decoder stages take the up-sampled features concatenated with the encoder's.
+        assert [l[0].conv1.in_channels for l in net.dec] == [planes[4] + 128, planes[5] + 64, planes[6] + 32, planes[7] + 32]
+    counts = {n: parameter_count(res16unet(n, 3, 20)) for n in UNET_CONFIGS}
+    assert counts["Res16UNet14A"] < counts["Res16UNet18A"] < counts["Res16UNet34C"]
+    assert 37e6 < counts["Res16UNet34C"] < 39e6  # MinkowskiEngine's Res16UNet34C has about 38 M
+
+
+def test_res16unet_keeps_the_input_voxels():
+    g = torch.Generator().manual_seed(0)
+    coords = torch.nonzero(torch.rand(2, 20, 20, 20, generator=g) < 0.2).int()
+    x = SparseTensor.from_coords(coords, torch.randn(len(coords), 4, generator=g))
+    net = res16unet("Res16UNet14A", 4, 7)
+    y = net(x)
+    assert y.coords is x.coords and y.feats.shape == (len(coords), 7)
+
+
+def test_res16unet14a_overfits_a_synthetic_room():
+    torch.manual_seed(0)
+    world = make_room(RoomConfig(seed=3, furniture=5, spacing=0.05))
+    pts = torch.from_numpy(world.mesh.vertices).float()
+    labels = torch.from_numpy(nyu40_to_scannet20(world.object_labels[world.vertex_object]))
+    v = voxelize(pts, 0.16, labels=labels)
+    valid = v.labels != IGNORE_LABEL
+    assert len(torch.unique(v.labels[valid])) >= 6
+    net = res16unet("Res16UNet14A", 1, 20)
+    opt = torch.optim.Adam(net.parameters(), 1e-2)
+    losses, accs = [], []
+    for _ in range(40):
+        x = SparseTensor.from_coords(v.coords, torch.ones(len(v.coords), 1))
+        logits = net(x).feats
+        loss = F.cross_entropy(logits, v.labels, ignore_index=IGNORE_LABEL)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        accs.append((logits.argmax(1) == v.labels)[valid].float().mean().item())
+    assert losses[-1] < 0.1 * losses[0]
+    assert accs[-1] > 0.97
+
+
+def shape_points(kind: int, rng) -> torch.Tensor:
+    n, r, c = 2000, rng.uniform(4, 7), rng.uniform(-2, 2, 3)
+    if kind == 0:  # sphere
+        d = rng.normal(size=(n, 3))
+        p = d / np.linalg.norm(d, axis=1, keepdims=True) * r
+    elif kind == 1:  # cube surface
+        p = rng.uniform(-r, r, (n, 3))
+        p[np.arange(n), rng.integers(0, 3, n)] = np.sign(rng.uniform(-1, 1, n)) * r
+    else:  # open cylinder
+        th, z = rng.uniform(0, 2 * np.pi, n), rng.uniform(-r, r, n)
+        p = np.stack([0.6 * r * np.cos(th), 0.6 * r * np.sin(th), z], 1)
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    return torch.from_numpy(p @ rot.T + c + 20).float()
+
+
+def shape_batch(n: int, rng):
+    coords, feats, ys = [], [], []
+    for _ in range(n):
+        k = int(rng.integers(3))
+        v = voxelize(shape_points(k, rng), 1.0)
+        coords.append(v.coords[:, 1:])
+        feats.append(torch.ones(len(v.coords), 1))
+        ys.append(k)
+    c, f = batch_coordinates(coords, feats)
+    return SparseTensor.from_coords(c, f), torch.tensor(ys)
+
+
+def test_resnet14_separates_shape_classes():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    net = resnet3d("ResNet14", 1, 3)
+    opt = torch.optim.Adam(net.parameters(), 3e-4)
+    for _ in range(70):
+        x, y = shape_batch(8, rng)
+        loss = F.cross_entropy(net(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.train(False)
+    with torch.no_grad():
+        x, y = shape_batch(30, np.random.default_rng(99))  # unseen sizes, poses and positions
+        acc = (net(x).argmax(1) == y).float().mean().item()
+    assert acc >= 0.7  # chance is 1/3
+
+
+@pytest.mark.parametrize("name", ["ResNet18", "ResNet50"])
+def test_other_resnets_run(name):
+    rng = np.random.default_rng(1)
+    x, _ = shape_batch(2, rng)
+    assert resnet3d(name, 1, 5)(x).shape == (2, 5)
