@@ -30,6 +30,25 @@ from ..io import savez_atomic
 from .normalization import Normalization
 
 FORMAT = "perfception-occupancy"
+
+
+def dilate_dense(occ: np.ndarray, steps: int) -> np.ndarray:
+    """``steps`` 3x3x3 (26-neighbour) dilations of a 3D bool array.
+
+    A 3x3x3 dilation is three 1D dilations, each two shifted ORs: far faster
+    and leaner than a generic structuring element on a 256^3 grid.
+    """
+    d = occ.astype(bool, copy=True)
+    for _ in range(steps):
+        for axis in range(3):
+            e = d.copy()
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+            e[tuple(hi)] |= d[tuple(lo)]
+            e[tuple(lo)] |= d[tuple(hi)]
+            d = e
+    return d
 FORMAT_VERSION = 1
 
 
@@ -76,18 +95,7 @@ class OccupancyGrid:
         """Grow the occupied set by ``steps`` 26-neighbour (3x3x3) dilations."""
         if steps <= 0:
             return self
-        # A 3x3x3 dilation is three 1D dilations, each two shifted ORs (far
-        # faster than a generic structuring element on a 256^3 grid).
-        d = self.dense()
-        for _ in range(steps):
-            for axis in range(3):
-                e = d.copy()
-                lo = [slice(None)] * 3
-                hi = [slice(None)] * 3
-                lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-                e[tuple(hi)] |= d[tuple(lo)]
-                e[tuple(lo)] |= d[tuple(hi)]
-                d = e
+        d = dilate_dense(self.dense(), steps)
         return replace(self, indices=np.argwhere(d).astype(np.int16), dilation=self.dilation + steps)
 
     def centers_world(self) -> np.ndarray:

@@ -50,6 +50,7 @@ def open_scene(
     depth_encoding="mm",
     split: Optional[str] = None,
     sequence: Optional[str] = None,
+    color_intrinsics=None,
 ) -> Scene:
     """Open a capture, detecting its format unless ``format`` is given.
 
@@ -60,6 +61,9 @@ def open_scene(
             default) or ``"sun3d"`` ((value >> 3) / 10000, label-fusion, 3DMatch).
         split: NeRF only: read just ``transforms_<split>.json``.
         sequence: CO3D only: the sequence name when ``path`` is a category folder.
+        color_intrinsics: 7-Scenes-style folders only: the colour camera's
+            3x3 K (or ``(fx, fy, cx, cy)``) when it differs from the depth
+            camera's; colour is then resampled onto the depth camera.
     Returns:
         The lazily read :class:`Scene`.
     """
@@ -73,7 +77,7 @@ def open_scene(
             raise InputError(path, "holds no .sens file", "point it at a ScanNet .sens file")
         return sens.read(found)
     if fmt == "7scenes":
-        return sevenscenes.read(path, parse_depth_encoding(depth_encoding))
+        return sevenscenes.read(path, parse_depth_encoding(depth_encoding), _as_K(color_intrinsics))
     if fmt == "nerf":
         return nerf.read(path, split)
     if fmt == "co3d":
@@ -81,6 +85,19 @@ def open_scene(
     if fmt == "tum":
         return tum.read(path)
     raise InputError(path, f"unknown format {fmt!r}", f"use one of {', '.join(FORMATS)}")
+
+
+def _as_K(value):
+    if value is None:
+        return None
+    import numpy as np
+
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape == (4,):
+        return np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
+    if v.shape != (3, 3):
+        raise InputError(None, f"colour intrinsics must be 3x3 or (fx, fy, cx, cy), got shape {v.shape}", "pass four numbers fx,fy,cx,cy")
+    return v
 
 
 __all__ = ["open_scene", "detect_format", "FORMATS", "DepthEncoding", "parse_depth_encoding"]

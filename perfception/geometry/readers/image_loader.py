@@ -30,6 +30,10 @@ class ImageFrameSource:
             (the registration ScanNet's own tools and PeRFception use).
         alpha_as_mask: an RGBA colour image's alpha becomes ``Frame.mask``.
         mask_threshold: mask/alpha values above this (in [0, 1]) are foreground.
+        color_to_depth: a 2x3 affine map from depth-camera pixels to
+            colour-camera pixels; when set, the colour image is resampled onto
+            the depth camera (colour and depth cameras at the same pose with
+            different intrinsics, e.g. 7-Scenes; the small baseline is ignored).
     """
 
     depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES
@@ -37,6 +41,7 @@ class ImageFrameSource:
     resize_color_to_depth: bool = False
     alpha_as_mask: bool = False
     mask_threshold: float = 0.5
+    color_to_depth: Optional[tuple] = None
 
 
 def load_image_frame(index: int, rec: FrameRecord) -> Frame:
@@ -44,6 +49,9 @@ def load_image_frame(index: int, rec: FrameRecord) -> Frame:
     src: ImageFrameSource = rec.source or ImageFrameSource()
     files = rec.files
     color, alpha = read_color(files.color, with_alpha=src.alpha_as_mask)
+    if src.color_to_depth is not None:
+        m = np.asarray(src.color_to_depth, dtype=np.float64).reshape(2, 3)
+        color = cv2.warpAffine(color, m, rec.camera.size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
     depth = None
     if files.depth is not None:
         depth = src.depth_reader(files.depth) if src.depth_reader else read_depth_png(files.depth, src.depth_encoding)
@@ -88,3 +96,11 @@ def _to_size(img: np.ndarray, w: int, h: int) -> np.ndarray:
     if img.shape[:2] == (h, w):
         return img
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def color_to_depth_map(K_color: np.ndarray, K_depth: np.ndarray) -> tuple:
+    """The 2x3 map from depth-camera pixels to colour-camera pixels for two
+    cameras at one pose: ``u_c = fx_c (u_d - cx_d) / fx_d + cx_c``."""
+    kc, kd = np.asarray(K_color, float), np.asarray(K_depth, float)
+    sx, sy = kc[0, 0] / kd[0, 0], kc[1, 1] / kd[1, 1]
+    return ((sx, 0.0, kc[0, 2] - sx * kd[0, 2]), (0.0, sy, kc[1, 2] - sy * kd[1, 2]))

@@ -163,6 +163,31 @@ def read(root: Path, split: Optional[str] = None) -> Scene:
     return finish_scene(root, "nerf", records, load_image_frame, skipped, meta)
 
 
+def read_cameras(path: Path) -> list[tuple[str, Camera]]:
+    """The cameras of a ``transforms.json`` without reading any image:
+    ``(file_path, camera)`` pairs, converted like :func:`read`. Every frame
+    (or the top level) must give ``w`` and ``h``."""
+    path = Path(path)
+    top = _load_json(path)
+    out = []
+    for i, fr in enumerate(top["frames"]):
+        fp = fr.get("file_path")
+        if fp is None or "transform_matrix" not in fr:
+            raise InputError(path, f"frame {i} lacks file_path or transform_matrix", "every frame needs both")
+        w, h = fr.get("w", top.get("w")), fr.get("h", top.get("h"))
+        if w is None or h is None:
+            raise InputError(path, f"frame {fp} has no image size (w, h)", "give w and h at the top level or per frame")
+        m = np.array(fr["transform_matrix"], dtype=np.float64)
+        if m.shape == (3, 4):
+            m = np.vstack([m, [0, 0, 0, 1]])
+        if m.shape != (4, 4):
+            raise InputError(path, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices")
+        require_valid_pose(m, path)
+        fx, fy, cx, cy, dist = _intrinsics(fr, top, (int(w), int(h)), path)
+        out.append((fp, Camera(int(w), int(h), fx, fy, cx, cy, opengl_to_opencv(m), dist)))
+    return out
+
+
 def camera_to_json(cam: Camera) -> dict:
     """One camera's entries in the nerfstudio form (OpenGL axes, corner-origin)."""
     d = {

@@ -10,19 +10,30 @@ Layout::
     frame-XXXXXX.segm.png         optional 2D labels (label-fusion)
 
 Frames whose pose is not finite are skipped and counted.
+
+Colour and depth cameras: when the folder has both
+``camera-intrinsics.depth.txt`` and ``camera-intrinsics.color.txt``, or when
+``color_intrinsics`` is given, the colour images are resampled onto the depth
+camera (same pose, the depth intrinsics for both). 7-Scenes ships no colour
+calibration; its Kinect v1 colour camera is near fx = fy = 525 px while the
+depth camera is 585 px, which blurs a photometric fit by ~10 % of scale if
+ignored (see bench/fit_quality.py).
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Optional
+
+import numpy as np
 
 from ...errors import InputError
 from ..camera import Camera
 from ..frame import FrameFiles
 from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, FrameRecord, Scene, SkippedFrame
 from .common import DepthEncoding, check_pose, read_matrix, require_file, require_valid_pose
-from .image_loader import ImageFrameSource, load_image_frame
+from .image_loader import ImageFrameSource, color_to_depth_map, load_image_frame
 from .util import finish_scene
 
 INTRINSICS_FILES = ("camera-intrinsics.txt", "camera-intrinsics.depth.txt", "camera-intrinsics.color.txt")
@@ -33,7 +44,7 @@ def looks_like(root: Path) -> bool:
     return root.is_dir() and any(_FRAME.match(p.name) for p in root.iterdir())
 
 
-def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES) -> Scene:
+def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES, color_intrinsics: Optional[np.ndarray] = None) -> Scene:
     import cv2
 
     root = Path(root)
@@ -45,12 +56,16 @@ def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES) 
             "write the 3x3 intrinsic matrix there (7-Scenes' nominal one is 585 0 320 / 0 585 240 / 0 0 1)",
         )
     K = read_matrix(intr, (3, 3), "intrinsics")
+    color_file = root / "camera-intrinsics.color.txt"
+    if color_intrinsics is None and intr.name == "camera-intrinsics.depth.txt" and color_file.is_file():
+        color_intrinsics = read_matrix(color_file, (3, 3), "colour intrinsics")
+    registration = None if color_intrinsics is None else color_to_depth_map(np.asarray(color_intrinsics), K)
     frames = sorted((m.group(1), root / m.group(0)) for m in (_FRAME.match(p.name) for p in root.iterdir()) if m)
     probe = cv2.imread(str(frames[0][1]), cv2.IMREAD_UNCHANGED)
     if probe is None:
         raise InputError(frames[0][1], "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
     height, width = probe.shape[:2]
-    source = ImageFrameSource(depth_encoding)
+    source = ImageFrameSource(depth_encoding, color_to_depth=registration)
     records, skipped = [], []
     any_depth = False
     for stem, color in frames:
@@ -69,6 +84,8 @@ def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES) 
         cam = Camera(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], pose)
         records.append(FrameRecord(stem, cam, files, depth is not None, source))
     meta = {"intrinsics_file": intr.name, "depth_encoding": depth_encoding.value}
+    if registration is not None:
+        meta["registration"] = "colour resampled onto the depth camera from colour intrinsics " + " ".join(f"{v:.3f}" for v in np.asarray(color_intrinsics).ravel()[[0, 4, 2, 5]])
     if any_depth:
         meta["depth_units"] = DEPTH_CONVENTION + f" (stored as {depth_encoding.description})"
     return finish_scene(root, "7scenes", records, load_image_frame, skipped, meta)

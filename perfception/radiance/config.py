@@ -1,0 +1,157 @@
+"""Fitting options and the presets (``scannet``, ``co3d``, ``quick``).
+
+Values follow PeRFception's released configs on top of svox2's defaults
+(see ``../shared/reference/plenoxels-notes.md``). Where the paper and the
+code differ we take the code: ScanNet prunes at sigma < 5 (paper: 1.28),
+CO3D prunes at sigma < 20 when upsampling (paper: 1.28).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Optional
+
+from ..errors import InputError
+from .optim import LRSchedule
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Every option of a fit.
+
+    Attributes:
+        preset: the preset these values started from.
+        resolution: initial grid resolution R (R^3 voxels over the scene cube).
+        steps: total optimisation steps.
+        batch_size: rays per step.
+        upsample_steps: steps at which the grid is resampled at twice the resolution.
+        upsample_threshold: density below which voxels are dropped when upsampling.
+        prune_steps: steps with a prune-only pass (ScanNet recipe).
+        prune_threshold: density below which a prune pass drops voxels.
+        prune_dilate: 3x3x3 dilations of the kept set after a prune/upsample.
+        init: ``"grid"`` (an init grid from init_from_depth), ``"dense"`` (every
+            voxel of the cube around the cameras' target) or ``"auto"``
+            (grid when one is given).
+        init_density: starting density of the initial voxels (0.1).
+        lr_density, lr_sh: learning-rate schedules (RMSProp).
+        rms_beta: RMSProp decay.
+        lambda_tv_density, lambda_tv_sh: TV weights; tv_fraction: share of voxels per step.
+        lambda_sparsity: Cauchy sparsity weight on samples.
+        lambda_beta: beta loss weight on foreground transmittance (object scenes).
+        background: training background: ``white``, ``black``, ``gray`` or
+            ``random`` (a new colour per ray and step).
+        eval_background: background for test renders and metrics.
+        image_size: (width, height) frames are resized to, or None.
+        holdout: ``"every:N"`` (every Nth frame), ``"evenly:N"`` (N evenly
+            spaced frames) or ``"split"`` (the data set's own test split).
+        max_frames: at most this many frames, evenly spaced.
+        checkpoint_every: steps between checkpoints (resume points).
+        eval_every: steps between held-out PSNR reports on one view (0: never).
+        seed: seeds ray sampling and TV voxel choice.
+        backend: ``auto``, ``kernel`` or ``torch``.
+        device: ``cpu`` or ``cuda``.
+        density_dtype: ``float32`` or ``float16`` density in the scene file.
+    """
+
+    preset: str = "quick"
+    resolution: int = 64
+    steps: int = 1500
+    batch_size: int = 4096
+    upsample_steps: tuple = ()
+    upsample_threshold: float = 5.0
+    prune_steps: tuple = ()
+    prune_threshold: float = 5.0
+    prune_dilate: int = 2
+    init: str = "auto"
+    init_density: float = 0.1
+    lr_density: LRSchedule = field(default_factory=lambda: LRSchedule(30.0, 0.05, 250000, 15000, 0.01))
+    lr_sh: LRSchedule = field(default_factory=lambda: LRSchedule(1e-2, 5e-6, 250000, 0, 0.01))
+    rms_beta: float = 0.95
+    lambda_tv_density: float = 5e-5
+    lambda_tv_sh: float = 5e-3
+    tv_fraction: float = 0.01
+    lambda_sparsity: float = 1e-10
+    lambda_beta: float = 0.0
+    background: str = "black"
+    eval_background: str = "black"
+    image_size: Optional[tuple] = None
+    holdout: str = "every:10"
+    max_frames: int = 1500
+    checkpoint_every: int = 500
+    eval_every: int = 0
+    seed: int = 0
+    backend: str = "auto"
+    device: str = "cpu"
+    density_dtype: str = "float32"
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(d: dict) -> "FitConfig":
+        d = dict(d)
+        for k in ("lr_density", "lr_sh"):
+            if isinstance(d.get(k), dict):
+                d[k] = LRSchedule(**d[k])
+        for k in ("upsample_steps", "prune_steps", "image_size"):
+            if isinstance(d.get(k), list):
+                d[k] = tuple(d[k])
+        known = {f.name for f in fields(FitConfig)}
+        return FitConfig(**{k: v for k, v in d.items() if k in known})
+
+
+def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
+    """A preset compressed to ``steps``: event and schedule steps scale along."""
+    s = steps / cfg.steps
+    lr_d, lr_s = cfg.lr_density, cfg.lr_sh
+    return replace(
+        cfg,
+        steps=steps,
+        upsample_steps=tuple(int(round(x * s)) for x in cfg.upsample_steps),
+        prune_steps=tuple(int(round(x * s)) for x in cfg.prune_steps),
+        lr_density=replace(lr_d, decay_steps=max(1, int(lr_d.decay_steps * s)), delay_steps=int(lr_d.delay_steps * s)),
+        lr_sh=replace(lr_s, decay_steps=max(1, int(lr_s.decay_steps * s)), delay_steps=int(lr_s.delay_steps * s)),
+    )
+
+
+PRESETS = {
+    # PeRFception ScanNet: 256^3 from the depth init, 51,200 steps, one prune at 25,600.
+    "scannet": FitConfig(
+        preset="scannet", resolution=256, steps=51200, batch_size=5000, prune_steps=(25600,), prune_threshold=5.0,
+        init="grid", background="black", eval_background="black", image_size=(640, 480), holdout="evenly:20",
+    ),
+    # PeRFception CO3D: 128^3 for 25,600 steps, upsample to 256^3, 51,200 more.
+    "co3d": FitConfig(
+        preset="co3d", resolution=128, steps=76800, batch_size=5000, upsample_steps=(25600,), upsample_threshold=20.0,
+        init="dense", lambda_beta=1e-5, background="random", eval_background="white", holdout="every:10",
+    ),
+    # Minutes on 2 CPU cores: a coarse grid and a compressed schedule.
+    "quick": FitConfig(
+        preset="quick", resolution=64, steps=1500, batch_size=4096, init="auto",
+        lr_density=LRSchedule(30.0, 0.05, 1500 * 5, 300, 0.01), lr_sh=LRSchedule(1e-2, 5e-6, 1500 * 5, 0, 0.01),
+        checkpoint_every=500,
+    ),
+}
+
+
+def preset(name: str, **overrides) -> FitConfig:
+    """A preset, with any field overridden; ``steps`` rescales its schedule."""
+    if name not in PRESETS:
+        raise InputError(None, f"unknown preset {name!r}", f"choose one of {', '.join(PRESETS)}")
+    cfg = PRESETS[name]
+    steps = overrides.pop("steps", None)
+    if steps is not None and steps != cfg.steps:
+        cfg = _scaled(cfg, int(steps))
+    return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def background_color(name: str, n: int, generator, device="cpu"):
+    """(n, 3) background colours for a training step or an evaluation."""
+    import torch
+
+    if name == "random":
+        return torch.rand(n, 3, generator=generator).to(device)
+    values = {"white": 1.0, "black": 0.0, "gray": 0.5}
+    if name not in values:
+        raise InputError(None, f"unknown background {name!r}", "use white, black, gray or random")
+    return torch.full((n, 3), values[name], device=device)

@@ -1,0 +1,115 @@
+"""Rendering whole cameras, and image-quality metrics on held-out views.
+
+PSNR and SSIM (scikit-image, on [0, 1] RGB) per view and averaged, and the
+share of views above 15/20/25 dB. LPIPS needs network weights that cannot be
+downloaded here: it is reported only when the user points to local weights
+(see :mod:`.lpips`); otherwise ``lpips_mean`` is null with the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import cv2
+import numpy as np
+import torch
+from skimage.metrics import structural_similarity
+
+from ..geometry.camera import Camera
+from .backend import render
+from .config import background_color
+from .grid import PlenoxelGrid
+from .rays import camera_rays, to_grid_space
+
+
+@dataclass(frozen=True)
+class RenderedImage:
+    """``rgb`` (H, W, 3) float32 in [0, 1+], ``alpha`` (H, W) opacity of the
+    grid (1 - transmittance), ``depth`` (H, W) expected depth along the
+    camera's z axis in world units (0 where the ray sees nothing)."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+
+
+def render_camera(grid: PlenoxelGrid, camera: Camera, background: str = "black", backend: str = "auto") -> RenderedImage:
+    """Render one camera (OpenCV camera-to-world, world frame of the data)."""
+    rays = camera_rays(camera, grid.device)
+    g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
+    bg = background_color(background, len(rays), None, grid.device) if background != "random" else torch.full((len(rays), 3), 0.5)
+    out = render(grid, g, bg, backend)
+    h, w = camera.height, camera.width
+    rgb = out.rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
+    alpha = (1 - out.transmittance).cpu().numpy().reshape(h, w)
+    # t is in voxels along the unit ray: world length = t * voxel size; z = length * cos.
+    voxel_m = 2 * grid.normalization.radius / grid.resolution
+    dirs = rays.dirs.cpu().numpy()
+    cos = dirs @ camera.forward
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = np.where(alpha.ravel() > 1e-3, out.depth_t.cpu().numpy() / np.maximum(alpha.ravel(), 1e-6) * voxel_m * cos, 0.0)
+    return RenderedImage(rgb, alpha, depth.reshape(h, w).astype(np.float32))
+
+
+def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
+    mse = float(np.mean((np.clip(pred, 0, 1) - gt) ** 2))
+    return float("inf") if mse == 0 else -10.0 * np.log10(mse)
+
+
+def ssim(pred: np.ndarray, gt: np.ndarray) -> float:
+    return float(structural_similarity(np.clip(pred, 0, 1), gt, channel_axis=2, data_range=1.0))
+
+
+def error_strip(pred: np.ndarray, gt: np.ndarray, max_error: float = 0.25) -> np.ndarray:
+    """uint8 RGB strip: render | ground truth | error map (|difference|, JET, 0-``max_error``)."""
+    err = np.abs(np.clip(pred, 0, 1) - gt).mean(2)
+    heat = cv2.applyColorMap(np.clip(err / max_error * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
+    to8 = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
+    return np.concatenate([to8(pred), to8(gt), heat], axis=1)
+
+
+def write_png(path, rgb_u8: np.ndarray) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"could not write {path}")
+    tmp.replace(path)
+
+
+def evaluate_views(
+    grid: PlenoxelGrid,
+    cameras: Sequence[Camera],
+    targets: Sequence[np.ndarray],
+    names: Sequence[str],
+    background: str = "black",
+    backend: str = "auto",
+    strips_dir: Optional[Path] = None,
+    lpips_fn=None,
+) -> dict:
+    """Render each camera, compare with its target (H, W, 3) float in [0, 1].
+
+    Returns ``psnr_mean``, ``ssim_mean``, ``lpips_mean`` (or None),
+    ``per_view`` (name, psnr, ssim[, lpips]) and ``share_above_{15,20,25}_db``.
+    """
+    per_view = []
+    for cam, gt, name in zip(cameras, targets, names):
+        img = render_camera(grid, cam, background, backend)
+        row = {"name": str(name), "psnr": psnr(img.rgb, gt), "ssim": ssim(img.rgb, gt)}
+        if lpips_fn is not None:
+            row["lpips"] = float(lpips_fn(img.rgb, gt))
+        per_view.append(row)
+        if strips_dir is not None:
+            safe = str(name).replace("/", "_")
+            write_png(Path(strips_dir) / f"test_{safe}.png", error_strip(img.rgb, gt))
+    p = np.array([v["psnr"] for v in per_view]) if per_view else np.zeros(0)
+    out = {
+        "psnr_mean": float(p.mean()) if len(p) else None,
+        "ssim_mean": float(np.mean([v["ssim"] for v in per_view])) if per_view else None,
+        "lpips_mean": float(np.mean([v["lpips"] for v in per_view])) if lpips_fn is not None and per_view else None,
+        "per_view": per_view,
+    }
+    for db in (15, 20, 25):
+        out[f"share_above_{db}_db"] = float((p > db).mean()) if len(p) else None
+    return out

@@ -1,0 +1,190 @@
+"""Fitting a Plenoxel grid to posed images: the optimisation loop.
+
+Each step draws a batch of training rays (:class:`~.views.RaySampler`), runs
+the fused training step (colour MSE, Cauchy sparsity and beta losses, both
+backends behind :class:`~.backend.TrainStep`), adds the sparse TV gradient,
+and takes one RMSProp step per parameter group on the voxels the step
+touched. Upsampling and pruning happen at configured steps. The state
+(grid, optimiser, random generator, step) is checkpointed atomically every
+``checkpoint_every`` steps so a killed run resumes where it stopped and
+continues exactly the same run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..geometry.normalization import Normalization
+from ..progress import Progress
+from .backend import TrainStep, resolve_backend
+from .config import FitConfig, background_color
+from .grid import PlenoxelGrid
+from .losses import add_tv_grad_, sample_tv_rows, tv_norm
+from .optim import RMSProp, rmsprop_step_rows
+from .rays import to_grid_space
+from .views import RaySampler, ViewSet
+
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass
+class StepLog:
+    step: int
+    mse: float
+    psnr: float
+    num_voxels: int
+    samples_in_box: int
+    samples_used: int
+
+
+class Fitter:
+    """The optimisation state of one fit and the loop that advances it."""
+
+    def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid):
+        self.config = config
+        self.device = torch.device(config.device)
+        self.sampler = RaySampler(train, self.device)
+        self.grid = grid.to(self.device)
+        self.step = 0
+        self.train_seconds = 0.0
+        self.samples_in_box = 0
+        self.samples_used = 0
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.train_step = TrainStep(config.backend)
+        self.backend = resolve_backend(config.backend, self.device)
+        self._new_optimizers()
+        self.history: list = []
+
+    def _new_optimizers(self) -> None:
+        self.opt_density = RMSProp(self.grid.density, self.config.rms_beta)
+        self.opt_sh = RMSProp(self.grid.sh, self.config.rms_beta)
+
+    # -- structure changes --------------------------------------------------
+    def _events(self) -> None:
+        c = self.config
+        if self.step in c.upsample_steps:
+            self.grid = self.grid.resample(self.grid.resolution * 2, c.upsample_threshold, c.prune_dilate)
+            self._new_optimizers()
+        if self.step in c.prune_steps:
+            self.grid = self.grid.prune(c.prune_threshold, c.prune_dilate)
+            self._new_optimizers()
+        if self.grid.num_voxels == 0:
+            raise InputError(None, f"every voxel was pruned at step {self.step}", "lower the prune/upsample threshold or check that the training views see the scene")
+
+    # -- one step --------------------------------------------------------------
+    def advance(self) -> StepLog:
+        c = self.config
+        self._events()
+        t0 = time.perf_counter()
+        bg = background_color(c.background, c.batch_size, self.generator, self.device)
+        rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
+        grid = self.grid
+        g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
+        res = self.train_step(grid, g, target, bg, c.lambda_sparsity, c.lambda_beta)
+        gd, gs, rows = res.grad_density, res.grad_sh, res.rows
+        if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
+            base = sample_tv_rows(grid, c.tv_fraction, self.generator)
+            norm = tv_norm(grid, c.tv_fraction)
+            t1 = add_tv_grad_(grid, grid.density[:, None], gd[:, None], c.lambda_tv_density, base, norm)
+            t2 = add_tv_grad_(grid, grid.sh, gs, c.lambda_tv_sh, base, norm)
+            rows = torch.unique(torch.cat([rows, t1, t2]))
+            self.train_step.dirty(torch.cat([t1, t2]))
+        rmsprop_step_rows(rows, grid.density, gd, self.opt_density, grid.sh, gs, self.opt_sh, c.lr_density(self.step), c.lr_sh(self.step))
+        self.train_seconds += time.perf_counter() - t0
+        self.samples_in_box += res.samples_in_box
+        self.samples_used += res.samples_used
+        log = StepLog(self.step, res.mse, -10 * math.log10(max(res.mse, 1e-12)), grid.num_voxels, res.samples_in_box, res.samples_used)
+        self.step += 1
+        return log
+
+    def run(self, until: Optional[int] = None, checkpoint_dir: Optional[Path] = None, show_progress: bool = True, on_step: Optional[Callable] = None) -> None:
+        """Advance to step ``until`` (default: the configured total)."""
+        c = self.config
+        until = c.steps if until is None else min(until, c.steps)
+        bar = Progress(c.steps, "fit", enabled=show_progress, initial=self.step, log_every=5.0)
+        ema = None
+        while self.step < until:
+            log = self.advance()
+            ema = log.mse if ema is None else 0.95 * ema + 0.05 * log.mse
+            if on_step is not None:
+                on_step(self, log)
+            bar.update(postfix=f"loss {log.mse:.5f} psnr {-10 * math.log10(max(ema, 1e-12)):.2f} dB, {log.num_voxels} voxels")
+            if checkpoint_dir is not None and (self.step % c.checkpoint_every == 0 or self.step == until):
+                self.save_checkpoint(Path(checkpoint_dir) / CHECKPOINT)
+        bar.close()
+
+    # -- checkpoints -----------------------------------------------------------
+    def save_checkpoint(self, path: Path) -> None:
+        g = self.grid
+        state = {
+            "format": "perfception-checkpoint",
+            "step": self.step,
+            "config": self.config.to_json(),
+            "resolution": g.resolution,
+            "coords": g.coords.cpu(),
+            "density": g.density.cpu(),
+            "sh": g.sh.cpu(),
+            "center": np.asarray(g.normalization.center).tolist(),
+            "radius": g.normalization.radius,
+            "opt_density": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_density.state_dict().items()},
+            "opt_sh": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_sh.state_dict().items()},
+            "generator": self.generator.get_state(),
+            "train_seconds": self.train_seconds,
+            "samples": [self.samples_in_box, self.samples_used],
+        }
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+    def load_checkpoint(self, path: Path) -> None:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:
+            raise InputError(path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over") from None
+        if not isinstance(state, dict) or state.get("format") != "perfception-checkpoint":
+            raise InputError(path, "is not a perfception checkpoint", "delete it to start over")
+        if FitConfig.from_json(state["config"]).to_json() != self.config.to_json():
+            raise InputError(path, "was written with other fit options", "resume with the same options, or delete the checkpoint to start over")
+        norm = Normalization(np.asarray(state["center"]), float(state["radius"]))
+        grid = PlenoxelGrid.from_coords(state["resolution"], state["coords"].numpy(), norm, dens=state["density"], sh=state["sh"])
+        self.grid = grid.to(self.device)
+        self._new_optimizers()
+        self.opt_density.load_state_dict(state["opt_density"])
+        self.opt_sh.load_state_dict(state["opt_sh"])
+        self.opt_density.avg_sq = self.opt_density.avg_sq.to(self.device)
+        self.opt_sh.avg_sq = self.opt_sh.avg_sq.to(self.device)
+        self.generator.set_state(state["generator"])
+        self.step = int(state["step"])
+        self.train_seconds = float(state["train_seconds"])
+        self.samples_in_box, self.samples_used = state["samples"]
+
+
+def split_indices(n: int, holdout: str, splits: Optional[list] = None) -> tuple[list, list]:
+    """Train and test frame indices for ``every:N``, ``evenly:N`` or ``split``."""
+    kind, _, arg = holdout.partition(":")
+    if kind == "split":
+        if not splits:
+            raise InputError(None, "holdout 'split' needs a data set with its own test split", "use every:N or evenly:N")
+        test = [i for i, s in enumerate(splits) if s in ("test", "val")]
+        train = [i for i, s in enumerate(splits) if s not in ("test", "val")]
+        return train, test
+    try:
+        k = int(arg)
+    except ValueError:
+        raise InputError(None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10") from None
+    if kind == "every":
+        test = [i for i in range(n) if k > 0 and i % k == 0]
+    elif kind == "evenly":
+        test = sorted(set(np.round(np.linspace(0, n - 1, min(k, n))).astype(int).tolist())) if k > 0 else []
+    else:
+        raise InputError(None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10")
+    test_set = set(test)
+    return [i for i in range(n) if i not in test_set], test

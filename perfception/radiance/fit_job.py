@@ -1,0 +1,141 @@
+"""One scene's fit, end to end: a pure function of the input folder, the
+init grid and the config, writing one output folder.
+
+Outputs in ``out``:
+
+* ``scene.npz``: the fitted scene (see :mod:`.scene_file`), quantised;
+* ``metrics.json``: held-out PSNR/SSIM (per view and mean, of the saved,
+  quantised scene), the PSNR lost to quantisation, train time, steps,
+  voxels, file size, throughput;
+* ``config.json``: every option as resolved, with the input paths;
+* ``renders/test_<name>.png``: render | ground truth | error strips;
+* ``checkpoint.pt``: the resume point (removed when the fit completes,
+  unless ``keep_checkpoint``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..geometry.occupancy import OccupancyGrid
+from ..geometry.readers import open_scene
+from ..geometry.scene import Scene
+from ..io import write_json_atomic
+from .config import FitConfig
+from .evaluate import evaluate_views
+from .fit import CHECKPOINT, Fitter, split_indices
+from .initialization import initial_grid
+from .scene_file import SceneFile, quantized_grid, save_scene
+from .views import ViewSet
+
+
+@dataclass
+class FitResult:
+    scene_path: Path
+    metrics: dict
+    fitter: Fitter
+
+
+def select_frames(scene: Scene, max_frames: int) -> list:
+    n = len(scene)
+    if n <= max_frames:
+        return list(range(n))
+    return sorted(set(np.round(np.linspace(0, n - 1, max_frames)).astype(int).tolist()))
+
+
+def run_fit(
+    scene: Scene,
+    out: Path,
+    config: FitConfig,
+    init_grid_path: Optional[Path] = None,
+    resume: bool = False,
+    show_progress: bool = True,
+    keep_checkpoint: bool = False,
+    lpips_fn=None,
+    stop_after: Optional[int] = None,
+) -> Optional[FitResult]:
+    """Fit ``scene`` with ``config`` into ``out`` (see the module docstring).
+
+    ``stop_after`` ends the run (with a checkpoint) after that many steps,
+    as a crash would; a later call with ``resume=True`` continues it.
+    Returns None when stopped early.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / CHECKPOINT
+    if ckpt.exists() and not resume:
+        raise InputError(ckpt, "a previous fit's checkpoint is in the output folder", "pass --resume to continue it, or choose another --out")
+    occupancy = OccupancyGrid.load(init_grid_path) if init_grid_path is not None else None
+    frames = select_frames(scene, config.max_frames)
+    splits = scene.metadata.get("splits")
+    train_pos, test_pos = split_indices(len(frames), config.holdout, [splits[i] for i in frames] if splits else None)
+    if not train_pos:
+        raise InputError(scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)")
+    train = ViewSet.from_scene(scene, [frames[i] for i in train_pos], config.image_size, show_progress, "training views")
+    test = ViewSet.from_scene(scene, [frames[i] for i in test_pos], config.image_size, show_progress, "test views") if test_pos else None
+
+    grid = initial_grid(train.cameras, config.resolution, config.init, occupancy, config.init_density)
+    fitter = Fitter(config, train, grid)
+    if resume and ckpt.exists():
+        fitter.load_checkpoint(ckpt)
+    write_json_atomic(out / "config.json", {**config.to_json(), "scene": str(scene.root), "format": scene.format, "init_grid": str(init_grid_path) if init_grid_path else None, "backend_used": fitter.backend})
+    until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
+    fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
+    if fitter.step < config.steps:
+        return None
+
+    # Evaluate the scene as it will be stored (quantised), and the float grid for the loss.
+    final = fitter.grid
+    stored = quantized_grid(final, config.density_dtype)
+    metrics: dict = {}
+    if test is not None:
+        targets = [test.target(i, _bg_value(config.eval_background)) for i in range(len(test))]
+        renders = out / "renders"
+        renders.mkdir(exist_ok=True)
+        float_metrics = evaluate_views(final, test.cameras, targets, test.names, config.eval_background, config.backend)
+        metrics = evaluate_views(stored, test.cameras, targets, test.names, config.eval_background, config.backend, renders, lpips_fn)
+        metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
+        metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
+    else:
+        metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
+    if metrics.get("lpips_mean") is None:
+        metrics["lpips_note"] = "LPIPS not computed: pass --lpips-weights with local AlexNet + LPIPS weights (none can be downloaded here)"
+    metrics.update(
+        train_seconds=fitter.train_seconds,
+        steps=fitter.step,
+        num_voxels=final.num_voxels,
+        resolution=final.resolution,
+        backend=fitter.backend,
+        train_views=len(train),
+        test_views=0 if test is None else len(test),
+        samples_per_second=fitter.samples_in_box / max(fitter.train_seconds, 1e-9),
+        occupied_samples_per_second=fitter.samples_used / max(fitter.train_seconds, 1e-9),
+    )
+    scene_file = SceneFile(
+        grid=final,
+        background={"type": "constant", "color": [_bg_value(config.eval_background)] * 3},
+        train_cameras=train.cameras,
+        test_cameras=[] if test is None else test.cameras,
+        train_names=train.names,
+        test_names=[] if test is None else test.names,
+        config=config.to_json(),
+        metrics={k: v for k, v in metrics.items() if k != "per_view"},
+    )
+    path = out / "scene.npz"
+    metrics["file_bytes"] = save_scene(path, scene_file, config.density_dtype)
+    write_json_atomic(out / "metrics.json", metrics)
+    if ckpt.exists() and not keep_checkpoint:
+        ckpt.unlink()
+    return FitResult(path, metrics, fitter)
+
+
+def _bg_value(name: str) -> float:
+    return {"white": 1.0, "black": 0.0, "gray": 0.5, "random": 0.5}.get(name, 0.0)

@@ -1,0 +1,228 @@
+"""The sparse Plenoxel grid: an index grid of links over R^3 voxels and
+compact arrays of density and SH coefficients.
+
+Coordinates. World points map into the normalised cube [-1, 1]^3 by the
+scene's :class:`~perfception.geometry.normalization.Normalization`, and from
+there into grid coordinates ``g = (u + 1) * R / 2 - 0.5``: voxel ``(i, j,
+k)`` is centred at integer ``g``, and sits in ``links[i, j, k]`` (x, y, z
+order). Values between voxel centres are trilinear; a corner without a
+voxel reads 0. As in svox2, sample positions are clamped to ``[0, R - 1]``
+before interpolating, so the half voxel outside the outer centres repeats
+the border.
+
+Density is per unit length of the normalised cube (svox2's convention for a
+scene of radius 1), so one voxel is ``2 / R`` long and a step of half a
+voxel has ``delta = 1 / R``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..geometry.normalization import Normalization
+from ..geometry.occupancy import OccupancyGrid, dilate_dense
+from .sh import SH_CHANNELS
+
+#: Cells grouped per empty-space-skipping block edge.
+BLOCK = 8
+
+_CORNERS = torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=torch.int64)
+
+
+@dataclass(eq=False)
+class PlenoxelGrid:
+    """A sparse Plenoxel grid.
+
+    Attributes:
+        resolution: R; the grid has R^3 voxels over [-1, 1]^3.
+        links: (R, R, R) int32 row of each voxel in the data arrays, -1 where empty.
+        coords: (N, 3) int64 grid index of each data row (the inverse of ``links``).
+        density: (N,) float32 raw density (ReLU is applied when rendering).
+        sh: (N, 27) float32 SH coefficients, channel-major.
+        normalization: world -> [-1, 1]^3 similarity.
+    """
+
+    resolution: int
+    links: torch.Tensor
+    coords: torch.Tensor
+    density: torch.Tensor
+    sh: torch.Tensor
+    normalization: Normalization
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    # -- construction ---------------------------------------------------------
+    @staticmethod
+    def from_coords(resolution: int, coords, normalization: Normalization, density: float = 0.1, sh: Optional[torch.Tensor] = None, dens: Optional[torch.Tensor] = None) -> "PlenoxelGrid":
+        """A grid with voxels at ``coords`` (N, 3), constant ``density`` (or the
+        given ``dens`` values) and zero (grey) SH unless ``sh`` is given."""
+        c = torch.as_tensor(np.asarray(coords), dtype=torch.int64).reshape(-1, 3)
+        r = int(resolution)
+        if len(c) and (int(c.min()) < 0 or int(c.max()) >= r):
+            raise ValueError("voxel coordinates outside the grid")
+        flat = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+        flat, order = torch.sort(flat)
+        if len(flat) > 1 and bool((flat[1:] == flat[:-1]).any()):
+            raise ValueError("voxel coordinates repeat")
+        c = c[order]
+        links = torch.full((r * r * r,), -1, dtype=torch.int32)
+        links[flat] = torch.arange(len(c), dtype=torch.int32)
+        n = len(c)
+        d = torch.full((n,), float(density), dtype=torch.float32) if dens is None else torch.as_tensor(dens, dtype=torch.float32)[order].clone()
+        s = torch.zeros(n, SH_CHANNELS, dtype=torch.float32) if sh is None else torch.as_tensor(sh, dtype=torch.float32)[order].clone()
+        return PlenoxelGrid(r, links.view(r, r, r), c, d, s, normalization)
+
+    @staticmethod
+    def dense(resolution: int, normalization: Normalization, density: float = 0.1) -> "PlenoxelGrid":
+        r = int(resolution)
+        g = torch.arange(r)
+        coords = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+        return PlenoxelGrid.from_coords(r, coords, normalization, density)
+
+    @staticmethod
+    def from_occupancy(occ: OccupancyGrid, density: float = 0.1, resolution: Optional[int] = None) -> "PlenoxelGrid":
+        """The voxels an init grid marks (density ``density``, grey SH); at
+        another ``resolution`` the occupied voxels are resampled by nearest centre."""
+        if resolution is None or resolution == occ.resolution:
+            return PlenoxelGrid.from_coords(occ.resolution, occ.indices.astype(np.int64), occ.normalization, density)
+        world = occ.centers_world()
+        sub = OccupancyGrid.from_points(world, occ.normalization, resolution, occ.source_voxel_m).dilated(1)
+        return PlenoxelGrid.from_coords(resolution, sub.indices.astype(np.int64), occ.normalization, density)
+
+    # -- geometry -------------------------------------------------------------
+    @property
+    def num_voxels(self) -> int:
+        return len(self.coords)
+
+    @property
+    def device(self) -> torch.device:
+        return self.density.device
+
+    @property
+    def world_to_grid(self) -> np.ndarray:
+        return self.normalization.world_to_grid(self.resolution)
+
+    @property
+    def delta(self) -> float:
+        """Density-scale length of one grid voxel (2 / R)."""
+        return 2.0 / self.resolution
+
+    def to(self, device) -> "PlenoxelGrid":
+        return PlenoxelGrid(self.resolution, self.links.to(device), self.coords.to(device), self.density.to(device), self.sh.to(device), self.normalization)
+
+    def with_data(self, density: torch.Tensor, sh: torch.Tensor) -> "PlenoxelGrid":
+        """Same voxels, new values (caches kept: they depend on the voxels only)."""
+        return PlenoxelGrid(self.resolution, self.links, self.coords, density, sh, self.normalization, self._cache)
+
+    def cell_occupancy(self) -> torch.Tensor:
+        """(R-1)^3 uint8: 1 where a cell (the cube between 8 voxel centres) has a voxel at a corner."""
+        if "cells" not in self._cache:
+            occ = (self.links >= 0).to(torch.uint8)
+            cells = torch.zeros((self.resolution - 1,) * 3, dtype=torch.uint8, device=occ.device)
+            for i, j, k in _CORNERS.tolist():
+                cells |= occ[i : self.resolution - 1 + i, j : self.resolution - 1 + j, k : self.resolution - 1 + k]
+            self._cache["cells"] = cells.contiguous()
+        return self._cache["cells"]
+
+    def block_occupancy(self) -> torch.Tensor:
+        """ceil((R-1)/8)^3 uint8: 1 where any cell of an 8^3 block is occupied."""
+        if "blocks" not in self._cache:
+            cells = self.cell_occupancy()
+            n = -(-(self.resolution - 1) // BLOCK)
+            pad = n * BLOCK - (self.resolution - 1)
+            c = torch.nn.functional.pad(cells, (0, pad, 0, pad, 0, pad))
+            b = c.view(n, BLOCK, n, BLOCK, n, BLOCK).amax(dim=(1, 3, 5))
+            self._cache["blocks"] = b.contiguous()
+        return self._cache["blocks"]
+
+    # -- interpolation ------------------------------------------------------
+    def corner_rows(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows (M, 8) of the 8 corners around grid positions (M, 3) (-1 where
+        no voxel) and their trilinear weights (M, 8), after clamping."""
+        r = self.resolution
+        p = pos.clamp(0.0, r - 1.0)
+        lo = torch.clamp(p.floor().long(), max=r - 2)
+        f = p - lo.to(p.dtype)
+        corners = lo[:, None, :] + _CORNERS.to(lo.device)[None]
+        rows = self.links[corners[..., 0], corners[..., 1], corners[..., 2]].long()
+        w = torch.where(_CORNERS.to(lo.device)[None].bool(), f[:, None, :], 1 - f[:, None, :]).prod(-1)
+        return rows, w
+
+    def interpolate(self, pos: torch.Tensor, density: Optional[torch.Tensor] = None, sh: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Trilinear raw density (M,) and SH (M, 27) at grid positions (M, 3);
+        differentiable in ``density`` and ``sh`` (default: the grid's)."""
+        density = self.density if density is None else density
+        sh = self.sh if sh is None else sh
+        rows, w = self.corner_rows(pos)
+        present = rows >= 0
+        safe = rows.clamp(min=0)
+        w = w * present.to(w.dtype)
+        sig = (density[safe] * w).sum(1)
+        shv = (sh[safe] * w[..., None]).sum(1)
+        return sig, shv
+
+    # -- editing ------------------------------------------------------------
+    def select(self, keep: torch.Tensor) -> "PlenoxelGrid":
+        """The grid with only the voxels where ``keep`` (N,) bool is true."""
+        keep = keep.to(torch.bool)
+        c = self.coords[keep]
+        return PlenoxelGrid.from_coords(self.resolution, c.cpu().numpy(), self.normalization, dens=self.density[keep].cpu(), sh=self.sh[keep].cpu()).to(self.device)
+
+    def resample(self, resolution: int, threshold: Optional[float] = None, dilate: int = 2) -> "PlenoxelGrid":
+        """Trilinearly resample onto an R'^3 grid (the svox2 upsample).
+
+        Candidate voxels are the new voxels within the old occupied region;
+        those whose interpolated density reaches ``threshold`` (all if None)
+        are kept, the kept set is dilated ``dilate`` times by 3x3x3, and every
+        kept voxel takes the interpolated values at its centre.
+        """
+        r2 = int(resolution)
+        norm = self.normalization
+        old = self.coords.cpu().numpy()
+        # Candidates: the new voxels whose centres lie inside an old voxel's cube
+        # (the dilation below reaches the rest of the trilinear support).
+        scale = r2 / self.resolution
+        lo = np.ceil(old * scale - 0.5).astype(np.int64)
+        span = max(1, int(np.floor(scale + 1e-9)))
+        offs = np.stack(np.meshgrid(*(np.arange(span),) * 3, indexing="ij"), -1).reshape(-1, 3)
+        cand = (lo[:, None, :] + offs[None]).reshape(-1, 3)
+        cand = cand[np.all((cand >= 0) & (cand < r2), axis=1)]
+        flat = np.unique((cand[:, 0] * r2 + cand[:, 1]) * r2 + cand[:, 2])
+        cand = np.stack([flat // (r2 * r2), (flat // r2) % r2, flat % r2], 1)
+        pos_old = torch.from_numpy((cand + 0.5) / scale - 0.5).to(self.device, torch.float32)
+        sig, sh = self._interpolate_chunked(pos_old)
+        keep = torch.ones(len(cand), dtype=torch.bool) if threshold is None else (sig.cpu() >= threshold)
+        kept = cand[keep.numpy()]
+        if dilate > 0 and len(kept):
+            kept = _dilate_coords(kept, r2, dilate)
+            pos_k = torch.from_numpy((kept + 0.5) / scale - 0.5).to(self.device, torch.float32)
+            sig, sh = self._interpolate_chunked(pos_k)
+        else:
+            sig, sh = sig[keep.to(sig.device)], sh[keep.to(sh.device)]
+        return PlenoxelGrid.from_coords(r2, kept, norm, dens=sig.cpu(), sh=sh.cpu()).to(self.device)
+
+    def _interpolate_chunked(self, pos: torch.Tensor, chunk: int = 1 << 18):
+        sig, sh = [], []
+        with torch.no_grad():
+            for s in range(0, len(pos), chunk):
+                a, b = self.interpolate(pos[s : s + chunk])
+                sig.append(a)
+                sh.append(b)
+        if not sig:
+            return torch.zeros(0), torch.zeros(0, SH_CHANNELS)
+        return torch.cat(sig), torch.cat(sh)
+
+    def prune(self, threshold: float, dilate: int = 2) -> "PlenoxelGrid":
+        """Keep voxels with raw density >= ``threshold`` and their ``dilate``-step
+        3x3x3 neighbourhood (the ScanNet recipe's prune-only pass)."""
+        return self.resample(self.resolution, threshold, dilate) if dilate > 0 else self.select(self.density >= threshold)
+
+
+def _dilate_coords(coords: np.ndarray, r: int, steps: int) -> np.ndarray:
+    """3x3x3 dilation of integer voxel coordinates, ``steps`` times, inside [0, r)."""
+    occ = np.zeros((r, r, r), dtype=bool)
+    occ[coords[:, 0], coords[:, 1], coords[:, 2]] = True
+    return np.argwhere(dilate_dense(occ, steps)).astype(np.int64)

@@ -1,0 +1,65 @@
+"""Where a fit starts: the scene cube and the initial voxels.
+
+* From an init grid (``grid.npz`` of ``apps/init_from_depth.py``): its
+  normalisation and occupied voxels, density 0.1 (PeRFception ScanNet).
+* Dense, for inward-looking captures (objects): the cube is centred on the
+  point nearest to every camera's optical axis, with the half-size the
+  object can have and still fit in the narrowest view
+  (``median distance * tan(fov / 2)``), and every voxel starts at density 0.1.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.camera import Camera
+from ..geometry.normalization import Normalization
+from ..geometry.occupancy import OccupancyGrid
+from .grid import PlenoxelGrid
+
+
+def look_at_point(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
+    """Least-squares point closest to all optical axes, and the share of
+    cameras that have it in front of them."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for c in cameras:
+        d = c.forward
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ c.center
+    p = np.linalg.lstsq(A, b, rcond=None)[0]
+    front = np.mean([np.dot(p - c.center, c.forward) > 0 for c in cameras])
+    return p, float(front)
+
+
+def object_normalization(cameras: Sequence[Camera], margin: float = 1.05) -> Normalization:
+    """The cube around the object inward-looking cameras look at (see the module docstring)."""
+    centre, front = look_at_point(cameras)
+    if front < 0.9:
+        raise InputError(
+            None,
+            f"only {front * 100:.0f}% of the cameras look towards a common point, so no object cube can be placed",
+            "for room-scale RGB-D scans run apps/init_from_depth.py and pass its grid.npz with --init",
+        )
+    dist = np.median([np.linalg.norm(c.center - centre) for c in cameras])
+    half_fov = min(min(math.atan(0.5 * c.width / c.fx), math.atan(0.5 * c.height / c.fy)) for c in cameras)
+    return Normalization(centre, float(dist * math.tan(half_fov) * margin))
+
+
+def initial_grid(cameras: Sequence[Camera], resolution: int, init: str, occupancy: Optional[OccupancyGrid], density: float = 0.1) -> PlenoxelGrid:
+    """The starting grid for ``init`` = ``grid`` / ``dense`` / ``auto``."""
+    mode = init
+    if mode == "auto":
+        mode = "grid" if occupancy is not None else "dense"
+    if mode == "grid":
+        if occupancy is None:
+            raise InputError(None, "init 'grid' needs an occupancy grid", "pass --init DIR/grid.npz from apps/init_from_depth.py")
+        return PlenoxelGrid.from_occupancy(occupancy, density, resolution)
+    if mode == "dense":
+        return PlenoxelGrid.dense(resolution, object_normalization(cameras), density)
+    raise InputError(None, f"unknown init {init!r}", "use grid, dense or auto")

@@ -1,0 +1,78 @@
+"""RMSProp and the learning-rate schedule of the reference (svox2).
+
+Learning rates decay log-linearly from ``lr_init`` to ``lr_final`` over
+``decay_steps``, optionally after a delay in which they ramp up from
+``lr_init * delay_mult`` along a quarter sine (svox2's ``get_expon_lr_func``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+
+@dataclass(frozen=True)
+class LRSchedule:
+    lr_init: float
+    lr_final: float
+    decay_steps: int
+    delay_steps: int = 0
+    delay_mult: float = 1.0
+
+    def __call__(self, step: int) -> float:
+        if step < 0 or (self.lr_init == 0 and self.lr_final == 0):
+            return 0.0
+        if self.delay_steps > 0:
+            ramp = math.sin(0.5 * math.pi * min(max(step / self.delay_steps, 0.0), 1.0))
+            delay = self.delay_mult + (1 - self.delay_mult) * ramp
+        else:
+            delay = 1.0
+        t = min(max(step / max(self.decay_steps, 1), 0.0), 1.0)
+        return delay * math.exp(math.log(self.lr_init) * (1 - t) + math.log(self.lr_final) * t)
+
+
+class RMSProp:
+    """RMSProp on one parameter tensor, updating only the rows given by
+    ``mask`` (the voxels a step touched), as svox2 does."""
+
+    def __init__(self, param: torch.Tensor, beta: float = 0.95, eps: float = 1e-8):
+        self.beta, self.eps = beta, eps
+        self.avg_sq = torch.zeros_like(param)
+
+    def step(self, param: torch.Tensor, grad: torch.Tensor, lr: float, mask: Optional[torch.Tensor] = None) -> None:
+        if mask is None:
+            self.avg_sq.mul_(self.beta).addcmul_(grad, grad, value=1 - self.beta)
+            param.addcdiv_(grad, self.avg_sq.sqrt().add_(self.eps), value=-lr)
+            return
+        idx = torch.nonzero(mask).squeeze(1)
+        g = grad.index_select(0, idx)
+        a = self.avg_sq.index_select(0, idx).mul_(self.beta).addcmul_(g, g, value=1 - self.beta)
+        self.avg_sq.index_copy_(0, idx, a)
+        p = param.index_select(0, idx).addcdiv_(g, a.sqrt().add_(self.eps), value=-lr)
+        param.index_copy_(0, idx, p)
+
+    def state_dict(self) -> dict:
+        return {"avg_sq": self.avg_sq, "beta": self.beta, "eps": self.eps}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.avg_sq = d["avg_sq"].clone()
+        self.beta, self.eps = d["beta"], d["eps"]
+
+
+def rmsprop_step_rows(rows: torch.Tensor, density: torch.Tensor, grad_density: torch.Tensor, opt_density: RMSProp, sh: torch.Tensor, grad_sh: torch.Tensor, opt_sh: RMSProp, lr_density: float, lr_sh: float) -> None:
+    """One RMSProp step of both groups on ``rows`` (int64, each once): the
+    voxels the step touched, as svox2 updates. Fused in one pass on CPU."""
+    from .kernel import load_kernel
+
+    mod = load_kernel() if density.device.type == "cpu" else None
+    if mod is not None and density.is_contiguous() and sh.is_contiguous():
+        mod.rmsprop_rows(rows.contiguous(), density, grad_density.contiguous(), opt_density.avg_sq, sh, grad_sh.contiguous(), opt_sh.avg_sq,
+                         lr_density, lr_sh, opt_density.beta, opt_density.eps, torch.get_num_threads())
+        return
+    mask = torch.zeros(len(density), dtype=torch.bool, device=density.device)
+    mask[rows] = True
+    opt_density.step(density, grad_density, lr_density, mask)
+    opt_sh.step(sh, grad_sh, lr_sh, mask)

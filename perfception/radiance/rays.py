@@ -1,0 +1,82 @@
+"""Rays in world and grid space, and the sample lattice along them.
+
+A ray enters the renderer as a world-space origin and unit direction. In
+grid space (``g = world_to_grid @ x``, a uniform scale and a shift, so
+directions keep their unit length's direction) the ray is clipped to the box
+``[-0.5, R - 0.5]^3`` (svox2's bounds) and to ``t >= 0``, and sampled at
+``t_k = t_min + k * step`` with ``step`` in voxels (0.5). Every renderer
+(reference, PyTorch, fused kernel) uses exactly this lattice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+STEP = 0.5  #: sample spacing in voxels
+STOP_THRESH = 1e-7  #: transmittance below which a ray stops (svox2's stop_thresh)
+SIGMA_THRESH = 1e-10  #: samples at or below this density contribute nothing (svox2)
+
+
+@dataclass(frozen=True)
+class RayBatch:
+    """World-space rays: ``origins`` (B, 3) and unit ``dirs`` (B, 3), float32."""
+
+    origins: torch.Tensor
+    dirs: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.origins)
+
+    def to(self, device) -> "RayBatch":
+        return RayBatch(self.origins.to(device), self.dirs.to(device))
+
+    def __getitem__(self, sl) -> "RayBatch":
+        return RayBatch(self.origins[sl], self.dirs[sl])
+
+
+@dataclass(frozen=True)
+class GridRays:
+    """Rays in grid coordinates: ``origins`` (B, 3) in voxels, unit ``dirs``
+    (B, 3), and the clipped parameter range ``tmin``/``tmax`` (B,) in voxels
+    (``tmin > tmax`` for a ray that misses the grid)."""
+
+    origins: torch.Tensor
+    dirs: torch.Tensor
+    tmin: torch.Tensor
+    tmax: torch.Tensor
+
+
+def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int) -> GridRays:
+    m = torch.as_tensor(world_to_grid, dtype=rays.origins.dtype, device=rays.origins.device)
+    o = rays.origins @ m[:3, :3].T + m[:3, 3]
+    d = rays.dirs / rays.dirs.norm(dim=1, keepdim=True)
+    tmin, tmax = box_bounds(o, d, resolution)
+    return GridRays(o.contiguous(), d.contiguous(), tmin, tmax)
+
+
+def box_bounds(o: torch.Tensor, d: torch.Tensor, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Slab test against [-0.5, R - 0.5]^3, clipped to t >= 0."""
+    lo, hi = -0.5, resolution - 0.5
+    big = torch.finfo(o.dtype).max / 4
+    inv = torch.where(d.abs() > 1e-12, 1.0 / d, torch.full_like(d, big))
+    t1 = (lo - o) * inv
+    t2 = (hi - o) * inv
+    near = torch.minimum(t1, t2)
+    far = torch.maximum(t1, t2)
+    # Axes the ray is parallel to: inside the slab constrains nothing, outside excludes.
+    par = d.abs() <= 1e-12
+    inside = (o >= lo) & (o <= hi)
+    near = torch.where(par, torch.where(inside, torch.full_like(o, -big), torch.full_like(o, big)), near)
+    far = torch.where(par, torch.where(inside, torch.full_like(o, big), torch.full_like(o, -big)), far)
+    tmin = near.amax(1).clamp_min(0.0)
+    tmax = far.amin(1)
+    return tmin, tmax
+
+
+def camera_rays(camera, device="cpu") -> RayBatch:
+    """All pixel rays of a :class:`~perfception.geometry.camera.Camera`, row-major."""
+    r = camera.rays()
+    return RayBatch(torch.from_numpy(r.origins).to(device), torch.from_numpy(r.directions).to(device))

@@ -1,0 +1,70 @@
+"""The slow, obviously correct renderer: one ray at a time, one sample at a
+time, float64, following the paper's Eq. 1 and svox2's rules literally.
+Tests compare both fast paths against it; autograd through it gives
+reference gradients. Only for tiny grids."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .grid import PlenoxelGrid
+from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
+from .sh import SH_DIM, sh_basis
+
+
+def _trilerp(links: torch.Tensor, data: torch.Tensor, pos: list, r: int) -> torch.Tensor:
+    """Trilinear value at one grid position (clamped to [0, R-1]); empty corners read 0."""
+    p = [min(max(v, 0.0), r - 1.0) for v in pos]
+    lo = [min(int(math.floor(v)), r - 2) for v in p]
+    f = [v - l for v, l in zip(p, lo)]
+    out = torch.zeros(data.shape[1:], dtype=data.dtype)
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                row = int(links[lo[0] + i, lo[1] + j, lo[2] + k])
+                if row < 0:
+                    continue
+                wgt = (f[0] if i else 1 - f[0]) * (f[1] if j else 1 - f[1]) * (f[2] if k else 1 - f[2])
+                out = out + wgt * data[row]
+    return out
+
+
+def render_ray(grid: PlenoxelGrid, density: torch.Tensor, sh: torch.Tensor, origin, direction, tmin: float, tmax: float, background, step: float = STEP):
+    """One ray: returns (rgb (3,), foreground transmittance) as float64 tensors."""
+    r = grid.resolution
+    delta = step * grid.delta
+    d = torch.as_tensor(direction, dtype=torch.float64)
+    basis = sh_basis(d[None])[0]
+    rgb = torch.zeros(3, dtype=torch.float64)
+    log_t = torch.zeros((), dtype=torch.float64)
+    stopped = False
+    t = tmin
+    while t <= tmax:
+        pos = [float(origin[i]) + t * float(direction[i]) for i in range(3)]
+        sig = _trilerp(grid.links, density[:, None], pos, r)[0]
+        if sig > SIGMA_THRESH:
+            coeffs = _trilerp(grid.links, sh, pos, r).view(3, SH_DIM)
+            color = torch.clamp_min((coeffs * basis).sum(-1) + 0.5, 0.0)
+            alpha = 1 - torch.exp(-sig * delta)
+            rgb = rgb + torch.exp(log_t) * alpha * color
+            log_t = log_t - sig * delta
+            if torch.exp(log_t) < STOP_THRESH:
+                stopped = True
+                break
+        t += step
+    trans = torch.zeros((), dtype=torch.float64) if stopped else torch.exp(log_t)
+    return rgb + trans * torch.as_tensor(background, dtype=torch.float64), torch.exp(log_t)
+
+
+def render_rays_reference(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, density=None, sh=None, step: float = STEP):
+    """All rays, one by one: (rgb (B, 3), transmittance (B,)) in float64."""
+    density = grid.density.double() if density is None else density
+    sh = grid.sh.double() if sh is None else sh
+    out, trans = [], []
+    for i in range(len(rays.origins)):
+        c, tr = render_ray(grid, density, sh, rays.origins[i].double().tolist(), rays.dirs[i].double().tolist(), float(rays.tmin[i]), float(rays.tmax[i]), background[i], step)
+        out.append(c)
+        trans.append(tr)
+    return torch.stack(out), torch.stack(trans)

@@ -1,0 +1,168 @@
+"""The fitted-scene file: one self-contained ``scene.npz`` per scene.
+
+It renders on its own, without the source data. Format version 1
+(``numpy.savez_compressed``; every array named here is required):
+
+===================== ================ =======================================================
+key                   dtype / shape    meaning
+===================== ================ =======================================================
+format                str              ``"perfception-plenoxel"``
+format_version        int              1
+resolution            int              R: voxels per axis of the grid over [-1, 1]^3
+world_to_unit         f8 (4, 4)        similarity world -> [-1, 1]^3 (unit = (x - c) / r)
+world_to_grid         f8 (4, 4)        world -> grid coordinates, voxel centres at integers
+voxel_index           int32 (N,)       occupied voxels as ``x * R^2 + y * R + z``, ascending
+density               f4 or f2 (N,)    raw density per unit length of [-1, 1]^3 (ReLU when rendering)
+sh_quantized          uint8 (N, 27)    SH coefficients, channel-major (R0..R8, G0..G8, B0..B8)
+sh_min, sh_scale      f4 (27,)         dequantise: ``sh = q * sh_scale + sh_min`` (per channel)
+background            str (JSON)       ``{"type": "constant", "color": [r, g, b]}``
+train_c2w, test_c2w   f8 (F, 4, 4)     cameras, camera-to-world, OpenCV axes, world frame of the data
+train_intrinsics ...  f8 (F, 4)        fx fy cx cy (pixels, centre of pixel (0, 0) at 0); also
+                                       ``*_size`` int64 (F, 2) width height, ``*_distortion`` f8 (F, 5)
+train_names, ...      str (JSON)       source frame names
+config, metrics       str (JSON)       the fit's resolved config and its metrics
+===================== ================ =======================================================
+
+SH are quantised as the reference does: per channel ``scale = (max - min) /
+255`` and ``q = round((x - min) / scale)``. Loading checks the format,
+version, shapes and ranges; a truncated or foreign file is a clear error.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..geometry.normalization import Normalization
+from ..io import savez_atomic
+from .grid import PlenoxelGrid
+from .views import camera_to_tensors, cameras_from_tensors
+
+FORMAT = "perfception-plenoxel"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class SceneFile:
+    """A fitted scene as stored: the grid (dequantised), cameras, background, config and metrics."""
+
+    grid: PlenoxelGrid
+    background: dict
+    train_cameras: list = field(default_factory=list)
+    test_cameras: list = field(default_factory=list)
+    train_names: list = field(default_factory=list)
+    test_names: list = field(default_factory=list)
+    config: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+
+
+def quantize_sh(sh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 27) float -> uint8 codes, per-channel min and scale."""
+    if len(sh) == 0:
+        return np.zeros((0, sh.shape[1]), np.uint8), np.zeros(sh.shape[1], np.float32), np.ones(sh.shape[1], np.float32)
+    lo = sh.min(0).astype(np.float32)
+    hi = sh.max(0).astype(np.float32)
+    scale = ((hi - lo) / 255.0).astype(np.float32)
+    safe = np.where(scale > 0, scale, 1.0)
+    q = np.clip(np.round((sh - lo) / safe), 0, 255).astype(np.uint8)
+    return q, lo, scale
+
+
+def dequantize_sh(q: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    return q.astype(np.float32) * scale[None] + lo[None]
+
+
+def quantized_grid(grid: PlenoxelGrid, density_dtype: str = "float32") -> PlenoxelGrid:
+    """The grid as it will be after saving and loading (for measuring quantisation loss)."""
+    q, lo, sc = quantize_sh(grid.sh.cpu().numpy())
+    dens = grid.density.cpu().numpy().astype(density_dtype).astype(np.float32)
+    return grid.with_data(torch.from_numpy(dens).to(grid.device), torch.from_numpy(dequantize_sh(q, lo, sc)).to(grid.device))
+
+
+def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
+    """Write the scene file atomically; returns its size in bytes."""
+    g = scene.grid
+    r = g.resolution
+    c = g.coords.cpu().numpy().astype(np.int64)
+    index = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+    order = np.argsort(index)
+    q, lo, sc = quantize_sh(g.sh.cpu().numpy()[order])
+    arrays = dict(
+        format=np.array(FORMAT),
+        format_version=np.array(FORMAT_VERSION),
+        resolution=np.array(r),
+        world_to_unit=g.normalization.world_to_unit,
+        world_to_grid=g.world_to_grid,
+        voxel_index=index[order].astype(np.int32),
+        density=g.density.cpu().numpy()[order].astype(density_dtype),
+        sh_quantized=q,
+        sh_min=lo,
+        sh_scale=sc,
+        background=np.array(json.dumps(scene.background)),
+        train_names=np.array(json.dumps(scene.train_names)),
+        test_names=np.array(json.dumps(scene.test_names)),
+        config=np.array(json.dumps(scene.config)),
+        metrics=np.array(json.dumps(scene.metrics)),
+    )
+    for prefix, cams in (("train", scene.train_cameras), ("test", scene.test_cameras)):
+        for k, v in camera_to_tensors(cams).items():
+            arrays[f"{prefix}_{k}"] = v
+    savez_atomic(path, **arrays)
+    return Path(path).stat().st_size
+
+
+REQUIRED = (
+    "format", "format_version", "resolution", "world_to_unit", "world_to_grid", "voxel_index", "density",
+    "sh_quantized", "sh_min", "sh_scale", "background", "config", "metrics",
+)
+
+
+def load_scene(path, device="cpu") -> SceneFile:
+    """Read and validate a scene file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "the scene file is missing", "pass the scene.npz written by apps/fit.py")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile/npy errors: truncated or not an npz at all
+        raise InputError(path, f"cannot be read as a scene file ({type(e).__name__}: {e})", "the file is truncated or not a perfception scene; fit it again") from None
+    if str(data.get("format", "")) != FORMAT:
+        raise InputError(path, "is not a perfception Plenoxel scene file", "pass the scene.npz written by apps/fit.py")
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise InputError(path, f"lacks {', '.join(missing)}", "the file is damaged; fit the scene again")
+    version = int(data["format_version"])
+    if version != FORMAT_VERSION:
+        raise InputError(path, f"has format version {version}; this perfception reads version {FORMAT_VERSION}", "re-save it with a matching perfception")
+    r = int(data["resolution"])
+    idx = data["voxel_index"].astype(np.int64)
+    n = len(idx)
+    dens = data["density"].astype(np.float32)
+    q = data["sh_quantized"]
+    if r < 2 or idx.ndim != 1 or dens.shape != (n,) or q.shape != (n, 27) or q.dtype != np.uint8:
+        raise InputError(path, f"inconsistent arrays (R={r}, {n} voxel indices, density {dens.shape}, sh {q.shape} {q.dtype})", "the file is damaged; fit the scene again")
+    if n and (idx.min() < 0 or idx.max() >= r**3 or np.any(np.diff(idx) <= 0)):
+        raise InputError(path, "voxel indices are out of range or not strictly ascending", "the file is damaged; fit the scene again")
+    lo, sc = data["sh_min"].astype(np.float32), data["sh_scale"].astype(np.float32)
+    if lo.shape != (27,) or sc.shape != (27,) or np.any(sc < 0) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(sc)) and np.all(np.isfinite(dens))):
+        raise InputError(path, "SH quantisation ranges or densities are invalid", "the file is damaged; fit the scene again")
+    coords = np.stack([idx // (r * r), (idx // r) % r, idx % r], 1)
+    norm = Normalization.from_matrix(data["world_to_unit"])
+    grid = PlenoxelGrid.from_coords(r, coords, norm, dens=torch.from_numpy(dens), sh=torch.from_numpy(dequantize_sh(q, lo, sc))).to(device)
+
+    def cams(prefix):
+        if f"{prefix}_c2w" not in data:
+            return []
+        return cameras_from_tensors(data[f"{prefix}_c2w"], data[f"{prefix}_intrinsics"], data[f"{prefix}_size"], data[f"{prefix}_distortion"])
+
+    def js(key, default):
+        return json.loads(str(data[key])) if key in data else default
+
+    return SceneFile(grid, js("background", {"type": "constant", "color": [0, 0, 0]}), cams("train"), cams("test"), js("train_names", []), js("test_names", []), js("config", {}), js("metrics", {}))

@@ -1,0 +1,70 @@
+"""apps/fit.py and apps/render.py as a user runs them."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from perfception.geometry.readers import open_scene
+from perfception.geometry.readers.nerf import write_transforms
+from tests.conftest import run_app
+
+FIT_ARGS = ["--preset", "quick", "--steps", "40", "--resolution", "32", "--batch-size", "2048", "--background", "white", "--eval-background", "white", "--holdout", "every:5", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def fitted(object_scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit") / "out"
+    proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS, check=True)
+    assert "held-out PSNR" in proc.stdout
+    return out
+
+
+def test_fit_writes_the_documented_files(fitted):
+    names = {p.name for p in fitted.iterdir()}
+    assert {"scene.npz", "metrics.json", "config.json", "renders"} <= names and "checkpoint.pt" not in names
+    m = json.loads((fitted / "metrics.json").read_text())
+    for key in ("psnr_mean", "ssim_mean", "per_view", "train_seconds", "steps", "num_voxels", "file_bytes", "quantization_loss_db"):
+        assert key in m
+    assert m["steps"] == 40 and len(m["per_view"]) == 4 and m["file_bytes"] == (fitted / "scene.npz").stat().st_size
+    assert abs(m["quantization_loss_db"]) < 0.1
+    cfg = json.loads((fitted / "config.json").read_text())
+    assert cfg["steps"] == 40 and cfg["resolution"] == 32 and cfg["scene"]
+    assert len(list((fitted / "renders").glob("test_*.png"))) == 4
+
+
+def test_render_reproduces_the_fit_renders_from_the_scene_file_alone(fitted, tmp_path):
+    run_app("render.py", fitted / "scene.npz", "--out", tmp_path, "--test-views", check=True)
+    for strip in (fitted / "renders").glob("test_*.png"):
+        mine = cv2.imread(str(tmp_path / strip.name))
+        theirs = cv2.imread(str(strip))
+        assert mine is not None, strip.name
+        np.testing.assert_array_equal(mine, theirs[:, : mine.shape[1]])  # the strip's first panel is the render
+
+
+def test_render_takes_a_transforms_json(fitted, object_scene, tmp_path):
+    cams = open_scene(object_scene).cameras[:2]
+    cams = [c.scaled(40, 30) for c in cams]
+    write_transforms(tmp_path / "cams.json", cams, ["./views/a", "views/b.jpg"])
+    out = tmp_path / "out"
+    run_app("render.py", fitted / "scene.npz", "--out", out, "--cameras", tmp_path / "cams.json", "--depth", check=True)
+    for name in ("views/a.png", "views/b.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.shape == (30, 40, 3)
+    depth = cv2.imread(str(out / "views/a_depth.png"), -1)
+    assert depth.dtype == np.uint16 and depth.max() > 0
+
+
+def test_bad_scene_file_exits_with_a_message(tmp_path):
+    (tmp_path / "x.npz").write_bytes(b"not a zip")
+    proc = run_app("render.py", tmp_path / "x.npz", "--out", tmp_path / "o")
+    assert proc.returncode == 2 and "x.npz" in proc.stderr and proc.stderr.startswith("error:")
+
+
+def test_fit_refuses_to_overwrite_a_run_in_progress(object_scene, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"x")
+    proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS)
+    assert proc.returncode == 2 and "--resume" in proc.stderr

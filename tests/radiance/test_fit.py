@@ -1,0 +1,74 @@
+"""Fitting on a tiny synthetic scene: it learns, and a resumed run is the same run."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from perfception.geometry.readers import open_scene
+from perfception.radiance.config import preset
+from perfception.radiance.evaluate import psnr, render_camera
+from perfception.radiance.fit import Fitter, split_indices
+from perfception.radiance.fit_job import run_fit
+from perfception.radiance.initialization import initial_grid, object_normalization
+from perfception.radiance.kernel import load_kernel
+from perfception.radiance.views import ViewSet
+
+TINY = dict(resolution=32, steps=60, batch_size=2048, background="white", eval_background="white", holdout="every:5", checkpoint_every=20)
+
+
+def test_object_cube_is_centred_on_what_the_cameras_look_at(object_scene):
+    cams = open_scene(object_scene).cameras
+    norm = object_normalization(cams)
+    assert np.linalg.norm(norm.center) < 0.1  # the generator's object sits at the origin
+    assert 1.0 < norm.radius < 2.5
+
+
+def test_holdout_splits():
+    assert split_indices(10, "every:5") == ([1, 2, 3, 4, 6, 7, 8, 9], [0, 5])
+    assert split_indices(10, "evenly:3")[1] == [0, 4, 9] or split_indices(10, "evenly:3")[1] == [0, 5, 9]
+    assert split_indices(4, "split", ["train", "test", "train", "val"]) == ([0, 2], [1, 3])
+
+
+@pytest.mark.parametrize("backend", [pytest.param("kernel", marks=pytest.mark.skipif(load_kernel() is None, reason="no C++ kernel here")), "torch"])
+def test_psnr_rises_well_above_the_start(object_scene, backend):
+    torch.manual_seed(0)
+    scene = open_scene(object_scene)
+    cfg = preset("quick", **{**TINY, "backend": backend, "steps": 60 if backend == "kernel" else 20, "batch_size": 2048 if backend == "kernel" else 1024})
+    views = ViewSet.from_scene(scene, list(range(1, 20)))
+    grid = initial_grid(views.cameras, cfg.resolution, "dense", None)
+    fitter = Fitter(cfg, views, grid)
+    gt = views.target(0, [1.0, 1.0, 1.0])
+    before = psnr(render_camera(fitter.grid, views.cameras[0], "white", backend).rgb, gt)
+    fitter.run(show_progress=False)
+    after = psnr(render_camera(fitter.grid, views.cameras[0], "white", backend).rgb, gt)
+    assert after > before + 4.0, (before, after)
+
+
+def test_resume_continues_the_same_run(object_scene, tmp_path):
+    scene = open_scene(object_scene)
+    cfg = preset("quick", **TINY)
+    full = run_fit(scene, tmp_path / "full", cfg, show_progress=False)
+    assert run_fit(scene, tmp_path / "split", cfg, show_progress=False, stop_after=20) is None  # "crashed" after 20 steps
+    assert (tmp_path / "split" / "checkpoint.pt").exists() and not (tmp_path / "split" / "scene.npz").exists()
+    resumed = run_fit(scene, tmp_path / "split", cfg, resume=True, show_progress=False)
+    a, b = full.fitter.grid, resumed.fitter.grid
+    assert torch.equal(a.coords, b.coords)
+    torch.testing.assert_close(a.density, b.density, rtol=0, atol=0)
+    torch.testing.assert_close(a.sh, b.sh, rtol=0, atol=0)
+    assert resumed.metrics["psnr_mean"] == pytest.approx(full.metrics["psnr_mean"])
+    assert not (tmp_path / "split" / "checkpoint.pt").exists()  # removed once complete
+
+
+def test_a_leftover_checkpoint_is_not_silently_overwritten(object_scene, tmp_path):
+    from perfception.errors import InputError
+
+    scene = open_scene(object_scene)
+    cfg = preset("quick", **TINY)
+    run_fit(scene, tmp_path / "x", cfg, show_progress=False, stop_after=20)
+    with pytest.raises(InputError, match="checkpoint"):
+        run_fit(scene, tmp_path / "x", cfg, show_progress=False)
+    other = dataclasses.replace(cfg, lambda_tv_sh=0.1)
+    with pytest.raises(InputError, match="other fit options"):
+        run_fit(scene, tmp_path / "x", other, resume=True, show_progress=False)

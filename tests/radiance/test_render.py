@@ -1,0 +1,147 @@
+"""Both fast renderers against the per-ray float64 reference, values and gradients."""
+
+import numpy as np
+import pytest
+import torch
+
+from perfception.geometry.normalization import Normalization
+from perfception.radiance.backend import KernelRender, TrainStep, render
+from perfception.radiance.grid import PlenoxelGrid
+from perfception.radiance.kernel import load_kernel
+from perfception.radiance.rays import RayBatch, to_grid_space
+from perfception.radiance.render_reference import render_rays_reference
+from perfception.radiance.render_torch import render_rays
+from tests.radiance.helpers import as_double, random_grid, random_rays
+
+needs_kernel = pytest.mark.skipif(load_kernel() is None, reason="the fused C++ kernel could not be built here (no compiler)")
+
+
+def test_kernel_builds():
+    # The product's fast path: a machine with gcc must have it.
+    import shutil
+
+    if shutil.which("g++") or shutil.which("c++"):
+        assert load_kernel() is not None
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+def test_forward_matches_the_reference(backend):
+    grid = random_grid()
+    rays, bg = random_rays(grid)
+    ref, ref_t = render_rays_reference(grid, rays, bg)
+    out = render(grid, rays, bg, backend)
+    torch.testing.assert_close(out.rgb.double(), ref, rtol=0, atol=2e-6)
+    stopped = ref_t < 1e-7
+    torch.testing.assert_close(out.transmittance.double()[~stopped], ref_t[~stopped], rtol=1e-5, atol=1e-7)
+    assert out.samples_used < out.samples_in_box  # empty cells were skipped
+
+
+def reference_grads(grid, rays, bg, cot):
+    d = grid.density.double().requires_grad_(True)
+    s = grid.sh.double().requires_grad_(True)
+    rgb, _ = render_rays_reference(grid, rays, bg.double(), d, s)
+    (rgb * cot).sum().backward()
+    return d.grad, s.grad
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+def test_gradients_match_the_reference(backend):
+    grid = random_grid(seed=3)
+    rays, bg = random_rays(grid, seed=4, dtype=torch.float64)
+    cot = torch.randn(len(bg), 3, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    gd_ref, gs_ref = reference_grads(grid, rays, bg, cot)
+    g64 = as_double(grid)
+    d = grid.density.double().requires_grad_(True)
+    s = grid.sh.double().requires_grad_(True)
+    if backend == "kernel":
+        rgb = KernelRender.apply(d, s, g64, rays, bg)
+    else:
+        rgb = render_rays(g64, rays, bg, d, s).rgb
+    (rgb * cot).sum().backward()
+    scale = gd_ref.abs().max()
+    torch.testing.assert_close(d.grad, gd_ref, rtol=0, atol=1e-5 * scale)
+    torch.testing.assert_close(s.grad, gs_ref, rtol=0, atol=1e-5 * gs_ref.abs().max())
+
+
+@needs_kernel
+def test_gradcheck_kernel_and_torch_paths():
+    # Tolerances tight enough that a 1 % error in the density gradient fails.
+    grid = as_double(random_grid(r=4, fill=0.6, seed=7, density_range=(0.5, 30.0)))
+    rays, bg = random_rays(grid, n=8, seed=8, dtype=torch.float64)
+    inputs = (grid.density.clone().requires_grad_(True), grid.sh.clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(lambda a, b: KernelRender.apply(a, b, grid, rays, bg), inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
+    assert torch.autograd.gradcheck(lambda a, b: render_rays(grid, rays, bg, a, b).rgb, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
+
+
+@needs_kernel
+@pytest.mark.parametrize("sparsity,beta", [(0.0, 0.0), (1e-2, 0.0), (0.0, 1e-1)])
+def test_training_step_gradients_agree(sparsity, beta):
+    grid = random_grid(r=10, fill=0.3, seed=9, density_range=(0.0, 20.0))
+    rays, bg = random_rays(grid, n=64, seed=10)
+    target = torch.rand(64, 3, generator=torch.Generator().manual_seed(11))
+    k = TrainStep("kernel")(grid, rays, target, bg, sparsity, beta)
+    t = TrainStep("torch")(grid, rays, target, bg, sparsity, beta)
+    assert k.mse == pytest.approx(t.mse, rel=1e-5)
+    torch.testing.assert_close(k.grad_density, t.grad_density, rtol=1e-3, atol=1e-6 * t.grad_density.abs().max())
+    torch.testing.assert_close(k.grad_sh, t.grad_sh, rtol=1e-3, atol=1e-6 * t.grad_sh.abs().max())
+
+
+def test_rays_that_miss_see_the_background_and_opaque_rays_stop():
+    r = 8
+    idx = torch.arange(r)
+    coords = torch.stack(torch.meshgrid(idx, idx, idx, indexing="ij"), -1).reshape(-1, 3)
+    grid = PlenoxelGrid.from_coords(r, coords.numpy(), Normalization(np.zeros(3), 1.0), density=1000.0)
+    grid.sh[:, 0] = (0.8 - 0.5) / 0.28209479177387814  # red channel 0.8 everywhere
+    o = torch.tensor([[0.0, 0.0, -3.0], [5.0, 5.0, -3.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    rays = to_grid_space(RayBatch(o, d), grid.world_to_grid, r)
+    bg = torch.tensor([[0.1, 0.2, 0.3], [0.1, 0.2, 0.3]])
+    for backend in ("torch",) + (("kernel",) if load_kernel() else ()):
+        out = render(grid, rays, bg, backend)
+        torch.testing.assert_close(out.rgb[1], bg[1])
+        assert out.transmittance[1] == 1.0
+        torch.testing.assert_close(out.rgb[0], torch.tensor([0.8, 0.5, 0.5]), atol=1e-4, rtol=0)
+        assert out.transmittance[0] < 1e-6
+
+
+@needs_kernel
+def test_empty_space_skipping_does_not_change_results():
+    # A big grid with two small occupied blobs far apart: long empty runs to skip.
+    r = 48
+    g = torch.Generator().manual_seed(12)
+    blob = torch.stack(torch.meshgrid(*(torch.arange(4),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    coords = torch.cat([blob + 5, blob + 38]).numpy()
+    grid = PlenoxelGrid.from_coords(r, coords, Normalization(np.zeros(3), 1.0))
+    grid = grid.with_data(torch.rand(grid.num_voxels, generator=g) * 20, torch.randn(grid.num_voxels, 27, generator=g) * 0.3)
+    gw = grid.normalization.grid_to_world(r)
+    target = torch.tensor([41.5, 41.5, 41.5]) @ torch.tensor(gw[:3, :3].T, dtype=torch.float32) + torch.tensor(gw[:3, 3], dtype=torch.float32)
+    start = torch.tensor([6.5, 6.5, 6.5]) @ torch.tensor(gw[:3, :3].T, dtype=torch.float32) + torch.tensor(gw[:3, 3], dtype=torch.float32)
+    o = (start - (target - start) * 0.5).repeat(30, 1) + torch.randn(30, 3, generator=g) * 0.02
+    d = (target - o) / (target - o).norm(dim=1, keepdim=True)
+    rays = to_grid_space(RayBatch(o, d), grid.world_to_grid, r)
+    bg = torch.zeros(30, 3)
+    a = render(grid, rays, bg, "kernel")
+    b = render(grid, rays, bg, "torch")
+    ref, _ = render_rays_reference(grid, rays, bg)
+    torch.testing.assert_close(a.rgb.double(), ref, atol=2e-6, rtol=0)
+    torch.testing.assert_close(b.rgb.double(), ref, atol=2e-6, rtol=0)
+    assert a.samples_used == b.samples_used and a.samples_used < 0.2 * a.samples_in_box
+
+
+@needs_kernel
+def test_reused_training_step_buffers_stay_exact():
+    grid = random_grid(r=10, fill=0.3, seed=13, density_range=(0.0, 20.0))
+    step = TrainStep("kernel")
+    for seed in (14, 15, 16):
+        rays, bg = random_rays(grid, n=32, seed=seed)
+        target = torch.rand(32, 3, generator=torch.Generator().manual_seed(seed))
+        again = step(grid, rays, target, bg)
+        fresh = TrainStep("kernel")(grid, rays, target, bg)
+        torch.testing.assert_close(again.grad_density, fresh.grad_density, rtol=0, atol=0)
+        torch.testing.assert_close(again.grad_sh, fresh.grad_sh, rtol=0, atol=0)
+        touched = torch.zeros(grid.num_voxels, dtype=torch.bool)
+        touched[again.rows] = True
+        assert len(again.rows) == int(touched.sum())  # each row once
+        assert not bool(again.grad_density[~touched].any())
+        step.dirty(again.rows[:5])  # a caller adding to a few rows
+        again.grad_density[again.rows[:5]] += 1.0

@@ -1,0 +1,67 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from perfception.errors import InputError
+from perfception.geometry.camera import Camera
+from perfception.radiance.evaluate import render_camera
+from perfception.radiance.scene_file import SceneFile, dequantize_sh, load_scene, quantize_sh, quantized_grid, save_scene
+from tests.radiance.helpers import random_grid
+
+
+@pytest.fixture
+def saved(tmp_path):
+    grid = random_grid(r=12, fill=0.3, seed=21, density_range=(0.0, 30.0))
+    cam = Camera(24, 18, 20.0, 20.0, 11.5, 8.5, np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -3.0], [0, 0, 0, 1]]))
+    sf = SceneFile(grid, {"type": "constant", "color": [1.0, 1.0, 1.0]}, [cam], [cam], ["a"], ["b"], {"steps": 3}, {"psnr_mean": 12.5})
+    path = tmp_path / "scene.npz"
+    size = save_scene(path, sf)
+    return grid, cam, path, size
+
+
+def test_quantisation_error_is_at_most_half_a_step():
+    sh = np.random.default_rng(0).normal(size=(500, 27)).astype(np.float32)
+    q, lo, sc = quantize_sh(sh)
+    assert q.dtype == np.uint8 and q.min() == 0 and q.max() == 255
+    assert np.all(np.abs(dequantize_sh(q, lo, sc) - sh) <= sc / 2 + 1e-6)
+
+
+def test_save_load_render_reproduces_the_same_image(saved):
+    grid, cam, path, size = saved
+    assert size == path.stat().st_size > 0
+    back = load_scene(path)
+    expect = quantized_grid(grid)
+    torch.testing.assert_close(back.grid.density, expect.density, rtol=0, atol=0)
+    torch.testing.assert_close(back.grid.sh, expect.sh, rtol=0, atol=0)
+    assert torch.equal(back.grid.coords, grid.coords) and back.grid.resolution == 12
+    np.testing.assert_allclose(back.grid.world_to_grid, grid.world_to_grid)
+    np.testing.assert_allclose(back.test_cameras[0].c2w, cam.c2w)
+    assert back.train_names == ["a"] and back.metrics["psnr_mean"] == 12.5 and back.background["color"] == [1.0, 1.0, 1.0]
+    a = render_camera(back.grid, cam, "white").rgb
+    b = render_camera(expect, cam, "white").rgb
+    np.testing.assert_array_equal(a, b)
+
+
+def test_truncated_and_foreign_files_are_clear_errors(saved, tmp_path):
+    _, _, path, _ = saved
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(InputError, match="cut.npz.*(truncated|cannot be read)"):
+        load_scene(cut)
+    other = tmp_path / "other.npz"
+    np.savez(other, weights=np.zeros(3))
+    with pytest.raises(InputError, match="other.npz.*not a perfception"):
+        load_scene(other)
+    with pytest.raises(InputError, match="missing"):
+        load_scene(tmp_path / "none.npz")
+
+
+def test_wrong_version_and_bad_indices_are_refused(saved, tmp_path):
+    _, _, path, _ = saved
+    data = dict(np.load(path))
+    for name, edit in (("v2.npz", {"format_version": np.array(2)}), ("bad.npz", {"voxel_index": data["voxel_index"][::-1].copy()})):
+        np.savez(tmp_path / name, **{**data, **edit})
+        with pytest.raises(InputError, match=name):
+            load_scene(tmp_path / name)
