@@ -14,23 +14,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from perfception.cli import run_app
-from perfception.errors import InputError
+from perfception.cli import parse_intrinsics, parse_size, run_app
 from perfception.geometry.readers import open_scene
 from perfception.radiance.config import PRESETS, preset
 from perfception.radiance.fit_job import run_fit
-
-
-def parse_size(text):
-    if text is None:
-        return None
-    if text.lower() == "native":
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(None, f"--image-size {text!r} is not WIDTHxHEIGHT", "write it like 320x240") from None
-    return (w, h)
 
 
 def main(argv=None) -> int:
@@ -54,6 +41,7 @@ def main(argv=None) -> int:
     ap.add_argument("--density-dtype", default=None, choices=["float32", "float16"])
     ap.add_argument("--max-frames", type=int)
     ap.add_argument("--depth-encoding", default="mm", help="7-Scenes-style folders: mm or sun3d")
+    ap.add_argument("--color-intrinsics", default=None, help="7-Scenes-style folders: colour camera fx,fy,cx,cy when it differs from the depth camera (7-Scenes: 525,525,320,240)")
     ap.add_argument("--split", default=None, help="NeRF: read only transforms_<split>.json")
     ap.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     ap.add_argument("--keep-checkpoint", action="store_true")
@@ -78,7 +66,7 @@ def main(argv=None) -> int:
         from perfception.radiance.lpips import load_lpips
 
         lpips_fn = load_lpips(args.lpips_weights)
-    scene = open_scene(args.scene, depth_encoding=args.depth_encoding, split=args.split)
+    scene = open_scene(args.scene, depth_encoding=args.depth_encoding, split=args.split, color_intrinsics=parse_intrinsics(args.color_intrinsics))
     result = run_fit(scene, Path(args.out), config, Path(args.init) if args.init else None, args.resume, not args.quiet, args.keep_checkpoint, lpips_fn)
     m = result.metrics
     if m.get("psnr_mean") is not None:

@@ -15,21 +15,11 @@ import argparse
 import json
 import sys
 
-from perfception.cli import run_app
-from perfception.errors import DefectiveSceneError, InputError
+from perfception.cli import parse_intrinsics, parse_size, run_app
+from perfception.errors import DefectiveSceneError
 from perfception.geometry.depth_init import InitConfig, config_to_json, run_init, write_defective, write_outputs
 from perfception.geometry.readers import open_scene
 from perfception.geometry.tsdf import TsdfConfig
-
-
-def parse_image_size(text: str):
-    if text.lower() == "native":
-        return None
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(None, f"--image-size {text!r} is not WIDTHxHEIGHT", "write it like 640x480, or 'native'") from None
-    return (w, h)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("scene", help="any RGB-D scene the readers understand")
     ap.add_argument("--out", required=True, help="output folder (replaced atomically)")
     ap.add_argument("--depth-encoding", default="mm", help="7-Scenes-style folders: mm or sun3d")
+    ap.add_argument("--color-intrinsics", default=None, help="7-Scenes-style folders: colour camera fx,fy,cx,cy when it differs from the depth camera")
     ap.add_argument("--max-frames", type=int, default=d.max_frames)
     ap.add_argument("--blur-threshold", type=float, default=d.blur_threshold, help="variance of Laplacian below which a frame is dropped")
     ap.add_argument("--min-frames", type=int, default=d.min_frames, help="fewer usable frames make the scene defective")
@@ -60,12 +51,12 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     config = InitConfig(
         max_frames=args.max_frames, blur_threshold=args.blur_threshold, min_frames=args.min_frames,
-        image_size=parse_image_size(args.image_size), max_depth=args.max_depth, min_depth=args.min_depth,
+        image_size=parse_size(args.image_size), max_depth=args.max_depth, min_depth=args.min_depth,
         points_per_frame=args.points_per_frame, voxel_size=args.voxel_size,
         keep_components_min=args.keep_components_min, grid_resolution=args.grid_resolution,
         dilate=args.dilate, seed=args.seed, tsdf_check=args.tsdf_check, tsdf=TsdfConfig(voxel_size=args.tsdf_voxel),
     )
-    scene = open_scene(args.scene, depth_encoding=args.depth_encoding)
+    scene = open_scene(args.scene, depth_encoding=args.depth_encoding, color_intrinsics=parse_intrinsics(args.color_intrinsics))
     cfg_json = {**config_to_json(config, scene), "depth_encoding": args.depth_encoding}
     try:
         result = run_init(scene, config, show_progress=not args.quiet)

@@ -12,17 +12,8 @@ from __future__ import annotations
 
 import argparse
 
-from perfception.cli import run_app
-from perfception.errors import InputError
+from perfception.cli import parse_size, run_app
 from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(None, f"--size {text!r} is not WIDTHxHEIGHT", "write it like 160x120") from None
-    return w, h
 
 
 def main(argv=None) -> int:
@@ -43,7 +34,7 @@ def main(argv=None) -> int:
     obj.add_argument("--size", default="100x100")
     obj.add_argument("--ground", action="store_true", help="add a ground plane")
     args = ap.parse_args(argv)
-    w, h = parse_size(args.size)
+    w, h = parse_size(args.size, "--size", allow_native=False)
     if args.kind == "room":
         cfg = RoomConfig(seed=args.seed, furniture=args.furniture, ceiling=not args.no_ceiling, spacing=args.spacing)
         path = generate_room(args.out, cfg, frames=args.frames, width=w, height=h)

@@ -21,3 +21,33 @@ def run_app(main: Callable[[Optional[Sequence[str]]], Optional[int]], argv: Opti
         print("interrupted", file=sys.stderr)
         sys.exit(130)
     sys.exit(int(rc or 0))
+
+
+def parse_size(text: Optional[str], option: str = "--image-size", allow_native: bool = True):
+    """``"320x240"`` -> (320, 240); ``"native"`` -> None (when allowed)."""
+    from .errors import InputError
+
+    if text is None or (allow_native and text.lower() == "native"):
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(None, f"{option} {text!r} is not WIDTHxHEIGHT", "write it like 320x240" + (", or 'native'" if allow_native else "")) from None
+    if w <= 0 or h <= 0:
+        raise InputError(None, f"{option} {text!r} must be positive", "write it like 320x240")
+    return (w, h)
+
+
+def parse_intrinsics(text: Optional[str], option: str = "--color-intrinsics"):
+    """``"525,525,320,240"`` -> (fx, fy, cx, cy) in pixels, or None."""
+    from .errors import InputError
+
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 4:
+        raise InputError(None, f"{option} {text!r} is not fx,fy,cx,cy", "write four numbers, like 525,525,320,240")
+    return vals

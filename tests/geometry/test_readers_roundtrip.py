@@ -172,3 +172,27 @@ def test_co3d_ndc_intrinsics_follow_the_published_formula():
     assert (fx, fy, cx, cy) == pytest.approx((64.0, 60.0, 28.3, 28.3))
     fx, fy, cx, cy = intrinsics_from_ndc([2.0, 2.5], [0.1, -0.2], [48, 64], "ndc_isotropic", Path("x"))
     assert (fx, fy, cx, cy) == pytest.approx((48.0, 60.0, 29.1, 28.3))
+
+
+def test_sevenscenes_colour_is_resampled_onto_the_depth_camera(tmp_path):
+    """A colour camera with another focal length (7-Scenes: ~525 px colour, 585 px depth)."""
+    import dataclasses
+
+    world = make_room(RoomConfig(seed=12, furniture=3, spacing=0.06))
+    depth_cams = room_trajectory(world, 2, 80, 60, seed=12)
+    color_cams = [dataclasses.replace(c, fx=c.fx * 0.9, fy=c.fy * 0.9) for c in depth_cams]
+    d_views = render_views(world, depth_cams, supersample=1)
+    c_views = render_views(world, color_cams, supersample=1)
+    np.savetxt(tmp_path / "camera-intrinsics.depth.txt", depth_cams[0].K)
+    np.savetxt(tmp_path / "camera-intrinsics.color.txt", color_cams[0].K)
+    for i, (cam, dv, cv) in enumerate(zip(depth_cams, d_views, c_views)):
+        cv2.imwrite(str(tmp_path / f"frame-{i:06d}.color.png"), cv2.cvtColor(cv.color, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(tmp_path / f"frame-{i:06d}.depth.png"), DepthEncoding.MILLIMETRES.encode(dv.depth))
+        np.savetxt(tmp_path / f"frame-{i:06d}.pose.txt", cam.c2w)
+    scene = open_scene(tmp_path)
+    assert "registration" in scene.metadata
+    f = scene[0]
+    assert_same_camera(f.camera, depth_cams[0])
+    err = np.abs(f.color.astype(float) - d_views[0].color.astype(float)).mean()
+    raw = np.abs(c_views[0].color.astype(float) - d_views[0].color.astype(float)).mean()
+    assert err < 0.4 * raw  # resampled colour lines up with the depth camera's view

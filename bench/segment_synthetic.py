@@ -1,0 +1,138 @@
+#!/usr/bin/env python3
+"""3D semantic segmentation end to end on generated rooms, held-out mIoU.
+
+    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 2] [--iterations 500]
+                                      [--work DIR] [--features none SH+D] [--json]
+
+Each room (seeded generator, ScanNet layout, NYU40-labelled mesh) goes through
+the whole pipeline: init from depth (96^3 grid) -> Plenoxel fit (quick preset,
+800 steps) -> voxel labels from the labelled mesh within 5 cm. A Res16UNet14A
+is trained on the train rooms for each feature mode (paper recipe: SGD 0.1,
+momentum 0.9, cosine, weight decay 1e-4, augmentation on) and evaluated on
+the held-out rooms, which no training step has seen.
+
+Two baselines put the scores in scale, computed on the same held-out voxels:
+a uniform random classifier over the 20 classes, and the majority class of
+the training labels for every voxel. Goal: both feature modes far above them,
+the whole run within 30 minutes on 2 CPU cores. ``--work`` keeps the fitted
+rooms so a second run only trains (delete the folder to start over).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import emit
+
+from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
+from perfception.geometry.depth_init import InitConfig, config_to_json, run_init, write_outputs
+from perfception.geometry.readers import open_scene
+from perfception.geometry.synthetic import RoomConfig, generate_room
+from perfception.learn.segmentation.data import scene_from_fit
+from perfception.learn.segmentation.labeling import label_scene_file
+from perfception.learn.segmentation.metrics import confusion, scores
+from perfception.learn.segmentation.train import TrainConfig, evaluate, train_run
+from perfception.radiance.config import preset
+from perfception.radiance.fit_job import run_fit
+
+RESOLUTION = 96
+FRAMES, WIDTH, HEIGHT = 30, 128, 96
+
+
+def prepare_room(work: Path, seed: int) -> tuple[Path, float]:
+    """Generate, init, fit and label one room; returns (fit folder, held-out PSNR).
+    A room whose labels already exist is reused."""
+    fit_dir = work / "fit" / f"room{seed}"
+    if (fit_dir / "labels.npz").exists():
+        import json
+
+        return fit_dir, json.loads((fit_dir / "metrics.json").read_text())["psnr_mean"]
+    scan = generate_room(work / "scan" / f"room{seed}", RoomConfig(seed=seed, furniture=6), frames=FRAMES, width=WIDTH, height=HEIGHT)
+    scene = open_scene(scan)
+    init_cfg = InitConfig(image_size=None, grid_resolution=RESOLUTION)
+    init = run_init(scene, init_cfg, show_progress=False)
+    write_outputs(work / "init" / f"room{seed}", init, config_to_json(init_cfg, scene))
+    fit_cfg = preset("quick", resolution=RESOLUTION, steps=800, holdout="every:10")
+    fit = run_fit(scene, fit_dir, fit_cfg, work / "init" / f"room{seed}" / "grid.npz", show_progress=False)
+    label_scene_file(fit_dir / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
+    return fit_dir, fit.metrics["psnr_mean"]
+
+
+def baselines(train, test) -> dict:
+    """mIoU of a uniform random classifier and of the training majority class."""
+    c = len(SCANNET20_NAMES)
+    gt = np.concatenate([s.labels for s in test])
+    train_gt = np.concatenate([s.labels for s in train])
+    majority = np.bincount(train_gt[train_gt != IGNORE_LABEL], minlength=c).argmax()
+    rand = np.random.default_rng(0).integers(0, c, len(gt))
+    return {
+        "random_miou": scores(confusion(rand, gt, c), SCANNET20_NAMES)["miou"],
+        "majority_miou": scores(confusion(np.full(len(gt), majority), gt, c), SCANNET20_NAMES)["miou"],
+        "majority_class": SCANNET20_NAMES[majority],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--train-rooms", type=int, default=10)
+    ap.add_argument("--test-rooms", type=int, default=2)
+    ap.add_argument("--iterations", type=int, default=500)
+    ap.add_argument("--batch-size", type=int, default=2)
+    ap.add_argument("--features", nargs="+", default=["none", "SH+D"])
+    ap.add_argument("--work", default=None, help="keep rooms and runs here (default: a temporary folder)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(args.work) if args.work else Path(tmp)
+        train_seeds = list(range(10, 10 + args.train_rooms))
+        test_seeds = list(range(100, 100 + args.test_rooms))
+        psnr = {}
+        for seed in train_seeds + test_seeds:
+            _, psnr[seed] = prepare_room(work, seed)
+            print(f"[{time.perf_counter() - t0:6.0f} s] room {seed} ready, held-out PSNR {psnr[seed]:.1f} dB", flush=True)
+        prep_seconds = time.perf_counter() - t0
+        train = [scene_from_fit(work / "fit" / f"room{s}") for s in train_seeds]
+        test = [scene_from_fit(work / "fit" / f"room{s}") for s in test_seeds]
+        result = {
+            "train_rooms": len(train), "test_rooms": len(test), "iterations": args.iterations, "batch_size": args.batch_size,
+            "train_voxels": int(sum(len(s) for s in train)), "test_voxels": int(sum(len(s) for s in test)),
+            "fit_psnr_mean": float(np.mean(list(psnr.values()))), "prepare_seconds": prep_seconds, **baselines(train, test), "modes": {},
+        }
+        for mode in args.features:
+            t = time.perf_counter()
+            cfg = TrainConfig(model="Res16UNet14A", features=mode, iterations=args.iterations, batch_size=args.batch_size, checkpoint_every=10**9)
+            run = work / "runs" / mode
+            trainer = train_run(run, cfg, train, resume=(run / "checkpoint.pt").exists(), show_progress=False)
+            held_out = evaluate(trainer.model.eval(), cfg, test)
+            result["modes"][mode] = {
+                "heldout_miou": held_out["miou"], "heldout_macc": held_out["macc"], "heldout_overall_acc": held_out["overall_acc"],
+                "per_class_iou": {n: held_out["per_class"][n]["iou"] for n in held_out["classes_present"]},
+                "train_seconds": trainer.seconds, "seconds": time.perf_counter() - t,
+            }
+            print(f"[{time.perf_counter() - t0:6.0f} s] {mode}: held-out mIoU {held_out['miou'] * 100:.1f}%", flush=True)
+        result["seconds"] = time.perf_counter() - t0
+    lines = [
+        f"segmentation on generated rooms: {result['train_rooms']} train / {result['test_rooms']} held-out rooms, "
+        f"Res16UNet14A, {args.iterations} iterations x batch {args.batch_size}, torch threads {torch.get_num_threads()}",
+        f"  rooms: {result['train_voxels']} train / {result['test_voxels']} held-out voxels, fit PSNR {result['fit_psnr_mean']:.1f} dB, prepared in {prep_seconds:.0f} s",
+        f"  baselines on the held-out voxels: random {result['random_miou'] * 100:.1f}% mIoU, "
+        f"majority class ({result['majority_class']}) {result['majority_miou'] * 100:.1f}% mIoU",
+    ]
+    for mode, m in result["modes"].items():
+        ratio = m["heldout_miou"] / max(result["majority_miou"], result["random_miou"])
+        lines.append(
+            f"  features {mode:5s}: held-out mIoU {m['heldout_miou'] * 100:.1f}%, mAcc {m['heldout_macc'] * 100:.1f}%, "
+            f"overall acc {m['heldout_overall_acc'] * 100:.1f}% ({ratio:.1f}x the best baseline), trained in {m['train_seconds']:.0f} s"
+        )
+    lines.append(f"  total {result['seconds'] / 60:.1f} min (goal: within 30 min on 2 CPU cores)")
+    emit(result, args.json, lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""3D semantic segmentation on voxels: data, augmentations, training, metrics."""

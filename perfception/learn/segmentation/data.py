@@ -1,0 +1,212 @@
+"""Segmentation samples: labelled voxels with features, from fitted scenes
+or from labelled point clouds.
+
+A dataset is a folder; each entry is one scene:
+
+* a folder with ``scene.npz`` (from ``apps/fit.py``) and ``labels.npz``
+  (from ``apps/segment.py label``): Plenoxel voxels at the grid's resolution;
+* a folder or file with a labelled cloud (``*.labels.ply`` or ``.npz``),
+  voxelised at ``voxel_size`` metres (labels by majority, colours averaged).
+
+Feature modes (``features``) and their normalisation:
+
+=========  ========  ==========================================================
+mode       channels  values
+=========  ========  ==========================================================
+``none``   1         the constant 1 (geometry only)
+``D``      1         ``log1p(max(sigma, 0)) / 4`` (densities 0-150 -> about 0-1.25)
+``SH``     27        the SH coefficients as stored (dequantised), divided by 2
+``SH+D``   28        ``SH`` then ``D``
+``RGB``    3         colour / 255 - 0.5 (clouds); fitted scenes use their
+                     view-independent (DC) colour
+=========  ========  ==========================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ...errors import InputError
+from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
+from ...geometry.labels import read_labelled_cloud, train_labels
+
+FEATURE_MODES = {"none": 1, "D": 1, "SH": 27, "SH+D": 28, "RGB": 3}
+SH_C0 = 0.28209479177387814
+LABELS_FORMAT = "perfception-voxel-labels"
+
+
+@dataclass
+class VoxelScene:
+    """One scene's voxels.
+
+    Attributes:
+        name: for reports.
+        centers: (N, 3) float64 voxel centres in world metres.
+        voxel_size: voxel edge in metres.
+        labels: (N,) int64 train labels (255 ignored), or None.
+        density: (N,) raw Plenoxel density, or None (clouds).
+        sh: (N, 27) SH coefficients, or None (clouds).
+        rgb: (N, 3) uint8 colour, or None.
+        source: where it came from.
+    """
+
+    name: str
+    centers: np.ndarray
+    voxel_size: float
+    labels: Optional[np.ndarray] = None
+    density: Optional[np.ndarray] = None
+    sh: Optional[np.ndarray] = None
+    rgb: Optional[np.ndarray] = None
+    source: Optional[Path] = None
+
+    def __len__(self) -> int:
+        return len(self.centers)
+
+    def features(self, mode: str) -> np.ndarray:
+        """(N, C) float32 features for a mode (see the module docstring)."""
+        if mode not in FEATURE_MODES:
+            raise InputError(None, f"unknown feature mode {mode!r}", f"choose one of {', '.join(FEATURE_MODES)}")
+        n = len(self)
+        if mode == "none":
+            return np.ones((n, 1), np.float32)
+        if mode == "RGB":
+            if self.rgb is not None:
+                return (self.rgb.astype(np.float32) / 255.0 - 0.5).reshape(n, 3)
+            if self.sh is not None:
+                return np.clip(self.sh[:, 0::9] * SH_C0, -0.5, 0.5).astype(np.float32)
+            raise InputError(self.source, "has no colour for the RGB feature mode", "use --features none")
+        if self.density is None or self.sh is None:
+            raise InputError(self.source, f"feature mode {mode!r} needs Plenoxel voxels (density and SH); this is a point cloud", "fit the scene first, or use --features none / RGB")
+        d = (np.log1p(np.maximum(self.density, 0.0)) / 4.0).astype(np.float32)[:, None]
+        sh = (self.sh / 2.0).astype(np.float32)
+        return {"D": d, "SH": sh, "SH+D": np.concatenate([sh, d], 1)}[mode]
+
+
+def scene_from_fit(folder: Path, labels_file: Optional[Path] = None, min_density: float = 0.0, load_labels: bool = True) -> VoxelScene:
+    """The voxels of a fitted scene (``folder/scene.npz``, or a scene file
+    itself) and, when ``load_labels`` and present, their labels
+    (``labels_file``, default ``labels.npz`` beside the scene file)."""
+    from ...radiance.scene_file import load_scene
+
+    path = Path(folder)
+    scene_file = path if path.suffix == ".npz" else path / "scene.npz"
+    folder = scene_file.parent
+    sf = load_scene(scene_file)
+    g = sf.grid
+    keep = (g.density >= min_density).numpy() if min_density > 0 else np.ones(g.num_voxels, bool)
+    m = g.normalization.grid_to_world(g.resolution)
+    c = g.coords.numpy().astype(np.float64)
+    centers = c @ m[:3, :3].T + m[:3, 3]
+    labels = None
+    lf = Path(labels_file) if labels_file is not None else folder / "labels.npz"
+    if load_labels and lf.is_file():
+        labels = read_voxel_labels(lf, g.num_voxels)
+    scene = VoxelScene(
+        folder.name,
+        centers,
+        2.0 * g.normalization.radius / g.resolution,
+        labels,
+        g.density.numpy().astype(np.float32),
+        g.sh.numpy().astype(np.float32),
+        None,
+        folder,
+    )
+    return subset(scene, keep)
+
+
+def subset(scene: VoxelScene, keep: np.ndarray) -> VoxelScene:
+    pick = lambda a: None if a is None else a[keep]
+    return replace(scene, centers=scene.centers[keep], labels=pick(scene.labels), density=pick(scene.density), sh=pick(scene.sh), rgb=pick(scene.rgb))
+
+
+def scene_from_cloud(path: Path, voxel_size: float, class_names: Sequence[str] = SCANNET20_NAMES) -> VoxelScene:
+    """A labelled cloud voxelised at ``voxel_size`` metres."""
+    cloud = read_labelled_cloud(path)
+    labels = train_labels(cloud, class_names)
+    return voxelize_cloud(Path(path).stem.replace(".labels", ""), cloud.points, labels, cloud.colors, voxel_size, Path(path))
+
+
+def voxelize_cloud(name, points, labels, colors, voxel_size, source=None) -> VoxelScene:
+    import torch
+
+    from ..sparse.voxelize import voxelize
+
+    pts = torch.from_numpy(np.asarray(points, np.float64))
+    feats = None if colors is None else torch.from_numpy(colors.astype(np.float64))
+    v = voxelize(pts, voxel_size, feats, None if labels is None else torch.from_numpy(labels))
+    centers = (v.coords[:, 1:].numpy().astype(np.float64) + 0.5) * voxel_size
+    rgb = None if v.feats is None else np.clip(np.round(v.feats.numpy()), 0, 255).astype(np.uint8)
+    lab = None if v.labels is None else v.labels.numpy()
+    if len(centers) == 0:
+        raise InputError(source, "the scene has no points", "pass a non-empty cloud")
+    return VoxelScene(name, centers, float(voxel_size), lab, None, None, rgb, source)
+
+
+def write_voxel_labels(path: Path, labels: np.ndarray, distance: np.ndarray, class_names: Sequence[str], share: float, source: str) -> None:
+    from ...io import savez_atomic
+
+    savez_atomic(
+        path,
+        format=np.array(LABELS_FORMAT),
+        labels=labels.astype(np.uint8 if labels.max(initial=0) <= 255 else np.int64),
+        distance=distance.astype(np.float32),
+        class_names=np.array(list(class_names)),
+        share_labelled=np.array(share),
+        source=np.array(source),
+    )
+
+
+def read_voxel_labels(path: Path, n: int) -> np.ndarray:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "format" not in z.files or str(z["format"]) != LABELS_FORMAT:
+                raise InputError(path, "is not a perfception voxel-label file", "write it with apps/segment.py label")
+            lab = z["labels"].astype(np.int64)
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(path, f"cannot be read ({type(e).__name__})", "write it again with apps/segment.py label") from None
+    if lab.shape != (n,):
+        raise InputError(path, f"holds {len(lab)} labels for a scene of {n} voxels", "label this scene file again (it was refitted)")
+    return lab
+
+
+def discover(dataset: Path) -> list:
+    """The scene entries of a dataset folder: ('fit', folder) or ('cloud', file)."""
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise InputError(dataset, "the dataset folder is missing", "pass a folder of fitted scenes or labelled clouds")
+    entries = []
+    for p in sorted(dataset.iterdir()):
+        if p.name.startswith("."):
+            continue
+        if p.is_dir() and (p / "scene.npz").is_file():
+            entries.append(("fit", p))
+        elif p.is_dir():
+            clouds = sorted(list(p.glob("*.labels.ply")) + list(p.glob("*labels*.npz")))
+            if clouds:
+                entries.append(("cloud", clouds[0]))
+        elif p.suffix.lower() in (".ply", ".npz") and "labels" in p.name:
+            entries.append(("cloud", p))
+    if not entries:
+        raise InputError(dataset, "holds no scene (no */scene.npz and no *.labels.ply / *labels*.npz)", "fit and label scenes into it, or copy labelled clouds there")
+    return entries
+
+
+def load_dataset(dataset: Path, voxel_size: float = 0.05, class_names: Sequence[str] = SCANNET20_NAMES, need_labels: bool = True, min_density: float = 0.0) -> list:
+    """All scenes of a dataset folder as :class:`VoxelScene` (see the module docstring)."""
+    scenes = []
+    for kind, p in discover(dataset):
+        s = scene_from_fit(p, min_density=min_density) if kind == "fit" else scene_from_cloud(p, voxel_size, class_names)
+        if need_labels and s.labels is None:
+            raise InputError(p, "has no voxel labels", "run apps/segment.py label SCENE_FILE LABELLED_PLY first")
+        if len(s) == 0:
+            raise InputError(p, "is an empty scene (no voxels)", "refit it or remove it from the dataset")
+        if need_labels and not np.any(s.labels != IGNORE_LABEL):
+            raise InputError(p, "has no labelled voxel (every label is ignored)", "check the label transfer (segment.py label prints the share labelled)")
+        scenes.append(s)
+    return scenes

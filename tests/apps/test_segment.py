@@ -1,0 +1,95 @@
+"""apps/segment.py end to end on a tiny generated room, and its bad inputs."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from perfception.geometry.ply import read_ply, write_labelled_ply
+from tests.conftest import run_app
+
+
+@pytest.fixture(scope="module")
+def fitted_room(room_scene, tmp_path_factory):
+    """The session room, initialised from depth and fitted briefly, as a one-scene dataset."""
+    root = tmp_path_factory.mktemp("seg")
+    run_app("init_from_depth.py", room_scene, "--out", root / "init", "--image-size", "native", "--grid-resolution", "48", "--quiet", check=True)
+    scene_dir = root / "dataset" / "room"
+    run_app("fit.py", room_scene, "--out", scene_dir, "--init", root / "init" / "grid.npz", "--preset", "quick", "--steps", "30", "--resolution", "48", "--quiet", check=True)
+    ply = next(room_scene.glob("*_vh_clean_2.labels.ply"))
+    return root, scene_dir, ply
+
+
+def test_label_train_eval_predict(fitted_room, tmp_path):
+    root, scene_dir, ply = fitted_room
+    out = run_app("segment.py", "label", scene_dir / "scene.npz", ply, check=True)
+    assert "labelled within 5 cm" in out.stdout
+    labels = np.load(scene_dir / "labels.npz")["labels"]
+    assert (labels != 255).mean() > 0.5
+    run = tmp_path / "run"
+    out = run_app("segment.py", "train", root / "dataset", "--out", run, "--iterations", "3", "--batch-size", "1", "--features", "SH+D", "--quiet", check=True)
+    assert "M parameters" in out.stdout
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["features"] == "SH+D" and cfg["lr"] == 0.1 and cfg["momentum"] == 0.9 and cfg["weight_decay"] == 1e-4
+    assert (run / "model.pt").exists() and len((run / "train_log.jsonl").read_text().splitlines()) == 3
+    run_app("segment.py", "eval", run, root / "dataset", check=True)
+    m = json.loads((run / "metrics.json").read_text())
+    assert {"miou", "macc", "per_class", "confusion", "classes_present"} <= set(m)
+    assert 0 <= m["miou"] <= 1 and len(m["confusion"]) == 20
+    pred = tmp_path / "pred"
+    run_app("segment.py", "predict", run, scene_dir / "scene.npz", "--out", pred, check=True)
+    p = read_ply(pred / "prediction.ply")
+    assert len(p.points) == len(labels) and p.labels is not None and p.colors is not None
+    arr = np.load(pred / "prediction.npz")
+    assert arr["labels"].shape == labels.shape
+
+
+def test_training_resumes_from_its_checkpoint(fitted_room, tmp_path):
+    root, scene_dir, ply = fitted_room
+    if not (scene_dir / "labels.npz").exists():
+        run_app("segment.py", "label", scene_dir / "scene.npz", ply, check=True)
+    args = ["--iterations", "4", "--batch-size", "1", "--features", "D", "--checkpoint-every", "2", "--quiet"]
+    run_app("segment.py", "train", root / "dataset", "--out", tmp_path / "a", *args, check=True)
+    proc = run_app("segment.py", "train", root / "dataset", "--out", tmp_path / "a", *args)
+    assert proc.returncode == 2 and "--resume" in proc.stderr
+    proc = run_app("segment.py", "train", root / "dataset", "--out", tmp_path / "a", *args, "--resume", check=True)
+    assert len((tmp_path / "a" / "train_log.jsonl").read_text().splitlines()) == 4  # nothing left to do
+
+
+def test_a_cloud_in_another_frame_is_refused(fitted_room, tmp_path):
+    root, scene_dir, ply = fitted_room
+    d = read_ply(ply)
+    moved = tmp_path / "moved.labels.ply"
+    write_labelled_ply(moved, d.points + np.array([100.0, 0, 0]), d.colors, d.labels, d.faces)
+    proc = run_app("segment.py", "label", scene_dir / "scene.npz", moved)
+    assert proc.returncode == 2 and "does not overlap" in proc.stderr and "moved.labels.ply" in proc.stderr
+    far = tmp_path / "far.labels.ply"
+    write_labelled_ply(far, d.points * 1000.0, d.colors, d.labels, d.faces)  # millimetres, not metres
+    proc = run_app("segment.py", "label", scene_dir / "scene.npz", far)
+    assert proc.returncode == 2 and ("within reach" in proc.stderr or "does not overlap" in proc.stderr)
+
+
+def test_class_table_mismatch_and_empty_scenes_are_refused(tmp_path):
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    rng = np.random.default_rng(0)
+    np.savez(ds / "a_labels.npz", points=rng.uniform(0, 2, (500, 3)), labels=rng.integers(0, 2, 500), class_names=np.array(["chair", "table"]))
+    proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r", "--features", "none", "--iterations", "1", "--quiet")
+    assert proc.returncode == 2 and "class table" in proc.stderr and "a_labels.npz" in proc.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    write_labelled_ply(empty / "e.labels.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0))
+    proc = run_app("segment.py", "train", empty, "--out", tmp_path / "r2", "--features", "none", "--iterations", "1", "--quiet")
+    assert proc.returncode == 2 and "e.labels.ply" in proc.stderr and ("no points" in proc.stderr or "empty" in proc.stderr)
+    proc = run_app("segment.py", "train", tmp_path / "nothing", "--out", tmp_path / "r3", "--quiet")
+    assert proc.returncode == 2 and "missing" in proc.stderr
+
+
+def test_point_cloud_datasets_train_with_rgb(room_scene, tmp_path):
+    ds = tmp_path / "clouds"
+    ds.mkdir()
+    shutil.copy(next(room_scene.glob("*_vh_clean_2.labels.ply")), ds / "room.labels.ply")
+    run_app("segment.py", "train", ds, "--out", tmp_path / "r", "--features", "RGB", "--voxel-size", "0.1", "--iterations", "2", "--batch-size", "1", "--quiet", check=True)
+    proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--iterations", "1", "--quiet")
+    assert proc.returncode == 2 and "Plenoxel" in proc.stderr
