@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     p.add_argument("--features", default="SH+D", choices=list(FEATURE_MODES))
     p.add_argument("--iterations", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--lr", type=float, default=0.1)
+    p.add_argument("--lr", type=float, default=0.1, help="initial learning rate (paper: 0.1 at batch 8; scale it linearly for smaller batches)")
     p.add_argument("--voxel-size", type=float, default=0.05, help="voxel size for point-cloud datasets (m)")
     p.add_argument("--min-density", type=float, default=0.0, help="fitted scenes: drop voxels below this density")
     p.add_argument("--seed", type=int, default=0)

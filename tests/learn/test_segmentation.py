@@ -1,5 +1,7 @@
 """Labels onto voxels, class mapping, metrics, augmentations and training steps."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -85,7 +87,12 @@ def test_augmentations_are_seeded_and_switchable():
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
     p, f, l = a
-    assert 0.5 * len(pts) < len(p) < len(pts)  # dropout and crop removed some
+    assert 0.5 * len(pts) < len(p) < len(pts)  # dropout removed some
+    only_crop = AugmentConfig(rotate_z=False, scale=None, flip=False, translate=0.0, elastic=(), dropout=0.0, jitter=0.0, crop=0.5, crop_probability=1.0)
+    c, _, _ = augment_points(pts, feats, labels, only_crop, np.random.default_rng(7))
+    assert 0.15 * len(pts) < len(c) < 0.35 * len(pts)  # a quarter of the footprint
+    c, _, _ = augment_points(pts, feats, labels, replace(only_crop, crop_probability=0.0), np.random.default_rng(7))
+    assert len(c) == len(pts)
     same = augment_points(pts, feats, labels, AugmentConfig(enabled=False), np.random.default_rng(7))
     np.testing.assert_array_equal(same[0], pts)
     # Rotation about z keeps heights (up to scaling and translation): z ordering is preserved.

@@ -13,6 +13,14 @@ def conv_bn_relu(c_in: int, c_out: int, kernel_size: int = 3, stride: int = 1, t
     return nn.Sequential(SparseConv3d(c_in, c_out, kernel_size, stride, transposed=transposed), SparseBatchNorm(c_out, momentum=bn_momentum), SparseReLU())
 
 
+def shortcut(c_in: int, c_out: int, bn_momentum: float) -> Optional[nn.Module]:
+    """A residual branch's projection: None (identity) where the channels
+    match, else a 1^3 convolution and batch norm."""
+    if c_in == c_out:
+        return None
+    return nn.Sequential(SparseConv3d(c_in, c_out, 1), SparseBatchNorm(c_out, momentum=bn_momentum))
+
+
 class BasicBlock(nn.Module):
     """Two 3^3 submanifold convolutions with batch norm, and a residual
     connection (a 1^3 convolution + batch norm where channels change)."""
@@ -27,9 +35,7 @@ class BasicBlock(nn.Module):
         self.conv2 = SparseConv3d(planes, c_out, 3)
         self.norm2 = SparseBatchNorm(c_out, momentum=bn_momentum)
         self.relu = SparseReLU()
-        self.downsample: Optional[nn.Module] = None
-        if c_in != c_out:
-            self.downsample = nn.Sequential(SparseConv3d(c_in, c_out, 1), SparseBatchNorm(c_out, momentum=bn_momentum))
+        self.downsample = shortcut(c_in, c_out, bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         out = self.relu(self.norm1(self.conv1(x)))
@@ -53,9 +59,7 @@ class Bottleneck(nn.Module):
         self.conv3 = SparseConv3d(planes, c_out, 1)
         self.norm3 = SparseBatchNorm(c_out, momentum=bn_momentum)
         self.relu = SparseReLU()
-        self.downsample: Optional[nn.Module] = None
-        if c_in != c_out:
-            self.downsample = nn.Sequential(SparseConv3d(c_in, c_out, 1), SparseBatchNorm(c_out, momentum=bn_momentum))
+        self.downsample = shortcut(c_in, c_out, bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         out = self.relu(self.norm1(self.conv1(x)))
