@@ -78,8 +78,11 @@ def naive_step(dense_d, dense_sh, rays, target, r):
     return len(ray)
 
 
-def median_time(fn, steps):
-    fn()
+def median_time(fn, steps, warmup=3):
+    # Warm-up calls fault in the gradient buffers' pages and fill caches; the
+    # fitter runs thousands of steps, so steady state is what counts.
+    for _ in range(warmup):
+        fn()
     ts = []
     for _ in range(steps):
         t = time.perf_counter()
@@ -91,7 +94,7 @@ def median_time(fn, steps):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=20)
     args = ap.parse_args()
     grid, rays, target = build()
     r = grid.resolution
@@ -102,7 +105,7 @@ def main() -> None:
     samples = res.samples_in_box
     t_kernel = median_time(lambda: kernel(grid, rays, target, bg), args.steps)
     torch_path = TrainStep("torch")
-    t_torch = median_time(lambda: torch_path(grid, rays, target, bg), max(2, args.steps // 4))
+    t_torch = median_time(lambda: torch_path(grid, rays, target, bg), max(2, args.steps // 4), warmup=1)
     dense_d = torch.zeros(1, 1, r, r, r)
     dense_sh = torch.zeros(1, 27, r, r, r)
     c = grid.coords
@@ -115,7 +118,7 @@ def main() -> None:
         dense_d.grad = dense_sh.grad = None
         naive_step(dense_d, dense_sh, rays, target, r)
 
-    t_naive = median_time(naive, max(2, args.steps // 4))
+    t_naive = median_time(naive, max(2, args.steps // 4), warmup=1)
     out = {
         "samples_per_step": samples,
         "occupancy": occupancy,

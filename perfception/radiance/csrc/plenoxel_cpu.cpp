@@ -19,8 +19,9 @@
 //   dL/dsigma_k = delta * (T_{k+1} c_k . g - accum_k),  accum_k = accum - sum_{i<=k} w_i c_i . g
 //   dL/dsh_k    = w_k * g * [c_k > 0] * Y(d),
 // spread over the 8 corners with the trilinear weights. Gradients go to
-// per-thread buffers (thread 0 writes the output directly), summed at the end
-// in a fixed order, so a run is reproducible for a given thread count.
+// per-thread buffers, summed at the end in a fixed order over the rows each
+// thread touched, so a run is reproducible for a given thread count. Rays are
+// marched in a spatially sorted order (locality_order) for cache reuse.
 
 #include <torch/extension.h>
 #include <omp.h>
@@ -353,6 +354,44 @@ void check_inputs(const torch::Tensor& origins, const torch::Tensor& dirs, const
     TORCH_CHECK(sh.size(1) == SH_CH, "sh must be (N, 27)");
 }
 
+// Rays in an order that keeps neighbours in space together: sorted by the
+// Morton code of their midpoint inside the grid box on a 32^3 lattice. A
+// training batch is random pixels of random views; marching them in that
+// order makes every ray's voxels cold in cache, while rays through the same
+// region one after the other (both threads sweep the same region at once)
+// reuse the SH rows and gradient rows already fetched. Per-ray results do
+// not depend on the order; gradient sums do only in rounding, and the order
+// is deterministic.
+inline uint32_t spread_bits(uint32_t v) {
+    v &= 0x3ff;
+    v = (v | (v << 16)) & 0x030000FF;
+    v = (v | (v << 8)) & 0x0300F00F;
+    v = (v | (v << 4)) & 0x030C30C3;
+    v = (v | (v << 2)) & 0x09249249;
+    return v;
+}
+
+template <typename T>
+std::vector<int64_t> locality_order(const Grid<T>& g, const T* o, const T* d, int64_t B) {
+    std::vector<int64_t> order(B);
+    for (int64_t i = 0; i < B; ++i) order[i] = i;
+    std::vector<uint32_t> key(B, 0xffffffffu);
+    const T scale = T(32) / T(g.R);
+    for (int64_t i = 0; i < B; ++i) {
+        T tmin, tmax;
+        if (!ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax)) continue;
+        const T t = T(0.5) * (tmin + tmax);
+        uint32_t c[3];
+        for (int k = 0; k < 3; ++k) {
+            const T p = std::min(std::max((o[3 * i + k] + t * d[3 * i + k] + T(0.5)) * scale, T(0)), T(31));
+            c[k] = static_cast<uint32_t>(p);
+        }
+        key[i] = (spread_bits(c[0]) << 2) | (spread_bits(c[1]) << 1) | spread_bits(c[2]);
+    }
+    std::stable_sort(order.begin(), order.end(), [&](int64_t a, int64_t b) { return key[a] < key[b]; });
+    return order;
+}
+
 template <typename T>
 void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& background, const Grid<T>& g, const Opts& op,
                  torch::Tensor& rgb, torch::Tensor& log_t, torch::Tensor& depth, torch::Tensor& counts, int64_t n_threads) {
@@ -365,8 +404,10 @@ void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const 
     T* dp = depth.data_ptr<T>();
     const T step = T(op.step);
     int64_t in_box = 0, evaluated = 0;
+    const std::vector<int64_t> order = locality_order(g, o, d, B);
 #pragma omp parallel for schedule(static, 16) num_threads(n_threads) reduction(+ : in_box, evaluated)
-    for (int64_t i = 0; i < B; ++i) {
+    for (int64_t ii = 0; ii < B; ++ii) {
+        const int64_t i = order[ii];
         T tmin, tmax;
         if (!ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax)) {
             for (int c = 0; c < 3; ++c) out[3 * i + c] = bg[3 * i + c];
@@ -418,6 +459,7 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
     int64_t in_box = 0, evaluated = 0;
     std::vector<std::vector<int64_t>> thread_rows(n_threads);
     int used_threads = 1;
+    const std::vector<int64_t> order = locality_order(g, o, d, B);
 #pragma omp parallel num_threads(n_threads) reduction(+ : sse, in_box, evaluated)
     {
         const int tid = omp_get_thread_num();
@@ -430,7 +472,8 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
         std::vector<CachedSample<T>> cache;
         cache.reserve(256);
 #pragma omp for schedule(static, 4)
-        for (int64_t i = 0; i < B; ++i) {
+        for (int64_t ii = 0; ii < B; ++ii) {
+            const int64_t i = order[ii];
             T tmin, tmax;
             const bool hit = ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax);
             RayResult<T> r{{bg[3 * i], bg[3 * i + 1], bg[3 * i + 2]}, 0, 0, false, 0};
