@@ -9,7 +9,7 @@
 2. The bundled label-fusion RGB-D frames (real sensor data, SUN3D depth):
    init from depth -> Plenoxel fit -> held-out renders and metrics.
 
-Everything lands under --out; the last lines say where. About 5 minutes on
+Everything lands under --out; the last lines say where. About 8 minutes on
 2 CPU cores (--quick: about 1 minute, smaller everything).
 """
 
