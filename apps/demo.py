@@ -74,11 +74,12 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
     log(f"label-fusion: init from depth, {init.summary['points_kept']} 5 cm voxels kept, {init.summary['points_removed']} outliers removed")
     fit_cfg = preset("quick", resolution=init_cfg.grid_resolution, steps=400 if quick else 1500, image_size=(320, 240), holdout="every:5")
     fit = run_fit(scene, out / "fit", fit_cfg, out / "init" / "grid.npz", show_progress=False)
-    # 12 training views, with depth on only ~28 % of the pixels, leave the
-    # edges of the held-out views unseen: a hard novel-view case, not a fit failure.
+    # The sensor gives depth on ~28 % of the pixels: the shelf frame (nearer
+    # than its 0.3 m range) lies outside the depth-initialised grid and renders
+    # as background; that, not the bin the grid covers, dominates the error.
     log(
         f"label-fusion: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB over {fit.metrics['test_views']} views "
-        f"(only {fit.metrics['train_views']} training views: the image borders of the held-out views were never seen)"
+        f"({fit.metrics['train_views']} training views; what has no depth, like the shelf frame, is outside the grid and renders black)"
     )
     return {"psnr_mean": fit.metrics["psnr_mean"], "ssim_mean": fit.metrics["ssim_mean"], "num_voxels": fit.metrics["num_voxels"]}
 
