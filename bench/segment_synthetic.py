@@ -25,6 +25,7 @@ rooms so a second run only trains (delete the folder to start over).
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -53,8 +54,6 @@ def prepare_room(work: Path, seed: int) -> tuple[Path, float]:
     A room whose labels already exist is reused."""
     fit_dir = work / "fit" / f"room{seed}"
     if (fit_dir / "labels.npz").exists():
-        import json
-
         return fit_dir, json.loads((fit_dir / "metrics.json").read_text())["psnr_mean"]
     scan = generate_room(work / "scan" / f"room{seed}", RoomConfig(seed=seed, furniture=6), frames=FRAMES, width=WIDTH, height=HEIGHT)
     scene = open_scene(scan)

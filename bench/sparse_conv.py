@@ -59,6 +59,24 @@ def median_ms(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def timings(fwd, fwd_bwd, unet, repeats: int, unet_repeats: int) -> dict:
+    """An engine's result: median times of the conv forward, forward+backward
+    and (where it has one, else None) the Res16UNet34C forward+backward."""
+    import torch
+
+    return {
+        "conv_fwd_ms": median_ms(fwd, repeats),
+        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
+        "unet34c_fwd_bwd_ms": None if unet is None else median_ms(unet, unet_repeats),
+        "threads": torch.get_num_threads(),
+    }
+
+
+def failed(error: str) -> dict:
+    """The result of an engine that could not run."""
+    return {"error": error, "conv_fwd_ms": None, "conv_fwd_bwd_ms": None, "unet34c_fwd_bwd_ms": None, "peak_mb": None}
+
+
 def run_ours(P, repeats, unet_repeats):
     import torch
 
@@ -86,12 +104,7 @@ def run_ours(P, repeats, unet_repeats):
         xx = SparseTensor.from_coords(coords, feats)  # a new batch: maps are built inside
         net(xx).feats.sum().backward()
 
-    return {
-        "conv_fwd_ms": median_ms(fwd, repeats),
-        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
-        "unet34c_fwd_bwd_ms": median_ms(unet, unet_repeats),
-        "threads": torch.get_num_threads(),
-    }, base
+    return timings(fwd, fwd_bwd, unet, repeats, unet_repeats), base
 
 
 def run_spconv(P, repeats, unet_repeats):
@@ -128,12 +141,7 @@ def run_spconv(P, repeats, unet_repeats):
     def unet():
         net(spconv.SparseConvTensor(feats, idx, [256, 256, 256], 1)).features.sum().backward()
 
-    return {
-        "conv_fwd_ms": median_ms(fwd, repeats),
-        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
-        "unet34c_fwd_bwd_ms": median_ms(unet, unet_repeats),
-        "threads": torch.get_num_threads(),
-    }, base
+    return timings(fwd, fwd_bwd, unet, repeats, unet_repeats), base
 
 
 def run_open3d(P, repeats, unet_repeats):
@@ -157,12 +165,8 @@ def run_open3d(P, repeats, unet_repeats):
     def fwd_bwd():
         call(feats.clone().requires_grad_(True)).sum().backward()
 
-    return {
-        "conv_fwd_ms": median_ms(fwd, repeats),
-        "conv_fwd_bwd_ms": median_ms(fwd_bwd, repeats),
-        "unet34c_fwd_bwd_ms": None,  # Open3D-ML has no Res16UNet; not comparable layer for layer
-        "threads": torch.get_num_threads(),
-    }, base
+    # Open3D-ML has no Res16UNet; not comparable layer for layer.
+    return timings(fwd, fwd_bwd, None, repeats, unet_repeats), base
 
 
 def child(engine: str, repeats: int, unet_repeats: int) -> None:
@@ -173,7 +177,7 @@ def child(engine: str, repeats: int, unet_repeats: int) -> None:
         res["peak_mb"] = peak_rss_mb() - base
         res["voxels"] = int(len(P))
     except ImportError as e:
-        res = {"error": f"{engine} is not installed ({e})", "conv_fwd_ms": None, "conv_fwd_bwd_ms": None, "unet34c_fwd_bwd_ms": None, "peak_mb": None}
+        res = failed(f"{engine} is not installed ({e})")
     print(json.dumps(res))
 
 
@@ -191,7 +195,7 @@ def main() -> None:
     for e in ENGINES:
         out = subprocess.run([sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats)], capture_output=True, text=True)
         lines = [l for l in out.stdout.splitlines() if l.startswith("{")]
-        results[e] = json.loads(lines[-1]) if lines else {"error": out.stderr.strip()[-500:], "conv_fwd_ms": None, "conv_fwd_bwd_ms": None, "unet34c_fwd_bwd_ms": None, "peak_mb": None}
+        results[e] = json.loads(lines[-1]) if lines else failed(out.stderr.strip()[-500:])
     ours = results["ours"]
     ratios = {}
     for e in ("spconv", "open3d"):

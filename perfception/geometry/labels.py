@@ -121,8 +121,8 @@ def nearest_labels(centers: np.ndarray, cloud_points: np.ndarray, cloud_labels: 
     return VoxelLabels(lab, dist, share)
 
 
-def check_overlap(centers: np.ndarray, points: np.ndarray, where: Optional[Path], scene: Optional[Path] = None, min_share: float = 0.05, share: Optional[float] = None) -> None:
-    """Refuse a cloud that is not in the scene's frame (no overlap, or almost none)."""
+def check_overlap(centers: np.ndarray, points: np.ndarray, where: Optional[Path], scene: Optional[Path] = None) -> None:
+    """Refuse a cloud whose bounding box misses the scene's (another frame or unit)."""
     if len(points) == 0:
         raise InputError(where, "the labelled cloud has no points", "pass a non-empty cloud")
     lo_c, hi_c = centers.min(0), centers.max(0)
@@ -134,7 +134,12 @@ def check_overlap(centers: np.ndarray, points: np.ndarray, where: Optional[Path]
             f"{' ' + str(scene) if scene else ''} (box {np.round(lo_c, 2).tolist()}..{np.round(hi_c, 2).tolist()})",
             "the cloud and the scene must be in the same world frame and units (metres)",
         )
-    if share is not None and share < min_share:
+
+
+def check_coverage(labels: VoxelLabels, where: Optional[Path], min_share: float = 0.05) -> None:
+    """Refuse a transfer that reached almost no voxel (boxes overlap, surfaces do not)."""
+    share = labels.share_labelled
+    if share < min_share:
         raise InputError(
             where,
             f"only {share * 100:.1f}% of the scene's voxels lie within reach of a labelled point",

@@ -55,6 +55,11 @@ class Normalization:
     def grid_to_world(self, resolution: int) -> np.ndarray:
         return np.linalg.inv(self.world_to_grid(resolution))
 
+    def grid_points_to_world(self, coords: np.ndarray, resolution: int) -> np.ndarray:
+        """World positions (N, 3) of grid coordinates (N, 3) (voxel centres at integers)."""
+        m = self.grid_to_world(resolution)
+        return np.asarray(coords, np.float64) @ m[:3, :3].T + m[:3, 3]
+
     def voxel_size(self, resolution: int) -> float:
         """World length of one grid voxel."""
         return 2.0 * self.radius / resolution

@@ -100,8 +100,7 @@ class OccupancyGrid:
 
     def centers_world(self) -> np.ndarray:
         """World positions (N, 3) of the occupied voxel centres."""
-        m = self.normalization.grid_to_world(self.resolution)
-        return self.indices.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        return self.normalization.grid_points_to_world(self.indices, self.resolution)
 
     def save(self, path) -> None:
         savez_atomic(

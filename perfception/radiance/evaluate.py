@@ -45,7 +45,7 @@ def render_camera(grid: PlenoxelGrid, camera: Camera, background: str = "black",
     rgb = out.rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
     alpha = (1 - out.transmittance).cpu().numpy().reshape(h, w)
     # t is in voxels along the unit ray: world length = t * voxel size; z = length * cos.
-    voxel_m = 2 * grid.normalization.radius / grid.resolution
+    voxel_m = grid.normalization.voxel_size(grid.resolution)
     dirs = rays.dirs.cpu().numpy()
     cos = dirs @ camera.forward
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -8,7 +8,7 @@ import torch
 
 from perfception.errors import InputError
 from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_IDS, SCANNET20_NAMES, nyu40_id, nyu40_to_scannet20
-from perfception.geometry.labels import LabelledCloud, check_overlap, nearest_labels, read_labelled_cloud, train_labels
+from perfception.geometry.labels import LabelledCloud, VoxelLabels, check_coverage, check_overlap, nearest_labels, read_labelled_cloud, train_labels
 from perfception.geometry.ply import write_labelled_ply
 from perfception.learn.segmentation.augment import AugmentConfig, augment_points, elastic_distortion
 from perfception.learn.segmentation.data import VoxelScene, voxelize_cloud
@@ -73,8 +73,8 @@ def test_overlap_checks_catch_a_cloud_in_another_frame():
     with pytest.raises(InputError, match="does not overlap"):
         check_overlap(centers, centers + 100.0, None)
     with pytest.raises(InputError, match="within reach"):
-        check_overlap(centers, centers, None, share=0.01)
-    check_overlap(centers, centers, None, share=0.5)
+        check_coverage(VoxelLabels(np.zeros(100, np.int64), np.zeros(100), 0.01), None)
+    check_coverage(VoxelLabels(np.zeros(100, np.int64), np.zeros(100), 0.5), None)
 
 
 def test_augmentations_are_seeded_and_switchable():

@@ -41,6 +41,15 @@ def ours_from_dense_weight(w):
     return w.permute(2, 3, 4, 1, 0).reshape(k**3, w.shape[1], w.shape[0])
 
 
+def conv_with_dense_weight(c_in, c_out, kernel_size, stride=1):
+    """A float64 SparseConv3d and the conv3d weight (C_out, C_in, k, k, k) it holds."""
+    conv = SparseConv3d(c_in, c_out, kernel_size, stride).double()
+    w = torch.randn(c_out, c_in, kernel_size, kernel_size, kernel_size, dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        conv.weight.copy_(ours_from_dense_weight(w))
+    return conv, w
+
+
 def check_grads(sparse_out, dense_out, sites_out, stride_out, feats, dense_in, sites_in, stride_in, weight_ours, weight_dense):
     """Backpropagate the same random cotangent through both and compare the
     gradients of the input features and of the weights."""
@@ -63,10 +72,7 @@ def test_submanifold_matches_dense_conv3d(c_in, c_out):
     coords = random_sites()
     feats, dense = make_input(coords, c_in)
     x = SparseTensor.from_coords(coords, feats)
-    conv = SparseConv3d(c_in, c_out, 3).double()
-    w = torch.randn(c_out, c_in, 3, 3, 3, dtype=torch.float64, requires_grad=True)
-    with torch.no_grad():
-        conv.weight.copy_(ours_from_dense_weight(w))
+    conv, w = conv_with_dense_weight(c_in, c_out, 3)
     y = conv(x)
     ref = F.conv3d(dense, w, padding=1)
     torch.testing.assert_close(y.feats, at(ref, coords), rtol=1e-12, atol=1e-12)
@@ -78,10 +84,7 @@ def test_strided_kernel2_matches_dense():
     coords = random_sites(2)
     feats, dense = make_input(coords, 4)
     x = SparseTensor.from_coords(coords, feats)
-    conv = SparseConv3d(4, 6, 2, 2).double()
-    w = torch.randn(6, 4, 2, 2, 2, dtype=torch.float64, requires_grad=True)
-    with torch.no_grad():
-        conv.weight.copy_(ours_from_dense_weight(w))
+    conv, w = conv_with_dense_weight(4, 6, 2, 2)
     y = conv(x)
     assert y.stride == 2
     ref = F.conv3d(dense, w, stride=2)
@@ -96,10 +99,7 @@ def test_strided_kernel3_matches_dense():
     coords = random_sites(3)
     feats, dense = make_input(coords, 2)
     x = SparseTensor.from_coords(coords, feats)
-    conv = SparseConv3d(2, 3, 3, 2).double()
-    w = torch.randn(3, 2, 3, 3, 3, dtype=torch.float64, requires_grad=True)
-    with torch.no_grad():
-        conv.weight.copy_(ours_from_dense_weight(w))
+    conv, w = conv_with_dense_weight(2, 3, 3, 2)
     y = conv(x)
     ref = F.conv3d(dense, w, stride=2, padding=1)
     torch.testing.assert_close(y.feats, at(ref, y.C, 2), rtol=1e-12, atol=1e-12)
@@ -112,10 +112,7 @@ def test_submanifold_at_stride_2_uses_dilated_offsets():
     down = SparseConv3d(2, 3, 2, 2).double()(x)
     feats = down.feats.detach().clone().requires_grad_(True)
     coarse = down.replace(feats)
-    conv = SparseConv3d(3, 4, 3).double()
-    w = torch.randn(4, 3, 3, 3, 3, dtype=torch.float64, requires_grad=True)
-    with torch.no_grad():
-        conv.weight.copy_(ours_from_dense_weight(w))
+    conv, w = conv_with_dense_weight(3, 4, 3)
     y = conv(coarse)
     dense = to_dense(down.C, feats.detach(), D // 2, 2).requires_grad_(True)
     ref = F.conv3d(dense, w, padding=1)

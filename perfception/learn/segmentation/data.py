@@ -98,9 +98,7 @@ def scene_from_fit(folder: Path, labels_file: Optional[Path] = None, min_density
     sf = load_scene(scene_file)
     g = sf.grid
     keep = (g.density >= min_density).numpy() if min_density > 0 else np.ones(g.num_voxels, bool)
-    m = g.normalization.grid_to_world(g.resolution)
-    c = g.coords.numpy().astype(np.float64)
-    centers = c @ m[:3, :3].T + m[:3, 3]
+    centers = g.normalization.grid_points_to_world(g.coords.numpy(), g.resolution)
     labels = None
     lf = Path(labels_file) if labels_file is not None else folder / "labels.npz"
     if load_labels and lf.is_file():
@@ -108,7 +106,7 @@ def scene_from_fit(folder: Path, labels_file: Optional[Path] = None, min_density
     scene = VoxelScene(
         folder.name,
         centers,
-        2.0 * g.normalization.radius / g.resolution,
+        g.normalization.voxel_size(g.resolution),
         labels,
         g.density.numpy().astype(np.float32),
         g.sh.numpy().astype(np.float32),

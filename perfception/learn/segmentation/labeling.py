@@ -10,7 +10,7 @@ import numpy as np
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...geometry.labels import VoxelLabels, check_overlap, nearest_labels, read_labelled_cloud, train_labels
+from ...geometry.labels import VoxelLabels, check_coverage, check_overlap, nearest_labels, read_labelled_cloud, train_labels
 from .data import scene_from_fit, write_voxel_labels
 
 
@@ -37,7 +37,7 @@ def label_scene_file(scene_file, cloud_path, max_distance: float = 0.05, out: Op
     cloud = read_labelled_cloud(cloud_path)
     check_overlap(scene.centers, cloud.points, cloud.path, scene_file)
     vl = nearest_labels(scene.centers, cloud.points, train_labels(cloud), max_distance)
-    check_overlap(scene.centers, cloud.points, cloud.path, scene_file, share=vl.share_labelled)
+    check_coverage(vl, cloud.path)
     out = Path(out) if out is not None else scene_file.with_name("labels.npz")
     write_voxel_labels(out, vl.labels, vl.distance, SCANNET20_NAMES, vl.share_labelled, str(cloud.path))
     counts = np.bincount(vl.labels[vl.labels != IGNORE_LABEL], minlength=len(SCANNET20_NAMES))
