@@ -37,6 +37,17 @@ def resolve_backend(backend: str, device: torch.device) -> str:
     return "kernel"
 
 
+def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:
+    """The rows (int64, ascending, each once) in any of ``parts``, rows of an
+    (n,) array. A mask over the n voxels, not a sort: for the ~150k rows of a
+    128^3 kitchen step ``torch.unique`` took 4-6.5 ms against 1.5-1.8 ms, and
+    the fitter takes this union twice a step."""
+    mask = torch.zeros(n, dtype=torch.bool, device=parts[0].device if parts else None)
+    for p in parts:
+        mask[p.to(mask.device)] = True
+    return torch.nonzero(mask).squeeze(1)
+
+
 def _grid_tensors(grid: PlenoxelGrid, density=None, sh=None):
     d = (grid.density if density is None else density).contiguous()
     s = (grid.sh if sh is None else sh).contiguous()
@@ -103,8 +114,12 @@ class TrainStep:
         return self._buffers
 
     def dirty(self, rows: torch.Tensor) -> None:
-        """Rows of the returned gradients written after the step (cleared next call)."""
-        self._dirty = torch.unique(torch.cat([self._dirty, rows.to(torch.int64).cpu()])).contiguous()
+        """Rows of the returned gradients written after the step (cleared next call).
+        Only the kernel keeps its gradients between calls; the PyTorch path
+        returns fresh ones, so there is nothing to track."""
+        if self._buffers is None:
+            return
+        self._dirty = union_rows(self._buffers[0].shape[0], self._dirty, rows.cpu()).contiguous()
 
     def __call__(self, grid: PlenoxelGrid, rays: GridRays, targets: torch.Tensor, background: torch.Tensor, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0) -> StepResult:
         which = resolve_backend(self.backend, grid.device)

@@ -24,7 +24,7 @@ import torch
 from ..errors import InputError
 from ..geometry.normalization import Normalization
 from ..progress import Progress
-from .backend import TrainStep, resolve_backend
+from .backend import TrainStep, resolve_backend, union_rows
 from .config import FitConfig, background_color
 from .grid import PlenoxelGrid
 from .losses import add_tv_grad_, sample_tv_rows, tv_norm
@@ -95,7 +95,7 @@ class Fitter:
             norm = tv_norm(grid, c.tv_fraction)
             t1 = add_tv_grad_(grid, grid.density[:, None], gd[:, None], c.lambda_tv_density, base, norm)
             t2 = add_tv_grad_(grid, grid.sh, gs, c.lambda_tv_sh, base, norm)
-            rows = torch.unique(torch.cat([rows, t1, t2]))
+            rows = union_rows(grid.num_voxels, rows, t1, t2)
             self.train_step.dirty(torch.cat([t1, t2]))
         rmsprop_step_rows(rows, grid.density, gd, self.opt_density, grid.sh, gs, self.opt_sh, c.lr_density(self.step), c.lr_sh(self.step))
         self.train_seconds += time.perf_counter() - t0
