@@ -12,7 +12,11 @@ from perfception.learn.sparse import (
     SparseTensor,
     kernel_offsets,
 )
+from perfception.learn.sparse.conv import conv_backward, conv_forward, load_kernel
 from perfception.learn.sparse.kernel_map import submanifold_map
+
+needs_kernel = pytest.mark.skipif(load_kernel() is None, reason="the C++ sparse-conv kernel could not be built here (no compiler)")
+BACKENDS = ["torch", pytest.param("cpp", marks=needs_kernel)]
 
 D = 8
 
@@ -67,7 +71,8 @@ def make_input(coords, c_in, stride_in=1, size=D, seed=1):
     return feats, dense
 
 
-@pytest.mark.parametrize("c_in,c_out", [(3, 5), (1, 1)])
+# (19, 37): wide enough for the C++ kernel's vector tiles and their tails.
+@pytest.mark.parametrize("c_in,c_out", [(3, 5), (1, 1), (19, 37)])
 def test_submanifold_matches_dense_conv3d(c_in, c_out):
     coords = random_sites()
     feats, dense = make_input(coords, c_in)
@@ -141,21 +146,22 @@ def test_transposed_returns_exactly_the_finer_sites_and_matches_dense():
     torch.testing.assert_close(up.weight.grad, wt.grad.permute(2, 3, 4, 0, 1).reshape(8, 3, 4), rtol=1e-10, atol=1e-10)
 
 
-def test_gradcheck_of_the_custom_function():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradcheck_of_the_custom_function(backend):
     coords = random_sites(6, batch=1, p=0.15)[:40]
     m = CoordinateManager()
     cs = m.add(coords)
     kmap = submanifold_map(cs)
     feats = torch.randn(len(coords), 2, dtype=torch.float64, requires_grad=True)
     weight = torch.randn(27, 2, 3, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w: SparseConvFunction.apply(f, w, kmap), (feats, weight))
+    assert torch.autograd.gradcheck(lambda f, w: SparseConvFunction.apply(f, w, kmap, backend), (feats, weight))
     coarse, _ = m.downsample(cs)
     kmap2 = m.strided_map(cs, coarse, 2)
     w2 = torch.randn(8, 2, 3, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w: SparseConvFunction.apply(f, w, kmap2), (feats, w2))
+    assert torch.autograd.gradcheck(lambda f, w: SparseConvFunction.apply(f, w, kmap2, backend), (feats, w2))
     f3 = torch.randn(len(coarse), 3, dtype=torch.float64, requires_grad=True)
     w3 = torch.randn(8, 3, 2, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda f, w: SparseConvFunction.apply(f, w, kmap2.transposed()), (f3, w3))
+    assert torch.autograd.gradcheck(lambda f, w: SparseConvFunction.apply(f, w, kmap2.transposed(), backend), (f3, w3))
 
 
 def test_kernel_maps_are_built_once_per_forward():
@@ -170,3 +176,45 @@ def test_kernel_offset_order():
     offs = kernel_offsets(3)
     assert offs[0].tolist() == [-1, -1, -1] and offs[1].tolist() == [-1, -1, 0] and offs[13].tolist() == [0, 0, 0]
     assert kernel_offsets(2)[1].tolist() == [0, 0, 1] and kernel_offsets(2)[4].tolist() == [1, 0, 0]
+
+
+def every_map_kind():
+    """(name, kernel map) for each kind of convolution on one random scene."""
+    coords = random_sites(8, batch=2, p=0.4)
+    m = CoordinateManager()
+    fine = m.add(coords)
+    coarse, _ = m.downsample(fine)
+    return [
+        ("submanifold", m.submanifold_map(fine, 3)),
+        ("stride-2 kernel 2", m.strided_map(fine, coarse, 2)),
+        ("stride-2 kernel 3", m.strided_map(fine, coarse, 3)),
+        ("transposed kernel 2", m.transposed_map(coarse, fine, 2)),
+        ("submanifold at stride 2", m.submanifold_map(coarse, 3)),
+    ]
+
+
+@needs_kernel
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-11), (torch.float32, 2e-5)])
+@pytest.mark.parametrize("c_in,c_out", [(37, 19), (16, 64), (2, 33)])
+def test_cpp_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
+    """The fused kernel and index_select/mm/index_add_ compute the same sums,
+    for every map kind and channel counts that hit vector tiles and tails."""
+    g = torch.Generator().manual_seed(c_in * 100 + c_out)
+    for name, kmap in every_map_kind():
+        x = torch.randn(kmap.n_in, c_in, generator=g, dtype=dtype)
+        w = torch.randn(kmap.volume, c_in, c_out, generator=g, dtype=dtype)
+        go = torch.randn(kmap.n_out, c_out, generator=g, dtype=dtype)
+        ref = (conv_forward(x, w, kmap, "torch"),) + conv_backward(x, w, kmap, go, True, True, "torch")
+        got = (conv_forward(x, w, kmap, "cpp"),) + conv_backward(x, w, kmap, go, True, True, "cpp")
+        for what, a, b in zip(("forward", "input grad", "weight grad"), got, ref):
+            scale = b.abs().max().clamp(min=1)
+            assert (a - b).abs().max() <= tol * scale, f"{name}: {what} differs"
+
+
+@needs_kernel
+def test_cpp_backend_refuses_what_it_cannot_run():
+    kmap = every_map_kind()[0][1]
+    with pytest.raises(ValueError, match="float32/float64"):
+        conv_forward(torch.ones(kmap.n_in, 2, dtype=torch.float16), torch.ones(27, 2, 2, dtype=torch.float16), kmap, "cpp")
+    with pytest.raises(ValueError, match="unknown backend"):
+        conv_forward(torch.ones(kmap.n_in, 2), torch.ones(27, 2, 2), kmap, "cuda-please")

@@ -6,25 +6,74 @@ every output row appears at most once, so the scatter never collides; the
 submanifold centre offset is the identity and is a plain matmul.
 
 The backward re-walks the same pairs: ``grad_in[in_k] += grad_out[out_k] @
-W[k]^T`` and ``grad_W[k] = feats[in_k]^T @ grad_out[out_k]``, gathering
-``grad_out[out_k]`` once for both. Autograd through the gathers would store
-every gathered block; this stores only the inputs and the weight.
+W[k]^T`` and ``grad_W[k] = feats[in_k]^T @ grad_out[out_k]``. Autograd
+through the gathers would store every gathered block; this stores only the
+inputs and the weight.
+
+Two implementations of the same sums, chosen by ``backend``:
+
+* ``"torch"``: ``index_select`` - ``mm`` - ``index_add_`` per offset; runs on
+  any device (CUDA included).
+* ``"cpp"``: the fused C++/OpenMP kernel (``csrc/sparse_conv_cpu.cpp``),
+  which reads rows and accumulates results in place with no gathered blocks
+  and no scatter pass; CPU, float32/float64.
+* ``"auto"`` (default): ``"cpp"`` for CPU float tensors when the kernel
+  builds (see :mod:`perfception.extension`), ``"torch"`` otherwise.
+
+The two agree to floating-point rounding (only the order of sums differs).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
+from ...extension import CppKernel
 from .kernel_map import KernelMap
 
+_KERNEL = CppKernel("perfception_sparse_conv_cpu", Path(__file__).with_name("csrc") / "sparse_conv_cpu.cpp", "fused CPU sparse-convolution kernel")
+BACKENDS = ("auto", "torch", "cpp")
 
-def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+
+def load_kernel(verbose: bool = False):
+    """The compiled sparse-convolution module, or None if it cannot be built."""
+    return _KERNEL.load(verbose)
+
+
+def _kernel_for(t: torch.Tensor, backend: str):
+    """The C++ module to use for tensor ``t`` under ``backend``, or None for the PyTorch path."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; use one of {BACKENDS}")
+    if backend == "torch":
+        return None
+    usable = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+    if backend == "cpp":
+        if not usable:
+            raise ValueError(f"the C++ sparse-conv kernel takes CPU float32/float64 tensors, not {t.device} {t.dtype}")
+        mod = load_kernel()
+        if mod is None:
+            raise RuntimeError(f"the C++ sparse-conv kernel is unavailable: {_KERNEL.status()}")
+        return mod
+    return load_kernel() if usable else None
+
+
+def _start(x: torch.Tensor, w_centre, kmap: KernelMap, n_rows: int, width: int) -> torch.Tensor:
+    """The centre offset's product (a plain matmul) or zeros, as the sum to accumulate into."""
+    if kmap.identity >= 0:
+        return x @ w_centre
+    return x.new_zeros(n_rows, width)
+
+
+def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, backend: str = "auto") -> torch.Tensor:
     """(n_in, C_in) features, (K, C_in, C_out) weight -> (n_out, C_out)."""
     c_out = weight.shape[2]
-    if kmap.identity >= 0:
-        out = feats @ weight[kmap.identity]
-    else:
-        out = feats.new_zeros(kmap.n_out, c_out)
+    mod = _kernel_for(feats, backend)
+    out = _start(feats, weight[kmap.identity] if kmap.identity >= 0 else None, kmap, kmap.n_out, c_out)
+    if mod is not None:
+        i, o, bounds = kmap.flat()
+        mod.accumulate(out, feats.contiguous(), weight.contiguous(), i, o, bounds, kmap.identity)
+        return out
     for k in range(kmap.volume):
         if k == kmap.identity:
             continue
@@ -39,20 +88,25 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> 
     return out
 
 
-def conv_backward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, grad_out: torch.Tensor, need_input: bool, need_weight: bool):
+def conv_backward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, grad_out: torch.Tensor, need_input: bool, need_weight: bool, backend: str = "auto"):
     """Gradients of :func:`conv_forward` w.r.t. features and weight (None where not needed)."""
     grad_out = grad_out.contiguous()
-    grad_in = None
-    if need_input:
-        if kmap.identity >= 0:
-            grad_in = grad_out @ weight[kmap.identity].t()
-        else:
-            grad_in = feats.new_zeros(kmap.n_in, weight.shape[1])
+    mod = _kernel_for(grad_out, backend)
+    centre = kmap.identity
+    grad_in = _start(grad_out, weight[centre].t() if centre >= 0 else None, kmap, kmap.n_in, weight.shape[1]) if need_input else None
     grad_w = torch.zeros_like(weight) if need_weight else None
-    if need_weight and kmap.identity >= 0:
-        grad_w[kmap.identity] = feats.t() @ grad_out
+    if need_weight and centre >= 0:
+        grad_w[centre] = feats.t() @ grad_out
+    if mod is not None:
+        i, o, bounds = kmap.flat()
+        if need_input:
+            # The transposed walk: within one offset the input rows are distinct too.
+            mod.accumulate(grad_in, grad_out, weight.transpose(1, 2).contiguous(), o, i, bounds, centre)
+        if need_weight:
+            mod.weight_grad(grad_w, feats.contiguous(), grad_out, i, o, bounds, centre)
+        return grad_in, grad_w
     for k in range(kmap.volume):
-        if k == kmap.identity:
+        if k == centre:
             continue
         i, o = kmap.in_idx[k], kmap.out_idx[k]
         if len(i) == 0:
@@ -73,22 +127,22 @@ class SparseConvFunction(torch.autograd.Function):
     """Autograd wrapper of :func:`conv_forward` / :func:`conv_backward`."""
 
     @staticmethod
-    def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    def forward(ctx, feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, backend: str = "auto") -> torch.Tensor:
         ctx.save_for_backward(feats, weight)
-        ctx.kmap = kmap
-        return conv_forward(feats, weight, kmap)
+        ctx.kmap, ctx.backend = kmap, backend
+        return conv_forward(feats, weight, kmap, backend)
 
     @staticmethod
     def backward(ctx, grad_out):
         feats, weight = ctx.saved_tensors
-        gi, gw = conv_backward(feats, weight, ctx.kmap, grad_out, ctx.needs_input_grad[0], ctx.needs_input_grad[1])
-        return gi, gw, None
+        gi, gw = conv_backward(feats, weight, ctx.kmap, grad_out, ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.backend)
+        return gi, gw, None, None
 
 
-def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    """Differentiable sparse convolution of ``feats`` through ``kmap``."""
+def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, backend: str = "auto") -> torch.Tensor:
+    """Differentiable sparse convolution of ``feats`` through ``kmap`` (see the module docstring for ``backend``)."""
     if weight.shape[0] != kmap.volume:
         raise ValueError(f"weight has {weight.shape[0]} kernel offsets, the map {kmap.volume}")
     if feats.shape[0] != kmap.n_in:
         raise ValueError(f"{feats.shape[0]} input rows, the map expects {kmap.n_in}")
-    return SparseConvFunction.apply(feats, weight, kmap)
+    return SparseConvFunction.apply(feats, weight, kmap, backend)

@@ -55,6 +55,7 @@ class KernelMap:
     outputs_disjoint: bool = False
     inputs_disjoint: bool = False
     _transposed: "KernelMap" = field(default=None, repr=False)
+    _flat: tuple = field(default=None, repr=False)
 
     @property
     def volume(self) -> int:
@@ -64,6 +65,21 @@ class KernelMap:
     def num_pairs(self) -> int:
         n = sum(len(i) for k, i in enumerate(self.in_idx) if k != self.identity)
         return n + (self.n_in if self.identity >= 0 else 0)
+
+    def flat(self) -> tuple[torch.Tensor, torch.Tensor, list]:
+        """All pairs as two contiguous int64 arrays (offset by offset) and the
+        K + 1 boundaries of each offset's run; cached (the C++ kernel's input)."""
+        if self._flat is None:
+            if self._transposed is not None and self._transposed._flat is not None:
+                i, o, b = self._transposed._flat
+                self._flat = (o, i, b)
+            else:
+                sizes = [len(i) for i in self.in_idx]
+                bounds = [0]
+                for n in sizes:
+                    bounds.append(bounds[-1] + n)
+                self._flat = (torch.cat(self.in_idx).to(torch.int64).contiguous(), torch.cat(self.out_idx).to(torch.int64).contiguous(), bounds)
+        return self._flat
 
     def transposed(self) -> "KernelMap":
         """The map of the transposed operation (outputs become inputs); cached."""

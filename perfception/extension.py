@@ -1,0 +1,63 @@
+"""C++/OpenMP CPU kernels built with ``torch.utils.cpp_extension`` on first use.
+
+Each kernel is compiled once (cached by torch under
+``~/.cache/torch_extensions``) and every caller keeps a PyTorch path beside
+it: when a kernel cannot be built (no compiler, no ninja) one warning says
+why and the PyTorch path runs instead. Set ``PERFCEPTION_NO_KERNEL=1`` to
+never try (every stage then uses its PyTorch path).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+FLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math"]
+
+
+@dataclass
+class CppKernel:
+    """One lazily built extension: ``name`` (torch's cache key), its ``source``
+    file and ``what`` it is (for the warning)."""
+
+    name: str
+    source: Path
+    what: str
+    _module: Any = field(default=None, init=False, repr=False)
+    _failed: Optional[str] = field(default=None, init=False, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
+
+    def load(self, verbose: bool = False):
+        """The compiled module, or None (with one warning) if it cannot be built."""
+        if self._module is not None or self._failed is not None:
+            return self._module
+        with self._lock:
+            if self._module is not None or self._failed is not None:
+                return self._module
+            if os.environ.get("PERFCEPTION_NO_KERNEL"):
+                self._failed = "disabled by PERFCEPTION_NO_KERNEL"
+                return None
+            try:
+                from torch.utils.cpp_extension import load
+
+                self._module = load(name=self.name, sources=[str(self.source)], extra_cflags=FLAGS, extra_ldflags=["-fopenmp"], verbose=verbose)
+            except Exception as e:  # a missing compiler, headers or ninja
+                msg = str(e).strip()
+                self._failed = f"{type(e).__name__}: {msg.splitlines()[-1] if msg else ''}"
+                warnings.warn(
+                    f"the {self.what} could not be built ({self._failed}); using the slower PyTorch path. "
+                    "Install a C++ compiler (g++) and ninja to enable it.",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+        return self._module
+
+    def status(self) -> str:
+        """'ready', 'not built yet' or why it is unavailable."""
+        if self._module is not None:
+            return "ready"
+        return self._failed or "not built yet"
