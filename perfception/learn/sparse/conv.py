@@ -14,9 +14,10 @@ Two implementations of the same sums, chosen by ``backend``:
 
 * ``"torch"``: ``index_select`` - ``mm`` - ``index_add_`` per offset; runs on
   any device (CUDA included).
-* ``"cpp"``: the fused C++/OpenMP kernel (``csrc/sparse_conv_cpu.cpp``),
-  which reads rows and accumulates results in place with no gathered blocks
-  and no scatter pass; CPU, float32/float64.
+* ``"cpp"``: the fused C++/OpenMP kernel (``csrc/sparse_conv_cpu.cpp``):
+  from a cached (n_out, K) neighbour table (:meth:`KernelMap.table`), each
+  thread computes whole blocks of output rows over all offsets, with no
+  gathered blocks and no scatter pass; CPU, float32/float64.
 * ``"auto"`` (default): ``"cpp"`` for CPU float tensors when the kernel
   builds (see :mod:`perfception.extension`), ``"torch"`` otherwise.
 
@@ -69,11 +70,11 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, bac
     """(n_in, C_in) features, (K, C_in, C_out) weight -> (n_out, C_out)."""
     c_out = weight.shape[2]
     mod = _kernel_for(feats, backend)
-    out = _start(feats, weight[kmap.identity] if kmap.identity >= 0 else None, kmap, kmap.n_out, c_out)
     if mod is not None:
-        i, o, bounds = kmap.flat()
-        mod.accumulate(out, feats.contiguous(), weight.contiguous(), i, o, bounds, kmap.identity)
+        out = feats.new_empty(kmap.n_out, c_out)
+        mod.conv(out, feats.contiguous(), weight.contiguous(), kmap.table(mod))
         return out
+    out = _start(feats, weight[kmap.identity] if kmap.identity >= 0 else None, kmap, kmap.n_out, c_out)
     for k in range(kmap.volume):
         if k == kmap.identity:
             continue
@@ -92,19 +93,21 @@ def conv_backward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, gr
     """Gradients of :func:`conv_forward` w.r.t. features and weight (None where not needed)."""
     grad_out = grad_out.contiguous()
     mod = _kernel_for(grad_out, backend)
+    if mod is not None:
+        grad_in = grad_w = None
+        if need_input:
+            # The transposed map's table: for each input row, the output rows it fed.
+            grad_in = grad_out.new_empty(kmap.n_in, weight.shape[1])
+            mod.conv(grad_in, grad_out, weight.transpose(1, 2).contiguous(), kmap.transposed().table(mod))
+        if need_weight:
+            grad_w = torch.zeros_like(weight)
+            mod.weight_grad(grad_w, feats.contiguous(), grad_out, kmap.table(mod))
+        return grad_in, grad_w
     centre = kmap.identity
     grad_in = _start(grad_out, weight[centre].t() if centre >= 0 else None, kmap, kmap.n_in, weight.shape[1]) if need_input else None
     grad_w = torch.zeros_like(weight) if need_weight else None
     if need_weight and centre >= 0:
         grad_w[centre] = feats.t() @ grad_out
-    if mod is not None:
-        i, o, bounds = kmap.flat()
-        if need_input:
-            # The transposed walk: within one offset the input rows are distinct too.
-            mod.accumulate(grad_in, grad_out, weight.transpose(1, 2).contiguous(), o, i, bounds, centre)
-        if need_weight:
-            mod.weight_grad(grad_w, feats.contiguous(), grad_out, i, o, bounds, centre)
-        return grad_in, grad_w
     for k in range(kmap.volume):
         if k == centre:
             continue

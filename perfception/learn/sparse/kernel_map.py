@@ -56,6 +56,7 @@ class KernelMap:
     inputs_disjoint: bool = False
     _transposed: "KernelMap" = field(default=None, repr=False)
     _flat: tuple = field(default=None, repr=False)
+    _table: torch.Tensor = field(default=None, repr=False)
 
     @property
     def volume(self) -> int:
@@ -68,7 +69,7 @@ class KernelMap:
 
     def flat(self) -> tuple[torch.Tensor, torch.Tensor, list]:
         """All pairs as two contiguous int64 arrays (offset by offset) and the
-        K + 1 boundaries of each offset's run; cached (the C++ kernel's input)."""
+        K + 1 boundaries of each offset's run; cached (what :meth:`table` is built from)."""
         if self._flat is None:
             if self._transposed is not None and self._transposed._flat is not None:
                 i, o, b = self._transposed._flat
@@ -80,6 +81,15 @@ class KernelMap:
                     bounds.append(bounds[-1] + n)
                 self._flat = (torch.cat(self.in_idx).to(torch.int64).contiguous(), torch.cat(self.out_idx).to(torch.int64).contiguous(), bounds)
         return self._flat
+
+    def table(self, module) -> torch.Tensor:
+        """(n_out, K) int32: the input row feeding each output row through each
+        offset, -1 where none, the identity offset included; built by the C++
+        ``module`` (see :mod:`.conv`) and cached."""
+        if self._table is None:
+            i, o, bounds = self.flat()
+            self._table = module.neighbour_table(i, o, bounds, self.n_out, self.identity)
+        return self._table
 
     def transposed(self) -> "KernelMap":
         """The map of the transposed operation (outputs become inputs); cached."""

@@ -1,29 +1,31 @@
 // Fused CPU gather - GEMM - scatter for sparse convolution (OpenMP).
 //
-// Mirrors perfception/learn/sparse/conv.py: for each kernel offset k the
-// pairs (in_k[j], out_k[j]) add  x[in_k[j]] @ W[k]  to  y[out_k[j]].  Within
-// one offset no output row repeats (kernel_map.py guarantees it), so the
-// pairs of one offset are split over threads with no atomics and no
-// per-thread buffers; offsets follow one another with a barrier.  What this
-// saves over the PyTorch path is the gathered (n_k, C_in) block and the
-// (n_k, C_out) product block per offset, and index_add_'s scatter: rows
-// are read from x and accumulated into y straight from the caches.
+// Computes what perfception/learn/sparse/conv.py's PyTorch path computes,
+// from a neighbour table instead of per-offset pair lists: table[r, k] is the
+// input row feeding output row r through W[k] (-1 where none, the identity
+// offset included), so
+//     y[r]  = sum_k x[table[r, k]] @ W[k]
+//     gW[k] = sum_r x[table[r, k]]^T g[r]
+// and the input gradient is the first line on the transposed map's table
+// with W[k]^T.  Threads own output rows, so there are no atomics; nothing is
+// gathered into temporary blocks and nothing is scattered afterwards (the
+// PyTorch path's index_select / index_add_ traffic, once per offset, was
+// where its time went: the features are read about once here).
 //
-// The micro-kernel takes R pairs at once and a tile of TW output channels,
-// keeping R x TW accumulators in vector registers over the C_in loop, so each
-// weight row loaded is used R times.  The weight gradient is the same walk
-// with the roles of the operands exchanged: gW[k] += x[in]^T g[out] over the
-// pairs of k, accumulated per thread in R x TW register tiles of gW[k].
+// The micro-kernels take R pairs at once and a tile of 2 vectors of output
+// channels, keeping R x 2 accumulators in registers over the C_in loop, so
+// each weight row loaded is used R times.
 //
 // float32 and float64; any channel counts (tiles of 2 vectors, then 1 vector,
 // then scalars).  Results differ from the PyTorch path only by the order of
-// floating-point sums.
+// floating-point sums; for a given thread count a run is reproducible.
 
 #include <torch/extension.h>
 #include <omp.h>
 
 #include <algorithm>
 #include <cstdint>
+#include <climits>
 #include <vector>
 
 namespace {
@@ -121,131 +123,217 @@ inline void weight_rows(const T* x, const T* g, T* gw, const int64_t* in, const 
         }
 }
 
-#ifndef RF_
-#define RF_ 4
+// Rows per micro-tile: R x 2 vector accumulators, plus 2 weight vectors and a
+// broadcast, must stay in registers (32 with AVX-512, 16 with AVX2). Measured
+// on AVX-512 at 32-256 channels: R = 8 gives 160-180 GF/s on 2 cores,
+// R = 4 140-165, R = 2 85-135.
+#if defined(__AVX512F__)
+constexpr int RF = 8;  // pairs per forward micro-tile
+constexpr int RW = 8;  // weight-gradient rows (input channels) per micro-tile
+#else
+constexpr int RF = 4;
+constexpr int RW = 4;
 #endif
-#ifndef RW_
-#define RW_ 4
-#endif
-constexpr int RF = RF_;          // pairs per forward micro-tile
-constexpr int RW = RW_;          // weight-gradient rows (input channels) per micro-tile
-constexpr int64_t CHUNK = 64;  // pairs per scheduling unit (forward)
-constexpr int64_t WCHUNK = 256;  // pairs per weight-gradient unit: their rows stay in L1/L2
+// Two loop orders, chosen by which operand is larger:
+//
+// * rows outer (activations larger than the weights: the fine levels of a
+//   network): blocks of output rows, each block's accumulators (BLOCK x
+//   C_out) kept in L2 over all offsets; its inputs, being spatial
+//   neighbours, are mostly shared with the previous block's.  Features are
+//   read about once instead of once per offset.
+// * offsets outer (weights larger: the coarse levels, a few hundred rows at
+//   256 channels, where all K weight matrices are megabytes): each W[k] is
+//   loaded once and used for every row before the next.
+constexpr int64_t BLOCK = 128;
 
-void check_pairs(const torch::Tensor& in_idx, const torch::Tensor& out_idx, const std::vector<int64_t>& offsets,
-                 int64_t K) {
-    TORCH_CHECK(in_idx.dtype() == torch::kInt64 && out_idx.dtype() == torch::kInt64, "pair indices must be int64");
-    TORCH_CHECK(in_idx.is_contiguous() && out_idx.is_contiguous(), "pair indices must be contiguous");
-    TORCH_CHECK((int64_t)offsets.size() == K + 1, "offsets must have K + 1 entries");
-    TORCH_CHECK(offsets.back() == in_idx.numel() && in_idx.numel() == out_idx.numel(), "offsets do not match the pairs");
+inline int nthreads() { return std::max(1, at::get_num_threads()); }
+
+inline bool weights_outer(int64_t K, int64_t cin, int64_t cout, int64_t n_rows) {
+    return K * cin * cout > n_rows * (cin + cout);
+}
+
+// The rows of block [r0, r1) (at most BLOCK) that have a neighbour at offset
+// k, as (input, output) pairs.
+inline int64_t block_pairs(const int32_t* table, int64_t K, int64_t k, int64_t r0, int64_t r1, int64_t* in, int64_t* out) {
+    int64_t n = 0;
+    for (int64_t r = r0; r < r1; ++r) {
+        const int32_t j = table[r * K + k];
+        if (j >= 0) {
+            in[n] = j;
+            out[n] = r;
+            ++n;
+        }
+    }
+    return n;
+}
+
+// y[r0:r1] += the pairs of offset k through Wk.
+template <typename T>
+inline void conv_block(const T* x, T* y, const T* Wk, const int32_t* table, int64_t K, int64_t k, int64_t r0, int64_t r1,
+                       int64_t cin, int64_t cout) {
+    int64_t in[BLOCK], out[BLOCK];
+    const int64_t n = block_pairs(table, K, k, r0, r1, in, out);
+    int64_t p = 0;
+    for (; p + RF <= n; p += RF) pairs_rows<T, RF>(x, y, Wk, in + p, out + p, cin, cout);
+    for (; p < n; ++p) pairs_rows<T, 1>(x, y, Wk, in + p, out + p, cin, cout);
+}
+
+// gk += the pairs of offset k in rows [r0:r1]: x[in]^T g[out].
+template <typename T>
+inline void weight_block(const T* x, const T* g, T* gk, const int32_t* table, int64_t K, int64_t k, int64_t r0, int64_t r1,
+                         int64_t cin, int64_t cout) {
+    int64_t in[BLOCK], out[BLOCK];
+    const int64_t n = block_pairs(table, K, k, r0, r1, in, out);
+    if (n == 0) return;
+    int64_t ci0 = 0;
+    for (; ci0 + RW <= cin; ci0 += RW) weight_rows<T, RW>(x, g, gk, in, out, n, cin, cout, ci0);
+    for (; ci0 < cin; ++ci0) weight_rows<T, 1>(x, g, gk, in, out, n, cin, cout, ci0);
 }
 
 template <typename T>
-void accumulate_impl(torch::Tensor y, const torch::Tensor& x, const torch::Tensor& w, const int64_t* in,
-                     const int64_t* out, const std::vector<int64_t>& offsets, int64_t skip) {
-    const int64_t K = w.size(0), cin = w.size(1), cout = w.size(2);
+void conv_impl(torch::Tensor y, const torch::Tensor& x, const torch::Tensor& w, const torch::Tensor& table) {
+    const int64_t K = w.size(0), cin = w.size(1), cout = w.size(2), n_rows = y.size(0);
     const T* xp = x.data_ptr<T>();
     const T* wp = w.data_ptr<T>();
+    const int32_t* tp = table.data_ptr<int32_t>();
     T* yp = y.data_ptr<T>();
-    const int nthreads = std::max(1, at::get_num_threads());
-#pragma omp parallel num_threads(nthreads)
-    for (int64_t k = 0; k < K; ++k) {
-        const int64_t b = offsets[k], e = offsets[k + 1];
-        if (k == skip || e == b) continue;
-        const T* Wk = wp + k * cin * cout;
-#pragma omp for schedule(static)
-        for (int64_t s = b; s < e; s += CHUNK) {
-            const int64_t stop = std::min(e, s + CHUNK);
-            int64_t p = s;
-            for (; p + RF <= stop; p += RF) pairs_rows<T, RF>(xp, yp, Wk, in + p, out + p, cin, cout);
-            for (; p < stop; ++p) pairs_rows<T, 1>(xp, yp, Wk, in + p, out + p, cin, cout);
+    if (weights_outer(K, cin, cout, n_rows)) {
+#pragma omp parallel num_threads(nthreads())
+        {
+            // One contiguous range of rows per thread, all offsets over it in turn.
+            const int64_t t = omp_get_thread_num(), nt = omp_get_num_threads();
+            const int64_t lo = n_rows * t / nt, hi = n_rows * (t + 1) / nt;
+            std::fill(yp + lo * cout, yp + hi * cout, T(0));
+            for (int64_t k = 0; k < K; ++k)
+                for (int64_t r0 = lo; r0 < hi; r0 += BLOCK)
+                    conv_block<T>(xp, yp, wp + k * cin * cout, tp, K, k, r0, std::min(hi, r0 + BLOCK), cin, cout);
         }
+        return;
+    }
+    const int64_t nblocks = (n_rows + BLOCK - 1) / BLOCK;
+#pragma omp parallel for num_threads(nthreads()) schedule(dynamic, 1)
+    for (int64_t b = 0; b < nblocks; ++b) {
+        const int64_t r0 = b * BLOCK, r1 = std::min(n_rows, r0 + BLOCK);
+        std::fill(yp + r0 * cout, yp + r1 * cout, T(0));
+        for (int64_t k = 0; k < K; ++k) conv_block<T>(xp, yp, wp + k * cin * cout, tp, K, k, r0, r1, cin, cout);
     }
 }
 
 template <typename T>
-void weight_grad_impl(torch::Tensor gw, const torch::Tensor& x, const torch::Tensor& g, const int64_t* in,
-                      const int64_t* out, const std::vector<int64_t>& offsets, int64_t skip) {
-    const int64_t K = gw.size(0), cin = gw.size(1), cout = gw.size(2);
+void weight_grad_impl(torch::Tensor gw, const torch::Tensor& x, const torch::Tensor& g, const torch::Tensor& table) {
+    const int64_t K = gw.size(0), cin = gw.size(1), cout = gw.size(2), n_rows = g.size(0);
     const T* xp = x.data_ptr<T>();
     const T* gp = g.data_ptr<T>();
-    // Work units: (offset, chunk of pairs). Each thread sums into its own
-    // copy of gW; the copies are added in thread order, so a run is
-    // reproducible for a given thread count.
-    std::vector<std::pair<int64_t, int64_t>> units;
-    for (int64_t k = 0; k < K; ++k)
-        if (k != skip)
-            for (int64_t s = offsets[k]; s < offsets[k + 1]; s += WCHUNK) units.emplace_back(k, s);
-    const int nthreads = std::max(1, std::min<int>(at::get_num_threads(), (int)units.size()));
+    const int32_t* tp = table.data_ptr<int32_t>();
+    T* o = gw.data_ptr<T>();
+    if (weights_outer(K, cin, cout, n_rows)) {
+        // One thread per offset: gW[k] is summed in row order by its own thread.
+#pragma omp parallel for num_threads(nthreads()) schedule(dynamic, 1)
+        for (int64_t k = 0; k < K; ++k)
+            for (int64_t r0 = 0; r0 < n_rows; r0 += BLOCK)
+                weight_block<T>(xp, gp, o + k * cin * cout, tp, K, k, r0, std::min(n_rows, r0 + BLOCK), cin, cout);
+        return;
+    }
+    const int64_t nblocks = (n_rows + BLOCK - 1) / BLOCK;
+    const int nt = (int)std::max<int64_t>(1, std::min<int64_t>(nthreads(), nblocks));
     const int64_t wsize = K * cin * cout;
-    std::vector<std::vector<T>> part(nthreads);
-#pragma omp parallel num_threads(nthreads)
+    // Each thread sums into its own copy of gW over a fixed (static) share of
+    // the blocks; the copies are added in thread order, so a run is
+    // reproducible for a given thread count.
+    std::vector<std::vector<T>> part(nt);
+#pragma omp parallel num_threads(nt)
     {
-        const int t = omp_get_thread_num();
-        std::vector<T>& mine = part[t];
+        std::vector<T>& mine = part[omp_get_thread_num()];
         mine.assign(wsize, T(0));
-#pragma omp for schedule(dynamic, 4)
-        for (int64_t u = 0; u < (int64_t)units.size(); ++u) {
-            const int64_t k = units[u].first, s = units[u].second;
-            const int64_t n = std::min(offsets[k + 1], s + WCHUNK) - s;
-            T* gk = mine.data() + k * cin * cout;
-            int64_t ci0 = 0;
-            for (; ci0 + RW <= cin; ci0 += RW) weight_rows<T, RW>(xp, gp, gk, in + s, out + s, n, cin, cout, ci0);
-            for (; ci0 < cin; ++ci0) weight_rows<T, 1>(xp, gp, gk, in + s, out + s, n, cin, cout, ci0);
+#pragma omp for schedule(static)
+        for (int64_t b = 0; b < nblocks; ++b) {
+            const int64_t r0 = b * BLOCK, r1 = std::min(n_rows, r0 + BLOCK);
+            for (int64_t k = 0; k < K; ++k) weight_block<T>(xp, gp, mine.data() + k * cin * cout, tp, K, k, r0, r1, cin, cout);
         }
     }
-    T* o = gw.data_ptr<T>();
-    const int64_t nblk = (wsize + 1023) / 1024;
-#pragma omp parallel for num_threads(std::max(1, at::get_num_threads())) schedule(static)
-    for (int64_t b = 0; b < nblk; ++b) {
-        const int64_t lo = b * 1024, hi = std::min(wsize, lo + 1024);
-        for (int t = 0; t < nthreads; ++t) {
+    const int64_t nchunks = (wsize + 4095) / 4096;
+#pragma omp parallel for num_threads(nthreads()) schedule(static)
+    for (int64_t c = 0; c < nchunks; ++c) {
+        const int64_t lo = c * 4096, hi = std::min(wsize, lo + 4096);
+        for (int t = 0; t < nt; ++t) {
             const T* src = part[t].data();
-            if (part[t].empty()) continue;
             for (int64_t i = lo; i < hi; ++i) o[i] += src[i];
         }
     }
 }
 
-}  // namespace
-
-// y (n_out, C_out) += sum over offsets k != skip and their pairs of x[in] @ w[k].
-void accumulate(torch::Tensor y, torch::Tensor x, torch::Tensor w, torch::Tensor in_idx, torch::Tensor out_idx,
-                std::vector<int64_t> offsets, int64_t skip) {
-    TORCH_CHECK(x.device().is_cpu() && y.device().is_cpu() && w.device().is_cpu(), "CPU tensors only");
-    TORCH_CHECK(x.is_contiguous() && y.is_contiguous() && w.is_contiguous(), "x, y and w must be contiguous");
-    TORCH_CHECK(x.dtype() == y.dtype() && w.dtype() == y.dtype(), "x, y and w must share a dtype");
-    TORCH_CHECK(w.dim() == 3 && x.size(1) == w.size(1) && y.size(1) == w.size(2), "shapes do not match");
-    check_pairs(in_idx, out_idx, offsets, w.size(0));
-    const int64_t* in = in_idx.data_ptr<int64_t>();
-    const int64_t* out = out_idx.data_ptr<int64_t>();
-    if (y.scalar_type() == torch::kFloat32)
-        accumulate_impl<float>(y, x, w, in, out, offsets, skip);
-    else if (y.scalar_type() == torch::kFloat64)
-        accumulate_impl<double>(y, x, w, in, out, offsets, skip);
-    else
-        TORCH_CHECK(false, "float32 or float64 only");
+void check_table(const torch::Tensor& table, int64_t n_rows, int64_t K) {
+    TORCH_CHECK(table.device().is_cpu() && table.dtype() == torch::kInt32 && table.is_contiguous(),
+                "the neighbour table must be a contiguous CPU int32 tensor");
+    TORCH_CHECK(table.dim() == 2 && table.size(0) == n_rows && table.size(1) == K, "the neighbour table must be (rows, K)");
 }
 
-// gw (K, C_in, C_out) += sum over offsets k != skip and their pairs of x[in]^T g[out].
-void weight_grad(torch::Tensor gw, torch::Tensor x, torch::Tensor g, torch::Tensor in_idx, torch::Tensor out_idx,
-                 std::vector<int64_t> offsets, int64_t skip) {
-    TORCH_CHECK(x.device().is_cpu() && g.device().is_cpu() && gw.device().is_cpu(), "CPU tensors only");
-    TORCH_CHECK(x.is_contiguous() && g.is_contiguous() && gw.is_contiguous(), "x, g and gw must be contiguous");
-    TORCH_CHECK(x.dtype() == g.dtype() && gw.dtype() == g.dtype(), "x, g and gw must share a dtype");
-    TORCH_CHECK(gw.dim() == 3 && x.size(1) == gw.size(1) && g.size(1) == gw.size(2), "shapes do not match");
-    check_pairs(in_idx, out_idx, offsets, gw.size(0));
+void check_dense(const torch::Tensor& a, const torch::Tensor& b, const torch::Tensor& c) {
+    TORCH_CHECK(a.device().is_cpu() && b.device().is_cpu() && c.device().is_cpu(), "CPU tensors only");
+    TORCH_CHECK(a.is_contiguous() && b.is_contiguous() && c.is_contiguous(), "tensors must be contiguous");
+    TORCH_CHECK(a.dtype() == b.dtype() && a.dtype() == c.dtype(), "tensors must share a dtype");
+    TORCH_CHECK(a.scalar_type() == torch::kFloat32 || a.scalar_type() == torch::kFloat64, "float32 or float64 only");
+}
+
+}  // namespace
+
+// (n_rows, K) int32: table[r, k] = the input row paired with row r at offset
+// k, -1 where none; from the pairs of each offset laid end to end (bounds:
+// the K + 1 run boundaries).  `identity` >= 0 names an offset whose pairs
+// are (r, r) for every row (not stored in the pairs).
+torch::Tensor neighbour_table(torch::Tensor in_idx, torch::Tensor out_idx, std::vector<int64_t> bounds, int64_t n_rows,
+                              int64_t identity) {
+    TORCH_CHECK(in_idx.dtype() == torch::kInt64 && out_idx.dtype() == torch::kInt64, "pair indices must be int64");
+    TORCH_CHECK(in_idx.is_contiguous() && out_idx.is_contiguous(), "pair indices must be contiguous");
+    TORCH_CHECK(bounds.size() >= 2 && bounds.back() == in_idx.numel() && in_idx.numel() == out_idx.numel(),
+                "bounds do not match the pairs");
+    const int64_t K = (int64_t)bounds.size() - 1;
+    auto table = torch::full({n_rows, K}, -1, torch::dtype(torch::kInt32));
+    int32_t* t = table.data_ptr<int32_t>();
     const int64_t* in = in_idx.data_ptr<int64_t>();
     const int64_t* out = out_idx.data_ptr<int64_t>();
-    if (g.scalar_type() == torch::kFloat32)
-        weight_grad_impl<float>(gw, x, g, in, out, offsets, skip);
-    else if (g.scalar_type() == torch::kFloat64)
-        weight_grad_impl<double>(gw, x, g, in, out, offsets, skip);
+    bool bad = false;
+    for (int64_t k = 0; k < K; ++k) {
+        const int64_t b = bounds[k], e = bounds[k + 1];
+#pragma omp parallel for num_threads(nthreads()) schedule(static) reduction(|| : bad)
+        for (int64_t p = b; p < e; ++p) {
+            if (out[p] < 0 || out[p] >= n_rows || in[p] < 0 || in[p] > INT32_MAX) {
+                bad = true;
+                continue;
+            }
+            t[out[p] * K + k] = (int32_t)in[p];
+        }
+    }
+    TORCH_CHECK(!bad, "a pair's row is out of range");
+    if (identity >= 0 && identity < K)
+        for (int64_t r = 0; r < n_rows; ++r) t[r * K + identity] = (int32_t)r;
+    return table;
+}
+
+// y (n_rows, C_out) = sum over k of x[table[:, k]] @ w[k] (rows with table -1 add nothing).
+void conv(torch::Tensor y, torch::Tensor x, torch::Tensor w, torch::Tensor table) {
+    check_dense(y, x, w);
+    TORCH_CHECK(w.dim() == 3 && x.size(1) == w.size(1) && y.size(1) == w.size(2), "shapes do not match");
+    check_table(table, y.size(0), w.size(0));
+    if (y.scalar_type() == torch::kFloat32)
+        conv_impl<float>(y, x, w, table);
     else
-        TORCH_CHECK(false, "float32 or float64 only");
+        conv_impl<double>(y, x, w, table);
+}
+
+// gw (K, C_in, C_out) += sum over rows r and offsets k of x[table[r, k]]^T g[r].
+void weight_grad(torch::Tensor gw, torch::Tensor x, torch::Tensor g, torch::Tensor table) {
+    check_dense(gw, x, g);
+    TORCH_CHECK(gw.dim() == 3 && x.size(1) == gw.size(1) && g.size(1) == gw.size(2), "shapes do not match");
+    check_table(table, g.size(0), gw.size(0));
+    if (g.scalar_type() == torch::kFloat32)
+        weight_grad_impl<float>(gw, x, g, table);
+    else
+        weight_grad_impl<double>(gw, x, g, table);
 }
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-    m.def("accumulate", &accumulate, "y += sum_k gather(x, in_k) @ w[k] scattered to out_k");
-    m.def("weight_grad", &weight_grad, "gw[k] += gather(x, in_k)^T gather(g, out_k)");
+    m.def("neighbour_table", &neighbour_table, "(rows, K) int32 input row per output row and offset, -1 where none");
+    m.def("conv", &conv, "y = sum_k x[table[:, k]] @ w[k]");
+    m.def("weight_grad", &weight_grad, "gw[k] += x[table[:, k]]^T g");
 }
