@@ -10,6 +10,9 @@ already built, forward + backward, and a Res16UNet34C forward + backward.
 Times are medians of N runs after a warm-up. Peak memory is the child's
 peak resident set minus its resident set after setup (MB).
 
+``ours`` is our engine with its fused C++ kernel (the CPU default),
+``ours_torch`` the same engine on its PyTorch path (PERFCEPTION_NO_KERNEL=1).
+
 Threads: ours and Open3D-ML use all cores (torch.get_num_threads()); spconv
 runs with torch.set_num_threads(1), the only setting where its CPU build is
 correct, and its CPU backward needs spconv.pytorch.ops.get_current_stream
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -29,7 +33,10 @@ import time
 import numpy as np
 from _common import peak_rss_mb
 
-ENGINES = ("ours", "spconv", "open3d")
+ENGINES = ("ours", "ours_torch", "spconv", "open3d")
+# ours_torch: our engine with its C++ kernel switched off (the PyTorch path,
+# what runs on CUDA or without a compiler), as the in-run baseline.
+CHILD_ENV = {"ours_torch": {"PERFCEPTION_NO_KERNEL": "1"}}
 
 
 def scene_coords(seed: int = 0) -> np.ndarray:
@@ -82,6 +89,10 @@ def run_ours(P, repeats, unet_repeats):
 
     from perfception.learn.models import res16unet
     from perfception.learn.sparse import SparseConv3d, SparseTensor
+    from perfception.learn.sparse.conv import load_kernel
+
+    if load_kernel() is None and "PERFCEPTION_NO_KERNEL" not in os.environ:
+        raise RuntimeError("the C++ sparse-conv kernel did not build; see the warning above")
 
     coords = torch.cat([torch.zeros(len(P), 1, dtype=torch.int32), torch.from_numpy(P).int()], 1)
     feats = torch.randn(len(P), 32)
@@ -172,7 +183,7 @@ def run_open3d(P, repeats, unet_repeats):
 def child(engine: str, repeats: int, unet_repeats: int) -> None:
     P = scene_coords()
     try:
-        fn = {"ours": run_ours, "spconv": run_spconv, "open3d": run_open3d}[engine]
+        fn = {"ours": run_ours, "ours_torch": run_ours, "spconv": run_spconv, "open3d": run_open3d}[engine]
         res, base = fn(P, repeats, unet_repeats)
         res["peak_mb"] = peak_rss_mb() - base
         res["voxels"] = int(len(P))
@@ -193,12 +204,13 @@ def main() -> None:
         return
     results = {}
     for e in ENGINES:
-        out = subprocess.run([sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats)], capture_output=True, text=True)
+        cmd = [sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats)]
+        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **CHILD_ENV.get(e, {})})
         lines = [l for l in out.stdout.splitlines() if l.startswith("{")]
         results[e] = json.loads(lines[-1]) if lines else failed(out.stderr.strip()[-500:])
     ours = results["ours"]
     ratios = {}
-    for e in ("spconv", "open3d"):
+    for e in ("ours_torch", "spconv", "open3d"):
         for k in ("conv_fwd_ms", "conv_fwd_bwd_ms", "unet34c_fwd_bwd_ms"):
             if ours.get(k) and results[e].get(k):
                 ratios[f"{e}_over_ours_{k[:-3]}"] = results[e][k] / ours[k]
@@ -207,14 +219,14 @@ def main() -> None:
         print(json.dumps(results, indent=1))
         return
     print(f"{ours.get('voxels', '?')} voxels, 3x3x3 submanifold conv 32->32 (kernel map cached), Res16UNet34C fwd+bwd; median of {args.repeats} ({args.unet_repeats} for the UNet)")
-    print(f"{'engine':8} {'threads':>7} {'fwd ms':>9} {'fwd+bwd ms':>11} {'UNet34C ms':>11} {'peak MB':>8}")
+    print(f"{'engine':10} {'threads':>7} {'fwd ms':>9} {'fwd+bwd ms':>11} {'UNet34C ms':>11} {'peak MB':>8}")
     for e in ENGINES:
         r = results[e]
         if "error" in r:
-            print(f"{e:8} unavailable: {r['error'][:120]}")
+            print(f"{e:10} unavailable: {r['error'][:120]}")
             continue
         fmt = lambda v: f"{v:.1f}" if v is not None else "n/a"
-        print(f"{e:8} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}")
+        print(f"{e:10} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}")
     for k, v in ratios.items():
         print(f"  {k}: {v:.2f}x")
 

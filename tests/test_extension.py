@@ -1,0 +1,40 @@
+"""The lazily built C++ kernels: a kernel that cannot be built warns once and
+leaves the PyTorch path running."""
+
+import pytest
+import torch
+
+from perfception.extension import CppKernel
+from perfception.learn.sparse import conv as conv_module
+from perfception.learn.sparse.conv import conv_forward
+from perfception.learn.sparse.kernel_map import submanifold_map
+from perfception.learn.sparse.manager import CoordinateManager
+
+
+def test_disabled_by_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("PERFCEPTION_NO_KERNEL", "1")
+    k = CppKernel("perfception_test_disabled", tmp_path / "missing.cpp", "test kernel")
+    assert k.load() is None
+    assert "PERFCEPTION_NO_KERNEL" in k.status()
+
+
+def test_a_kernel_that_does_not_compile_warns_and_returns_none(monkeypatch, tmp_path):
+    monkeypatch.delenv("PERFCEPTION_NO_KERNEL", raising=False)
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "build"))
+    src = tmp_path / "broken.cpp"
+    src.write_text("this is not C++;\n")
+    k = CppKernel("perfception_test_broken", src, "test kernel")
+    with pytest.warns(RuntimeWarning, match="test kernel could not be built"):
+        assert k.load() is None
+    assert k.status() != "ready" and k.load() is None  # tried once, remembered
+
+
+def test_sparse_conv_falls_back_to_torch_without_the_kernel(monkeypatch, tmp_path):
+    monkeypatch.setenv("PERFCEPTION_NO_KERNEL", "1")
+    monkeypatch.setattr(conv_module, "_KERNEL", CppKernel("perfception_test_off", tmp_path / "x.cpp", "test kernel"))
+    coords = torch.nonzero(torch.rand(1, 6, 6, 6, generator=torch.Generator().manual_seed(0)) < 0.4).int()
+    kmap = submanifold_map(CoordinateManager().add(coords))
+    x, w = torch.randn(kmap.n_in, 3, dtype=torch.float64), torch.randn(27, 3, 4, dtype=torch.float64)
+    torch.testing.assert_close(conv_forward(x, w, kmap, "auto"), conv_forward(x, w, kmap, "torch"))
+    with pytest.raises(RuntimeError, match="unavailable"):
+        conv_forward(x, w, kmap, "cpp")
