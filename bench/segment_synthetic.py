@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """3D semantic segmentation end to end on generated rooms, held-out mIoU.
 
-    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 2] [--iterations 300] [--batch-size 1]
+    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 2] [--iterations 600] [--batch-size 1]
                                       [--work DIR] [--features none SH+D] [--json]
 
 Each room (seeded generator, ScanNet layout, NYU40-labelled mesh) goes through
@@ -84,7 +84,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-rooms", type=int, default=10)
     ap.add_argument("--test-rooms", type=int, default=2)
-    ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--iterations", type=int, default=600, help="600 fits the 30-minute goal since the C++ sparse-conv kernel (measured: 282 s of rooms + 575 s and 617 s of training)")
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=0.02, help="0.1 x batch / 8: the paper's 0.1 is for batch 8")
     ap.add_argument("--features", nargs="+", default=["none", "SH+D"])
