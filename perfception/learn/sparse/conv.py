@@ -59,9 +59,10 @@ def _kernel_for(t: torch.Tensor, backend: str):
     return load_kernel() if usable else None
 
 
-def _start(x: torch.Tensor, w_centre, kmap: KernelMap, n_rows: int, width: int) -> torch.Tensor:
-    """The centre offset's product (a plain matmul) or zeros, as the sum to accumulate into."""
-    if kmap.identity >= 0:
+def _start(x: torch.Tensor, w_centre: torch.Tensor | None, n_rows: int, width: int) -> torch.Tensor:
+    """The PyTorch path's running sum: the identity offset's product ``x @
+    w_centre`` (a plain matmul), or zeros (n_rows, width) when the map has none."""
+    if w_centre is not None:
         return x @ w_centre
     return x.new_zeros(n_rows, width)
 
@@ -74,7 +75,7 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, bac
         out = feats.new_empty(kmap.n_out, c_out)
         mod.conv(out, feats.contiguous(), weight.contiguous(), kmap.table(mod))
         return out
-    out = _start(feats, weight[kmap.identity] if kmap.identity >= 0 else None, kmap, kmap.n_out, c_out)
+    out = _start(feats, weight[kmap.identity] if kmap.identity >= 0 else None, kmap.n_out, c_out)
     for k in range(kmap.volume):
         if k == kmap.identity:
             continue
@@ -104,7 +105,7 @@ def conv_backward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, gr
             mod.weight_grad(grad_w, feats.contiguous(), grad_out, kmap.table(mod))
         return grad_in, grad_w
     centre = kmap.identity
-    grad_in = _start(grad_out, weight[centre].t() if centre >= 0 else None, kmap, kmap.n_in, weight.shape[1]) if need_input else None
+    grad_in = _start(grad_out, weight[centre].t() if centre >= 0 else None, kmap.n_in, weight.shape[1]) if need_input else None
     grad_w = torch.zeros_like(weight) if need_weight else None
     if need_weight and centre >= 0:
         grad_w[centre] = feats.t() @ grad_out

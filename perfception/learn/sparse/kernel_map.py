@@ -14,7 +14,7 @@ kernel-3 convolution at stride s reads the voxels ``s`` apart.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from itertools import product
+from itertools import accumulate, product
 
 import torch
 
@@ -55,7 +55,6 @@ class KernelMap:
     outputs_disjoint: bool = False
     inputs_disjoint: bool = False
     _transposed: "KernelMap" = field(default=None, repr=False)
-    _flat: tuple = field(default=None, repr=False)
     _table: torch.Tensor = field(default=None, repr=False)
 
     @property
@@ -69,18 +68,10 @@ class KernelMap:
 
     def flat(self) -> tuple[torch.Tensor, torch.Tensor, list]:
         """All pairs as two contiguous int64 arrays (offset by offset) and the
-        K + 1 boundaries of each offset's run; cached (what :meth:`table` is built from)."""
-        if self._flat is None:
-            if self._transposed is not None and self._transposed._flat is not None:
-                i, o, b = self._transposed._flat
-                self._flat = (o, i, b)
-            else:
-                sizes = [len(i) for i in self.in_idx]
-                bounds = [0]
-                for n in sizes:
-                    bounds.append(bounds[-1] + n)
-                self._flat = (torch.cat(self.in_idx).to(torch.int64).contiguous(), torch.cat(self.out_idx).to(torch.int64).contiguous(), bounds)
-        return self._flat
+        K + 1 boundaries of each offset's run (what :meth:`table`, which is
+        cached, is built from)."""
+        bounds = list(accumulate((len(i) for i in self.in_idx), initial=0))
+        return torch.cat(self.in_idx).to(torch.int64).contiguous(), torch.cat(self.out_idx).to(torch.int64).contiguous(), bounds
 
     def table(self, module) -> torch.Tensor:
         """(n_out, K) int32: the input row feeding each output row through each
