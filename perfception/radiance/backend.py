@@ -16,6 +16,7 @@ import torch
 
 from .grid import BLOCK, PlenoxelGrid
 from .kernel import load_kernel
+from .losses import beta_loss
 from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
 from .render_torch import RenderOutput, render_chunked, render_rays
 
@@ -147,8 +148,7 @@ def _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta) -
     if lambda_sparsity > 0:
         loss = loss + lambda_sparsity * out.sparsity
     if lambda_beta > 0:
-        tr = out.transmittance
-        loss = loss + lambda_beta * torch.mean(torch.log(tr) + torch.log(1 - tr + 1e-3))
+        loss = loss + lambda_beta * beta_loss(out.log_transmittance)
     loss.backward()
     gd, gs = density.grad, sh.grad
     rows = torch.nonzero((gd != 0) | (gs != 0).any(1)).squeeze(1)

@@ -66,6 +66,18 @@ def add_tv_grad_(grid: PlenoxelGrid, values: torch.Tensor, grad: torch.Tensor, w
     return torch.cat([base_rows, nbr[nbr >= 0]])
 
 
+def beta_loss(log_transmittance: torch.Tensor) -> torch.Tensor:
+    """Plenoxels' beta loss on the foreground transmittance T of each ray,
+    ``mean(log T + log(1 - T + 1e-3))``, which pushes T towards 0 or 1.
+
+    It takes ``log T`` (minus the ray's optical depth) rather than T: on an
+    opaque ray T = exp(-optical depth) underflows to 0 in float32 and
+    ``log(0)`` makes the density gradient NaN; ``log T`` itself stays finite
+    and its gradient is exactly -1 per unit of optical depth."""
+    t = torch.exp(log_transmittance)
+    return torch.mean(log_transmittance + torch.log1p(1e-3 - t))
+
+
 def sample_tv_rows(grid: PlenoxelGrid, fraction: float, generator: torch.Generator) -> torch.Tensor:
     n = grid.num_voxels
     m = max(1, int(round(fraction * n)))

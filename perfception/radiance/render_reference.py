@@ -1,17 +1,36 @@
 """The slow, obviously correct renderer: one ray at a time, one sample at a
 time, float64, following the paper's Eq. 1 and svox2's rules literally.
 Tests compare both fast paths against it; autograd through it gives
-reference gradients. Only for tiny grids."""
+reference gradients, of the colours and of the training loss (MSE, Cauchy
+sparsity and beta, :func:`reference_loss`). Only for tiny grids."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
 from .grid import PlenoxelGrid
+from .losses import beta_loss
 from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
 from .sh import SH_DIM, sh_basis
+
+
+@dataclass(frozen=True)
+class ReferenceOutput:
+    """Per-ray float64 results: ``rgb`` (B, 3), the foreground optical depth
+    as ``log_transmittance`` (B,) (its log, never through ``exp``), and
+    ``sparsity``, the sum of ``log(1 + 2 sigma^2)`` over every sample that
+    contributed (sigma above threshold, before the ray stopped)."""
+
+    rgb: torch.Tensor
+    log_transmittance: torch.Tensor
+    sparsity: torch.Tensor
+
+    @property
+    def transmittance(self) -> torch.Tensor:
+        return torch.exp(self.log_transmittance)
 
 
 def _trilerp(links: torch.Tensor, data: torch.Tensor, pos: list, r: int) -> torch.Tensor:
@@ -32,13 +51,14 @@ def _trilerp(links: torch.Tensor, data: torch.Tensor, pos: list, r: int) -> torc
 
 
 def render_ray(grid: PlenoxelGrid, density: torch.Tensor, sh: torch.Tensor, origin, direction, tmin: float, tmax: float, background, step: float = STEP):
-    """One ray: returns (rgb (3,), foreground transmittance) as float64 tensors."""
+    """One ray: returns (rgb (3,), log transmittance (), sparsity sum ()) as float64 tensors."""
     r = grid.resolution
     delta = step * grid.delta
     d = torch.as_tensor(direction, dtype=torch.float64)
     basis = sh_basis(d[None])[0]
     rgb = torch.zeros(3, dtype=torch.float64)
     log_t = torch.zeros((), dtype=torch.float64)
+    sparsity = torch.zeros((), dtype=torch.float64)
     stopped = False
     t = tmin
     while t <= tmax:
@@ -50,21 +70,31 @@ def render_ray(grid: PlenoxelGrid, density: torch.Tensor, sh: torch.Tensor, orig
             alpha = 1 - torch.exp(-sig * delta)
             rgb = rgb + torch.exp(log_t) * alpha * color
             log_t = log_t - sig * delta
+            sparsity = sparsity + torch.log1p(2 * sig * sig)
             if torch.exp(log_t) < STOP_THRESH:
                 stopped = True
                 break
         t += step
     trans = torch.zeros((), dtype=torch.float64) if stopped else torch.exp(log_t)
-    return rgb + trans * torch.as_tensor(background, dtype=torch.float64), torch.exp(log_t)
+    return rgb + trans * torch.as_tensor(background, dtype=torch.float64), log_t, sparsity
 
 
-def render_rays_reference(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, density=None, sh=None, step: float = STEP):
-    """All rays, one by one: (rgb (B, 3), transmittance (B,)) in float64."""
+def render_rays_reference(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, density=None, sh=None, step: float = STEP) -> ReferenceOutput:
+    """All rays, one by one, in float64."""
     density = grid.density.double() if density is None else density
     sh = grid.sh.double() if sh is None else sh
-    out, trans = [], []
+    out, log_t, sparsity = [], [], []
     for i in range(len(rays.origins)):
-        c, tr = render_ray(grid, density, sh, rays.origins[i].double().tolist(), rays.dirs[i].double().tolist(), float(rays.tmin[i]), float(rays.tmax[i]), background[i], step)
+        c, lt, sp = render_ray(grid, density, sh, rays.origins[i].double().tolist(), rays.dirs[i].double().tolist(), float(rays.tmin[i]), float(rays.tmax[i]), background[i], step)
         out.append(c)
-        trans.append(tr)
-    return torch.stack(out), torch.stack(trans)
+        log_t.append(lt)
+        sparsity.append(sp)
+    return ReferenceOutput(torch.stack(out), torch.stack(log_t), torch.stack(sparsity).sum())
+
+
+def reference_loss(out: ReferenceOutput, target: torch.Tensor, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0) -> torch.Tensor:
+    """The training step's loss, literally: MSE over rays and channels, plus
+    ``lambda_sparsity`` x the sparsity sum, plus ``lambda_beta`` x the mean
+    beta loss of the foreground transmittance (:func:`.losses.beta_loss`)."""
+    loss = torch.mean((out.rgb - target.double()) ** 2)
+    return loss + lambda_sparsity * out.sparsity + lambda_beta * beta_loss(out.log_transmittance)

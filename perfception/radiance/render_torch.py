@@ -9,13 +9,15 @@ sums of optical depth (in float64, so long batches stay exact).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Optional
 
 import torch
 
 from .grid import PlenoxelGrid
-from .rays import SIGMA_THRESH, STEP, GridRays
+from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
 from .sh import SH_DIM, sh_basis
 
 
@@ -101,29 +103,49 @@ def render_rays(
     sig_raw = _Gather.apply(density[:, None], rows, w)[:, 0]
     live = sig_raw > SIGMA_THRESH
     ray, t, rows, w, sig = ray[live], t[live], rows[live], w[live], sig_raw[live]
+
+    delta = step * grid.delta
+    a = sig * delta
+    excl = _exclusive_optical_depth(a, ray, b)
+    # Early termination, as svox2, the kernel and the reference: a sample
+    # counts while the transmittance before it is at least STOP_THRESH. Beyond
+    # that the colour gradient is negligible, but the beta and sparsity
+    # gradients are not (d log T / d sigma is -delta at any depth).
+    keep = excl.detach() <= _MAX_OPTICAL_DEPTH
+    if not bool(keep.all()):
+        ray, t, rows, w, sig, a, excl = ray[keep], t[keep], rows[keep], w[keep], sig[keep], a[keep], excl[keep]
     shv = _Gather.apply(sh, rows, w)
     basis = sh_basis(rays.dirs)[ray]
     color = torch.clamp_min((shv.view(-1, 3, SH_DIM) * basis[:, None, :]).sum(-1) + 0.5, 0.0)
 
-    delta = step * grid.delta
-    a = sig * delta
-    a64 = a.to(torch.float64)
-    cs = torch.cumsum(a64, 0)
-    excl = cs - a64
-    first = torch.ones(len(ray), dtype=torch.bool, device=ray.device)
-    if len(ray) > 1:
-        first[1:] = ray[1:] != ray[:-1]
-    base = torch.zeros(b, dtype=torch.float64, device=ray.device)
-    base[ray[first]] = excl[first]
-    trans = torch.exp(-(excl - base[ray])).to(a.dtype)
+    trans = torch.exp(-excl).to(a.dtype)
     weight = trans * (1.0 - torch.exp(-a))
     rgb = torch.zeros(b, 3, dtype=color.dtype, device=color.device).index_add(0, ray, weight[:, None] * color)
     depth = torch.zeros(b, dtype=t.dtype, device=t.device).index_add(0, ray, weight * t)
     total = torch.zeros(b, dtype=a.dtype, device=a.device).index_add(0, ray, a)
     t_final = torch.exp(-total)
-    rgb = rgb + t_final[:, None] * background
+    # A stopped ray leaves nothing for the background (svox2).
+    stopped = total.detach().to(torch.float64) > _MAX_OPTICAL_DEPTH
+    rgb = rgb + torch.where(stopped, torch.zeros_like(t_final), t_final)[:, None] * background
     sparsity = torch.log1p(2 * sig * sig).sum() if want_sparsity else None
     return RenderOutput(rgb, t_final, depth, -total, in_box, used, sparsity)
+
+
+#: The optical depth at which the transmittance falls below STOP_THRESH.
+_MAX_OPTICAL_DEPTH = -math.log(STOP_THRESH)
+
+
+def _exclusive_optical_depth(a: torch.Tensor, ray: torch.Tensor, b: int) -> torch.Tensor:
+    """Per sample, the optical depth of the earlier samples of its ray (float64,
+    differentiable); ``ray`` is sorted (samples of a ray are consecutive)."""
+    a64 = a.to(torch.float64)
+    excl = torch.cumsum(a64, 0) - a64
+    first = torch.ones(len(ray), dtype=torch.bool, device=ray.device)
+    if len(ray) > 1:
+        first[1:] = ray[1:] != ray[:-1]
+    base = torch.zeros(b, dtype=torch.float64, device=ray.device)
+    base[ray[first]] = excl[first]
+    return excl - base[ray]
 
 
 def render_chunked(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, chunk: int = 8192) -> RenderOutput:

@@ -9,7 +9,7 @@ from perfception.radiance.backend import KernelRender, TrainStep, render
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.kernel import load_kernel
 from perfception.radiance.rays import RayBatch, to_grid_space
-from perfception.radiance.render_reference import render_rays_reference
+from perfception.radiance.render_reference import reference_loss, render_rays_reference
 from perfception.radiance.render_torch import render_rays
 from tests.radiance.helpers import as_double, random_grid, random_rays
 
@@ -28,7 +28,8 @@ def test_kernel_builds():
 def test_forward_matches_the_reference(backend):
     grid = random_grid()
     rays, bg = random_rays(grid)
-    ref, ref_t = render_rays_reference(grid, rays, bg)
+    ref_out = render_rays_reference(grid, rays, bg)
+    ref, ref_t = ref_out.rgb, ref_out.transmittance
     out = render(grid, rays, bg, backend)
     torch.testing.assert_close(out.rgb.double(), ref, rtol=0, atol=2e-6)
     stopped = ref_t < 1e-7
@@ -39,7 +40,7 @@ def test_forward_matches_the_reference(backend):
 def reference_grads(grid, rays, bg, cot):
     d = grid.density.double().requires_grad_(True)
     s = grid.sh.double().requires_grad_(True)
-    rgb, _ = render_rays_reference(grid, rays, bg.double(), d, s)
+    rgb = render_rays_reference(grid, rays, bg.double(), d, s).rgb
     (rgb * cot).sum().backward()
     return d.grad, s.grad
 
@@ -86,6 +87,37 @@ def test_training_step_gradients_agree(sparsity, beta):
     torch.testing.assert_close(k.grad_sh, t.grad_sh, rtol=1e-3, atol=1e-6 * t.grad_sh.abs().max())
 
 
+@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+@pytest.mark.parametrize("sparsity,beta", [(0.0, 0.0), (1e-4, 0.0), (0.0, 1e-1), (1e-4, 1e-1)])
+def test_training_loss_gradients_match_the_reference_up_to_opaque_densities(backend, sparsity, beta):
+    # Densities up to 1e4 (optical depth up to 1,250 per sample at R = 8):
+    # most rays stop part way, where T = exp(-depth) underflows.
+    grid = random_grid(r=8, fill=0.35, seed=21, density_range=(-100.0, 1e4))
+    rays, bg = random_rays(grid, n=48, seed=22, dtype=torch.float64)
+    target = torch.rand(48, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(23))
+    d = grid.density.double().requires_grad_(True)
+    s = grid.sh.double().requires_grad_(True)
+    ref_out = render_rays_reference(grid, rays, bg, d, s)
+    assert 5 <= int((ref_out.transmittance < 1e-7).sum()) <= 43  # stopped and see-through rays both
+    reference_loss(ref_out, target, sparsity, beta).backward()
+    res = TrainStep(backend)(as_double(grid), rays, target, bg, sparsity, beta)
+    assert res.mse == pytest.approx(float(torch.mean((ref_out.rgb - target) ** 2)), rel=1e-9)
+    for got, want in ((res.grad_density, d.grad), (res.grad_sh, s.grad)):
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9 * float(want.abs().max()))
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+def test_float32_step_stays_finite_on_opaque_rays(backend):
+    # The co3d preset's beta loss on rays whose T underflows in float32.
+    grid = random_grid(r=8, fill=0.6, seed=24, density_range=(2000.0, 1e4))
+    rays, bg = random_rays(grid, n=64, seed=25)
+    target = torch.rand(64, 3, generator=torch.Generator().manual_seed(26))
+    res = TrainStep(backend)(grid, rays, target, bg, 1e-10, 1e-5)
+    assert torch.isfinite(res.grad_density).all() and torch.isfinite(res.grad_sh).all()
+    assert bool(res.grad_density.abs().gt(0).any())
+
+
 def test_rays_that_miss_see_the_background_and_opaque_rays_stop():
     r = 8
     idx = torch.arange(r)
@@ -122,7 +154,7 @@ def test_empty_space_skipping_does_not_change_results():
     bg = torch.zeros(30, 3)
     a = render(grid, rays, bg, "kernel")
     b = render(grid, rays, bg, "torch")
-    ref, _ = render_rays_reference(grid, rays, bg)
+    ref = render_rays_reference(grid, rays, bg).rgb
     torch.testing.assert_close(a.rgb.double(), ref, atol=2e-6, rtol=0)
     torch.testing.assert_close(b.rgb.double(), ref, atol=2e-6, rtol=0)
     assert a.samples_used == b.samples_used and a.samples_used < 0.2 * a.samples_in_box
