@@ -6,7 +6,9 @@ import shutil
 import numpy as np
 import pytest
 
+from perfception.geometry.classes import SCANNET20_NAMES
 from perfception.geometry.ply import read_ply, write_labelled_ply
+from perfception.learn.segmentation.metrics import confusion
 from tests.conftest import run_app
 
 
@@ -36,13 +38,20 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
     run_app("segment.py", "eval", run, root / "dataset", check=True)
     m = json.loads((run / "metrics.json").read_text())
     assert {"miou", "macc", "per_class", "confusion", "classes_present"} <= set(m)
-    assert 0 <= m["miou"] <= 1 and len(m["confusion"]) == 20
+    cm = np.asarray(m["confusion"])
+    assert cm.shape == (20, 20) and cm.sum() == (labels != 255).sum()  # every labelled voxel, once
+    tp, gt, pr = np.diag(cm), cm.sum(1), cm.sum(0)
+    present = gt > 0
+    assert m["miou"] == pytest.approx(float(np.mean(tp[present] / (gt + pr - tp)[present])))
+    assert m["classes_present"] == [SCANNET20_NAMES[i] for i in np.nonzero(present)[0]]
     pred = tmp_path / "pred"
     run_app("segment.py", "predict", run, scene_dir / "scene.npz", "--out", pred, check=True)
     p = read_ply(pred / "prediction.ply")
     assert len(p.points) == len(labels) and p.labels is not None and p.colors is not None
     arr = np.load(pred / "prediction.npz")
     assert arr["labels"].shape == labels.shape
+    # predict and eval run the same model on the same voxels: the same confusion.
+    np.testing.assert_array_equal(confusion(arr["labels"], labels, 20), cm)
 
 
 def test_training_resumes_from_its_checkpoint(fitted_room, tmp_path):

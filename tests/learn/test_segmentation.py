@@ -103,17 +103,18 @@ def test_augmentations_are_seeded_and_switchable():
 
 
 def test_elastic_distortion_is_smooth_and_bounded():
+    # 1,000 points, each with a twin 1 cm away: twins must move almost alike,
+    # while random pairs (mostly tens of cm apart) move differently.
     rng = np.random.default_rng(4)
-    pts = rng.uniform(0, 2, (3000, 3))
+    base = rng.uniform(0, 2, (1000, 3))
+    offset = rng.normal(size=(1000, 3))
+    pts = np.concatenate([base, base + 0.01 * offset / np.linalg.norm(offset, axis=1, keepdims=True)])
     moved = elastic_distortion(pts, 0.2, 0.1, rng)
     disp = moved - pts
-    assert 0 < np.abs(disp).max() < 0.3
-    # Close points move alike (smooth field).
-    near = np.linalg.norm(pts[:, None] - pts[None, :50], axis=2) < 0.03
-    i, j = np.nonzero(near)
-    i, j = i[i != j], j[i != j]
-    if len(i):
-        assert np.abs(disp[i] - disp[j]).mean() < 0.5 * np.abs(disp).mean() + 1e-6
+    assert 0.01 < np.abs(disp).max() < 0.3
+    twins = np.abs(disp[:1000] - disp[1000:]).mean()
+    strangers = np.abs(disp[:1000] - disp[rng.permutation(1000)]).mean()
+    assert twins < 0.2 * strangers, (twins, strangers)
 
 
 def test_quantisation_maps_each_grid_voxel_to_its_own_cell():

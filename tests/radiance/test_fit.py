@@ -27,7 +27,7 @@ def test_object_cube_is_centred_on_what_the_cameras_look_at(object_scene):
 
 def test_holdout_splits():
     assert split_indices(10, "every:5") == ([1, 2, 3, 4, 6, 7, 8, 9], [0, 5])
-    assert split_indices(10, "evenly:3")[1] == [0, 4, 9] or split_indices(10, "evenly:3")[1] == [0, 5, 9]
+    assert split_indices(10, "evenly:3") == ([1, 2, 3, 5, 6, 7, 8], [0, 4, 9])  # linspace 0, 4.5, 9; 4.5 rounds to even
     assert split_indices(4, "split", ["train", "test", "train", "val"]) == ([0, 2], [1, 3])
 
 

@@ -28,20 +28,32 @@ def test_quantisation_error_is_at_most_half_a_step():
     assert np.all(np.abs(dequantize_sh(q, lo, sc) - sh) <= sc / 2 + 1e-6)
 
 
-def test_save_load_render_reproduces_the_same_image(saved):
+def test_save_load_round_trip_is_within_the_stored_precision(saved):
+    # Against the original float grid, not the quantiser itself: density is
+    # stored exactly (float32), each SH channel to half of (max - min) / 255
+    # of that channel, the coordinates, cameras and tables unchanged.
     grid, cam, path, size = saved
     assert size == path.stat().st_size > 0
     back = load_scene(path)
-    expect = quantized_grid(grid)
-    torch.testing.assert_close(back.grid.density, expect.density, rtol=0, atol=0)
-    torch.testing.assert_close(back.grid.sh, expect.sh, rtol=0, atol=0)
     assert torch.equal(back.grid.coords, grid.coords) and back.grid.resolution == 12
+    torch.testing.assert_close(back.grid.density, grid.density, rtol=0, atol=0)
+    sh = grid.sh.numpy().astype(np.float64)
+    half_step = (sh.max(0) - sh.min(0)) / 255 / 2
+    err = np.abs(back.grid.sh.numpy() - sh)
+    assert np.all(err <= half_step[None] * (1 + 1e-5) + 1e-7)
+    assert np.all(err.max(0) > 0.25 * half_step)  # really quantised: the error is not zero
     np.testing.assert_allclose(back.grid.world_to_grid, grid.world_to_grid)
     np.testing.assert_allclose(back.test_cameras[0].c2w, cam.c2w)
     assert back.train_names == ["a"] and back.metrics["psnr_mean"] == 12.5 and back.background["color"] == [1.0, 1.0, 1.0]
+    # The loaded scene renders like the float grid, to within what 8-bit SH allow.
     a = render_camera(back.grid, cam, "white").rgb
-    b = render_camera(expect, cam, "white").rgb
-    np.testing.assert_array_equal(a, b)
+    b = render_camera(grid, cam, "white").rgb
+    assert 0 < np.abs(a - b).max() < 0.02
+
+
+def test_the_quantisation_cost_reported_is_that_of_the_saved_file(saved):
+    grid, cam, path, _ = saved
+    np.testing.assert_array_equal(render_camera(quantized_grid(grid), cam, "white").rgb, render_camera(load_scene(path).grid, cam, "white").rgb)
 
 
 def test_truncated_and_foreign_files_are_clear_errors(saved, tmp_path):
