@@ -69,6 +69,8 @@ def main(argv=None) -> int:
     scene = open_scene(args.scene, depth_encoding=args.depth_encoding, split=args.split, color_intrinsics=parse_intrinsics(args.color_intrinsics))
     result = run_fit(scene, Path(args.out), config, Path(args.init) if args.init else None, args.resume, not args.quiet, args.keep_checkpoint, lpips_fn)
     m = result.metrics
+    if result.already_complete:
+        print(f"the fit in {args.out} is already complete ({m.get('steps')} steps): nothing to do")
     if m.get("psnr_mean") is not None:
         print(f"held-out PSNR {m['psnr_mean']:.2f} dB, SSIM {m['ssim_mean']:.3f} over {m['test_views']} views (quantisation cost {m['quantization_loss_db']:.3f} dB)")
     print(f"{m['steps']} steps in {m['train_seconds']:.1f} s ({m['backend']} backend, {m['samples_per_second'] / 1e6:.1f} M samples/s); {m['num_voxels']} voxels at {m['resolution']}^3; scene file {m['file_bytes'] / 1e6:.2f} MB")

@@ -18,7 +18,9 @@ EXTRAS=${PERFCEPTION_EXTRAS:-test}
 
 say() { echo "[setup] $*" >&2; }
 
-have_libusb() { ldconfig -p 2>/dev/null | grep -q 'libusb-1\.0\.so\.0'; }
+# The list is read whole, then matched: with `ldconfig -p | grep -q` grep stops at the
+# first match, ldconfig can die of SIGPIPE and pipefail would read "missing".
+have_libusb() { local libs; libs=$(ldconfig -p 2>/dev/null) || true; [[ $libs == *libusb-1.0.so.0* ]]; }
 if ! have_libusb; then
     say "Open3D needs the system library libusb-1.0-0; installing it with apt-get"
     SUDO=""

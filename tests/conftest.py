@@ -8,8 +8,10 @@ bundled in ``samples/``. Generated scenes are built once per test session.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -33,6 +35,16 @@ def run_app(script: str, *args, check: bool = False, timeout: float = 600) -> su
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def kill_when(path: Path, cmd: list, timeout: float = 240.0) -> None:
+    """Start ``cmd``, SIGKILL it as soon as ``path`` exists (a crash, no clean-up)."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
+    deadline = time.monotonic() + timeout
+    while not path.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL, "the run ended before it could be killed"
 
 
 @pytest.fixture(scope="session")

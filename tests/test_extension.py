@@ -1,14 +1,30 @@
 """The lazily built C++ kernels: a kernel that cannot be built warns once and
 leaves the PyTorch path running."""
 
+import os
+import shutil
+
 import pytest
 import torch
+
+from perfception.radiance import kernel as plenoxel_kernel
 
 from perfception.extension import CppKernel
 from perfception.learn.sparse import conv as conv_module
 from perfception.learn.sparse.conv import conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
 from perfception.learn.sparse.manager import CoordinateManager
+
+
+@pytest.mark.parametrize("kernel", [plenoxel_kernel._KERNEL, conv_module._KERNEL], ids=["plenoxel", "sparse_conv"])
+def test_each_kernel_builds_where_a_compiler_exists(kernel):
+    # The product's fast paths: on a machine with g++ and ninja a kernel that
+    # fails to build must fail the suite, not skip its tests and stay green.
+    if os.environ.get("PERFCEPTION_NO_KERNEL"):
+        pytest.skip("PERFCEPTION_NO_KERNEL is set: the PyTorch paths are under test")
+    if not (shutil.which("g++") or shutil.which("c++")):
+        pytest.skip("no C++ compiler here: the PyTorch paths run instead")
+    assert kernel.load() is not None, f"the {kernel.what} did not build: {kernel.status()}"
 
 
 def test_disabled_by_the_environment(monkeypatch, tmp_path):

@@ -62,6 +62,8 @@ class Fitter:
         self.backend = resolve_backend(config.backend, self.device)
         self._new_optimizers()
         self.history: list = []
+        #: the steps this run was resumed from (one entry per resume of a killed run)
+        self.resumed_from: list = []
 
     def _new_optimizers(self) -> None:
         self.opt_density = RMSProp(self.grid.density, self.config.rms_beta)
@@ -139,6 +141,7 @@ class Fitter:
             "generator": self.generator.get_state(),
             "train_seconds": self.train_seconds,
             "samples": [self.samples_in_box, self.samples_used],
+            "resumed_from": self.resumed_from,
         }
         tmp = path.with_name(f".{path.name}.tmp")
         torch.save(state, tmp)
@@ -165,6 +168,7 @@ class Fitter:
         self.step = int(state["step"])
         self.train_seconds = float(state["train_seconds"])
         self.samples_in_box, self.samples_used = state["samples"]
+        self.resumed_from = list(state.get("resumed_from", [])) + [self.step]
 
 
 def split_indices(n: int, holdout: str, splits: Optional[list] = None) -> tuple[list, list]:

@@ -39,9 +39,33 @@ from .views import ViewSet
 
 @dataclass
 class FitResult:
+    """A finished fit: its scene file and metrics. ``fitter`` holds the
+    optimisation state, or None when ``already_complete`` (a resume of a fit
+    that had finished: nothing was run)."""
+
     scene_path: Path
     metrics: dict
-    fitter: Fitter
+    fitter: Optional[Fitter]
+    already_complete: bool = False
+
+
+def completed_fit(out: Path, config: FitConfig) -> Optional[FitResult]:
+    """The fit already finished in ``out`` with ``config`` (no checkpoint left,
+    scene file and metrics written), or None if there is none. A finished fit
+    with other options is an error: resuming would not continue it."""
+    out = Path(out)
+    scene, metrics_path, config_path = out / "scene.npz", out / "metrics.json", out / "config.json"
+    if (out / CHECKPOINT).exists() or not (scene.is_file() and metrics_path.is_file() and config_path.is_file()):
+        return None
+    try:
+        saved = json.loads(config_path.read_text())
+        metrics = json.loads(metrics_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(config_path, f"a finished fit's files cannot be read ({type(e).__name__})", "delete the output folder to fit again") from None
+    wanted = json.loads(json.dumps(config.to_json()))
+    if {k: saved.get(k) for k in wanted} != wanted:
+        raise InputError(config_path, "the finished fit in this folder was made with other fit options", "fit into another --out, or delete this folder to fit again")
+    return FitResult(scene, metrics, None, already_complete=True)
 
 
 def select_frames(scene: Scene, max_frames: int) -> list:
@@ -66,9 +90,14 @@ def run_fit(
 
     ``stop_after`` ends the run (with a checkpoint) after that many steps,
     as a crash would; a later call with ``resume=True`` continues it.
-    Returns None when stopped early.
+    Returns None when stopped early. With ``resume`` a fit that already
+    finished in ``out`` is not run again (see :func:`completed_fit`).
     """
     out = Path(out)
+    if resume:
+        done = completed_fit(out, config)
+        if done is not None:
+            return done
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / CHECKPOINT
     if ckpt.exists() and not resume:
@@ -111,6 +140,7 @@ def run_fit(
     metrics.update(
         train_seconds=fitter.train_seconds,
         steps=fitter.step,
+        resumed_from=fitter.resumed_from,
         num_voxels=final.num_voxels,
         resolution=final.resolution,
         backend=fitter.backend,

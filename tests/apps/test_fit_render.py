@@ -1,6 +1,7 @@
 """apps/fit.py and apps/render.py as a user runs them."""
 
 import json
+import sys
 
 import cv2
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 
 from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
-from tests.conftest import run_app
+from tests.conftest import REPO, kill_when, run_app
 
 FIT_ARGS = ["--preset", "quick", "--steps", "40", "--resolution", "32", "--batch-size", "2048", "--background", "white", "--eval-background", "white", "--holdout", "every:5", "--quiet"]
 
@@ -68,3 +69,26 @@ def test_fit_refuses_to_overwrite_a_run_in_progress(object_scene, tmp_path):
     (out / "checkpoint.pt").write_bytes(b"x")
     proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS)
     assert proc.returncode == 2 and "--resume" in proc.stderr
+
+
+def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alone(object_scene, tmp_path):
+    import torch
+
+    args = [*FIT_ARGS, "--steps", "240", "--checkpoint-every", "20"]
+    out = tmp_path / "killed"
+    kill_when(out / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "fit.py"), str(object_scene), "--out", str(out), *args])
+    step = torch.load(out / "checkpoint.pt", weights_only=False)["step"]
+    assert 0 < step < 240 and not (out / "scene.npz").exists()
+    run_app("fit.py", object_scene, "--out", out, *args, "--resume", check=True)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 240 and m["resumed_from"] == [step] and not (out / "checkpoint.pt").exists()
+    full = tmp_path / "full"
+    run_app("fit.py", object_scene, "--out", full, *args, check=True)
+    f = json.loads((full / "metrics.json").read_text())
+    assert f["resumed_from"] == [] and m["psnr_mean"] == pytest.approx(f["psnr_mean"], rel=1e-9)  # the same run
+    # Resuming a finished fit is a no-op that says so (the dataset builder relies on it).
+    before = (out / "scene.npz").stat().st_mtime_ns
+    proc = run_app("fit.py", object_scene, "--out", out, *args, "--resume", check=True)
+    assert "already complete" in proc.stdout and (out / "scene.npz").stat().st_mtime_ns == before
+    proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS, "--steps", "250", "--resume")
+    assert proc.returncode == 2 and "other fit options" in proc.stderr

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -9,7 +10,9 @@ import pytest
 from perfception.geometry.classes import SCANNET20_NAMES
 from perfception.geometry.ply import read_ply, write_labelled_ply
 from perfception.learn.segmentation.metrics import confusion
-from tests.conftest import run_app
+import torch
+
+from tests.conftest import REPO, kill_when, run_app
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +67,24 @@ def test_training_resumes_from_its_checkpoint(fitted_room, tmp_path):
     assert proc.returncode == 2 and "--resume" in proc.stderr
     proc = run_app("segment.py", "train", root / "dataset", "--out", tmp_path / "a", *args, "--resume", check=True)
     assert len((tmp_path / "a" / "train_log.jsonl").read_text().splitlines()) == 4  # nothing left to do
+
+
+def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path):
+    root, scene_dir, ply = fitted_room
+    if not (scene_dir / "labels.npz").exists():
+        run_app("segment.py", "label", scene_dir / "scene.npz", ply, check=True)
+    args = ["train", str(root / "dataset"), "--iterations", "16", "--batch-size", "1", "--features", "D", "--checkpoint-every", "3", "--quiet"]
+    killed = tmp_path / "killed"
+    kill_when(killed / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "segment.py"), *args, "--out", str(killed)])
+    resumed_at = torch.load(killed / "checkpoint.pt", weights_only=False)["iteration"]
+    assert 0 < resumed_at < 16 and not (killed / "model.pt").exists()
+    run_app("segment.py", *args, "--out", killed, "--resume", check=True)
+    run_app("segment.py", *args, "--out", tmp_path / "whole", check=True)
+    log = [json.loads(x) for x in (killed / "train_log.jsonl").read_text().splitlines()]
+    whole = [json.loads(x) for x in (tmp_path / "whole" / "train_log.jsonl").read_text().splitlines()]
+    assert [e["iteration"] for e in log] == list(range(1, 17))  # each iteration once
+    assert [e["loss"] for e in log] == pytest.approx([e["loss"] for e in whole], rel=1e-5)
+    assert torch.load(killed / "model.pt", weights_only=False)["iterations"] == 16
 
 
 def test_a_cloud_in_another_frame_is_refused(fitted_room, tmp_path):

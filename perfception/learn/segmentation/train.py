@@ -208,12 +208,32 @@ def train_run(run_dir: Path, cfg: TrainConfig, scenes: Sequence[VoxelScene], res
     trainer = Trainer(cfg, scenes)
     if resume and ckpt.exists():
         trainer.load_checkpoint(ckpt)
+        _truncate_log(run_dir / "train_log.jsonl", trainer.iteration)
     write_json_atomic(run_dir / "config.json", {**cfg.to_json(), "scenes": [str(s.source or s.name) for s in scenes]})
     until = None if stop_after is None else trainer.iteration + stop_after
     trainer.run(run_dir, show_progress, until)
     if trainer.iteration >= cfg.iterations:
         trainer.save_model(run_dir / "model.pt")
     return trainer
+
+
+def _truncate_log(path: Path, iteration: int) -> None:
+    """Keep the log lines up to the checkpoint's ``iteration``: a run killed
+    after it logged later iterations (or in the middle of a line) repeats
+    them on resume, and each iteration must appear once."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict) and entry.get("iteration", iteration + 1) <= iteration:
+            kept.append(line)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(k + "\n" for k in kept))
+    tmp.replace(path)
 
 
 def load_model(run_or_file: Path):
