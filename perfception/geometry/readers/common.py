@@ -17,6 +17,7 @@ import numpy as np
 
 from ...errors import InputError
 from ..conventions import rigidity_error
+from .image_file import read_image
 
 #: Largest rotation/last-row error accepted as text rounding of a rigid pose.
 RIGID_TOLERANCE = 1e-2
@@ -93,9 +94,7 @@ def read_color(path: Path, with_alpha: bool = False) -> tuple[np.ndarray, Option
     """
     path = Path(path)
     require_file(path, "colour image")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise InputError(path, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
+    img = read_image(path, "colour image")
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
@@ -115,9 +114,7 @@ def read_color(path: Path, with_alpha: bool = False) -> tuple[np.ndarray, Option
 def read_gray_u8(path: Path, what: str) -> np.ndarray:
     """A single-channel 8/16-bit image (mask or label map) as it is stored."""
     require_file(path, what)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None or img.size == 0:
-        raise InputError(path, f"the {what} cannot be decoded (empty, truncated or corrupt)", "re-export or replace this file")
+    img = read_image(path, what)
     if img.ndim == 3:
         img = img[:, :, 0]
     return img
@@ -132,9 +129,7 @@ def read_depth_png(path: Path, encoding: DepthEncoding) -> np.ndarray:
     """
     path = Path(path)
     require_file(path, "depth image")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.size == 0:
-        raise InputError(path, "the depth image cannot be decoded (empty, truncated or corrupt)", "re-export or replace this file")
+    raw = read_image(path, "depth image")
     if raw.ndim != 2 or raw.dtype != np.uint16:
         raise InputError(
             path,

@@ -31,6 +31,7 @@ from ..camera import Camera
 from ..frame import Frame, FrameFiles
 from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, FrameRecord, Scene, SkippedFrame
 from .common import check_depth, check_pose, require_valid_pose
+from .image_file import decode_image
 from .util import finish_scene
 
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -152,9 +153,7 @@ def _load(path: Path, h: SensHeader, index: int, rec: FrameRecord) -> Frame:
     if h.color_compression == "raw":
         color = np.frombuffer(cbytes, np.uint8).reshape(h.color_height, h.color_width, 3).copy()
     else:
-        bgr = cv2.imdecode(np.frombuffer(cbytes, np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(path, f"frame {rec.name}: the colour image cannot be decoded", "the file is corrupt; export it again")
+        bgr = decode_image(cbytes, cv2.IMREAD_COLOR, path, f"colour image of frame {rec.name}")
         color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     try:
         raw = zlib.decompress(dbytes) if h.depth_compression == "zlib_ushort" else dbytes
