@@ -6,15 +6,32 @@
 The grid: the kitchen's depth-initialised 128^3 occupancy, dilated to about
 15 % of the voxels, random densities in [0, 40] and SH. The rays: 4,096
 training rays of the kitchen at 320x240 per step (the same rays for every
-implementation). A sample is a point of the 0.5-voxel lattice along a ray
-inside the grid box; samples/s = those samples / step time (forward,
-backward and, for ours, the RMSProp update is not included in either).
+implementation). Every figure is per step of forward + backward (the RMSProp update is in
+none of them), on all the process's threads:
+
+* ``samples_per_s``: lattice samples (points every 0.5 voxel along a ray
+  inside the grid box) per second: the naive baseline evaluates all of them;
+  the kernel skips the empty and early-stopped ones, so this is the
+  throughput a user sees against a dense implementation;
+* ``occupied_samples_per_s``: samples in cells with a voxel at some corner,
+  the ones the kernel actually interpolates;
+* ``rays_per_s``: training rays per second;
+* ``bandwidth_fraction``: the kernel's memory traffic, modelled as the bytes
+  each visited cell must move (8 corner links, densities and SH rows read,
+  8 gradient rows read and written) times cells/s, against the copy
+  bandwidth (read + write) of ``Tensor.copy_`` on 512 MB measured in the
+  same run. The rows are shared by neighbouring rays, so much of it hits
+  cache: a fraction near or above 1 means the kernel is cache-bound, far
+  below means it is compute- or latency-bound.
 
 * ours (kernel): the fused C++/OpenMP step (empty-space skipping, early
   termination, per-thread gradient buffers);
 * ours (torch): the vectorised PyTorch path (custom autograd gathers);
 * naive: a dense R^3 grid sampled with ``grid_sample`` at every lattice
-  sample, composited with cumprod, autograd backward.
+  sample, composited with cumprod, autograd backward. PyTorch's CPU 3D grid
+  sampler parallelises over the batch only, so the samples are split into
+  one batch per thread (the grid expanded, not copied): the baseline gets
+  the same cores as the kernel.
 """
 
 from __future__ import annotations
@@ -54,13 +71,22 @@ def build(seed: int = 0):
     return grid, to_grid_space(rays, grid.world_to_grid, 128), target
 
 
-def naive_step(dense_d, dense_sh, rays, target, r):
+def _sample_all_cores(dense: torch.Tensor, coords: torch.Tensor, threads: int) -> torch.Tensor:
+    """``grid_sample`` of (S, 3) points, split into one batch per thread:
+    returns (S, C). The grid is expanded (a view) to the batch."""
+    s = len(coords)
+    per = -(-s // threads)
+    padded = torch.cat([coords, coords.new_zeros(per * threads - s, 3)]).view(threads, per, 1, 1, 3)
+    out = F.grid_sample(dense.expand(threads, *dense.shape[1:]), padded, align_corners=True)  # (T, C, per, 1, 1)
+    return out.view(threads, dense.shape[1], per).permute(0, 2, 1).reshape(threads * per, -1)[:s]
+
+
+def naive_step(dense_d, dense_sh, rays, target, r, threads: int = 1):
     ray, t = lattice_samples(rays, STEP)
     pos = rays.origins[ray] + t[:, None] * rays.dirs[ray]
     coords = (pos.clamp(0, r - 1) / (r - 1) * 2 - 1).flip(-1)  # grid_sample wants (z, y, x) -> (W, H, D) order
-    g = coords.view(1, -1, 1, 1, 3)
-    sig = F.grid_sample(dense_d, g, align_corners=True).view(-1)
-    shv = F.grid_sample(dense_sh, g, align_corners=True).view(27, -1).t()
+    sig = _sample_all_cores(dense_d, coords, threads)[:, 0]
+    shv = _sample_all_cores(dense_sh, coords, threads)
     basis = sh_basis(rays.dirs)[ray]
     col = torch.clamp_min((shv.view(-1, 3, SH_DIM) * basis[:, None]).sum(-1) + 0.5, 0)
     a = torch.relu(sig) * (STEP * 2.0 / r)
@@ -76,6 +102,39 @@ def naive_step(dense_d, dense_sh, rays, target, r):
     loss = ((rgb - target) ** 2).mean()
     loss.backward()
     return len(ray)
+
+
+def cells_visited(grid: PlenoxelGrid, rays) -> int:
+    """Distinct (ray, occupied cell) visits on the lattice: the kernel loads a
+    cell's 8 corners once and reuses them for its consecutive samples."""
+    ray, t = lattice_samples(rays, STEP)
+    r = grid.resolution
+    p = (rays.origins[ray] + t[:, None] * rays.dirs[ray]).clamp(0.0, r - 1.0)
+    lo = p.floor().long().clamp(max=r - 2)
+    occ = grid.cell_occupancy()[lo[:, 0], lo[:, 1], lo[:, 2]].bool()
+    key = ((ray * (r - 1) + lo[:, 0]) * (r - 1) + lo[:, 1]) * (r - 1) + lo[:, 2]
+    key = key[occ]
+    return int((key[1:] != key[:-1]).sum()) + int(len(key) > 0)
+
+
+#: Bytes one cell visit must move: 8 int32 links, 8 float32 densities and 8
+#: SH rows (27 float32) read; 8 density and SH gradient rows read and written.
+CELL_BYTES = 8 * (4 + 4 + 27 * 4) + 8 * 2 * (4 + 27 * 4)
+
+
+def copy_bandwidth(mb: int = 512, repeats: int = 5) -> float:
+    """Read + write bytes/s of a large float32 ``copy_`` on all threads."""
+    src = torch.rand(mb * 2**18)
+    dst = torch.empty_like(src)
+    dst.copy_(src)
+    best = min(_timed(lambda: dst.copy_(src)) for _ in range(repeats))
+    return 2 * src.numel() * 4 / best
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
 
 
 def median_time(fn, steps, warmup=3):
@@ -114,30 +173,49 @@ def main() -> None:
     dense_d.requires_grad_(True)
     dense_sh.requires_grad_(True)
 
-    def naive():
-        dense_d.grad = dense_sh.grad = None
-        naive_step(dense_d, dense_sh, rays, target, r)
+    threads = torch.get_num_threads()
 
-    t_naive = median_time(naive, max(2, args.steps // 4), warmup=1)
+    def naive_with(n_batches):
+        def run():
+            dense_d.grad = dense_sh.grad = None
+            naive_step(dense_d, dense_sh, rays, target, r, n_batches)
+
+        return run
+
+    t_naive = median_time(naive_with(threads), max(3, args.steps // 4), warmup=1)
+    t_naive_1 = median_time(naive_with(1), 2, warmup=1)  # the old, one-batch baseline, for the record
+    cells = cells_visited(grid, rays)
+    bandwidth = copy_bandwidth()
+    traffic = cells * CELL_BYTES / t_kernel
+    occupied = res.samples_used
     out = {
-        "samples_per_step": samples,
-        "occupancy": occupancy,
+        "threads": threads,
         "rays_per_step": len(target),
-        "threads": torch.get_num_threads(),
+        "occupancy": occupancy,
+        "samples_per_step": samples,
+        "occupied_samples_per_step": occupied,
+        "cells_per_step": cells,
+        "ratio": t_naive / t_kernel,
         "samples_per_s": samples / t_kernel,
+        "occupied_samples_per_s": occupied / t_kernel,
+        "rays_per_s": len(target) / t_kernel,
+        "bandwidth_fraction": traffic / bandwidth,
+        "traffic_bytes_per_s": traffic,
+        "copy_bandwidth_bytes_per_s": bandwidth,
+        "torch_path_ratio": t_naive / t_torch,
         "torch_path_samples_per_s": samples / t_torch,
         "baseline_samples_per_s": samples / t_naive,
-        "ratio": t_naive / t_kernel,
-        "torch_path_ratio": t_naive / t_torch,
-        "step_ms": {"kernel": t_kernel * 1e3, "torch": t_torch * 1e3, "naive": t_naive * 1e3},
-        "samples_evaluated_per_step": res.samples_used,
+        "one_batch_baseline_ratio": t_naive_1 / t_kernel,
+        "step_ms": {"kernel": t_kernel * 1e3, "torch": t_torch * 1e3, "naive": t_naive * 1e3, "naive_one_batch": t_naive_1 * 1e3},
     }
     emit(out, args.json, [
-        f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {samples} lattice samples/step ({res.samples_used} in occupied cells), {out['threads']} threads",
-        f"  ours (fused kernel): {out['samples_per_s'] / 1e6:7.2f} M samples/s  ({t_kernel * 1e3:.1f} ms/step)",
-        f"  ours (PyTorch path): {out['torch_path_samples_per_s'] / 1e6:7.2f} M samples/s  ({t_torch * 1e3:.1f} ms/step)",
-        f"  naive dense grid_sample + autograd: {out['baseline_samples_per_s'] / 1e6:7.2f} M samples/s  ({t_naive * 1e3:.1f} ms/step)",
-        f"  ratio kernel / naive: {out['ratio']:.1f}x   PyTorch path / naive: {out['torch_path_ratio']:.1f}x",
+        f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every implementation",
+        f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells ({occupied / samples * 100:.0f}%), {cells} cell visits",
+        f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['samples_per_s'] / 1e6:6.2f} M box samples/s  {out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s  {out['rays_per_s'] / 1e3:6.1f} k rays/s",
+        f"  ours (PyTorch path): {t_torch * 1e3:7.1f} ms/step  {out['torch_path_samples_per_s'] / 1e6:6.2f} M box samples/s",
+        f"  naive dense grid_sample + autograd, {threads} batches: {t_naive * 1e3:7.1f} ms/step  {out['baseline_samples_per_s'] / 1e6:6.2f} M box samples/s (one batch: {t_naive_1 * 1e3:.1f} ms)",
+        f"  ratio naive / kernel: {out['ratio']:.1f}x   naive / PyTorch path: {out['torch_path_ratio']:.1f}x   (against the one-batch naive: {out['one_batch_baseline_ratio']:.1f}x)",
+        f"  kernel memory traffic {traffic / 1e9:.1f} GB/s modelled ({CELL_BYTES} B per cell visit) against {bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['bandwidth_fraction']:.2f} of it",
     ])
 
 
