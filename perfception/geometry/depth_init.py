@@ -173,30 +173,18 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
     raw = PointCloud.concatenate(clouds)
     if len(raw) == 0:
         raise InputError(scene.root, f"no depth within {config.min_depth}-{config.max_depth} m in any used frame", "check --max-depth/--min-depth and the depth unit")
-    vox = voxel_downsample(raw, config.voxel_size)
-    comp = connected_components(vox.coords)
-    sizes = np.bincount(comp)
-    keep_comp = np.arange(len(sizes)) == 0
-    if config.keep_components_min > 0:
-        keep_comp |= sizes >= config.keep_components_min
-    keep_vox = keep_comp[comp]
-    kept, removed = vox.points.select(keep_vox), vox.points.select(~keep_vox)
-
-    # Occupancy from the raw points of kept voxels (denser than the voxel means).
-    raw_keep = _rows_in(vox.index_of(raw.positions), vox.coords[keep_vox])
-    kept_raw = raw.positions[raw_keep]
-    norm = Normalization.fit(kept_raw, config.margin)
-    grid = OccupancyGrid.from_points(kept_raw, norm, config.grid_resolution, config.voxel_size).dilated(config.dilate)
-
+    outliers = remove_outliers(raw, config)
+    kept_raw = raw.positions[outliers.raw_kept]
+    norm, grid = occupancy_from_points(kept_raw, config)
     summary.update(
         points_raw=len(raw),
-        voxels=len(vox),
-        points_kept=len(kept),
-        points_removed=len(removed),
-        raw_points_kept=int(raw_keep.sum()),
-        components=int(len(sizes)),
-        largest_component=int(sizes[0]),
-        components_kept=int(keep_comp.sum()),
+        voxels=len(outliers.voxels),
+        points_kept=len(outliers.kept),
+        points_removed=len(outliers.removed),
+        raw_points_kept=int(outliers.raw_kept.sum()),
+        components=int(len(outliers.sizes)),
+        largest_component=int(outliers.sizes[0]),
+        components_kept=int(outliers.kept_components.sum()),
         occupied_voxels=len(grid),
         grid_resolution=config.grid_resolution,
         grid_voxel_m=grid.voxel_size_m,
@@ -220,7 +208,43 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
                 "check the poses and the depth unit"
             )
     summary["seconds"] = time.perf_counter() - t0
-    return InitResult(kept, removed, grid, summary, warnings)
+    return InitResult(outliers.kept, outliers.removed, grid, summary, warnings)
+
+
+@dataclass
+class OutlierFilter:
+    """Step 5-6's result: the voxel cloud, its components' ``sizes`` (largest
+    first), which components were kept, the kept and removed voxel points, and
+    ``raw_kept``, a mask over the raw points in kept voxels."""
+
+    voxels: object
+    sizes: np.ndarray
+    kept_components: np.ndarray
+    kept: PointCloud
+    removed: PointCloud
+    raw_kept: np.ndarray
+
+
+def remove_outliers(raw: PointCloud, config: InitConfig) -> OutlierFilter:
+    """Steps 5-6: voxel-downsample ``raw`` at ``config.voxel_size`` and keep the
+    largest 26-connected component (and those of ``keep_components_min`` voxels)."""
+    vox = voxel_downsample(raw, config.voxel_size)
+    comp = connected_components(vox.coords)
+    sizes = np.bincount(comp)
+    keep_comp = np.arange(len(sizes)) == 0
+    if config.keep_components_min > 0:
+        keep_comp |= sizes >= config.keep_components_min
+    keep_vox = keep_comp[comp]
+    raw_kept = _rows_in(vox.index_of(raw.positions), vox.coords[keep_vox])
+    return OutlierFilter(vox, sizes, keep_comp, vox.points.select(keep_vox), vox.points.select(~keep_vox), raw_kept)
+
+
+def occupancy_from_points(points: np.ndarray, config: InitConfig) -> tuple[Normalization, OccupancyGrid]:
+    """Steps 7-8: the normalisation of the kept (N, 3) world points (metres)
+    and the dilated occupancy grid of the voxels they fall in (raw points
+    rather than voxel means: denser)."""
+    norm = Normalization.fit(points, config.margin)
+    return norm, OccupancyGrid.from_points(points, norm, config.grid_resolution, config.voxel_size).dilated(config.dilate)
 
 
 def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
