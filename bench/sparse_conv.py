@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Sparse convolution speed: our engine against spconv 2.3.8 and Open3D-ML.
 
-    python bench/sparse_conv.py [--json] [--repeats N]
+    python bench/sparse_conv.py [--json] [--repeats N] [--threads N]
 
 One scene of about 100k surface voxels on a 256^3 grid (planes and
 spheres). For each engine, in its own child process (so peak memory is its
@@ -13,11 +13,16 @@ peak resident set minus its resident set after setup (MB).
 ``ours`` is our engine with its fused C++ kernel (the CPU default),
 ``ours_torch`` the same engine on its PyTorch path (PERFCEPTION_NO_KERNEL=1).
 
-Threads: ours and Open3D-ML use all cores (torch.get_num_threads()); spconv
-runs with torch.set_num_threads(1), the only setting where its CPU build is
-correct, and its CPU backward needs spconv.pytorch.ops.get_current_stream
-replaced by a function returning 0 (done here). spconv is in the optional
-``bench`` extra: ``PERFCEPTION_EXTRAS=test,bench scripts/setup.sh``.
+Threads: ours and Open3D-ML use ``--threads`` (default: all cores); spconv
+is timed with torch.set_num_threads(1), the only setting where its CPU build
+is correct. The bench checks that claim every run: each engine's
+submanifold convolution on the voxels of a 96^3 corner of the scene against
+a dense float64 ``conv3d`` of the same weights, spconv at 1 and at 2
+threads, ours at ``--threads``; the largest error is printed
+(``*_max_error``). ``--threads 1`` gives the both-on-one-thread comparison.
+spconv's CPU backward needs spconv.pytorch.ops.get_current_stream replaced
+by a function returning 0 (done here). spconv is in the optional ``bench``
+extra: ``PERFCEPTION_EXTRAS=test,bench scripts/setup.sh``.
 """
 
 from __future__ import annotations
@@ -64,6 +69,26 @@ def median_ms(fn, repeats: int) -> float:
         fn()
         times.append((time.perf_counter() - t) * 1000)
     return statistics.median(times)
+
+
+CHECK_SIZE = 96
+
+
+def dense_reference(P: np.ndarray, feats, weight_oikkk):
+    """A submanifold 3^3 convolution at the voxels ``P`` of the CHECK_SIZE^3
+    corner, computed densely in float64 with ``conv3d`` (weights (out, in, 3, 3, 3))."""
+    import torch
+    import torch.nn.functional as F
+
+    s = CHECK_SIZE
+    pt = torch.from_numpy(P).long()
+    dense = torch.zeros(1, feats.shape[1], s, s, s, dtype=torch.float64)
+    dense[0, :, pt[:, 0], pt[:, 1], pt[:, 2]] = feats.double().t()
+    return F.conv3d(dense, weight_oikkk.double(), padding=1)[0, :, pt[:, 0], pt[:, 1], pt[:, 2]].t()
+
+
+def check_corner(P: np.ndarray) -> np.ndarray:
+    return P[(P < CHECK_SIZE).all(1)]
 
 
 def timings(fwd, fwd_bwd, unet, repeats: int, unet_repeats: int) -> dict:
@@ -115,7 +140,25 @@ def run_ours(P, repeats, unet_repeats):
         xx = SparseTensor.from_coords(coords, feats)  # a new batch: maps are built inside
         net(xx).feats.sum().backward()
 
-    return timings(fwd, fwd_bwd, unet, repeats, unet_repeats), base
+    res = timings(fwd, fwd_bwd, unet, repeats, unet_repeats)
+    C = check_corner(P)
+    cc = torch.cat([torch.zeros(len(C), 1, dtype=torch.int32), torch.from_numpy(C).int()], 1)
+    cf = torch.randn(len(C), 32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        got = conv(SparseTensor.from_coords(cc, cf))
+    # Our weight is (27, in, out) over offsets in x-major order: to conv3d's (out, in, 3, 3, 3).
+    w = conv.weight.detach().view(3, 3, 3, 32, 32).permute(4, 3, 0, 1, 2)
+    order = _rows_of(got.C[:, 1:].numpy(), C)
+    res[f"max_error_{torch.get_num_threads()}_threads"] = float((got.feats.double()[order] - dense_reference(C, cf, w)).abs().max())
+    return res, base
+
+
+def _rows_of(coords: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """For each row of ``P``, its row in ``coords`` (the same voxel set)."""
+    key = lambda a: (a[:, 0].astype(np.int64) * 1024 + a[:, 1]) * 1024 + a[:, 2]
+    kc = key(coords)
+    order = np.argsort(kc)
+    return order[np.searchsorted(kc[order], key(P))]
 
 
 def run_spconv(P, repeats, unet_repeats):
@@ -152,7 +195,22 @@ def run_spconv(P, repeats, unet_repeats):
     def unet():
         net(spconv.SparseConvTensor(feats, idx, [256, 256, 256], 1)).features.sum().backward()
 
-    return timings(fwd, fwd_bwd, unet, repeats, unet_repeats), base
+    res = timings(fwd, fwd_bwd, unet, repeats, unet_repeats)
+    # The claim that spconv's CPU build is only correct on one thread, checked.
+    C = check_corner(P)
+    cidx = torch.cat([torch.zeros(len(C), 1, dtype=torch.int32), torch.from_numpy(C).int()], 1)
+    cf = torch.randn(len(C), 32, generator=torch.Generator().manual_seed(1))
+    check = spconv.SubMConv3d(32, 32, 3, bias=False)
+    ref = dense_reference(C, cf, check.weight.detach().permute(0, 4, 1, 2, 3))  # spconv: (out, 3, 3, 3, in)
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        with torch.no_grad():
+            out = check(spconv.SparseConvTensor(cf, cidx, [CHECK_SIZE] * 3, 1))
+        order = _rows_of(out.indices[:, 1:].numpy(), C)
+        res[f"max_error_{threads}_threads"] = float((out.features.double()[order] - ref).abs().max())
+    torch.set_num_threads(1)
+    res["reference_max_abs"] = float(ref.abs().max())
+    return res, base
 
 
 def run_open3d(P, repeats, unet_repeats):
@@ -180,7 +238,10 @@ def run_open3d(P, repeats, unet_repeats):
     return timings(fwd, fwd_bwd, None, repeats, unet_repeats), base
 
 
-def child(engine: str, repeats: int, unet_repeats: int) -> None:
+def child(engine: str, repeats: int, unet_repeats: int, threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
     P = scene_coords()
     try:
         fn = {"ours": run_ours, "ours_torch": run_ours, "spconv": run_spconv, "open3d": run_open3d}[engine]
@@ -197,15 +258,17 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--unet-repeats", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=os.cpu_count(), help="threads for ours and Open3D-ML (spconv is timed on 1)")
     ap.add_argument("--engine", choices=ENGINES, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.engine:
-        child(args.engine, args.repeats, args.unet_repeats)
+        child(args.engine, args.repeats, args.unet_repeats, args.threads)
         return
     results = {}
     for e in ENGINES:
-        cmd = [sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats)]
-        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **CHILD_ENV.get(e, {})})
+        cmd = [sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats), "--threads", str(args.threads)]
+        env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), **CHILD_ENV.get(e, {})}
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env)
         lines = [l for l in out.stdout.splitlines() if l.startswith("{")]
         results[e] = json.loads(lines[-1]) if lines else failed(out.stderr.strip()[-500:])
     ours = results["ours"]
@@ -229,6 +292,11 @@ def main() -> None:
         print(f"{e:10} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}")
     for k, v in ratios.items():
         print(f"  {k}: {v:.2f}x")
+    for e in ENGINES:
+        errs = {k: v for k, v in results[e].items() if k.startswith("max_error")}
+        if errs:
+            ref = results[e].get("reference_max_abs")
+            print(f"  {e} against a dense float64 conv3d (96^3 corner): " + ", ".join(f"{k[10:].replace('_', ' ')} {v:.2e}" for k, v in errs.items()) + (f" (values up to {ref:.2f})" if ref else ""))
 
 
 if __name__ == "__main__":
