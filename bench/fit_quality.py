@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fit quality on the real samples: the 7-Scenes kitchen and the lego.
 
-    python bench/fit_quality.py [--json] [--only kitchen|lego]
+    python bench/fit_quality.py [--json] [--only kitchen|lego] [--full]
 
 Kitchen: 100 frames at 320x240, every 10th held out, initialised from depth
 (apps/init_from_depth.py's stage at a 128^3 grid), 128^3 Plenoxel, 6,000
@@ -16,6 +16,17 @@ dense 64^3 start upsampled to 128^3 at step 800, 2,000 steps.
 Each is timed end to end (reading, init, fit, evaluation); goals: kitchen
 >= 20 dB and lego >= 27 dB mean held-out PSNR, each within 10 minutes on 2
 CPU cores.
+
+``--full`` fits the images at the sizes users fit them (JSON keys
+``kitchen_full`` and ``lego_full``), each end to end in at most 10 minutes
+on 2 cores:
+
+* kitchen at 640x480, all 100 frames, every 10th held out, depth init at
+  256^3, 256^3 Plenoxel; goal >= 23.4 dB (the paper's PeRFception-ScanNet
+  mean);
+* lego at 400x400, every 10th held out, dense 128^3 start upsampled to
+  256^3; goal >= 31 dB (Plenoxels: 31.7 dB at 800x800, about 11 minutes on
+  a GPU).
 """
 
 from __future__ import annotations
@@ -25,7 +36,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
 from _common import KITCHEN, LEGO, emit, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
@@ -34,6 +44,10 @@ from perfception.radiance.config import preset
 from perfception.radiance.fit_job import run_fit
 
 KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
+#: where the fits run: ``--device`` sets it (each preset() call takes it)
+DEVICE = {"device": "cpu", "backend": "auto"}
+KITCHEN_FULL_STEPS = 6000
+LEGO_FULL_STEPS = 4000
 
 
 def kitchen(work: Path) -> dict:
@@ -41,7 +55,7 @@ def kitchen(work: Path) -> dict:
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
     init = run_init(scene, InitConfig(image_size=(320, 240), grid_resolution=128), show_progress=False)
     init.grid.save(work / "grid.npz")
-    cfg = preset("quick", resolution=128, steps=6000, image_size=(320, 240), holdout="every:10", background="black", eval_background="black")
+    cfg = preset("quick", resolution=128, steps=6000, image_size=(320, 240), holdout="every:10", background="black", eval_background="black", **DEVICE)
     res = run_fit(scene, work / "kitchen", cfg, work / "grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
@@ -51,9 +65,30 @@ def lego(work: Path) -> dict:
     scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
     cfg = preset(
         "quick", resolution=64, steps=2000, image_size=(200, 200), holdout="every:10", background="white", eval_background="white",
-        init="dense", upsample_steps=(800,), upsample_threshold=5.0,
+        init="dense", upsample_steps=(800,), upsample_threshold=5.0, **DEVICE,
     )
     res = run_fit(scene, work / "lego", cfg, show_progress=False)
+    return summary(res.metrics, time.perf_counter() - t)
+
+
+def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
+    t = time.perf_counter()
+    scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
+    init = run_init(scene, InitConfig(image_size=(640, 480), grid_resolution=256), show_progress=False)
+    init.grid.save(work / "grid_full.npz")
+    cfg = preset("quick", resolution=256, steps=steps, image_size=(640, 480), holdout="every:10", background="black", eval_background="black", **DEVICE)
+    res = run_fit(scene, work / "kitchen_full", cfg, work / "grid_full.npz", show_progress=False)
+    return summary(res.metrics, time.perf_counter() - t)
+
+
+def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
+    t = time.perf_counter()
+    scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
+    cfg = preset(
+        "quick", resolution=128, steps=steps, image_size=(400, 400), holdout="every:10", background="white", eval_background="white",
+        init="dense", upsample_steps=(int(steps * 0.3),), upsample_threshold=5.0, **DEVICE,
+    )
+    res = run_fit(scene, work / "lego_full", cfg, show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
 
@@ -62,6 +97,7 @@ def summary(m: dict, seconds: float) -> dict:
         "psnr_mean": m["psnr_mean"], "ssim_mean": m["ssim_mean"], "seconds": seconds, "train_seconds": m["train_seconds"],
         "num_voxels": m["num_voxels"], "file_bytes": m["file_bytes"], "test_views": m["test_views"], "steps": m["steps"],
         "quantization_loss_db": m["quantization_loss_db"], "share_above_20_db": m["share_above_20_db"],
+        "step_phase_ms": {k: 1e3 * v / max(1, m["steps"]) for k, v in m.get("phase_seconds", {}).items()},
     }
 
 
@@ -69,12 +105,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--only", choices=["kitchen", "lego"])
+    ap.add_argument("--full", action="store_true", help="640x480 kitchen and 400x400 lego instead of the quick sizes")
+    ap.add_argument("--device", default="cpu", help="cpu (the fused kernel) or cuda (the PyTorch path)")
     args = ap.parse_args()
-    torch.set_num_threads(torch.get_num_threads())
+    DEVICE.update(device=args.device, backend="auto")
+    cases = (("kitchen_full", kitchen_full), ("lego_full", lego_full)) if args.full else (("kitchen", kitchen), ("lego", lego))
     result = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, fn in (("kitchen", kitchen), ("lego", lego)):
-            if args.only in (None, name):
+        for name, fn in cases:
+            if args.only in (None, name.split("_")[0]):
                 result[name] = fn(Path(tmp))
     lines = []
     for name, r in result.items():
@@ -82,6 +121,7 @@ def main() -> None:
             f"{name:8} PSNR {r['psnr_mean']:.2f} dB  SSIM {r['ssim_mean']:.3f}  {r['seconds']:.0f} s total ({r['train_seconds']:.0f} s training, {r['steps']} steps)  "
             f"{r['num_voxels']} voxels  {r['file_bytes'] / 1e6:.2f} MB  quantisation {r['quantization_loss_db']:+.3f} dB"
         )
+        lines.append("         per step: " + ", ".join(f"{k} {v:.1f} ms" for k, v in r["step_phase_ms"].items()))
     emit(result, args.json, lines)
 
 

@@ -64,6 +64,8 @@ class Fitter:
         self.history: list = []
         #: the steps this run was resumed from (one entry per resume of a killed run)
         self.resumed_from: list = []
+        #: seconds spent in each phase of a step, summed over this process's steps
+        self.phase_seconds: dict = {}
 
     def _new_optimizers(self) -> None:
         self.opt_density = RMSProp(self.grid.density, self.config.rms_beta)
@@ -84,23 +86,29 @@ class Fitter:
     # -- one step --------------------------------------------------------------
     def advance(self) -> StepLog:
         c = self.config
+        clock = _PhaseClock(self.phase_seconds)
         self._events()
-        t0 = time.perf_counter()
+        clock.lap("events")
         bg = background_color(c.background, c.batch_size, self.generator, self.device)
         rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
         grid = self.grid
         g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
+        clock.lap("rays")
         res = self.train_step(grid, g, target, bg, c.lambda_sparsity, c.lambda_beta)
         gd, gs, rows = res.grad_density, res.grad_sh, res.rows
+        clock.lap("render_backward")
         if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
             base = sample_tv_rows(grid, c.tv_fraction, self.generator)
             norm = tv_norm(grid, c.tv_fraction)
             t1 = add_tv_grad_(grid, grid.density[:, None], gd[:, None], c.lambda_tv_density, base, norm)
             t2 = add_tv_grad_(grid, grid.sh, gs, c.lambda_tv_sh, base, norm)
+            clock.lap("tv")
             rows = union_rows(grid.num_voxels, rows, t1, t2)
             self.train_step.dirty(torch.cat([t1, t2]))
+            clock.lap("rows")
         rmsprop_step_rows(rows, grid.density, gd, self.opt_density, grid.sh, gs, self.opt_sh, c.lr_density(self.step), c.lr_sh(self.step))
-        self.train_seconds += time.perf_counter() - t0
+        clock.lap("rmsprop")
+        self.train_seconds += clock.total
         self.samples_in_box += res.samples_in_box
         self.samples_used += res.samples_used
         log = StepLog(self.step, res.mse, -10 * math.log10(max(res.mse, 1e-12)), grid.num_voxels, res.samples_in_box, res.samples_used)
@@ -169,6 +177,23 @@ class Fitter:
         self.train_seconds = float(state["train_seconds"])
         self.samples_in_box, self.samples_used = state["samples"]
         self.resumed_from = list(state.get("resumed_from", [])) + [self.step]
+
+
+class _PhaseClock:
+    """Adds the time since the last lap to ``into[name]`` at each lap."""
+
+    def __init__(self, into: dict):
+        self.into = into
+        self.start = self.last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.into[name] = self.into.get(name, 0.0) + now - self.last
+        self.last = now
+
+    @property
+    def total(self) -> float:
+        return self.last - self.start
 
 
 def split_indices(n: int, holdout: str, splits: Optional[list] = None) -> tuple[list, list]:

@@ -141,6 +141,7 @@ def run_fit(
         train_seconds=fitter.train_seconds,
         steps=fitter.step,
         resumed_from=fitter.resumed_from,
+        phase_seconds=fitter.phase_seconds,
         num_voxels=final.num_voxels,
         resolution=final.resolution,
         backend=fitter.backend,
