@@ -27,7 +27,7 @@ from ..progress import Progress
 from .backend import TrainStep, resolve_backend, union_rows
 from .config import FitConfig, background_color
 from .grid import PlenoxelGrid
-from .losses import add_tv_grad_, sample_tv_rows, tv_norm
+from .losses import add_tv_grads_, sample_tv_rows, tv_norm
 from .optim import RMSProp, rmsprop_step_rows
 from .rays import to_grid_space
 from .views import RaySampler, ViewSet
@@ -100,11 +100,10 @@ class Fitter:
         if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
             base = sample_tv_rows(grid, c.tv_fraction, self.generator)
             norm = tv_norm(grid, c.tv_fraction)
-            t1 = add_tv_grad_(grid, grid.density[:, None], gd[:, None], c.lambda_tv_density, base, norm)
-            t2 = add_tv_grad_(grid, grid.sh, gs, c.lambda_tv_sh, base, norm)
+            tv_rows = add_tv_grads_(grid, gd, gs, c.lambda_tv_density, c.lambda_tv_sh, base, norm)
             clock.lap("tv")
-            rows = union_rows(grid.num_voxels, rows, t1, t2)
-            self.train_step.dirty(torch.cat([t1, t2]))
+            rows = union_rows(grid.num_voxels, rows, tv_rows)
+            self.train_step.dirty(tv_rows)
             clock.lap("rows")
         rmsprop_step_rows(rows, grid.density, gd, self.opt_density, grid.sh, gs, self.opt_sh, c.lr_density(self.step), c.lr_sh(self.step))
         clock.lap("rmsprop")

@@ -66,6 +66,24 @@ def add_tv_grad_(grid: PlenoxelGrid, values: torch.Tensor, grad: torch.Tensor, w
     return torch.cat([base_rows, nbr[nbr >= 0]])
 
 
+def add_tv_grads_(grid: PlenoxelGrid, grad_density: torch.Tensor, grad_sh: torch.Tensor, weight_density: float, weight_sh: float, base_rows: torch.Tensor, norm: float = 1.0) -> torch.Tensor:
+    """The TV gradients of both groups (:func:`add_tv_grad_` on density and on
+    SH, the same ``base_rows``) added into ``grad_density`` (N,) and
+    ``grad_sh`` (N, 27); returns the rows written (with repeats). On CPU the
+    fused kernel does both in one loop: the PyTorch path's many small
+    (M, 3, 27) broadcasts cost more than the arithmetic."""
+    from .kernel import load_kernel
+
+    mod = load_kernel() if grad_density.device.type == "cpu" else None
+    if mod is None:
+        t1 = add_tv_grad_(grid, grid.density[:, None], grad_density[:, None], weight_density, base_rows, norm)
+        t2 = add_tv_grad_(grid, grid.sh, grad_sh, weight_sh, base_rows, norm)
+        return torch.cat([t1, t2])
+    s = grid.resolution / 256.0 / norm
+    return mod.tv_grad(grid.links.contiguous(), grid.coords.contiguous(), base_rows.contiguous(), grid.density.contiguous(), grid.sh.contiguous(),
+                       grad_density, grad_sh, weight_density * s, weight_sh * s)
+
+
 def beta_loss(log_transmittance: torch.Tensor) -> torch.Tensor:
     """Plenoxels' beta loss on the foreground transmittance T of each ray,
     ``mean(log T + log(1 - T + 1e-3))``, which pushes T towards 0 or 1.

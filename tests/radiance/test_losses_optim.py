@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from perfception.radiance.losses import add_tv_grad_, tv_loss
+from perfception.radiance.losses import add_tv_grad_, add_tv_grads_, tv_loss
 from perfception.radiance.optim import LRSchedule, RMSProp, rmsprop_step_rows
 from tests.radiance.helpers import random_grid
 
@@ -18,6 +18,30 @@ def test_tv_gradient_is_the_gradient_of_tv_loss():
         grad = torch.zeros_like(values)
         add_tv_grad_(grid, values, grad, 1.0, rows, 7.0)
         torch.testing.assert_close(grad, v.grad, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_tv_matches_the_pytorch_path(dtype):
+    from perfception.radiance.kernel import load_kernel
+
+    if load_kernel() is None:
+        pytest.skip("the fused C++ kernel could not be built here (no compiler)")
+    grid = random_grid(r=12, fill=0.5, seed=5)
+    grid = grid.with_data(grid.density.to(dtype), grid.sh.to(dtype))
+    rows = torch.randint(0, grid.num_voxels, (120,), generator=torch.Generator().manual_seed(6))  # with repeats, as drawn
+    gd, gs = torch.rand(grid.num_voxels, dtype=dtype), torch.rand(grid.num_voxels, 27, dtype=dtype)
+    before = gd.clone()
+    want_d, want_s = gd.clone(), gs.clone()
+    t1 = add_tv_grad_(grid, grid.density[:, None], want_d[:, None], 0.3, rows, 7.0)
+    t2 = add_tv_grad_(grid, grid.sh, want_s, 0.02, rows, 7.0)
+    got = add_tv_grads_(grid, gd, gs, 0.3, 0.02, rows, 7.0)
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(gd, want_d, **tol)
+    torch.testing.assert_close(gs, want_s, **tol)
+    assert sorted(got.tolist()) == sorted(t1.tolist()) and torch.equal(t1, t2)  # base rows and their neighbours
+    assert (gd - before).abs().max() > 1e-3  # the TV gradient was added
+    with pytest.raises(RuntimeError, match="base rows"):
+        add_tv_grads_(grid, gd, gs, 0.3, 0.02, torch.tensor([grid.num_voxels]), 7.0)
 
 
 def test_tv_of_a_constant_field_is_flat_inside():

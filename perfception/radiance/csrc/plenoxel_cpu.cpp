@@ -673,7 +673,89 @@ int64_t rmsprop_rows(torch::Tensor rows, torch::Tensor density, torch::Tensor gr
     return n;
 }
 
+namespace {
+// svox2's sparse TV on one set of channels (see radiance/losses.py): for each
+// base row b and channel ch, forward differences d_a = v[n_a] - v[b] to the
+// +x/+y/+z neighbours n_a (0 where empty or outside), r = sqrt(1e-9 + sum d_a^2),
+// and with k = scale * weight / r: grad[n_a] += k d_a, grad[b] -= k sum d_a.
+// Single-threaded: a step draws a few thousand rows, and repeats must add up.
+template <typename T>
+void tv_channels(const int32_t* links, const int64_t* coords, int64_t R, const int64_t* base, int64_t m, const T* v, T* grad, int C,
+                 T k_scale) {
+    std::vector<T> d(3 * C);
+    for (int64_t i = 0; i < m; ++i) {
+        const int64_t b = base[i];
+        const int64_t* c = coords + 3 * b;
+        int64_t nbr[3];
+        for (int a = 0; a < 3; ++a) {
+            int64_t q[3] = {c[0], c[1], c[2]};
+            q[a] += 1;
+            nbr[a] = q[a] < R ? links[(q[0] * R + q[1]) * R + q[2]] : -1;
+        }
+        const T* v0 = v + b * C;
+        for (int a = 0; a < 3; ++a)
+            for (int ch = 0; ch < C; ++ch) d[a * C + ch] = (nbr[a] >= 0 ? v[nbr[a] * C + ch] : T(0)) - v0[ch];
+        T* g0 = grad + b * C;
+        for (int ch = 0; ch < C; ++ch) {
+            const T d0 = d[ch], d1 = d[C + ch], d2 = d[2 * C + ch];
+            const T k = k_scale / std::sqrt(T(1e-9) + d0 * d0 + d1 * d1 + d2 * d2);
+            g0[ch] -= k * (d0 + d1 + d2);
+            for (int a = 0; a < 3; ++a)
+                if (nbr[a] >= 0) grad[nbr[a] * C + ch] += k * d[a * C + ch];
+        }
+    }
+}
+}  // namespace
+
+// The TV gradients of density and SH on the same base rows, added into
+// grad_density (N) and grad_sh (N, 27): each group's `weight * scale`
+// (scale = (R / 256) / norm). Returns the rows written (base rows and their
+// present neighbours, with repeats), as losses.add_tv_grad_ does.
+torch::Tensor tv_grad(torch::Tensor links, torch::Tensor coords, torch::Tensor base, torch::Tensor density, torch::Tensor sh,
+                      torch::Tensor grad_density, torch::Tensor grad_sh, double scale_density, double scale_sh) {
+    TORCH_CHECK(links.dim() == 3 && links.scalar_type() == torch::kInt32 && links.is_contiguous(), "links must be a contiguous (R, R, R) int32 grid");
+    const int64_t R = links.size(0);
+    const int64_t N = density.numel();
+    TORCH_CHECK(coords.scalar_type() == torch::kInt64 && coords.is_contiguous() && coords.dim() == 2 && coords.size(0) == N && coords.size(1) == 3,
+                "coords must be contiguous (N, 3) int64, one row per voxel");
+    TORCH_CHECK(base.scalar_type() == torch::kInt64 && base.is_contiguous() && base.dim() == 1, "base rows must be contiguous int64 (M,)");
+    TORCH_CHECK(sh.dim() == 2 && sh.size(0) == N && sh.size(1) == SH_CH && grad_sh.sizes() == sh.sizes() && grad_density.numel() == N,
+                "density (N,), sh (N, 27) and their gradients must match");
+    TORCH_CHECK(density.is_contiguous() && sh.is_contiguous() && grad_density.is_contiguous() && grad_sh.is_contiguous(), "inputs must be contiguous");
+    TORCH_CHECK(sh.scalar_type() == density.scalar_type() && grad_density.scalar_type() == density.scalar_type() &&
+                    grad_sh.scalar_type() == density.scalar_type(),
+                "density, sh and gradients must share one dtype");
+    const int64_t m = base.numel();
+    const int64_t* bp = base.data_ptr<int64_t>();
+    if (m > 0) {
+        const auto mm = std::minmax_element(bp, bp + m);
+        TORCH_CHECK(*mm.first >= 0 && *mm.second < N, "base rows must lie in [0, N)");
+    }
+    const int32_t* lk = links.data_ptr<int32_t>();
+    const int64_t* cp = coords.data_ptr<int64_t>();
+    AT_DISPATCH_FLOATING_TYPES(density.scalar_type(), "tv_grad", [&] {
+        using T = scalar_t;
+        if (scale_density != 0)
+            tv_channels<T>(lk, cp, R, bp, m, density.data_ptr<T>(), grad_density.data_ptr<T>(), 1, T(scale_density));
+        if (scale_sh != 0) tv_channels<T>(lk, cp, R, bp, m, sh.data_ptr<T>(), grad_sh.data_ptr<T>(), SH_CH, T(scale_sh));
+    });
+    std::vector<int64_t> rows(bp, bp + m);
+    for (int64_t i = 0; i < m; ++i) {
+        const int64_t* c = cp + 3 * bp[i];
+        for (int a = 0; a < 3; ++a) {
+            int64_t q[3] = {c[0], c[1], c[2]};
+            q[a] += 1;
+            if (q[a] < R) {
+                const int32_t n = lk[(q[0] * R + q[1]) * R + q[2]];
+                if (n >= 0) rows.push_back(n);
+            }
+        }
+    }
+    return torch::from_blob(rows.data(), {static_cast<int64_t>(rows.size())}, torch::dtype(torch::kInt64)).clone();
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+    m.def("tv_grad", &tv_grad, "svox2 sparse TV gradients of density and SH on given rows (CPU)");
     m.def("rmsprop_rows", &rmsprop_rows, "RMSProp on given voxel rows (CPU)");
     m.def("rmsprop_touched", &rmsprop_touched, "RMSProp on touched voxels (CPU)");
     m.def("render", &render, "Plenoxel forward rendering (CPU)");
