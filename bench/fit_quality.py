@@ -22,10 +22,10 @@ CPU cores.
 on 2 cores:
 
 * kitchen at 640x480, all 100 frames, every 10th held out, depth init at
-  256^3, 256^3 Plenoxel; goal >= 23.4 dB (the paper's PeRFception-ScanNet
-  mean);
+  128^3, 128^3 Plenoxel upsampled to 256^3 at 40 % of 9,000 steps; goal
+  >= 23.4 dB (the paper's PeRFception-ScanNet mean);
 * lego at 400x400, every 10th held out, dense 128^3 start upsampled to
-  256^3; goal >= 31 dB (Plenoxels: 31.7 dB at 800x800, about 11 minutes on
+  256^3 at 30 % of 5,000 steps; goal >= 31 dB (Plenoxels: 31.7 dB at 800x800, about 11 minutes on
   a GPU).
 """
 
@@ -46,8 +46,8 @@ from perfception.radiance.fit_job import run_fit
 KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
 #: where the fits run: ``--device`` sets it (each preset() call takes it)
 DEVICE = {"device": "cpu", "backend": "auto"}
-KITCHEN_FULL_STEPS = 6000
-LEGO_FULL_STEPS = 4000
+KITCHEN_FULL_STEPS = 9000
+LEGO_FULL_STEPS = 5000
 
 
 def kitchen(work: Path) -> dict:
@@ -74,9 +74,14 @@ def lego(work: Path) -> dict:
 def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     t = time.perf_counter()
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
-    init = run_init(scene, InitConfig(image_size=(640, 480), grid_resolution=256), show_progress=False)
+    init = run_init(scene, InitConfig(image_size=(640, 480), grid_resolution=128), show_progress=False)
     init.grid.save(work / "grid_full.npz")
-    cfg = preset("quick", resolution=256, steps=steps, image_size=(640, 480), holdout="every:10", background="black", eval_background="black", **DEVICE)
+    # Coarse to fine: 128^3 from the depth init, 256^3 from 40 % of the steps
+    # (0.8 dB above 256^3 from the start at 6,000 steps, in 20 % more time).
+    cfg = preset(
+        "quick", resolution=128, steps=steps, image_size=(640, 480), holdout="every:10", background="black", eval_background="black",
+        upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0, **DEVICE,
+    )
     res = run_fit(scene, work / "kitchen_full", cfg, work / "grid_full.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
