@@ -9,6 +9,7 @@ never try (every stage then uses its PyTorch path).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 import warnings
@@ -22,11 +23,13 @@ FLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=fast", "-fno-math-er
 @dataclass
 class CppKernel:
     """One lazily built extension: ``name`` (torch's cache key), its ``source``
-    file and ``what`` it is (for the warning)."""
+    file, ``what`` it is (for the warning) and the ``headers`` it includes
+    (their contents join the build flags, so that editing one rebuilds)."""
 
     name: str
     source: Path
     what: str
+    headers: tuple = ()
     _module: Any = field(default=None, init=False, repr=False)
     _failed: Optional[str] = field(default=None, init=False, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
@@ -44,7 +47,7 @@ class CppKernel:
             try:
                 from torch.utils.cpp_extension import load
 
-                self._module = load(name=self.name, sources=[str(self.source)], extra_cflags=FLAGS, extra_ldflags=["-fopenmp"], verbose=verbose)
+                self._module = load(name=self.name, sources=[str(self.source)], extra_cflags=FLAGS + self._header_flag(), extra_ldflags=["-fopenmp"], verbose=verbose)
             except Exception as e:  # a missing compiler, headers or ninja
                 msg = str(e).strip()
                 self._failed = f"{type(e).__name__}: {msg.splitlines()[-1] if msg else ''}"
@@ -55,6 +58,12 @@ class CppKernel:
                     stacklevel=3,
                 )
         return self._module
+
+    def _header_flag(self) -> list:
+        if not self.headers:
+            return []
+        digest = hashlib.sha1(b"".join(Path(h).read_bytes() for h in sorted(map(str, self.headers)))).hexdigest()[:16]
+        return [f"-DPERFCEPTION_HEADERS_{digest}"]
 
     def status(self) -> str:
         """'ready', 'not built yet' or why it is unavailable."""

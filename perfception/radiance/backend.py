@@ -49,10 +49,58 @@ def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:
     return torch.nonzero(mask).squeeze(1)
 
 
-def _grid_tensors(grid: PlenoxelGrid, density=None, sh=None):
-    d = (grid.density if density is None else density).contiguous()
-    s = (grid.sh if sh is None else sh).contiguous()
-    return grid.links.contiguous(), d, s, grid.cell_occupancy(), grid.block_occupancy()
+def _grid_tensors(mod, grid: PlenoxelGrid, density=None, sh=None):
+    """The kernel's view of a grid (``GridTensors``), optionally with other values."""
+    t = mod.GridTensors()
+    t.links = grid.links.contiguous()
+    t.density = (grid.density if density is None else density).contiguous()
+    t.sh = (grid.sh if sh is None else sh).contiguous()
+    t.cells = grid.cell_occupancy()
+    t.blocks = grid.block_occupancy()
+    return t
+
+
+def _options(mod, grid: PlenoxelGrid, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0):
+    """The kernel's scalar ``Options`` for a call on ``grid``."""
+    op = mod.Options()
+    op.delta, op.step, op.sigma_thresh, op.stop_thresh = STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH
+    op.block, op.threads = BLOCK, torch.get_num_threads()
+    op.lambda_sparsity, op.lambda_beta = float(lambda_sparsity), float(lambda_beta)
+    return op
+
+
+def _ray_tensors(rays: GridRays, background: torch.Tensor, dtype) -> tuple:
+    return rays.origins.to(dtype).contiguous(), rays.dirs.to(dtype).contiguous(), background.to(dtype).contiguous()
+
+
+@dataclass
+class StepBuffers:
+    """The fused step's outputs and scratch, kept between calls: gradients
+    ``grad_density`` (N,) and ``grad_sh`` (N, 27), zero except on
+    ``dirty_rows`` (cleared by the next call); per-thread gradient
+    ``workspace`` (threads, N * 28) and row ``marks`` (threads + 1, N) uint8,
+    always left zeroed."""
+
+    grad_density: torch.Tensor
+    grad_sh: torch.Tensor
+    workspace: torch.Tensor
+    marks: torch.Tensor
+    dirty_rows: torch.Tensor
+
+    @staticmethod
+    def zeros(n: int, dtype, threads: int) -> "StepBuffers":
+        return StepBuffers(
+            torch.zeros(n, dtype=dtype), torch.zeros(n, 27, dtype=dtype), torch.zeros(threads, n * 28, dtype=dtype),
+            torch.zeros(threads + 1, n, dtype=torch.uint8), torch.zeros(0, dtype=torch.int64),
+        )
+
+    def fits(self, n: int, dtype, threads: int) -> bool:
+        return self.grad_density.shape[0] == n and self.grad_density.dtype == dtype and self.workspace.shape[0] >= threads
+
+    def for_kernel(self, mod):
+        b = mod.StepBuffers()
+        b.grad_density, b.grad_sh, b.workspace, b.marks, b.dirty_rows = self.grad_density, self.grad_sh, self.workspace, self.marks, self.dirty_rows
+        return b
 
 
 def render(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384) -> RenderOutput:
@@ -61,11 +109,7 @@ def render(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend
     if which == "torch":
         return render_chunked(grid, rays, background, chunk)
     mod = load_kernel()
-    links, d, s, cells, blocks = _grid_tensors(grid)
-    o = rays.origins.to(d.dtype).contiguous()
-    dirs = rays.dirs.to(d.dtype).contiguous()
-    bg = background.to(d.dtype).contiguous()
-    rgb, log_t, depth, counts = mod.render(o, dirs, bg, links, d, s, cells, blocks, BLOCK, STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH, torch.get_num_threads())
+    rgb, log_t, depth, counts = mod.render(*_ray_tensors(rays, background, grid.density.dtype), _grid_tensors(mod, grid), _options(mod, grid))
     trans = torch.exp(log_t)
     return RenderOutput(rgb, trans, depth, log_t, int(counts[0]), int(counts[1]))
 
@@ -99,20 +143,7 @@ class TrainStep:
 
     def __init__(self, backend: str = "auto"):
         self.backend = backend
-        self._buffers: Optional[tuple] = None
-        self._dirty = torch.zeros(0, dtype=torch.int64)
-
-    def _buffers_for(self, n: int, dtype, threads: int):
-        b = self._buffers
-        if b is None or b[0].shape[0] != n or b[0].dtype != dtype or b[2].shape[0] < threads:
-            self._buffers = (
-                torch.zeros(n, dtype=dtype),
-                torch.zeros(n, 27, dtype=dtype),
-                torch.zeros(threads, n * 28, dtype=dtype),
-                torch.zeros(threads + 1, n, dtype=torch.uint8),
-            )
-            self._dirty = torch.zeros(0, dtype=torch.int64)
-        return self._buffers
+        self._buffers: Optional[StepBuffers] = None
 
     def dirty(self, rows: torch.Tensor) -> None:
         """Rows of the returned gradients written after the step (cleared next call).
@@ -120,23 +151,24 @@ class TrainStep:
         returns fresh ones, so there is nothing to track."""
         if self._buffers is None:
             return
-        self._dirty = union_rows(self._buffers[0].shape[0], self._dirty, rows.cpu()).contiguous()
+        b = self._buffers
+        b.dirty_rows = union_rows(b.grad_density.shape[0], b.dirty_rows, rows.cpu()).contiguous()
 
     def __call__(self, grid: PlenoxelGrid, rays: GridRays, targets: torch.Tensor, background: torch.Tensor, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0) -> StepResult:
         which = resolve_backend(self.backend, grid.device)
         if which == "torch":
             return _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta)
         mod = load_kernel()
-        threads = torch.get_num_threads()
-        links, d, s, cells, blocks = _grid_tensors(grid)
-        gd, gs, ws, marks = self._buffers_for(len(d), d.dtype, threads)
+        op = _options(mod, grid, lambda_sparsity, lambda_beta)
+        dtype = grid.density.dtype
+        if self._buffers is None or not self._buffers.fits(grid.num_voxels, dtype, op.threads):
+            self._buffers = StepBuffers.zeros(grid.num_voxels, dtype, op.threads)
+        b = self._buffers
         rgb, stats, rows = mod.forward_backward(
-            rays.origins.to(d.dtype).contiguous(), rays.dirs.to(d.dtype).contiguous(), background.to(d.dtype).contiguous(),
-            targets.to(d.dtype).contiguous(), 0, links, d, s, cells, blocks, BLOCK, gd, gs, ws, marks, self._dirty,
-            STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH, float(lambda_sparsity), float(lambda_beta), threads,
+            *_ray_tensors(rays, background, dtype), targets.to(dtype).contiguous(), mod.Target.COLOR, _grid_tensors(mod, grid), b.for_kernel(mod), op,
         )
-        self._dirty = rows
-        return StepResult(rgb, float(stats[0]) / max(1, 3 * len(rgb)), gd, gs, rows, int(stats[1]), int(stats[2]))
+        b.dirty_rows = rows
+        return StepResult(rgb, float(stats[0]) / max(1, 3 * len(rgb)), b.grad_density, b.grad_sh, rows, int(stats[1]), int(stats[2]))
 
 
 def _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta) -> StepResult:
@@ -162,8 +194,7 @@ class KernelRender(torch.autograd.Function):
     @staticmethod
     def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background):
         mod = load_kernel()
-        links, d, s, cells, blocks = _grid_tensors(grid, density, sh)
-        rgb, log_t, depth, _ = mod.render(rays.origins.contiguous(), rays.dirs.contiguous(), background.contiguous(), links, d, s, cells, blocks, BLOCK, STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH, torch.get_num_threads())
+        rgb, _, _, _ = mod.render(*_ray_tensors(rays, background, density.dtype), _grid_tensors(mod, grid, density, sh), _options(mod, grid))
         ctx.save_for_backward(density, sh)
         ctx.grid, ctx.rays, ctx.background = grid, rays, background
         return rgb
@@ -171,13 +202,11 @@ class KernelRender(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_rgb):
         density, sh = ctx.saved_tensors
-        grid, rays = ctx.grid, ctx.rays
         mod = load_kernel()
-        threads = torch.get_num_threads()
-        links, d, s, cells, blocks = _grid_tensors(grid, density, sh)
-        gd = torch.zeros_like(d)
-        gs = torch.zeros_like(s)
-        ws = torch.zeros(threads, len(d) * 28, dtype=d.dtype)
-        marks = torch.zeros(threads + 1, len(d), dtype=torch.uint8)
-        mod.forward_backward(rays.origins.contiguous(), rays.dirs.contiguous(), ctx.background.contiguous(), grad_rgb.contiguous(), 1, links, d, s, cells, blocks, BLOCK, gd, gs, ws, marks, torch.zeros(0, dtype=torch.int64), STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH, 0.0, 0.0, threads)
-        return gd, gs, None, None, None
+        op = _options(mod, ctx.grid)
+        b = StepBuffers.zeros(len(density), density.dtype, op.threads)
+        mod.forward_backward(
+            *_ray_tensors(ctx.rays, ctx.background, density.dtype), grad_rgb.contiguous(), mod.Target.GRAD_COLOR,
+            _grid_tensors(mod, ctx.grid, density, sh), b.for_kernel(mod), op,
+        )
+        return b.grad_density, b.grad_sh, None, None, None

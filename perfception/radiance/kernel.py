@@ -7,8 +7,9 @@ from pathlib import Path
 
 from ..extension import CppKernel
 
-SOURCE = Path(__file__).with_name("csrc") / "plenoxel_cpu.cpp"
-_KERNEL = CppKernel("perfception_plenoxel_cpu", SOURCE, "fused CPU Plenoxel kernel")
+CSRC = Path(__file__).with_name("csrc")
+SOURCE = CSRC / "plenoxel_cpu.cpp"
+_KERNEL = CppKernel("perfception_plenoxel_cpu", SOURCE, "fused CPU Plenoxel kernel", headers=tuple(sorted((CSRC / "plenoxel").glob("*.h"))))
 
 
 def load_kernel(verbose: bool = False):

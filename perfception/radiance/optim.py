@@ -62,12 +62,14 @@ class RMSProp:
         self.beta, self.eps = d["beta"], d["eps"]
 
 
-def rmsprop_step_rows(rows: torch.Tensor, density: torch.Tensor, grad_density: torch.Tensor, opt_density: RMSProp, sh: torch.Tensor, grad_sh: torch.Tensor, opt_sh: RMSProp, lr_density: float, lr_sh: float) -> None:
+def rmsprop_step_rows(rows: torch.Tensor, density: torch.Tensor, grad_density: torch.Tensor, opt_density: RMSProp, sh: torch.Tensor, grad_sh: torch.Tensor, opt_sh: RMSProp, lr_density: float, lr_sh: float, backend: str = "auto") -> None:
     """One RMSProp step of both groups on ``rows`` (int64, each once): the
-    voxels the step touched, as svox2 updates. Fused in one pass on CPU."""
+    voxels the step touched, as svox2 updates. ``backend`` ``auto`` fuses
+    both groups in one pass of the C++ kernel on CPU; ``torch`` (or no
+    kernel, or CUDA) runs :meth:`RMSProp.step` on each group."""
     from .kernel import load_kernel
 
-    mod = load_kernel() if density.device.type == "cpu" else None
+    mod = load_kernel() if density.device.type == "cpu" and backend != "torch" else None
     if mod is not None and density.is_contiguous() and sh.is_contiguous():
         mod.rmsprop_rows(rows.contiguous(), density, grad_density.contiguous(), opt_density.avg_sq, sh, grad_sh.contiguous(), opt_sh.avg_sq,
                          lr_density, lr_sh, opt_density.beta, opt_density.eps, torch.get_num_threads())

@@ -80,3 +80,31 @@ def test_rmsprop_updates_only_the_given_rows_and_matches_the_formula():
     a_s = 0.95 * 0.25 + 0.05 * gs[20:] ** 2
     torch.testing.assert_close(sh[20:], s0[20:] - 0.01 * gs[20:] / (a_s.sqrt() + 1e-8))
     torch.testing.assert_close(osh.avg_sq[:10], torch.full((10, 27), 0.25))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_rmsprop_matches_the_pytorch_path_on_the_same_rows(dtype):
+    from perfception.radiance.kernel import load_kernel
+
+    if load_kernel() is None:
+        pytest.skip("the fused C++ kernel could not be built here (no compiler)")
+    g = torch.Generator().manual_seed(7)
+    n = 3000
+    rows = torch.randperm(n, generator=g)[:1200].sort().values
+    dens, sh = torch.rand(n, generator=g, dtype=dtype), torch.rand(n, 27, generator=g, dtype=dtype)
+    gd, gs = torch.randn(n, generator=g, dtype=dtype), torch.randn(n, 27, generator=g, dtype=dtype)
+    states = []
+    for backend in ("auto", "torch"):
+        d, s = dens.clone(), sh.clone()
+        od, osh = RMSProp(d), RMSProp(s)
+        od.avg_sq += 0.5
+        osh.avg_sq += 0.25
+        for _ in range(3):  # the running averages carry over
+            rmsprop_step_rows(rows, d, gd, od, s, gs, osh, 0.3, 0.01, backend=backend)
+        states.append((d, s, od.avg_sq, osh.avg_sq))
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
+    for fused, plain in zip(*states):
+        torch.testing.assert_close(fused, plain, **tol)
+    assert not torch.equal(states[0][0], dens)
+    with pytest.raises(RuntimeError, match=r"rows must lie in \[0, N\)"):
+        rmsprop_step_rows(torch.tensor([n]), dens, gd, RMSProp(dens), sh, gs, RMSProp(sh), 0.3, 0.01)

@@ -169,3 +169,44 @@ def test_reused_training_step_buffers_stay_exact():
         assert not bool(again.grad_density[~touched].any())
         step.dirty(again.rows[:5])  # a caller adding to a few rows
         again.grad_density[again.rows[:5]] += 1.0
+
+
+@needs_kernel
+def test_kernel_entry_points_check_shapes_dtypes_and_rows():
+    from perfception.radiance.backend import _grid_tensors, _options, _ray_tensors
+
+    mod = load_kernel()
+    grid = random_grid(r=6, fill=0.5, seed=40)
+    rays, bg = random_rays(grid, n=8, seed=41)
+    o, d, b = _ray_tensors(rays, bg, torch.float32)
+    op = _options(mod, grid)
+    mod.render(o, d, b, _grid_tensors(mod, grid), op)  # well formed
+    cases = {
+        "origins must be": lambda: mod.render(o[:, :2].contiguous(), d, b, _grid_tensors(mod, grid), op),
+        "background must be": lambda: mod.render(o, d, b[:4].contiguous(), _grid_tensors(mod, grid), op),
+        "dtype": lambda: mod.render(o.double(), d, b, _grid_tensors(mod, grid), op),
+        "sh must be": lambda: mod.render(o, d, b, _grid_tensors(mod, grid, sh=grid.sh[:, :9].contiguous()), op),
+        "cells must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), cells=torch.zeros(2, 2, 2, dtype=torch.uint8)), op),
+        "blocks must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), blocks=torch.zeros(3, 3, 3, dtype=torch.uint8)), op),
+        "links must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), links=grid.links.long()), op),
+    }
+    for message, call in cases.items():
+        with pytest.raises(RuntimeError, match=message):
+            call()
+    # links that point past the data arrays: refused where they are read, not read.
+    short = _grid_tensors(mod, grid, density=grid.density[:5].contiguous(), sh=grid.sh[:5].contiguous())
+    with pytest.raises(RuntimeError, match="links hold rows outside"):
+        mod.render(o, d, b, short, op)
+    step = TrainStep("kernel")
+    step(grid, rays, torch.rand(8, 3), bg)
+    step._buffers.dirty_rows = torch.tensor([grid.num_voxels + 3])
+    with pytest.raises(RuntimeError, match=r"dirty_rows must lie in \[0, N\)"):
+        step(grid, rays, torch.rand(8, 3), bg)
+    with pytest.raises(RuntimeError, match="target must be"):
+        TrainStep("kernel")(grid, rays, torch.rand(7, 3), bg)
+
+
+def _set(t, **fields):
+    for k, v in fields.items():
+        setattr(t, k, v)
+    return t
