@@ -2,14 +2,18 @@
 PY := .venv/bin/python
 OUT ?= outputs/demo
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo lint test bench clean
 setup:
 	@scripts/setup.sh
 
 demo: setup
 	$(PY) apps/demo.py --out $(OUT)
 
-test: setup
+lint: setup
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
+
+test: lint
 	$(PY) -m pytest tests
 
 bench: setup

@@ -16,7 +16,6 @@ Everything lands under --out; the last lines say where. About 8 minutes on
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -42,7 +41,13 @@ LABELFUSION = REPO / "samples" / "labelfusion"
 
 def room_pipeline(out: Path, quick: bool, log) -> dict:
     res = 64 if quick else 96
-    scan = generate_room(out / "scan", RoomConfig(seed=7, furniture=6), frames=24 if quick else 36, width=96 if quick else 128, height=72 if quick else 96)
+    scan = generate_room(
+        out / "scan",
+        RoomConfig(seed=7, furniture=6),
+        frames=24 if quick else 36,
+        width=96 if quick else 128,
+        height=72 if quick else 96,
+    )
     log(f"room: generated {scan}")
     scene = open_scene(scan)
     init_cfg = InitConfig(image_size=None, grid_resolution=res)
@@ -54,25 +59,54 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     log(f"room: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB")
     labels = label_scene_file(out / "fit" / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     log(f"room: {labels.labels.share_labelled * 100:.0f}% of voxels labelled")
-    train_cfg = TrainConfig(model="Res16UNet14A", features="SH+D", iterations=40 if quick else 150, batch_size=1, lr=0.02, augment=AugmentConfig(dropout=0.0, crop=1.0))
+    train_cfg = TrainConfig(
+        model="Res16UNet14A",
+        features="SH+D",
+        iterations=40 if quick else 150,
+        batch_size=1,
+        lr=0.02,
+        augment=AugmentConfig(dropout=0.0, crop=1.0),
+    )
     voxels = scene_from_fit(out / "fit")
     trainer = train_run(out / "run", train_cfg, [voxels], show_progress=False)
     metrics = evaluate(trainer.model.eval(), train_cfg, [voxels])
     write_json_atomic(out / "run" / "metrics.json", metrics)
     pred, prob = predict(trainer.model, train_cfg, voxels)
     (out / "prediction").mkdir(exist_ok=True)
-    write_ply(out / "prediction" / "prediction.ply", voxels.centers, palette_colors(pred), {"label": pred.astype(np.uint16), "confidence": prob.max(1).astype(np.float32)})
-    log(f"room: Res16UNet14A trained {trainer.iteration} iterations ({trainer.seconds:.0f} s), mIoU on this room {metrics['miou'] * 100:.1f}% (a fit, not a held-out score)")
-    return {"psnr_mean": fit.metrics["psnr_mean"], "share_labelled": labels.labels.share_labelled, "train_miou": metrics["miou"], "train_macc": metrics["macc"]}
+    write_ply(
+        out / "prediction" / "prediction.ply",
+        voxels.centers,
+        palette_colors(pred),
+        {"label": pred.astype(np.uint16), "confidence": prob.max(1).astype(np.float32)},
+    )
+    log(
+        f"room: Res16UNet14A trained {trainer.iteration} iterations ({trainer.seconds:.0f} s), mIoU on this room {metrics['miou'] * 100:.1f}% (a fit, not a held-out score)"
+    )
+    return {
+        "psnr_mean": fit.metrics["psnr_mean"],
+        "share_labelled": labels.labels.share_labelled,
+        "train_miou": metrics["miou"],
+        "train_macc": metrics["macc"],
+    }
 
 
 def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
     scene = open_scene(LABELFUSION, depth_encoding="sun3d")
-    init_cfg = InitConfig(image_size=(320, 240), grid_resolution=96 if quick else 128, min_depth=0.3, max_depth=1.0, min_frames=5)
+    init_cfg = InitConfig(
+        image_size=(320, 240), grid_resolution=96 if quick else 128, min_depth=0.3, max_depth=1.0, min_frames=5
+    )
     init = run_init(scene, init_cfg, show_progress=False)
     write_outputs(out / "init", init, config_to_json(init_cfg, scene))
-    log(f"label-fusion: init from depth, {init.summary['points_kept']} 5 cm voxels kept, {init.summary['points_removed']} outliers removed")
-    fit_cfg = preset("quick", resolution=init_cfg.grid_resolution, steps=400 if quick else 1500, image_size=(320, 240), holdout="every:5")
+    log(
+        f"label-fusion: init from depth, {init.summary['points_kept']} 5 cm voxels kept, {init.summary['points_removed']} outliers removed"
+    )
+    fit_cfg = preset(
+        "quick",
+        resolution=init_cfg.grid_resolution,
+        steps=400 if quick else 1500,
+        image_size=(320, 240),
+        holdout="every:5",
+    )
     fit = run_fit(scene, out / "fit", fit_cfg, out / "init" / "grid.npz", show_progress=False)
     # The sensor gives depth on ~28 % of the pixels: the shelf frame (nearer
     # than its 0.3 m range) lies outside the depth-initialised grid and renders
@@ -81,7 +115,11 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
         f"label-fusion: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB over {fit.metrics['test_views']} views "
         f"({fit.metrics['train_views']} training views; what has no depth, like the shelf frame, is outside the grid and renders black)"
     )
-    return {"psnr_mean": fit.metrics["psnr_mean"], "ssim_mean": fit.metrics["ssim_mean"], "num_voxels": fit.metrics["num_voxels"]}
+    return {
+        "psnr_mean": fit.metrics["psnr_mean"],
+        "ssim_mean": fit.metrics["ssim_mean"],
+        "num_voxels": fit.metrics["num_voxels"],
+    }
 
 
 def main(argv=None) -> int:
@@ -93,7 +131,10 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     log = lambda msg: print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
-    report = {"room": room_pipeline(out / "room", args.quick, log), "labelfusion": labelfusion_pipeline(out / "labelfusion", args.quick, log)}
+    report = {
+        "room": room_pipeline(out / "room", args.quick, log),
+        "labelfusion": labelfusion_pipeline(out / "labelfusion", args.quick, log),
+    }
     report["seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "demo.json", report)
     print(f"\ndone in {report['seconds']:.0f} s. Outputs in {out.resolve()}:")

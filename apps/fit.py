@@ -41,7 +41,11 @@ def main(argv=None) -> int:
     ap.add_argument("--density-dtype", default=None, choices=["float32", "float16"])
     ap.add_argument("--max-frames", type=int)
     ap.add_argument("--depth-encoding", default="mm", help="7-Scenes-style folders: mm or sun3d")
-    ap.add_argument("--color-intrinsics", default=None, help="7-Scenes-style folders: colour camera fx,fy,cx,cy when it differs from the depth camera (7-Scenes: 525,525,320,240)")
+    ap.add_argument(
+        "--color-intrinsics",
+        default=None,
+        help="7-Scenes-style folders: colour camera fx,fy,cx,cy when it differs from the depth camera (7-Scenes: 525,525,320,240)",
+    )
     ap.add_argument("--split", default=None, help="NeRF: read only transforms_<split>.json")
     ap.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     ap.add_argument("--keep-checkpoint", action="store_true")
@@ -49,10 +53,19 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     overrides = dict(
-        steps=args.steps, resolution=args.resolution, batch_size=args.batch_size, holdout=args.holdout,
-        background=args.background, eval_background=args.eval_background, init=args.init_mode,
-        checkpoint_every=args.checkpoint_every, seed=args.seed, backend=args.backend, device=args.device,
-        density_dtype=args.density_dtype, max_frames=args.max_frames,
+        steps=args.steps,
+        resolution=args.resolution,
+        batch_size=args.batch_size,
+        holdout=args.holdout,
+        background=args.background,
+        eval_background=args.eval_background,
+        init=args.init_mode,
+        checkpoint_every=args.checkpoint_every,
+        seed=args.seed,
+        backend=args.backend,
+        device=args.device,
+        density_dtype=args.density_dtype,
+        max_frames=args.max_frames,
     )
     if args.image_size is not None:
         overrides["image_size"] = parse_size(args.image_size)
@@ -66,14 +79,32 @@ def main(argv=None) -> int:
         from perfception.radiance.lpips import load_lpips
 
         lpips_fn = load_lpips(args.lpips_weights)
-    scene = open_scene(args.scene, depth_encoding=args.depth_encoding, split=args.split, color_intrinsics=parse_intrinsics(args.color_intrinsics))
-    result = run_fit(scene, Path(args.out), config, Path(args.init) if args.init else None, args.resume, not args.quiet, args.keep_checkpoint, lpips_fn)
+    scene = open_scene(
+        args.scene,
+        depth_encoding=args.depth_encoding,
+        split=args.split,
+        color_intrinsics=parse_intrinsics(args.color_intrinsics),
+    )
+    result = run_fit(
+        scene,
+        Path(args.out),
+        config,
+        Path(args.init) if args.init else None,
+        args.resume,
+        not args.quiet,
+        args.keep_checkpoint,
+        lpips_fn,
+    )
     m = result.metrics
     if result.already_complete:
         print(f"the fit in {args.out} is already complete ({m.get('steps')} steps): nothing to do")
     if m.get("psnr_mean") is not None:
-        print(f"held-out PSNR {m['psnr_mean']:.2f} dB, SSIM {m['ssim_mean']:.3f} over {m['test_views']} views (quantisation cost {m['quantization_loss_db']:.3f} dB)")
-    print(f"{m['steps']} steps in {m['train_seconds']:.1f} s ({m['backend']} backend, {m['samples_per_second'] / 1e6:.1f} M samples/s); {m['num_voxels']} voxels at {m['resolution']}^3; scene file {m['file_bytes'] / 1e6:.2f} MB")
+        print(
+            f"held-out PSNR {m['psnr_mean']:.2f} dB, SSIM {m['ssim_mean']:.3f} over {m['test_views']} views (quantisation cost {m['quantization_loss_db']:.3f} dB)"
+        )
+    print(
+        f"{m['steps']} steps in {m['train_seconds']:.1f} s ({m['backend']} backend, {m['samples_per_second'] / 1e6:.1f} M samples/s); {m['num_voxels']} voxels at {m['resolution']}^3; scene file {m['file_bytes'] / 1e6:.2f} MB"
+    )
     print(f"wrote {args.out}/: scene.npz metrics.json config.json renders/")
     return 0
 

@@ -39,7 +39,9 @@ def main(argv=None) -> int:
         cfg = RoomConfig(seed=args.seed, furniture=args.furniture, ceiling=not args.no_ceiling, spacing=args.spacing)
         path = generate_room(args.out, cfg, frames=args.frames, width=w, height=h)
     else:
-        path = generate_object(args.out, ObjectConfig(seed=args.seed, ground=args.ground), views=args.views, width=w, height=h)
+        path = generate_object(
+            args.out, ObjectConfig(seed=args.seed, ground=args.ground), views=args.views, width=w, height=h
+        )
     print(f"wrote {path}")
     return 0
 

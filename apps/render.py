@@ -47,7 +47,9 @@ def main(argv=None) -> int:
     if args.cameras:
         jobs = [(output_name(fp), cam) for fp, cam in read_cameras(Path(args.cameras))]
     else:
-        cams, names = (scene.train_cameras, scene.train_names) if args.train_views else (scene.test_cameras, scene.test_names)
+        cams, names = (
+            (scene.train_cameras, scene.train_names) if args.train_views else (scene.test_cameras, scene.test_names)
+        )
         if not cams:
             raise InputError(args.scene_file, "holds no cameras of that split", "pass --cameras transforms.json")
         prefix = "train" if args.train_views else "test"

@@ -25,7 +25,13 @@ def main(argv=None) -> int:
     ap.add_argument("--sequence", default=None, help="CO3D: sequence name when PATH is a category folder")
     ap.add_argument("--depth-samples", type=int, default=8, help="frames read for depth statistics")
     args = ap.parse_args(argv)
-    scene = open_scene(args.path, depth_encoding=args.depth_encoding, split=args.split, sequence=args.sequence, color_intrinsics=parse_intrinsics(args.color_intrinsics))
+    scene = open_scene(
+        args.path,
+        depth_encoding=args.depth_encoding,
+        split=args.split,
+        sequence=args.sequence,
+        color_intrinsics=parse_intrinsics(args.color_intrinsics),
+    )
     summary = summarize(scene, args.depth_samples)
     if args.json:
         print(json.dumps(summary.to_json(), indent=1))

@@ -25,40 +25,58 @@ from perfception.geometry.classes import palette_colors
 from perfception.geometry.ply import write_ply
 from perfception.io import savez_atomic, write_json_atomic
 from perfception.learn.models import parameter_count
+from perfception.learn.models.res16unet import CONFIGS
 from perfception.learn.segmentation.augment import NO_AUGMENT, AugmentConfig
 from perfception.learn.segmentation.data import FEATURE_MODES, load_dataset, scene_from_cloud, scene_from_fit
 from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.train import TrainConfig, evaluate, load_model, predict, train_run
-from perfception.learn.models.res16unet import CONFIGS
 
 
 def cmd_label(args) -> int:
     res = label_scene_file(args.scene_file, args.labelled_ply, args.max_distance, args.out)
     top = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items(), key=lambda kv: -kv[1])[:6])
-    print(f"{res.voxels} voxels, {res.labels.share_labelled * 100:.1f}% labelled within {args.max_distance * 100:.0f} cm ({top}); wrote {res.path}")
+    print(
+        f"{res.voxels} voxels, {res.labels.share_labelled * 100:.1f}% labelled within {args.max_distance * 100:.0f} cm ({top}); wrote {res.path}"
+    )
     return 0
 
 
 def cmd_train(args) -> int:
     aug = AugmentConfig() if not args.no_augment else NO_AUGMENT
     cfg = TrainConfig(
-        model=args.model, features=args.features, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
-        voxel_size=args.voxel_size, seed=args.seed, checkpoint_every=args.checkpoint_every, augment=aug, min_density=args.min_density,
+        model=args.model,
+        features=args.features,
+        iterations=args.iterations,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        voxel_size=args.voxel_size,
+        seed=args.seed,
+        checkpoint_every=args.checkpoint_every,
+        augment=aug,
+        min_density=args.min_density,
     )
-    scenes = load_dataset(Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density)
+    scenes = load_dataset(
+        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
+    )
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
-    print(f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.iteration} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt")
+    print(
+        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.iteration} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
+    )
     return 0
 
 
 def cmd_eval(args) -> int:
     model, cfg = load_model(Path(args.run))
-    scenes = load_dataset(Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density)
+    scenes = load_dataset(
+        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
+    )
     metrics = evaluate(model, cfg, scenes)
     out = Path(args.out) if args.out else Path(args.run) / "metrics.json"
     write_json_atomic(out, metrics)
     present = ", ".join(f"{n} {metrics['per_class'][n]['iou'] * 100:.0f}" for n in metrics["classes_present"])
-    print(f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} classes present ({present}); wrote {out}")
+    print(
+        f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} classes present ({present}); wrote {out}"
+    )
     return 0
 
 
@@ -77,8 +95,20 @@ def cmd_predict(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     conf = prob.max(1).astype(np.float32)
-    write_ply(out / "prediction.ply", scene.centers, palette_colors(pred), {"label": pred.astype(np.uint16), "confidence": conf})
-    savez_atomic(out / "prediction.npz", centers=scene.centers, labels=pred.astype(np.uint8), confidence=conf, class_names=np.array(list(cfg.class_names)), voxel_size=np.array(scene.voxel_size))
+    write_ply(
+        out / "prediction.ply",
+        scene.centers,
+        palette_colors(pred),
+        {"label": pred.astype(np.uint16), "confidence": conf},
+    )
+    savez_atomic(
+        out / "prediction.npz",
+        centers=scene.centers,
+        labels=pred.astype(np.uint8),
+        confidence=conf,
+        class_names=np.array(list(cfg.class_names)),
+        voxel_size=np.array(scene.voxel_size),
+    )
     counts = np.bincount(pred, minlength=len(cfg.class_names))
     top = ", ".join(f"{cfg.class_names[i]} {counts[i]}" for i in np.argsort(-counts)[:5] if counts[i])
     print(f"{len(pred)} voxels classified ({top}); wrote {out}/prediction.ply and prediction.npz")
@@ -114,7 +144,12 @@ def main(argv=None) -> int:
     p.add_argument("--features", default="SH+D", choices=list(FEATURE_MODES))
     p.add_argument("--iterations", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument("--lr", type=float, default=0.1, help="initial learning rate (paper: 0.1 at batch 8; scale it linearly for smaller batches)")
+    p.add_argument(
+        "--lr",
+        type=float,
+        default=0.1,
+        help="initial learning rate (paper: 0.1 at batch 8; scale it linearly for smaller batches)",
+    )
     p.add_argument("--voxel-size", type=float, default=0.05, help="voxel size for point-cloud datasets (m)")
     p.add_argument("--min-density", type=float, default=0.0, help="fitted scenes: drop voxels below this density")
     p.add_argument("--seed", type=int, default=0)

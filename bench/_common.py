@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
 import resource
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(os.environ.get("PERFCEPTION_SHARED_DATA", REPO.parent / "shared" / "data"))
-KITCHEN = SHARED_DATA / "7scenes-kitchen-tsdfpy" / "data"
-LEGO = SHARED_DATA / "nerf-synthetic-lego" / "lego"
-
 sys.path.insert(0, str(REPO))
+
+from perfception.shared_data import KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
+
+__all__ = ["KITCHEN", "LEGO", "SHARED_DATA", "REPO", "emit", "peak_rss_mb", "require"]
 
 
 def require(path: Path, what: str) -> Path:

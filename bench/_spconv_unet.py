@@ -3,9 +3,9 @@ perfception.learn.models.Res16UNet (for the benchmark only)."""
 
 from __future__ import annotations
 
+import spconv.pytorch as spconv
 import torch
 from torch import nn
-import spconv.pytorch as spconv
 
 LAYERS = (2, 3, 4, 6, 2, 2, 2, 2)
 PLANES = (32, 64, 128, 256, 256, 128, 96, 96)

@@ -55,7 +55,16 @@ def kitchen(work: Path) -> dict:
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
     init = run_init(scene, InitConfig(image_size=(320, 240), grid_resolution=128), show_progress=False)
     init.grid.save(work / "grid.npz")
-    cfg = preset("quick", resolution=128, steps=6000, image_size=(320, 240), holdout="every:10", background="black", eval_background="black", **DEVICE)
+    cfg = preset(
+        "quick",
+        resolution=128,
+        steps=6000,
+        image_size=(320, 240),
+        holdout="every:10",
+        background="black",
+        eval_background="black",
+        **DEVICE,
+    )
     res = run_fit(scene, work / "kitchen", cfg, work / "grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
@@ -64,8 +73,17 @@ def lego(work: Path) -> dict:
     t = time.perf_counter()
     scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
     cfg = preset(
-        "quick", resolution=64, steps=2000, image_size=(200, 200), holdout="every:10", background="white", eval_background="white",
-        init="dense", upsample_steps=(800,), upsample_threshold=5.0, **DEVICE,
+        "quick",
+        resolution=64,
+        steps=2000,
+        image_size=(200, 200),
+        holdout="every:10",
+        background="white",
+        eval_background="white",
+        init="dense",
+        upsample_steps=(800,),
+        upsample_threshold=5.0,
+        **DEVICE,
     )
     res = run_fit(scene, work / "lego", cfg, show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
@@ -79,8 +97,16 @@ def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     # Coarse to fine: 128^3 from the depth init, 256^3 from 40 % of the steps
     # (0.8 dB above 256^3 from the start at 6,000 steps, in 20 % more time).
     cfg = preset(
-        "quick", resolution=128, steps=steps, image_size=(640, 480), holdout="every:10", background="black", eval_background="black",
-        upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0, **DEVICE,
+        "quick",
+        resolution=128,
+        steps=steps,
+        image_size=(640, 480),
+        holdout="every:10",
+        background="black",
+        eval_background="black",
+        upsample_steps=(int(steps * 0.4),),
+        upsample_threshold=5.0,
+        **DEVICE,
     )
     res = run_fit(scene, work / "kitchen_full", cfg, work / "grid_full.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
@@ -90,8 +116,17 @@ def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
     t = time.perf_counter()
     scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
     cfg = preset(
-        "quick", resolution=128, steps=steps, image_size=(400, 400), holdout="every:10", background="white", eval_background="white",
-        init="dense", upsample_steps=(int(steps * 0.3),), upsample_threshold=5.0, **DEVICE,
+        "quick",
+        resolution=128,
+        steps=steps,
+        image_size=(400, 400),
+        holdout="every:10",
+        background="white",
+        eval_background="white",
+        init="dense",
+        upsample_steps=(int(steps * 0.3),),
+        upsample_threshold=5.0,
+        **DEVICE,
     )
     res = run_fit(scene, work / "lego_full", cfg, show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
@@ -99,9 +134,16 @@ def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
 
 def summary(m: dict, seconds: float) -> dict:
     return {
-        "psnr_mean": m["psnr_mean"], "ssim_mean": m["ssim_mean"], "seconds": seconds, "train_seconds": m["train_seconds"],
-        "num_voxels": m["num_voxels"], "file_bytes": m["file_bytes"], "test_views": m["test_views"], "steps": m["steps"],
-        "quantization_loss_db": m["quantization_loss_db"], "share_above_20_db": m["share_above_20_db"],
+        "psnr_mean": m["psnr_mean"],
+        "ssim_mean": m["ssim_mean"],
+        "seconds": seconds,
+        "train_seconds": m["train_seconds"],
+        "num_voxels": m["num_voxels"],
+        "file_bytes": m["file_bytes"],
+        "test_views": m["test_views"],
+        "steps": m["steps"],
+        "quantization_loss_db": m["quantization_loss_db"],
+        "share_above_20_db": m["share_above_20_db"],
         "step_phase_ms": {k: 1e3 * v / max(1, m["steps"]) for k, v in m.get("phase_seconds", {}).items()},
     }
 
@@ -114,7 +156,11 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu (the fused kernel) or cuda (the PyTorch path)")
     args = ap.parse_args()
     DEVICE.update(device=args.device, backend="auto")
-    cases = (("kitchen_full", kitchen_full), ("lego_full", lego_full)) if args.full else (("kitchen", kitchen), ("lego", lego))
+    cases = (
+        (("kitchen_full", kitchen_full), ("lego_full", lego_full))
+        if args.full
+        else (("kitchen", kitchen), ("lego", lego))
+    )
     result = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:

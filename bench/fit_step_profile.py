@@ -59,7 +59,9 @@ def main() -> None:
     init = run_init(scene, InitConfig(image_size=(640, 480), grid_resolution=256), show_progress=False)
     train, _ = split_indices(len(scene), "every:10")
     views = ViewSet.from_scene(scene, train, (640, 480))
-    cfg = preset("quick", resolution=256, steps=6000, image_size=(640, 480), background="black", eval_background="black")
+    cfg = preset(
+        "quick", resolution=256, steps=6000, image_size=(640, 480), background="black", eval_background="black"
+    )
     fitter = Fitter(cfg, views, initial_grid(views.cameras, 256, "grid", init.grid, cfg.init_density))
     for _ in range(5):
         fitter.advance()
@@ -80,21 +82,34 @@ def main() -> None:
         add_tv_grad_(grid, grid.density[:, None], gd[:, None], cfg.lambda_tv_density, base, norm)
         add_tv_grad_(grid, grid.sh, gs, cfg.lambda_tv_sh, base, norm)
 
-    tv = {"fused_ms": median_ms(lambda: add_tv_grads_(grid, gd, gs, cfg.lambda_tv_density, cfg.lambda_tv_sh, base, norm)), "torch_ms": median_ms(tv_torch)}
+    tv = {
+        "fused_ms": median_ms(lambda: add_tv_grads_(grid, gd, gs, cfg.lambda_tv_density, cfg.lambda_tv_sh, base, norm)),
+        "torch_ms": median_ms(tv_torch),
+    }
     touched = torch.randint(0, grid.num_voxels, (150_000,), generator=gen)
-    union = {"mask_ms": median_ms(lambda: union_rows(grid.num_voxels, touched, base)), "unique_ms": median_ms(lambda: torch.unique(torch.cat([touched, base])))}
+    union = {
+        "mask_ms": median_ms(lambda: union_rows(grid.num_voxels, touched, base)),
+        "unique_ms": median_ms(lambda: torch.unique(torch.cat([touched, base]))),
+    }
     out = {
-        "voxels": grid.num_voxels, "threads": torch.get_num_threads(), "batch_size": cfg.batch_size,
-        "step_ms": step_ms, "phase_ms": phases,
+        "voxels": grid.num_voxels,
+        "threads": torch.get_num_threads(),
+        "batch_size": cfg.batch_size,
+        "step_ms": step_ms,
+        "phase_ms": phases,
         "tv": {**tv, "speedup": tv["torch_ms"] / tv["fused_ms"]},
         "row_union": {**union, "speedup": union["unique_ms"] / union["mask_ms"]},
     }
-    emit(out, args.json, [
-        f"kitchen 640x480, 256^3 ({grid.num_voxels} voxels), {cfg.batch_size} rays/step, {out['threads']} threads: {step_ms:.1f} ms/step over {args.steps} steps",
-        "  " + ", ".join(f"{k} {v:.2f} ms" for k, v in phases.items()),
-        f"  TV: fused {tv['fused_ms']:.2f} ms against the PyTorch path {tv['torch_ms']:.2f} ms ({out['tv']['speedup']:.1f}x)",
-        f"  touched-row union: mask {union['mask_ms']:.2f} ms against torch.unique {union['unique_ms']:.2f} ms ({out['row_union']['speedup']:.1f}x)",
-    ])
+    emit(
+        out,
+        args.json,
+        [
+            f"kitchen 640x480, 256^3 ({grid.num_voxels} voxels), {cfg.batch_size} rays/step, {out['threads']} threads: {step_ms:.1f} ms/step over {args.steps} steps",
+            "  " + ", ".join(f"{k} {v:.2f} ms" for k, v in phases.items()),
+            f"  TV: fused {tv['fused_ms']:.2f} ms against the PyTorch path {tv['torch_ms']:.2f} ms ({out['tv']['speedup']:.1f}x)",
+            f"  touched-row union: mask {union['mask_ms']:.2f} ms against torch.unique {union['unique_ms']:.2f} ms ({out['row_union']['speedup']:.1f}x)",
+        ],
+    )
 
 
 if __name__ == "__main__":

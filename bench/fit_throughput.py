@@ -40,7 +40,6 @@ import argparse
 import statistics
 import time
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from _common import KITCHEN, emit, require
@@ -65,7 +64,9 @@ def build(seed: int = 0):
         steps += 1
     g = torch.Generator().manual_seed(seed)
     grid = PlenoxelGrid.from_occupancy(occ)
-    grid = grid.with_data(torch.rand(grid.num_voxels, generator=g) * 40, torch.randn(grid.num_voxels, 27, generator=g) * 0.3)
+    grid = grid.with_data(
+        torch.rand(grid.num_voxels, generator=g) * 40, torch.randn(grid.num_voxels, 27, generator=g) * 0.3
+    )
     views = ViewSet.from_scene(scene, list(range(0, 100, 2)), (320, 240))
     rays, target = RaySampler(views).sample(4096, g, torch.zeros(4096, 3))
     return grid, to_grid_space(rays, grid.world_to_grid, 128), target
@@ -206,17 +207,26 @@ def main() -> None:
         "torch_path_samples_per_s": samples / t_torch,
         "baseline_samples_per_s": samples / t_naive,
         "one_batch_baseline_ratio": t_naive_1 / t_kernel,
-        "step_ms": {"kernel": t_kernel * 1e3, "torch": t_torch * 1e3, "naive": t_naive * 1e3, "naive_one_batch": t_naive_1 * 1e3},
+        "step_ms": {
+            "kernel": t_kernel * 1e3,
+            "torch": t_torch * 1e3,
+            "naive": t_naive * 1e3,
+            "naive_one_batch": t_naive_1 * 1e3,
+        },
     }
-    emit(out, args.json, [
-        f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every implementation",
-        f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells ({occupied / samples * 100:.0f}%), {cells} cell visits",
-        f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['samples_per_s'] / 1e6:6.2f} M box samples/s  {out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s  {out['rays_per_s'] / 1e3:6.1f} k rays/s",
-        f"  ours (PyTorch path): {t_torch * 1e3:7.1f} ms/step  {out['torch_path_samples_per_s'] / 1e6:6.2f} M box samples/s",
-        f"  naive dense grid_sample + autograd, {threads} batches: {t_naive * 1e3:7.1f} ms/step  {out['baseline_samples_per_s'] / 1e6:6.2f} M box samples/s (one batch: {t_naive_1 * 1e3:.1f} ms)",
-        f"  ratio naive / kernel: {out['ratio']:.1f}x   naive / PyTorch path: {out['torch_path_ratio']:.1f}x   (against the one-batch naive: {out['one_batch_baseline_ratio']:.1f}x)",
-        f"  kernel memory traffic {traffic / 1e9:.1f} GB/s modelled ({CELL_BYTES} B per cell visit) against {bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['bandwidth_fraction']:.2f} of it",
-    ])
+    emit(
+        out,
+        args.json,
+        [
+            f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every implementation",
+            f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells ({occupied / samples * 100:.0f}%), {cells} cell visits",
+            f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['samples_per_s'] / 1e6:6.2f} M box samples/s  {out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s  {out['rays_per_s'] / 1e3:6.1f} k rays/s",
+            f"  ours (PyTorch path): {t_torch * 1e3:7.1f} ms/step  {out['torch_path_samples_per_s'] / 1e6:6.2f} M box samples/s",
+            f"  naive dense grid_sample + autograd, {threads} batches: {t_naive * 1e3:7.1f} ms/step  {out['baseline_samples_per_s'] / 1e6:6.2f} M box samples/s (one batch: {t_naive_1 * 1e3:.1f} ms)",
+            f"  ratio naive / kernel: {out['ratio']:.1f}x   naive / PyTorch path: {out['torch_path_ratio']:.1f}x   (against the one-batch naive: {out['one_batch_baseline_ratio']:.1f}x)",
+            f"  kernel memory traffic {traffic / 1e9:.1f} GB/s modelled ({CELL_BYTES} B per cell visit) against {bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['bandwidth_fraction']:.2f} of it",
+        ],
+    )
 
 
 if __name__ == "__main__":

@@ -55,7 +55,9 @@ def prepare_room(work: Path, seed: int) -> tuple[Path, float]:
     fit_dir = work / "fit" / f"room{seed}"
     if (fit_dir / "labels.npz").exists():
         return fit_dir, json.loads((fit_dir / "metrics.json").read_text())["psnr_mean"]
-    scan = generate_room(work / "scan" / f"room{seed}", RoomConfig(seed=seed, furniture=6), frames=FRAMES, width=WIDTH, height=HEIGHT)
+    scan = generate_room(
+        work / "scan" / f"room{seed}", RoomConfig(seed=seed, furniture=6), frames=FRAMES, width=WIDTH, height=HEIGHT
+    )
     scene = open_scene(scan)
     init_cfg = InitConfig(image_size=None, grid_resolution=RESOLUTION)
     init = run_init(scene, init_cfg, show_progress=False)
@@ -84,7 +86,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-rooms", type=int, default=10)
     ap.add_argument("--test-rooms", type=int, default=2)
-    ap.add_argument("--iterations", type=int, default=600, help="600 fits the 30-minute goal since the C++ sparse-conv kernel (measured: 282 s of rooms + 575 s and 617 s of training)")
+    ap.add_argument(
+        "--iterations",
+        type=int,
+        default=600,
+        help="600 fits the 30-minute goal since the C++ sparse-conv kernel (measured: 282 s of rooms + 575 s and 617 s of training)",
+    )
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=0.02, help="0.1 x batch / 8: the paper's 0.1 is for batch 8")
     ap.add_argument("--features", nargs="+", default=["none", "SH+D"])
@@ -99,27 +106,48 @@ def main() -> None:
         psnr = {}
         for seed in train_seeds + test_seeds:
             _, psnr[seed] = prepare_room(work, seed)
-            print(f"[{time.perf_counter() - t0:6.0f} s] room {seed} ready, held-out PSNR {psnr[seed]:.1f} dB", flush=True)
+            print(
+                f"[{time.perf_counter() - t0:6.0f} s] room {seed} ready, held-out PSNR {psnr[seed]:.1f} dB", flush=True
+            )
         prep_seconds = time.perf_counter() - t0
         train = [scene_from_fit(work / "fit" / f"room{s}") for s in train_seeds]
         test = [scene_from_fit(work / "fit" / f"room{s}") for s in test_seeds]
         result = {
-            "train_rooms": len(train), "test_rooms": len(test), "iterations": args.iterations, "batch_size": args.batch_size,
-            "train_voxels": int(sum(len(s) for s in train)), "test_voxels": int(sum(len(s) for s in test)),
-            "fit_psnr_mean": float(np.mean(list(psnr.values()))), "prepare_seconds": prep_seconds, **baselines(train, test), "modes": {},
+            "train_rooms": len(train),
+            "test_rooms": len(test),
+            "iterations": args.iterations,
+            "batch_size": args.batch_size,
+            "train_voxels": int(sum(len(s) for s in train)),
+            "test_voxels": int(sum(len(s) for s in test)),
+            "fit_psnr_mean": float(np.mean(list(psnr.values()))),
+            "prepare_seconds": prep_seconds,
+            **baselines(train, test),
+            "modes": {},
         }
         for mode in args.features:
             t = time.perf_counter()
-            cfg = TrainConfig(model="Res16UNet14A", features=mode, iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, checkpoint_every=10**9)
+            cfg = TrainConfig(
+                model="Res16UNet14A",
+                features=mode,
+                iterations=args.iterations,
+                batch_size=args.batch_size,
+                lr=args.lr,
+                checkpoint_every=10**9,
+            )
             run = work / "runs" / mode
             trainer = train_run(run, cfg, train, resume=(run / "checkpoint.pt").exists(), show_progress=False)
             held_out = evaluate(trainer.model.eval(), cfg, test)
             result["modes"][mode] = {
-                "heldout_miou": held_out["miou"], "heldout_macc": held_out["macc"], "heldout_overall_acc": held_out["overall_acc"],
+                "heldout_miou": held_out["miou"],
+                "heldout_macc": held_out["macc"],
+                "heldout_overall_acc": held_out["overall_acc"],
                 "per_class_iou": {n: held_out["per_class"][n]["iou"] for n in held_out["classes_present"]},
-                "train_seconds": trainer.seconds, "seconds": time.perf_counter() - t,
+                "train_seconds": trainer.seconds,
+                "seconds": time.perf_counter() - t,
             }
-            print(f"[{time.perf_counter() - t0:6.0f} s] {mode}: held-out mIoU {held_out['miou'] * 100:.1f}%", flush=True)
+            print(
+                f"[{time.perf_counter() - t0:6.0f} s] {mode}: held-out mIoU {held_out['miou'] * 100:.1f}%", flush=True
+            )
         result["seconds"] = time.perf_counter() - t0
     lines = [
         f"segmentation on generated rooms: {result['train_rooms']} train / {result['test_rooms']} held-out rooms, "

@@ -149,7 +149,9 @@ def run_ours(P, repeats, unet_repeats):
     # Our weight is (27, in, out) over offsets in x-major order: to conv3d's (out, in, 3, 3, 3).
     w = conv.weight.detach().view(3, 3, 3, 32, 32).permute(4, 3, 0, 1, 2)
     order = _rows_of(got.C[:, 1:].numpy(), C)
-    res[f"max_error_{torch.get_num_threads()}_threads"] = float((got.feats.double()[order] - dense_reference(C, cf, w)).abs().max())
+    res[f"max_error_{torch.get_num_threads()}_threads"] = float(
+        (got.feats.double()[order] - dense_reference(C, cf, w)).abs().max()
+    )
     return res, base
 
 
@@ -214,8 +216,8 @@ def run_spconv(P, repeats, unet_repeats):
 
 
 def run_open3d(P, repeats, unet_repeats):
-    import torch
     import open3d.ml.torch as ml3d
+    import torch
 
     pos = torch.from_numpy(P).float() + 0.5
     feats = torch.randn(len(P), 32)
@@ -258,7 +260,9 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--unet-repeats", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=os.cpu_count(), help="threads for ours and Open3D-ML (spconv is timed on 1)")
+    ap.add_argument(
+        "--threads", type=int, default=os.cpu_count(), help="threads for ours and Open3D-ML (spconv is timed on 1)"
+    )
     ap.add_argument("--engine", choices=ENGINES, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.engine:
@@ -266,7 +270,18 @@ def main() -> None:
         return
     results = {}
     for e in ENGINES:
-        cmd = [sys.executable, __file__, "--engine", e, "--repeats", str(args.repeats), "--unet-repeats", str(args.unet_repeats), "--threads", str(args.threads)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--engine",
+            e,
+            "--repeats",
+            str(args.repeats),
+            "--unet-repeats",
+            str(args.unet_repeats),
+            "--threads",
+            str(args.threads),
+        ]
         env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), **CHILD_ENV.get(e, {})}
         out = subprocess.run(cmd, capture_output=True, text=True, env=env)
         lines = [l for l in out.stdout.splitlines() if l.startswith("{")]
@@ -281,7 +296,9 @@ def main() -> None:
     if args.json:
         print(json.dumps(results, indent=1))
         return
-    print(f"{ours.get('voxels', '?')} voxels, 3x3x3 submanifold conv 32->32 (kernel map cached), Res16UNet34C fwd+bwd; median of {args.repeats} ({args.unet_repeats} for the UNet)")
+    print(
+        f"{ours.get('voxels', '?')} voxels, 3x3x3 submanifold conv 32->32 (kernel map cached), Res16UNet34C fwd+bwd; median of {args.repeats} ({args.unet_repeats} for the UNet)"
+    )
     print(f"{'engine':10} {'threads':>7} {'fwd ms':>9} {'fwd+bwd ms':>11} {'UNet34C ms':>11} {'peak MB':>8}")
     for e in ENGINES:
         r = results[e]
@@ -289,14 +306,20 @@ def main() -> None:
             print(f"{e:10} unavailable: {r['error'][:120]}")
             continue
         fmt = lambda v: f"{v:.1f}" if v is not None else "n/a"
-        print(f"{e:10} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}")
+        print(
+            f"{e:10} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}"
+        )
     for k, v in ratios.items():
         print(f"  {k}: {v:.2f}x")
     for e in ENGINES:
         errs = {k: v for k, v in results[e].items() if k.startswith("max_error")}
         if errs:
             ref = results[e].get("reference_max_abs")
-            print(f"  {e} against a dense float64 conv3d (96^3 corner): " + ", ".join(f"{k[10:].replace('_', ' ')} {v:.2e}" for k, v in errs.items()) + (f" (values up to {ref:.2f})" if ref else ""))
+            print(
+                f"  {e} against a dense float64 conv3d (96^3 corner): "
+                + ", ".join(f"{k[10:].replace('_', ' ')} {v:.2e}" for k, v in errs.items())
+                + (f" (values up to {ref:.2f})" if ref else "")
+            )
 
 
 if __name__ == "__main__":

@@ -4,12 +4,12 @@ and exit codes. Library code raises; only these wrappers print and exit."""
 from __future__ import annotations
 
 import sys
-from typing import Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
 
 from .errors import PerfceptionError
 
 
-def run_app(main: Callable[[Optional[Sequence[str]]], Optional[int]], argv: Optional[Sequence[str]] = None) -> None:
+def run_app(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> None:
     """Run ``main(argv)`` and exit with its status; a :class:`PerfceptionError`
     becomes a one-line ``error: ...`` on stderr and its own exit code."""
     try:
@@ -23,7 +23,7 @@ def run_app(main: Callable[[Optional[Sequence[str]]], Optional[int]], argv: Opti
     sys.exit(int(rc or 0))
 
 
-def parse_size(text: Optional[str], option: str = "--image-size", allow_native: bool = True):
+def parse_size(text: str | None, option: str = "--image-size", allow_native: bool = True):
     """``"320x240"`` -> (320, 240); ``"native"`` -> None (when allowed)."""
     from .errors import InputError
 
@@ -32,13 +32,17 @@ def parse_size(text: Optional[str], option: str = "--image-size", allow_native: 
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise InputError(None, f"{option} {text!r} is not WIDTHxHEIGHT", "write it like 320x240" + (", or 'native'" if allow_native else "")) from None
+        raise InputError(
+            None,
+            f"{option} {text!r} is not WIDTHxHEIGHT",
+            "write it like 320x240" + (", or 'native'" if allow_native else ""),
+        ) from None
     if w <= 0 or h <= 0:
         raise InputError(None, f"{option} {text!r} must be positive", "write it like 320x240")
     return (w, h)
 
 
-def parse_intrinsics(text: Optional[str], option: str = "--color-intrinsics"):
+def parse_intrinsics(text: str | None, option: str = "--color-intrinsics"):
     """``"525,525,320,240"`` -> (fx, fy, cx, cy) in pixels, or None."""
     from .errors import InputError
 

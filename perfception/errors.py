@@ -10,9 +10,8 @@ build many scenes can sort failures without parsing text.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Union
 
-PathLike = Union[str, Path]
+PathLike = str | Path
 
 #: Exit status for bad input (unreadable, inconsistent or wrongly scaled data).
 EXIT_INPUT = 2
@@ -36,7 +35,7 @@ class InputError(PerfceptionError, ValueError):
 
     exit_code = EXIT_INPUT
 
-    def __init__(self, path: Optional[PathLike], problem: str, fix: str = ""):
+    def __init__(self, path: PathLike | None, problem: str, fix: str = ""):
         self.path = Path(path) if path is not None else None
         self.problem = problem
         self.fix = fix
@@ -53,7 +52,7 @@ class DefectiveSceneError(PerfceptionError):
 
     exit_code = EXIT_DEFECTIVE
 
-    def __init__(self, path: Optional[PathLike], reason: str):
+    def __init__(self, path: PathLike | None, reason: str):
         self.path = Path(path) if path is not None else None
         self.reason = reason
         where = f"{self.path}: " if self.path is not None else ""

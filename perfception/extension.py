@@ -15,7 +15,7 @@ import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 FLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math"]
 
@@ -31,7 +31,7 @@ class CppKernel:
     what: str
     headers: tuple = ()
     _module: Any = field(default=None, init=False, repr=False)
-    _failed: Optional[str] = field(default=None, init=False, repr=False)
+    _failed: str | None = field(default=None, init=False, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
 
     def load(self, verbose: bool = False):
@@ -47,7 +47,13 @@ class CppKernel:
             try:
                 from torch.utils.cpp_extension import load
 
-                self._module = load(name=self.name, sources=[str(self.source)], extra_cflags=FLAGS + self._header_flag(), extra_ldflags=["-fopenmp"], verbose=verbose)
+                self._module = load(
+                    name=self.name,
+                    sources=[str(self.source)],
+                    extra_cflags=FLAGS + self._header_flag(),
+                    extra_ldflags=["-fopenmp"],
+                    verbose=verbose,
+                )
             except Exception as e:  # a missing compiler, headers or ninja
                 msg = str(e).strip()
                 self._failed = f"{type(e).__name__}: {msg.splitlines()[-1] if msg else ''}"

@@ -10,9 +10,10 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -21,11 +22,24 @@ def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
-def write_text_atomic(path, text: str) -> None:
+@contextmanager
+def atomic_path(path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; when the block succeeds it is
+    renamed onto ``path``, on an exception it is removed (``path`` untouched).
+    For writers that take a file name (``torch.save``, ``gzip.open``, ...)."""
     path = Path(path)
     tmp = _tmp_name(path)
-    tmp.write_text(text)
-    tmp.replace(path)
+    try:
+        yield tmp
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text_atomic(path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def write_json_atomic(path, data: Any) -> None:
@@ -46,11 +60,8 @@ def _json_default(o):
 
 def savez_atomic(path, compressed: bool = True, **arrays) -> None:
     """``np.savez(_compressed)`` to a temporary file, then rename."""
-    path = Path(path)
-    tmp = _tmp_name(path).with_suffix(".npz")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         (np.savez_compressed if compressed else np.savez)(f, **arrays)
-    tmp.replace(path)
 
 
 @contextmanager

@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Iterable, Iterator, Optional, TypeVar
+from collections.abc import Iterable, Iterator
+from typing import TypeVar
 
 T = TypeVar("T")
 
 
 class Progress:
-    def __init__(self, total: int, desc: str = "", stream=None, log_every: float = 10.0, enabled: bool = True, initial: int = 0):
+    def __init__(
+        self, total: int, desc: str = "", stream=None, log_every: float = 10.0, enabled: bool = True, initial: int = 0
+    ):
         self.total = max(1, int(total))
         self.desc = desc
         self.stream = stream or sys.stderr
@@ -26,7 +29,7 @@ class Progress:
         self.postfix = ""
         self._last_logged = -1.0
 
-    def update(self, n: int = 1, postfix: Optional[str] = None) -> None:
+    def update(self, n: int = 1, postfix: str | None = None) -> None:
         self.n += n
         if postfix is not None:
             self.postfix = postfix
@@ -53,7 +56,7 @@ class Progress:
         self._draw(final=True)
 
 
-def progress(items: Iterable[T], total: Optional[int] = None, desc: str = "", enabled: bool = True) -> Iterator[T]:
+def progress(items: Iterable[T], total: int | None = None, desc: str = "", enabled: bool = True) -> Iterator[T]:
     items = list(items) if total is None and not hasattr(items, "__len__") else items
     bar = Progress(total if total is not None else len(items), desc, enabled=enabled)  # type: ignore[arg-type]
     for x in items:

@@ -16,11 +16,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(os.environ.get("PERFCEPTION_SHARED_DATA", REPO.parent / "shared" / "data"))
-KITCHEN = SHARED_DATA / "7scenes-kitchen-tsdfpy" / "data"
-LEGO = SHARED_DATA / "nerf-synthetic-lego" / "lego"
-LABELFUSION = REPO / "samples" / "labelfusion"
+from perfception.shared_data import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
 
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason=f"the 7-Scenes kitchen sample is not at {KITCHEN}")
 needs_lego = pytest.mark.skipif(not LEGO.is_dir(), reason=f"the lego sample is not at {LEGO}")
@@ -30,7 +26,10 @@ def run_app(script: str, *args, check: bool = False, timeout: float = 600) -> su
     """Run ``apps/<script>`` in a fresh interpreter, as a user would."""
     proc = subprocess.run(
         [sys.executable, str(REPO / "apps" / script), *map(str, args)],
-        capture_output=True, text=True, timeout=timeout, cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
     )
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
@@ -52,7 +51,13 @@ def room_scene(tmp_path_factory) -> Path:
     """A small generated room in the ScanNet export layout (24 frames, 96x72)."""
     from perfception.geometry.synthetic import RoomConfig, generate_room
 
-    return generate_room(tmp_path_factory.mktemp("room") / "scene", RoomConfig(seed=3, furniture=5, spacing=0.05), frames=24, width=96, height=72)
+    return generate_room(
+        tmp_path_factory.mktemp("room") / "scene",
+        RoomConfig(seed=3, furniture=5, spacing=0.05),
+        frames=24,
+        width=96,
+        height=72,
+    )
 
 
 @pytest.fixture(scope="session")
@@ -60,4 +65,6 @@ def object_scene(tmp_path_factory) -> Path:
     """A small generated object-centric scene in the NeRF layout (20 views, 64x64)."""
     from perfception.geometry.synthetic import ObjectConfig, generate_object
 
-    return generate_object(tmp_path_factory.mktemp("object") / "scene", ObjectConfig(seed=1), views=20, width=64, height=64)
+    return generate_object(
+        tmp_path_factory.mktemp("object") / "scene", ObjectConfig(seed=1), views=20, width=64, height=64
+    )

@@ -12,11 +12,13 @@ import torch.nn.functional as F
 from perfception.learn.models import res16unet
 from perfception.learn.sparse import SparseConv3d, SparseTensor
 from perfception.radiance.backend import TrainStep, render
-from perfception.radiance.render_reference import reference_loss, render_rays_reference
 from perfception.radiance.rays import GridRays
+from perfception.radiance.render_reference import reference_loss, render_rays_reference
 from tests.radiance.helpers import as_double, random_grid, random_rays
 
-pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: the PyTorch paths are tested on CPU")
+pytestmark = pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="no CUDA device here: the PyTorch paths are tested on CPU"
+)
 CUDA = torch.device("cuda")
 
 

@@ -7,13 +7,12 @@ import shutil
 import pytest
 import torch
 
-from perfception.radiance import kernel as plenoxel_kernel
-
 from perfception.extension import CppKernel
 from perfception.learn.sparse import conv as conv_module
 from perfception.learn.sparse.conv import conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
 from perfception.learn.sparse.manager import CoordinateManager
+from perfception.radiance import kernel as plenoxel_kernel
 
 
 @pytest.mark.parametrize("kernel", [plenoxel_kernel._KERNEL, conv_module._KERNEL], ids=["plenoxel", "sparse_conv"])

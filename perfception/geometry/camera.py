@@ -16,7 +16,6 @@ Conventions (the whole package uses these; readers convert into them once):
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Optional
 
 import numpy as np
 
@@ -103,7 +102,7 @@ class Camera:
     cx: float
     cy: float
     c2w: np.ndarray = field(default_factory=lambda: np.eye(4))
-    distortion: Optional[Distortion] = None
+    distortion: Distortion | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "c2w", _as_pose(self.c2w))
@@ -125,7 +124,7 @@ class Camera:
         """(width, height) in pixels."""
         return self.width, self.height
 
-    def scaled(self, width: int, height: int) -> "Camera":
+    def scaled(self, width: int, height: int) -> Camera:
         """The same camera for the image resized to ``width`` x ``height``.
 
         A resize maps the continuous pixel coordinate u to (u + 0.5) * s - 0.5
@@ -167,7 +166,7 @@ class Camera:
         z = self.c2w[:3, 2]
         return z / np.linalg.norm(z)
 
-    def with_pose(self, c2w: np.ndarray) -> "Camera":
+    def with_pose(self, c2w: np.ndarray) -> Camera:
         return replace(self, c2w=c2w)
 
     # -- pixels <-> rays --------------------------------------------------------
@@ -182,7 +181,7 @@ class Camera:
         xy = np.stack([(pix[:, 0] - self.cx) / self.fx, (pix[:, 1] - self.cy) / self.fy], axis=1)
         return xy if self.distortion is None else self.distortion.undistort(xy)
 
-    def rays(self, pixels: Optional[np.ndarray] = None) -> Rays:
+    def rays(self, pixels: np.ndarray | None = None) -> Rays:
         """World-space rays through pixel centres.
 
         Args:
@@ -255,7 +254,7 @@ class Camera:
         return out
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Camera":
+    def from_dict(cls, d: dict) -> Camera:
         """Inverse of :meth:`describe`."""
         dist = Distortion(*d["distortion"]) if d.get("distortion") is not None else None
         return cls(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], np.array(d["c2w"]), dist)

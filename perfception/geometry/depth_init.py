@@ -26,7 +26,6 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
@@ -38,7 +37,7 @@ from .normalization import Normalization
 from .occupancy import OccupancyGrid
 from .pointcloud import PointCloud, unproject_frame, write_point_cloud
 from .readers.common import EmptyDepthError
-from .scene import SKIP_BAD_POSE, Scene
+from .scene import SKIP_BAD_POSE, Scene, evenly_spaced
 from .tsdf import SurfaceAgreement, TsdfConfig, TsdfIntegrator, compare_points
 from .voxels import connected_components, voxel_downsample
 
@@ -71,7 +70,7 @@ class InitConfig:
     max_frames: int = 1500
     blur_threshold: float = 10.0
     min_frames: int = 10
-    image_size: Optional[tuple] = (640, 480)
+    image_size: tuple | None = (640, 480)
     max_depth: float = 6.0
     min_depth: float = 0.0
     points_per_frame: int = 5000
@@ -94,16 +93,9 @@ class InitResult:
 
     kept: PointCloud
     removed: PointCloud
-    grid: Optional[OccupancyGrid]
+    grid: OccupancyGrid | None
     summary: dict
     warnings: list = field(default_factory=list)
-
-
-def select_frames(n: int, max_frames: int) -> np.ndarray:
-    """Indices of at most ``max_frames`` of ``n`` frames, evenly spread, in order."""
-    if n <= max_frames:
-        return np.arange(n)
-    return np.unique(np.round(np.linspace(0, n - 1, max_frames)).astype(np.int64))
 
 
 def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: bool = True) -> InitResult:
@@ -117,7 +109,7 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
     if not scene.has_depth:
         raise InputError(scene.root, "the scene has no depth maps", "init from depth needs an RGB-D capture")
     rng = np.random.default_rng(config.seed)
-    chosen = select_frames(len(scene), config.max_frames)
+    chosen = np.asarray(evenly_spaced(len(scene), config.max_frames), dtype=np.int64)
     summary = {
         "scene": str(scene.root),
         "format": scene.format,
@@ -129,10 +121,14 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
         "frames_no_depth": 0,
         "frames_used": 0,
     }
-    tsdf = TsdfIntegrator(TsdfConfig(**{**asdict(config.tsdf), "max_depth": config.max_depth})) if config.tsdf_check else None
+    tsdf = (
+        TsdfIntegrator(TsdfConfig(**{**asdict(config.tsdf), "max_depth": config.max_depth}))
+        if config.tsdf_check
+        else None
+    )
     clouds, blur_scores, first_empty = [], [], None
     bar = Progress(len(chosen), "init: frames", enabled=show_progress)
-    for i, frame in scene.iter_frames(chosen, workers=config.io_workers):
+    for _, frame in scene.iter_frames(chosen, workers=config.io_workers):
         if isinstance(frame, EmptyDepthError):
             summary["frames_no_depth"] += 1
             first_empty = first_empty or frame
@@ -157,7 +153,11 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
     if blur_scores:
         summary["blur_score_median"] = float(np.median(blur_scores))
     if summary["frames_used"] == 0 and summary["frames_no_depth"] == len(chosen):
-        raise InputError(first_empty.path if first_empty else scene.root, "no selected frame has valid depth (all depth maps are zero)", "check the depth export of this scene")
+        raise InputError(
+            first_empty.path if first_empty else scene.root,
+            "no selected frame has valid depth (all depth maps are zero)",
+            "check the depth export of this scene",
+        )
     if summary["frames_used"] < config.min_frames:
         summary["seconds"] = time.perf_counter() - t0
         reason = (
@@ -172,7 +172,11 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
 
     raw = PointCloud.concatenate(clouds)
     if len(raw) == 0:
-        raise InputError(scene.root, f"no depth within {config.min_depth}-{config.max_depth} m in any used frame", "check --max-depth/--min-depth and the depth unit")
+        raise InputError(
+            scene.root,
+            f"no depth within {config.min_depth}-{config.max_depth} m in any used frame",
+            "check --max-depth/--min-depth and the depth unit",
+        )
     outliers = remove_outliers(raw, config)
     kept_raw = raw.positions[outliers.raw_kept]
     norm, grid = occupancy_from_points(kept_raw, config)
@@ -244,7 +248,9 @@ def occupancy_from_points(points: np.ndarray, config: InitConfig) -> tuple[Norma
     and the dilated occupancy grid of the voxels they fall in (raw points
     rather than voxel means: denser)."""
     norm = Normalization.fit(points, config.margin)
-    return norm, OccupancyGrid.from_points(points, norm, config.grid_resolution, config.voxel_size).dilated(config.dilate)
+    return norm, OccupancyGrid.from_points(points, norm, config.grid_resolution, config.voxel_size).dilated(
+        config.dilate
+    )
 
 
 def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -261,7 +267,7 @@ def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
     return np.isin(key(rows), key(table))
 
 
-def config_to_json(config: InitConfig, scene: Optional[Scene] = None) -> dict:
+def config_to_json(config: InitConfig, scene: Scene | None = None) -> dict:
     d = asdict(config)
     if scene is not None:
         d["scene"] = str(scene.root)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -16,11 +15,11 @@ from .camera import Camera
 class FrameFiles:
     """The source files of a frame (None where the format has none)."""
 
-    color: Optional[Path] = None
-    depth: Optional[Path] = None
-    pose: Optional[Path] = None
-    mask: Optional[Path] = None
-    labels: Optional[Path] = None
+    color: Path | None = None
+    depth: Path | None = None
+    pose: Path | None = None
+    mask: Path | None = None
+    labels: Path | None = None
 
     def describe(self) -> dict:
         return {k: (str(v) if v is not None else None) for k, v in self.__dict__.items()}
@@ -48,18 +47,18 @@ class Frame:
     name: str
     camera: Camera
     color: np.ndarray
-    depth: Optional[np.ndarray] = None
-    mask: Optional[np.ndarray] = None
-    labels: Optional[np.ndarray] = None
+    depth: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    labels: np.ndarray | None = None
     files: FrameFiles = field(default_factory=FrameFiles)
-    alpha: Optional[np.ndarray] = None
+    alpha: np.ndarray | None = None
 
     @property
     def size(self) -> tuple[int, int]:
         """(width, height)."""
         return self.camera.width, self.camera.height
 
-    def resized(self, width: int, height: int) -> "Frame":
+    def resized(self, width: int, height: int) -> Frame:
         """The frame at another resolution, intrinsics scaled to match.
 
         Colour uses area averaging when shrinking (linear when growing); depth,
@@ -75,7 +74,9 @@ class Frame:
             if a is None:
                 return None
             dt = a.dtype
-            out = cv2.resize(a.astype(np.float32) if dt == bool else a, (width, height), interpolation=cv2.INTER_NEAREST)
+            out = cv2.resize(
+                a.astype(np.float32) if dt == np.bool_ else a, (width, height), interpolation=cv2.INTER_NEAREST
+            )
             return out.astype(dt)
 
         return replace(

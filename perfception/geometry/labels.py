@@ -13,9 +13,9 @@ labelled point (Open3D's KD-tree search) if that point is within
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -39,10 +39,10 @@ class LabelledCloud:
 
     points: np.ndarray
     labels: np.ndarray
-    colors: Optional[np.ndarray]
+    colors: np.ndarray | None
     label_space: str
-    class_names: Optional[tuple]
-    path: Optional[Path] = None
+    class_names: tuple | None
+    path: Path | None = None
 
 
 def read_labelled_cloud(path) -> LabelledCloud:
@@ -51,7 +51,11 @@ def read_labelled_cloud(path) -> LabelledCloud:
     if path.suffix.lower() == ".ply":
         d = read_ply(path)
         if d.labels is None:
-            raise InputError(path, "the PLY has no per-vertex 'label' property", "pass a ScanNet *_vh_clean_2.labels.ply or a cloud with labels")
+            raise InputError(
+                path,
+                "the PLY has no per-vertex 'label' property",
+                "pass a ScanNet *_vh_clean_2.labels.ply or a cloud with labels",
+            )
         return LabelledCloud(d.points, d.labels.astype(np.int64), d.colors, NYU40, None, path)
     if path.suffix.lower() == ".npz":
         if not path.is_file():
@@ -60,22 +64,36 @@ def read_labelled_cloud(path) -> LabelledCloud:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
         except Exception as e:
-            raise InputError(path, f"cannot be read as .npz ({type(e).__name__})", "write it with numpy.savez") from None
+            raise InputError(
+                path, f"cannot be read as .npz ({type(e).__name__})", "write it with numpy.savez"
+            ) from None
         if "points" not in data or "labels" not in data:
-            raise InputError(path, "needs 'points' (N, 3) and 'labels' (N,) arrays", "save them with numpy.savez(points=..., labels=...)")
+            raise InputError(
+                path,
+                "needs 'points' (N, 3) and 'labels' (N,) arrays",
+                "save them with numpy.savez(points=..., labels=...)",
+            )
         pts = np.asarray(data["points"], dtype=np.float64)
         lab = np.asarray(data["labels"]).astype(np.int64)
         if pts.ndim != 2 or pts.shape[1] != 3 or lab.shape != (len(pts),):
-            raise InputError(path, f"points are {pts.shape} and labels {lab.shape}", "points must be (N, 3) and labels (N,)")
+            raise InputError(
+                path, f"points are {pts.shape} and labels {lab.shape}", "points must be (N, 3) and labels (N,)"
+            )
         names = tuple(str(n) for n in data["class_names"]) if "class_names" in data else None
         colors = np.asarray(data["colors"], dtype=np.uint8) if "colors" in data else None
         space = TRAIN if names is not None else NYU40
         if names is not None:
             bad = lab[(lab != IGNORE_LABEL) & ((lab < 0) | (lab >= len(names)))]
             if len(bad):
-                raise InputError(path, f"label {int(bad[0])} is outside its class table of {len(names)} classes", "labels must index class_names (or be the ignore label 255)")
+                raise InputError(
+                    path,
+                    f"label {int(bad[0])} is outside its class table of {len(names)} classes",
+                    "labels must index class_names (or be the ignore label 255)",
+                )
         return LabelledCloud(pts, lab, colors, space, names, path)
-    raise InputError(path, "is not a .ply or .npz labelled cloud", "pass *_vh_clean_2.labels.ply or an .npz with points and labels")
+    raise InputError(
+        path, "is not a .ply or .npz labelled cloud", "pass *_vh_clean_2.labels.ply or an .npz with points and labels"
+    )
 
 
 def train_labels(cloud: LabelledCloud, class_names: Sequence[str] = SCANNET20_NAMES) -> np.ndarray:
@@ -86,7 +104,11 @@ def train_labels(cloud: LabelledCloud, class_names: Sequence[str] = SCANNET20_NA
     """
     if cloud.label_space == NYU40:
         if tuple(class_names) != tuple(SCANNET20_NAMES):
-            raise InputError(cloud.path, "NYU40-labelled clouds map to the ScanNet-20 classes only", "give the cloud a class table, or train on ScanNet-20")
+            raise InputError(
+                cloud.path,
+                "NYU40-labelled clouds map to the ScanNet-20 classes only",
+                "give the cloud a class table, or train on ScanNet-20",
+            )
         return nyu40_to_scannet20(cloud.labels)
     if tuple(cloud.class_names) != tuple(class_names):
         raise InputError(
@@ -107,7 +129,9 @@ class VoxelLabels:
     share_labelled: float
 
 
-def nearest_labels(centers: np.ndarray, cloud_points: np.ndarray, cloud_labels: np.ndarray, max_distance: float = 0.05) -> VoxelLabels:
+def nearest_labels(
+    centers: np.ndarray, cloud_points: np.ndarray, cloud_labels: np.ndarray, max_distance: float = 0.05
+) -> VoxelLabels:
     """Nearest labelled point per voxel centre with Open3D's KD-tree (see module)."""
     if len(centers) == 0:
         return VoxelLabels(np.zeros(0, np.int64), np.zeros(0), 0.0)
@@ -121,7 +145,7 @@ def nearest_labels(centers: np.ndarray, cloud_points: np.ndarray, cloud_labels: 
     return VoxelLabels(lab, dist, share)
 
 
-def check_overlap(centers: np.ndarray, points: np.ndarray, where: Optional[Path], scene: Optional[Path] = None) -> None:
+def check_overlap(centers: np.ndarray, points: np.ndarray, where: Path | None, scene: Path | None = None) -> None:
     """Refuse a cloud whose bounding box misses the scene's (another frame or unit)."""
     if len(points) == 0:
         raise InputError(where, "the labelled cloud has no points", "pass a non-empty cloud")
@@ -136,7 +160,7 @@ def check_overlap(centers: np.ndarray, points: np.ndarray, where: Optional[Path]
         )
 
 
-def check_coverage(labels: VoxelLabels, where: Optional[Path], min_share: float = 0.05) -> None:
+def check_coverage(labels: VoxelLabels, where: Path | None, min_share: float = 0.05) -> None:
     """Refuse a transfer that reached almost no voxel (boxes overlap, surfaces do not)."""
     share = labels.share_labelled
     if share < min_share:

@@ -23,7 +23,7 @@ class Normalization:
     radius: float
 
     @staticmethod
-    def fit(points: np.ndarray, margin: float = 0.05) -> "Normalization":
+    def fit(points: np.ndarray, margin: float = 0.05) -> Normalization:
         """The cube around a point set's bounding box, enlarged by ``margin``
         (a fraction of its half size) so that no point sits on the border."""
         lo, hi = points.min(0), points.max(0)
@@ -71,6 +71,6 @@ class Normalization:
         return np.asarray(unit) * self.radius + self.center
 
     @staticmethod
-    def from_matrix(world_to_unit: np.ndarray) -> "Normalization":
+    def from_matrix(world_to_unit: np.ndarray) -> Normalization:
         r = 1.0 / world_to_unit[0, 0]
         return Normalization(-world_to_unit[:3, 3] * r, float(r))

@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from ..errors import InputError
 from ..io import savez_atomic
@@ -35,20 +36,16 @@ FORMAT = "perfception-occupancy"
 def dilate_dense(occ: np.ndarray, steps: int) -> np.ndarray:
     """``steps`` 3x3x3 (26-neighbour) dilations of a 3D bool array.
 
-    A 3x3x3 dilation is three 1D dilations, each two shifted ORs: far faster
-    and leaner than a generic structuring element on a 256^3 grid.
+    ``steps`` box dilations are one dilation by a (2 steps + 1)^3 box:
+    ``scipy.ndimage.maximum_filter``, which runs it as three separable 1D
+    passes (voxels beyond the border count as empty).
     """
-    d = occ.astype(bool, copy=True)
-    for _ in range(steps):
-        for axis in range(3):
-            e = d.copy()
-            lo = [slice(None)] * 3
-            hi = [slice(None)] * 3
-            lo[axis], hi[axis] = slice(None, -1), slice(1, None)
-            e[tuple(hi)] |= d[tuple(lo)]
-            e[tuple(lo)] |= d[tuple(hi)]
-            d = e
-    return d
+    occ = np.asarray(occ, dtype=bool)
+    if steps <= 0:
+        return occ.copy()
+    return ndimage.maximum_filter(occ, size=2 * int(steps) + 1, mode="constant", cval=False)
+
+
 FORMAT_VERSION = 1
 
 
@@ -74,7 +71,9 @@ class OccupancyGrid:
         return len(self.indices)
 
     @staticmethod
-    def from_points(points: np.ndarray, normalization: Normalization, resolution: int, source_voxel_m: float = 0.05) -> "OccupancyGrid":
+    def from_points(
+        points: np.ndarray, normalization: Normalization, resolution: int, source_voxel_m: float = 0.05
+    ) -> OccupancyGrid:
         """The voxels that contain at least one of the world ``points``."""
         g = points @ normalization.world_to_grid(resolution)[:3, :3].T + normalization.world_to_grid(resolution)[:3, 3]
         idx = np.floor(g + 0.5).astype(np.int64)  # nearest voxel centre = containing voxel
@@ -91,7 +90,7 @@ class OccupancyGrid:
         d[i[:, 0], i[:, 1], i[:, 2]] = True
         return d
 
-    def dilated(self, steps: int) -> "OccupancyGrid":
+    def dilated(self, steps: int) -> OccupancyGrid:
         """Grow the occupied set by ``steps`` 26-neighbour (3x3x3) dilations."""
         if steps <= 0:
             return self
@@ -117,7 +116,7 @@ class OccupancyGrid:
         )
 
     @staticmethod
-    def load(path) -> "OccupancyGrid":
+    def load(path) -> OccupancyGrid:
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as z:
@@ -127,12 +126,20 @@ class OccupancyGrid:
         except (OSError, ValueError, EOFError) as e:
             raise InputError(path, f"cannot be read as an .npz file ({e})", "re-run apps/init_from_depth.py") from None
         if str(data.get("format", "")) != FORMAT:
-            raise InputError(path, "is not a perfception occupancy grid", "pass the grid.npz written by apps/init_from_depth.py")
+            raise InputError(
+                path, "is not a perfception occupancy grid", "pass the grid.npz written by apps/init_from_depth.py"
+            )
         if int(data["format_version"]) != FORMAT_VERSION:
-            raise InputError(path, f"has format version {int(data['format_version'])}, this perfception reads {FORMAT_VERSION}", "re-run apps/init_from_depth.py")
+            raise InputError(
+                path,
+                f"has format version {int(data['format_version'])}, this perfception reads {FORMAT_VERSION}",
+                "re-run apps/init_from_depth.py",
+            )
         res = int(data["resolution"])
         idx = data["indices"].astype(np.int64)
         if idx.ndim != 2 or idx.shape[1] != 3 or (len(idx) and (idx.min() < 0 or idx.max() >= res)):
-            raise InputError(path, "its voxel indices are malformed or outside the grid", "re-run apps/init_from_depth.py")
+            raise InputError(
+                path, "its voxel indices are malformed or outside the grid", "re-run apps/init_from_depth.py"
+            )
         norm = Normalization.from_matrix(data["world_to_unit"])
         return OccupancyGrid(res, idx.astype(np.int16), norm, float(data["source_voxel_m"]), int(data["dilation"]))

@@ -15,17 +15,29 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from ..errors import InputError
+from ..io import atomic_path
 
 _TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -49,9 +61,9 @@ class LabelledPoints:
     """
 
     points: np.ndarray
-    colors: Optional[np.ndarray]
-    labels: Optional[np.ndarray]
-    faces: Optional[np.ndarray]
+    colors: np.ndarray | None
+    labels: np.ndarray | None
+    faces: np.ndarray | None
     properties: dict
 
 
@@ -104,10 +116,12 @@ def read_ply(path) -> LabelledPoints:
                     row = []
                     for _, t in el.properties:
                         if isinstance(t, tuple):
-                            n = int(tokens[pos]); pos += 1
-                            row.append([float(v) for v in tokens[pos : pos + n]]); pos += n
+                            n = int(tokens[pos])
+                            row.append([float(v) for v in tokens[pos + 1 : pos + 1 + n]])
+                            pos += 1 + n
                         else:
-                            row.append(float(tokens[pos])); pos += 1
+                            row.append(float(tokens[pos]))
+                            pos += 1
                     rows.append(row)
                 data[el.name] = (el, rows)
         else:
@@ -145,7 +159,9 @@ def _read_binary_element(f, el: PlyElement, end: str, path: Path):
         dt = np.dtype([(n, end + t) for n, t in el.properties])
         buf = f.read(dt.itemsize * el.count)
         if len(buf) != dt.itemsize * el.count:
-            raise InputError(path, f"the PLY file ends inside its {el.name} data (truncated)", "download or export it again")
+            raise InputError(
+                path, f"the PLY file ends inside its {el.name} data (truncated)", "download or export it again"
+            )
         return np.frombuffer(buf, dtype=dt)
     if len(el.properties) == 1:
         _, (_, ct, it) = el.properties[0]
@@ -172,10 +188,20 @@ def _read_binary_element(f, el: PlyElement, end: str, path: Path):
     return rows
 
 
-_PLY_NAMES = {np.dtype(v): k for k, v in _TYPES.items() if k in ("char", "uchar", "short", "ushort", "int", "uint", "float", "double")}
+_PLY_NAMES = {
+    np.dtype(v): k
+    for k, v in _TYPES.items()
+    if k in ("char", "uchar", "short", "ushort", "int", "uint", "float", "double")
+}
 
 
-def write_ply(path, points: np.ndarray, colors: Optional[np.ndarray] = None, properties: Optional[dict] = None, faces: Optional[np.ndarray] = None) -> None:
+def write_ply(
+    path,
+    points: np.ndarray,
+    colors: np.ndarray | None = None,
+    properties: dict | None = None,
+    faces: np.ndarray | None = None,
+) -> None:
     """Write a binary little-endian PLY point cloud or mesh, atomically.
 
     Args:
@@ -206,8 +232,7 @@ def write_ply(path, points: np.ndarray, colors: Optional[np.ndarray] = None, pro
     if faces is not None:
         header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
     header += ["end_header"]
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))
         f.write(v.tobytes())
         if faces is not None:
@@ -215,10 +240,11 @@ def write_ply(path, points: np.ndarray, colors: Optional[np.ndarray] = None, pro
             fa["n"] = 3
             fa["v"] = faces
             f.write(fa.tobytes())
-    tmp.replace(path)
 
 
-def write_labelled_ply(path, points: np.ndarray, colors: np.ndarray, labels: np.ndarray, faces: Optional[np.ndarray] = None) -> None:
+def write_labelled_ply(
+    path, points: np.ndarray, colors: np.ndarray, labels: np.ndarray, faces: np.ndarray | None = None
+) -> None:
     """Write ScanNet's ``labels.ply`` layout: ``x y z red green blue alpha``
     and a ``ushort label`` per vertex, then the faces."""
     lab = np.asarray(labels)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import open3d as o3d
@@ -23,16 +23,16 @@ class PointCloud:
         return len(self.positions)
 
     @staticmethod
-    def empty() -> "PointCloud":
+    def empty() -> PointCloud:
         return PointCloud(np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
 
     @staticmethod
-    def concatenate(clouds: Sequence["PointCloud"]) -> "PointCloud":
+    def concatenate(clouds: Sequence[PointCloud]) -> PointCloud:
         if not clouds:
             return PointCloud.empty()
         return PointCloud(np.concatenate([c.positions for c in clouds]), np.concatenate([c.colors for c in clouds]))
 
-    def select(self, mask_or_index) -> "PointCloud":
+    def select(self, mask_or_index) -> PointCloud:
         return PointCloud(self.positions[mask_or_index], self.colors[mask_or_index])
 
     def to_open3d(self) -> o3d.geometry.PointCloud:
@@ -41,7 +41,9 @@ class PointCloud:
         return pc
 
 
-def unproject_frame(frame: Frame, max_depth: float, budget: int, rng: np.random.Generator, min_depth: float = 0.0) -> PointCloud:
+def unproject_frame(
+    frame: Frame, max_depth: float, budget: int, rng: np.random.Generator, min_depth: float = 0.0
+) -> PointCloud:
     """World points of a frame's valid depth, at most ``budget`` of them.
 
     Depth outside ``(min_depth, max_depth]`` metres is ignored. Open3D
@@ -61,12 +63,24 @@ def unproject_frame(frame: Frame, max_depth: float, budget: int, rng: np.random.
     stride = max(1, int(np.sqrt(valid / (1.3 * budget)))) if budget > 0 else 1
     cam = frame.camera
     if cam.distortion is None:
-        rgbd = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(frame.color))), o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth))))
+        rgbd = o3d.t.geometry.RGBDImage(
+            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(frame.color))),
+            o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth))),
+        )
         pcd = o3d.t.geometry.PointCloud.create_from_rgbd_image(
-            rgbd, o3d.core.Tensor(cam.K), o3d.core.Tensor(cam.w2c), depth_scale=1.0, depth_max=float(max_depth), stride=stride
+            rgbd,
+            o3d.core.Tensor(cam.K),
+            o3d.core.Tensor(cam.w2c),
+            depth_scale=1.0,
+            depth_max=float(max_depth),
+            stride=stride,
         )
         pos32 = pcd.point.positions.numpy()
-        col = np.clip(np.round(pcd.point.colors.numpy() * 255.0), 0, 255).astype(np.uint8) if "colors" in pcd.point else np.zeros((len(pos32), 3), np.uint8)
+        col = (
+            np.clip(np.round(pcd.point.colors.numpy() * 255.0), 0, 255).astype(np.uint8)
+            if "colors" in pcd.point
+            else np.zeros((len(pos32), 3), np.uint8)
+        )
         # Open3D's threads emit points in a varying order; sort (by the bits of
         # x and y, unique per point in practice) so the sample below is reproducible.
         bits = pos32.view(np.uint32).astype(np.uint64)

@@ -8,9 +8,10 @@ why, and a loader that turns a record into a :class:`~.frame.Frame`. A
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +36,14 @@ class FrameRecord:
     files: FrameFiles = field(default_factory=FrameFiles)
     has_depth: bool = False
     source: Any = None
+
+
+def evenly_spaced(n: int, k: int) -> list:
+    """Indices of at most ``k`` of ``n`` frames, evenly spread, in order (all
+    of them when ``n <= k``): the frame selection of every stage."""
+    if n <= k:
+        return list(range(n))
+    return sorted(set(np.round(np.linspace(0, n - 1, k)).astype(int).tolist()))
 
 
 #: Kinds of skipped frame, for counting (``SkippedFrame.kind``).
@@ -101,7 +110,9 @@ class Scene(Sequence[Frame]):
         for i in range(len(self)):
             yield self[i]
 
-    def iter_frames(self, indices: Optional[Sequence[int]] = None, workers: int = 2, lookahead: int = 4) -> Iterator[tuple[int, Any]]:
+    def iter_frames(
+        self, indices: Sequence[int] | None = None, workers: int = 2, lookahead: int = 4
+    ) -> Iterator[tuple[int, Any]]:
         """Yield ``(index, frame_or_error)`` in order, reading ahead on threads.
 
         Image decoding releases the GIL, so ``workers`` threads overlap reading
@@ -144,7 +155,7 @@ class Scene(Sequence[Frame]):
     def has_depth(self) -> bool:
         return any(r.has_depth for r in self.records)
 
-    def subset(self, indices: Sequence[int], skipped: Optional[list[SkippedFrame]] = None) -> "Scene":
+    def subset(self, indices: Sequence[int], skipped: list[SkippedFrame] | None = None) -> Scene:
         """A scene of some of these frames (same loader; frames renumbered).
 
         ``skipped`` adds to this scene's skipped frames (for example frames a

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import asdict, dataclass, field
-from typing import Optional
 
 import numpy as np
 
@@ -31,11 +30,11 @@ class SceneSummary:
     height: int
     intrinsics: dict
     has_depth: bool
-    depth: Optional[DepthStats]
+    depth: DepthStats | None
     skipped: dict
     skipped_reasons: dict
     pose_convention: str
-    depth_units: Optional[str]
+    depth_units: str | None
     metadata: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -91,7 +90,9 @@ def format_summary(s: SceneSummary) -> str:
         f"format:      {s.format}",
         f"frames:      {s.num_frames} usable, {sum(s.skipped.values())} skipped",
         f"resolution:  {s.width}x{s.height}",
-        "intrinsics:  fx {fx:.3f}  fy {fy:.3f}  cx {cx:.3f}  cy {cy:.3f} (pixels, centre of pixel (0,0) at 0)".format(**s.intrinsics),
+        "intrinsics:  fx {fx:.3f}  fy {fy:.3f}  cx {cx:.3f}  cy {cy:.3f} (pixels, centre of pixel (0,0) at 0)".format(
+            **s.intrinsics
+        ),
     ]
     if "distortion" in s.intrinsics:
         lines.append(f"distortion:  k1 k2 p1 p2 k3 = {s.intrinsics['distortion']}")
@@ -99,7 +100,9 @@ def format_summary(s: SceneSummary) -> str:
     if s.depth is not None:
         d = s.depth
         lines.append(f"depth:       {s.depth_units}")
-        lines.append(f"             {d.valid_fraction * 100:.1f}% valid, median {d.median_m:.3f} m, range {d.min_m:.3f}-{d.max_m:.3f} m (over {d.frames_sampled} frames)")
+        lines.append(
+            f"             {d.valid_fraction * 100:.1f}% valid, median {d.median_m:.3f} m, range {d.min_m:.3f}-{d.max_m:.3f} m (over {d.frames_sampled} frames)"
+        )
     else:
         lines.append("depth:       none")
     for reason, n in s.skipped_reasons.items():

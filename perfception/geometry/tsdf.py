@@ -16,13 +16,13 @@ from .frame import Frame
 @dataclass(frozen=True)
 class TsdfConfig:
     """Attributes:
-        voxel_size: TSDF voxel edge (m).
-        trunc_voxels: truncation distance in voxels.
-        block_resolution: voxels per block edge.
-        block_count: initial hash capacity in blocks (it grows as needed;
-            allocating a large one up front costs seconds).
-        weight_threshold: minimum integration weight of extracted surface points.
-        max_depth: depth beyond this (m) is not integrated.
+    voxel_size: TSDF voxel edge (m).
+    trunc_voxels: truncation distance in voxels.
+    block_resolution: voxels per block edge.
+    block_count: initial hash capacity in blocks (it grows as needed;
+        allocating a large one up front costs seconds).
+    weight_threshold: minimum integration weight of extracted surface points.
+    max_depth: depth beyond this (m) is not integrated.
     """
 
     voxel_size: float = 0.02
@@ -91,7 +91,9 @@ class SurfaceAgreement:
     surface_points: int
 
 
-def compare_points(points: np.ndarray, surface: np.ndarray, threshold: float = 0.05, max_points: int = 200_000, seed: int = 0) -> SurfaceAgreement:
+def compare_points(
+    points: np.ndarray, surface: np.ndarray, threshold: float = 0.05, max_points: int = 200_000, seed: int = 0
+) -> SurfaceAgreement:
     """Precision, recall and Chamfer distance between two point sets
     (each subsampled to ``max_points`` for speed)."""
     rng = np.random.default_rng(seed)

@@ -10,7 +10,6 @@ early-termination threshold).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -88,28 +87,43 @@ class StepBuffers:
     dirty_rows: torch.Tensor
 
     @staticmethod
-    def zeros(n: int, dtype, threads: int) -> "StepBuffers":
+    def zeros(n: int, dtype, threads: int) -> StepBuffers:
         return StepBuffers(
-            torch.zeros(n, dtype=dtype), torch.zeros(n, 27, dtype=dtype), torch.zeros(threads, n * 28, dtype=dtype),
-            torch.zeros(threads + 1, n, dtype=torch.uint8), torch.zeros(0, dtype=torch.int64),
+            torch.zeros(n, dtype=dtype),
+            torch.zeros(n, 27, dtype=dtype),
+            torch.zeros(threads, n * 28, dtype=dtype),
+            torch.zeros(threads + 1, n, dtype=torch.uint8),
+            torch.zeros(0, dtype=torch.int64),
         )
 
     def fits(self, n: int, dtype, threads: int) -> bool:
-        return self.grad_density.shape[0] == n and self.grad_density.dtype == dtype and self.workspace.shape[0] >= threads
+        return (
+            self.grad_density.shape[0] == n and self.grad_density.dtype == dtype and self.workspace.shape[0] >= threads
+        )
 
     def for_kernel(self, mod):
         b = mod.StepBuffers()
-        b.grad_density, b.grad_sh, b.workspace, b.marks, b.dirty_rows = self.grad_density, self.grad_sh, self.workspace, self.marks, self.dirty_rows
+        b.grad_density, b.grad_sh, b.workspace, b.marks, b.dirty_rows = (
+            self.grad_density,
+            self.grad_sh,
+            self.workspace,
+            self.marks,
+            self.dirty_rows,
+        )
         return b
 
 
-def render(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384) -> RenderOutput:
+def render(
+    grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384
+) -> RenderOutput:
     """Forward rendering of grid-space rays (no gradients)."""
     which = resolve_backend(backend, grid.device)
     if which == "torch":
         return render_chunked(grid, rays, background, chunk)
     mod = load_kernel()
-    rgb, log_t, depth, counts = mod.render(*_ray_tensors(rays, background, grid.density.dtype), _grid_tensors(mod, grid), _options(mod, grid))
+    rgb, log_t, depth, counts = mod.render(
+        *_ray_tensors(rays, background, grid.density.dtype), _grid_tensors(mod, grid), _options(mod, grid)
+    )
     trans = torch.exp(log_t)
     return RenderOutput(rgb, trans, depth, log_t, int(counts[0]), int(counts[1]))
 
@@ -143,7 +157,7 @@ class TrainStep:
 
     def __init__(self, backend: str = "auto"):
         self.backend = backend
-        self._buffers: Optional[StepBuffers] = None
+        self._buffers: StepBuffers | None = None
 
     def dirty(self, rows: torch.Tensor) -> None:
         """Rows of the returned gradients written after the step (cleared next call).
@@ -154,7 +168,15 @@ class TrainStep:
         b = self._buffers
         b.dirty_rows = union_rows(b.grad_density.shape[0], b.dirty_rows, rows.cpu()).contiguous()
 
-    def __call__(self, grid: PlenoxelGrid, rays: GridRays, targets: torch.Tensor, background: torch.Tensor, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0) -> StepResult:
+    def __call__(
+        self,
+        grid: PlenoxelGrid,
+        rays: GridRays,
+        targets: torch.Tensor,
+        background: torch.Tensor,
+        lambda_sparsity: float = 0.0,
+        lambda_beta: float = 0.0,
+    ) -> StepResult:
         which = resolve_backend(self.backend, grid.device)
         if which == "torch":
             return _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta)
@@ -165,10 +187,17 @@ class TrainStep:
             self._buffers = StepBuffers.zeros(grid.num_voxels, dtype, op.threads)
         b = self._buffers
         rgb, stats, rows = mod.forward_backward(
-            *_ray_tensors(rays, background, dtype), targets.to(dtype).contiguous(), mod.Target.COLOR, _grid_tensors(mod, grid), b.for_kernel(mod), op,
+            *_ray_tensors(rays, background, dtype),
+            targets.to(dtype).contiguous(),
+            mod.Target.COLOR,
+            _grid_tensors(mod, grid),
+            b.for_kernel(mod),
+            op,
         )
         b.dirty_rows = rows
-        return StepResult(rgb, float(stats[0]) / max(1, 3 * len(rgb)), b.grad_density, b.grad_sh, rows, int(stats[1]), int(stats[2]))
+        return StepResult(
+            rgb, float(stats[0]) / max(1, 3 * len(rgb)), b.grad_density, b.grad_sh, rows, int(stats[1]), int(stats[2])
+        )
 
 
 def _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta) -> StepResult:
@@ -194,7 +223,9 @@ class KernelRender(torch.autograd.Function):
     @staticmethod
     def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background):
         mod = load_kernel()
-        rgb, _, _, _ = mod.render(*_ray_tensors(rays, background, density.dtype), _grid_tensors(mod, grid, density, sh), _options(mod, grid))
+        rgb, _, _, _ = mod.render(
+            *_ray_tensors(rays, background, density.dtype), _grid_tensors(mod, grid, density, sh), _options(mod, grid)
+        )
         ctx.save_for_backward(density, sh)
         ctx.grid, ctx.rays, ctx.background = grid, rays, background
         return rgb
@@ -206,7 +237,11 @@ class KernelRender(torch.autograd.Function):
         op = _options(mod, ctx.grid)
         b = StepBuffers.zeros(len(density), density.dtype, op.threads)
         mod.forward_backward(
-            *_ray_tensors(ctx.rays, ctx.background, density.dtype), grad_rgb.contiguous(), mod.Target.GRAD_COLOR,
-            _grid_tensors(mod, ctx.grid, density, sh), b.for_kernel(mod), op,
+            *_ray_tensors(ctx.rays, ctx.background, density.dtype),
+            grad_rgb.contiguous(),
+            mod.Target.GRAD_COLOR,
+            _grid_tensors(mod, ctx.grid, density, sh),
+            b.for_kernel(mod),
+            op,
         )
         return b.grad_density, b.grad_sh, None, None, None

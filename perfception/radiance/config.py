@@ -9,7 +9,6 @@ CO3D prunes at sigma < 20 when upsampling (paper: 1.28).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Optional
 
 from ..errors import InputError
 from .optim import LRSchedule
@@ -74,7 +73,7 @@ class FitConfig:
     lambda_beta: float = 0.0
     background: str = "black"
     eval_background: str = "black"
-    image_size: Optional[tuple] = None
+    image_size: tuple | None = None
     holdout: str = "every:10"
     max_frames: int = 1500
     checkpoint_every: int = 500
@@ -88,7 +87,7 @@ class FitConfig:
         return asdict(self)
 
     @staticmethod
-    def from_json(d: dict) -> "FitConfig":
+    def from_json(d: dict) -> FitConfig:
         d = dict(d)
         for k in ("lr_density", "lr_sh"):
             if isinstance(d.get(k), dict):
@@ -117,18 +116,41 @@ def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
 PRESETS = {
     # PeRFception ScanNet: 256^3 from the depth init, 51,200 steps, one prune at 25,600.
     "scannet": FitConfig(
-        preset="scannet", resolution=256, steps=51200, batch_size=5000, prune_steps=(25600,), prune_threshold=5.0,
-        init="grid", background="black", eval_background="black", image_size=(640, 480), holdout="evenly:20",
+        preset="scannet",
+        resolution=256,
+        steps=51200,
+        batch_size=5000,
+        prune_steps=(25600,),
+        prune_threshold=5.0,
+        init="grid",
+        background="black",
+        eval_background="black",
+        image_size=(640, 480),
+        holdout="evenly:20",
     ),
     # PeRFception CO3D: 128^3 for 25,600 steps, upsample to 256^3, 51,200 more.
     "co3d": FitConfig(
-        preset="co3d", resolution=128, steps=76800, batch_size=5000, upsample_steps=(25600,), upsample_threshold=20.0,
-        init="dense", lambda_beta=1e-5, background="random", eval_background="white", holdout="every:10",
+        preset="co3d",
+        resolution=128,
+        steps=76800,
+        batch_size=5000,
+        upsample_steps=(25600,),
+        upsample_threshold=20.0,
+        init="dense",
+        lambda_beta=1e-5,
+        background="random",
+        eval_background="white",
+        holdout="every:10",
     ),
     # Minutes on 2 CPU cores: a coarse grid and a compressed schedule.
     "quick": FitConfig(
-        preset="quick", resolution=64, steps=1500, batch_size=4096, init="auto",
-        lr_density=LRSchedule(30.0, 0.05, 1500 * 5, 300, 0.01), lr_sh=LRSchedule(1e-2, 5e-6, 1500 * 5, 0, 0.01),
+        preset="quick",
+        resolution=64,
+        steps=1500,
+        batch_size=4096,
+        init="auto",
+        lr_density=LRSchedule(30.0, 0.05, 1500 * 5, 300, 0.01),
+        lr_sh=LRSchedule(1e-2, 5e-6, 1500 * 5, 0, 0.01),
         checkpoint_every=500,
     ),
 }
@@ -151,7 +173,18 @@ def background_color(name: str, n: int, generator, device="cpu"):
 
     if name == "random":
         return torch.rand(n, 3, generator=generator).to(device)
-    values = {"white": 1.0, "black": 0.0, "gray": 0.5}
-    if name not in values:
+    return torch.full((n, 3), background_value(name), device=device)
+
+
+#: The constant backgrounds by name (grey, 0.5, also stands for ``random`` in stored scenes).
+BACKGROUND_VALUES = {"white": 1.0, "black": 0.0, "gray": 0.5}
+
+
+def background_value(name: str, random_as: float | None = None) -> float:
+    """The grey level of a named constant background; ``random`` is refused
+    unless ``random_as`` says what stands for it (a stored scene's colour)."""
+    if name == "random" and random_as is not None:
+        return random_as
+    if name not in BACKGROUND_VALUES:
         raise InputError(None, f"unknown background {name!r}", "use white, black, gray or random")
-    return torch.full((n, 3), values[name], device=device)
+    return BACKGROUND_VALUES[name]

@@ -8,9 +8,9 @@ downloaded here: it is reported only when the user points to local weights
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -19,7 +19,7 @@ from skimage.metrics import structural_similarity
 
 from ..geometry.camera import Camera
 from .backend import render
-from .config import background_color
+from .config import background_value
 from .grid import PlenoxelGrid
 from .rays import camera_rays, to_grid_space
 
@@ -35,11 +35,13 @@ class RenderedImage:
     depth: np.ndarray
 
 
-def render_camera(grid: PlenoxelGrid, camera: Camera, background: str = "black", backend: str = "auto") -> RenderedImage:
+def render_camera(
+    grid: PlenoxelGrid, camera: Camera, background: str = "black", backend: str = "auto"
+) -> RenderedImage:
     """Render one camera (OpenCV camera-to-world, world frame of the data)."""
     rays = camera_rays(camera, grid.device)
     g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
-    bg = background_color(background, len(rays), None, grid.device) if background != "random" else torch.full((len(rays), 3), 0.5)
+    bg = torch.full((len(rays), 3), background_value(background, random_as=0.5), device=grid.device)
     out = render(grid, g, bg, backend)
     h, w = camera.height, camera.width
     rgb = out.rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
@@ -49,7 +51,9 @@ def render_camera(grid: PlenoxelGrid, camera: Camera, background: str = "black",
     dirs = rays.dirs.cpu().numpy()
     cos = dirs @ camera.forward
     with np.errstate(invalid="ignore", divide="ignore"):
-        depth = np.where(alpha.ravel() > 1e-3, out.depth_t.cpu().numpy() / np.maximum(alpha.ravel(), 1e-6) * voxel_m * cos, 0.0)
+        depth = np.where(
+            alpha.ravel() > 1e-3, out.depth_t.cpu().numpy() / np.maximum(alpha.ravel(), 1e-6) * voxel_m * cos, 0.0
+        )
     return RenderedImage(rgb, alpha, depth.reshape(h, w).astype(np.float32))
 
 
@@ -85,7 +89,7 @@ def evaluate_views(
     names: Sequence[str],
     background: str = "black",
     backend: str = "auto",
-    strips_dir: Optional[Path] = None,
+    strips_dir: Path | None = None,
     lpips_fn=None,
 ) -> dict:
     """Render each camera, compare with its target (H, W, 3) float in [0, 1].

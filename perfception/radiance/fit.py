@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 import torch
 
 from ..errors import InputError
 from ..geometry.normalization import Normalization
+from ..io import atomic_path
 from ..progress import Progress
 from .backend import TrainStep, resolve_backend, union_rows
 from .config import FitConfig, background_color
@@ -81,7 +82,11 @@ class Fitter:
             self.grid = self.grid.prune(c.prune_threshold, c.prune_dilate)
             self._new_optimizers()
         if self.grid.num_voxels == 0:
-            raise InputError(None, f"every voxel was pruned at step {self.step}", "lower the prune/upsample threshold or check that the training views see the scene")
+            raise InputError(
+                None,
+                f"every voxel was pruned at step {self.step}",
+                "lower the prune/upsample threshold or check that the training views see the scene",
+            )
 
     # -- one step --------------------------------------------------------------
     def advance(self) -> StepLog:
@@ -105,16 +110,39 @@ class Fitter:
             rows = union_rows(grid.num_voxels, rows, tv_rows)
             self.train_step.dirty(tv_rows)
             clock.lap("rows")
-        rmsprop_step_rows(rows, grid.density, gd, self.opt_density, grid.sh, gs, self.opt_sh, c.lr_density(self.step), c.lr_sh(self.step))
+        rmsprop_step_rows(
+            rows,
+            grid.density,
+            gd,
+            self.opt_density,
+            grid.sh,
+            gs,
+            self.opt_sh,
+            c.lr_density(self.step),
+            c.lr_sh(self.step),
+        )
         clock.lap("rmsprop")
         self.train_seconds += clock.total
         self.samples_in_box += res.samples_in_box
         self.samples_used += res.samples_used
-        log = StepLog(self.step, res.mse, -10 * math.log10(max(res.mse, 1e-12)), grid.num_voxels, res.samples_in_box, res.samples_used)
+        log = StepLog(
+            self.step,
+            res.mse,
+            -10 * math.log10(max(res.mse, 1e-12)),
+            grid.num_voxels,
+            res.samples_in_box,
+            res.samples_used,
+        )
         self.step += 1
         return log
 
-    def run(self, until: Optional[int] = None, checkpoint_dir: Optional[Path] = None, show_progress: bool = True, on_step: Optional[Callable] = None) -> None:
+    def run(
+        self,
+        until: int | None = None,
+        checkpoint_dir: Path | None = None,
+        show_progress: bool = True,
+        on_step: Callable | None = None,
+    ) -> None:
         """Advance to step ``until`` (default: the configured total)."""
         c = self.config
         until = c.steps if until is None else min(until, c.steps)
@@ -125,7 +153,9 @@ class Fitter:
             ema = log.mse if ema is None else 0.95 * ema + 0.05 * log.mse
             if on_step is not None:
                 on_step(self, log)
-            bar.update(postfix=f"loss {log.mse:.5f} psnr {-10 * math.log10(max(ema, 1e-12)):.2f} dB, {log.num_voxels} voxels")
+            bar.update(
+                postfix=f"loss {log.mse:.5f} psnr {-10 * math.log10(max(ema, 1e-12)):.2f} dB, {log.num_voxels} voxels"
+            )
             if checkpoint_dir is not None and (self.step % c.checkpoint_every == 0 or self.step == until):
                 self.save_checkpoint(Path(checkpoint_dir) / CHECKPOINT)
         bar.close()
@@ -143,28 +173,37 @@ class Fitter:
             "sh": g.sh.cpu(),
             "center": np.asarray(g.normalization.center).tolist(),
             "radius": g.normalization.radius,
-            "opt_density": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_density.state_dict().items()},
+            "opt_density": {
+                k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_density.state_dict().items()
+            },
             "opt_sh": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_sh.state_dict().items()},
             "generator": self.generator.get_state(),
             "train_seconds": self.train_seconds,
             "samples": [self.samples_in_box, self.samples_used],
             "resumed_from": self.resumed_from,
         }
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
 
     def load_checkpoint(self, path: Path) -> None:
         try:
             state = torch.load(path, map_location="cpu", weights_only=False)
         except Exception as e:
-            raise InputError(path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over") from None
+            raise InputError(
+                path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over"
+            ) from None
         if not isinstance(state, dict) or state.get("format") != "perfception-checkpoint":
             raise InputError(path, "is not a perfception checkpoint", "delete it to start over")
         if FitConfig.from_json(state["config"]).to_json() != self.config.to_json():
-            raise InputError(path, "was written with other fit options", "resume with the same options, or delete the checkpoint to start over")
+            raise InputError(
+                path,
+                "was written with other fit options",
+                "resume with the same options, or delete the checkpoint to start over",
+            )
         norm = Normalization(np.asarray(state["center"]), float(state["radius"]))
-        grid = PlenoxelGrid.from_coords(state["resolution"], state["coords"].numpy(), norm, dens=state["density"], sh=state["sh"])
+        grid = PlenoxelGrid.from_coords(
+            state["resolution"], state["coords"].numpy(), norm, dens=state["density"], sh=state["sh"]
+        )
         self.grid = grid.to(self.device)
         self._new_optimizers()
         self.opt_density.load_state_dict(state["opt_density"])
@@ -195,19 +234,23 @@ class _PhaseClock:
         return self.last - self.start
 
 
-def split_indices(n: int, holdout: str, splits: Optional[list] = None) -> tuple[list, list]:
+def split_indices(n: int, holdout: str, splits: list | None = None) -> tuple[list, list]:
     """Train and test frame indices for ``every:N``, ``evenly:N`` or ``split``."""
     kind, _, arg = holdout.partition(":")
     if kind == "split":
         if not splits:
-            raise InputError(None, "holdout 'split' needs a data set with its own test split", "use every:N or evenly:N")
+            raise InputError(
+                None, "holdout 'split' needs a data set with its own test split", "use every:N or evenly:N"
+            )
         test = [i for i, s in enumerate(splits) if s in ("test", "val")]
         train = [i for i, s in enumerate(splits) if s not in ("test", "val")]
         return train, test
     try:
         k = int(arg)
     except ValueError:
-        raise InputError(None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10") from None
+        raise InputError(
+            None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10"
+        ) from None
     if kind == "every":
         test = [i for i in range(n) if k > 0 and i % k == 0]
     elif kind == "evenly":

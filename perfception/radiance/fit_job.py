@@ -16,20 +16,14 @@ Outputs in ``out``:
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
-
-import numpy as np
-import torch
 
 from ..errors import InputError
 from ..geometry.occupancy import OccupancyGrid
-from ..geometry.readers import open_scene
-from ..geometry.scene import Scene
+from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
-from .config import FitConfig
+from .config import FitConfig, background_value
 from .evaluate import evaluate_views
 from .fit import CHECKPOINT, Fitter, split_indices
 from .initialization import initial_grid
@@ -45,11 +39,11 @@ class FitResult:
 
     scene_path: Path
     metrics: dict
-    fitter: Optional[Fitter]
+    fitter: Fitter | None
     already_complete: bool = False
 
 
-def completed_fit(out: Path, config: FitConfig) -> Optional[FitResult]:
+def completed_fit(out: Path, config: FitConfig) -> FitResult | None:
     """The fit already finished in ``out`` with ``config`` (no checkpoint left,
     scene file and metrics written), or None if there is none. A finished fit
     with other options is an error: resuming would not continue it."""
@@ -61,31 +55,32 @@ def completed_fit(out: Path, config: FitConfig) -> Optional[FitResult]:
         saved = json.loads(config_path.read_text())
         metrics = json.loads(metrics_path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise InputError(config_path, f"a finished fit's files cannot be read ({type(e).__name__})", "delete the output folder to fit again") from None
+        raise InputError(
+            config_path,
+            f"a finished fit's files cannot be read ({type(e).__name__})",
+            "delete the output folder to fit again",
+        ) from None
     wanted = json.loads(json.dumps(config.to_json()))
     if {k: saved.get(k) for k in wanted} != wanted:
-        raise InputError(config_path, "the finished fit in this folder was made with other fit options", "fit into another --out, or delete this folder to fit again")
+        raise InputError(
+            config_path,
+            "the finished fit in this folder was made with other fit options",
+            "fit into another --out, or delete this folder to fit again",
+        )
     return FitResult(scene, metrics, None, already_complete=True)
-
-
-def select_frames(scene: Scene, max_frames: int) -> list:
-    n = len(scene)
-    if n <= max_frames:
-        return list(range(n))
-    return sorted(set(np.round(np.linspace(0, n - 1, max_frames)).astype(int).tolist()))
 
 
 def run_fit(
     scene: Scene,
     out: Path,
     config: FitConfig,
-    init_grid_path: Optional[Path] = None,
+    init_grid_path: Path | None = None,
     resume: bool = False,
     show_progress: bool = True,
     keep_checkpoint: bool = False,
     lpips_fn=None,
-    stop_after: Optional[int] = None,
-) -> Optional[FitResult]:
+    stop_after: int | None = None,
+) -> FitResult | None:
     """Fit ``scene`` with ``config`` into ``out`` (see the module docstring).
 
     ``stop_after`` ends the run (with a checkpoint) after that many steps,
@@ -101,21 +96,42 @@ def run_fit(
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / CHECKPOINT
     if ckpt.exists() and not resume:
-        raise InputError(ckpt, "a previous fit's checkpoint is in the output folder", "pass --resume to continue it, or choose another --out")
+        raise InputError(
+            ckpt,
+            "a previous fit's checkpoint is in the output folder",
+            "pass --resume to continue it, or choose another --out",
+        )
     occupancy = OccupancyGrid.load(init_grid_path) if init_grid_path is not None else None
-    frames = select_frames(scene, config.max_frames)
+    frames = evenly_spaced(len(scene), config.max_frames)
     splits = scene.metadata.get("splits")
     train_pos, test_pos = split_indices(len(frames), config.holdout, [splits[i] for i in frames] if splits else None)
     if not train_pos:
-        raise InputError(scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)")
-    train = ViewSet.from_scene(scene, [frames[i] for i in train_pos], config.image_size, show_progress, "training views")
-    test = ViewSet.from_scene(scene, [frames[i] for i in test_pos], config.image_size, show_progress, "test views") if test_pos else None
+        raise InputError(
+            scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)"
+        )
+    train = ViewSet.from_scene(
+        scene, [frames[i] for i in train_pos], config.image_size, show_progress, "training views"
+    )
+    test = (
+        ViewSet.from_scene(scene, [frames[i] for i in test_pos], config.image_size, show_progress, "test views")
+        if test_pos
+        else None
+    )
 
     grid = initial_grid(train.cameras, config.resolution, config.init, occupancy, config.init_density)
     fitter = Fitter(config, train, grid)
     if resume and ckpt.exists():
         fitter.load_checkpoint(ckpt)
-    write_json_atomic(out / "config.json", {**config.to_json(), "scene": str(scene.root), "format": scene.format, "init_grid": str(init_grid_path) if init_grid_path else None, "backend_used": fitter.backend})
+    write_json_atomic(
+        out / "config.json",
+        {
+            **config.to_json(),
+            "scene": str(scene.root),
+            "format": scene.format,
+            "init_grid": str(init_grid_path) if init_grid_path else None,
+            "backend_used": fitter.backend,
+        },
+    )
     until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
     fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
     if fitter.step < config.steps:
@@ -130,13 +146,17 @@ def run_fit(
         renders = out / "renders"
         renders.mkdir(exist_ok=True)
         float_metrics = evaluate_views(final, test.cameras, targets, test.names, config.eval_background, config.backend)
-        metrics = evaluate_views(stored, test.cameras, targets, test.names, config.eval_background, config.backend, renders, lpips_fn)
+        metrics = evaluate_views(
+            stored, test.cameras, targets, test.names, config.eval_background, config.backend, renders, lpips_fn
+        )
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
     if metrics.get("lpips_mean") is None:
-        metrics["lpips_note"] = "LPIPS not computed: pass --lpips-weights with local AlexNet + LPIPS weights (none can be downloaded here)"
+        metrics["lpips_note"] = (
+            "LPIPS not computed: pass --lpips-weights with local AlexNet + LPIPS weights (none can be downloaded here)"
+        )
     metrics.update(
         train_seconds=fitter.train_seconds,
         steps=fitter.step,
@@ -169,4 +189,4 @@ def run_fit(
 
 
 def _bg_value(name: str) -> float:
-    return {"white": 1.0, "black": 0.0, "gray": 0.5, "random": 0.5}.get(name, 0.0)
+    return background_value(name, random_as=0.5)

@@ -17,8 +17,7 @@ voxel has ``delta = 1 / R``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from typing import Optional
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -56,7 +55,14 @@ class PlenoxelGrid:
 
     # -- construction ---------------------------------------------------------
     @staticmethod
-    def from_coords(resolution: int, coords, normalization: Normalization, density: float = 0.1, sh: Optional[torch.Tensor] = None, dens: Optional[torch.Tensor] = None) -> "PlenoxelGrid":
+    def from_coords(
+        resolution: int,
+        coords,
+        normalization: Normalization,
+        density: float = 0.1,
+        sh: torch.Tensor | None = None,
+        dens: torch.Tensor | None = None,
+    ) -> PlenoxelGrid:
         """A grid with voxels at ``coords`` (N, 3), constant ``density`` (or the
         given ``dens`` values) and zero (grey) SH unless ``sh`` is given."""
         c = torch.as_tensor(np.asarray(coords), dtype=torch.int64).reshape(-1, 3)
@@ -71,19 +77,27 @@ class PlenoxelGrid:
         links = torch.full((r * r * r,), -1, dtype=torch.int32)
         links[flat] = torch.arange(len(c), dtype=torch.int32)
         n = len(c)
-        d = torch.full((n,), float(density), dtype=torch.float32) if dens is None else torch.as_tensor(dens, dtype=torch.float32)[order].clone()
-        s = torch.zeros(n, SH_CHANNELS, dtype=torch.float32) if sh is None else torch.as_tensor(sh, dtype=torch.float32)[order].clone()
+        d = (
+            torch.full((n,), float(density), dtype=torch.float32)
+            if dens is None
+            else torch.as_tensor(dens, dtype=torch.float32)[order].clone()
+        )
+        s = (
+            torch.zeros(n, SH_CHANNELS, dtype=torch.float32)
+            if sh is None
+            else torch.as_tensor(sh, dtype=torch.float32)[order].clone()
+        )
         return PlenoxelGrid(r, links.view(r, r, r), c, d, s, normalization)
 
     @staticmethod
-    def dense(resolution: int, normalization: Normalization, density: float = 0.1) -> "PlenoxelGrid":
+    def dense(resolution: int, normalization: Normalization, density: float = 0.1) -> PlenoxelGrid:
         r = int(resolution)
         g = torch.arange(r)
         coords = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
         return PlenoxelGrid.from_coords(r, coords, normalization, density)
 
     @staticmethod
-    def from_occupancy(occ: OccupancyGrid, density: float = 0.1, resolution: Optional[int] = None) -> "PlenoxelGrid":
+    def from_occupancy(occ: OccupancyGrid, density: float = 0.1, resolution: int | None = None) -> PlenoxelGrid:
         """The voxels an init grid marks (density ``density``, grey SH); at
         another ``resolution`` the occupied voxels are resampled by nearest centre."""
         if resolution is None or resolution == occ.resolution:
@@ -110,10 +124,17 @@ class PlenoxelGrid:
         """Density-scale length of one grid voxel (2 / R)."""
         return 2.0 / self.resolution
 
-    def to(self, device) -> "PlenoxelGrid":
-        return PlenoxelGrid(self.resolution, self.links.to(device), self.coords.to(device), self.density.to(device), self.sh.to(device), self.normalization)
+    def to(self, device) -> PlenoxelGrid:
+        return PlenoxelGrid(
+            self.resolution,
+            self.links.to(device),
+            self.coords.to(device),
+            self.density.to(device),
+            self.sh.to(device),
+            self.normalization,
+        )
 
-    def with_data(self, density: torch.Tensor, sh: torch.Tensor) -> "PlenoxelGrid":
+    def with_data(self, density: torch.Tensor, sh: torch.Tensor) -> PlenoxelGrid:
         """Same voxels, new values (caches kept: they depend on the voxels only)."""
         return PlenoxelGrid(self.resolution, self.links, self.coords, density, sh, self.normalization, self._cache)
 
@@ -151,7 +172,9 @@ class PlenoxelGrid:
         w = torch.where(_CORNERS.to(lo.device)[None].bool(), f[:, None, :], 1 - f[:, None, :]).prod(-1)
         return rows, w
 
-    def interpolate(self, pos: torch.Tensor, density: Optional[torch.Tensor] = None, sh: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def interpolate(
+        self, pos: torch.Tensor, density: torch.Tensor | None = None, sh: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Trilinear raw density (M,) and SH (M, 27) at grid positions (M, 3);
         differentiable in ``density`` and ``sh`` (default: the grid's)."""
         density = self.density if density is None else density
@@ -165,13 +188,15 @@ class PlenoxelGrid:
         return sig, shv
 
     # -- editing ------------------------------------------------------------
-    def select(self, keep: torch.Tensor) -> "PlenoxelGrid":
+    def select(self, keep: torch.Tensor) -> PlenoxelGrid:
         """The grid with only the voxels where ``keep`` (N,) bool is true."""
         keep = keep.to(torch.bool)
         c = self.coords[keep]
-        return PlenoxelGrid.from_coords(self.resolution, c.cpu().numpy(), self.normalization, dens=self.density[keep].cpu(), sh=self.sh[keep].cpu()).to(self.device)
+        return PlenoxelGrid.from_coords(
+            self.resolution, c.cpu().numpy(), self.normalization, dens=self.density[keep].cpu(), sh=self.sh[keep].cpu()
+        ).to(self.device)
 
-    def resample(self, resolution: int, threshold: Optional[float] = None, dilate: int = 2) -> "PlenoxelGrid":
+    def resample(self, resolution: int, threshold: float | None = None, dilate: int = 2) -> PlenoxelGrid:
         """Trilinearly resample onto an R'^3 grid (the svox2 upsample).
 
         Candidate voxels are the new voxels within the old occupied region;
@@ -215,10 +240,12 @@ class PlenoxelGrid:
             return torch.zeros(0), torch.zeros(0, SH_CHANNELS)
         return torch.cat(sig), torch.cat(sh)
 
-    def prune(self, threshold: float, dilate: int = 2) -> "PlenoxelGrid":
+    def prune(self, threshold: float, dilate: int = 2) -> PlenoxelGrid:
         """Keep voxels with raw density >= ``threshold`` and their ``dilate``-step
         3x3x3 neighbourhood (the ScanNet recipe's prune-only pass)."""
-        return self.resample(self.resolution, threshold, dilate) if dilate > 0 else self.select(self.density >= threshold)
+        return (
+            self.resample(self.resolution, threshold, dilate) if dilate > 0 else self.select(self.density >= threshold)
+        )
 
 
 def _dilate_coords(coords: np.ndarray, r: int, steps: int) -> np.ndarray:

@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -51,14 +51,18 @@ def object_normalization(cameras: Sequence[Camera], margin: float = 1.05) -> Nor
     return Normalization(centre, float(dist * math.tan(half_fov) * margin))
 
 
-def initial_grid(cameras: Sequence[Camera], resolution: int, init: str, occupancy: Optional[OccupancyGrid], density: float = 0.1) -> PlenoxelGrid:
+def initial_grid(
+    cameras: Sequence[Camera], resolution: int, init: str, occupancy: OccupancyGrid | None, density: float = 0.1
+) -> PlenoxelGrid:
     """The starting grid for ``init`` = ``grid`` / ``dense`` / ``auto``."""
     mode = init
     if mode == "auto":
         mode = "grid" if occupancy is not None else "dense"
     if mode == "grid":
         if occupancy is None:
-            raise InputError(None, "init 'grid' needs an occupancy grid", "pass --init DIR/grid.npz from apps/init_from_depth.py")
+            raise InputError(
+                None, "init 'grid' needs an occupancy grid", "pass --init DIR/grid.npz from apps/init_from_depth.py"
+            )
         return PlenoxelGrid.from_occupancy(occupancy, density, resolution)
     if mode == "dense":
         return PlenoxelGrid.dense(resolution, object_normalization(cameras), density)

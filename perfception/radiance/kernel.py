@@ -9,7 +9,12 @@ from ..extension import CppKernel
 
 CSRC = Path(__file__).with_name("csrc")
 SOURCE = CSRC / "plenoxel_cpu.cpp"
-_KERNEL = CppKernel("perfception_plenoxel_cpu", SOURCE, "fused CPU Plenoxel kernel", headers=tuple(sorted((CSRC / "plenoxel").glob("*.h"))))
+_KERNEL = CppKernel(
+    "perfception_plenoxel_cpu",
+    SOURCE,
+    "fused CPU Plenoxel kernel",
+    headers=tuple(sorted((CSRC / "plenoxel").glob("*.h"))),
+)
 
 
 def load_kernel(verbose: bool = False):

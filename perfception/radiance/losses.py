@@ -50,7 +50,14 @@ def tv_norm(grid: PlenoxelGrid, fraction: float) -> float:
     return max(1.0, fraction * grid.resolution**3)
 
 
-def add_tv_grad_(grid: PlenoxelGrid, values: torch.Tensor, grad: torch.Tensor, weight: float, base_rows: torch.Tensor, norm: float = 1.0) -> torch.Tensor:
+def add_tv_grad_(
+    grid: PlenoxelGrid,
+    values: torch.Tensor,
+    grad: torch.Tensor,
+    weight: float,
+    base_rows: torch.Tensor,
+    norm: float = 1.0,
+) -> torch.Tensor:
     """Add ``weight / norm`` x the TV gradient at the sampled voxels into
     ``grad`` (svox2's formula); returns the rows written (with repeats)."""
     if weight == 0 or len(base_rows) == 0:
@@ -66,7 +73,15 @@ def add_tv_grad_(grid: PlenoxelGrid, values: torch.Tensor, grad: torch.Tensor, w
     return torch.cat([base_rows, nbr[nbr >= 0]])
 
 
-def add_tv_grads_(grid: PlenoxelGrid, grad_density: torch.Tensor, grad_sh: torch.Tensor, weight_density: float, weight_sh: float, base_rows: torch.Tensor, norm: float = 1.0) -> torch.Tensor:
+def add_tv_grads_(
+    grid: PlenoxelGrid,
+    grad_density: torch.Tensor,
+    grad_sh: torch.Tensor,
+    weight_density: float,
+    weight_sh: float,
+    base_rows: torch.Tensor,
+    norm: float = 1.0,
+) -> torch.Tensor:
     """The TV gradients of both groups (:func:`add_tv_grad_` on density and on
     SH, the same ``base_rows``) added into ``grad_density`` (N,) and
     ``grad_sh`` (N, 27); returns the rows written (with repeats). On CPU the
@@ -80,8 +95,17 @@ def add_tv_grads_(grid: PlenoxelGrid, grad_density: torch.Tensor, grad_sh: torch
         t2 = add_tv_grad_(grid, grid.sh, grad_sh, weight_sh, base_rows, norm)
         return torch.cat([t1, t2])
     s = grid.resolution / 256.0 / norm
-    return mod.tv_grad(grid.links.contiguous(), grid.coords.contiguous(), base_rows.contiguous(), grid.density.contiguous(), grid.sh.contiguous(),
-                       grad_density, grad_sh, weight_density * s, weight_sh * s)
+    return mod.tv_grad(
+        grid.links.contiguous(),
+        grid.coords.contiguous(),
+        base_rows.contiguous(),
+        grid.density.contiguous(),
+        grid.sh.contiguous(),
+        grad_density,
+        grad_sh,
+        weight_density * s,
+        weight_sh * s,
+    )
 
 
 def beta_loss(log_transmittance: torch.Tensor) -> torch.Tensor:

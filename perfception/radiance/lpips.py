@@ -25,7 +25,13 @@ from torch import nn
 
 from ..errors import InputError
 
-_CONVS = ((0, 3, 64, 11, 4, 2), (3, 64, 192, 5, 1, 2), (6, 192, 384, 3, 1, 1), (8, 384, 256, 3, 1, 1), (10, 256, 256, 3, 1, 1))
+_CONVS = (
+    (0, 3, 64, 11, 4, 2),
+    (3, 64, 192, 5, 1, 2),
+    (6, 192, 384, 3, 1, 1),
+    (8, 384, 256, 3, 1, 1),
+    (10, 256, 256, 3, 1, 1),
+)
 _CHANNELS = (64, 192, 384, 256, 256)
 
 
@@ -59,11 +65,17 @@ class LPIPSAlex(nn.Module):
 
 def _load_state(path: Path) -> dict:
     if not path.is_file():
-        raise InputError(path, "the LPIPS weight file is missing", "point --lpips-weights at local AlexNet and LPIPS head weights")
+        raise InputError(
+            path, "the LPIPS weight file is missing", "point --lpips-weights at local AlexNet and LPIPS head weights"
+        )
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise InputError(path, f"cannot be read as a PyTorch state dict ({type(e).__name__})", "pass torchvision's alexnet weights and lpips' alex.pth") from None
+        raise InputError(
+            path,
+            f"cannot be read as a PyTorch state dict ({type(e).__name__})",
+            "pass torchvision's alexnet weights and lpips' alex.pth",
+        ) from None
 
 
 def load_lpips(spec: str):
@@ -78,7 +90,11 @@ def load_lpips(spec: str):
         for kind in ("weight", "bias"):
             key = next((k for k in (f"features.{idx}.{kind}", f"net.slice{i + 1}.{idx}.{kind}") if k in state), None)
             if key is None:
-                raise InputError(paths[0], f"no AlexNet weights for layer features.{idx}", "include torchvision's alexnet state dict (keys features.N.weight)")
+                raise InputError(
+                    paths[0],
+                    f"no AlexNet weights for layer features.{idx}",
+                    "include torchvision's alexnet state dict (keys features.N.weight)",
+                )
             mapped[f"convs.{i}.{kind}"] = state[key]
     for i in range(5):
         key = next((k for k in (f"lin{i}.model.1.weight", f"lin{i}.weight") if k in state), None)

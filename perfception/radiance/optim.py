@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -42,7 +41,7 @@ class RMSProp:
         self.beta, self.eps = beta, eps
         self.avg_sq = torch.zeros_like(param)
 
-    def step(self, param: torch.Tensor, grad: torch.Tensor, lr: float, mask: Optional[torch.Tensor] = None) -> None:
+    def step(self, param: torch.Tensor, grad: torch.Tensor, lr: float, mask: torch.Tensor | None = None) -> None:
         if mask is None:
             self.avg_sq.mul_(self.beta).addcmul_(grad, grad, value=1 - self.beta)
             param.addcdiv_(grad, self.avg_sq.sqrt().add_(self.eps), value=-lr)
@@ -62,7 +61,18 @@ class RMSProp:
         self.beta, self.eps = d["beta"], d["eps"]
 
 
-def rmsprop_step_rows(rows: torch.Tensor, density: torch.Tensor, grad_density: torch.Tensor, opt_density: RMSProp, sh: torch.Tensor, grad_sh: torch.Tensor, opt_sh: RMSProp, lr_density: float, lr_sh: float, backend: str = "auto") -> None:
+def rmsprop_step_rows(
+    rows: torch.Tensor,
+    density: torch.Tensor,
+    grad_density: torch.Tensor,
+    opt_density: RMSProp,
+    sh: torch.Tensor,
+    grad_sh: torch.Tensor,
+    opt_sh: RMSProp,
+    lr_density: float,
+    lr_sh: float,
+    backend: str = "auto",
+) -> None:
     """One RMSProp step of both groups on ``rows`` (int64, each once): the
     voxels the step touched, as svox2 updates. ``backend`` ``auto`` fuses
     both groups in one pass of the C++ kernel on CPU; ``torch`` (or no
@@ -71,8 +81,20 @@ def rmsprop_step_rows(rows: torch.Tensor, density: torch.Tensor, grad_density: t
 
     mod = load_kernel() if density.device.type == "cpu" and backend != "torch" else None
     if mod is not None and density.is_contiguous() and sh.is_contiguous():
-        mod.rmsprop_rows(rows.contiguous(), density, grad_density.contiguous(), opt_density.avg_sq, sh, grad_sh.contiguous(), opt_sh.avg_sq,
-                         lr_density, lr_sh, opt_density.beta, opt_density.eps, torch.get_num_threads())
+        mod.rmsprop_rows(
+            rows.contiguous(),
+            density,
+            grad_density.contiguous(),
+            opt_density.avg_sq,
+            sh,
+            grad_sh.contiguous(),
+            opt_sh.avg_sq,
+            lr_density,
+            lr_sh,
+            opt_density.beta,
+            opt_density.eps,
+            torch.get_num_threads(),
+        )
         return
     mask = torch.zeros(len(density), dtype=torch.bool, device=density.device)
     mask[rows] = True

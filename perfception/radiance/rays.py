@@ -30,10 +30,10 @@ class RayBatch:
     def __len__(self) -> int:
         return len(self.origins)
 
-    def to(self, device) -> "RayBatch":
+    def to(self, device) -> RayBatch:
         return RayBatch(self.origins.to(device), self.dirs.to(device))
 
-    def __getitem__(self, sl) -> "RayBatch":
+    def __getitem__(self, sl) -> RayBatch:
         return RayBatch(self.origins[sl], self.dirs[sl])
 
 

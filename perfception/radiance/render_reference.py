@@ -50,7 +50,17 @@ def _trilerp(links: torch.Tensor, data: torch.Tensor, pos: list, r: int) -> torc
     return out
 
 
-def render_ray(grid: PlenoxelGrid, density: torch.Tensor, sh: torch.Tensor, origin, direction, tmin: float, tmax: float, background, step: float = STEP):
+def render_ray(
+    grid: PlenoxelGrid,
+    density: torch.Tensor,
+    sh: torch.Tensor,
+    origin,
+    direction,
+    tmin: float,
+    tmax: float,
+    background,
+    step: float = STEP,
+):
     """One ray: returns (rgb (3,), log transmittance (), sparsity sum ()) as float64 tensors."""
     r = grid.resolution
     delta = step * grid.delta
@@ -79,20 +89,34 @@ def render_ray(grid: PlenoxelGrid, density: torch.Tensor, sh: torch.Tensor, orig
     return rgb + trans * torch.as_tensor(background, dtype=torch.float64), log_t, sparsity
 
 
-def render_rays_reference(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, density=None, sh=None, step: float = STEP) -> ReferenceOutput:
+def render_rays_reference(
+    grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, density=None, sh=None, step: float = STEP
+) -> ReferenceOutput:
     """All rays, one by one, in float64."""
     density = grid.density.double() if density is None else density
     sh = grid.sh.double() if sh is None else sh
     out, log_t, sparsity = [], [], []
     for i in range(len(rays.origins)):
-        c, lt, sp = render_ray(grid, density, sh, rays.origins[i].double().tolist(), rays.dirs[i].double().tolist(), float(rays.tmin[i]), float(rays.tmax[i]), background[i], step)
+        c, lt, sp = render_ray(
+            grid,
+            density,
+            sh,
+            rays.origins[i].double().tolist(),
+            rays.dirs[i].double().tolist(),
+            float(rays.tmin[i]),
+            float(rays.tmax[i]),
+            background[i],
+            step,
+        )
         out.append(c)
         log_t.append(lt)
         sparsity.append(sp)
     return ReferenceOutput(torch.stack(out), torch.stack(log_t), torch.stack(sparsity).sum())
 
 
-def reference_loss(out: ReferenceOutput, target: torch.Tensor, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0) -> torch.Tensor:
+def reference_loss(
+    out: ReferenceOutput, target: torch.Tensor, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0
+) -> torch.Tensor:
     """The training step's loss, literally: MSE over rays and channels, plus
     ``lambda_sparsity`` x the sparsity sum, plus ``lambda_beta`` x the mean
     beta loss of the foreground transmittance (:func:`.losses.beta_loss`)."""

@@ -10,9 +10,7 @@ sums of optical depth (in float64, so long batches stay exact).
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -34,7 +32,7 @@ class RenderOutput:
     log_transmittance: torch.Tensor
     samples_in_box: int
     samples_used: int
-    sparsity: Optional[torch.Tensor] = None
+    sparsity: torch.Tensor | None = None
 
 
 class _Gather(torch.autograd.Function):
@@ -58,7 +56,7 @@ class _Gather(torch.autograd.Function):
         return grad, None, None
 
 
-def lattice_samples(rays: GridRays, step: float = STEP, max_samples: Optional[int] = None):
+def lattice_samples(rays: GridRays, step: float = STEP, max_samples: int | None = None):
     """(ray index (S,), t (S,)) of every lattice sample inside each ray's range."""
     n = torch.floor((rays.tmax - rays.tmin) / step).to(torch.int64) + 1
     n = torch.where(rays.tmax >= rays.tmin, n, torch.zeros_like(n)).clamp_min(0)
@@ -76,8 +74,8 @@ def render_rays(
     grid: PlenoxelGrid,
     rays: GridRays,
     background: torch.Tensor,
-    density: Optional[torch.Tensor] = None,
-    sh: Optional[torch.Tensor] = None,
+    density: torch.Tensor | None = None,
+    sh: torch.Tensor | None = None,
     step: float = STEP,
     want_sparsity: bool = False,
 ) -> RenderOutput:
@@ -153,7 +151,12 @@ def render_chunked(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor,
     outs = []
     with torch.no_grad():
         for s in range(0, len(rays.origins), chunk):
-            sub = GridRays(rays.origins[s : s + chunk], rays.dirs[s : s + chunk], rays.tmin[s : s + chunk], rays.tmax[s : s + chunk])
+            sub = GridRays(
+                rays.origins[s : s + chunk],
+                rays.dirs[s : s + chunk],
+                rays.tmin[s : s + chunk],
+                rays.tmax[s : s + chunk],
+            )
             outs.append(render_rays(grid, sub, background[s : s + chunk]))
     return RenderOutput(
         torch.cat([o.rgb for o in outs]),

@@ -33,7 +33,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import torch
@@ -82,7 +81,9 @@ def quantized_grid(grid: PlenoxelGrid, density_dtype: str = "float32") -> Plenox
     """The grid as it will be after saving and loading (for measuring quantisation loss)."""
     q, lo, sc = quantize_sh(grid.sh.cpu().numpy())
     dens = grid.density.cpu().numpy().astype(density_dtype).astype(np.float32)
-    return grid.with_data(torch.from_numpy(dens).to(grid.device), torch.from_numpy(dequantize_sh(q, lo, sc)).to(grid.device))
+    return grid.with_data(
+        torch.from_numpy(dens).to(grid.device), torch.from_numpy(dequantize_sh(q, lo, sc)).to(grid.device)
+    )
 
 
 def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
@@ -118,8 +119,19 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
 
 
 REQUIRED = (
-    "format", "format_version", "resolution", "world_to_unit", "world_to_grid", "voxel_index", "density",
-    "sh_quantized", "sh_min", "sh_scale", "background", "config", "metrics",
+    "format",
+    "format_version",
+    "resolution",
+    "world_to_unit",
+    "world_to_grid",
+    "voxel_index",
+    "density",
+    "sh_quantized",
+    "sh_min",
+    "sh_scale",
+    "background",
+    "config",
+    "metrics",
 )
 
 
@@ -132,7 +144,11 @@ def load_scene(path, device="cpu") -> SceneFile:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except Exception as e:  # zipfile/npy errors: truncated or not an npz at all
-        raise InputError(path, f"cannot be read as a scene file ({type(e).__name__}: {e})", "the file is truncated or not a perfception scene; fit it again") from None
+        raise InputError(
+            path,
+            f"cannot be read as a scene file ({type(e).__name__}: {e})",
+            "the file is truncated or not a perfception scene; fit it again",
+        ) from None
     if str(data.get("format", "")) != FORMAT:
         raise InputError(path, "is not a perfception Plenoxel scene file", "pass the scene.npz written by apps/fit.py")
     missing = [k for k in REQUIRED if k not in data]
@@ -140,29 +156,59 @@ def load_scene(path, device="cpu") -> SceneFile:
         raise InputError(path, f"lacks {', '.join(missing)}", "the file is damaged; fit the scene again")
     version = int(data["format_version"])
     if version != FORMAT_VERSION:
-        raise InputError(path, f"has format version {version}; this perfception reads version {FORMAT_VERSION}", "re-save it with a matching perfception")
+        raise InputError(
+            path,
+            f"has format version {version}; this perfception reads version {FORMAT_VERSION}",
+            "re-save it with a matching perfception",
+        )
     r = int(data["resolution"])
     idx = data["voxel_index"].astype(np.int64)
     n = len(idx)
     dens = data["density"].astype(np.float32)
     q = data["sh_quantized"]
     if r < 2 or idx.ndim != 1 or dens.shape != (n,) or q.shape != (n, 27) or q.dtype != np.uint8:
-        raise InputError(path, f"inconsistent arrays (R={r}, {n} voxel indices, density {dens.shape}, sh {q.shape} {q.dtype})", "the file is damaged; fit the scene again")
+        raise InputError(
+            path,
+            f"inconsistent arrays (R={r}, {n} voxel indices, density {dens.shape}, sh {q.shape} {q.dtype})",
+            "the file is damaged; fit the scene again",
+        )
     if n and (idx.min() < 0 or idx.max() >= r**3 or np.any(np.diff(idx) <= 0)):
-        raise InputError(path, "voxel indices are out of range or not strictly ascending", "the file is damaged; fit the scene again")
+        raise InputError(
+            path, "voxel indices are out of range or not strictly ascending", "the file is damaged; fit the scene again"
+        )
     lo, sc = data["sh_min"].astype(np.float32), data["sh_scale"].astype(np.float32)
-    if lo.shape != (27,) or sc.shape != (27,) or np.any(sc < 0) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(sc)) and np.all(np.isfinite(dens))):
-        raise InputError(path, "SH quantisation ranges or densities are invalid", "the file is damaged; fit the scene again")
+    if (
+        lo.shape != (27,)
+        or sc.shape != (27,)
+        or np.any(sc < 0)
+        or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(sc)) and np.all(np.isfinite(dens)))
+    ):
+        raise InputError(
+            path, "SH quantisation ranges or densities are invalid", "the file is damaged; fit the scene again"
+        )
     coords = np.stack([idx // (r * r), (idx // r) % r, idx % r], 1)
     norm = Normalization.from_matrix(data["world_to_unit"])
-    grid = PlenoxelGrid.from_coords(r, coords, norm, dens=torch.from_numpy(dens), sh=torch.from_numpy(dequantize_sh(q, lo, sc))).to(device)
+    grid = PlenoxelGrid.from_coords(
+        r, coords, norm, dens=torch.from_numpy(dens), sh=torch.from_numpy(dequantize_sh(q, lo, sc))
+    ).to(device)
 
     def cams(prefix):
         if f"{prefix}_c2w" not in data:
             return []
-        return cameras_from_tensors(data[f"{prefix}_c2w"], data[f"{prefix}_intrinsics"], data[f"{prefix}_size"], data[f"{prefix}_distortion"])
+        return cameras_from_tensors(
+            data[f"{prefix}_c2w"], data[f"{prefix}_intrinsics"], data[f"{prefix}_size"], data[f"{prefix}_distortion"]
+        )
 
     def js(key, default):
         return json.loads(str(data[key])) if key in data else default
 
-    return SceneFile(grid, js("background", {"type": "constant", "color": [0, 0, 0]}), cams("train"), cams("test"), js("train_names", []), js("test_names", []), js("config", {}), js("metrics", {}))
+    return SceneFile(
+        grid,
+        js("background", {"type": "constant", "color": [0, 0, 0]}),
+        cams("train"),
+        cams("test"),
+        js("train_names", []),
+        js("test_names", []),
+        js("config", {}),
+        js("metrics", {}),
+    )

@@ -8,8 +8,8 @@ rays on the fly from the frame's camera, so no float ray is stored: a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -34,7 +34,7 @@ class ViewSet:
 
     cameras: list
     images: torch.Tensor
-    alpha: Optional[torch.Tensor]
+    alpha: torch.Tensor | None
     names: list
 
     def __len__(self) -> int:
@@ -45,17 +45,27 @@ class ViewSet:
         return int(self.images.shape[2]), int(self.images.shape[1])
 
     @staticmethod
-    def from_scene(scene: Scene, indices: Sequence[int], image_size: Optional[tuple] = None, show_progress: bool = False, desc: str = "views") -> "ViewSet":
+    def from_scene(
+        scene: Scene,
+        indices: Sequence[int],
+        image_size: tuple | None = None,
+        show_progress: bool = False,
+        desc: str = "views",
+    ) -> ViewSet:
         """Read ``scene[i]`` for the indices, resized to ``image_size`` (W, H)."""
         cams, imgs, alphas, names = [], [], [], []
         bar = Progress(len(indices), f"reading {desc}", enabled=show_progress)
-        for i, frame in scene.iter_frames(indices):
+        for _, frame in scene.iter_frames(indices):
             if isinstance(frame, Exception):
                 raise frame
             if image_size is not None:
                 frame = frame.resized(*image_size)
             if imgs and frame.color.shape != imgs[0].shape:
-                raise InputError(frame.files.color, f"frame size {frame.size} differs from the first frame's", "pass --image-size so all frames are resized to one size")
+                raise InputError(
+                    frame.files.color,
+                    f"frame size {frame.size} differs from the first frame's",
+                    "pass --image-size so all frames are resized to one size",
+                )
             cams.append(frame.camera)
             imgs.append(frame.color)
             alphas.append(None if frame.alpha is None else np.round(frame.alpha * 255).astype(np.uint8))
@@ -64,7 +74,9 @@ class ViewSet:
         bar.close()
         alpha = None
         if any(a is not None for a in alphas):
-            alpha = torch.from_numpy(np.stack([a if a is not None else np.full(imgs[0].shape[:2], 255, np.uint8) for a in alphas]))
+            alpha = torch.from_numpy(
+                np.stack([a if a is not None else np.full(imgs[0].shape[:2], 255, np.uint8) for a in alphas])
+            )
         return ViewSet(cams, torch.from_numpy(np.stack(imgs)), alpha, names)
 
     def target(self, i: int, background: np.ndarray) -> np.ndarray:
@@ -138,7 +150,9 @@ def camera_to_tensors(cameras: Sequence[Camera]) -> dict:
         "c2w": np.stack([c.c2w for c in cameras]) if cameras else np.zeros((0, 4, 4)),
         "intrinsics": np.array([[c.fx, c.fy, c.cx, c.cy] for c in cameras]).reshape(-1, 4),
         "size": np.array([[c.width, c.height] for c in cameras], dtype=np.int64).reshape(-1, 2),
-        "distortion": np.array([c.distortion.as_array() if c.distortion is not None else np.zeros(5) for c in cameras]).reshape(-1, 5),
+        "distortion": np.array(
+            [c.distortion.as_array() if c.distortion is not None else np.zeros(5) for c in cameras]
+        ).reshape(-1, 5),
     }
 
 
@@ -146,6 +160,8 @@ def cameras_from_tensors(c2w, intrinsics, size, distortion) -> list:
     from ..geometry.camera import Distortion
 
     return [
-        Camera(int(size[i, 0]), int(size[i, 1]), *map(float, intrinsics[i]), c2w[i], Distortion(*map(float, distortion[i])))
+        Camera(
+            int(size[i, 0]), int(size[i, 1]), *map(float, intrinsics[i]), c2w[i], Distortion(*map(float, distortion[i]))
+        )
         for i in range(len(c2w))
     ]

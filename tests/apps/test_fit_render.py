@@ -11,7 +11,23 @@ from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
 from tests.conftest import REPO, kill_when, run_app
 
-FIT_ARGS = ["--preset", "quick", "--steps", "40", "--resolution", "32", "--batch-size", "2048", "--background", "white", "--eval-background", "white", "--holdout", "every:5", "--quiet"]
+FIT_ARGS = [
+    "--preset",
+    "quick",
+    "--steps",
+    "40",
+    "--resolution",
+    "32",
+    "--batch-size",
+    "2048",
+    "--background",
+    "white",
+    "--eval-background",
+    "white",
+    "--holdout",
+    "every:5",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +42,16 @@ def test_fit_writes_the_documented_files(fitted):
     names = {p.name for p in fitted.iterdir()}
     assert {"scene.npz", "metrics.json", "config.json", "renders"} <= names and "checkpoint.pt" not in names
     m = json.loads((fitted / "metrics.json").read_text())
-    for key in ("psnr_mean", "ssim_mean", "per_view", "train_seconds", "steps", "num_voxels", "file_bytes", "quantization_loss_db"):
+    for key in (
+        "psnr_mean",
+        "ssim_mean",
+        "per_view",
+        "train_seconds",
+        "steps",
+        "num_voxels",
+        "file_bytes",
+        "quantization_loss_db",
+    ):
         assert key in m
     assert m["steps"] == 40 and len(m["per_view"]) == 4 and m["file_bytes"] == (fitted / "scene.npz").stat().st_size
     assert abs(m["quantization_loss_db"]) < 0.1
@@ -76,7 +101,10 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
 
     args = [*FIT_ARGS, "--steps", "240", "--checkpoint-every", "20"]
     out = tmp_path / "killed"
-    kill_when(out / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "fit.py"), str(object_scene), "--out", str(out), *args])
+    kill_when(
+        out / "checkpoint.pt",
+        [sys.executable, str(REPO / "apps" / "fit.py"), str(object_scene), "--out", str(out), *args],
+    )
     step = torch.load(out / "checkpoint.pt", weights_only=False)["step"]
     assert 0 < step < 240 and not (out / "scene.npz").exists()
     run_app("fit.py", object_scene, "--out", out, *args, "--resume", check=True)

@@ -6,12 +6,11 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from perfception.geometry.classes import SCANNET20_NAMES
 from perfception.geometry.ply import read_ply, write_labelled_ply
 from perfception.learn.segmentation.metrics import confusion
-import torch
-
 from tests.conftest import REPO, kill_when, run_app
 
 
@@ -19,9 +18,35 @@ from tests.conftest import REPO, kill_when, run_app
 def fitted_room(room_scene, tmp_path_factory):
     """The session room, initialised from depth and fitted briefly, as a one-scene dataset."""
     root = tmp_path_factory.mktemp("seg")
-    run_app("init_from_depth.py", room_scene, "--out", root / "init", "--image-size", "native", "--grid-resolution", "48", "--quiet", check=True)
+    run_app(
+        "init_from_depth.py",
+        room_scene,
+        "--out",
+        root / "init",
+        "--image-size",
+        "native",
+        "--grid-resolution",
+        "48",
+        "--quiet",
+        check=True,
+    )
     scene_dir = root / "dataset" / "room"
-    run_app("fit.py", room_scene, "--out", scene_dir, "--init", root / "init" / "grid.npz", "--preset", "quick", "--steps", "30", "--resolution", "48", "--quiet", check=True)
+    run_app(
+        "fit.py",
+        room_scene,
+        "--out",
+        scene_dir,
+        "--init",
+        root / "init" / "grid.npz",
+        "--preset",
+        "quick",
+        "--steps",
+        "30",
+        "--resolution",
+        "48",
+        "--quiet",
+        check=True,
+    )
     ply = next(room_scene.glob("*_vh_clean_2.labels.ply"))
     return root, scene_dir, ply
 
@@ -33,7 +58,21 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
     labels = np.load(scene_dir / "labels.npz")["labels"]
     assert (labels != 255).mean() > 0.5
     run = tmp_path / "run"
-    out = run_app("segment.py", "train", root / "dataset", "--out", run, "--iterations", "3", "--batch-size", "1", "--features", "SH+D", "--quiet", check=True)
+    out = run_app(
+        "segment.py",
+        "train",
+        root / "dataset",
+        "--out",
+        run,
+        "--iterations",
+        "3",
+        "--batch-size",
+        "1",
+        "--features",
+        "SH+D",
+        "--quiet",
+        check=True,
+    )
     assert "M parameters" in out.stdout
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["features"] == "SH+D" and cfg["lr"] == 0.1 and cfg["momentum"] == 0.9 and cfg["weight_decay"] == 1e-4
@@ -73,9 +112,23 @@ def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path)
     root, scene_dir, ply = fitted_room
     if not (scene_dir / "labels.npz").exists():
         run_app("segment.py", "label", scene_dir / "scene.npz", ply, check=True)
-    args = ["train", str(root / "dataset"), "--iterations", "16", "--batch-size", "1", "--features", "D", "--checkpoint-every", "3", "--quiet"]
+    args = [
+        "train",
+        str(root / "dataset"),
+        "--iterations",
+        "16",
+        "--batch-size",
+        "1",
+        "--features",
+        "D",
+        "--checkpoint-every",
+        "3",
+        "--quiet",
+    ]
     killed = tmp_path / "killed"
-    kill_when(killed / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "segment.py"), *args, "--out", str(killed)])
+    kill_when(
+        killed / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "segment.py"), *args, "--out", str(killed)]
+    )
     resumed_at = torch.load(killed / "checkpoint.pt", weights_only=False)["iteration"]
     assert 0 < resumed_at < 16 and not (killed / "model.pt").exists()
     run_app("segment.py", *args, "--out", killed, "--resume", check=True)
@@ -104,14 +157,27 @@ def test_class_table_mismatch_and_empty_scenes_are_refused(tmp_path):
     ds = tmp_path / "ds"
     ds.mkdir()
     rng = np.random.default_rng(0)
-    np.savez(ds / "a_labels.npz", points=rng.uniform(0, 2, (500, 3)), labels=rng.integers(0, 2, 500), class_names=np.array(["chair", "table"]))
-    proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r", "--features", "none", "--iterations", "1", "--quiet")
+    np.savez(
+        ds / "a_labels.npz",
+        points=rng.uniform(0, 2, (500, 3)),
+        labels=rng.integers(0, 2, 500),
+        class_names=np.array(["chair", "table"]),
+    )
+    proc = run_app(
+        "segment.py", "train", ds, "--out", tmp_path / "r", "--features", "none", "--iterations", "1", "--quiet"
+    )
     assert proc.returncode == 2 and "class table" in proc.stderr and "a_labels.npz" in proc.stderr
     empty = tmp_path / "empty"
     empty.mkdir()
     write_labelled_ply(empty / "e.labels.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0))
-    proc = run_app("segment.py", "train", empty, "--out", tmp_path / "r2", "--features", "none", "--iterations", "1", "--quiet")
-    assert proc.returncode == 2 and "e.labels.ply" in proc.stderr and ("no points" in proc.stderr or "empty" in proc.stderr)
+    proc = run_app(
+        "segment.py", "train", empty, "--out", tmp_path / "r2", "--features", "none", "--iterations", "1", "--quiet"
+    )
+    assert (
+        proc.returncode == 2
+        and "e.labels.ply" in proc.stderr
+        and ("no points" in proc.stderr or "empty" in proc.stderr)
+    )
     proc = run_app("segment.py", "train", tmp_path / "nothing", "--out", tmp_path / "r3", "--quiet")
     assert proc.returncode == 2 and "missing" in proc.stderr
 
@@ -120,6 +186,24 @@ def test_point_cloud_datasets_train_with_rgb(room_scene, tmp_path):
     ds = tmp_path / "clouds"
     ds.mkdir()
     shutil.copy(next(room_scene.glob("*_vh_clean_2.labels.ply")), ds / "room.labels.ply")
-    run_app("segment.py", "train", ds, "--out", tmp_path / "r", "--features", "RGB", "--voxel-size", "0.1", "--iterations", "2", "--batch-size", "1", "--quiet", check=True)
-    proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--iterations", "1", "--quiet")
+    run_app(
+        "segment.py",
+        "train",
+        ds,
+        "--out",
+        tmp_path / "r",
+        "--features",
+        "RGB",
+        "--voxel-size",
+        "0.1",
+        "--iterations",
+        "2",
+        "--batch-size",
+        "1",
+        "--quiet",
+        check=True,
+    )
+    proc = run_app(
+        "segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--iterations", "1", "--quiet"
+    )
     assert proc.returncode == 2 and "Plenoxel" in proc.stderr

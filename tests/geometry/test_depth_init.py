@@ -68,6 +68,18 @@ def test_dilation_grows_by_one_voxel_in_26_directions():
     assert len(g.dilated(1)) == 27 and len(g.dilated(2)) == 125
 
 
+def test_dense_dilation_equals_repeated_26_neighbour_dilation():
+    from scipy import ndimage
+
+    from perfception.geometry.occupancy import dilate_dense
+
+    occ = np.random.default_rng(3).uniform(size=(17, 12, 9)) > 0.97  # voxels at the borders too
+    box = np.ones((3, 3, 3), bool)
+    for steps in (0, 1, 2, 3):
+        want = ndimage.binary_dilation(occ, box, iterations=steps) if steps else occ
+        np.testing.assert_array_equal(dilate_dense(occ, steps), want)
+
+
 def test_floating_depth_outliers_are_removed(room_scene, tmp_path):
     copy = tmp_path / "scan"
     shutil.copytree(room_scene, copy)
@@ -136,19 +148,59 @@ def test_kitchen_agrees_with_the_tsdf(tmp_path):
     t = s["tsdf_check"]
     assert t["precision"] >= 0.9 and t["recall"] >= 0.9 and t["chamfer_m"] < 0.03
     assert s["frames_used"] == 100 and s["points_removed"] > 0
-    for key in ("frames_total", "frames_used", "frames_blurry", "frames_bad_pose", "points_raw", "points_kept", "points_removed", "components", "occupied_voxels", "grid_resolution", "seconds"):
+    for key in (
+        "frames_total",
+        "frames_used",
+        "frames_blurry",
+        "frames_bad_pose",
+        "points_raw",
+        "points_kept",
+        "points_removed",
+        "components",
+        "occupied_voxels",
+        "grid_resolution",
+        "seconds",
+    ):
         assert key in s
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["voxel_size"] == 0.05 and cfg["grid_resolution"] == 256 and cfg["max_frames"] == 1500
-    assert sorted(p.name for p in out.iterdir()) == ["config.json", "grid.npz", "init.ply", "removed.ply", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "config.json",
+        "grid.npz",
+        "init.ply",
+        "removed.ply",
+        "summary.json",
+    ]
     assert "TSDF check" in proc.stdout
 
 
 def test_app_rerun_replaces_the_folder(room_scene, tmp_path):
     out = tmp_path / "init"
-    run_app("init_from_depth.py", room_scene, "--out", out, "--image-size", "native", "--grid-resolution", "64", "--quiet", check=True)
+    run_app(
+        "init_from_depth.py",
+        room_scene,
+        "--out",
+        out,
+        "--image-size",
+        "native",
+        "--grid-resolution",
+        "64",
+        "--quiet",
+        check=True,
+    )
     (out / "stale.txt").write_text("old")
-    run_app("init_from_depth.py", room_scene, "--out", out, "--image-size", "native", "--grid-resolution", "48", "--quiet", check=True)
+    run_app(
+        "init_from_depth.py",
+        room_scene,
+        "--out",
+        out,
+        "--image-size",
+        "native",
+        "--grid-resolution",
+        "48",
+        "--quiet",
+        check=True,
+    )
     assert not (out / "stale.txt").exists()
     assert json.loads((out / "config.json").read_text())["grid_resolution"] == 48
     assert OccupancyGrid.load(out / "grid.npz").resolution == 48
@@ -208,7 +260,18 @@ def test_app_some_infinite_poses_are_counted(room_scene, tmp_path):
     for i in (0, 7, 8):
         np.savetxt(copy / "pose" / f"{i}.txt", np.full((4, 4), -np.inf))
     out = tmp_path / "out"
-    run_app("init_from_depth.py", copy, "--out", out, "--image-size", "native", "--grid-resolution", "48", "--quiet", check=True)
+    run_app(
+        "init_from_depth.py",
+        copy,
+        "--out",
+        out,
+        "--image-size",
+        "native",
+        "--grid-resolution",
+        "48",
+        "--quiet",
+        check=True,
+    )
     s = json.loads((out / "summary.json").read_text())
     assert s["frames_bad_pose"] == 3 and s["frames_total"] == 24 and s["frames_used"] == 21
 

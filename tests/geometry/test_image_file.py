@@ -26,7 +26,11 @@ def encode(img, ext, *params) -> bytes:
     return buf.tobytes()
 
 
-@pytest.mark.parametrize("params", [(), (cv2.IMWRITE_JPEG_PROGRESSIVE, 1), (cv2.IMWRITE_JPEG_RST_INTERVAL, 4)], ids=["baseline", "progressive", "restarts"])
+@pytest.mark.parametrize(
+    "params",
+    [(), (cv2.IMWRITE_JPEG_PROGRESSIVE, 1), (cv2.IMWRITE_JPEG_RST_INTERVAL, 4)],
+    ids=["baseline", "progressive", "restarts"],
+)
 def test_every_cut_of_a_jpeg_is_truncated_and_the_whole_file_is_not(params, tmp_path):
     data = encode(photo(), ".jpg", *params)
     assert image_problem(data) is None

@@ -26,7 +26,9 @@ def test_ascii_and_big_endian(tmp_path):
     np.testing.assert_allclose(d.points, [[0, 1, 2], [3, 4, 5]])
     np.testing.assert_array_equal(d.labels, [7, 9])
     header = b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty double x\nproperty double y\nproperty double z\nproperty int label\nend_header\n"
-    body = np.array([(1.5, -2.0, 3.25, 70000)], dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("label", ">i4")]).tobytes()
+    body = np.array(
+        [(1.5, -2.0, 3.25, 70000)], dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("label", ">i4")]
+    ).tobytes()
     (tmp_path / "b.ply").write_bytes(header + body)
     d = read_ply(tmp_path / "b.ply")
     np.testing.assert_allclose(d.points, [[1.5, -2.0, 3.25]])

@@ -7,7 +7,7 @@ from scipy.spatial import cKDTree
 from perfception.geometry.classes import nyu40_id
 from perfception.geometry.ply import read_ply
 from perfception.geometry.readers import open_scene
-from perfception.geometry.synthetic import Raycaster, RoomConfig, make_room, render_views, room_trajectory
+from perfception.geometry.synthetic import Raycaster, RoomConfig, make_room
 
 
 def test_same_seed_same_room_other_seed_other_room():
@@ -24,14 +24,31 @@ def test_room_has_the_required_parts():
     labels = {o.nyu40 for o in world.objects}
     for name in ("wall", "floor", "ceiling", "door", "window"):
         assert nyu40_id(name) in labels
-    furniture = [o for o in world.objects if o.name.split("_")[0] in ("cabinet", "table", "chair", "sofa", "bed", "bookshelf", "desk", "refrigerator", "otherfurniture", "counter")]
+    furniture = [
+        o
+        for o in world.objects
+        if o.name.split("_")[0]
+        in (
+            "cabinet",
+            "table",
+            "chair",
+            "sofa",
+            "bed",
+            "bookshelf",
+            "desk",
+            "refrigerator",
+            "otherfurniture",
+            "counter",
+        )
+    ]
     assert len(furniture) >= 4
 
 
 def test_rendered_depth_lies_on_the_surfaces_and_labels_match(room_scene):
     scene = open_scene(room_scene)
-    from perfception.geometry.synthetic.room import make_room as mk
     import json
+
+    from perfception.geometry.synthetic.room import make_room as mk
 
     cfg = json.loads((room_scene / "scene_meta.json").read_text())["room_config"]
     world = mk(RoomConfig(**cfg))

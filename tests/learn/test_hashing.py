@@ -10,8 +10,16 @@ from perfception.learn.sparse.kernel_map import kernel_offsets, submanifold_map
 
 
 def open3d_hashmap(coords: np.ndarray):
-    hm = o3d.core.HashMap(max(len(coords), 1), key_dtype=o3d.core.int32, key_element_shape=(4,), value_dtypes=[o3d.core.int64], value_element_shapes=[(1,)])
-    hm.insert(o3d.core.Tensor(coords.astype(np.int32)), [o3d.core.Tensor(np.arange(len(coords), dtype=np.int64)[:, None])])
+    hm = o3d.core.HashMap(
+        max(len(coords), 1),
+        key_dtype=o3d.core.int32,
+        key_element_shape=(4,),
+        value_dtypes=[o3d.core.int64],
+        value_element_shapes=[(1,)],
+    )
+    hm.insert(
+        o3d.core.Tensor(coords.astype(np.int32)), [o3d.core.Tensor(np.arange(len(coords), dtype=np.int64)[:, None])]
+    )
     return hm
 
 

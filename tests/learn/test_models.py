@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from perfception.geometry.classes import IGNORE_LABEL, nyu40_to_scannet20
 from perfception.geometry.synthetic import RoomConfig, make_room
-from perfception.learn.models import UNET_CONFIGS, Res16UNet, parameter_count, res16unet, resnet3d
+from perfception.learn.models import UNET_CONFIGS, parameter_count, res16unet, resnet3d
 from perfception.learn.sparse import SparseConv3d, SparseTensor, batch_coordinates, voxelize
 
 
@@ -19,10 +19,17 @@ def test_res16unet_follows_table_a3():
         assert all(isinstance(u, SparseConv3d) and u.transposed and u.kernel_size == 2 for u in ups)
         assert [u.out_channels for u in ups] == list(planes[4:])
         downs = [m[0] for m in net.down]
-        assert [d.out_channels for d in downs] == [32, 32, 64, 128] and all(d.kernel_size == 2 and d.stride == 2 for d in downs)
+        assert [d.out_channels for d in downs] == [32, 32, 64, 128] and all(
+            d.kernel_size == 2 and d.stride == 2 for d in downs
+        )
         assert net.conv0[0].kernel_size == 3 and net.final.out_channels == 20 and net.final.bias is not None
         # Decoder stages take the up-sampled features concatenated with the encoder's.
-        assert [l[0].conv1.in_channels for l in net.dec] == [planes[4] + 128, planes[5] + 64, planes[6] + 32, planes[7] + 32]
+        assert [l[0].conv1.in_channels for l in net.dec] == [
+            planes[4] + 128,
+            planes[5] + 64,
+            planes[6] + 32,
+            planes[7] + 32,
+        ]
     counts = {n: parameter_count(res16unet(n, 3, 20)) for n in UNET_CONFIGS}
     assert counts["Res16UNet14A"] < counts["Res16UNet18A"] < counts["Res16UNet34C"]
     assert 37e6 < counts["Res16UNet34C"] < 39e6  # MinkowskiEngine's Res16UNet34C has about 38 M

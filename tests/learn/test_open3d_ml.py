@@ -4,7 +4,6 @@ Open3D-ML keeps kernels as [z, y, x, C_in, C_out] over positions at voxel
 centres; ours are (K, C_in, C_out) with x slowest (see kernel_map.py).
 """
 
-import numpy as np
 import pytest
 import torch
 

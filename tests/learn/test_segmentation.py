@@ -4,17 +4,22 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-import torch
 
 from perfception.errors import InputError
 from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_IDS, SCANNET20_NAMES, nyu40_id, nyu40_to_scannet20
-from perfception.geometry.labels import LabelledCloud, VoxelLabels, check_coverage, check_overlap, nearest_labels, read_labelled_cloud, train_labels
+from perfception.geometry.labels import (
+    VoxelLabels,
+    check_coverage,
+    check_overlap,
+    nearest_labels,
+    read_labelled_cloud,
+    train_labels,
+)
 from perfception.geometry.ply import write_labelled_ply
-from perfception.learn.segmentation.augment import AugmentConfig, augment_points, elastic_distortion
+from perfception.learn.segmentation.augment import NO_AUGMENT, AugmentConfig, augment_points, elastic_distortion
 from perfception.learn.segmentation.data import VoxelScene, voxelize_cloud
 from perfception.learn.segmentation.metrics import confusion, scores
 from perfception.learn.segmentation.train import TrainConfig, Trainer, make_batch, quantize
-from perfception.learn.segmentation.augment import NO_AUGMENT
 
 
 def test_label_transfer_takes_labels_within_5cm_only():
@@ -88,7 +93,17 @@ def test_augmentations_are_seeded_and_switchable():
         np.testing.assert_array_equal(x, y)
     p, f, l = a
     assert 0.5 * len(pts) < len(p) < len(pts)  # dropout removed some
-    only_crop = AugmentConfig(rotate_z=False, scale=None, flip=False, translate=0.0, elastic=(), dropout=0.0, jitter=0.0, crop=0.5, crop_probability=1.0)
+    only_crop = AugmentConfig(
+        rotate_z=False,
+        scale=None,
+        flip=False,
+        translate=0.0,
+        elastic=(),
+        dropout=0.0,
+        jitter=0.0,
+        crop=0.5,
+        crop_probability=1.0,
+    )
     c, _, _ = augment_points(pts, feats, labels, only_crop, np.random.default_rng(7))
     assert 0.15 * len(pts) < len(c) < 0.35 * len(pts)  # a quarter of the footprint
     c, _, _ = augment_points(pts, feats, labels, replace(only_crop, crop_probability=0.0), np.random.default_rng(7))
@@ -99,7 +114,9 @@ def test_augmentations_are_seeded_and_switchable():
     only_rot = AugmentConfig(scale=None, flip=False, translate=0.0, elastic=(), dropout=0.0, crop=1.0, jitter=0.0)
     q, _, _ = augment_points(pts, feats, labels, only_rot, np.random.default_rng(3))
     np.testing.assert_allclose(q[:, 2], pts[:, 2] - pts[:, 2].mean(), atol=1e-9)
-    np.testing.assert_allclose(np.linalg.norm(q[:, :2], axis=1), np.linalg.norm(pts[:, :2] - pts[:, :2].mean(0), axis=1), atol=1e-9)
+    np.testing.assert_allclose(
+        np.linalg.norm(q[:, :2], axis=1), np.linalg.norm(pts[:, :2] - pts[:, :2].mean(0), axis=1), atol=1e-9
+    )
 
 
 def test_elastic_distortion_is_smooth_and_bounded():
@@ -146,9 +163,19 @@ def test_a_few_training_steps_lower_the_loss():
 
 def test_feature_modes_have_the_documented_channels():
     n = 10
-    s = VoxelScene("x", np.zeros((n, 3)), 0.05, np.zeros(n, np.int64), np.linspace(-1, 100, n).astype(np.float32), np.ones((n, 27), np.float32), None)
+    s = VoxelScene(
+        "x",
+        np.zeros((n, 3)),
+        0.05,
+        np.zeros(n, np.int64),
+        np.linspace(-1, 100, n).astype(np.float32),
+        np.ones((n, 27), np.float32),
+        None,
+    )
     assert s.features("none").shape == (n, 1) and s.features("D").shape == (n, 1)
-    assert s.features("SH").shape == (n, 27) and s.features("SH+D").shape == (n, 28) and s.features("RGB").shape == (n, 3)
+    assert (
+        s.features("SH").shape == (n, 27) and s.features("SH+D").shape == (n, 28) and s.features("RGB").shape == (n, 3)
+    )
     assert s.features("D")[0, 0] == 0.0 and s.features("D")[-1, 0] == pytest.approx(np.log1p(100) / 4)
     cloud = VoxelScene("c", np.zeros((n, 3)), 0.05, None, None, None, np.zeros((n, 3), np.uint8))
     with pytest.raises(InputError, match="needs Plenoxel voxels"):

@@ -1,6 +1,5 @@
 """The sparse convolution engine against dense conv3d, gradcheck and Open3D-ML."""
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -15,7 +14,9 @@ from perfception.learn.sparse import (
 from perfception.learn.sparse.conv import conv_backward, conv_forward, load_kernel
 from perfception.learn.sparse.kernel_map import submanifold_map
 
-needs_kernel = pytest.mark.skipif(load_kernel() is None, reason="the C++ sparse-conv kernel could not be built here (no compiler)")
+needs_kernel = pytest.mark.skipif(
+    load_kernel() is None, reason="the C++ sparse-conv kernel could not be built here (no compiler)"
+)
 BACKENDS = ["torch", pytest.param("cpp", marks=needs_kernel)]
 
 D = 8
@@ -54,7 +55,9 @@ def conv_with_dense_weight(c_in, c_out, kernel_size, stride=1):
     return conv, w
 
 
-def check_grads(sparse_out, dense_out, sites_out, stride_out, feats, dense_in, sites_in, stride_in, weight_ours, weight_dense):
+def check_grads(
+    sparse_out, dense_out, sites_out, stride_out, feats, dense_in, sites_in, stride_in, weight_ours, weight_dense
+):
     """Backpropagate the same random cotangent through both and compare the
     gradients of the input features and of the weights."""
     g = torch.randn(sparse_out.shape, dtype=torch.float64)
@@ -131,7 +134,9 @@ def test_transposed_returns_exactly_the_finer_sites_and_matches_dense():
     down = SparseConv3d(2, 3, 2, 2).double()(x)
     feats = down.feats.detach().clone().requires_grad_(True)
     up = SparseConv3d(3, 4, 2, 2, transposed=True).double()
-    wt = torch.randn(3, 4, 2, 2, 2, dtype=torch.float64, requires_grad=True)  # conv_transpose3d layout (C_in, C_out, k, k, k)
+    wt = torch.randn(
+        3, 4, 2, 2, 2, dtype=torch.float64, requires_grad=True
+    )  # conv_transpose3d layout (C_in, C_out, k, k, k)
     with torch.no_grad():
         up.weight.copy_(wt.permute(2, 3, 4, 0, 1).reshape(8, 3, 4))
     y = up(down.replace(feats))
@@ -215,6 +220,8 @@ def test_cpp_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
 def test_cpp_backend_refuses_what_it_cannot_run():
     kmap = every_map_kind()[0][1]
     with pytest.raises(ValueError, match="float32/float64"):
-        conv_forward(torch.ones(kmap.n_in, 2, dtype=torch.float16), torch.ones(27, 2, 2, dtype=torch.float16), kmap, "cpp")
+        conv_forward(
+            torch.ones(kmap.n_in, 2, dtype=torch.float16), torch.ones(27, 2, 2, dtype=torch.float16), kmap, "cpp"
+        )
     with pytest.raises(ValueError, match="unknown backend"):
         conv_forward(torch.ones(kmap.n_in, 2), torch.ones(27, 2, 2), kmap, "cuda-please")

@@ -1,10 +1,20 @@
 import torch
 
-from perfception.learn.sparse import SparseTensor, batch_coordinates, devoxelize, global_avg_pool, global_max_pool, majority_label, voxelize
+from perfception.learn.sparse import (
+    SparseTensor,
+    batch_coordinates,
+    devoxelize,
+    global_avg_pool,
+    global_max_pool,
+    majority_label,
+    voxelize,
+)
 
 
 def test_voxelize_averages_features_and_votes_labels():
-    pts = torch.tensor([[0.01, 0.01, 0.01], [0.04, 0.02, 0.03], [0.03, 0.04, 0.01], [0.06, 0.0, 0.0], [-0.01, 0.0, 0.0]])
+    pts = torch.tensor(
+        [[0.01, 0.01, 0.01], [0.04, 0.02, 0.03], [0.03, 0.04, 0.01], [0.06, 0.0, 0.0], [-0.01, 0.0, 0.0]]
+    )
     feats = torch.tensor([[1.0], [2.0], [6.0], [5.0], [7.0]])
     labels = torch.tensor([3, 4, 4, 255, 1])
     v = voxelize(pts, 0.05, feats, labels)

@@ -15,7 +15,15 @@ from perfception.radiance.initialization import initial_grid, object_normalizati
 from perfception.radiance.kernel import load_kernel
 from perfception.radiance.views import ViewSet
 
-TINY = dict(resolution=32, steps=60, batch_size=2048, background="white", eval_background="white", holdout="every:5", checkpoint_every=20)
+TINY = dict(
+    resolution=32,
+    steps=60,
+    batch_size=2048,
+    background="white",
+    eval_background="white",
+    holdout="every:5",
+    checkpoint_every=20,
+)
 
 
 def test_object_cube_is_centred_on_what_the_cameras_look_at(object_scene):
@@ -31,11 +39,22 @@ def test_holdout_splits():
     assert split_indices(4, "split", ["train", "test", "train", "val"]) == ([0, 2], [1, 3])
 
 
-@pytest.mark.parametrize("backend", [pytest.param("kernel", marks=pytest.mark.skipif(load_kernel() is None, reason="no C++ kernel here")), "torch"])
+@pytest.mark.parametrize(
+    "backend",
+    [pytest.param("kernel", marks=pytest.mark.skipif(load_kernel() is None, reason="no C++ kernel here")), "torch"],
+)
 def test_psnr_rises_well_above_the_start(object_scene, backend):
     torch.manual_seed(0)
     scene = open_scene(object_scene)
-    cfg = preset("quick", **{**TINY, "backend": backend, "steps": 60 if backend == "kernel" else 20, "batch_size": 2048 if backend == "kernel" else 1024})
+    cfg = preset(
+        "quick",
+        **{
+            **TINY,
+            "backend": backend,
+            "steps": 60 if backend == "kernel" else 20,
+            "batch_size": 2048 if backend == "kernel" else 1024,
+        },
+    )
     views = ViewSet.from_scene(scene, list(range(1, 20)))
     grid = initial_grid(views.cameras, cfg.resolution, "dense", None)
     fitter = Fitter(cfg, views, grid)
@@ -50,7 +69,9 @@ def test_resume_continues_the_same_run(object_scene, tmp_path):
     scene = open_scene(object_scene)
     cfg = preset("quick", **TINY)
     full = run_fit(scene, tmp_path / "full", cfg, show_progress=False)
-    assert run_fit(scene, tmp_path / "split", cfg, show_progress=False, stop_after=20) is None  # "crashed" after 20 steps
+    assert (
+        run_fit(scene, tmp_path / "split", cfg, show_progress=False, stop_after=20) is None
+    )  # "crashed" after 20 steps
     assert (tmp_path / "split" / "checkpoint.pt").exists() and not (tmp_path / "split" / "scene.npz").exists()
     resumed = run_fit(scene, tmp_path / "split", cfg, resume=True, show_progress=False)
     a, b = full.fitter.grid, resumed.fitter.grid

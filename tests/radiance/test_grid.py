@@ -38,7 +38,9 @@ def test_world_grid_round_trip():
     w2g = grid.world_to_grid
     world = grid.normalization.to_world(np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
     g = world @ w2g[:3, :3].T + w2g[:3, 3]
-    np.testing.assert_allclose(g, [[-0.5] * 3, [7.5] * 3])  # the cube's faces are half a voxel outside the outer centres
+    np.testing.assert_allclose(
+        g, [[-0.5] * 3, [7.5] * 3]
+    )  # the cube's faces are half a voxel outside the outer centres
 
 
 def test_cell_and_block_occupancy_match_brute_force():
@@ -80,5 +82,7 @@ def test_prune_keeps_dense_voxels_and_their_neighbourhood():
     grid.density[hot] = 50.0
     pruned = grid.prune(5.0, dilate=1)
     assert pruned.num_voxels == 27
-    assert set(map(tuple, pruned.coords.tolist())) == {(8 + i, 8 + j, 8 + k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)}
+    assert set(map(tuple, pruned.coords.tolist())) == {
+        (8 + i, 8 + j, 8 + k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+    }
     assert float(pruned.density.max()) == 50.0

@@ -1,6 +1,5 @@
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -28,7 +27,9 @@ def test_fused_tv_matches_the_pytorch_path(dtype):
         pytest.skip("the fused C++ kernel could not be built here (no compiler)")
     grid = random_grid(r=12, fill=0.5, seed=5)
     grid = grid.with_data(grid.density.to(dtype), grid.sh.to(dtype))
-    rows = torch.randint(0, grid.num_voxels, (120,), generator=torch.Generator().manual_seed(6))  # with repeats, as drawn
+    rows = torch.randint(
+        0, grid.num_voxels, (120,), generator=torch.Generator().manual_seed(6)
+    )  # with repeats, as drawn
     gd, gs = torch.rand(grid.num_voxels, dtype=dtype), torch.rand(grid.num_voxels, 27, dtype=dtype)
     before = gd.clone()
     want_d, want_s = gd.clone(), gs.clone()
@@ -58,7 +59,9 @@ def test_learning_rate_schedule_follows_svox2():
     assert s(0) == pytest.approx(0.3)  # delayed start
     assert s(100) == pytest.approx(math.exp(math.log(30) * 0.9 + math.log(0.05) * 0.1))
     assert s(1000) == pytest.approx(0.05) and s(5000) == pytest.approx(0.05)
-    assert s(50) == pytest.approx((0.01 + 0.99 * math.sin(math.pi / 4)) * math.exp(math.log(30) * 0.95 + math.log(0.05) * 0.05))
+    assert s(50) == pytest.approx(
+        (0.01 + 0.99 * math.sin(math.pi / 4)) * math.exp(math.log(30) * 0.95 + math.log(0.05) * 0.05)
+    )
 
 
 def test_rmsprop_updates_only_the_given_rows_and_matches_the_formula():

@@ -13,7 +13,9 @@ from perfception.radiance.render_reference import reference_loss, render_rays_re
 from perfception.radiance.render_torch import render_rays
 from tests.radiance.helpers import as_double, random_grid, random_rays
 
-needs_kernel = pytest.mark.skipif(load_kernel() is None, reason="the fused C++ kernel could not be built here (no compiler)")
+needs_kernel = pytest.mark.skipif(
+    load_kernel() is None, reason="the fused C++ kernel could not be built here (no compiler)"
+)
 
 
 @pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
@@ -62,8 +64,12 @@ def test_gradcheck_kernel_and_torch_paths():
     grid = as_double(random_grid(r=4, fill=0.6, seed=7, density_range=(0.5, 30.0)))
     rays, bg = random_rays(grid, n=8, seed=8, dtype=torch.float64)
     inputs = (grid.density.clone().requires_grad_(True), grid.sh.clone().requires_grad_(True))
-    assert torch.autograd.gradcheck(lambda a, b: KernelRender.apply(a, b, grid, rays, bg), inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
-    assert torch.autograd.gradcheck(lambda a, b: render_rays(grid, rays, bg, a, b).rgb, inputs, eps=1e-6, atol=1e-8, rtol=1e-4)
+    assert torch.autograd.gradcheck(
+        lambda a, b: KernelRender.apply(a, b, grid, rays, bg), inputs, eps=1e-6, atol=1e-8, rtol=1e-4
+    )
+    assert torch.autograd.gradcheck(
+        lambda a, b: render_rays(grid, rays, bg, a, b).rgb, inputs, eps=1e-6, atol=1e-8, rtol=1e-4
+    )
 
 
 @needs_kernel
@@ -136,10 +142,16 @@ def test_empty_space_skipping_does_not_change_results():
     blob = torch.stack(torch.meshgrid(*(torch.arange(4),) * 3, indexing="ij"), -1).reshape(-1, 3)
     coords = torch.cat([blob + 5, blob + 38]).numpy()
     grid = PlenoxelGrid.from_coords(r, coords, Normalization(np.zeros(3), 1.0))
-    grid = grid.with_data(torch.rand(grid.num_voxels, generator=g) * 20, torch.randn(grid.num_voxels, 27, generator=g) * 0.3)
+    grid = grid.with_data(
+        torch.rand(grid.num_voxels, generator=g) * 20, torch.randn(grid.num_voxels, 27, generator=g) * 0.3
+    )
     gw = grid.normalization.grid_to_world(r)
-    target = torch.tensor([41.5, 41.5, 41.5]) @ torch.tensor(gw[:3, :3].T, dtype=torch.float32) + torch.tensor(gw[:3, 3], dtype=torch.float32)
-    start = torch.tensor([6.5, 6.5, 6.5]) @ torch.tensor(gw[:3, :3].T, dtype=torch.float32) + torch.tensor(gw[:3, 3], dtype=torch.float32)
+    target = torch.tensor([41.5, 41.5, 41.5]) @ torch.tensor(gw[:3, :3].T, dtype=torch.float32) + torch.tensor(
+        gw[:3, 3], dtype=torch.float32
+    )
+    start = torch.tensor([6.5, 6.5, 6.5]) @ torch.tensor(gw[:3, :3].T, dtype=torch.float32) + torch.tensor(
+        gw[:3, 3], dtype=torch.float32
+    )
     o = (start - (target - start) * 0.5).repeat(30, 1) + torch.randn(30, 3, generator=g) * 0.02
     d = (target - o) / (target - o).norm(dim=1, keepdim=True)
     rays = to_grid_space(RayBatch(o, d), grid.world_to_grid, r)
@@ -186,8 +198,12 @@ def test_kernel_entry_points_check_shapes_dtypes_and_rows():
         "background must be": lambda: mod.render(o, d, b[:4].contiguous(), _grid_tensors(mod, grid), op),
         "dtype": lambda: mod.render(o.double(), d, b, _grid_tensors(mod, grid), op),
         "sh must be": lambda: mod.render(o, d, b, _grid_tensors(mod, grid, sh=grid.sh[:, :9].contiguous()), op),
-        "cells must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), cells=torch.zeros(2, 2, 2, dtype=torch.uint8)), op),
-        "blocks must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), blocks=torch.zeros(3, 3, 3, dtype=torch.uint8)), op),
+        "cells must be": lambda: mod.render(
+            o, d, b, _set(_grid_tensors(mod, grid), cells=torch.zeros(2, 2, 2, dtype=torch.uint8)), op
+        ),
+        "blocks must be": lambda: mod.render(
+            o, d, b, _set(_grid_tensors(mod, grid), blocks=torch.zeros(3, 3, 3, dtype=torch.uint8)), op
+        ),
         "links must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), links=grid.links.long()), op),
     }
     for message, call in cases.items():

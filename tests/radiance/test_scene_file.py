@@ -1,5 +1,3 @@
-import json
-
 import numpy as np
 import pytest
 import torch
@@ -7,7 +5,14 @@ import torch
 from perfception.errors import InputError
 from perfception.geometry.camera import Camera
 from perfception.radiance.evaluate import render_camera
-from perfception.radiance.scene_file import SceneFile, dequantize_sh, load_scene, quantize_sh, quantized_grid, save_scene
+from perfception.radiance.scene_file import (
+    SceneFile,
+    dequantize_sh,
+    load_scene,
+    quantize_sh,
+    quantized_grid,
+    save_scene,
+)
 from tests.radiance.helpers import random_grid
 
 
@@ -15,7 +20,16 @@ from tests.radiance.helpers import random_grid
 def saved(tmp_path):
     grid = random_grid(r=12, fill=0.3, seed=21, density_range=(0.0, 30.0))
     cam = Camera(24, 18, 20.0, 20.0, 11.5, 8.5, np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -3.0], [0, 0, 0, 1]]))
-    sf = SceneFile(grid, {"type": "constant", "color": [1.0, 1.0, 1.0]}, [cam], [cam], ["a"], ["b"], {"steps": 3}, {"psnr_mean": 12.5})
+    sf = SceneFile(
+        grid,
+        {"type": "constant", "color": [1.0, 1.0, 1.0]},
+        [cam],
+        [cam],
+        ["a"],
+        ["b"],
+        {"steps": 3},
+        {"psnr_mean": 12.5},
+    )
     path = tmp_path / "scene.npz"
     size = save_scene(path, sf)
     return grid, cam, path, size
@@ -44,7 +58,9 @@ def test_save_load_round_trip_is_within_the_stored_precision(saved):
     assert np.all(err.max(0) > 0.25 * half_step)  # really quantised: the error is not zero
     np.testing.assert_allclose(back.grid.world_to_grid, grid.world_to_grid)
     np.testing.assert_allclose(back.test_cameras[0].c2w, cam.c2w)
-    assert back.train_names == ["a"] and back.metrics["psnr_mean"] == 12.5 and back.background["color"] == [1.0, 1.0, 1.0]
+    assert (
+        back.train_names == ["a"] and back.metrics["psnr_mean"] == 12.5 and back.background["color"] == [1.0, 1.0, 1.0]
+    )
     # The loaded scene renders like the float grid, to within what 8-bit SH allow.
     a = render_camera(back.grid, cam, "white").rgb
     b = render_camera(grid, cam, "white").rgb
@@ -53,7 +69,9 @@ def test_save_load_round_trip_is_within_the_stored_precision(saved):
 
 def test_the_quantisation_cost_reported_is_that_of_the_saved_file(saved):
     grid, cam, path, _ = saved
-    np.testing.assert_array_equal(render_camera(quantized_grid(grid), cam, "white").rgb, render_camera(load_scene(path).grid, cam, "white").rgb)
+    np.testing.assert_array_equal(
+        render_camera(quantized_grid(grid), cam, "white").rgb, render_camera(load_scene(path).grid, cam, "white").rgb
+    )
 
 
 def test_truncated_and_foreign_files_are_clear_errors(saved, tmp_path):
@@ -73,7 +91,10 @@ def test_truncated_and_foreign_files_are_clear_errors(saved, tmp_path):
 def test_wrong_version_and_bad_indices_are_refused(saved, tmp_path):
     _, _, path, _ = saved
     data = dict(np.load(path))
-    for name, edit in (("v2.npz", {"format_version": np.array(2)}), ("bad.npz", {"voxel_index": data["voxel_index"][::-1].copy()})):
+    for name, edit in (
+        ("v2.npz", {"format_version": np.array(2)}),
+        ("bad.npz", {"voxel_index": data["voxel_index"][::-1].copy()}),
+    ):
         np.savez(tmp_path / name, **{**data, **edit})
         with pytest.raises(InputError, match=name):
             load_scene(tmp_path / name)

@@ -8,7 +8,6 @@ camera-to-world in OpenCV axes and whose depth maps are float32 metres.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 from ...errors import InputError
 from ..scene import Scene
@@ -46,10 +45,10 @@ def detect_format(path) -> str:
 
 def open_scene(
     path,
-    format: Optional[str] = None,
+    format: str | None = None,
     depth_encoding="mm",
-    split: Optional[str] = None,
-    sequence: Optional[str] = None,
+    split: str | None = None,
+    sequence: str | None = None,
     color_intrinsics=None,
 ) -> Scene:
     """Open a capture, detecting its format unless ``format`` is given.
@@ -96,7 +95,11 @@ def _as_K(value):
     if v.shape == (4,):
         return np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
     if v.shape != (3, 3):
-        raise InputError(None, f"colour intrinsics must be 3x3 or (fx, fy, cx, cy), got shape {v.shape}", "pass four numbers fx,fy,cx,cy")
+        raise InputError(
+            None,
+            f"colour intrinsics must be 3x3 or (fx, fy, cx, cy), got shape {v.shape}",
+            "pass four numbers fx,fy,cx,cy",
+        )
     return v
 
 

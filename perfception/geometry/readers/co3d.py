@@ -21,18 +21,19 @@ from __future__ import annotations
 
 import gzip
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import cv2
 import numpy as np
 
 from ...errors import InputError
+from ...io import atomic_path
 from ..camera import Camera
 from ..conventions import opencv_to_pytorch3d, pytorch3d_to_opencv
 from ..frame import FrameFiles
-from ..scene import SKIP_BAD_POSE, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
-from .common import check_pose, read_gray_u8, require_valid_pose
+from ..scene import SKIP_MISSING, FrameRecord, Scene, SkippedFrame
+from .common import accept_pose, read_gray_u8
 from .image_loader import ImageFrameSource, load_image_frame
 from .util import finish_scene
 
@@ -40,7 +41,7 @@ ANNOTATIONS = "frame_annotations.jgz"
 FORMATS = ("ndc_norm_image_bounds", "ndc_isotropic")
 
 
-def locate(path: Path, sequence: Optional[str] = None) -> Optional[tuple[Path, Optional[str]]]:
+def locate(path: Path, sequence: str | None = None) -> tuple[Path, str | None] | None:
     """``(category_folder, sequence_name)`` for a path, or None if it is not CO3D."""
     path = Path(path)
     if (path / ANNOTATIONS).is_file():
@@ -92,11 +93,15 @@ def ndc_from_intrinsics(cam: Camera, fmt: str) -> tuple[list[float], list[float]
     return [cam.fx / sx, cam.fy / sy], [(w / 2.0 - cx) / sx, (h / 2.0 - cy) / sy]
 
 
-def _depth_reader(scale: float, mask_path: Optional[Path]):
+def _depth_reader(scale: float, mask_path: Path | None):
     def read_depth(path: Path) -> np.ndarray:
         raw = read_gray_u8(path, "depth image")
         if raw.dtype != np.uint16:
-            raise InputError(path, f"CO3D depth must be a 16-bit PNG holding float16 bits, this one is {raw.dtype}", "use CO3D's depth PNGs as shipped")
+            raise InputError(
+                path,
+                f"CO3D depth must be a 16-bit PNG holding float16 bits, this one is {raw.dtype}",
+                "use CO3D's depth PNGs as shipped",
+            )
         depth = raw.view(np.float16).astype(np.float32) * scale
         depth[~np.isfinite(depth)] = 0.0
         if mask_path is not None and mask_path.is_file():
@@ -108,7 +113,7 @@ def _depth_reader(scale: float, mask_path: Optional[Path]):
     return read_depth
 
 
-def _resolve(category: Path, rel: Optional[str]) -> Optional[Path]:
+def _resolve(category: Path, rel: str | None) -> Path | None:
     if not rel:
         return None
     for base in (category.parent, category):
@@ -118,17 +123,23 @@ def _resolve(category: Path, rel: Optional[str]) -> Optional[Path]:
     return category.parent / rel
 
 
-def read(path: Path, sequence: Optional[str] = None) -> Scene:
+def read(path: Path, sequence: str | None = None) -> Scene:
     loc = locate(Path(path), sequence)
     if loc is None:
-        raise InputError(path, f"no {ANNOTATIONS} here or in the parent folder", "point the reader at a CO3D sequence folder")
+        raise InputError(
+            path, f"no {ANNOTATIONS} here or in the parent folder", "point the reader at a CO3D sequence folder"
+        )
     category, seq = loc
     ann_path = category / ANNOTATIONS
     anns = load_annotations(ann_path)
     names = sorted({a.get("sequence_name") for a in anns})
     if seq is None:
         if len(names) != 1:
-            raise InputError(category, f"the category holds {len(names)} sequences", f"pass a sequence name (for example {names[0]!r}) or the sequence folder")
+            raise InputError(
+                category,
+                f"the category holds {len(names)} sequences",
+                f"pass a sequence name (for example {names[0]!r}) or the sequence folder",
+            )
         seq = names[0]
     mine = sorted((a for a in anns if a.get("sequence_name") == seq), key=lambda a: a.get("frame_number", 0))
     if not mine:
@@ -138,16 +149,20 @@ def read(path: Path, sequence: Optional[str] = None) -> Scene:
         name = f"{int(a.get('frame_number', len(records))):06d}"
         try:
             vp, img = a["viewpoint"], a["image"]
-            fx, fy, cx, cy = intrinsics_from_ndc(vp["focal_length"], vp["principal_point"], img["size"], vp.get("intrinsics_format", "ndc_norm_image_bounds"), ann_path)
+            fx, fy, cx, cy = intrinsics_from_ndc(
+                vp["focal_length"],
+                vp["principal_point"],
+                img["size"],
+                vp.get("intrinsics_format", "ndc_norm_image_bounds"),
+                ann_path,
+            )
             c2w = pytorch3d_to_opencv(np.array(vp["R"]), np.array(vp["T"]))
         except (KeyError, TypeError, ValueError) as e:
-            raise InputError(ann_path, f"frame {name} of {seq}: malformed annotation ({e})", "use CO3D's annotation files as shipped") from None
-        check = check_pose(c2w)
-        if not check.ok:
-            if "finite" in check.reason:
-                skipped.append(SkippedFrame(name, check.reason, SKIP_BAD_POSE))
-                continue
-            require_valid_pose(c2w, ann_path)
+            raise InputError(
+                ann_path, f"frame {name} of {seq}: malformed annotation ({e})", "use CO3D's annotation files as shipped"
+            ) from None
+        if not accept_pose(c2w, ann_path, name, skipped):
+            continue
         color = _resolve(category, img.get("path"))
         if color is None or not color.is_file():
             skipped.append(SkippedFrame(name, f"image {img.get('path')} is missing", SKIP_MISSING))
@@ -159,10 +174,18 @@ def read(path: Path, sequence: Optional[str] = None) -> Scene:
         mask = _resolve(category, (a.get("mask") or {}).get("path"))
         if mask is not None and not mask.is_file():
             mask = None
-        src = ImageFrameSource(depth_reader=_depth_reader(float(depth_ann.get("scale_adjustment", 1.0)), _resolve(category, depth_ann.get("mask_path"))))
+        src = ImageFrameSource(
+            depth_reader=_depth_reader(
+                float(depth_ann.get("scale_adjustment", 1.0)), _resolve(category, depth_ann.get("mask_path"))
+            )
+        )
         h, w = int(img["size"][0]), int(img["size"][1])
         cam = Camera(w, h, fx, fy, cx, cy, c2w)
-        records.append(FrameRecord(name, cam, FrameFiles(color=color, depth=depth, mask=mask, pose=ann_path), depth is not None, src))
+        records.append(
+            FrameRecord(
+                name, cam, FrameFiles(color=color, depth=depth, mask=mask, pose=ann_path), depth is not None, src
+            )
+        )
     meta = {
         "category": category.name,
         "sequence": seq,
@@ -178,9 +201,9 @@ def annotation_for(
     frame_number: int,
     image_rel: str,
     fmt: str = "ndc_norm_image_bounds",
-    depth_rel: Optional[str] = None,
+    depth_rel: str | None = None,
     depth_scale: float = 1.0,
-    mask_rel: Optional[str] = None,
+    mask_rel: str | None = None,
 ) -> dict:
     """A CO3D frame annotation for a camera (the inverse of the reader)."""
     R, T = opencv_to_pytorch3d(cam.c2w)
@@ -190,7 +213,13 @@ def annotation_for(
         "frame_number": frame_number,
         "frame_timestamp": float(frame_number) / 30.0,
         "image": {"path": image_rel, "size": [cam.height, cam.width]},
-        "viewpoint": {"R": R.tolist(), "T": T.tolist(), "focal_length": focal, "principal_point": principal, "intrinsics_format": fmt},
+        "viewpoint": {
+            "R": R.tolist(),
+            "T": T.tolist(),
+            "focal_length": focal,
+            "principal_point": principal,
+            "intrinsics_format": fmt,
+        },
         "meta": {"frame_type": "test_known"},
     }
     if depth_rel:
@@ -201,10 +230,8 @@ def annotation_for(
 
 
 def write_annotations(path: Path, annotations: Sequence[dict]) -> None:
-    tmp = Path(str(path) + ".tmp")
-    with gzip.open(tmp, "wt") as f:
+    with atomic_path(path) as tmp, gzip.open(tmp, "wt") as f:
         json.dump(list(annotations), f)
-    tmp.replace(path)
 
 
 def encode_depth_png(depth: np.ndarray, path: Path, scale: float = 1.0) -> None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -86,7 +85,7 @@ def require_file(path: Path, what: str, fix: str = "") -> Path:
     return path
 
 
-def read_color(path: Path, with_alpha: bool = False) -> tuple[np.ndarray, Optional[np.ndarray]]:
+def read_color(path: Path, with_alpha: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
     """Read an 8- or 16-bit colour image as uint8 RGB (H, W, 3).
 
     Returns ``(rgb, alpha)``; alpha is a float32 (H, W) in [0, 1] when the
@@ -98,7 +97,9 @@ def read_color(path: Path, with_alpha: bool = False) -> tuple[np.ndarray, Option
     if img.dtype == np.uint16:
         img = (img >> 8).astype(np.uint8)
     elif img.dtype != np.uint8:
-        raise InputError(path, f"colour images must be 8- or 16-bit, this one is {img.dtype}", "convert it to 8-bit PNG or JPEG")
+        raise InputError(
+            path, f"colour images must be 8- or 16-bit, this one is {img.dtype}", "convert it to 8-bit PNG or JPEG"
+        )
     alpha = None
     if img.ndim == 2:
         rgb = np.repeat(img[:, :, None], 3, axis=2)
@@ -145,19 +146,27 @@ class EmptyDepthError(InputError):
     """A depth map with no valid pixel."""
 
 
-def check_depth(depth: np.ndarray, path: Path, encoding: Optional[DepthEncoding] = None) -> None:
+def check_depth(depth: np.ndarray, path: Path, encoding: DepthEncoding | None = None) -> None:
     """Reject a depth map that is empty or whose median says the unit is wrong."""
     valid = depth[np.isfinite(depth) & (depth > 0)]
     if valid.size == 0:
-        raise EmptyDepthError(path, "the depth image has no valid pixel (all zero)", "drop this frame or check the depth export")
+        raise EmptyDepthError(
+            path, "the depth image has no valid pixel (all zero)", "drop this frame or check the depth export"
+        )
     med = float(np.median(valid))
     lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
     if not lo <= med <= hi:
         how = f" decoded as {encoding.description}" if encoding is not None else ""
         hint = "choose the depth encoding that matches the sensor (mm, sun3d or tum)"
         if encoding is DepthEncoding.MILLIMETRES and med > hi:
-            hint = "this looks like the SUN3D bit-shifted encoding: pass depth_encoding='sun3d' (--depth-encoding sun3d)"
-        raise InputError(path, f"median depth is {med:.3g} m{how}, outside the plausible {lo}-{hi} m: the depth unit looks wrong", hint)
+            hint = (
+                "this looks like the SUN3D bit-shifted encoding: pass depth_encoding='sun3d' (--depth-encoding sun3d)"
+            )
+        raise InputError(
+            path,
+            f"median depth is {med:.3g} m{how}, outside the plausible {lo}-{hi} m: the depth unit looks wrong",
+            hint,
+        )
 
 
 def read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
@@ -166,34 +175,58 @@ def read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     try:
         m = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as e:
-        raise InputError(path, f"the {what} is not a text matrix of numbers ({e})", f"it must hold a {shape[0]}x{shape[1]} matrix") from None
+        raise InputError(
+            path, f"the {what} is not a text matrix of numbers ({e})", f"it must hold a {shape[0]}x{shape[1]} matrix"
+        ) from None
     if m.size != shape[0] * shape[1]:
-        raise InputError(path, f"the {what} holds {m.size} numbers, expected a {shape[0]}x{shape[1]} matrix", "check the file")
+        raise InputError(
+            path, f"the {what} holds {m.size} numbers, expected a {shape[0]}x{shape[1]} matrix", "check the file"
+        )
     return m.reshape(shape)
 
 
 @dataclass(frozen=True)
 class PoseCheck:
-    """Outcome of checking a pose: ``ok``, or why not."""
+    """Outcome of checking a pose: ``ok``, or why not; ``lost`` when it is not
+    finite (a tracker's lost frame: skipped and counted, not an error)."""
 
     ok: bool
     reason: str = ""
+    lost: bool = False
 
 
 def check_pose(m: np.ndarray) -> PoseCheck:
     if not np.all(np.isfinite(m)):
-        return PoseCheck(False, "pose is not finite (inf/nan: the tracker lost this frame)")
+        return PoseCheck(False, "pose is not finite (inf/nan: the tracker lost this frame)", lost=True)
     err = rigidity_error(m)
     if err > RIGID_TOLERANCE:
         return PoseCheck(False, f"pose is not a rigid transform (error {err:.3g})")
     return PoseCheck(True)
 
 
+def accept_pose(m: np.ndarray, path: Path, name: str, skipped: list) -> bool:
+    """The readers' pose rule: True for a finite rigid camera-to-world pose;
+    a lost (non-finite) one appends a :class:`~..scene.SkippedFrame` named
+    ``name`` to ``skipped`` and returns False; any other defect raises an
+    :class:`InputError` naming ``path``."""
+    from ..scene import SKIP_BAD_POSE, SkippedFrame
+
+    check = check_pose(m)
+    if check.lost:
+        skipped.append(SkippedFrame(name, check.reason, SKIP_BAD_POSE))
+        return False
+    if not check.ok:
+        require_valid_pose(m, path)
+    return True
+
+
 def require_valid_pose(m: np.ndarray, path: Path) -> np.ndarray:
     """Raise unless ``m`` is a finite rigid 4x4 camera-to-world matrix."""
     res = check_pose(m)
     if not res.ok:
-        raise InputError(path, res.reason, "poses must be finite rigid 4x4 camera-to-world matrices; fix or remove this frame")
+        raise InputError(
+            path, res.reason, "poses must be finite rigid 4x4 camera-to-world matrices; fix or remove this frame"
+        )
     return m
 
 

@@ -10,7 +10,6 @@ ends first is truncated. Other formats are left to the decoder.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import cv2
 import numpy as np
@@ -21,7 +20,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _TRUNCATED = "is truncated (the file ends before its end-of-image marker)"
 
 
-def _jpeg_problem(data: bytes) -> Optional[str]:
+def _jpeg_problem(data: bytes) -> str | None:
     n = len(data)
     i = 2
     while True:
@@ -60,7 +59,7 @@ def _jpeg_problem(data: bytes) -> Optional[str]:
                 break
 
 
-def _png_problem(data: bytes) -> Optional[str]:
+def _png_problem(data: bytes) -> str | None:
     i, n = len(_PNG_SIGNATURE), len(data)
     while i + 8 <= n:
         length = int.from_bytes(data[i : i + 4], "big")
@@ -73,7 +72,7 @@ def _png_problem(data: bytes) -> Optional[str]:
     return _TRUNCATED
 
 
-def image_problem(data: bytes) -> Optional[str]:
+def image_problem(data: bytes) -> str | None:
     """Why an encoded JPEG or PNG is incomplete, or None (also for other formats)."""
     if data[:2] == b"\xff\xd8":
         return _jpeg_problem(data)

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -37,11 +37,11 @@ class ImageFrameSource:
     """
 
     depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES
-    depth_reader: Optional[DepthReader] = None
+    depth_reader: DepthReader | None = None
     resize_color_to_depth: bool = False
     alpha_as_mask: bool = False
     mask_threshold: float = 0.5
-    color_to_depth: Optional[tuple] = None
+    color_to_depth: tuple | None = None
 
 
 def load_image_frame(index: int, rec: FrameRecord) -> Frame:
@@ -51,7 +51,9 @@ def load_image_frame(index: int, rec: FrameRecord) -> Frame:
     color, alpha = read_color(files.color, with_alpha=src.alpha_as_mask)
     if src.color_to_depth is not None:
         m = np.asarray(src.color_to_depth, dtype=np.float64).reshape(2, 3)
-        color = cv2.warpAffine(color, m, rec.camera.size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+        color = cv2.warpAffine(
+            color, m, rec.camera.size, flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
+        )
     depth = None
     if files.depth is not None:
         depth = src.depth_reader(files.depth) if src.depth_reader else read_depth_png(files.depth, src.depth_encoding)
@@ -76,7 +78,11 @@ def load_image_frame(index: int, rec: FrameRecord) -> Frame:
     if files.labels is not None:
         lab = read_gray_u8(files.labels, "label image")
         if lab.shape != (h, w):
-            raise InputError(files.labels, f"the label image is {lab.shape[1]}x{lab.shape[0]}, the frame {w}x{h}", "labels must be registered to the colour image")
+            raise InputError(
+                files.labels,
+                f"the label image is {lab.shape[1]}x{lab.shape[0]}, the frame {w}x{h}",
+                "labels must be registered to the colour image",
+            )
         labels = lab.astype(np.int32)
     return Frame(index, rec.name, rec.camera, color, depth, mask, labels, files, alpha=alpha)
 

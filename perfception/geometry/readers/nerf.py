@@ -19,17 +19,18 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
 from ...errors import InputError
+from ...io import write_text_atomic
 from ..camera import Camera, Distortion
 from ..conventions import opencv_to_opengl, opengl_to_opencv
 from ..frame import FrameFiles
-from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
-from .common import DepthEncoding, check_pose, require_valid_pose
+from ..scene import DEPTH_CONVENTION, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
+from .common import DepthEncoding, accept_pose, require_valid_pose
 from .image_loader import ImageFrameSource, load_image_frame
 from .util import finish_scene
 
@@ -37,7 +38,7 @@ SPLITS = ("train", "val", "test")
 IMAGE_EXTS = ("", ".png", ".jpg", ".jpeg", ".PNG", ".JPG")
 
 
-def transforms_files(root: Path, split: Optional[str] = None) -> list[tuple[str, Path]]:
+def transforms_files(root: Path, split: str | None = None) -> list[tuple[str, Path]]:
     """The ``(split, file)`` pairs to read: ``transforms.json`` alone, or the per-split files."""
     root = Path(root)
     if root.is_file() and root.suffix == ".json":
@@ -61,7 +62,9 @@ def _load_json(path: Path) -> dict:
     except json.JSONDecodeError as e:
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})", "fix or regenerate the file") from None
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
-        raise InputError(path, "has no 'frames' list", "a transforms file needs a 'frames' list of {file_path, transform_matrix}")
+        raise InputError(
+            path, "has no 'frames' list", "a transforms file needs a 'frames' list of {file_path, transform_matrix}"
+        )
     return data
 
 
@@ -70,11 +73,15 @@ def _image_size(path: Path) -> tuple[int, int]:
 
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise InputError(path, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
+        raise InputError(
+            path, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file"
+        )
     return img.shape[1], img.shape[0]
 
 
-def _intrinsics(d: dict, top: dict, size: tuple[int, int], path: Path) -> tuple[float, float, float, float, Optional[Distortion]]:
+def _intrinsics(
+    d: dict, top: dict, size: tuple[int, int], path: Path
+) -> tuple[float, float, float, float, Distortion | None]:
     def get(key):
         return d.get(key, top.get(key))
 
@@ -86,17 +93,21 @@ def _intrinsics(d: dict, top: dict, size: tuple[int, int], path: Path) -> tuple[
         fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
         fy = 0.5 * h / math.tan(0.5 * float(get("camera_angle_y"))) if get("camera_angle_y") is not None else fx
     else:
-        raise InputError(path, "no focal length: neither fl_x nor camera_angle_x is given", "add camera_angle_x or fl_x/fl_y/cx/cy")
+        raise InputError(
+            path, "no focal length: neither fl_x nor camera_angle_x is given", "add camera_angle_x or fl_x/fl_y/cx/cy"
+        )
     cx = float(get("cx")) if get("cx") is not None else w / 2.0
     cy = float(get("cy")) if get("cy") is not None else h / 2.0
     model = get("camera_model")
     if model not in (None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-        raise InputError(path, f"camera model {model!r} is not supported", "use a pinhole or OPENCV (radial-tangential) camera")
+        raise InputError(
+            path, f"camera model {model!r} is not supported", "use a pinhole or OPENCV (radial-tangential) camera"
+        )
     dist = Distortion(*(float(get(k) or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")))
     return fx, fy, cx - 0.5, cy - 0.5, dist
 
 
-def _resolve_image(base: Path, file_path: str) -> Optional[Path]:
+def _resolve_image(base: Path, file_path: str) -> Path | None:
     p = base / file_path
     for ext in IMAGE_EXTS:
         q = Path(str(p) + ext)
@@ -105,11 +116,15 @@ def _resolve_image(base: Path, file_path: str) -> Optional[Path]:
     return None
 
 
-def read(root: Path, split: Optional[str] = None) -> Scene:
+def read(root: Path, split: str | None = None) -> Scene:
     root = Path(root)
     files = transforms_files(root, split)
     if not files:
-        raise InputError(root, f"no transforms{'_' + split if split else ''}.json here", "point the reader at the folder holding transforms*.json")
+        raise InputError(
+            root,
+            f"no transforms{'_' + split if split else ''}.json here",
+            "point the reader at the folder holding transforms*.json",
+        )
     records, skipped, splits = [], [], []
     size_cache: dict = {}
     for split_name, tf in files:
@@ -128,12 +143,11 @@ def read(root: Path, split: Optional[str] = None) -> Scene:
             if m.shape == (3, 4):
                 m = np.vstack([m, [0, 0, 0, 1]])
             if m.shape != (4, 4):
-                raise InputError(tf, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices")
-            check = check_pose(m)
-            if not check.ok and "finite" in check.reason:
-                skipped.append(SkippedFrame(name, check.reason, SKIP_BAD_POSE))
+                raise InputError(
+                    tf, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices"
+                )
+            if not accept_pose(m, tf, name, skipped):
                 continue
-            require_valid_pose(m, tf)
             w = fr.get("w", top.get("w"))
             h = fr.get("h", top.get("h"))
             if w is None or h is None:
@@ -151,7 +165,15 @@ def read(root: Path, split: Optional[str] = None) -> Scene:
                 mask=(base / mask) if mask else None,
                 pose=tf,
             )
-            records.append(FrameRecord(name, cam, ffiles, depth is not None, ImageFrameSource(DepthEncoding.MILLIMETRES, alpha_as_mask=True)))
+            records.append(
+                FrameRecord(
+                    name,
+                    cam,
+                    ffiles,
+                    depth is not None,
+                    ImageFrameSource(DepthEncoding.MILLIMETRES, alpha_as_mask=True),
+                )
+            )
             splits.append(split_name)
     meta = {
         "transforms_files": [str(f) for _, f in files],
@@ -181,7 +203,9 @@ def read_cameras(path: Path) -> list[tuple[str, Camera]]:
         if m.shape == (3, 4):
             m = np.vstack([m, [0, 0, 0, 1]])
         if m.shape != (4, 4):
-            raise InputError(path, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices")
+            raise InputError(
+                path, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices"
+            )
         require_valid_pose(m, path)
         fx, fy, cx, cy, dist = _intrinsics(fr, top, (int(w), int(h)), path)
         out.append((fp, Camera(int(w), int(h), fx, fy, cx, cy, opengl_to_opencv(m), dist)))
@@ -205,7 +229,9 @@ def camera_to_json(cam: Camera) -> dict:
     return d
 
 
-def write_transforms(path: Path, cameras: Sequence[Camera], file_paths: Sequence[str], extra: Optional[Sequence[dict]] = None) -> None:
+def write_transforms(
+    path: Path, cameras: Sequence[Camera], file_paths: Sequence[str], extra: Sequence[dict] | None = None
+) -> None:
     """Write cameras as a nerfstudio-style ``transforms.json`` (per-frame intrinsics)."""
     frames = []
     for i, (cam, fp) in enumerate(zip(cameras, file_paths)):
@@ -213,7 +239,4 @@ def write_transforms(path: Path, cameras: Sequence[Camera], file_paths: Sequence
         if extra is not None:
             fr.update(extra[i])
         frames.append(fr)
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"frames": frames}, indent=1))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps({"frames": frames}, indent=1))

@@ -22,8 +22,8 @@ import cv2
 from ...errors import InputError
 from ..camera import Camera
 from ..frame import FrameFiles
-from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, FrameRecord, Scene, SkippedFrame
-from .common import DepthEncoding, check_pose, read_matrix, require_file, require_valid_pose
+from ..scene import DEPTH_CONVENTION, FrameRecord, Scene
+from .common import DepthEncoding, accept_pose, read_matrix, require_file
 from .image_loader import ImageFrameSource, load_image_frame
 from .util import finish_scene, numeric_stem_key
 
@@ -37,7 +37,9 @@ def looks_like(root: Path) -> bool:
 
 def read(root: Path) -> Scene:
     root = Path(root)
-    color_files = sorted((p for p in (root / "color").iterdir() if p.suffix.lower() in COLOR_EXTS), key=numeric_stem_key)
+    color_files = sorted(
+        (p for p in (root / "color").iterdir() if p.suffix.lower() in COLOR_EXTS), key=numeric_stem_key
+    )
     if not color_files:
         raise InputError(root / "color", "no colour images (.jpg/.png) in the folder", "export the colour frames")
     depth_dir = root / "depth"
@@ -48,7 +50,9 @@ def read(root: Path) -> Scene:
     require_file(size_probe, "depth image" if has_depth else "colour image")
     probe = cv2.imread(str(size_probe), cv2.IMREAD_UNCHANGED)
     if probe is None:
-        raise InputError(size_probe, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
+        raise InputError(
+            size_probe, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file"
+        )
     height, width = probe.shape[:2]
     label_dir = next((root / d for d in LABEL_DIRS if (root / d).is_dir()), None)
     source = ImageFrameSource(DepthEncoding.MILLIMETRES, resize_color_to_depth=True)
@@ -58,11 +62,8 @@ def read(root: Path) -> Scene:
         fid = cf.stem
         pose_file = root / "pose" / f"{fid}.txt"
         pose = read_matrix(pose_file, (4, 4), "pose")
-        check = check_pose(pose)
-        if not check.ok and "finite" in check.reason:
-            skipped.append(SkippedFrame(fid, check.reason, SKIP_BAD_POSE))
+        if not accept_pose(pose, pose_file, fid, skipped):
             continue
-        require_valid_pose(pose, pose_file)
         depth_file = depth_dir / f"{fid}.png" if has_depth else None
         if depth_file is not None:
             require_file(depth_file, "depth image", "every colour frame needs depth/<id>.png")

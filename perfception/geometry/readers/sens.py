@@ -19,18 +19,19 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Optional
 
 import cv2
 import numpy as np
 
 from ...errors import InputError
+from ...io import atomic_path
 from ..camera import Camera
 from ..frame import Frame, FrameFiles
-from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, FrameRecord, Scene, SkippedFrame
-from .common import check_depth, check_pose, require_valid_pose
+from ..scene import DEPTH_CONVENTION, FrameRecord, Scene
+from .common import accept_pose, check_depth
 from .image_file import decode_image
 from .util import finish_scene
 
@@ -74,7 +75,9 @@ class _Reader:
         n = struct.calcsize(fmt)
         b = self.f.read(n)
         if len(b) != n:
-            raise InputError(self.path, "the .sens file ends early (truncated download?)", "download or export it again")
+            raise InputError(
+                self.path, "the .sens file ends early (truncated download?)", "download or export it again"
+            )
         return struct.unpack(fmt, b)
 
     def matrix(self) -> np.ndarray:
@@ -85,17 +88,38 @@ def read_header(f, path: Path) -> SensHeader:
     r = _Reader(f, path)
     (version,) = r.take("<I")
     if version != 4:
-        raise InputError(path, f"not a ScanNet .sens file version 4 (version field reads {version})", "point the reader at a ScanNet .sens file")
+        raise InputError(
+            path,
+            f"not a ScanNet .sens file version 4 (version field reads {version})",
+            "point the reader at a ScanNet .sens file",
+        )
     (n,) = r.take("<Q")
     if n > 4096:
-        raise InputError(path, "the .sens header is corrupt (sensor-name length is implausible)", "download or export it again")
+        raise InputError(
+            path, "the .sens header is corrupt (sensor-name length is implausible)", "download or export it again"
+        )
     name = f.read(n).decode("utf-8", errors="replace")
     ic, ec, idp, ed = r.matrix(), r.matrix(), r.matrix(), r.matrix()
     cc, dc = r.take("<ii")
     cw, ch, dw, dh = r.take("<4I")
     (shift,) = r.take("<f")
     (num,) = r.take("<Q")
-    return SensHeader(4, name, ic, ec, idp, ed, COLOR_COMPRESSION.get(cc, "unknown"), DEPTH_COMPRESSION.get(dc, "unknown"), cw, ch, dw, dh, float(shift), int(num))
+    return SensHeader(
+        4,
+        name,
+        ic,
+        ec,
+        idp,
+        ed,
+        COLOR_COMPRESSION.get(cc, "unknown"),
+        DEPTH_COMPRESSION.get(dc, "unknown"),
+        cw,
+        ch,
+        dw,
+        dh,
+        float(shift),
+        int(num),
+    )
 
 
 def read(path: Path) -> Scene:
@@ -104,9 +128,17 @@ def read(path: Path) -> Scene:
     with open(path, "rb") as f:
         h = read_header(f, path)
         if h.depth_compression not in ("zlib_ushort", "raw_ushort"):
-            raise InputError(path, f"depth compression {h.depth_compression!r} is not supported", "export the scan with zlib depth (ScanNet's default)")
+            raise InputError(
+                path,
+                f"depth compression {h.depth_compression!r} is not supported",
+                "export the scan with zlib depth (ScanNet's default)",
+            )
         if h.color_compression not in ("jpeg", "png", "raw"):
-            raise InputError(path, f"colour compression {h.color_compression!r} is not supported", "export the scan with JPEG colour (ScanNet's default)")
+            raise InputError(
+                path,
+                f"colour compression {h.color_compression!r} is not supported",
+                "export the scan with JPEG colour (ScanNet's default)",
+            )
         K = h.intrinsic_depth
         r = _Reader(f, path)
         for i in range(h.num_frames):
@@ -116,13 +148,12 @@ def read(path: Path) -> Scene:
             doff = coff + cb
             f.seek(doff + db)
             name = f"{i:06d}"
-            check = check_pose(pose)
-            if not check.ok and "finite" in check.reason:
-                skipped.append(SkippedFrame(name, check.reason, SKIP_BAD_POSE))
+            if not accept_pose(pose, path, name, skipped):
                 continue
-            require_valid_pose(pose, path)
             cam = Camera(h.depth_width, h.depth_height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], pose)
-            records.append(FrameRecord(name, cam, FrameFiles(color=path, depth=path), True, SensFrameSource(coff, cb, doff, db)))
+            records.append(
+                FrameRecord(name, cam, FrameFiles(color=path, depth=path), True, SensFrameSource(coff, cb, doff, db))
+            )
         end = f.tell()
         f.seek(0, 2)
         if f.tell() < end:
@@ -158,10 +189,16 @@ def _load(path: Path, h: SensHeader, index: int, rec: FrameRecord) -> Frame:
     try:
         raw = zlib.decompress(dbytes) if h.depth_compression == "zlib_ushort" else dbytes
     except zlib.error:
-        raise InputError(path, f"frame {rec.name}: the depth data cannot be decompressed", "the file is corrupt; export it again") from None
+        raise InputError(
+            path, f"frame {rec.name}: the depth data cannot be decompressed", "the file is corrupt; export it again"
+        ) from None
     expect = h.depth_width * h.depth_height * 2
     if len(raw) != expect:
-        raise InputError(path, f"frame {rec.name}: depth holds {len(raw)} bytes, expected {expect}", "the file is corrupt; export it again")
+        raise InputError(
+            path,
+            f"frame {rec.name}: depth holds {len(raw)} bytes, expected {expect}",
+            "the file is corrupt; export it again",
+        )
     depth = np.frombuffer(raw, np.uint16).reshape(h.depth_height, h.depth_width).astype(np.float32) / h.depth_shift
     check_depth(depth, path)
     if color.shape[:2] != depth.shape:
@@ -198,8 +235,7 @@ def write(
 
     ch, cw = colors[0].shape[:2]
     dh, dw = depths[0].shape
-    tmp = Path(str(path) + ".tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         name = sensor_name.encode()
         f.write(struct.pack("<IQ", 4, len(name)) + name)
         for m in (k4(K_color), np.eye(4), k4(K_depth), np.eye(4)):
@@ -214,17 +250,18 @@ def write(
             else:
                 ok, enc = cv2.imencode(".png", bgr)
             cbytes = enc.tobytes()
-            draw = np.clip(np.round(np.nan_to_num(np.asarray(d, dtype=np.float64)) * depth_shift), 0, 65535).astype("<u2")
+            draw = np.clip(np.round(np.nan_to_num(np.asarray(d, dtype=np.float64)) * depth_shift), 0, 65535).astype(
+                "<u2"
+            )
             dbytes = zlib.compress(draw.tobytes())
             f.write(struct.pack("<16f", *np.asarray(p, dtype=np.float32).ravel()))
             f.write(struct.pack("<QQQQ", i, i, len(cbytes), len(dbytes)))
             f.write(cbytes)
             f.write(dbytes)
         f.write(struct.pack("<Q", 0))  # no IMU frames
-    tmp.replace(path)
 
 
-def find_sens(root: Path) -> Optional[Path]:
+def find_sens(root: Path) -> Path | None:
     """The .sens file a folder holds (or the path itself if it is one)."""
     root = Path(root)
     if root.is_file() and root.suffix == ".sens":

@@ -24,15 +24,14 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from ...errors import InputError
 from ..camera import Camera
 from ..frame import FrameFiles
-from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, FrameRecord, Scene, SkippedFrame
-from .common import DepthEncoding, check_pose, read_matrix, require_file, require_valid_pose
+from ..scene import DEPTH_CONVENTION, FrameRecord, Scene
+from .common import DepthEncoding, accept_pose, read_matrix, require_file
 from .image_loader import ImageFrameSource, color_to_depth_map, load_image_frame
 from .util import finish_scene
 
@@ -44,7 +43,9 @@ def looks_like(root: Path) -> bool:
     return root.is_dir() and any(_FRAME.match(p.name) for p in root.iterdir())
 
 
-def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES, color_intrinsics: Optional[np.ndarray] = None) -> Scene:
+def read(
+    root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES, color_intrinsics: np.ndarray | None = None
+) -> Scene:
     import cv2
 
     root = Path(root)
@@ -63,7 +64,11 @@ def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES, 
     frames = sorted((m.group(1), root / m.group(0)) for m in (_FRAME.match(p.name) for p in root.iterdir()) if m)
     probe = cv2.imread(str(frames[0][1]), cv2.IMREAD_UNCHANGED)
     if probe is None:
-        raise InputError(frames[0][1], "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
+        raise InputError(
+            frames[0][1],
+            "cannot be decoded as an image (empty, truncated or corrupt)",
+            "re-export or replace this file",
+        )
     height, width = probe.shape[:2]
     source = ImageFrameSource(depth_encoding, color_to_depth=registration)
     records, skipped = [], []
@@ -71,13 +76,14 @@ def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES, 
     for stem, color in frames:
         pose_file = root / f"{stem}.pose.txt"
         pose = read_matrix(pose_file, (4, 4), "pose")
-        check = check_pose(pose)
-        if not check.ok and "finite" in check.reason:
-            skipped.append(SkippedFrame(stem, check.reason, SKIP_BAD_POSE))
+        if not accept_pose(pose, pose_file, stem, skipped):
             continue
-        require_valid_pose(pose, pose_file)
         depth = root / f"{stem}.depth.png"
-        depth = require_file(depth, "depth image", f"every frame needs {stem}.depth.png") if depth.exists() or any_depth else None
+        depth = (
+            require_file(depth, "depth image", f"every frame needs {stem}.depth.png")
+            if depth.exists() or any_depth
+            else None
+        )
         any_depth = any_depth or depth is not None
         segm = root / f"{stem}.segm.png"
         files = FrameFiles(color=color, depth=depth, pose=pose_file, labels=segm if segm.is_file() else None)
@@ -85,7 +91,9 @@ def read(root: Path, depth_encoding: DepthEncoding = DepthEncoding.MILLIMETRES, 
         records.append(FrameRecord(stem, cam, files, depth is not None, source))
     meta = {"intrinsics_file": intr.name, "depth_encoding": depth_encoding.value}
     if registration is not None:
-        meta["registration"] = "colour resampled onto the depth camera from colour intrinsics " + " ".join(f"{v:.3f}" for v in np.asarray(color_intrinsics).ravel()[[0, 4, 2, 5]])
+        meta["registration"] = "colour resampled onto the depth camera from colour intrinsics " + " ".join(
+            f"{v:.3f}" for v in np.asarray(color_intrinsics).ravel()[[0, 4, 2, 5]]
+        )
     if any_depth:
         meta["depth_units"] = DEPTH_CONVENTION + f" (stored as {depth_encoding.description})"
     return finish_scene(root, "7scenes", records, load_image_frame, skipped, meta)

@@ -24,7 +24,7 @@ from ..camera import Camera, Distortion
 from ..conventions import quaternion_to_matrix
 from ..frame import FrameFiles
 from ..scene import DEPTH_CONVENTION, SKIP_BAD_POSE, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
-from .common import DepthEncoding, check_pose, require_file, require_valid_pose
+from .common import DepthEncoding, accept_pose, require_file
 from .image_loader import ImageFrameSource, load_image_frame
 from .util import finish_scene
 
@@ -69,7 +69,9 @@ def _calibration(root: Path):
     if cam_file.is_file():
         vals = [float(v) for v in cam_file.read_text().split()]
         if len(vals) not in (4, 9):
-            raise InputError(cam_file, f"holds {len(vals)} numbers", "write 'fx fy cx cy' optionally followed by 'k1 k2 p1 p2 k3'")
+            raise InputError(
+                cam_file, f"holds {len(vals)} numbers", "write 'fx fy cx cy' optionally followed by 'k1 k2 p1 p2 k3'"
+            )
         return tuple(vals[:4]), tuple(vals[4:]) or (0.0,) * 5, "camera.txt"
     m = re.search(r"freiburg[123]", root.name)
     key = m.group(0) if m else "default"
@@ -97,7 +99,9 @@ def read(root: Path, max_dt: float = 0.02) -> Scene:
     require_file(first, "colour image")
     probe = cv2.imread(str(first), cv2.IMREAD_UNCHANGED)
     if probe is None:
-        raise InputError(first, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file")
+        raise InputError(
+            first, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file"
+        )
     h, w = probe.shape[:2]
     source = ImageFrameSource(DepthEncoding.TUM)
     records, skipped = [], []
@@ -112,12 +116,8 @@ def read(root: Path, max_dt: float = 0.02) -> Scene:
             skipped.append(SkippedFrame(name, f"no ground-truth pose within {max_dt} s", SKIP_BAD_POSE))
             continue
         pose = quaternion_to_matrix(*(float(v) for v in gt[k][1:8]))
-        check = check_pose(pose)
-        if not check.ok:
-            if "finite" in check.reason:
-                skipped.append(SkippedFrame(name, check.reason, SKIP_BAD_POSE))
-                continue
-            require_valid_pose(pose, root / "groundtruth.txt")
+        if not accept_pose(pose, root / "groundtruth.txt", name, skipped):
+            continue
         files = FrameFiles(color=root / rel, depth=root / depth[j][1], pose=root / "groundtruth.txt")
         cam = Camera(w, h, fx, fy, cx, cy, pose, Distortion(*dist))
         records.append(FrameRecord(name, cam, files, True, source))

@@ -29,6 +29,10 @@ def finish_scene(
         if skipped:
             why = Counter(s.reason for s in skipped).most_common(3)
             reasons = "; ".join(f"{n} x {r}" for r, n in why)
-            raise InputError(root, f"no usable frame: all {len(skipped)} frames were skipped ({reasons})", "check the poses and files of this scene")
+            raise InputError(
+                root,
+                f"no usable frame: all {len(skipped)} frames were skipped ({reasons})",
+                "check the poses and files of this scene",
+            )
         raise InputError(root, "the scene holds no frame", "check that this is the right folder")
     return Scene(Path(root), fmt, records, loader, skipped, metadata)

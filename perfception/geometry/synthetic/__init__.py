@@ -8,7 +8,20 @@ from .room import RoomConfig, make_room, room_trajectory
 from .world import Material, World, WorldObject
 
 __all__ = [
-    "generate_object", "generate_room", "render_views", "write_nerf_scene", "write_scannet_export",
-    "ObjectConfig", "make_object_world", "sphere_cameras", "Raycaster", "View",
-    "RoomConfig", "make_room", "room_trajectory", "Material", "World", "WorldObject",
+    "generate_object",
+    "generate_room",
+    "render_views",
+    "write_nerf_scene",
+    "write_scannet_export",
+    "ObjectConfig",
+    "make_object_world",
+    "sphere_cameras",
+    "Raycaster",
+    "View",
+    "RoomConfig",
+    "make_room",
+    "room_trajectory",
+    "Material",
+    "World",
+    "WorldObject",
 ]

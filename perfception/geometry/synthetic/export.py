@@ -8,9 +8,9 @@ never leaves a half-written scene behind.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -38,7 +38,9 @@ def _write_matrix(path: Path, m: np.ndarray) -> None:
     np.savetxt(path, m, fmt="%.9f")
 
 
-def render_views(world: World, cameras: Sequence[Camera], supersample: int = 2, background=(0, 0, 0), exclude_from_coverage=()) -> list[View]:
+def render_views(
+    world: World, cameras: Sequence[Camera], supersample: int = 2, background=(0, 0, 0), exclude_from_coverage=()
+) -> list[View]:
     caster = Raycaster(world)
     return [caster.render(c, supersample, background, exclude_from_coverage) for c in cameras]
 
@@ -50,7 +52,9 @@ def write_labelled_meshes(folder: Path, scene_name: str, world: World) -> None:
     vlabels = world.object_labels[world.vertex_object]
     colors = palette_colors(nyu40_to_scannet20(vlabels))
     write_labelled_ply(folder / f"{scene_name}_vh_clean_2.labels.ply", mesh.vertices, colors, vlabels, mesh.triangles)
-    write_labelled_ply(folder / f"{scene_name}_vh_clean_2.ply", mesh.vertices, world.vertex_colors(), vlabels, mesh.triangles)
+    write_labelled_ply(
+        folder / f"{scene_name}_vh_clean_2.ply", mesh.vertices, world.vertex_colors(), vlabels, mesh.triangles
+    )
 
 
 def write_scannet_export(
@@ -60,7 +64,7 @@ def write_scannet_export(
     scene_name: str = "scene0000_00",
     color_ext: str = ".png",
     supersample: int = 2,
-    meta: Optional[dict] = None,
+    meta: dict | None = None,
 ) -> Path:
     """Render ``cameras`` and write a ScanNet export folder (see
     :mod:`~perfception.geometry.readers.scannet`) plus the labelled meshes
@@ -113,7 +117,15 @@ def generate_room(
     return write_scannet_export(out, world, cams, f"scene{config.seed:04d}_00", color_ext, supersample, meta)
 
 
-def write_nerf_scene(out: Path, world: World, cameras: Sequence[Camera], split_every: int = 0, with_depth: bool = True, supersample: int = 2, exclude_from_alpha=()) -> Path:
+def write_nerf_scene(
+    out: Path,
+    world: World,
+    cameras: Sequence[Camera],
+    split_every: int = 0,
+    with_depth: bool = True,
+    supersample: int = 2,
+    exclude_from_alpha=(),
+) -> Path:
     """Write RGBA renders (alpha = coverage of objects not excluded) and a
     nerfstudio-style ``transforms.json`` (OpenGL axes), with depth PNGs in
     millimetres when ``with_depth``. ``split_every`` > 0 writes
@@ -138,13 +150,25 @@ def write_nerf_scene(out: Path, world: World, cameras: Sequence[Camera], split_e
             test = [i for i in range(len(cameras)) if i % split_every == 0]
             train = [i for i in range(len(cameras)) if i % split_every != 0]
             for name, idx in (("train", train), ("test", test)):
-                write_transforms(tmp / f"transforms_{name}.json", [cameras[i] for i in idx], [paths[i] for i in idx], [extras[i] for i in idx])
+                write_transforms(
+                    tmp / f"transforms_{name}.json",
+                    [cameras[i] for i in idx],
+                    [paths[i] for i in idx],
+                    [extras[i] for i in idx],
+                )
         else:
             write_transforms(tmp / "transforms.json", cameras, paths, extras)
     return Path(out)
 
 
-def generate_object(out: Path, config: ObjectConfig = ObjectConfig(), views: int = 40, width: int = 100, height: int = 100, supersample: int = 2) -> Path:
+def generate_object(
+    out: Path,
+    config: ObjectConfig = ObjectConfig(),
+    views: int = 40,
+    width: int = 100,
+    height: int = 100,
+    supersample: int = 2,
+) -> Path:
     """An object-centric scene in the NeRF layout (cameras on a sphere)."""
     world = make_object_world(config)
     cams = sphere_cameras(views, width, height, upper_only=config.ground, seed=config.seed)
@@ -175,18 +199,33 @@ def write_co3d_sequence(
         co3d_format.encode_depth_png(v.depth, seq / "depths" / f"frame{i:06d}.jpg.geometric.png", depth_scale)
         anns.append(
             co3d_format.annotation_for(
-                cam, sequence, i, f"{rel}/images/frame{i:06d}.jpg", fmt,
-                depth_rel=f"{rel}/depths/frame{i:06d}.jpg.geometric.png", depth_scale=depth_scale,
+                cam,
+                sequence,
+                i,
+                f"{rel}/images/frame{i:06d}.jpg",
+                fmt,
+                depth_rel=f"{rel}/depths/frame{i:06d}.jpg.geometric.png",
+                depth_scale=depth_scale,
                 mask_rel=f"{rel}/masks/frame{i:06d}.png",
             )
         )
     path = cat / co3d_format.ANNOTATIONS
-    previous = [a for a in co3d_format.load_annotations(path) if a.get("sequence_name") != sequence] if path.is_file() else []
+    previous = (
+        [a for a in co3d_format.load_annotations(path) if a.get("sequence_name") != sequence] if path.is_file() else []
+    )
     co3d_format.write_annotations(path, previous + anns)
     return seq
 
 
 def write_sens_file(path: Path, cameras: Sequence[Camera], views: Sequence[View], color_format: str = "png") -> Path:
     """Write views as a ScanNet ``.sens`` file (colour and depth at the camera's size)."""
-    sens_format.write(path, [v.color for v in views], [v.depth for v in views], [c.c2w for c in cameras], cameras[0].K, cameras[0].K, color_format=color_format)
+    sens_format.write(
+        path,
+        [v.color for v in views],
+        [v.depth for v in views],
+        [c.c2w for c in cameras],
+        cameras[0].K,
+        cameras[0].K,
+        color_format=color_format,
+    )
     return Path(path)

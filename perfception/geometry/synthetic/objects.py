@@ -23,10 +23,10 @@ from .world import Material, World, WorldObject
 @dataclass(frozen=True)
 class ObjectConfig:
     """Attributes:
-        seed: everything random derives from it.
-        ground: put a textured ground plane under the object.
-        parts: how many primitives make up the object.
-        spacing: largest vertex spacing of the meshes.
+    seed: everything random derives from it.
+    ground: put a textured ground plane under the object.
+    parts: how many primitives make up the object.
+    spacing: largest vertex spacing of the meshes.
     """
 
     seed: int = 0

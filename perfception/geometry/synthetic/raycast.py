@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import open3d as o3d
@@ -73,7 +72,7 @@ class Raycaster:
         centre = camera.rays()
         t, obj, _, _ = self.cast(centre.origins.astype(np.float64), centre.directions.astype(np.float64))
         hit = obj >= 0
-        zdir = (centre.directions.astype(np.float64) @ camera.forward)
+        zdir = centre.directions.astype(np.float64) @ camera.forward
         depth = np.where(hit, t * zdir, 0.0).astype(np.float32).reshape(h, w)
         labels = np.where(hit, self.world.object_labels[np.maximum(obj, 0)], 0).astype(np.int32).reshape(h, w)
         instance = obj.astype(np.int32).reshape(h, w)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import colorsys
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
@@ -26,7 +25,18 @@ from .world import PATTERNS, Material, World, WorldObject
 WALL_THICKNESS = 0.1
 
 #: Furniture kinds the generator can place, with their NYU40 class.
-FURNITURE = ("cabinet", "table", "chair", "sofa", "bed", "bookshelf", "desk", "refrigerator", "otherfurniture", "counter")
+FURNITURE = (
+    "cabinet",
+    "table",
+    "chair",
+    "sofa",
+    "bed",
+    "bookshelf",
+    "desk",
+    "refrigerator",
+    "otherfurniture",
+    "counter",
+)
 
 
 @dataclass(frozen=True)
@@ -42,7 +52,7 @@ class RoomConfig:
     """
 
     seed: int = 0
-    size: Optional[tuple] = None
+    size: tuple | None = None
     furniture: int = 6
     ceiling: bool = True
     spacing: float = 0.04
@@ -72,7 +82,9 @@ def _wall_with_openings(length: float, height: float, openings, spacing: float) 
         holes = [o for o in openings if o[0] <= mid <= o[1]]
         spans = [(0.0, height)]
         for _, _, z0, z1 in holes:
-            spans = [s for sp in spans for s in ((sp[0], min(sp[1], z0)), (max(sp[0], z1), sp[1])) if s[1] - s[0] > 1e-6]
+            spans = [
+                s for sp in spans for s in ((sp[0], min(sp[1], z0)), (max(sp[0], z1), sp[1])) if s[1] - s[0] > 1e-6
+            ]
         for z0, z1 in spans:
             parts.append(box([mid, WALL_THICKNESS / 2, (z0 + z1) / 2], [b - a, WALL_THICKNESS, z1 - z0], spacing))
     return parts
@@ -107,12 +119,17 @@ def _furniture_parts(kind: str, rng: np.random.Generator, spacing: float):
         parts = [box([0, 0, h - 0.02], [w, d, 0.04], spacing)]
         for sx in (-1, 1):
             for sy in (-1, 1):
-                parts.append(box([sx * (w / 2 - 0.05), sy * (d / 2 - 0.05), (h - 0.04) / 2], [0.05, 0.05, h - 0.04], spacing))
+                parts.append(
+                    box([sx * (w / 2 - 0.05), sy * (d / 2 - 0.05), (h - 0.04) / 2], [0.05, 0.05, h - 0.04], spacing)
+                )
         return parts, (w, d)
     if kind == "chair":
         w = d = rng.uniform(0.42, 0.5)
         seat = 0.45
-        parts = [box([0, 0, seat], [w, d, 0.05], spacing), box([0, -d / 2 + 0.025, seat + 0.25], [w, 0.05, 0.45], spacing)]
+        parts = [
+            box([0, 0, seat], [w, d, 0.05], spacing),
+            box([0, -d / 2 + 0.025, seat + 0.25], [w, 0.05, 0.45], spacing),
+        ]
         for sx in (-1, 1):
             for sy in (-1, 1):
                 parts.append(box([sx * (w / 2 - 0.03), sy * (d / 2 - 0.03), seat / 2], [0.04, 0.04, seat], spacing))
@@ -128,18 +145,29 @@ def _furniture_parts(kind: str, rng: np.random.Generator, spacing: float):
         return parts, (w, d)
     if kind == "bed":
         w, d = rng.uniform(1.2, 1.6), rng.uniform(1.9, 2.1)
-        parts = [box([0, 0, 0.2], [w, d, 0.4], spacing), box([0, 0.05, 0.475], [w - 0.05, d - 0.15, 0.15], spacing), box([0, -d / 2 + 0.04, 0.5], [w, 0.08, 1.0], spacing)]
+        parts = [
+            box([0, 0, 0.2], [w, d, 0.4], spacing),
+            box([0, 0.05, 0.475], [w - 0.05, d - 0.15, 0.15], spacing),
+            box([0, -d / 2 + 0.04, 0.5], [w, 0.08, 1.0], spacing),
+        ]
         return parts, (w, d)
     if kind == "refrigerator":
         w, d, h = rng.uniform(0.6, 0.75), rng.uniform(0.6, 0.7), rng.uniform(1.6, 1.85)
         return [box([0, 0, h / 2], [w, d, h], spacing)], (w, d)
     if kind == "counter":
         w, d, h = rng.uniform(1.2, 2.0), 0.6, 0.9
-        return [box([0, 0, h / 2 - 0.02], [w - 0.04, d - 0.04, h - 0.04], spacing), box([0, 0, h - 0.02], [w, d, 0.04], spacing)], (w, d)
+        return [
+            box([0, 0, h / 2 - 0.02], [w - 0.04, d - 0.04, h - 0.04], spacing),
+            box([0, 0, h - 0.02], [w, d, 0.04], spacing),
+        ], (w, d)
     # otherfurniture: a floor lamp / round side table made of cylinders and a sphere
     r = rng.uniform(0.18, 0.28)
     h = rng.uniform(0.9, 1.4)
-    parts = [cylinder([0, 0, 0], r, 0.04, spacing), cylinder([0, 0, 0.04], 0.03, h, spacing), sphere([0, 0, h + r * 0.8], r * 0.9, spacing)]
+    parts = [
+        cylinder([0, 0, 0], r, 0.04, spacing),
+        cylinder([0, 0, 0.04], 0.03, h, spacing),
+        sphere([0, 0, h + r * 0.8], r * 0.9, spacing),
+    ]
     return parts, (2 * r, 2 * r)
 
 
@@ -151,16 +179,33 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
     """Build a seeded room world (see the module docstring for its frame)."""
     rng = np.random.default_rng(config.seed)
     sp = config.spacing
-    L = np.array(config.size if config.size is not None else (rng.uniform(4.0, 5.5), rng.uniform(3.5, 4.5), rng.uniform(2.6, 2.9)))
+    L = np.array(
+        config.size
+        if config.size is not None
+        else (rng.uniform(4.0, 5.5), rng.uniform(3.5, 4.5), rng.uniform(2.6, 2.9))
+    )
     lx, ly, hz = L
     T = WALL_THICKNESS
     objects: list[WorldObject] = []
     wall_mat = _material(rng, sat=(0.05, 0.25), val=(0.7, 0.9), patterns=("waves", "stripes"))
-    floor_mat = Material(tuple(colorsys.hsv_to_rgb(rng.uniform(0.05, 0.12), 0.55, 0.55)), "stripes", 0.18, (1.0, 0.0, 0.0), 0.35)
-    objects.append(WorldObject("floor", nyu40_id("floor"), box([lx / 2, ly / 2, -T / 2], [lx + 2 * T, ly + 2 * T, T], sp), floor_mat))
+    floor_mat = Material(
+        tuple(colorsys.hsv_to_rgb(rng.uniform(0.05, 0.12), 0.55, 0.55)), "stripes", 0.18, (1.0, 0.0, 0.0), 0.35
+    )
+    objects.append(
+        WorldObject(
+            "floor", nyu40_id("floor"), box([lx / 2, ly / 2, -T / 2], [lx + 2 * T, ly + 2 * T, T], sp), floor_mat
+        )
+    )
     if config.ceiling:
         ceil_mat = Material((0.88, 0.88, 0.85), "waves", 0.6, (0.0, 1.0, 0.0), 0.12)
-        objects.append(WorldObject("ceiling", nyu40_id("ceiling"), box([lx / 2, ly / 2, hz + T / 2], [lx + 2 * T, ly + 2 * T, T], sp), ceil_mat))
+        objects.append(
+            WorldObject(
+                "ceiling",
+                nyu40_id("ceiling"),
+                box([lx / 2, ly / 2, hz + T / 2], [lx + 2 * T, ly + 2 * T, T], sp),
+                ceil_mat,
+            )
+        )
 
     door_wall, window_wall = rng.choice(4, size=2, replace=False)
     reserved = {w: [] for w in range(4)}  # spans along each wall kept free of furniture
@@ -171,22 +216,45 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
             x0 = rng.uniform(0.3, length - 1.2)
             openings.append((x0, x0 + 0.9, 0.0, 2.05))
             panel = box([x0 + 0.45, T / 2, 1.025], [0.9, 0.04, 2.05], sp)
-            objects.append(WorldObject("door", nyu40_id("door"), panel.transformed(R, origin), _material(rng, val=(0.35, 0.6))))
+            objects.append(
+                WorldObject("door", nyu40_id("door"), panel.transformed(R, origin), _material(rng, val=(0.35, 0.6)))
+            )
             reserved[wall].append((x0 - 0.2, x0 + 1.1))
         if wall == window_wall:
             x0 = rng.uniform(0.3, length - 1.5)
             openings.append((x0, x0 + 1.2, 0.9, 1.9))
             glass = Material((0.55, 0.7, 0.85), "waves", 0.5, (0.0, 0.0, 1.0), 0.25)
-            objects.append(WorldObject("window", nyu40_id("window"), box([x0 + 0.6, T / 2, 1.4], [1.2, 0.04, 1.0], sp).transformed(R, origin), glass))
+            objects.append(
+                WorldObject(
+                    "window",
+                    nyu40_id("window"),
+                    box([x0 + 0.6, T / 2, 1.4], [1.2, 0.04, 1.0], sp).transformed(R, origin),
+                    glass,
+                )
+            )
             curtain = box([x0 - 0.15, -0.04, 1.3], [0.25, 0.06, 2.2], sp)
-            objects.append(WorldObject("curtain", nyu40_id("curtain"), curtain.transformed(R, origin), _material(rng, patterns=("stripes",))))
+            objects.append(
+                WorldObject(
+                    "curtain",
+                    nyu40_id("curtain"),
+                    curtain.transformed(R, origin),
+                    _material(rng, patterns=("stripes",)),
+                )
+            )
             reserved[wall].append((x0 - 0.35, x0 + 1.3))
         parts = _wall_with_openings(length, hz, openings, sp)
         objects.append(WorldObject(f"wall_{wall}", nyu40_id("wall"), concat(parts).transformed(R, origin), wall_mat))
         if wall not in (door_wall, window_wall) and rng.uniform() < 0.7:
             px = rng.uniform(0.6, length - 0.6)
             pic = box([px, -0.01, 1.6], [rng.uniform(0.4, 0.8), 0.02, rng.uniform(0.3, 0.6)], sp)
-            objects.append(WorldObject("picture", nyu40_id("picture"), pic.transformed(R, origin), _material(rng, patterns=("checker", "waves"))))
+            objects.append(
+                WorldObject(
+                    "picture",
+                    nyu40_id("picture"),
+                    pic.transformed(R, origin),
+                    _material(rng, patterns=("checker", "waves")),
+                )
+            )
 
     # Furniture against the walls, leaving a free disc for the cameras.
     placed: list[tuple] = []
@@ -228,7 +296,9 @@ def room_size(world: World) -> np.ndarray:
     return np.array([floor[:, 0].max() - WALL_THICKNESS, floor[:, 1].max() - WALL_THICKNESS, walls[:, 2].max()])
 
 
-def room_trajectory(world: World, frames: int, width: int, height: int, seed: int = 0, fov_x_deg: float = 70.0) -> list[Camera]:
+def room_trajectory(
+    world: World, frames: int, width: int, height: int, seed: int = 0, fov_x_deg: float = 70.0
+) -> list[Camera]:
     """An outward-looking camera path in the middle of a room.
 
     The camera circles the room centre (radius 0.35 m) at 1.2-1.5 m height,
@@ -242,7 +312,9 @@ def room_trajectory(world: World, frames: int, width: int, height: int, seed: in
     phase = rng.uniform(0, 2 * math.pi)
     for i in range(frames):
         a = 2 * math.pi * i / frames
-        eye = np.array([lx / 2 + 0.35 * math.cos(a + phase), ly / 2 + 0.35 * math.sin(a + phase), 1.35 + 0.15 * math.sin(2 * a)])
+        eye = np.array(
+            [lx / 2 + 0.35 * math.cos(a + phase), ly / 2 + 0.35 * math.sin(a + phase), 1.35 + 0.15 * math.sin(2 * a)]
+        )
         yaw = a + phase + rng.normal(0, 0.03)
         pitch = math.radians(-12 + 10 * math.sin(3 * a))
         direction = np.array([math.cos(pitch) * math.cos(yaw), math.cos(pitch) * math.sin(yaw), math.sin(pitch)])

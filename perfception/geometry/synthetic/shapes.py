@@ -10,8 +10,8 @@ from outside (normals point out).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -23,7 +23,7 @@ class Mesh:
     vertices: np.ndarray
     triangles: np.ndarray
 
-    def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "Mesh":
+    def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> Mesh:
         return Mesh(self.vertices @ np.asarray(rotation).T + np.asarray(translation), self.triangles)
 
     @property
@@ -96,6 +96,7 @@ def cylinder(base_center, radius: float, height: float, spacing: float, caps: bo
 
     parts = [param_grid(side, n_theta, nz)]
     if caps:
+
         def top(s, t):
             th = 2 * math.pi * t
             return b + np.stack([radius * s * np.cos(th), radius * s * np.sin(th), np.full_like(s, height)], 1)

@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 from torch import nn
 
 from ..sparse import SparseBatchNorm, SparseConv3d, SparseReLU, SparseTensor, add
 
 
-def conv_bn_relu(c_in: int, c_out: int, kernel_size: int = 3, stride: int = 1, transposed: bool = False, bn_momentum: float = 0.1) -> nn.Sequential:
-    return nn.Sequential(SparseConv3d(c_in, c_out, kernel_size, stride, transposed=transposed), SparseBatchNorm(c_out, momentum=bn_momentum), SparseReLU())
+def conv_bn_relu(
+    c_in: int, c_out: int, kernel_size: int = 3, stride: int = 1, transposed: bool = False, bn_momentum: float = 0.1
+) -> nn.Sequential:
+    return nn.Sequential(
+        SparseConv3d(c_in, c_out, kernel_size, stride, transposed=transposed),
+        SparseBatchNorm(c_out, momentum=bn_momentum),
+        SparseReLU(),
+    )
 
 
-def shortcut(c_in: int, c_out: int, bn_momentum: float) -> Optional[nn.Module]:
+def shortcut(c_in: int, c_out: int, bn_momentum: float) -> nn.Module | None:
     """A residual branch's projection: None (identity) where the channels
     match, else a 1^3 convolution and batch norm."""
     if c_in == c_out:

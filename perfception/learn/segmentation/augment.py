@@ -11,7 +11,7 @@ sees a proper voxel grid.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
@@ -54,7 +54,9 @@ class AugmentConfig:
 NO_AUGMENT = AugmentConfig(enabled=False)
 
 
-def elastic_distortion(points: np.ndarray, granularity: float, magnitude: float, rng: np.random.Generator) -> np.ndarray:
+def elastic_distortion(
+    points: np.ndarray, granularity: float, magnitude: float, rng: np.random.Generator
+) -> np.ndarray:
     """Smooth random displacement (Simard et al.; MinkowskiEngine's version):
     Gaussian noise on a coarse grid of spacing ``granularity`` metres, blurred
     twice by a 3-wide box in each axis, trilinearly interpolated, times
@@ -72,7 +74,9 @@ def elastic_distortion(points: np.ndarray, granularity: float, magnitude: float,
     return points + disp * magnitude
 
 
-def augment_points(points: np.ndarray, feats: np.ndarray, labels: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator):
+def augment_points(
+    points: np.ndarray, feats: np.ndarray, labels: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
+):
     """Augment (N, 3) metres, (N, C) features and (N,) labels; returns new arrays."""
     if not cfg.enabled:
         return points, feats, labels

@@ -24,9 +24,9 @@ mode       channels  values
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -57,11 +57,11 @@ class VoxelScene:
     name: str
     centers: np.ndarray
     voxel_size: float
-    labels: Optional[np.ndarray] = None
-    density: Optional[np.ndarray] = None
-    sh: Optional[np.ndarray] = None
-    rgb: Optional[np.ndarray] = None
-    source: Optional[Path] = None
+    labels: np.ndarray | None = None
+    density: np.ndarray | None = None
+    sh: np.ndarray | None = None
+    rgb: np.ndarray | None = None
+    source: Path | None = None
 
     def __len__(self) -> int:
         return len(self.centers)
@@ -80,13 +80,19 @@ class VoxelScene:
                 return np.clip(self.sh[:, 0::9] * SH_C0, -0.5, 0.5).astype(np.float32)
             raise InputError(self.source, "has no colour for the RGB feature mode", "use --features none")
         if self.density is None or self.sh is None:
-            raise InputError(self.source, f"feature mode {mode!r} needs Plenoxel voxels (density and SH); this is a point cloud", "fit the scene first, or use --features none / RGB")
+            raise InputError(
+                self.source,
+                f"feature mode {mode!r} needs Plenoxel voxels (density and SH); this is a point cloud",
+                "fit the scene first, or use --features none / RGB",
+            )
         d = (np.log1p(np.maximum(self.density, 0.0)) / 4.0).astype(np.float32)[:, None]
         sh = (self.sh / 2.0).astype(np.float32)
         return {"D": d, "SH": sh, "SH+D": np.concatenate([sh, d], 1)}[mode]
 
 
-def scene_from_fit(folder: Path, labels_file: Optional[Path] = None, min_density: float = 0.0, load_labels: bool = True) -> VoxelScene:
+def scene_from_fit(
+    folder: Path, labels_file: Path | None = None, min_density: float = 0.0, load_labels: bool = True
+) -> VoxelScene:
     """The voxels of a fitted scene (``folder/scene.npz``, or a scene file
     itself) and, when ``load_labels`` and present, their labels
     (``labels_file``, default ``labels.npz`` beside the scene file)."""
@@ -118,14 +124,23 @@ def scene_from_fit(folder: Path, labels_file: Optional[Path] = None, min_density
 
 def subset(scene: VoxelScene, keep: np.ndarray) -> VoxelScene:
     pick = lambda a: None if a is None else a[keep]
-    return replace(scene, centers=scene.centers[keep], labels=pick(scene.labels), density=pick(scene.density), sh=pick(scene.sh), rgb=pick(scene.rgb))
+    return replace(
+        scene,
+        centers=scene.centers[keep],
+        labels=pick(scene.labels),
+        density=pick(scene.density),
+        sh=pick(scene.sh),
+        rgb=pick(scene.rgb),
+    )
 
 
 def scene_from_cloud(path: Path, voxel_size: float, class_names: Sequence[str] = SCANNET20_NAMES) -> VoxelScene:
     """A labelled cloud voxelised at ``voxel_size`` metres."""
     cloud = read_labelled_cloud(path)
     labels = train_labels(cloud, class_names)
-    return voxelize_cloud(Path(path).stem.replace(".labels", ""), cloud.points, labels, cloud.colors, voxel_size, Path(path))
+    return voxelize_cloud(
+        Path(path).stem.replace(".labels", ""), cloud.points, labels, cloud.colors, voxel_size, Path(path)
+    )
 
 
 def voxelize_cloud(name, points, labels, colors, voxel_size, source=None) -> VoxelScene:
@@ -144,7 +159,9 @@ def voxelize_cloud(name, points, labels, colors, voxel_size, source=None) -> Vox
     return VoxelScene(name, centers, float(voxel_size), lab, None, None, rgb, source)
 
 
-def write_voxel_labels(path: Path, labels: np.ndarray, distance: np.ndarray, class_names: Sequence[str], share: float, source: str) -> None:
+def write_voxel_labels(
+    path: Path, labels: np.ndarray, distance: np.ndarray, class_names: Sequence[str], share: float, source: str
+) -> None:
     from ...io import savez_atomic
 
     savez_atomic(
@@ -167,9 +184,13 @@ def read_voxel_labels(path: Path, n: int) -> np.ndarray:
     except InputError:
         raise
     except Exception as e:
-        raise InputError(path, f"cannot be read ({type(e).__name__})", "write it again with apps/segment.py label") from None
+        raise InputError(
+            path, f"cannot be read ({type(e).__name__})", "write it again with apps/segment.py label"
+        ) from None
     if lab.shape != (n,):
-        raise InputError(path, f"holds {len(lab)} labels for a scene of {n} voxels", "label this scene file again (it was refitted)")
+        raise InputError(
+            path, f"holds {len(lab)} labels for a scene of {n} voxels", "label this scene file again (it was refitted)"
+        )
     return lab
 
 
@@ -191,20 +212,38 @@ def discover(dataset: Path) -> list:
         elif p.suffix.lower() in (".ply", ".npz") and "labels" in p.name:
             entries.append(("cloud", p))
     if not entries:
-        raise InputError(dataset, "holds no scene (no */scene.npz and no *.labels.ply / *labels*.npz)", "fit and label scenes into it, or copy labelled clouds there")
+        raise InputError(
+            dataset,
+            "holds no scene (no */scene.npz and no *.labels.ply / *labels*.npz)",
+            "fit and label scenes into it, or copy labelled clouds there",
+        )
     return entries
 
 
-def load_dataset(dataset: Path, voxel_size: float = 0.05, class_names: Sequence[str] = SCANNET20_NAMES, need_labels: bool = True, min_density: float = 0.0) -> list:
+def load_dataset(
+    dataset: Path,
+    voxel_size: float = 0.05,
+    class_names: Sequence[str] = SCANNET20_NAMES,
+    need_labels: bool = True,
+    min_density: float = 0.0,
+) -> list:
     """All scenes of a dataset folder as :class:`VoxelScene` (see the module docstring)."""
     scenes = []
     for kind, p in discover(dataset):
-        s = scene_from_fit(p, min_density=min_density) if kind == "fit" else scene_from_cloud(p, voxel_size, class_names)
+        s = (
+            scene_from_fit(p, min_density=min_density)
+            if kind == "fit"
+            else scene_from_cloud(p, voxel_size, class_names)
+        )
         if need_labels and s.labels is None:
             raise InputError(p, "has no voxel labels", "run apps/segment.py label SCENE_FILE LABELLED_PLY first")
         if len(s) == 0:
             raise InputError(p, "is an empty scene (no voxels)", "refit it or remove it from the dataset")
         if need_labels and not np.any(s.labels != IGNORE_LABEL):
-            raise InputError(p, "has no labelled voxel (every label is ignored)", "check the label transfer (segment.py label prints the share labelled)")
+            raise InputError(
+                p,
+                "has no labelled voxel (every label is ignored)",
+                "check the label transfer (segment.py label prints the share labelled)",
+            )
         scenes.append(s)
     return scenes

@@ -4,13 +4,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...geometry.labels import VoxelLabels, check_coverage, check_overlap, nearest_labels, read_labelled_cloud, train_labels
+from ...geometry.labels import (
+    VoxelLabels,
+    check_coverage,
+    check_overlap,
+    nearest_labels,
+    read_labelled_cloud,
+    train_labels,
+)
 from .data import scene_from_fit, write_voxel_labels
 
 
@@ -22,7 +28,7 @@ class LabelResult:
     counts: dict
 
 
-def label_scene_file(scene_file, cloud_path, max_distance: float = 0.05, out: Optional[Path] = None) -> LabelResult:
+def label_scene_file(scene_file, cloud_path, max_distance: float = 0.05, out: Path | None = None) -> LabelResult:
     """Label every voxel of ``scene_file`` (its centre in world coordinates)
     with the nearest point of the labelled cloud within ``max_distance`` m;
     writes ``labels.npz`` beside the scene file unless ``out`` is given.

@@ -10,7 +10,7 @@ truth is reported with ``null`` values and does not count.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

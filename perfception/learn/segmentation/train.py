@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 import torch
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...io import write_json_atomic
+from ...io import atomic_path, write_json_atomic, write_text_atomic
 from ...progress import Progress
 from ..models import res16unet
 from ..sparse import SparseTensor, voxelize
@@ -56,7 +56,7 @@ class TrainConfig:
         return asdict(self)
 
     @staticmethod
-    def from_json(d: dict) -> "TrainConfig":
+    def from_json(d: dict) -> TrainConfig:
         d = dict(d)
         if isinstance(d.get("augment"), dict):
             a = dict(d["augment"])
@@ -83,7 +83,9 @@ def quantize(points: np.ndarray, voxel_size: float) -> np.ndarray:
     return np.floor((points - points.min(0)) / voxel_size + 0.5).astype(np.int64)
 
 
-def make_batch(scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng: np.random.Generator, device="cpu") -> Batch:
+def make_batch(
+    scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng: np.random.Generator, device="cpu"
+) -> Batch:
     coords, feats, labels, inverse, sizes = [], [], [], [], []
     offset = 0
     for b, s in enumerate(scenes):
@@ -91,7 +93,13 @@ def make_batch(scenes: Sequence[VoxelScene], features: str, augment: AugmentConf
         lab = s.labels if s.labels is not None else np.full(len(s), IGNORE_LABEL, np.int64)
         p, f, lab = augment_points(s.centers, f, lab, augment, rng)
         q = quantize(p, s.voxel_size)
-        v = voxelize(torch.from_numpy(q.astype(np.float64) + 0.5), 1.0, torch.from_numpy(f.astype(np.float32)), torch.from_numpy(lab), torch.full((len(q),), b, dtype=torch.int64))
+        v = voxelize(
+            torch.from_numpy(q.astype(np.float64) + 0.5),
+            1.0,
+            torch.from_numpy(f.astype(np.float32)),
+            torch.from_numpy(lab),
+            torch.full((len(q),), b, dtype=torch.int64),
+        )
         coords.append(v.coords)
         feats.append(v.feats)
         labels.append(v.labels)
@@ -106,7 +114,9 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     if cfg.features not in FEATURE_MODES:
         raise InputError(None, f"unknown feature mode {cfg.features!r}", f"choose one of {', '.join(FEATURE_MODES)}")
     torch.manual_seed(cfg.seed)
-    return res16unet(cfg.model, FEATURE_MODES[cfg.features], len(cfg.class_names), bn_momentum=cfg.bn_momentum).to(cfg.device)
+    return res16unet(cfg.model, FEATURE_MODES[cfg.features], len(cfg.class_names), bn_momentum=cfg.bn_momentum).to(
+        cfg.device
+    )
 
 
 class Trainer:
@@ -118,7 +128,9 @@ class Trainer:
         for s in self.scenes:
             s.features(cfg.features)  # fail early on a feature mode the data cannot give
         self.model = build_model(cfg)
-        self.opt = torch.optim.SGD(self.model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+        self.opt = torch.optim.SGD(
+            self.model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
+        )
         self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, T_max=max(1, cfg.iterations))
         self.rng = np.random.default_rng(cfg.seed)
         self.iteration = 0
@@ -128,7 +140,9 @@ class Trainer:
         self.model.train()
         t = time.perf_counter()
         pick = self.rng.integers(0, len(self.scenes), self.cfg.batch_size)
-        batch = make_batch([self.scenes[i] for i in pick], self.cfg.features, self.cfg.augment, self.rng, self.cfg.device)
+        batch = make_batch(
+            [self.scenes[i] for i in pick], self.cfg.features, self.cfg.augment, self.rng, self.cfg.device
+        )
         logits = self.model(batch.x).feats
         loss = F.cross_entropy(logits, batch.labels, ignore_index=IGNORE_LABEL)
         self.opt.zero_grad(set_to_none=True)
@@ -140,7 +154,7 @@ class Trainer:
         cm = confusion(logits.argmax(1).cpu().numpy(), batch.labels.cpu().numpy(), len(self.cfg.class_names))
         return float(loss.detach()), cm
 
-    def run(self, run_dir: Optional[Path] = None, show_progress: bool = True, until: Optional[int] = None) -> list:
+    def run(self, run_dir: Path | None = None, show_progress: bool = True, until: int | None = None) -> list:
         c = self.cfg
         until = c.iterations if until is None else min(until, c.iterations)
         bar = Progress(c.iterations, "train", enabled=show_progress, initial=self.iteration, log_every=5.0)
@@ -150,7 +164,9 @@ class Trainer:
             loss, cm = self.step()
             running = (running * 0.9).astype(np.int64) + cm
             miou = scores(running, c.class_names)["miou"] or 0.0
-            history.append({"iteration": self.iteration, "loss": loss, "running_miou": miou, "lr": self.sched.get_last_lr()[0]})
+            history.append(
+                {"iteration": self.iteration, "loss": loss, "running_miou": miou, "lr": self.sched.get_last_lr()[0]}
+            )
             bar.update(postfix=f"loss {loss:.3f} mIoU {miou * 100:.1f}%")
             if run_dir is not None:
                 with open(Path(run_dir) / "train_log.jsonl", "a") as f:
@@ -171,19 +187,24 @@ class Trainer:
             "scheduler": self.sched.state_dict(),
             "rng": self.rng.bit_generator.state,
         }
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
 
     def load_checkpoint(self, path: Path) -> None:
         try:
             state = torch.load(path, map_location=self.cfg.device, weights_only=False)
         except Exception as e:
-            raise InputError(path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over") from None
+            raise InputError(
+                path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over"
+            ) from None
         if state.get("format") != "perfception-segmentation-checkpoint":
             raise InputError(path, "is not a segmentation checkpoint", "delete it to start over")
         if TrainConfig.from_json(state["config"]).to_json() != self.cfg.to_json():
-            raise InputError(path, "was written with other training options", "resume with the same options, or delete the checkpoint")
+            raise InputError(
+                path,
+                "was written with other training options",
+                "resume with the same options, or delete the checkpoint",
+            )
         self.model.load_state_dict(state["model"])
         self.opt.load_state_dict(state["optimizer"])
         self.sched.load_state_dict(state["scheduler"])
@@ -192,19 +213,35 @@ class Trainer:
         self.seconds = float(state["seconds"])
 
     def save_model(self, path: Path) -> None:
-        state = {"format": "perfception-segmentation-model", "config": self.cfg.to_json(), "model": self.model.state_dict(), "iterations": self.iteration, "seconds": self.seconds}
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
+        state = {
+            "format": "perfception-segmentation-model",
+            "config": self.cfg.to_json(),
+            "model": self.model.state_dict(),
+            "iterations": self.iteration,
+            "seconds": self.seconds,
+        }
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
 
 
-def train_run(run_dir: Path, cfg: TrainConfig, scenes: Sequence[VoxelScene], resume: bool = False, show_progress: bool = True, stop_after: Optional[int] = None) -> Trainer:
+def train_run(
+    run_dir: Path,
+    cfg: TrainConfig,
+    scenes: Sequence[VoxelScene],
+    resume: bool = False,
+    show_progress: bool = True,
+    stop_after: int | None = None,
+) -> Trainer:
     """Train into ``run_dir`` (see the module docstring)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / "checkpoint.pt"
     if ckpt.exists() and not resume:
-        raise InputError(ckpt, "a previous training run's checkpoint is in the run folder", "pass --resume to continue it, or choose another --out")
+        raise InputError(
+            ckpt,
+            "a previous training run's checkpoint is in the run folder",
+            "pass --resume to continue it, or choose another --out",
+        )
     trainer = Trainer(cfg, scenes)
     if resume and ckpt.exists():
         trainer.load_checkpoint(ckpt)
@@ -231,9 +268,7 @@ def _truncate_log(path: Path, iteration: int) -> None:
             continue
         if isinstance(entry, dict) and entry.get("iteration", iteration + 1) <= iteration:
             kept.append(line)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("".join(k + "\n" for k in kept))
-    tmp.replace(path)
+    write_text_atomic(path, "".join(k + "\n" for k in kept))
 
 
 def load_model(run_or_file: Path):
@@ -248,7 +283,9 @@ def load_model(run_or_file: Path):
     except Exception as e:
         raise InputError(p, f"cannot be read ({type(e).__name__})", "train again") from None
     if state.get("format") != "perfception-segmentation-model":
-        raise InputError(p, "is not a perfception segmentation model", "point at a run folder from apps/segment.py train")
+        raise InputError(
+            p, "is not a perfception segmentation model", "point at a run folder from apps/segment.py train"
+        )
     cfg = TrainConfig.from_json(state["config"])
     model = build_model(replace(cfg, device="cpu"))
     model.load_state_dict(state["model"])

@@ -33,7 +33,11 @@ import torch
 from ...extension import CppKernel
 from .kernel_map import KernelMap
 
-_KERNEL = CppKernel("perfception_sparse_conv_cpu", Path(__file__).with_name("csrc") / "sparse_conv_cpu.cpp", "fused CPU sparse-convolution kernel")
+_KERNEL = CppKernel(
+    "perfception_sparse_conv_cpu",
+    Path(__file__).with_name("csrc") / "sparse_conv_cpu.cpp",
+    "fused CPU sparse-convolution kernel",
+)
 BACKENDS = ("auto", "torch", "cpp")
 
 
@@ -90,7 +94,15 @@ def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, bac
     return out
 
 
-def conv_backward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, grad_out: torch.Tensor, need_input: bool, need_weight: bool, backend: str = "auto"):
+def conv_backward(
+    feats: torch.Tensor,
+    weight: torch.Tensor,
+    kmap: KernelMap,
+    grad_out: torch.Tensor,
+    need_input: bool,
+    need_weight: bool,
+    backend: str = "auto",
+):
     """Gradients of :func:`conv_forward` w.r.t. features and weight (None where not needed)."""
     grad_out = grad_out.contiguous()
     mod = _kernel_for(grad_out, backend)
@@ -105,7 +117,11 @@ def conv_backward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, gr
             mod.weight_grad(grad_w, feats.contiguous(), grad_out, kmap.table(mod))
         return grad_in, grad_w
     centre = kmap.identity
-    grad_in = _start(grad_out, weight[centre].t() if centre >= 0 else None, kmap.n_in, weight.shape[1]) if need_input else None
+    grad_in = (
+        _start(grad_out, weight[centre].t() if centre >= 0 else None, kmap.n_in, weight.shape[1])
+        if need_input
+        else None
+    )
     grad_w = torch.zeros_like(weight) if need_weight else None
     if need_weight and centre >= 0:
         grad_w[centre] = feats.t() @ grad_out
@@ -139,7 +155,9 @@ class SparseConvFunction(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         feats, weight = ctx.saved_tensors
-        gi, gw = conv_backward(feats, weight, ctx.kmap, grad_out, ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.backend)
+        gi, gw = conv_backward(
+            feats, weight, ctx.kmap, grad_out, ctx.needs_input_grad[0], ctx.needs_input_grad[1], ctx.backend
+        )
         return gi, gw, None, None
 
 

@@ -12,7 +12,6 @@ the sort/search design of MinkowskiEngine's CPU coordinate map, in torch.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -28,7 +27,9 @@ LIMIT = BIAS - MARGIN
 def pack(coords: torch.Tensor) -> torch.Tensor:
     """(N, 4) int coordinates ``(b, x, y, z)`` -> (N,) int64 keys (order-preserving)."""
     c = coords.to(torch.int64)
-    if len(c) and (c[:, 1:].min() < -LIMIT or c[:, 1:].max() >= LIMIT or c[:, 0].min() < 0 or c[:, 0].max() > MAX_BATCH):
+    if len(c) and (
+        c[:, 1:].min() < -LIMIT or c[:, 1:].max() >= LIMIT or c[:, 0].min() < 0 or c[:, 0].max() > MAX_BATCH
+    ):
         raise ValueError(f"sparse coordinates must lie in [{-LIMIT}, {LIMIT}) with batch in [0, {MAX_BATCH}]")
     return (((c[:, 0] << AXIS_BITS) | (c[:, 1] + BIAS)) << AXIS_BITS | (c[:, 2] + BIAS)) << AXIS_BITS | (c[:, 3] + BIAS)
 
@@ -76,11 +77,13 @@ class CoordinateSet:
     keys: torch.Tensor
     sorted_keys: torch.Tensor
     order: torch.Tensor
-    parent: Optional["CoordinateSet"] = None
+    parent: CoordinateSet | None = None
     id: int = -1
 
     @staticmethod
-    def build(coords: torch.Tensor, stride: int = 1, parent: Optional["CoordinateSet"] = None, id: int = -1) -> "CoordinateSet":
+    def build(
+        coords: torch.Tensor, stride: int = 1, parent: CoordinateSet | None = None, id: int = -1
+    ) -> CoordinateSet:
         """Index unique coordinates (raises if any row repeats)."""
         if coords.ndim != 2 or coords.shape[1] != 4:
             raise ValueError(f"coordinates must be (N, 4) (batch, x, y, z), got {tuple(coords.shape)}")

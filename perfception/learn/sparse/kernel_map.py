@@ -54,7 +54,7 @@ class KernelMap:
     identity: int = -1
     outputs_disjoint: bool = False
     inputs_disjoint: bool = False
-    _transposed: "KernelMap" = field(default=None, repr=False)
+    _transposed: KernelMap = field(default=None, repr=False)
     _table: torch.Tensor = field(default=None, repr=False)
 
     @property
@@ -71,7 +71,11 @@ class KernelMap:
         K + 1 boundaries of each offset's run (what :meth:`table`, which is
         cached, is built from)."""
         bounds = list(accumulate((len(i) for i in self.in_idx), initial=0))
-        return torch.cat(self.in_idx).to(torch.int64).contiguous(), torch.cat(self.out_idx).to(torch.int64).contiguous(), bounds
+        return (
+            torch.cat(self.in_idx).to(torch.int64).contiguous(),
+            torch.cat(self.out_idx).to(torch.int64).contiguous(),
+            bounds,
+        )
 
     def table(self, module) -> torch.Tensor:
         """(n_out, K) int32: the input row feeding each output row through each
@@ -82,10 +86,18 @@ class KernelMap:
             self._table = module.neighbour_table(i, o, bounds, self.n_out, self.identity)
         return self._table
 
-    def transposed(self) -> "KernelMap":
+    def transposed(self) -> KernelMap:
         """The map of the transposed operation (outputs become inputs); cached."""
         if self._transposed is None:
-            t = KernelMap(self.out_idx, self.in_idx, self.n_out, self.n_in, self.identity, self.inputs_disjoint, self.outputs_disjoint)
+            t = KernelMap(
+                self.out_idx,
+                self.in_idx,
+                self.n_out,
+                self.n_in,
+                self.identity,
+                self.inputs_disjoint,
+                self.outputs_disjoint,
+            )
             t._transposed = self
             self._transposed = t
         return self._transposed

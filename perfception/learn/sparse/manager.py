@@ -3,8 +3,6 @@ network, so each coordinate set and kernel map is built once per forward."""
 
 from __future__ import annotations
 
-from typing import Optional
-
 import torch
 
 from .coords import CoordinateSet
@@ -19,7 +17,7 @@ class CoordinateManager:
         self._down: dict[int, int] = {}
         self._maps: dict[tuple, KernelMap] = {}
 
-    def add(self, coords: torch.Tensor, stride: int = 1, parent: Optional[CoordinateSet] = None) -> CoordinateSet:
+    def add(self, coords: torch.Tensor, stride: int = 1, parent: CoordinateSet | None = None) -> CoordinateSet:
         cs = CoordinateSet.build(coords, stride, parent, id=len(self._sets))
         self._sets[cs.id] = cs
         return cs

@@ -25,7 +25,15 @@ class SparseConv3d(nn.Module):
     fan-out).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, bias: bool = False, transposed: bool = False):
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
+        bias: bool = False,
+        transposed: bool = False,
+    ):
         super().__init__()
         if stride not in (1, 2):
             raise ValueError("stride must be 1 or 2")
@@ -41,7 +49,11 @@ class SparseConv3d(nn.Module):
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
 
     def extra_repr(self) -> str:
-        kind = "transposed" if self.transposed else ("submanifold" if self.stride == 1 and self.kernel_size == 3 else f"stride {self.stride}")
+        kind = (
+            "transposed"
+            if self.transposed
+            else ("submanifold" if self.stride == 1 and self.kernel_size == 3 else f"stride {self.stride}")
+        )
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, {kind}, bias={self.bias is not None}"
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -50,7 +62,9 @@ class SparseConv3d(nn.Module):
             out_feats, out_coords = x.feats @ self.weight[0], x.coords
         elif self.transposed:
             if x.coords.parent is None:
-                raise ValueError("a transposed convolution needs a tensor that was downsampled by a stride-2 convolution")
+                raise ValueError(
+                    "a transposed convolution needs a tensor that was downsampled by a stride-2 convolution"
+                )
             out_coords = x.coords.parent
             out_feats = sparse_conv(x.feats, self.weight, m.transposed_map(x.coords, out_coords, self.kernel_size))
         elif self.stride == 2:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -22,14 +21,16 @@ class SparseTensor:
     manager: CoordinateManager
 
     @staticmethod
-    def from_coords(coords: torch.Tensor, feats: torch.Tensor, manager: Optional[CoordinateManager] = None) -> "SparseTensor":
+    def from_coords(
+        coords: torch.Tensor, feats: torch.Tensor, manager: CoordinateManager | None = None
+    ) -> SparseTensor:
         """A stride-1 tensor from unique (N, 4) integer coordinates and (N, C) features."""
         if len(coords) != len(feats):
             raise ValueError(f"{len(coords)} coordinates but {len(feats)} feature rows")
         manager = manager or CoordinateManager()
         return SparseTensor(feats, manager.add(coords.to(feats.device), 1), manager)
 
-    def replace(self, feats: torch.Tensor) -> "SparseTensor":
+    def replace(self, feats: torch.Tensor) -> SparseTensor:
         """Same voxels, new features."""
         if len(feats) != len(self.coords):
             raise ValueError(f"{len(feats)} feature rows for {len(self.coords)} voxels")

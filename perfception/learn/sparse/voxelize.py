@@ -4,7 +4,6 @@ carry voxel predictions back to the points."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 
@@ -24,8 +23,8 @@ class Voxelization:
     """
 
     coords: torch.Tensor
-    feats: Optional[torch.Tensor]
-    labels: Optional[torch.Tensor]
+    feats: torch.Tensor | None
+    labels: torch.Tensor | None
     inverse: torch.Tensor
     counts: torch.Tensor
 
@@ -33,9 +32,9 @@ class Voxelization:
 def voxelize(
     points: torch.Tensor,
     voxel_size: float,
-    feats: Optional[torch.Tensor] = None,
-    labels: Optional[torch.Tensor] = None,
-    batch: Optional[torch.Tensor] = None,
+    feats: torch.Tensor | None = None,
+    labels: torch.Tensor | None = None,
+    batch: torch.Tensor | None = None,
     ignore_label: int = 255,
 ) -> Voxelization:
     """Quantise (N, 3) points (world units) into voxels of ``voxel_size``.

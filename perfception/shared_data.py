@@ -1,0 +1,19 @@
+"""Where the real data samples live, for the tests and the benchmarks.
+
+``../shared/data`` beside the repository (set ``PERFCEPTION_SHARED_DATA``
+to point elsewhere): research-only samples that are not redistributed with
+the project (each folder has a ``SOURCE.md``). The MIT-licensed label-fusion
+frames are also bundled in ``samples/``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("PERFCEPTION_SHARED_DATA", REPO.parent / "shared" / "data"))
+KITCHEN = SHARED_DATA / "7scenes-kitchen-tsdfpy" / "data"
+LEGO = SHARED_DATA / "nerf-synthetic-lego" / "lego"
+FOX = SHARED_DATA / "ingp-fox-50"
+LABELFUSION = REPO / "samples" / "labelfusion"
