@@ -12,10 +12,14 @@ from __future__ import annotations
 import hashlib
 import os
 import threading
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+#: A build lock older than this (seconds) is a killed build's, not a live one.
+STALE_LOCK_S = 600.0
 
 FLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math"]
 
@@ -47,6 +51,8 @@ class CppKernel:
             try:
                 from torch.utils.cpp_extension import load
 
+                self._clear_stale_lock()
+
                 self._module = load(
                     name=self.name,
                     sources=[str(self.source)],
@@ -64,6 +70,26 @@ class CppKernel:
                     stacklevel=3,
                 )
         return self._module
+
+    def _clear_stale_lock(self, max_age_s: float = STALE_LOCK_S) -> None:
+        """A build killed part way leaves torch's ``lock`` file in the build
+        folder, and every later build then waits on it forever: remove one
+        older than ``max_age_s`` (a live build refreshes nothing, but none
+        takes minutes here), with a warning."""
+        from torch.utils.cpp_extension import get_default_build_root
+
+        lock = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / self.name / "lock"
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:
+            return
+        if age > max_age_s:
+            warnings.warn(
+                f"removing a stale build lock {lock} ({age:.0f} s old: a build of the {self.what} was killed)",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            lock.unlink(missing_ok=True)
 
     def _header_flag(self) -> list:
         if not self.headers:

@@ -3,6 +3,7 @@ leaves the PyTorch path running."""
 
 import os
 import shutil
+import time
 
 import pytest
 import torch
@@ -24,6 +25,21 @@ def test_each_kernel_builds_where_a_compiler_exists(kernel):
     if not (shutil.which("g++") or shutil.which("c++")):
         pytest.skip("no C++ compiler here: the PyTorch paths run instead")
     assert kernel.load() is not None, f"the {kernel.what} did not build: {kernel.status()}"
+
+
+def test_a_killed_build_s_lock_is_cleared(monkeypatch, tmp_path):
+    # torch waits forever on a lock a killed build left; an old one is removed.
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    k = CppKernel("perfception_test_lock", tmp_path / "x.cpp", "test kernel")
+    lock = tmp_path / "perfception_test_lock" / "lock"
+    lock.parent.mkdir()
+    lock.write_text("")
+    k._clear_stale_lock()
+    assert lock.exists()  # fresh: maybe a live build
+    os.utime(lock, (time.time() - 3600, time.time() - 3600))
+    with pytest.warns(RuntimeWarning, match="stale build lock"):
+        k._clear_stale_lock()
+    assert not lock.exists()
 
 
 def test_disabled_by_the_environment(monkeypatch, tmp_path):
