@@ -141,6 +141,7 @@ def run_ours(P, repeats, unet_repeats):
         net(xx).feats.sum().backward()
 
     res = timings(fwd, fwd_bwd, unet, repeats, unet_repeats)
+    res["peak_mb"] = peak_rss_mb() - base  # before the check's dense conv3d
     C = check_corner(P)
     cc = torch.cat([torch.zeros(len(C), 1, dtype=torch.int32), torch.from_numpy(C).int()], 1)
     cf = torch.randn(len(C), 32, generator=torch.Generator().manual_seed(1))
@@ -198,6 +199,7 @@ def run_spconv(P, repeats, unet_repeats):
         net(spconv.SparseConvTensor(feats, idx, [256, 256, 256], 1)).features.sum().backward()
 
     res = timings(fwd, fwd_bwd, unet, repeats, unet_repeats)
+    res["peak_mb"] = peak_rss_mb() - base  # before the check's dense conv3d
     # The claim that spconv's CPU build is only correct on one thread, checked.
     C = check_corner(P)
     cidx = torch.cat([torch.zeros(len(C), 1, dtype=torch.int32), torch.from_numpy(C).int()], 1)
@@ -248,7 +250,7 @@ def child(engine: str, repeats: int, unet_repeats: int, threads: int) -> None:
     try:
         fn = {"ours": run_ours, "ours_torch": run_ours, "spconv": run_spconv, "open3d": run_open3d}[engine]
         res, base = fn(P, repeats, unet_repeats)
-        res["peak_mb"] = peak_rss_mb() - base
+        res.setdefault("peak_mb", peak_rss_mb() - base)
         res["voxels"] = int(len(P))
     except ImportError as e:
         res = failed(f"{engine} is not installed ({e})")
