@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import resource
+import statistics
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -12,13 +14,27 @@ sys.path.insert(0, str(REPO))
 
 from perfception.shared_data import KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
 
-__all__ = ["KITCHEN", "LEGO", "SHARED_DATA", "REPO", "emit", "peak_rss_mb", "require"]
+__all__ = ["KITCHEN", "LEGO", "REPO", "SHARED_DATA", "emit", "median_time", "peak_rss_mb", "require"]
 
 
 def require(path: Path, what: str) -> Path:
     if not path.exists():
         sys.exit(f"error: {what} is not at {path}; set PERFCEPTION_SHARED_DATA to the folder holding it")
     return path
+
+
+def median_time(fn, repeats: int, warmup: int = 3) -> float:
+    """Median seconds of ``repeats`` calls after ``warmup`` uncounted ones
+    (they fault in buffers' pages and fill caches: steady state is what a
+    long fit or training run sees)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
 
 
 def peak_rss_mb() -> float:

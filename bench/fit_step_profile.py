@@ -22,11 +22,10 @@ what it replaced (median of 20 calls each):
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch
-from _common import KITCHEN, emit, require
+from _common import KITCHEN, emit, median_time, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
@@ -41,13 +40,7 @@ KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
 
 
 def median_ms(fn, n: int = 20) -> float:
-    fn()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(ts)
+    return 1e3 * median_time(fn, n, warmup=1)
 
 
 def main() -> None:

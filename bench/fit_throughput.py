@@ -37,12 +37,11 @@ none of them), on all the process's threads:
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch
 import torch.nn.functional as F
-from _common import KITCHEN, emit, require
+from _common import KITCHEN, emit, median_time, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
@@ -136,19 +135,6 @@ def _timed(fn) -> float:
     t = time.perf_counter()
     fn()
     return time.perf_counter() - t
-
-
-def median_time(fn, steps, warmup=3):
-    # Warm-up calls fault in the gradient buffers' pages and fill caches; the
-    # fitter runs thousands of steps, so steady state is what counts.
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def main() -> None:

@@ -99,7 +99,7 @@ def test_training_loss_gradients_match_the_reference_up_to_opaque_densities(back
     assert 5 <= int((ref_out.transmittance < 1e-7).sum()) <= 43  # stopped and see-through rays both
     reference_loss(ref_out, target, sparsity, beta).backward()
     res = TrainStep(backend)(as_double(grid), rays, target, bg, sparsity, beta)
-    assert res.mse == pytest.approx(float(torch.mean((ref_out.rgb - target) ** 2)), rel=1e-9)
+    assert res.mse == pytest.approx(float(torch.mean((ref_out.rgb.detach() - target) ** 2)), rel=1e-9)
     for got, want in ((res.grad_density, d.grad), (res.grad_sh, s.grad)):
         assert torch.isfinite(got).all()
         torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9 * float(want.abs().max()))
