@@ -14,7 +14,11 @@ sys.path.insert(0, str(REPO))
 
 from perfception.shared_data import KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
 
-__all__ = ["KITCHEN", "LEGO", "REPO", "SHARED_DATA", "emit", "median_time", "peak_rss_mb", "require"]
+#: The 7-Scenes Kinect colour camera (fx, fy, cx, cy): the sample ships only
+#: the depth camera's 585 px; colour is resampled onto it (--color-intrinsics).
+KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
+
+__all__ = ["KITCHEN", "KITCHEN_COLOR_K", "LEGO", "REPO", "SHARED_DATA", "emit", "median_time", "peak_rss_mb", "require"]
 
 
 def require(path: Path, what: str) -> Path:

@@ -36,100 +36,65 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import KITCHEN, LEGO, emit, require
+from _common import KITCHEN, KITCHEN_COLOR_K, LEGO, emit, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
 from perfception.radiance.config import preset
 from perfception.radiance.fit_job import run_fit
 
-KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
 #: where the fits run: ``--device`` sets it (each preset() call takes it)
 DEVICE = {"device": "cpu", "backend": "auto"}
 KITCHEN_FULL_STEPS = 9000
 LEGO_FULL_STEPS = 5000
 
 
-def kitchen(work: Path) -> dict:
+def fit_kitchen(work: Path, name: str, size: tuple, steps: int, **fit) -> dict:
+    """The kitchen, every 10th frame held out, initialised from its depth at
+    128^3 and fitted at ``size`` from 128^3 (``fit`` adds preset options)."""
     t = time.perf_counter()
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
-    init = run_init(scene, InitConfig(image_size=(320, 240), grid_resolution=128), show_progress=False)
-    init.grid.save(work / "grid.npz")
+    init = run_init(scene, InitConfig(image_size=size, grid_resolution=128), show_progress=False)
+    init.grid.save(work / f"{name}_grid.npz")
     cfg = preset(
-        "quick",
-        resolution=128,
-        steps=6000,
-        image_size=(320, 240),
-        holdout="every:10",
-        background="black",
-        eval_background="black",
-        **DEVICE,
-    )
-    res = run_fit(scene, work / "kitchen", cfg, work / "grid.npz", show_progress=False)
+        "quick", resolution=128, steps=steps, image_size=size, holdout="every:10", background="black",
+        eval_background="black", **fit, **DEVICE,
+    )  # fmt: skip
+    res = run_fit(scene, work / name, cfg, work / f"{name}_grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
+
+
+def fit_lego(work: Path, name: str, size: tuple, resolution: int, steps: int, upsample_at: int) -> dict:
+    """Lego on white, every 10th view held out, a dense ``resolution``^3
+    start upsampled (threshold 5) at step ``upsample_at``."""
+    t = time.perf_counter()
+    scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
+    cfg = preset(
+        "quick", resolution=resolution, steps=steps, image_size=size, holdout="every:10", background="white",
+        eval_background="white", init="dense", upsample_steps=(upsample_at,), upsample_threshold=5.0, **DEVICE,
+    )  # fmt: skip
+    res = run_fit(scene, work / name, cfg, show_progress=False)
+    return summary(res.metrics, time.perf_counter() - t)
+
+
+def kitchen(work: Path) -> dict:
+    return fit_kitchen(work, "kitchen", (320, 240), 6000)
 
 
 def lego(work: Path) -> dict:
-    t = time.perf_counter()
-    scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
-    cfg = preset(
-        "quick",
-        resolution=64,
-        steps=2000,
-        image_size=(200, 200),
-        holdout="every:10",
-        background="white",
-        eval_background="white",
-        init="dense",
-        upsample_steps=(800,),
-        upsample_threshold=5.0,
-        **DEVICE,
-    )
-    res = run_fit(scene, work / "lego", cfg, show_progress=False)
-    return summary(res.metrics, time.perf_counter() - t)
+    return fit_lego(work, "lego", (200, 200), 64, 2000, 800)
 
 
 def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
-    t = time.perf_counter()
-    scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
-    init = run_init(scene, InitConfig(image_size=(640, 480), grid_resolution=128), show_progress=False)
-    init.grid.save(work / "grid_full.npz")
     # Coarse to fine: 128^3 from the depth init, 256^3 from 40 % of the steps
     # (0.8 dB above 256^3 from the start at 6,000 steps, in 20 % more time).
-    cfg = preset(
-        "quick",
-        resolution=128,
-        steps=steps,
-        image_size=(640, 480),
-        holdout="every:10",
-        background="black",
-        eval_background="black",
-        upsample_steps=(int(steps * 0.4),),
-        upsample_threshold=5.0,
-        **DEVICE,
+    return fit_kitchen(
+        work, "kitchen_full", (640, 480), steps, upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0
     )
-    res = run_fit(scene, work / "kitchen_full", cfg, work / "grid_full.npz", show_progress=False)
-    return summary(res.metrics, time.perf_counter() - t)
 
 
 def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
-    t = time.perf_counter()
-    scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
-    cfg = preset(
-        "quick",
-        resolution=128,
-        steps=steps,
-        image_size=(400, 400),
-        holdout="every:10",
-        background="white",
-        eval_background="white",
-        init="dense",
-        upsample_steps=(int(steps * 0.3),),
-        upsample_threshold=5.0,
-        **DEVICE,
-    )
-    res = run_fit(scene, work / "lego_full", cfg, show_progress=False)
-    return summary(res.metrics, time.perf_counter() - t)
+    return fit_lego(work, "lego_full", (400, 400), 128, steps, int(steps * 0.3))
 
 
 def summary(m: dict, seconds: float) -> dict:

@@ -25,7 +25,7 @@ import argparse
 import time
 
 import torch
-from _common import KITCHEN, emit, median_time, require
+from _common import KITCHEN, KITCHEN_COLOR_K, emit, median_time, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
@@ -35,8 +35,6 @@ from perfception.radiance.fit import Fitter, split_indices
 from perfception.radiance.initialization import initial_grid
 from perfception.radiance.losses import add_tv_grad_, add_tv_grads_, sample_tv_rows, tv_norm
 from perfception.radiance.views import ViewSet
-
-KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
 
 
 def median_ms(fn, n: int = 20) -> float:
