@@ -55,7 +55,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     write_outputs(out / "init", init, config_to_json(init_cfg, scene))
     log(f"room: init from depth, {init.summary['occupied_voxels']} voxels occupied")
     fit_cfg = preset("quick", resolution=res, steps=300 if quick else 1000, holdout="every:6")
-    fit = run_fit(scene, out / "fit", fit_cfg, out / "init" / "grid.npz", show_progress=False)
+    fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=False)
     log(f"room: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB")
     labels = label_scene_file(out / "fit" / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     log(f"room: {labels.labels.share_labelled * 100:.0f}% of voxels labelled")
@@ -107,7 +107,7 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
         image_size=(320, 240),
         holdout="every:5",
     )
-    fit = run_fit(scene, out / "fit", fit_cfg, out / "init" / "grid.npz", show_progress=False)
+    fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=False)
     # The sensor gives depth on ~28 % of the pixels: the shelf frame (nearer
     # than its 0.3 m range) lies outside the depth-initialised grid and renders
     # as background; that, not the bin the grid covers, dominates the error.

@@ -9,29 +9,22 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
-from perfception.cli import parse_intrinsics, run_app
-from perfception.geometry.readers import open_scene
+from perfception.cli import ConfigOptions, run_app
+from perfception.geometry.readers import SourceConfig, open_source
 from perfception.geometry.summary import format_summary, summarize
+
+SOURCE = ConfigOptions(SourceConfig, positional=("path",), title="capture")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("path", help="scene folder (or .sens / transforms*.json file)")
+    SOURCE.add_to(ap, SourceConfig(Path(".")))
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--depth-encoding", default="mm", help="7-Scenes-style folders: mm (default) or sun3d")
-    ap.add_argument("--color-intrinsics", default=None, help="7-Scenes-style folders: colour camera fx,fy,cx,cy")
-    ap.add_argument("--split", default=None, help="NeRF: read only transforms_<split>.json")
-    ap.add_argument("--sequence", default=None, help="CO3D: sequence name when PATH is a category folder")
-    ap.add_argument("--depth-samples", type=int, default=8, help="frames read for depth statistics")
+    ap.add_argument("--depth-samples", type=int, default=8, help="frames read for depth statistics (default: 8)")
     args = ap.parse_args(argv)
-    scene = open_scene(
-        args.path,
-        depth_encoding=args.depth_encoding,
-        split=args.split,
-        sequence=args.sequence,
-        color_intrinsics=parse_intrinsics(args.color_intrinsics),
-    )
+    scene = open_source(SOURCE.build(args, SourceConfig(Path("."))))
     summary = summarize(scene, args.depth_samples)
     if args.json:
         print(json.dumps(summary.to_json(), indent=1))

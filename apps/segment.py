@@ -3,7 +3,7 @@
 
     python apps/segment.py label SCENE_FILE LABELLED_PLY [--out LABELS.npz] [--max-distance 0.05]
     python apps/segment.py train DATASET --out RUN [--model Res16UNet14A|18A|34C] [--features none|D|SH|SH+D|RGB]
-                                 [--iterations N] [--batch-size B] [--resume]
+                                 [--iterations N] [--batch-size B] [--no-augment] [--resume]
     python apps/segment.py eval RUN DATASET [--out metrics.json]
     python apps/segment.py predict RUN SCENE_FILE_OR_PLY --out DIR
 
@@ -19,17 +19,22 @@ from pathlib import Path
 
 import numpy as np
 
-from perfception.cli import run_app
+from perfception.cli import ConfigOptions, run_app
 from perfception.errors import InputError
 from perfception.geometry.classes import palette_colors
 from perfception.geometry.ply import write_ply
 from perfception.io import savez_atomic, write_json_atomic
 from perfception.learn.models import parameter_count
-from perfception.learn.models.res16unet import CONFIGS
-from perfception.learn.segmentation.augment import NO_AUGMENT, AugmentConfig
-from perfception.learn.segmentation.data import FEATURE_MODES, load_dataset, scene_from_cloud, scene_from_fit
+from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
 from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.train import TrainConfig, evaluate, load_model, predict, train_run
+
+TRAIN = ConfigOptions(
+    TrainConfig,
+    exclude=("class_names", "augment.elastic"),
+    flags={"augment.enabled": "--augment"},
+    title="training options",
+)
 
 
 def cmd_label(args) -> int:
@@ -42,19 +47,7 @@ def cmd_label(args) -> int:
 
 
 def cmd_train(args) -> int:
-    aug = AugmentConfig() if not args.no_augment else NO_AUGMENT
-    cfg = TrainConfig(
-        model=args.model,
-        features=args.features,
-        iterations=args.iterations,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        voxel_size=args.voxel_size,
-        seed=args.seed,
-        checkpoint_every=args.checkpoint_every,
-        augment=aug,
-        min_density=args.min_density,
-    )
+    cfg = TRAIN.build(args, TrainConfig())
     scenes = load_dataset(
         Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
     )
@@ -140,23 +133,9 @@ def main(argv=None) -> int:
     p = sub.add_parser("train", help="train a Res16UNet on a dataset folder")
     p.add_argument("dataset")
     p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--model", default="Res16UNet14A", choices=sorted(CONFIGS))
-    p.add_argument("--features", default="SH+D", choices=list(FEATURE_MODES))
-    p.add_argument("--iterations", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=2)
-    p.add_argument(
-        "--lr",
-        type=float,
-        default=0.1,
-        help="initial learning rate (paper: 0.1 at batch 8; scale it linearly for smaller batches)",
-    )
-    p.add_argument("--voxel-size", type=float, default=0.05, help="voxel size for point-cloud datasets (m)")
-    p.add_argument("--min-density", type=float, default=0.0, help="fitted scenes: drop voxels below this density")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint-every", type=int, default=100)
-    p.add_argument("--no-augment", action="store_true")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    TRAIN.add_to(p, TrainConfig())
     p = sub.add_parser("eval", help="mIoU / mAcc of a trained run on a dataset")
     p.add_argument("run")
     p.add_argument("dataset")

@@ -60,7 +60,7 @@ def fit_kitchen(work: Path, name: str, size: tuple, steps: int, **fit) -> dict:
         "quick", resolution=128, steps=steps, image_size=size, holdout="every:10", background="black",
         eval_background="black", **fit, **DEVICE,
     )  # fmt: skip
-    res = run_fit(scene, work / name, cfg, work / f"{name}_grid.npz", show_progress=False)
+    res = run_fit(scene, work / name, cfg, init_grid=work / f"{name}_grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
 

@@ -63,7 +63,7 @@ def prepare_room(work: Path, seed: int) -> tuple[Path, float]:
     init = run_init(scene, init_cfg, show_progress=False)
     write_outputs(work / "init" / f"room{seed}", init, config_to_json(init_cfg, scene))
     fit_cfg = preset("quick", resolution=RESOLUTION, steps=800, holdout="every:10")
-    fit = run_fit(scene, fit_dir, fit_cfg, work / "init" / f"room{seed}" / "grid.npz", show_progress=False)
+    fit = run_fit(scene, fit_dir, fit_cfg, init_grid=work / "init" / f"room{seed}" / "grid.npz", show_progress=False)
     label_scene_file(fit_dir / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     return fit_dir, fit.metrics["psnr_mean"]
 

@@ -24,13 +24,14 @@ outputs are written into one folder at once (see :func:`write_outputs`).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import DefectiveSceneError, InputError
 from ..io import atomic_folder, write_json_atomic
+from ..options import ConfigError, check_fields
 from ..progress import Progress
 from .blur import laplacian_variance
 from .normalization import Normalization
@@ -70,7 +71,7 @@ class InitConfig:
     max_frames: int = 1500
     blur_threshold: float = 10.0
     min_frames: int = 10
-    image_size: tuple | None = (640, 480)
+    image_size: tuple[int, int] | None = (640, 480)
     max_depth: float = 6.0
     min_depth: float = 0.0
     points_per_frame: int = 5000
@@ -86,6 +87,32 @@ class InitConfig:
     warn_below: float = 0.8
     io_workers: int = 2
 
+    def __post_init__(self):
+        check_fields(
+            self,
+            positive=(
+                "max_frames",
+                "points_per_frame",
+                "voxel_size",
+                "max_depth",
+                "agreement_threshold_m",
+                "io_workers",
+            ),
+            nonnegative=(
+                "blur_threshold",
+                "min_frames",
+                "min_depth",
+                "keep_components_min",
+                "dilate",
+                "margin",
+                "seed",
+            ),
+            fraction=("warn_below",),
+            at_least={"grid_resolution": 2},
+        )
+        if self.min_depth >= self.max_depth:
+            raise ConfigError("min_depth", self.min_depth, f"must be below max_depth={self.max_depth}", "lower it")
+
 
 @dataclass
 class InitResult:
@@ -98,7 +125,7 @@ class InitResult:
     warnings: list = field(default_factory=list)
 
 
-def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: bool = True) -> InitResult:
+def run_init(scene: Scene, config: InitConfig = InitConfig(), *, show_progress: bool = True) -> InitResult:
     """Run the stage on a scene (see the module docstring).
 
     Raises:
@@ -108,9 +135,28 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
     t0 = time.perf_counter()
     if not scene.has_depth:
         raise InputError(scene.root, "the scene has no depth maps", "init from depth needs an RGB-D capture")
-    rng = np.random.default_rng(config.seed)
     chosen = np.asarray(evenly_spaced(len(scene), config.max_frames), dtype=np.int64)
-    summary = {
+    summary = _frame_counts(scene, chosen)
+    tsdf = TsdfIntegrator(replace(config.tsdf, max_depth=config.max_depth)) if config.tsdf_check else None
+    raw = _unproject_frames(scene, chosen, config, tsdf, summary, show_progress)
+    outliers = remove_outliers(raw, config)
+    kept_raw = raw.positions[outliers.raw_kept]
+    norm, grid = occupancy_from_points(kept_raw, config)
+    summary.update(_outlier_counts(raw, outliers), occupied_voxels=len(grid), grid_resolution=config.grid_resolution)
+    summary.update(
+        grid_voxel_m=grid.voxel_size_m, normalization={"center": norm.center.tolist(), "radius": norm.radius}
+    )
+    warnings = []
+    if tsdf is not None:
+        summary["tsdf_check"], warning = _tsdf_check(tsdf, kept_raw, config)
+        warnings += [warning] if warning else []
+    summary["seconds"] = time.perf_counter() - t0
+    return InitResult(outliers.kept, outliers.removed, grid, summary, warnings)
+
+
+def _frame_counts(scene: Scene, chosen: np.ndarray) -> dict:
+    """Step 1's counts, and the zeroed counters of step 2."""
+    return {
         "scene": str(scene.root),
         "format": scene.format,
         "frames_total": len(scene) + len(scene.skipped),
@@ -121,26 +167,28 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
         "frames_no_depth": 0,
         "frames_used": 0,
     }
-    tsdf = (
-        TsdfIntegrator(TsdfConfig(**{**asdict(config.tsdf), "max_depth": config.max_depth}))
-        if config.tsdf_check
-        else None
-    )
+
+
+def _unproject_frames(
+    scene: Scene, chosen: np.ndarray, config: InitConfig, tsdf, summary: dict, show_progress: bool
+) -> PointCloud:
+    """Steps 2-4 on every chosen frame: the raw world points (metres), the
+    counts in ``summary``; too few usable frames raise (see :func:`_require_frames`)."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(config.seed)
     clouds, blur_scores, first_empty = [], [], None
     bar = Progress(len(chosen), "init: frames", enabled=show_progress)
     for _, frame in scene.iter_frames(chosen, workers=config.io_workers):
+        bar.update()
         if isinstance(frame, EmptyDepthError):
             summary["frames_no_depth"] += 1
             first_empty = first_empty or frame
-            bar.update()
             continue
         if isinstance(frame, Exception):
             raise frame
-        score = laplacian_variance(frame.color)
-        blur_scores.append(score)
-        if score < config.blur_threshold:
+        blur_scores.append(laplacian_variance(frame.color))
+        if blur_scores[-1] < config.blur_threshold:
             summary["frames_blurry"] += 1
-            bar.update()
             continue
         if config.image_size is not None:
             frame = frame.resized(*config.image_size)
@@ -148,20 +196,33 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
         if tsdf is not None:
             tsdf.integrate(frame)
         summary["frames_used"] += 1
-        bar.update(postfix=f"{summary['frames_blurry']} blurry")
     bar.close()
     if blur_scores:
         summary["blur_score_median"] = float(np.median(blur_scores))
-    if summary["frames_used"] == 0 and summary["frames_no_depth"] == len(chosen):
+    _require_frames(scene, len(chosen), config, summary, first_empty, time.perf_counter() - t0)
+    raw = PointCloud.concatenate(clouds)
+    if len(raw) == 0:
+        raise InputError(
+            scene.root,
+            f"no depth within {config.min_depth}-{config.max_depth} m in any used frame",
+            "check --max-depth/--min-depth and the depth unit",
+        )
+    return raw
+
+
+def _require_frames(scene: Scene, selected: int, config: InitConfig, summary: dict, first_empty, seconds: float):
+    """No valid depth at all is bad input; fewer than ``min_frames`` usable
+    frames is a defective scene (the summary says why)."""
+    if summary["frames_used"] == 0 and summary["frames_no_depth"] == selected:
         raise InputError(
             first_empty.path if first_empty else scene.root,
             "no selected frame has valid depth (all depth maps are zero)",
             "check the depth export of this scene",
         )
     if summary["frames_used"] < config.min_frames:
-        summary["seconds"] = time.perf_counter() - t0
+        summary["seconds"] = seconds
         reason = (
-            f"only {summary['frames_used']} usable frames of {len(chosen)} selected "
+            f"only {summary['frames_used']} usable frames of {selected} selected "
             f"({summary['frames_blurry']} blurry below {config.blur_threshold}, {summary['frames_no_depth']} without depth); "
             f"at least {config.min_frames} are needed"
         )
@@ -170,17 +231,9 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
         err.summary = summary
         raise err
 
-    raw = PointCloud.concatenate(clouds)
-    if len(raw) == 0:
-        raise InputError(
-            scene.root,
-            f"no depth within {config.min_depth}-{config.max_depth} m in any used frame",
-            "check --max-depth/--min-depth and the depth unit",
-        )
-    outliers = remove_outliers(raw, config)
-    kept_raw = raw.positions[outliers.raw_kept]
-    norm, grid = occupancy_from_points(kept_raw, config)
-    summary.update(
+
+def _outlier_counts(raw: PointCloud, outliers: OutlierFilter) -> dict:
+    return dict(
         points_raw=len(raw),
         voxels=len(outliers.voxels),
         points_kept=len(outliers.kept),
@@ -189,30 +242,28 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), show_progress: boo
         components=int(len(outliers.sizes)),
         largest_component=int(outliers.sizes[0]),
         components_kept=int(outliers.kept_components.sum()),
-        occupied_voxels=len(grid),
-        grid_resolution=config.grid_resolution,
-        grid_voxel_m=grid.voxel_size_m,
-        normalization={"center": norm.center.tolist(), "radius": norm.radius},
     )
-    warnings = []
-    if tsdf is not None:
-        surface = tsdf.surface_points()
-        agree: SurfaceAgreement = compare_points(kept_raw, surface, config.agreement_threshold_m, seed=config.seed)
-        summary["tsdf_check"] = {
-            **asdict(agree),
-            "tsdf_seconds": tsdf.seconds,
-            "tsdf_frames": tsdf.frames,
-            "tsdf_voxel_m": config.tsdf.voxel_size,
-            "compared": "raw points of kept voxels vs. TSDF surface points",
-        }
-        if min(agree.precision, agree.recall) < config.warn_below:
-            warnings.append(
-                f"warning: the depth points and the TSDF surface disagree (precision {agree.precision:.2f}, "
-                f"recall {agree.recall:.2f} at {agree.threshold_m * 100:.0f} cm, Chamfer {agree.chamfer_m * 100:.1f} cm): "
-                "check the poses and the depth unit"
-            )
-    summary["seconds"] = time.perf_counter() - t0
-    return InitResult(outliers.kept, outliers.removed, grid, summary, warnings)
+
+
+def _tsdf_check(tsdf: TsdfIntegrator, kept_raw: np.ndarray, config: InitConfig) -> tuple[dict, str | None]:
+    """The TSDF cross-check's figures, and a warning when the two disagree."""
+    agree: SurfaceAgreement = compare_points(
+        kept_raw, tsdf.surface_points(), config.agreement_threshold_m, seed=config.seed
+    )
+    check = {
+        **asdict(agree),
+        "tsdf_seconds": tsdf.seconds,
+        "tsdf_frames": tsdf.frames,
+        "tsdf_voxel_m": config.tsdf.voxel_size,
+        "compared": "raw points of kept voxels vs. TSDF surface points",
+    }
+    if min(agree.precision, agree.recall) >= config.warn_below:
+        return check, None
+    return check, (
+        f"warning: the depth points and the TSDF surface disagree (precision {agree.precision:.2f}, "
+        f"recall {agree.recall:.2f} at {agree.threshold_m * 100:.0f} cm, Chamfer {agree.chamfer_m * 100:.1f} cm): "
+        "check the poses and the depth unit"
+    )
 
 
 @dataclass

@@ -10,6 +10,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from ..options import check_fields
 from .frame import Frame
 
 
@@ -31,6 +32,12 @@ class TsdfConfig:
     block_count: int = 5000
     weight_threshold: float = 2.0
     max_depth: float = 6.0
+
+    def __post_init__(self):
+        check_fields(
+            self, positive=("voxel_size", "trunc_voxels", "block_resolution", "block_count", "max_depth"),
+            nonnegative=("weight_threshold",),
+        )  # fmt: skip
 
 
 class TsdfIntegrator:

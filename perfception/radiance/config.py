@@ -8,10 +8,15 @@ CO3D prunes at sigma < 20 when upsampling (paper: 1.28).
 
 from __future__ import annotations
 
+import re
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Literal
 
 from ..errors import InputError
+from ..options import ConfigError, apply_overrides, check_fields
 from .optim import LRSchedule
+
+Background = Literal["white", "black", "gray", "random"]
 
 
 @dataclass(frozen=True)
@@ -32,9 +37,12 @@ class FitConfig:
             voxel of the cube around the cameras' target) or ``"auto"``
             (grid when one is given).
         init_density: starting density of the initial voxels (0.1).
-        lr_density, lr_sh: learning-rate schedules (RMSProp).
+        lr_density: the density's learning-rate schedule (RMSProp).
+        lr_sh: the SH coefficients' learning-rate schedule (RMSProp).
         rms_beta: RMSProp decay.
-        lambda_tv_density, lambda_tv_sh: TV weights; tv_fraction: share of voxels per step.
+        lambda_tv_density: TV weight on density.
+        lambda_tv_sh: TV weight on the SH coefficients.
+        tv_fraction: share of the voxels whose TV enters each step.
         lambda_sparsity: Cauchy sparsity weight on samples.
         lambda_beta: beta loss weight on foreground transmittance (object scenes).
         background: training background: ``white``, ``black``, ``gray`` or
@@ -56,12 +64,12 @@ class FitConfig:
     resolution: int = 64
     steps: int = 1500
     batch_size: int = 4096
-    upsample_steps: tuple = ()
+    upsample_steps: tuple[int, ...] = ()
     upsample_threshold: float = 5.0
-    prune_steps: tuple = ()
+    prune_steps: tuple[int, ...] = ()
     prune_threshold: float = 5.0
     prune_dilate: int = 2
-    init: str = "auto"
+    init: Literal["auto", "grid", "dense"] = "auto"
     init_density: float = 0.1
     lr_density: LRSchedule = field(default_factory=lambda: LRSchedule(30.0, 0.05, 250000, 15000, 0.01))
     lr_sh: LRSchedule = field(default_factory=lambda: LRSchedule(1e-2, 5e-6, 250000, 0, 0.01))
@@ -71,17 +79,36 @@ class FitConfig:
     tv_fraction: float = 0.01
     lambda_sparsity: float = 1e-10
     lambda_beta: float = 0.0
-    background: str = "black"
-    eval_background: str = "black"
-    image_size: tuple | None = None
+    background: Background = "black"
+    eval_background: Background = "black"
+    image_size: tuple[int, int] | None = None
     holdout: str = "every:10"
     max_frames: int = 1500
     checkpoint_every: int = 500
     eval_every: int = 0
     seed: int = 0
-    backend: str = "auto"
+    backend: Literal["auto", "kernel", "torch"] = "auto"
     device: str = "cpu"
-    density_dtype: str = "float32"
+    density_dtype: Literal["float32", "float16"] = "float32"
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            positive=("steps", "batch_size", "checkpoint_every", "max_frames"),
+            nonnegative=(
+                "upsample_threshold", "prune_threshold", "prune_dilate", "init_density", "lambda_tv_density",
+                "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed",
+            ),
+            fraction=("rms_beta", "tv_fraction"),
+            at_least={"resolution": 2},
+        )  # fmt: skip
+        if not _HOLDOUT.fullmatch(self.holdout):
+            raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
+        if self.image_size is not None and min(self.image_size) <= 0:
+            raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
+        for name in ("upsample_steps", "prune_steps"):
+            if any(s < 0 or s > self.steps for s in getattr(self, name)):
+                raise ConfigError(name, getattr(self, name), f"must lie in [0, steps={self.steps}]", "move the steps")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -97,6 +124,9 @@ class FitConfig:
                 d[k] = tuple(d[k])
         known = {f.name for f in fields(FitConfig)}
         return FitConfig(**{k: v for k, v in d.items() if k in known})
+
+
+_HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
 
 
 def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
@@ -157,14 +187,22 @@ PRESETS = {
 
 
 def preset(name: str, **overrides) -> FitConfig:
-    """A preset, with any field overridden; ``steps`` rescales its schedule."""
+    """A preset with fields overridden (every value given is applied, ``None``
+    included; a nested schedule as a dict of its fields); a new ``steps``
+    rescales the preset's schedule first (:func:`with_overrides`)."""
     if name not in PRESETS:
         raise InputError(None, f"unknown preset {name!r}", f"choose one of {', '.join(PRESETS)}")
-    cfg = PRESETS[name]
+    return with_overrides(PRESETS[name], overrides)
+
+
+def with_overrides(cfg: FitConfig, overrides: dict) -> FitConfig:
+    """``cfg`` with ``overrides`` applied; a new ``steps`` scales the
+    event steps and schedules with it (unless they are given too)."""
+    overrides = dict(overrides)
     steps = overrides.pop("steps", None)
     if steps is not None and steps != cfg.steps:
         cfg = _scaled(cfg, int(steps))
-    return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+    return apply_overrides(cfg, overrides)
 
 
 def background_color(name: str, n: int, generator, device="cpu"):

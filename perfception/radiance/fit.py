@@ -52,6 +52,7 @@ class Fitter:
     def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid):
         self.config = config
         self.device = torch.device(config.device)
+        self.views = train
         self.sampler = RaySampler(train, self.device)
         self.grid = grid.to(self.device)
         self.step = 0

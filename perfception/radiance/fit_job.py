@@ -74,7 +74,8 @@ def run_fit(
     scene: Scene,
     out: Path,
     config: FitConfig,
-    init_grid_path: Path | None = None,
+    *,
+    init_grid: Path | None = None,
     resume: bool = False,
     show_progress: bool = True,
     keep_checkpoint: bool = False,
@@ -83,25 +84,45 @@ def run_fit(
 ) -> FitResult | None:
     """Fit ``scene`` with ``config`` into ``out`` (see the module docstring).
 
-    ``stop_after`` ends the run (with a checkpoint) after that many steps,
-    as a crash would; a later call with ``resume=True`` continues it.
-    Returns None when stopped early. With ``resume`` a fit that already
-    finished in ``out`` is not run again (see :func:`completed_fit`).
+    ``init_grid`` is a ``grid.npz`` from the depth-init stage. ``stop_after``
+    ends the run (with a checkpoint) after that many steps, as a crash would;
+    a later call with ``resume=True`` continues it. Returns None when stopped
+    early. With ``resume`` a fit that already finished in ``out`` is not run
+    again (see :func:`completed_fit`).
     """
     out = Path(out)
-    if resume:
-        done = completed_fit(out, config)
-        if done is not None:
-            return done
+    if resume and (done := completed_fit(out, config)) is not None:
+        return done
+    _claim_output(out, resume)
+    train, test = _views(scene, config, show_progress)
+    fitter = _fitter(config, train, init_grid, out / CHECKPOINT if resume else None)
+    _write_config(out, config, scene, init_grid, fitter.backend)
+    until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
+    fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
+    if fitter.step < config.steps:
+        return None
+    metrics = _evaluate(fitter, config, test, out / "renders", lpips_fn)
+    path = out / "scene.npz"
+    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, train, test, metrics), config.density_dtype)
+    write_json_atomic(out / "metrics.json", metrics)
+    if (out / CHECKPOINT).exists() and not keep_checkpoint:
+        (out / CHECKPOINT).unlink()
+    return FitResult(path, metrics, fitter)
+
+
+def _claim_output(out: Path, resume: bool) -> None:
+    """Create ``out``; a checkpoint there without ``resume`` is refused."""
     out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / CHECKPOINT
-    if ckpt.exists() and not resume:
+    if (out / CHECKPOINT).exists() and not resume:
         raise InputError(
-            ckpt,
+            out / CHECKPOINT,
             "a previous fit's checkpoint is in the output folder",
             "pass --resume to continue it, or choose another --out",
         )
-    occupancy = OccupancyGrid.load(init_grid_path) if init_grid_path is not None else None
+
+
+def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSet, ViewSet | None]:
+    """The training and held-out views (at most ``max_frames``, then the holdout rule)."""
     frames = evenly_spaced(len(scene), config.max_frames)
     splits = scene.metadata.get("splits")
     train_pos, test_pos = split_indices(len(frames), config.holdout, [splits[i] for i in frames] if splits else None)
@@ -109,43 +130,46 @@ def run_fit(
         raise InputError(
             scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)"
         )
-    train = ViewSet.from_scene(
-        scene, [frames[i] for i in train_pos], config.image_size, show_progress, "training views"
-    )
-    test = (
-        ViewSet.from_scene(scene, [frames[i] for i in test_pos], config.image_size, show_progress, "test views")
-        if test_pos
-        else None
-    )
+    size = config.image_size
+    train = ViewSet.from_scene(scene, [frames[i] for i in train_pos], size, show_progress, "training views")
+    if not test_pos:
+        return train, None
+    return train, ViewSet.from_scene(scene, [frames[i] for i in test_pos], size, show_progress, "test views")
 
+
+def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None, checkpoint: Path | None) -> Fitter:
+    """The optimiser on its initial grid, continued from ``checkpoint`` when one exists."""
+    occupancy = OccupancyGrid.load(init_grid) if init_grid is not None else None
     grid = initial_grid(train.cameras, config.resolution, config.init, occupancy, config.init_density)
     fitter = Fitter(config, train, grid)
-    if resume and ckpt.exists():
-        fitter.load_checkpoint(ckpt)
+    if checkpoint is not None and checkpoint.exists():
+        fitter.load_checkpoint(checkpoint)
+    return fitter
+
+
+def _write_config(out: Path, config: FitConfig, scene: Scene, init_grid: Path | None, backend: str) -> None:
     write_json_atomic(
         out / "config.json",
         {
             **config.to_json(),
             "scene": str(scene.root),
             "format": scene.format,
-            "init_grid": str(init_grid_path) if init_grid_path else None,
-            "backend_used": fitter.backend,
+            "init_grid": str(init_grid) if init_grid else None,
+            "backend_used": backend,
         },
     )
-    until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
-    fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
-    if fitter.step < config.steps:
-        return None
 
-    # Evaluate the scene as it will be stored (quantised), and the float grid for the loss.
+
+def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: Path, lpips_fn) -> dict:
+    """Held-out metrics of the scene as it will be stored (quantised), the
+    float grid's PSNR beside them, and the run's figures."""
     final = fitter.grid
-    stored = quantized_grid(final, config.density_dtype)
     metrics: dict = {}
     if test is not None:
         targets = [test.target(i, _bg_value(config.eval_background)) for i in range(len(test))]
-        renders = out / "renders"
         renders.mkdir(exist_ok=True)
         float_metrics = evaluate_views(final, test.cameras, targets, test.names, config.eval_background, config.backend)
+        stored = quantized_grid(final, config.density_dtype)
         metrics = evaluate_views(
             stored, test.cameras, targets, test.names, config.eval_background, config.backend, renders, lpips_fn
         )
@@ -157,6 +181,7 @@ def run_fit(
         metrics["lpips_note"] = (
             "LPIPS not computed: pass --lpips-weights with local AlexNet + LPIPS weights (none can be downloaded here)"
         )
+    seconds = max(fitter.train_seconds, 1e-9)
     metrics.update(
         train_seconds=fitter.train_seconds,
         steps=fitter.step,
@@ -165,13 +190,17 @@ def run_fit(
         num_voxels=final.num_voxels,
         resolution=final.resolution,
         backend=fitter.backend,
-        train_views=len(train),
+        train_views=len(fitter.views),
         test_views=0 if test is None else len(test),
-        samples_per_second=fitter.samples_in_box / max(fitter.train_seconds, 1e-9),
-        occupied_samples_per_second=fitter.samples_used / max(fitter.train_seconds, 1e-9),
+        samples_per_second=fitter.samples_in_box / seconds,
+        occupied_samples_per_second=fitter.samples_used / seconds,
     )
-    scene_file = SceneFile(
-        grid=final,
+    return metrics
+
+
+def _scene_file(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet | None, metrics: dict) -> SceneFile:
+    return SceneFile(
+        grid=fitter.grid,
         background={"type": "constant", "color": [_bg_value(config.eval_background)] * 3},
         train_cameras=train.cameras,
         test_cameras=[] if test is None else test.cameras,
@@ -180,12 +209,6 @@ def run_fit(
         config=config.to_json(),
         metrics={k: v for k, v in metrics.items() if k != "per_view"},
     )
-    path = out / "scene.npz"
-    metrics["file_bytes"] = save_scene(path, scene_file, config.density_dtype)
-    write_json_atomic(out / "metrics.json", metrics)
-    if ckpt.exists() and not keep_checkpoint:
-        ckpt.unlink()
-    return FitResult(path, metrics, fitter)
 
 
 def _bg_value(name: str) -> float:

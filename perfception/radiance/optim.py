@@ -12,14 +12,34 @@ from dataclasses import dataclass
 
 import torch
 
+from ..options import ConfigError, check_fields
+
 
 @dataclass(frozen=True)
 class LRSchedule:
+    """Attributes:
+    lr_init: learning rate at step 0 (after the delay).
+    lr_final: learning rate from ``decay_steps`` on.
+    decay_steps: steps of the log-linear decay.
+    delay_steps: steps of the quarter-sine ramp-up (0: none).
+    delay_mult: share of the rate at step 0 of the ramp.
+    """
+
     lr_init: float
     lr_final: float
     decay_steps: int
     delay_steps: int = 0
     delay_mult: float = 1.0
+
+    def __post_init__(self):
+        check_fields(self, positive=("decay_steps",), nonnegative=("lr_init", "lr_final", "delay_steps", "delay_mult"))
+        if (self.lr_init == 0) != (self.lr_final == 0):
+            raise ConfigError(
+                "lr_final" if self.lr_final == 0 else "lr_init",
+                0.0,
+                "a log-linear decay cannot reach or leave 0",
+                "give both rates as 0 (frozen) or both above 0",
+            )
 
     def __call__(self, step: int) -> float:
         if step < 0 or (self.lr_init == 0 and self.lr_final == 0):

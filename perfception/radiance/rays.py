@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..shapes import check_shape
+
 STEP = 0.5  #: sample spacing in voxels
 STOP_THRESH = 1e-7  #: transmittance below which a ray stops (svox2's stop_thresh)
 SIGMA_THRESH = 1e-10  #: samples at or below this density contribute nothing (svox2)
@@ -50,6 +52,22 @@ class GridRays:
 
 
 def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int) -> GridRays:
+    """World rays -> grid coordinates, clipped to the box of an R^3 grid.
+
+    Args:
+        rays: (B, 3) world origins and (B, 3) directions (any length).
+        world_to_grid: 4x4 similarity (``PlenoxelGrid.world_to_grid``).
+        resolution: R.
+
+    >>> import torch
+    >>> m = np.diag([4.0, 4.0, 4.0, 1.0]); m[:3, 3] = 3.5  # [-1, 1]^3 -> an 8^3 grid
+    >>> g = to_grid_space(RayBatch(torch.tensor([[0.0, 0, -3]]), torch.tensor([[0.0, 0, 2]])), m, 8)
+    >>> g.origins.tolist(), g.dirs.tolist(), g.tmin.tolist(), g.tmax.tolist()
+    ([[3.5, 3.5, -8.5]], [[0.0, 0.0, 1.0]], [8.0], [16.0])
+    """
+    sizes = check_shape("to_grid_space", "rays.origins", rays.origins, ("B", 3))
+    check_shape("to_grid_space", "rays.dirs", rays.dirs, ("B", 3), sizes)
+    check_shape("to_grid_space", "world_to_grid", np.asarray(world_to_grid), (4, 4))
     m = torch.as_tensor(world_to_grid, dtype=rays.origins.dtype, device=rays.origins.device)
     o = rays.origins @ m[:3, :3].T + m[:3, 3]
     d = rays.dirs / rays.dirs.norm(dim=1, keepdim=True)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..shapes import check_shape
 from .grid import PlenoxelGrid
 from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
 from .sh import SH_DIM, sh_basis
@@ -70,6 +71,20 @@ def lattice_samples(rays: GridRays, step: float = STEP, max_samples: int | None 
     return ray, t
 
 
+def _check_inputs(grid: PlenoxelGrid, rays: GridRays, background, density, sh) -> None:
+    n = {"B": len(rays.origins), "N": grid.num_voxels}
+    for name, value, shape in (
+        ("rays.origins", rays.origins, ("B", 3)),
+        ("rays.dirs", rays.dirs, ("B", 3)),
+        ("rays.tmin", rays.tmin, ("B",)),
+        ("rays.tmax", rays.tmax, ("B",)),
+        ("background", background, ("B", 3)),
+        ("density", density, ("N",)),
+        ("sh", sh, ("N", SH_DIM * 3)),
+    ):
+        check_shape("render_rays", name, value, shape, n)
+
+
 def render_rays(
     grid: PlenoxelGrid,
     rays: GridRays,
@@ -80,9 +95,36 @@ def render_rays(
     want_sparsity: bool = False,
 ) -> RenderOutput:
     """Render grid-space rays; differentiable in ``density`` and ``sh``
-    (default: the grid's own tensors). ``background`` is (B, 3)."""
+    (default: the grid's own tensors).
+
+    Args:
+        grid: the voxels (their rows index ``density`` and ``sh``).
+        rays: B rays in grid coordinates (:func:`~.rays.to_grid_space`).
+        background: (B, 3) colour in [0, 1] behind each ray.
+        density: (N,) raw density per voxel row, N = ``grid.num_voxels``.
+        sh: (N, 27) SH coefficients, channel-major.
+        step: sample spacing in voxels.
+        want_sparsity: also return the Cauchy sparsity sum.
+
+    A ray through an 8^3 cube of density 50 and grey SH (colour 0.5) is
+    opaque; a ray that misses the grid shows the background:
+
+    >>> import numpy as np, torch
+    >>> from perfception.geometry.normalization import Normalization
+    >>> from perfception.radiance.rays import RayBatch, to_grid_space
+    >>> grid = PlenoxelGrid.dense(8, Normalization(np.zeros(3), 1.0), density=50.0)
+    >>> rays = RayBatch(torch.tensor([[0.0, 0, -3], [0, 3, -3]]), torch.tensor([[0.0, 0, 1], [0, 0, 1]]))
+    >>> out = render_rays(grid, to_grid_space(rays, grid.world_to_grid, 8), torch.ones(2, 3))
+    >>> out.rgb.round(decimals=3).tolist()
+    [[0.5, 0.5, 0.5], [1.0, 1.0, 1.0]]
+    >>> render_rays(grid, to_grid_space(rays, grid.world_to_grid, 8), torch.ones(3, 3))
+    Traceback (most recent call last):
+    ...
+    perfception.shapes.ShapeError: render_rays: background has shape (3, 3), expected (B, 3) with B = 2
+    """
     density = grid.density if density is None else density
     sh = grid.sh if sh is None else sh
+    _check_inputs(grid, rays, background, density, sh)
     b = len(rays.origins)
     ray, t = lattice_samples(rays, step)
     in_box = len(t)

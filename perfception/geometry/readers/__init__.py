@@ -1,4 +1,6 @@
-"""One entry point for every capture format: :func:`open_scene`.
+"""One entry point for every capture format: :func:`open_scene` (or
+:func:`open_source` with a :class:`SourceConfig`, the options every app that
+reads a capture shares).
 
 The format is detected from the folder (see :func:`detect_format`); each
 reader returns a :class:`~perfception.geometry.scene.Scene` whose cameras are
@@ -7,9 +9,12 @@ camera-to-world in OpenCV axes and whose depth maps are float32 metres.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from ...errors import InputError
+from ...options import check_fields
 from ..scene import Scene
 from . import co3d, nerf, scannet, sens, sevenscenes, tum
 from .common import DepthEncoding, parse_depth_encoding
@@ -86,6 +91,58 @@ def open_scene(
     raise InputError(path, f"unknown format {fmt!r}", f"use one of {', '.join(FORMATS)}")
 
 
+@dataclass(frozen=True)
+class SourceConfig:
+    """Where a capture is and how to read it: the options every app that reads
+    a capture shares.
+
+    Attributes:
+        path: the capture folder (or a .sens / transforms*.json file).
+        format: the capture format (detected from the folder when not given).
+        depth_encoding: 7-Scenes-style folders: mm (value / 1000) or sun3d
+            ((value >> 3) / 10000; label-fusion, 3DMatch).
+        color_intrinsics: 7-Scenes-style folders: the colour camera's
+            fx,fy,cx,cy in pixels when it differs from the depth camera's
+            (7-Scenes: 525,525,320,240); colour is resampled onto the depth camera.
+        split: NeRF layouts: read only transforms_<split>.json.
+        sequence: CO3D: the sequence name when the path is a category folder.
+    """
+
+    path: Path
+    format: Literal["scannet", "scannet-sens", "7scenes", "nerf", "co3d", "tum"] | None = None
+    depth_encoding: Literal["mm", "sun3d"] = "mm"
+    color_intrinsics: tuple[float, float, float, float] | None = None
+    split: str | None = None
+    sequence: str | None = None
+
+    def __post_init__(self):
+        check_fields(self)
+        if self.color_intrinsics is not None:
+            _as_K(self.color_intrinsics)
+
+    def to_json(self) -> dict:
+        return {
+            "scene": str(self.path),
+            "format": self.format,
+            "depth_encoding": self.depth_encoding,
+            "color_intrinsics": list(self.color_intrinsics) if self.color_intrinsics else None,
+            "split": self.split,
+            "sequence": self.sequence,
+        }
+
+
+def open_source(source: SourceConfig) -> Scene:
+    """:func:`open_scene` with a :class:`SourceConfig`."""
+    return open_scene(
+        source.path,
+        format=source.format,
+        depth_encoding=source.depth_encoding,
+        split=source.split,
+        sequence=source.sequence,
+        color_intrinsics=source.color_intrinsics,
+    )
+
+
 def _as_K(value):
     if value is None:
         return None
@@ -103,4 +160,12 @@ def _as_K(value):
     return v
 
 
-__all__ = ["open_scene", "detect_format", "FORMATS", "DepthEncoding", "parse_depth_encoding"]
+__all__ = [
+    "open_scene",
+    "open_source",
+    "SourceConfig",
+    "detect_format",
+    "FORMATS",
+    "DepthEncoding",
+    "parse_depth_encoding",
+]

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...options import check_fields
 from ..camera import Camera
 from ..classes import nyu40_id
 from ..conventions import look_at
@@ -33,6 +34,9 @@ class ObjectConfig:
     ground: bool = False
     parts: int = 4
     spacing: float = 0.03
+
+    def __post_init__(self):
+        check_fields(self, positive=("parts", "spacing"))
 
 
 def make_object_world(config: ObjectConfig = ObjectConfig()) -> World:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...options import check_fields
 from ..camera import Camera
 from ..classes import nyu40_id
 from ..conventions import look_at
@@ -52,10 +53,13 @@ class RoomConfig:
     """
 
     seed: int = 0
-    size: tuple | None = None
+    size: tuple[float, float, float] | None = None
     furniture: int = 6
     ceiling: bool = True
     spacing: float = 0.04
+
+    def __post_init__(self):
+        check_fields(self, positive=("spacing",), nonnegative=("furniture",))
 
 
 def _material(rng: np.random.Generator, sat=(0.35, 0.8), val=(0.45, 0.9), patterns=PATTERNS[1:]) -> Material:

@@ -16,12 +16,15 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from ...options import check_fields
+
 
 @dataclass(frozen=True)
 class AugmentConfig:
     """Which augmentations run, and how strongly.
 
     Attributes:
+        enabled: run the augmentations at all.
         rotate_z: uniform rotation about z in [-pi, pi].
         scale: uniform scale range.
         flip: mirror x and/or y with probability 0.5 each.
@@ -41,7 +44,7 @@ class AugmentConfig:
 
     enabled: bool = True
     rotate_z: bool = True
-    scale: tuple = (0.9, 1.1)
+    scale: tuple[float, float] | None = (0.9, 1.1)
     flip: bool = True
     translate: float = 0.2
     elastic: tuple = ((0.1, 0.2), (0.4, 0.8))
@@ -49,6 +52,9 @@ class AugmentConfig:
     crop: float = 0.8
     crop_probability: float = 0.3
     jitter: float = 0.01
+
+    def __post_init__(self):
+        check_fields(self, nonnegative=("translate", "jitter"), fraction=("dropout", "crop", "crop_probability"))
 
 
 NO_AUGMENT = AugmentConfig(enabled=False)

@@ -16,6 +16,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -24,8 +25,10 @@ import torch.nn.functional as F
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
 from ...io import atomic_path, write_json_atomic, write_text_atomic
+from ...options import ConfigError, check_fields
 from ...progress import Progress
 from ..models import res16unet
+from ..models.res16unet import CONFIGS as UNET_CONFIGS
 from ..sparse import SparseTensor, voxelize
 from .augment import NO_AUGMENT, AugmentConfig, augment_points
 from .data import FEATURE_MODES, VoxelScene
@@ -34,10 +37,28 @@ from .metrics import confusion, scores
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Every option of a training run (paper defaults where it gives them)."""
+    """Every option of a training run (paper defaults where it gives them).
+
+    Attributes:
+        model: the network (Res16UNet14A, Res16UNet18A or Res16UNet34C).
+        features: per-voxel input: none (ones), D (density), SH, SH+D, or RGB (point clouds).
+        iterations: optimisation steps.
+        batch_size: scenes per step.
+        lr: initial learning rate (paper: 0.1 at batch 8; scale it linearly for smaller batches).
+        momentum: SGD momentum.
+        weight_decay: SGD weight decay.
+        voxel_size: voxel edge for point-cloud datasets (m).
+        min_density: fitted scenes: drop voxels below this density.
+        seed: seeds the scene draws, augmentation and initialisation.
+        checkpoint_every: iterations between checkpoints (resume points).
+        augment: the training augmentations.
+        class_names: the label set (ScanNet-20).
+        bn_momentum: batch-norm running-statistics momentum.
+        device: cpu or cuda.
+    """
 
     model: str = "Res16UNet14A"
-    features: str = "SH+D"
+    features: Literal["none", "D", "SH", "SH+D", "RGB"] = "SH+D"
     iterations: int = 1000
     batch_size: int = 2
     lr: float = 0.1
@@ -51,6 +72,14 @@ class TrainConfig:
     class_names: tuple = SCANNET20_NAMES
     bn_momentum: float = 0.02
     device: str = "cpu"
+
+    def __post_init__(self):
+        check_fields(
+            self, positive=("iterations", "batch_size", "lr", "voxel_size", "checkpoint_every"),
+            nonnegative=("momentum", "weight_decay", "min_density", "seed"), fraction=("bn_momentum",),
+        )  # fmt: skip
+        if self.model not in UNET_CONFIGS:
+            raise ConfigError("model", self.model, "is not a known network", f"use one of {', '.join(UNET_CONFIGS)}")
 
     def to_json(self) -> dict:
         return asdict(self)

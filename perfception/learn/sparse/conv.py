@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from ...extension import CppKernel
+from ...shapes import check_shape
 from .kernel_map import KernelMap
 
 _KERNEL = CppKernel(
@@ -162,9 +163,28 @@ class SparseConvFunction(torch.autograd.Function):
 
 
 def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, backend: str = "auto") -> torch.Tensor:
-    """Differentiable sparse convolution of ``feats`` through ``kmap`` (see the module docstring for ``backend``)."""
-    if weight.shape[0] != kmap.volume:
-        raise ValueError(f"weight has {weight.shape[0]} kernel offsets, the map {kmap.volume}")
-    if feats.shape[0] != kmap.n_in:
-        raise ValueError(f"{feats.shape[0]} input rows, the map expects {kmap.n_in}")
+    """Differentiable sparse convolution of ``feats`` through ``kmap`` (see the
+    module docstring for ``backend``).
+
+    Args:
+        feats: (n_in, C_in) features of the map's input rows.
+        weight: (K, C_in, C_out), K = the map's kernel volume (27 for 3^3).
+        kmap: the (input row, output row) pairs per offset.
+    Returns:
+        (n_out, C_out) features of the map's output rows.
+
+    On a 3^3 kernel with all weight on the centre offset, a submanifold
+    convolution is a plain matrix product:
+
+    >>> import torch
+    >>> from perfception.learn.sparse.coords import CoordinateSet
+    >>> from perfception.learn.sparse.kernel_map import submanifold_map
+    >>> cs = CoordinateSet.build(torch.tensor([[0, 0, 0, 0], [0, 0, 0, 1], [0, 2, 2, 2]], dtype=torch.int32))
+    >>> kmap = submanifold_map(cs, kernel_size=3)
+    >>> w = torch.zeros(27, 2, 1); w[13] = torch.tensor([[1.0], [2.0]])
+    >>> sparse_conv(torch.tensor([[1.0, 1], [2, 0], [0, 3]]), w, kmap, backend="torch").tolist()
+    [[3.0], [2.0], [6.0]]
+    """
+    sizes = check_shape("sparse_conv", "feats", feats, (kmap.n_in, "C_in"))
+    check_shape("sparse_conv", "weight", weight, (kmap.volume, "C_in", None), sizes)
     return SparseConvFunction.apply(feats, weight, kmap, backend)

@@ -1,0 +1,154 @@
+"""What every config dataclass shares: field documentation read from the
+class docstring, validation that names the field, and overrides applied to a
+preset (nested configs included).
+
+The configs are frozen dataclasses and the single source of truth for an
+option: its name, type, default and help text (the ``Attributes:`` section of
+the class docstring, Google style). :mod:`perfception.cli` turns them into
+command-line options; this module has nothing to do with ``argparse``.
+
+>>> from dataclasses import dataclass
+>>> @dataclass(frozen=True)
+... class Demo:
+...     '''Attributes:
+...         size: edge length in voxels.
+...     '''
+...     size: int = 4
+...     def __post_init__(self):
+...         check_fields(self, positive=("size",))
+>>> field_docs(Demo)["size"]
+'edge length in voxels.'
+>>> apply_overrides(Demo(), {"size": 8})
+Demo(size=8)
+>>> Demo(size=0)
+Traceback (most recent call last):
+...
+perfception.options.ConfigError: size = 0: must be positive. Fix: give a value above 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import typing
+from collections.abc import Iterable
+from functools import cache
+from typing import Any, Literal, get_args, get_origin
+
+from .errors import InputError
+
+
+class ConfigError(InputError):
+    """A config value out of its range, with the field it belongs to
+    (``field`` is dotted for nested configs: ``tsdf.voxel_size``), so the
+    command line can name the option instead."""
+
+    def __init__(self, field: str, value: Any, problem: str, fix: str = ""):
+        self.field, self.value, self.reason = field, value, problem
+        super().__init__(None, f"{field} = {value!r}: {problem}", fix)
+
+    def nested(self, parent: str) -> ConfigError:
+        """The same error, its field seen from an enclosing config."""
+        return ConfigError(f"{parent}.{self.field}", self.value, self.reason, self.fix)
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field: help}`` from the ``Attributes:`` section of ``cls``'s
+    docstring (Google style; ``a, b: text`` documents both; continuation lines
+    are indented deeper). Fields without an entry are left out."""
+    doc = cls.__doc__ or ""
+    lines = doc.expandtabs().splitlines()
+    try:
+        start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:")
+    except StopIteration:
+        return {}
+    # The first line may sit right after the opening quotes: its indent is 0.
+    entry = re.compile(r"^(\s*)([A-Za-z_][\w, ]*):\s*(.*)$")
+    docs: dict[str, str] = {}
+    names: list[str] = []
+    indent = None
+    for line in lines[start + 1 :]:
+        if not line.strip():
+            continue
+        m = entry.match(line)
+        depth = len(line) - len(line.lstrip())
+        if m and (indent is None or depth <= indent):
+            indent = depth
+            names = [n.strip() for n in m.group(2).split(",")]
+            for n in names:
+                docs[n] = m.group(3).strip()
+        elif names and indent is not None and depth > indent:
+            for n in names:
+                docs[n] = f"{docs[n]} {line.strip()}".strip()
+        else:
+            break
+    return docs
+
+
+def config_types(cls: type) -> dict[str, Any]:
+    """The resolved type of every field of a dataclass (``from __future__
+    import annotations`` leaves them as strings)."""
+    return typing.get_type_hints(cls)
+
+
+def literal_choices(tp: Any) -> tuple | None:
+    """The allowed values of a ``Literal[...]`` (possibly ``| None``), or None."""
+    if get_origin(tp) is Literal:
+        return get_args(tp)
+    args = [a for a in get_args(tp) if a is not type(None)]
+    if len(args) == 1 and get_origin(args[0]) is Literal:
+        return get_args(args[0])
+    return None
+
+
+def check_fields(
+    cfg: Any,
+    positive: Iterable[str] = (),
+    nonnegative: Iterable[str] = (),
+    fraction: Iterable[str] = (),
+    at_least: dict[str, float] | None = None,
+) -> None:
+    """Raise :class:`ConfigError` for the first field out of its range; every
+    ``Literal`` field is checked against its choices. Call it from a config's
+    ``__post_init__``, so a config cannot exist with a bad value."""
+    for name, tp in config_types(type(cfg)).items():
+        choices = literal_choices(tp)
+        value = getattr(cfg, name)
+        if choices is not None and value not in choices and value is not None:
+            raise ConfigError(name, value, "not an allowed value", f"use one of {', '.join(map(str, choices))}")
+    for name in positive:
+        v = getattr(cfg, name)
+        if v is not None and not v > 0:
+            raise ConfigError(name, v, "must be positive", "give a value above 0")
+    for name in nonnegative:
+        v = getattr(cfg, name)
+        if v is not None and not v >= 0:
+            raise ConfigError(name, v, "must not be negative", "give 0 or more")
+    for name in fraction:
+        v = getattr(cfg, name)
+        if v is not None and not 0 <= v <= 1:
+            raise ConfigError(name, v, "must lie in [0, 1]", "give a share between 0 and 1")
+    for name, lo in (at_least or {}).items():
+        v = getattr(cfg, name)
+        if v is not None and not v >= lo:
+            raise ConfigError(name, v, f"must be at least {lo:g}", f"give {lo:g} or more")
+
+
+def apply_overrides(cfg: Any, overrides: dict[str, Any]) -> Any:
+    """``cfg`` with ``overrides`` (``{field: value}``; a nested config's
+    overrides as a dict of its own) replaced. Every value given is applied,
+    ``None`` included. A range error names the dotted field."""
+    known = {f.name for f in dataclasses.fields(cfg)}
+    changes = {}
+    for name, value in overrides.items():
+        if name not in known:
+            raise ConfigError(name, value, f"{type(cfg).__name__} has no such option", "check the spelling")
+        current = getattr(cfg, name)
+        if isinstance(value, dict) and dataclasses.is_dataclass(current):
+            try:
+                value = apply_overrides(current, value)
+            except ConfigError as e:
+                raise e.nested(name) from None
+        changes[name] = value
+    return dataclasses.replace(cfg, **changes)

@@ -1,0 +1,24 @@
+"""The ``>>>`` examples in the docstrings of the public functions run, and
+say what those functions return (a wrong example fails here)."""
+
+import doctest
+import importlib
+
+import pytest
+
+MODULES = [
+    "perfception.options",
+    "perfception.shapes",
+    "perfception.cli",
+    "perfception.radiance.rays",
+    "perfception.radiance.render_torch",
+    "perfception.learn.sparse.conv",
+]
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_docstring_examples(name):
+    module = importlib.import_module(name)
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0, f"{name} has no examples"
+    assert result.failed == 0
