@@ -32,11 +32,11 @@ import time
 import numpy as np
 from _common import KITCHEN, emit, require
 
-from perfception.geometry.blur import laplacian_variance
 from perfception.geometry.depth_init import InitConfig, occupancy_from_points, remove_outliers, run_init
-from perfception.geometry.pointcloud import PointCloud, unproject_frame
+from perfception.geometry.depth_init.blur import laplacian_variance
+from perfception.geometry.depth_init.pointcloud import PointCloud, unproject_frame
+from perfception.geometry.depth_init.tsdf import TsdfConfig, TsdfIntegrator
 from perfception.geometry.readers import open_scene
-from perfception.geometry.tsdf import TsdfConfig, TsdfIntegrator
 
 
 def timed(fn):

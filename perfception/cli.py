@@ -151,7 +151,7 @@ class ConfigOptions:
     -> ``none``). Only options the user gives override the base config (a
     preset), so defaults live in one place: the dataclass or the preset.
 
-    >>> from perfception.geometry.tsdf import TsdfConfig
+    >>> from perfception.geometry.depth_init.tsdf import TsdfConfig
     >>> parser = argparse.ArgumentParser(prog="demo")
     >>> opts = ConfigOptions(TsdfConfig)
     >>> opts.add_to(parser, TsdfConfig())

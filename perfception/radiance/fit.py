@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..geometry.normalization import Normalization
+from ..geometry.depth_init.normalization import Normalization
 from ..io import atomic_path
 from ..progress import Progress
 from .backend import TrainStep, resolve_backend, union_rows

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import InputError
-from ..geometry.occupancy import OccupancyGrid
+from ..geometry.depth_init.occupancy import OccupancyGrid
 from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
 from .config import FitConfig, background_value

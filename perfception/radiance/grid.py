@@ -2,7 +2,7 @@
 compact arrays of density and SH coefficients.
 
 Coordinates. World points map into the normalised cube [-1, 1]^3 by the
-scene's :class:`~perfception.geometry.normalization.Normalization`, and from
+scene's :class:`~perfception.geometry.depth_init.normalization.Normalization`, and from
 there into grid coordinates ``g = (u + 1) * R / 2 - 0.5``: voxel ``(i, j,
 k)`` is centred at integer ``g``, and sits in ``links[i, j, k]`` (x, y, z
 order). Values between voxel centres are trilinear; a corner without a
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..geometry.normalization import Normalization
-from ..geometry.occupancy import OccupancyGrid, dilate_dense
+from ..geometry.depth_init.normalization import Normalization
+from ..geometry.depth_init.occupancy import OccupancyGrid, dilate_dense
 from .sh import SH_CHANNELS
 
 #: Cells grouped per empty-space-skipping block edge.

@@ -17,8 +17,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import Camera
-from ..geometry.normalization import Normalization
-from ..geometry.occupancy import OccupancyGrid
+from ..geometry.depth_init.normalization import Normalization
+from ..geometry.depth_init.occupancy import OccupancyGrid
 from .grid import PlenoxelGrid
 
 

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..geometry.normalization import Normalization
+from ..geometry.depth_init.normalization import Normalization
 from ..io import savez_atomic
 from .grid import PlenoxelGrid
 from .views import camera_to_tensors, cameras_from_tensors

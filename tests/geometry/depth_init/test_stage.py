@@ -10,11 +10,11 @@ from scipy import ndimage
 
 from perfception.errors import DefectiveSceneError
 from perfception.geometry.depth_init import InitConfig, run_init
-from perfception.geometry.occupancy import OccupancyGrid
+from perfception.geometry.depth_init.occupancy import OccupancyGrid
+from perfception.geometry.depth_init.voxels import connected_components
 from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.common import DepthEncoding
 from perfception.geometry.synthetic import Raycaster, RoomConfig, make_room
-from perfception.geometry.voxels import connected_components
 from tests.conftest import KITCHEN, needs_kitchen, run_app
 
 SMALL = InitConfig(image_size=None, grid_resolution=96, points_per_frame=100_000)
@@ -62,7 +62,7 @@ def test_grid_file_round_trip(room_result, tmp_path):
 
 
 def test_dilation_grows_by_one_voxel_in_26_directions():
-    from perfception.geometry.normalization import Normalization
+    from perfception.geometry.depth_init.normalization import Normalization
 
     g = OccupancyGrid(9, np.array([[4, 4, 4]], np.int16), Normalization(np.zeros(3), 1.0))
     assert len(g.dilated(1)) == 27 and len(g.dilated(2)) == 125
@@ -71,7 +71,7 @@ def test_dilation_grows_by_one_voxel_in_26_directions():
 def test_dense_dilation_equals_repeated_26_neighbour_dilation():
     from scipy import ndimage
 
-    from perfception.geometry.occupancy import dilate_dense
+    from perfception.geometry.depth_init.occupancy import dilate_dense
 
     occ = np.random.default_rng(3).uniform(size=(17, 12, 9)) > 0.97  # voxels at the borders too
     box = np.ones((3, 3, 3), bool)

@@ -10,8 +10,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from ..options import check_fields
-from .frame import Frame
+from ...options import check_fields
+from ..frame import Frame
 
 
 @dataclass(frozen=True)

@@ -29,16 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DefectiveSceneError, InputError
-from ..io import atomic_folder, write_json_atomic
-from ..options import ConfigError, check_fields
-from ..progress import Progress
+from ...errors import DefectiveSceneError, InputError
+from ...io import atomic_folder, write_json_atomic
+from ...options import ConfigError, check_fields
+from ...progress import Progress
+from ..readers.common import EmptyDepthError
+from ..scene import SKIP_BAD_POSE, Scene, evenly_spaced
 from .blur import laplacian_variance
 from .normalization import Normalization
 from .occupancy import OccupancyGrid
 from .pointcloud import PointCloud, unproject_frame, write_point_cloud
-from .readers.common import EmptyDepthError
-from .scene import SKIP_BAD_POSE, Scene, evenly_spaced
 from .tsdf import SurfaceAgreement, TsdfConfig, TsdfIntegrator, compare_points
 from .voxels import connected_components, voxel_downsample
 

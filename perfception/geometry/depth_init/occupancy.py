@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ..errors import InputError
-from ..io import savez_atomic
+from ...errors import InputError
+from ...io import savez_atomic
 from .normalization import Normalization
 
 FORMAT = "perfception-occupancy"

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from .frame import Frame
-from .ply import write_ply
+from ..frame import Frame
+from ..ply import write_ply
 
 
 @dataclass(frozen=True)
