@@ -1,0 +1,5 @@
+"""``python -m perfception PROGRAM [options]``: the ``perfception`` command."""
+
+from .apps import main
+
+main()

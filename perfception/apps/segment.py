@@ -1,0 +1,151 @@
+"""3D semantic segmentation on Plenoxel voxels (or labelled point clouds).
+
+    python apps/segment.py label SCENE_FILE LABELLED_PLY [--out LABELS.npz] [--max-distance 0.05]
+    python apps/segment.py train DATASET --out RUN [--model Res16UNet14A|18A|34C] [--features none|D|SH|SH+D|RGB]
+                                 [--iterations N] [--batch-size B] [--no-augment] [--resume]
+    python apps/segment.py eval RUN DATASET [--out metrics.json]
+    python apps/segment.py predict RUN SCENE_FILE_OR_PLY --out DIR
+
+Labels are the ScanNet 20 benchmark classes (from NYU40 ids); unlabelled voxels
+carry the ignore label 255. A DATASET is a folder of fitted scenes (each a
+folder with scene.npz and labels.npz) or of labelled clouds (*.labels.ply).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from perfception.cli import ConfigOptions, run_app
+from perfception.errors import InputError
+from perfception.geometry.classes import palette_colors
+from perfception.geometry.ply import write_ply
+from perfception.io import savez_atomic, write_json_atomic
+from perfception.learn.models import parameter_count
+from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
+from perfception.learn.segmentation.labeling import label_scene_file
+from perfception.learn.segmentation.train import TrainConfig, evaluate, load_model, predict, train_run
+
+TRAIN = ConfigOptions(
+    TrainConfig,
+    exclude=("class_names", "augment.elastic"),
+    flags={"augment.enabled": "--augment"},
+    title="training options",
+)
+
+
+def cmd_label(args) -> int:
+    res = label_scene_file(args.scene_file, args.labelled_ply, args.max_distance, args.out)
+    top = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items(), key=lambda kv: -kv[1])[:6])
+    print(
+        f"{res.voxels} voxels, {res.labels.share_labelled * 100:.1f}% labelled within {args.max_distance * 100:.0f} cm ({top}); wrote {res.path}"
+    )
+    return 0
+
+
+def cmd_train(args) -> int:
+    cfg = TRAIN.build(args, TrainConfig())
+    scenes = load_dataset(
+        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
+    )
+    trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
+    print(
+        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.iteration} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
+    )
+    return 0
+
+
+def cmd_eval(args) -> int:
+    model, cfg = load_model(Path(args.run))
+    scenes = load_dataset(
+        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
+    )
+    metrics = evaluate(model, cfg, scenes)
+    out = Path(args.out) if args.out else Path(args.run) / "metrics.json"
+    write_json_atomic(out, metrics)
+    present = ", ".join(f"{n} {metrics['per_class'][n]['iou'] * 100:.0f}" for n in metrics["classes_present"])
+    print(
+        f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} classes present ({present}); wrote {out}"
+    )
+    return 0
+
+
+def cmd_predict(args) -> int:
+    model, cfg = load_model(Path(args.run))
+    src = Path(args.scene)
+    if src.is_dir() or (src.suffix == ".npz" and "label" not in src.name):
+        scene = scene_from_fit(src, min_density=cfg.min_density, load_labels=False)
+    elif "label" in src.name:
+        scene = scene_from_cloud(src, cfg.voxel_size, cfg.class_names)
+    else:
+        scene = _plain_cloud(src, cfg)
+    if len(scene) == 0:
+        raise InputError(src, "the scene has no voxels", "refit it or pass a non-empty cloud")
+    pred, prob = predict(model, cfg, scene)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    conf = prob.max(1).astype(np.float32)
+    write_ply(
+        out / "prediction.ply",
+        scene.centers,
+        palette_colors(pred),
+        {"label": pred.astype(np.uint16), "confidence": conf},
+    )
+    savez_atomic(
+        out / "prediction.npz",
+        centers=scene.centers,
+        labels=pred.astype(np.uint8),
+        confidence=conf,
+        class_names=np.array(list(cfg.class_names)),
+        voxel_size=np.array(scene.voxel_size),
+    )
+    counts = np.bincount(pred, minlength=len(cfg.class_names))
+    top = ", ".join(f"{cfg.class_names[i]} {counts[i]}" for i in np.argsort(-counts)[:5] if counts[i])
+    print(f"{len(pred)} voxels classified ({top}); wrote {out}/prediction.ply and prediction.npz")
+    return 0
+
+
+def _plain_cloud(path: Path, cfg):
+    """An unlabelled cloud (PLY with colours) for prediction."""
+    import open3d as o3d
+
+    from perfception.learn.segmentation.data import voxelize_cloud
+
+    pc = o3d.io.read_point_cloud(str(path))
+    pts = np.asarray(pc.points)
+    if len(pts) == 0:
+        raise InputError(path, "the cloud has no points", "pass a non-empty PLY")
+    cols = (np.asarray(pc.colors) * 255).astype(np.uint8) if pc.has_colors() else None
+    return voxelize_cloud(path.stem, pts, None, cols, cfg.voxel_size, path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("label", help="voxel labels for one fitted scene from a labelled cloud")
+    p.add_argument("scene_file")
+    p.add_argument("labelled_ply")
+    p.add_argument("--out", default=None, help="labels file (default: labels.npz beside the scene file)")
+    p.add_argument("--max-distance", type=float, default=0.05, help="metres to the nearest labelled point")
+    p = sub.add_parser("train", help="train a Res16UNet on a dataset folder")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    TRAIN.add_to(p, TrainConfig())
+    p = sub.add_parser("eval", help="mIoU / mAcc of a trained run on a dataset")
+    p.add_argument("run")
+    p.add_argument("dataset")
+    p.add_argument("--out", default=None, help="metrics file (default RUN/metrics.json)")
+    p = sub.add_parser("predict", help="per-voxel classes of a fitted scene or a point cloud")
+    p.add_argument("run")
+    p.add_argument("scene")
+    p.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    return {"label": cmd_label, "train": cmd_train, "eval": cmd_eval, "predict": cmd_predict}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    run_app(main)

@@ -1,0 +1,139 @@
+"""Options generated from the config dataclasses (perfception/cli.py)."""
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from perfception.cli import ConfigOptions
+from perfception.errors import InputError
+from perfception.geometry.depth_init import InitConfig
+from perfception.geometry.readers import SourceConfig
+from perfception.options import ConfigError, field_docs
+from perfception.radiance.config import PRESETS, FitConfig, preset, with_overrides
+from tests.conftest import run_app
+
+
+def parse(options: ConfigOptions, base, argv):
+    ap = argparse.ArgumentParser(prog="t", exit_on_error=False)
+    options.add_to(ap, base)
+    return ap, ap.parse_args(argv)
+
+
+def test_every_field_becomes_an_option_with_its_docstring_as_help():
+    opts = ConfigOptions(FitConfig, exclude=("preset",))
+    ap, _ = parse(opts, PRESETS["quick"], [])
+    text = ap.format_help()
+    docs = field_docs(FitConfig)
+    for f in dataclasses.fields(FitConfig):
+        if f.name in ("preset", "lr_density", "lr_sh"):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        assert flag in text, flag
+        assert docs[f.name], f"FitConfig.{f.name} has no docstring entry"
+    assert "--lr-density.lr-init" in text and "--lr-sh.decay-steps" in text
+    assert "rays per step" in text and "(default: 4096)" in text
+
+
+def test_only_given_options_override_the_preset_and_steps_rescale_it():
+    opts = ConfigOptions(FitConfig, exclude=("preset",))
+    base = PRESETS["co3d"]
+    _, args = parse(opts, base, ["--steps", "7680", "--batch-size", "100", "--lr-sh.lr-final", "1e-6"])
+    cfg = opts.build(args, base, apply=with_overrides)
+    assert cfg == preset("co3d", steps=7680, batch_size=100, lr_sh={"lr_final": 1e-6})
+    assert cfg.upsample_steps == (2560,) and cfg.lr_sh.lr_final == 1e-6 and cfg.lr_sh.lr_init == base.lr_sh.lr_init
+    assert cfg.resolution == base.resolution and cfg.background == base.background
+    _, args = parse(opts, base, [])
+    assert opts.build(args, base, apply=with_overrides) == base
+
+
+def test_types_from_annotations():
+    opts = ConfigOptions(FitConfig, exclude=("preset",))
+    base = PRESETS["quick"]
+    _, args = parse(opts, base, ["--image-size", "native", "--upsample-steps", "100,200", "--background", "white"])
+    cfg = opts.build(args, base)
+    assert cfg.image_size is None and cfg.upsample_steps == (100, 200) and cfg.background == "white"
+    _, args = parse(opts, base, ["--image-size", "320x240", "--upsample-steps", ""])
+    cfg = opts.build(args, base)
+    assert cfg.image_size == (320, 240) and cfg.upsample_steps == ()
+    with pytest.raises(argparse.ArgumentError):
+        parse(opts, base, ["--background", "purple"])
+    init = ConfigOptions(InitConfig)
+    _, args = parse(init, InitConfig(), ["--tsdf-check", "--tsdf.voxel-size", "0.01"])
+    cfg = init.build(args, InitConfig())
+    assert (
+        cfg.tsdf_check is True
+        and cfg.tsdf.voxel_size == 0.01
+        and cfg.tsdf.trunc_voxels == InitConfig().tsdf.trunc_voxels
+    )
+    _, args = parse(init, cfg, ["--no-tsdf-check"])
+    assert init.build(args, cfg).tsdf_check is False
+
+
+def test_a_value_out_of_range_names_the_option():
+    init = ConfigOptions(InitConfig)
+    _, args = parse(init, InitConfig(), ["--grid-resolution", "-5"])
+    with pytest.raises(InputError, match=r"--grid-resolution -5: must be at least 2"):
+        init.build(args, InitConfig())
+    _, args = parse(init, InitConfig(), ["--tsdf.voxel-size", "0"])
+    with pytest.raises(InputError, match=r"--tsdf\.voxel-size 0\.0: must be positive"):
+        init.build(args, InitConfig())
+    # Without the command line the field is named.
+    with pytest.raises(ConfigError, match=r"grid_resolution = -5"):
+        InitConfig(grid_resolution=-5)
+    with pytest.raises(ConfigError, match="holdout"):
+        preset("quick", holdout="every:0")
+    with pytest.raises(ConfigError, match="upsample_steps"):
+        preset("quick", upsample_steps=(5000,))
+
+
+def test_the_source_config_is_shared_and_positional():
+    src = ConfigOptions(SourceConfig, positional=("path",))
+    _, args = parse(src, SourceConfig(Path(".")), ["some/scene", "--color-intrinsics", "525,525,320,240"])
+    cfg = src.build(args, SourceConfig(Path(".")))
+    assert cfg.path == Path("some/scene") and cfg.color_intrinsics == (525.0, 525.0, 320.0, 240.0)
+    with pytest.raises(argparse.ArgumentError):
+        parse(src, SourceConfig(Path(".")), ["x", "--color-intrinsics", "1,2,3"])
+
+
+@pytest.mark.parametrize("app", ["fit", "init_from_depth", "make_synthetic", "scene_info", "segment", "render"])
+def test_every_app_builds_its_parser(app):
+    proc = run_app(f"{app}.py", "--help", check=True)
+    assert "usage:" in proc.stdout
+
+
+def test_console_entry_points_resolve_to_the_programs():
+    import configparser
+    import importlib
+
+    from perfception.apps import PROGRAMS
+
+    cfg = configparser.ConfigParser()
+    cfg.read(Path(__file__).resolve().parents[1] / "setup.cfg")
+    scripts = dict(
+        line.split("=", 1)
+        for line in cfg["options.entry_points"]["console_scripts"].strip().splitlines()
+        if "=" in line
+    )
+    scripts = {k.strip(): v.strip() for k, v in scripts.items()}
+    assert set(scripts) == {"perfception"} | {f"perfception-{n}" for n in PROGRAMS}
+    for target in scripts.values():
+        module, func = target.split(":")
+        assert callable(getattr(importlib.import_module(module), func))
+    for module in PROGRAMS.values():
+        assert callable(importlib.import_module(f"perfception.apps.{module}").main)
+
+
+def test_the_perfception_command_dispatches_to_each_program():
+    import subprocess
+    import sys
+
+    from perfception.apps import PROGRAMS
+
+    proc = subprocess.run([sys.executable, "-m", "perfception", "--help"], capture_output=True, text=True, check=True)
+    assert all(n in proc.stdout for n in PROGRAMS)
+    proc = subprocess.run([sys.executable, "-m", "perfception", "fit", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0 and "--batch-size" in proc.stdout
+    proc = subprocess.run([sys.executable, "-m", "perfception", "nope"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown program" in proc.stderr
