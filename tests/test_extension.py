@@ -68,4 +68,4 @@ def test_sparse_conv_falls_back_to_torch_without_the_kernel(monkeypatch, tmp_pat
     x, w = torch.randn(kmap.n_in, 3, dtype=torch.float64), torch.randn(27, 3, 4, dtype=torch.float64)
     torch.testing.assert_close(conv_forward(x, w, kmap, "auto"), conv_forward(x, w, kmap, "torch"))
     with pytest.raises(RuntimeError, match="unavailable"):
-        conv_forward(x, w, kmap, "cpp")
+        conv_forward(x, w, kmap, "kernel")

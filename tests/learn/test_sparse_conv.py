@@ -17,7 +17,7 @@ from perfception.learn.sparse.kernel_map import submanifold_map
 needs_kernel = pytest.mark.skipif(
     load_kernel() is None, reason="the C++ sparse-conv kernel could not be built here (no compiler)"
 )
-BACKENDS = ["torch", pytest.param("cpp", marks=needs_kernel)]
+BACKENDS = ["torch", pytest.param("kernel", marks=needs_kernel)]
 
 D = 8
 
@@ -201,7 +201,7 @@ def every_map_kind():
 @needs_kernel
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-11), (torch.float32, 2e-5)])
 @pytest.mark.parametrize("c_in,c_out", [(37, 19), (16, 64), (2, 33)])
-def test_cpp_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
+def test_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
     """The fused kernel and index_select/mm/index_add_ compute the same sums,
     for every map kind and channel counts that hit vector tiles and tails."""
     g = torch.Generator().manual_seed(c_in * 100 + c_out)
@@ -210,18 +210,18 @@ def test_cpp_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
         w = torch.randn(kmap.volume, c_in, c_out, generator=g, dtype=dtype)
         go = torch.randn(kmap.n_out, c_out, generator=g, dtype=dtype)
         ref = (conv_forward(x, w, kmap, "torch"),) + conv_backward(x, w, kmap, go, True, True, "torch")
-        got = (conv_forward(x, w, kmap, "cpp"),) + conv_backward(x, w, kmap, go, True, True, "cpp")
+        got = (conv_forward(x, w, kmap, "kernel"),) + conv_backward(x, w, kmap, go, True, True, "kernel")
         for what, a, b in zip(("forward", "input grad", "weight grad"), got, ref):
             scale = b.abs().max().clamp(min=1)
             assert (a - b).abs().max() <= tol * scale, f"{name}: {what} differs"
 
 
 @needs_kernel
-def test_cpp_backend_refuses_what_it_cannot_run():
+def test_kernel_backend_refuses_what_it_cannot_run():
     kmap = every_map_kind()[0][1]
     with pytest.raises(ValueError, match="float32/float64"):
         conv_forward(
-            torch.ones(kmap.n_in, 2, dtype=torch.float16), torch.ones(27, 2, 2, dtype=torch.float16), kmap, "cpp"
+            torch.ones(kmap.n_in, 2, dtype=torch.float16), torch.ones(27, 2, 2, dtype=torch.float16), kmap, "kernel"
         )
     with pytest.raises(ValueError, match="unknown backend"):
         conv_forward(torch.ones(kmap.n_in, 2), torch.ones(27, 2, 2), kmap, "cuda-please")

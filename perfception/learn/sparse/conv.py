@@ -14,11 +14,11 @@ Two implementations of the same sums, chosen by ``backend``:
 
 * ``"torch"``: ``index_select`` - ``mm`` - ``index_add_`` per offset; runs on
   any device (CUDA included).
-* ``"cpp"``: the fused C++/OpenMP kernel (``csrc/sparse_conv_cpu.cpp``):
+* ``"kernel"``: the fused C++/OpenMP kernel (``csrc/sparse_conv_cpu.cpp``):
   from a cached (n_out, K) neighbour table (:meth:`KernelMap.table`), each
   thread computes whole blocks of output rows over all offsets, with no
   gathered blocks and no scatter pass; CPU, float32/float64.
-* ``"auto"`` (default): ``"cpp"`` for CPU float tensors when the kernel
+* ``"auto"`` (default): ``"kernel"`` for CPU float tensors when the kernel
   builds (see :mod:`perfception.extension`), ``"torch"`` otherwise.
 
 The two agree to floating-point rounding (only the order of sums differs).
@@ -39,7 +39,7 @@ _KERNEL = CppKernel(
     Path(__file__).with_name("csrc") / "sparse_conv_cpu.cpp",
     "fused CPU sparse-convolution kernel",
 )
-BACKENDS = ("auto", "torch", "cpp")
+BACKENDS = ("auto", "torch", "kernel")
 
 
 def load_kernel(verbose: bool = False):
@@ -54,7 +54,7 @@ def _kernel_for(t: torch.Tensor, backend: str):
     if backend == "torch":
         return None
     usable = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
-    if backend == "cpp":
+    if backend == "kernel":
         if not usable:
             raise ValueError(f"the C++ sparse-conv kernel takes CPU float32/float64 tensors, not {t.device} {t.dtype}")
         mod = load_kernel()
