@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 
 
@@ -39,27 +40,24 @@ class Distortion:
         return not np.any(self.as_array())
 
     def apply(self, xy: np.ndarray) -> np.ndarray:
-        """Distort normalised image coordinates (N, 2) -> (N, 2)."""
-        x, y = xy[:, 0], xy[:, 1]
-        r2 = x * x + y * y
-        radial = 1 + self.k1 * r2 + self.k2 * r2 * r2 + self.k3 * r2 * r2 * r2
-        xd = x * radial + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
-        yd = y * radial + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
-        return np.stack([xd, yd], axis=1)
+        """Distort normalised image coordinates (N, 2) -> (N, 2) (OpenCV's
+        ``projectPoints`` of the points ``(x, y, 1)`` with an identity camera)."""
+        pts = np.concatenate([np.asarray(xy, np.float64), np.ones((len(xy), 1))], axis=1).reshape(-1, 1, 3)
+        out, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), np.eye(3), self.as_array())
+        return out.reshape(-1, 2)
 
     def undistort(self, xy_d: np.ndarray, iterations: int = 40) -> np.ndarray:
-        """Invert :meth:`apply` (N, 2) -> (N, 2) by fixed-point iteration (as
-        OpenCV's undistortPoints does; 40 steps reach float64 precision for
-        the distortion of real lenses)."""
-        xy = xy_d.copy()
-        for _ in range(iterations):
-            x, y = xy[:, 0], xy[:, 1]
-            r2 = x * x + y * y
-            radial = 1 + self.k1 * r2 + self.k2 * r2 * r2 + self.k3 * r2 * r2 * r2
-            dx = 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
-            dy = self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
-            xy = np.stack([(xy_d[:, 0] - dx) / radial, (xy_d[:, 1] - dy) / radial], axis=1)
-        return xy
+        """Invert :meth:`apply` (N, 2) -> (N, 2): OpenCV's ``undistortPoints``
+        with an identity camera, iterated to convergence (its default stops
+        after 5 fixed-point steps, visibly short of it in the corners of a
+        real lens; 40 reach float64 precision)."""
+        src = np.ascontiguousarray(np.asarray(xy_d, np.float64).reshape(-1, 1, 2))
+        criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, iterations, 1e-15)
+        if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x spells the iterated form apart
+            out = cv2.undistortPointsIter(src, np.eye(3), self.as_array(), np.eye(3), np.eye(3), criteria)
+        else:
+            out = cv2.undistortPoints(src, np.eye(3), self.as_array(), criteria=criteria)
+        return out.reshape(-1, 2)
 
 
 @dataclass(frozen=True)

@@ -108,3 +108,23 @@ def test_camera_dict_round_trip():
     back = Camera.from_dict(cam.describe())
     np.testing.assert_allclose(back.c2w, cam.c2w)
     assert back.distortion == cam.distortion and back.fx == cam.fx and back.cy == cam.cy
+
+
+def test_distortion_follows_the_radial_tangential_model_and_inverts():
+    """OpenCV does the work; this pins its result to the model's formula
+    (Brown-Conrady, OpenCV's coefficient order) and the inverse to 1e-10."""
+    rng = np.random.default_rng(3)
+    dist = Distortion(k1=-0.28, k2=0.09, p1=0.0012, p2=-0.0009, k3=-0.012)
+    xy = np.stack([rng.uniform(-0.7, 0.7, 500), rng.uniform(-0.5, 0.5, 500)], 1)
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1 + dist.k1 * r2 + dist.k2 * r2**2 + dist.k3 * r2**3
+    expected = np.stack(
+        [
+            x * radial + 2 * dist.p1 * x * y + dist.p2 * (r2 + 2 * x * x),
+            y * radial + dist.p1 * (r2 + 2 * y * y) + 2 * dist.p2 * x * y,
+        ],
+        1,
+    )
+    np.testing.assert_allclose(dist.apply(xy), expected, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(dist.undistort(dist.apply(xy)), xy, rtol=0, atol=1e-10)
