@@ -1,6 +1,6 @@
 """Print what a capture folder holds (format, frames, resolution, intrinsics, depth, skipped frames, conventions).
 
-    python apps/scene_info.py PATH [--json] [--depth-encoding mm|sun3d]
+python apps/scene_info.py PATH [--json] [--depth-encoding mm|sun3d]
 """
 
 from __future__ import annotations

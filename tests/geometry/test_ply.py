@@ -44,3 +44,34 @@ def test_truncated_and_foreign_files_name_the_file(tmp_path):
     (tmp_path / "b.ply").write_text("OFF\n")
     with pytest.raises(InputError, match="b.ply.*not a PLY"):
         read_ply(tmp_path / "b.ply")
+
+
+def test_the_written_header_is_scannets_and_open3d_reads_it(tmp_path):
+    import open3d as o3d
+
+    pts = np.random.default_rng(1).normal(size=(30, 3))
+    write_labelled_ply(tmp_path / "a.ply", pts, np.full((30, 3), 200), np.arange(30), np.array([[0, 1, 2], [2, 3, 4]]))
+    header = (tmp_path / "a.ply").read_bytes().split(b"end_header")[0].decode()
+    for line in (
+        "format binary_little_endian 1.0",
+        "element vertex 30",
+        "property float x",
+        "property uchar red",
+        "property uchar alpha",
+        "property ushort label",
+        "element face 2",
+        "property list uchar int vertex_indices",
+    ):
+        assert line in header, line
+    mesh = o3d.io.read_triangle_mesh(str(tmp_path / "a.ply"))
+    assert len(mesh.vertices) == 30 and len(mesh.triangles) == 2
+
+
+def test_polygon_faces_are_fan_triangulated(tmp_path):
+    text = (
+        "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nproperty float y\nproperty float z\n"
+        "element face 2\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0\n1 0 0\n1 1 0\n0 1 0\n2 2 0\n4 0 1 2 3\n3 1 2 4\n"
+    )
+    (tmp_path / "q.ply").write_text(text)
+    assert read_ply(tmp_path / "q.ply").faces.tolist() == [[0, 1, 2], [0, 2, 3], [1, 2, 4]]
