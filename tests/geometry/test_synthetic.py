@@ -93,3 +93,19 @@ def test_labelled_mesh_is_scannet_style(room_scene):
     # Open3D reads the geometry (not the label) of the same file.
     mesh = o3d.io.read_triangle_mesh(str(ply))
     assert len(mesh.vertices) == len(data.points) and len(mesh.triangles) == len(data.faces)
+
+
+def test_spheres_are_watertight_on_their_radius_and_within_the_spacing():
+    import open3d as o3d
+
+    from perfception.geometry.synthetic.shapes import sphere
+
+    m = sphere([0.5, -1.0, 2.0], 0.3, 0.04)
+    np.testing.assert_allclose(np.linalg.norm(m.vertices - [0.5, -1.0, 2.0], axis=1), 0.3, atol=1e-9)
+    edges = np.linalg.norm(m.vertices[m.triangles] - m.vertices[np.roll(m.triangles, 1, axis=1)], axis=2)
+    assert edges.max() <= 0.04
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.triangles))
+    assert mesh.is_watertight()
+    mesh.compute_triangle_normals()
+    centres = m.vertices[m.triangles].mean(1) - [0.5, -1.0, 2.0]
+    assert (np.sum(np.asarray(mesh.triangle_normals) * centres, 1) > 0).all()  # outward

@@ -5,6 +5,13 @@ meshes, whose vertices lie about 1-2 cm apart; label transfer looks for the
 nearest *vertex*, so every primitive here is gridded to at most ``spacing``
 metres between neighbouring vertices. Triangles wind counter-clockwise seen
 from outside (normals point out).
+
+Spheres are Open3D's (``TriangleMesh.create_sphere`` at a resolution that
+meets the spacing). Boxes and cylinders are gridded patches here: Open3D's
+box has 8 vertices and its cylinder's caps are fans from the centre, and
+midpoint subdivision refines every face alike, so bringing a 5 m wall's long
+faces to 4 cm would give its thin faces as many triangles (about 20x the
+patches' count for a room).
 """
 
 from __future__ import annotations
@@ -110,17 +117,19 @@ def cylinder(base_center, radius: float, height: float, spacing: float, caps: bo
 
 
 def sphere(center, radius: float, spacing: float) -> Mesh:
-    """A UV sphere."""
+    """Open3D's sphere (watertight, outward normals) at the lowest resolution
+    whose longest edge is at most ``spacing``."""
+    import open3d as o3d
+
     c = np.asarray(center, dtype=np.float64)
-    n_theta = max(12, math.ceil(2 * math.pi * radius / spacing))
-    n_phi = max(6, math.ceil(math.pi * radius / spacing))
-
-    def fn(s, t):
-        th = 2 * math.pi * s
-        ph = math.pi * (t - 0.5)
-        return c + radius * np.stack([np.cos(ph) * np.cos(th), np.cos(ph) * np.sin(th), np.sin(ph)], 1)
-
-    return param_grid(fn, n_theta, n_phi)
+    res = max(6, math.ceil(math.pi * radius / spacing))
+    while True:
+        m = o3d.geometry.TriangleMesh.create_sphere(radius=float(radius), resolution=res)
+        v, t = np.asarray(m.vertices), np.asarray(m.triangles, dtype=np.int64)
+        edges = np.linalg.norm(v[t] - v[np.roll(t, 1, axis=1)], axis=2)
+        if edges.max() <= spacing or res > 4096:
+            return Mesh(v + c, t)
+        res = math.ceil(res * edges.max() / spacing)
 
 
 def rotation_z(angle: float) -> np.ndarray:
