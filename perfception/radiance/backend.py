@@ -37,6 +37,15 @@ def resolve_backend(backend: str, device: torch.device) -> str:
     return "kernel"
 
 
+def background_transmittance(log_t: torch.Tensor) -> torch.Tensor:
+    """What a ray's foreground leaves for the background: ``exp(log T)``, or 0
+    for a ray that stopped early (T below the 1e-7 threshold), as every
+    renderer composites it."""
+    from .render_torch import _MAX_OPTICAL_DEPTH
+
+    return torch.where(-log_t > _MAX_OPTICAL_DEPTH, torch.zeros_like(log_t), torch.exp(log_t))
+
+
 def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:
     """The rows (int64, ascending, each once) in any of ``parts``, rows of an
     (n,) array. A mask over the n voxels, not a sort: for the ~150k rows of a
@@ -132,12 +141,15 @@ def render(
 class StepResult:
     """One training step's forward results and gradients of the loss.
 
-    ``mse`` is the mean over rays and channels; ``grad_density`` (N,) and
-    ``grad_sh`` (N, 27) are the gradients of MSE (+ sparsity and beta
-    losses) w.r.t. the raw grid values, non-zero only on ``rows`` (int64,
-    each voxel the step touched, once)."""
+    ``rgb`` (B, 3) is the colour with the given background composited;
+    ``log_transmittance`` (B,) each ray's foreground log T; ``mse`` the mean
+    over rays and channels; ``grad_density`` (N,) and ``grad_sh`` (N, 27)
+    are the gradients of MSE (+ sparsity and beta losses) w.r.t. the raw
+    grid values, non-zero only on ``rows`` (int64, each voxel the step
+    touched, once)."""
 
     rgb: torch.Tensor
+    log_transmittance: torch.Tensor
     mse: float
     grad_density: torch.Tensor
     grad_sh: torch.Tensor
@@ -186,7 +198,7 @@ class TrainStep:
         if self._buffers is None or not self._buffers.fits(grid.num_voxels, dtype, op.threads):
             self._buffers = StepBuffers.zeros(grid.num_voxels, dtype, op.threads)
         b = self._buffers
-        rgb, stats, rows = mod.forward_backward(
+        rgb, stats, rows, log_t = mod.forward_backward(
             *_ray_tensors(rays, background, dtype),
             targets.to(dtype).contiguous(),
             mod.Target.COLOR,
@@ -195,9 +207,8 @@ class TrainStep:
             op,
         )
         b.dirty_rows = rows
-        return StepResult(
-            rgb, float(stats[0]) / max(1, 3 * len(rgb)), b.grad_density, b.grad_sh, rows, int(stats[1]), int(stats[2])
-        )
+        mse = float(stats[0]) / max(1, 3 * len(rgb))
+        return StepResult(rgb, log_t, mse, b.grad_density, b.grad_sh, rows, int(stats[1]), int(stats[2]))
 
 
 def _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta) -> StepResult:
@@ -213,7 +224,16 @@ def _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta) -
     loss.backward()
     gd, gs = density.grad, sh.grad
     rows = torch.nonzero((gd != 0) | (gs != 0).any(1)).squeeze(1)
-    return StepResult(out.rgb.detach(), float(mse.detach()), gd, gs, rows, out.samples_in_box, out.samples_used)
+    return StepResult(
+        out.rgb.detach(),
+        out.log_transmittance.detach(),
+        float(mse.detach()),
+        gd,
+        gs,
+        rows,
+        out.samples_in_box,
+        out.samples_used,
+    )
 
 
 class KernelRender(torch.autograd.Function):

@@ -101,9 +101,7 @@ class Background:
         return int(self.density.numel())
 
     def to(self, device) -> Background:
-        return Background(
-            self.color.to(device), self.density.to(device), self.active.to(device), self.brightness
-        )
+        return Background(self.color.to(device), self.density.to(device), self.active.to(device), self.brightness)
 
     def with_data(self, color: torch.Tensor, density: torch.Tensor) -> Background:
         return Background(color, density, self.active, self.brightness)
@@ -190,8 +188,8 @@ def _corners(s: BackgroundSamples, bg: Background):
 @dataclass(frozen=True)
 class BackgroundOutput:
     """Per ray: ``rgb`` (B, 3) = the background's colour with the
-    brightness behind it, and its optical depth ``log_transmittance`` (B,)
-    (the negated log of what reaches the brightness)."""
+    brightness behind it, and ``log_transmittance`` (B,), the log of what
+    reaches the brightness (minus the background's optical depth)."""
 
     rgb: torch.Tensor
     log_transmittance: torch.Tensor
@@ -225,9 +223,69 @@ def render_background(
     weight = torch.exp(-excl) * (1 - torch.exp(-a))
     total = a.sum(1)
     rgb = (weight[..., None] * rgb_s).sum(1) + torch.exp(-total)[:, None] * bg.brightness
-    return BackgroundOutput(rgb, total)
+    return BackgroundOutput(rgb, -total)
 
 
 def grid_rays_to_unit(origins: torch.Tensor, resolution: int) -> torch.Tensor:
     """Grid-space origins (voxel centres at integers) -> the unit-cube frame."""
     return (origins + 0.5) * (2.0 / resolution) - 1.0
+
+
+def add_background_tv_(
+    bg: Background,
+    grad_color: torch.Tensor,
+    grad_density: torch.Tensor,
+    lambda_color: float,
+    lambda_density: float,
+    fraction: float,
+    generator: torch.Generator,
+) -> None:
+    """Add the gradient of svox2's total variation on a random ``fraction`` of
+    the texels to ``grad_color`` (L, H, W, 3) and ``grad_density`` (L, H, W):
+    per channel ``sqrt(dx^2 + dy^2 + dz^2)`` with forward differences to the
+    next column (wrapping in longitude), the next row (none after the last)
+    and the next layer (none after the last), averaged over the drawn
+    texels and weighted by ``lambda_color`` / ``lambda_density``."""
+    n_layers, h, w = bg.nlayers, bg.height, bg.width
+    m = max(1, int(round(fraction * bg.num_texels)))
+    idx = torch.randint(0, bg.num_texels, (m,), generator=generator).to(bg.density.device)
+    z, rem = idx // (h * w), idx % (h * w)
+    y, x = rem // w, rem % w
+    nx = (z * h + y) * w + (x + 1) % w
+    ny = (z * h + torch.clamp(y + 1, max=h - 1)) * w + x
+    nz = (torch.clamp(z + 1, max=n_layers - 1) * h + y) * w + x
+    for data, grad, lam in (
+        (bg.color.reshape(-1, 3), grad_color.reshape(-1, 3), lambda_color),
+        (bg.density.reshape(-1, 1), grad_density.reshape(-1, 1), lambda_density),
+    ):
+        if lam <= 0:
+            continue
+        v = data[idx]
+        dx, dy, dz = data[nx] - v, data[ny] - v, data[nz] - v
+        norm = torch.sqrt(dx * dx + dy * dy + dz * dz + 1e-9)
+        scale = lam / m
+        grad.index_add_(0, idx, -(dx + dy + dz) / norm * scale)
+        grad.index_add_(0, nx, dx / norm * scale)
+        grad.index_add_(0, ny, dy / norm * scale)
+        grad.index_add_(0, nz, dz / norm * scale)
+
+
+def background_tv(
+    bg: Background, idx: torch.Tensor, lambda_color: float, lambda_density: float, color=None, density=None
+):
+    """The TV loss of :func:`add_background_tv_` on given texel indices, by
+    plain tensor ops (differentiable; for tests)."""
+    color = bg.color if color is None else color
+    density = bg.density if density is None else density
+    n_layers, h, w = bg.nlayers, bg.height, bg.width
+    z, rem = idx // (h * w), idx % (h * w)
+    y, x = rem // w, rem % w
+    nx = (z * h + y) * w + (x + 1) % w
+    ny = (z * h + torch.clamp(y + 1, max=h - 1)) * w + x
+    nz = (torch.clamp(z + 1, max=n_layers - 1) * h + y) * w + x
+    loss = 0.0
+    for data, lam in ((color.reshape(-1, 3), lambda_color), (density.reshape(-1, 1), lambda_density)):
+        v = data[idx]
+        dx, dy, dz = data[nx] - v, data[ny] - v, data[nz] - v
+        loss = loss + lam * torch.sqrt(dx * dx + dy * dy + dz * dz + 1e-9).sum() / len(idx)
+    return loss

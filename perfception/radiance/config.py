@@ -45,10 +45,13 @@ class FitConfig:
         tv_fraction: share of the voxels whose TV enters each step.
         lambda_sparsity: Cauchy sparsity weight on samples.
         lambda_beta: beta loss weight on foreground transmittance (object scenes).
-        background: training background: ``white``, ``black``, ``gray`` or
-            ``random`` (a new colour per ray and step).
+        background: the constant background: ``white``, ``black``, ``gray`` or
+            ``random`` (a new colour per ray and step); with the background
+            model it is only what transparent training images are composited over.
         eval_background: background for test renders and metrics.
         image_size: (width, height) frames are resized to, or None.
+        max_image_side: without image_size: frames are resized (keeping the
+            first frame's aspect) so their longest side is at most this (None: as they are).
         holdout: ``"every:N"`` (every Nth frame), ``"evenly:N"`` (N evenly
             spaced frames) or ``"split"`` (the data set's own test split).
         max_frames: at most this many frames, evenly spaced.
@@ -58,6 +61,19 @@ class FitConfig:
         backend: ``auto``, ``kernel`` or ``torch``.
         device: ``cpu`` or ``cuda``.
         density_dtype: ``float32`` or ``float16`` density in the scene file.
+        background_layers: shells of the background model (svox2's multi-sphere
+            image; 0: no model, the constant ``background`` instead).
+        background_resolution: rows H of each shell's equirectangular image (2H columns).
+        background_brightness: the colour behind the last shell.
+        background_init_density: starting density of every texel.
+        background_threshold: texels below this density are dropped at the first upsample.
+        lr_background_density: the background density's learning-rate schedule (RMSProp).
+        lr_background_color: the background colour's learning-rate schedule (RMSProp).
+        lambda_tv_background_density: TV weight on the background's density.
+        lambda_tv_background_color: TV weight on the background's colour.
+        tv_background_fraction: share of the texels whose TV enters each step.
+        foreground_delay_steps: steps at the start that render and fit the
+            background alone (the foreground is skipped so the background settles first).
     """
 
     preset: str = "quick"
@@ -82,6 +98,7 @@ class FitConfig:
     background: Background = "black"
     eval_background: Background = "black"
     image_size: tuple[int, int] | None = None
+    max_image_side: int | None = None
     holdout: str = "every:10"
     max_frames: int = 1500
     checkpoint_every: int = 500
@@ -90,20 +107,40 @@ class FitConfig:
     backend: Literal["auto", "kernel", "torch"] = "auto"
     device: str = "cpu"
     density_dtype: Literal["float32", "float16"] = "float32"
+    background_layers: int = 0
+    background_resolution: int = 64
+    background_brightness: float = 0.5
+    background_init_density: float = 0.1
+    background_threshold: float = 1.0
+    lr_background_density: LRSchedule = field(default_factory=lambda: LRSchedule(3.0, 3e-3, 250000))
+    lr_background_color: LRSchedule = field(default_factory=lambda: LRSchedule(0.1, 5e-6, 250000))
+    lambda_tv_background_density: float = 1e-3
+    lambda_tv_background_color: float = 1e-3
+    tv_background_fraction: float = 0.01
+    foreground_delay_steps: int = 0
 
     def __post_init__(self):
         check_fields(
             self,
-            positive=("steps", "batch_size", "checkpoint_every", "max_frames"),
+            positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side"),
             nonnegative=(
                 "upsample_threshold", "prune_threshold", "prune_dilate", "init_density", "lambda_tv_density",
-                "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed",
+                "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "background_layers",
+                "background_brightness", "background_init_density", "background_threshold",
+                "lambda_tv_background_density", "lambda_tv_background_color", "foreground_delay_steps",
             ),
-            fraction=("rms_beta", "tv_fraction"),
+            fraction=("rms_beta", "tv_fraction", "tv_background_fraction"),
             at_least={"resolution": 2},
         )  # fmt: skip
         if not _HOLDOUT.fullmatch(self.holdout):
             raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
+        if self.background_layers == 1 or (self.background_layers and self.background_resolution < 2):
+            raise ConfigError(
+                "background_layers",
+                self.background_layers,
+                "a background model needs 2 or more layers of 2 or more rows",
+                "give 0 (no model) or 2 or more layers",
+            )
         if self.image_size is not None and min(self.image_size) <= 0:
             raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
         for name in ("upsample_steps", "prune_steps"):
@@ -116,7 +153,7 @@ class FitConfig:
     @staticmethod
     def from_json(d: dict) -> FitConfig:
         d = dict(d)
-        for k in ("lr_density", "lr_sh"):
+        for k in ("lr_density", "lr_sh", "lr_background_density", "lr_background_color"):
             if isinstance(d.get(k), dict):
                 d[k] = LRSchedule(**d[k])
         for k in ("upsample_steps", "prune_steps", "image_size"):
@@ -130,16 +167,23 @@ _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
 
 
 def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
-    """A preset compressed to ``steps``: event and schedule steps scale along."""
+    """A preset compressed to ``steps``: event steps, the foreground delay and
+    every schedule scale along."""
     s = steps / cfg.steps
-    lr_d, lr_s = cfg.lr_density, cfg.lr_sh
+
+    def sched(lr: LRSchedule) -> LRSchedule:
+        return replace(lr, decay_steps=max(1, int(lr.decay_steps * s)), delay_steps=int(lr.delay_steps * s))
+
     return replace(
         cfg,
         steps=steps,
         upsample_steps=tuple(int(round(x * s)) for x in cfg.upsample_steps),
         prune_steps=tuple(int(round(x * s)) for x in cfg.prune_steps),
-        lr_density=replace(lr_d, decay_steps=max(1, int(lr_d.decay_steps * s)), delay_steps=int(lr_d.delay_steps * s)),
-        lr_sh=replace(lr_s, decay_steps=max(1, int(lr_s.decay_steps * s)), delay_steps=int(lr_s.delay_steps * s)),
+        foreground_delay_steps=int(round(cfg.foreground_delay_steps * s)),
+        lr_density=sched(cfg.lr_density),
+        lr_sh=sched(cfg.lr_sh),
+        lr_background_density=sched(cfg.lr_background_density),
+        lr_background_color=sched(cfg.lr_background_color),
     )
 
 
@@ -171,6 +215,37 @@ PRESETS = {
         background="random",
         eval_background="white",
         holdout="every:10",
+        max_image_side=800,
+        background_layers=16,
+        background_resolution=512,
+        foreground_delay_steps=1000,
+    ),
+    # Object captures in minutes on 2 CPU cores (at most 10 at about 480 px):
+    # the co3d recipe (background model, foreground delay, beta, coarse to
+    # fine) on 64^3 -> 128^3 with a compressed schedule and a 16-layer
+    # background of 64 rows.
+    "object-quick": FitConfig(
+        preset="object-quick",
+        resolution=64,
+        steps=3000,
+        batch_size=4096,
+        upsample_steps=(1200,),
+        upsample_threshold=5.0,
+        init="dense",
+        lambda_beta=1e-5,
+        lambda_sparsity=1e-10,
+        background="random",
+        eval_background="white",
+        max_image_side=480,
+        holdout="every:10",
+        lr_density=LRSchedule(30.0, 0.05, 3000 * 5, 300, 0.01),
+        lr_sh=LRSchedule(1e-2, 5e-6, 3000 * 5, 0, 0.01),
+        lr_background_density=LRSchedule(3.0, 3e-3, 3000 * 5),
+        lr_background_color=LRSchedule(0.1, 5e-6, 3000 * 5),
+        background_layers=16,
+        background_resolution=64,
+        foreground_delay_steps=100,
+        checkpoint_every=500,
     ),
     # Minutes on 2 CPU cores: a coarse grid and a compressed schedule.
     "quick": FitConfig(

@@ -18,7 +18,8 @@ import torch
 from skimage.metrics import structural_similarity
 
 from ..geometry.camera import Camera
-from .backend import render
+from .backend import background_transmittance, render
+from .background import Background, grid_rays_to_unit, render_background
 from .config import background_value
 from .grid import PlenoxelGrid
 from .rays import camera_rays, to_grid_space
@@ -26,25 +27,53 @@ from .rays import camera_rays, to_grid_space
 
 @dataclass(frozen=True)
 class RenderedImage:
-    """``rgb`` (H, W, 3) float32 in [0, 1+], ``alpha`` (H, W) opacity of the
+    """``rgb`` (H, W, 3) float32 in [0, 1], ``alpha`` (H, W) opacity of the
     grid (1 - transmittance), ``depth`` (H, W) expected depth along the
-    camera's z axis in world units (0 where the ray sees nothing)."""
+    camera's z axis in world units (0 where the ray sees nothing). With a
+    background model also its layers: ``foreground`` (H, W, 3), the grid's
+    colour alone (premultiplied by ``alpha``), and ``background`` (H, W, 3),
+    the background model's colour alone; ``rgb = foreground + (1 - alpha) * background``
+    (a ray stopped by the grid leaves nothing for the background)."""
 
     rgb: np.ndarray
     alpha: np.ndarray
     depth: np.ndarray
+    foreground: np.ndarray | None = None
+    background: np.ndarray | None = None
+
+
+def background_colors(bg: Background, rays, resolution: int, chunk: int = 16384) -> torch.Tensor:
+    """The background model's colour (B, 3) of grid-space rays, in chunks (no gradients)."""
+    out = []
+    with torch.no_grad():
+        for s in range(0, len(rays.origins), chunk):
+            o, d = rays.origins[s : s + chunk], rays.dirs[s : s + chunk]
+            out.append(render_background(bg, grid_rays_to_unit(o, resolution), d).rgb)
+    return torch.cat(out) if out else torch.zeros(0, 3)
 
 
 def render_camera(
-    grid: PlenoxelGrid, camera: Camera, background: str = "black", backend: str = "auto"
+    grid: PlenoxelGrid, camera: Camera, background: str | Background = "black", backend: str = "auto"
 ) -> RenderedImage:
-    """Render one camera (OpenCV camera-to-world, world frame of the data)."""
+    """Render one camera (OpenCV camera-to-world, world frame of the data;
+    distorted cameras render distorted) over a named constant background or
+    a background model (then with its layers, see :class:`RenderedImage`)."""
     rays = camera_rays(camera, grid.device)
     g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
-    bg = torch.full((len(rays), 3), background_value(background, random_as=0.5), device=grid.device)
-    out = render(grid, g, bg, backend)
     h, w = camera.height, camera.width
-    rgb = out.rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
+    fg_img = bg_img = None
+    if isinstance(background, Background):
+        out = render(grid, g, torch.zeros(len(rays), 3, device=grid.device), backend)
+        bg_rgb = background_colors(background, g, grid.resolution).to(out.rgb.dtype)
+        left = background_transmittance(out.log_transmittance)
+        composite = out.rgb + left[:, None] * bg_rgb
+        fg_img = out.rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
+        bg_img = bg_rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
+    else:
+        bg = torch.full((len(rays), 3), background_value(background, random_as=0.5), device=grid.device)
+        out = render(grid, g, bg, backend)
+        composite = out.rgb
+    rgb = composite.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)
     alpha = (1 - out.transmittance).cpu().numpy().reshape(h, w)
     # t is in voxels along the unit ray: world length = t * voxel size; z = length * cos.
     voxel_m = grid.normalization.voxel_size(grid.resolution)
@@ -54,7 +83,7 @@ def render_camera(
         depth = np.where(
             alpha.ravel() > 1e-3, out.depth_t.cpu().numpy() / np.maximum(alpha.ravel(), 1e-6) * voxel_m * cos, 0.0
         )
-    return RenderedImage(rgb, alpha, depth.reshape(h, w).astype(np.float32))
+    return RenderedImage(rgb, alpha, depth.reshape(h, w).astype(np.float32), fg_img, bg_img)
 
 
 def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -87,7 +116,7 @@ def evaluate_views(
     cameras: Sequence[Camera],
     targets: Sequence[np.ndarray],
     names: Sequence[str],
-    background: str = "black",
+    background: str | Background = "black",
     backend: str = "auto",
     strips_dir: Path | None = None,
     lpips_fn=None,

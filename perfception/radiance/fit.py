@@ -25,7 +25,8 @@ from ..errors import InputError
 from ..geometry.depth_init.normalization import Normalization
 from ..io import atomic_path
 from ..progress import Progress
-from .backend import TrainStep, resolve_backend, union_rows
+from .backend import TrainStep, background_transmittance, resolve_backend, union_rows
+from .background import Background, add_background_tv_, grid_rays_to_unit, render_background
 from .config import FitConfig, background_color
 from .grid import PlenoxelGrid
 from .losses import add_tv_grads_, sample_tv_rows, tv_norm
@@ -49,12 +50,22 @@ class StepLog:
 class Fitter:
     """The optimisation state of one fit and the loop that advances it."""
 
-    def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid):
+    def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid, background: Background | None = None):
         self.config = config
         self.device = torch.device(config.device)
         self.views = train
         self.sampler = RaySampler(train, self.device)
         self.grid = grid.to(self.device)
+        if background is None and config.background_layers > 0:
+            background = Background.empty(
+                config.background_layers,
+                config.background_resolution,
+                config.background_init_density,
+                config.background_brightness,
+            )
+        #: the background model (None: the constant ``config.background``)
+        self.background = None if background is None else background.to(self.device)
+        self._background_dropped = False
         self.step = 0
         self.train_seconds = 0.0
         self.samples_in_box = 0
@@ -72,12 +83,18 @@ class Fitter:
     def _new_optimizers(self) -> None:
         self.opt_density = RMSProp(self.grid.density, self.config.rms_beta)
         self.opt_sh = RMSProp(self.grid.sh, self.config.rms_beta)
+        if self.background is not None and not hasattr(self, "opt_bg_density"):
+            self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.rms_beta)
+            self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.rms_beta)
 
     # -- structure changes --------------------------------------------------
     def _events(self) -> None:
         c = self.config
         if self.step in c.upsample_steps:
             self.grid = self.grid.resample(self.grid.resolution * 2, c.upsample_threshold, c.prune_dilate)
+            if self.background is not None and not self._background_dropped:
+                self.background = self.background.drop_below(c.background_threshold)
+                self._background_dropped = True
             self._new_optimizers()
         if self.step in c.prune_steps:
             self.grid = self.grid.prune(c.prune_threshold, c.prune_dilate)
@@ -100,7 +117,13 @@ class Fitter:
         grid = self.grid
         g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
         clock.lap("rays")
-        res = self.train_step(grid, g, target, bg, c.lambda_sparsity, c.lambda_beta)
+        if self.background is not None:
+            res = self._background_step(g, target, clock)
+            if res is None:  # the foreground is not rendered yet
+                self.train_seconds += clock.total
+                return self._log(self._last_mse, 0, 0)
+        else:
+            res = self.train_step(grid, g, target, bg, c.lambda_sparsity, c.lambda_beta)
         gd, gs, rows = res.grad_density, res.grad_sh, res.rows
         clock.lap("render_backward")
         if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
@@ -126,16 +149,35 @@ class Fitter:
         self.train_seconds += clock.total
         self.samples_in_box += res.samples_in_box
         self.samples_used += res.samples_used
-        log = StepLog(
-            self.step,
-            res.mse,
-            -10 * math.log10(max(res.mse, 1e-12)),
-            grid.num_voxels,
-            res.samples_in_box,
-            res.samples_used,
-        )
+        return self._log(res.mse, res.samples_in_box, res.samples_used)
+
+    def _log(self, mse: float, in_box: int, used: int) -> StepLog:
+        log = StepLog(self.step, mse, -10 * math.log10(max(mse, 1e-12)), self.grid.num_voxels, in_box, used)
         self.step += 1
         return log
+
+    def _background_step(self, g, target: torch.Tensor, clock):
+        """The background model's part of a step (:func:`composite_step`),
+        its TV and its optimisers. Returns the foreground's
+        :class:`~.backend.StepResult`, or None while the foreground is delayed."""
+        c, bg = self.config, self.background
+        step = composite_step(
+            self.train_step, self.grid, bg, g, target, c.lambda_sparsity, c.lambda_beta,
+            foreground=self.step >= c.foreground_delay_steps,
+        )  # fmt: skip
+        self._last_mse = step.mse
+        clock.lap("background")
+        gc, gsig = step.grad_color, step.grad_density
+        if c.lambda_tv_background_color > 0 or c.lambda_tv_background_density > 0:
+            add_background_tv_(
+                bg, gc, gsig, c.lambda_tv_background_color, c.lambda_tv_background_density,
+                c.tv_background_fraction, self.generator,
+            )  # fmt: skip
+        touched = bg.active.reshape(-1) & ((gc.reshape(-1, 3) != 0).any(1) | (gsig.reshape(-1) != 0))
+        self.opt_bg_density.step(bg.density.reshape(-1), gsig.reshape(-1), c.lr_background_density(self.step), touched)
+        self.opt_bg_color.step(bg.color.reshape(-1, 3), gc.reshape(-1, 3), c.lr_background_color(self.step), touched)
+        clock.lap("background_optim")
+        return step.foreground
 
     def run(
         self,
@@ -183,6 +225,17 @@ class Fitter:
             "samples": [self.samples_in_box, self.samples_used],
             "resumed_from": self.resumed_from,
         }
+        if self.background is not None:
+            b = self.background
+            state["background"] = {
+                "color": b.color.cpu(),
+                "density": b.density.cpu(),
+                "active": b.active.cpu(),
+                "brightness": b.brightness,
+                "dropped": self._background_dropped,
+                "opt_density": self.opt_bg_density.avg_sq.cpu(),
+                "opt_color": self.opt_bg_color.avg_sq.cpu(),
+            }
         with atomic_path(path) as tmp:
             torch.save(state, tmp)
 
@@ -206,6 +259,14 @@ class Fitter:
             state["resolution"], state["coords"].numpy(), norm, dens=state["density"], sh=state["sh"]
         )
         self.grid = grid.to(self.device)
+        if "background" in state:
+            b = state["background"]
+            self.background = Background(b["color"], b["density"], b["active"], float(b["brightness"])).to(self.device)
+            self._background_dropped = bool(b["dropped"])
+            self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.rms_beta)
+            self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.rms_beta)
+            self.opt_bg_density.avg_sq = b["opt_density"].to(self.device)
+            self.opt_bg_color.avg_sq = b["opt_color"].to(self.device)
         self._new_optimizers()
         self.opt_density.load_state_dict(state["opt_density"])
         self.opt_sh.load_state_dict(state["opt_sh"])
@@ -216,6 +277,48 @@ class Fitter:
         self.train_seconds = float(state["train_seconds"])
         self.samples_in_box, self.samples_used = state["samples"]
         self.resumed_from = list(state.get("resumed_from", [])) + [self.step]
+
+
+@dataclass
+class CompositeStep:
+    """A training step over the background model: the foreground's result
+    (None when it was not rendered), the MSE, and the gradients of the loss
+    w.r.t. the background's colour (L, H, W, 3) and density (L, H, W)."""
+
+    foreground: object
+    mse: float
+    grad_color: torch.Tensor
+    grad_density: torch.Tensor
+
+
+def composite_step(
+    train_step: TrainStep,
+    grid: PlenoxelGrid,
+    background: Background,
+    rays,
+    target: torch.Tensor,
+    lambda_sparsity: float = 0.0,
+    lambda_beta: float = 0.0,
+    foreground: bool = True,
+) -> CompositeStep:
+    """One step's gradients with the background model: the pixel is
+    ``C = C_fg + T_fg B`` (see :mod:`.background`). The background ``B`` is
+    rendered by PyTorch; the foreground step (either backend) takes it as its
+    per-ray background, which gives the foreground's gradients; the
+    background's are ``dL/dB = dMSE/dC * T_fg`` pushed back through ``B``.
+    Without ``foreground`` the pixel is ``B`` alone (the start of a fit)."""
+    color = background.color.detach().requires_grad_(True)
+    density = background.density.detach().requires_grad_(True)
+    out = render_background(background, grid_rays_to_unit(rays.origins, grid.resolution), rays.dirs, color, density)
+    if not foreground:
+        mse = torch.mean((out.rgb - target) ** 2)
+        mse.backward()
+        return CompositeStep(None, float(mse.detach()), color.grad, density.grad)
+    res = train_step(grid, rays, target, out.rgb.detach(), lambda_sparsity, lambda_beta)
+    left = background_transmittance(res.log_transmittance.to(out.rgb.dtype))
+    n = len(target)
+    out.rgb.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
+    return CompositeStep(res, res.mse, color.grad, density.grad)
 
 
 class _PhaseClock:

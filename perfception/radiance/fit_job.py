@@ -27,7 +27,7 @@ from .config import FitConfig, background_value
 from .evaluate import evaluate_views
 from .fit import CHECKPOINT, Fitter, split_indices
 from .initialization import initial_grid
-from .scene_file import SceneFile, quantized_grid, save_scene
+from .scene_file import SceneFile, quantized_background, quantized_grid, save_scene
 from .views import ViewSet
 
 
@@ -130,11 +130,20 @@ def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSe
         raise InputError(
             scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)"
         )
-    size = config.image_size
+    size = config.image_size or _longest_side(scene, config.max_image_side)
     train = ViewSet.from_scene(scene, [frames[i] for i in train_pos], size, show_progress, "training views")
     if not test_pos:
         return train, None
     return train, ViewSet.from_scene(scene, [frames[i] for i in test_pos], size, show_progress, "test views")
+
+
+def _longest_side(scene: Scene, max_side: int | None) -> tuple[int, int] | None:
+    """The first frame's size shrunk (aspect kept) so its longest side is at most ``max_side``."""
+    if max_side is None or len(scene) == 0:
+        return None
+    cam = scene.records[0].camera
+    s = min(1.0, max_side / max(cam.width, cam.height))
+    return (max(1, round(cam.width * s)), max(1, round(cam.height * s)))
 
 
 def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None, checkpoint: Path | None) -> Fitter:
@@ -168,10 +177,13 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
     if test is not None:
         targets = [test.target(i, _bg_value(config.eval_background)) for i in range(len(test))]
         renders.mkdir(exist_ok=True)
-        float_metrics = evaluate_views(final, test.cameras, targets, test.names, config.eval_background, config.backend)
+        model = fitter.background
+        bg = config.eval_background if model is None else model
+        float_metrics = evaluate_views(final, test.cameras, targets, test.names, bg, config.backend)
         stored = quantized_grid(final, config.density_dtype)
+        stored_bg = bg if model is None else quantized_background(model)
         metrics = evaluate_views(
-            stored, test.cameras, targets, test.names, config.eval_background, config.backend, renders, lpips_fn
+            stored, test.cameras, targets, test.names, stored_bg, config.backend, renders, lpips_fn
         )
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
@@ -208,6 +220,7 @@ def _scene_file(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet
         test_names=[] if test is None else test.names,
         config=config.to_json(),
         metrics={k: v for k, v in metrics.items() if k != "per_view"},
+        background_model=fitter.background,
     )
 
 

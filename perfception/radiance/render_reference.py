@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import torch
 
+from .background import BACKGROUND_DELTA, Background, sample_radii
 from .grid import PlenoxelGrid
 from .losses import beta_loss
 from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
-from .sh import SH_DIM, sh_basis
+from .sh import C0, SH_DIM, sh_basis
 
 
 @dataclass(frozen=True)
@@ -122,3 +123,66 @@ def reference_loss(
     beta loss of the foreground transmittance (:func:`.losses.beta_loss`)."""
     loss = torch.mean((out.rgb - target.double()) ** 2)
     return loss + lambda_sparsity * out.sparsity + lambda_beta * beta_loss(out.log_transmittance)
+
+
+def _bg_trilerp(data: torch.Tensor, active: torch.Tensor, x: float, y: float, z: float) -> torch.Tensor:
+    """Trilinear MSI value at texel coordinates (x wraps, y and z clamped); inactive texels read 0."""
+    n_layers, h, w = active.shape
+    x0, y0, z0 = math.floor(x), min(math.floor(y), h - 2), min(math.floor(z), n_layers - 2)
+    fx, fy, fz = x - x0, y - y0, z - z0
+    out = torch.zeros(data.shape[3:], dtype=data.dtype)
+    for k in (0, 1):
+        for j in (0, 1):
+            for i in (0, 1):
+                xi = (x0 + i) % w
+                if not bool(active[z0 + k, y0 + j, xi]):
+                    continue
+                wgt = (fx if i else 1 - fx) * (fy if j else 1 - fy) * (fz if k else 1 - fz)
+                out = out + wgt * data[z0 + k, y0 + j, xi]
+    return out
+
+
+def render_background_ray(bg: Background, color: torch.Tensor, density: torch.Tensor, origin, direction):
+    """One unit-cube ray through the MSI, literally as the module docstring of
+    :mod:`.background` says: returns (rgb (3,), log transmittance ()) in float64."""
+    n_layers, h, w = bg.nlayers, bg.height, bg.width
+    o = [float(v) for v in origin]
+    d = [float(v) for v in direction]
+    b = sum(o[i] * d[i] for i in range(3))
+    oo = sum(v * v for v in o)
+    cross = [o[1] * d[2] - o[2] * d[1], o[2] * d[0] - o[0] * d[2], o[0] * d[1] - o[1] * d[0]]
+    inner = max(math.sqrt(sum(v * v for v in cross)) + 1e-3, 1.0)
+    invr_last = 1.0 / inner
+    rgb = torch.zeros(3, dtype=torch.float64)
+    log_t = torch.zeros((), dtype=torch.float64)
+    for r in sample_radii(n_layers).tolist():
+        if r < inner:
+            continue
+        t = -b + math.sqrt(max(b * b - oo + r * r, 0.0))
+        if t <= 0:
+            continue
+        u = [(o[i] + t * d[i]) / r for i in range(3)]
+        x = (math.atan2(u[1], u[0]) / (2 * math.pi) + 0.5) * w - 0.5
+        y = min(max((0.5 - math.asin(min(max(u[2], -1.0), 1.0)) / math.pi) * h - 0.5, 0.0), h - 1.0)
+        z = min(max((1.0 - 1.0 / r) * n_layers - 0.5, 0.0), n_layers - 1.0)
+        sig = torch.relu(_bg_trilerp(density[..., None], bg.active, x, y, z)[0])
+        pcnt = (invr_last - 1.0 / r) * BACKGROUND_DELTA
+        invr_last = 1.0 / r
+        if sig > 0:
+            col = torch.clamp_min(C0 * _bg_trilerp(color, bg.active, x, y, z) + 0.5, 0.0)
+            alpha = 1 - torch.exp(-sig * pcnt)
+            rgb = rgb + torch.exp(log_t) * alpha * col
+            log_t = log_t - sig * pcnt
+            if torch.exp(log_t) < STOP_THRESH:
+                break
+    return rgb + torch.exp(log_t) * bg.brightness, log_t
+
+
+def render_background_reference(bg: Background, origins, dirs, color=None, density=None) -> tuple:
+    """(B, 3) unit-cube rays one by one: (rgb (B, 3), log transmittance (B,)), float64."""
+    color = bg.color.double() if color is None else color
+    density = bg.density.double() if density is None else density
+    outs = [
+        render_background_ray(bg, color, density, origins[i].tolist(), dirs[i].tolist()) for i in range(len(origins))
+    ]
+    return torch.stack([c for c, _ in outs]), torch.stack([lt for _, lt in outs])

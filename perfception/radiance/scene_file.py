@@ -1,13 +1,14 @@
 """The fitted-scene file: one self-contained ``scene.npz`` per scene.
 
-It renders on its own, without the source data. Format version 1
-(``numpy.savez_compressed``; every array named here is required):
+It renders on its own, without the source data. Format version 2
+(``numpy.savez_compressed``; every array named here is required, the
+``bg_*`` arrays when the background is a model):
 
 ===================== ================ =======================================================
 key                   dtype / shape    meaning
 ===================== ================ =======================================================
 format                str              ``"perfception-plenoxel"``
-format_version        int              1
+format_version        int              2 (version 1, the same without a background model, still loads)
 resolution            int              R: voxels per axis of the grid over [-1, 1]^3
 world_to_unit         f8 (4, 4)        similarity world -> [-1, 1]^3 (unit = (x - c) / r)
 world_to_grid         f8 (4, 4)        world -> grid coordinates, voxel centres at integers
@@ -15,7 +16,12 @@ voxel_index           int32 (N,)       occupied voxels as ``x * R^2 + y * R + z`
 density               f4 or f2 (N,)    raw density per unit length of [-1, 1]^3 (ReLU when rendering)
 sh_quantized          uint8 (N, 27)    SH coefficients, channel-major (R0..R8, G0..G8, B0..B8)
 sh_min, sh_scale      f4 (27,)         dequantise: ``sh = q * sh_scale + sh_min`` (per channel)
-background            str (JSON)       ``{"type": "constant", "color": [r, g, b]}``
+background            str (JSON)       ``{"type": "constant", "color": [r, g, b]}``, or the background
+                                       model ``{"type": "msi", "layers": L, "rows": H, "brightness": b}``
+bg_texel_index        int32 (M,)       the model's kept texels as ``(layer * H + row) * 2H + column``, ascending
+bg_color_quantized    uint8 (M, 3)     their degree-0 colour coefficients (colour = max(0, C0 c + 0.5))
+bg_color_min, ..scale f4 (3,)          dequantise as the SH: ``c = q * scale + min``
+bg_density            f2 (M,)          their raw density (see :mod:`.background`); the others are dropped (0)
 train_c2w, test_c2w   f8 (F, 4, 4)     cameras, camera-to-world, OpenCV axes, world frame of the data
 train_intrinsics ...  f8 (F, 4)        fx fy cx cy (pixels, centre of pixel (0, 0) at 0); also
                                        ``*_size`` int64 (F, 2) width height, ``*_distortion`` f8 (F, 5)
@@ -23,8 +29,8 @@ train_names, ...      str (JSON)       source frame names
 config, metrics       str (JSON)       the fit's resolved config and its metrics
 ===================== ================ =======================================================
 
-SH are quantised as the reference does: per channel ``scale = (max - min) /
-255`` and ``q = round((x - min) / scale)``. Loading checks the format,
+SH (and background colours) are quantised as the reference does: per
+channel ``scale = (max - min) / 255`` and ``q = round((x - min) / scale)``. Loading checks the format,
 version, shapes and ranges; a truncated or foreign file is a clear error.
 """
 
@@ -40,16 +46,22 @@ import torch
 from ..errors import InputError
 from ..geometry.depth_init.normalization import Normalization
 from ..io import savez_atomic
+from .background import Background
 from .grid import PlenoxelGrid
 from .views import camera_to_tensors, cameras_from_tensors
 
 FORMAT = "perfception-plenoxel"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: the versions :func:`load_scene` reads
+READABLE_VERSIONS = (1, 2)
 
 
 @dataclass
 class SceneFile:
-    """A fitted scene as stored: the grid (dequantised), cameras, background, config and metrics."""
+    """A fitted scene as stored: the grid (dequantised), cameras, background, config and metrics.
+
+    ``background`` describes the background (see the module docstring);
+    ``background_model`` is the model itself when it is one (dequantised), else None."""
 
     grid: PlenoxelGrid
     background: dict
@@ -59,6 +71,7 @@ class SceneFile:
     test_names: list = field(default_factory=list)
     config: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
+    background_model: Background | None = None
 
 
 def quantize_sh(sh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,6 +97,56 @@ def quantized_grid(grid: PlenoxelGrid, density_dtype: str = "float32") -> Plenox
     return grid.with_data(
         torch.from_numpy(dens).to(grid.device), torch.from_numpy(dequantize_sh(q, lo, sc)).to(grid.device)
     )
+
+
+def _background_arrays(bg: Background) -> dict:
+    active = bg.active.reshape(-1).cpu().numpy()
+    index = np.flatnonzero(active).astype(np.int32)
+    q, lo, sc = quantize_sh(bg.color.reshape(-1, 3).cpu().numpy()[index])
+    return dict(
+        bg_texel_index=index,
+        bg_color_quantized=q,
+        bg_color_min=lo,
+        bg_color_scale=sc,
+        bg_density=bg.density.reshape(-1).cpu().numpy()[index].astype(np.float16),
+    )
+
+
+def _background_from_arrays(path: Path, desc: dict, data: dict) -> Background:
+    layers, rows = int(desc.get("layers", 0)), int(desc.get("rows", 0))
+    keys = ("bg_texel_index", "bg_color_quantized", "bg_color_min", "bg_color_scale", "bg_density")
+    missing = [k for k in keys if k not in data]
+    if layers < 2 or rows < 2 or missing:
+        raise InputError(
+            path,
+            f"the background model is incomplete ({layers} layers, {rows} rows; missing {missing})",
+            "fit it again",
+        )
+    n = layers * rows * 2 * rows
+    idx = data["bg_texel_index"].astype(np.int64)
+    q, dens = data["bg_color_quantized"], data["bg_density"].astype(np.float32)
+    if q.shape != (len(idx), 3) or dens.shape != (len(idx),) or (len(idx) and (idx.min() < 0 or idx.max() >= n)):
+        raise InputError(path, "the background model's arrays are inconsistent", "the file is damaged; fit it again")
+    color = np.zeros((n, 3), np.float32)
+    density = np.zeros(n, np.float32)
+    active = np.zeros(n, bool)
+    color[idx] = dequantize_sh(q, data["bg_color_min"].astype(np.float32), data["bg_color_scale"].astype(np.float32))
+    density[idx] = dens
+    active[idx] = True
+    shape = (layers, rows, 2 * rows)
+    return Background(
+        torch.from_numpy(color).view(*shape, 3),
+        torch.from_numpy(density).view(shape),
+        torch.from_numpy(active).view(shape),
+        float(desc.get("brightness", 0.5)),
+    )
+
+
+def quantized_background(bg: Background) -> Background:
+    """The background model as it will be after saving and loading."""
+    a = _background_arrays(bg)
+    desc = {"layers": bg.nlayers, "rows": bg.height, "brightness": bg.brightness}
+    return _background_from_arrays(Path("."), desc, a).to(bg.density.device)
 
 
 def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
@@ -114,6 +177,11 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
     for prefix, cams in (("train", scene.train_cameras), ("test", scene.test_cameras)):
         for k, v in camera_to_tensors(cams).items():
             arrays[f"{prefix}_{k}"] = v
+    if scene.background_model is not None:
+        bg = scene.background_model
+        desc = {"type": "msi", "layers": bg.nlayers, "rows": bg.height, "brightness": bg.brightness}
+        arrays["background"] = np.array(json.dumps(desc))
+        arrays.update(_background_arrays(bg))
     savez_atomic(path, **arrays)
     return Path(path).stat().st_size
 
@@ -155,11 +223,11 @@ def load_scene(path, device="cpu") -> SceneFile:
     if missing:
         raise InputError(path, f"lacks {', '.join(missing)}", "the file is damaged; fit the scene again")
     version = int(data["format_version"])
-    if version != FORMAT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise InputError(
             path,
-            f"has format version {version}; this perfception reads version {FORMAT_VERSION}",
-            "re-save it with a matching perfception",
+            f"has format version {version}; this perfception reads versions {', '.join(map(str, READABLE_VERSIONS))}",
+            "read it with the perfception that wrote it, or fit the scene again",
         )
     r = int(data["resolution"])
     idx = data["voxel_index"].astype(np.int64)
@@ -202,13 +270,16 @@ def load_scene(path, device="cpu") -> SceneFile:
     def js(key, default):
         return json.loads(str(data[key])) if key in data else default
 
+    background = js("background", {"type": "constant", "color": [0, 0, 0]})
+    model = _background_from_arrays(path, background, data).to(device) if background.get("type") == "msi" else None
     return SceneFile(
         grid,
-        js("background", {"type": "constant", "color": [0, 0, 0]}),
+        background,
         cams("train"),
         cams("test"),
         js("train_names", []),
         js("test_names", []),
         js("config", {}),
         js("metrics", {}),
+        model,
     )

@@ -80,7 +80,8 @@ template <typename T>
 void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& background, const torch::Tensor& target,
                            Target mode, const Grid<T>& g, const Options& op, torch::Tensor& grad_density, torch::Tensor& grad_sh,
                            torch::Tensor& workspace, torch::Tensor& marks, const torch::Tensor& prev_rows, double lambda_sparsity,
-                           double lambda_beta, int64_t n_threads, torch::Tensor& rgb, torch::Tensor& stats, std::vector<int64_t>& rows_out) {
+                           double lambda_beta, int64_t n_threads, torch::Tensor& rgb, torch::Tensor& log_t_out, torch::Tensor& stats,
+                           std::vector<int64_t>& rows_out) {
     const int64_t B = origins.size(0);
     const int64_t N = grad_density.size(0);
     const T* o = origins.data_ptr<T>();
@@ -88,6 +89,7 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
     const T* bg = background.data_ptr<T>();
     const T* tg = target.data_ptr<T>();
     T* out = rgb.data_ptr<T>();
+    T* lt_out = log_t_out.data_ptr<T>();
     T* gd0 = grad_density.data_ptr<T>();
     T* gs0 = grad_sh.data_ptr<T>();
     T* ws = workspace.data_ptr<T>();
@@ -133,6 +135,7 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
                 r = march_forward(g, op, o + 3 * i, d + 3 * i, bg + 3 * i, tmin, tmax, &cache);
                 evaluated += r.evaluated;
             }
+            lt_out[i] = r.log_t;
             T gout[3];
             for (int c = 0; c < 3; ++c) {
                 out[3 * i + c] = r.rgb[c];
@@ -191,7 +194,8 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
 
 
 // Returns rgb (B, 3), stats [sum of squared errors, samples in box, samples
-// evaluated] and the rows written (each once).
+// evaluated], the rows written (each once) and each ray's foreground log
+// transmittance (B,) (0 for a ray that misses the grid).
 inline std::vector<torch::Tensor> forward_backward(torch::Tensor origins, torch::Tensor dirs, torch::Tensor background, torch::Tensor target,
                                                    Target mode, const GridTensors& grid, StepBuffers& buf, const Options& op) {
     check_grid(grid, op);
@@ -209,17 +213,18 @@ inline std::vector<torch::Tensor> forward_backward(torch::Tensor origins, torch:
                 "marks must be (threads + 1, N) uint8");
     check_row_list(buf.dirty_rows, N, "dirty_rows");
     auto rgb = torch::empty({origins.size(0), 3}, origins.options());
+    auto log_t = torch::empty({origins.size(0)}, origins.options());
     auto stats = torch::zeros({3}, torch::dtype(torch::kFloat64));
     std::vector<int64_t> rows;
     int bad = 0;
     AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "plenoxel_forward_backward", [&] {
         const Grid<scalar_t> g = make_grid<scalar_t>(grid, op, &bad);
         forward_backward_impl<scalar_t>(origins, dirs, background, target, mode, g, op, buf.grad_density, buf.grad_sh, buf.workspace, buf.marks,
-                                        buf.dirty_rows, op.lambda_sparsity, op.lambda_beta, op.threads, rgb, stats, rows);
+                                        buf.dirty_rows, op.lambda_sparsity, op.lambda_beta, op.threads, rgb, log_t, stats, rows);
     });
     check_links_read(bad);
     auto rows_t = torch::from_blob(rows.data(), {static_cast<int64_t>(rows.size())}, torch::dtype(torch::kInt64)).clone();
-    return {rgb, stats, rows_t};
+    return {rgb, stats, rows_t, log_t};
 }
 
 }  // namespace plenoxel
