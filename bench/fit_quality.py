@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fit quality on the real samples: the 7-Scenes kitchen and the lego.
 
-    python bench/fit_quality.py [--json] [--only kitchen|lego] [--full]
+    python bench/fit_quality.py [--json] [--only kitchen|lego|object|lego_env] [--full]
 
 Kitchen: 100 frames at 320x240, every 10th held out, initialised from depth
 (apps/init_from_depth.py's stage at a 128^3 grid), 128^3 Plenoxel, 6,000
@@ -12,6 +12,15 @@ is ~2 dB lower (blur from a 10 % scale mismatch).
 
 Lego: the 100 training renders at 200x200 on white, every 10th held out,
 dense 64^3 start upsampled to 128^3 at step 800, 2,000 steps.
+
+Object (no constant background can fit it): a generated object on a ground
+plane inside a textured dome with pillars (``make_synthetic.py object
+--ground --environment``), 60 opaque views at 160x120, every 6th held out;
+lego_env: the lego's 100 views at 200x200 composited over the same kind of
+environment rendered from the lego's cameras. Each is fitted twice in the
+same run with the object-quick recipe at 1,500 steps (64^3 -> 128^3): with
+the background model (``psnr_background``) and with a constant random
+background instead (``psnr_constant``).
 
 Each is timed end to end (reading, init, fit, evaluation); goals: kitchen
 >= 20 dB and lego >= 27 dB mean held-out PSNR, each within 10 minutes on 2
@@ -40,6 +49,9 @@ from _common import KITCHEN, KITCHEN_COLOR_K, LEGO, emit, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
+from perfception.geometry.readers.nerf import write_transforms
+from perfception.geometry.synthetic import ObjectConfig, Raycaster, generate_object
+from perfception.geometry.synthetic.objects import make_object_world
 from perfception.radiance.config import preset
 from perfception.radiance.fit_job import run_fit
 
@@ -97,6 +109,57 @@ def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
     return fit_lego(work, "lego_full", (400, 400), 128, steps, int(steps * 0.3))
 
 
+OBJECT_STEPS = 1500
+
+
+def fit_with_and_without_background(work: Path, name: str, scene_dir: Path, holdout: str) -> dict:
+    """The object-quick recipe at OBJECT_STEPS, with the background model and
+    with a constant (random) background instead, on the same views."""
+    out = {}
+    for kind, layers in (("background", 16), ("constant", 0)):
+        t = time.perf_counter()
+        cfg = preset("object-quick", steps=OBJECT_STEPS, holdout=holdout, background_layers=layers, **DEVICE)
+        res = run_fit(open_scene(scene_dir), work / f"{name}_{kind}", cfg, show_progress=False)
+        out[f"psnr_{kind}"] = res.metrics["psnr_mean"]
+        out["seconds" if kind == "background" else "seconds_constant"] = time.perf_counter() - t
+        out[f"num_voxels_{kind}"] = res.metrics["num_voxels"]
+    return out
+
+
+def object_env(work: Path) -> dict:
+    scene = generate_object(
+        work / "object_env", ObjectConfig(seed=3, ground=True, environment=True), views=60, width=160, height=120
+    )
+    return fit_with_and_without_background(work, "object", scene, "every:6")
+
+
+def lego_env(work: Path, size: int = 200) -> dict:
+    """The lego's views composited over an environment (a dome and pillars,
+    ray cast from the lego's cameras, so it is one consistent 3D world)."""
+    import cv2
+    import numpy as np
+
+    lego = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
+    world = make_object_world(ObjectConfig(seed=5, environment=True))
+    env_only = type(world)(
+        [o for o in world.objects if o.name == "dome" or o.name.startswith("pillar")], world.light, 0.8
+    )
+    caster = Raycaster(env_only)
+    out = work / "lego_env"
+    (out / "images").mkdir(parents=True)
+    cams, paths = [], []
+    for i, frame in enumerate(lego):
+        f = frame.resized(size, size)
+        env = caster.render(f.camera, 1).color.astype(np.float32) / 255
+        a = (f.alpha if f.alpha is not None else np.ones(f.color.shape[:2], np.float32))[..., None]
+        rgb = np.clip(np.round((f.color / 255 * a + env * (1 - a)) * 255), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(out / "images" / f"{i:03d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cams.append(f.camera)
+        paths.append(f"images/{i:03d}.png")
+    write_transforms(out / "transforms.json", cams, paths)
+    return fit_with_and_without_background(work, "lego_env", out, "every:10")
+
+
 def summary(m: dict, seconds: float) -> dict:
     return {
         "psnr_mean": m["psnr_mean"],
@@ -116,7 +179,7 @@ def summary(m: dict, seconds: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--only", choices=["kitchen", "lego"])
+    ap.add_argument("--only", choices=["kitchen", "lego", "object", "lego_env"])
     ap.add_argument("--full", action="store_true", help="640x480 kitchen and 400x400 lego instead of the quick sizes")
     ap.add_argument("--device", default="cpu", help="cpu (the fused kernel) or cuda (the PyTorch path)")
     args = ap.parse_args()
@@ -124,15 +187,21 @@ def main() -> None:
     cases = (
         (("kitchen_full", kitchen_full), ("lego_full", lego_full))
         if args.full
-        else (("kitchen", kitchen), ("lego", lego))
+        else (("kitchen", kitchen), ("lego", lego), ("object", object_env), ("lego_env", lego_env))
     )
     result = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, fn in cases:
-            if args.only in (None, name.split("_")[0]):
+            if args.only in (None, name, name.split("_")[0]) and not (args.only == "lego" and name == "lego_env"):
                 result[name] = fn(Path(tmp))
     lines = []
     for name, r in result.items():
+        if "psnr_background" in r:
+            lines.append(
+                f"{name:8} held-out PSNR with the background model {r['psnr_background']:.2f} dB ({r['seconds']:.0f} s), "
+                f"with a constant background {r['psnr_constant']:.2f} dB ({r['seconds_constant']:.0f} s)"
+            )
+            continue
         lines.append(
             f"{name:8} PSNR {r['psnr_mean']:.2f} dB  SSIM {r['ssim_mean']:.3f}  {r['seconds']:.0f} s total ({r['train_seconds']:.0f} s training, {r['steps']} steps)  "
             f"{r['num_voxels']} voxels  {r['file_bytes'] / 1e6:.2f} MB  quantisation {r['quantization_loss_db']:+.3f} dB"

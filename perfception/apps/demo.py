@@ -105,14 +105,17 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
         steps=400 if quick else 1500,
         image_size=(320, 240),
         holdout="every:5",
+        background_layers=16,
+        background_resolution=64,
     )
     fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=False)
     # The sensor gives depth on ~28 % of the pixels: the shelf frame (nearer
-    # than its 0.3 m range) lies outside the depth-initialised grid and renders
-    # as background; that, not the bin the grid covers, dominates the error.
+    # than its 0.3 m range) lies outside the depth-initialised grid; the
+    # background model (16 shells around the grid) paints what the grid does not hold.
     log(
-        f"label-fusion: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB over {fit.metrics['test_views']} views "
-        f"({fit.metrics['train_views']} training views; what has no depth, like the shelf frame, is outside the grid and renders black)"
+        f"label-fusion: fitted with the background model, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB over "
+        f"{fit.metrics['test_views']} views ({fit.metrics['train_views']} training views; what has no depth, like the "
+        "shelf frame, is outside the grid and left to the background model)"
     )
     return {
         "psnr_mean": fit.metrics["psnr_mean"],

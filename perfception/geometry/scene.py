@@ -51,6 +51,9 @@ SKIP_MISSING = "missing_file"
 SKIP_BAD_POSE = "bad_pose"
 SKIP_BLURRY = "blurry"
 SKIP_NO_DEPTH = "no_depth"
+SKIP_IMAGE_SIZE = "image_size"
+SKIP_FAR_CAMERA = "far_camera"
+SKIP_DUPLICATE_POSE = "duplicate_pose"
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,18 @@ class Scene(Sequence[Frame]):
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} out of range for a scene of {len(self)} frames")
         return self.loader(i, self.records[i])
+
+    def select(self, indices: Sequence[int], skipped: Sequence[SkippedFrame] = ()) -> Scene:
+        """The scene with only the frames at ``indices`` (in that order), the
+        others recorded in ``skipped`` added to its skipped frames."""
+        return Scene(
+            self.root,
+            self.format,
+            [self.records[int(i)] for i in indices],
+            self.loader,
+            [*self.skipped, *skipped],
+            dict(self.metadata),
+        )
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .rays import STEP, STOP_THRESH
+from .render_torch import _Gather
 from .sh import C0
 
 #: Scale of the background's optical depth per unit of 1/r: svox2's world
@@ -201,19 +202,79 @@ def render_background(
     dirs: torch.Tensor,
     color: torch.Tensor | None = None,
     density: torch.Tensor | None = None,
+    backend: str = "auto",
 ) -> BackgroundOutput:
     """Render (B, 3) unit-cube rays through the MSI; differentiable in
-    ``color`` (L, H, W, 3) and ``density`` (L, H, W) (default: ``bg``'s)."""
+    ``color`` (L, H, W, 3) and ``density`` (L, H, W) (default: ``bg``'s).
+    ``backend``: ``kernel`` (the fused CPU kernel), ``torch`` (below, CPU or
+    CUDA) or ``auto`` (the kernel for CPU tensors when it builds)."""
     color = bg.color if color is None else color
     density = bg.density if density is None else density
+    from .backend import resolve_backend
+
+    if resolve_backend(backend, density.device) == "kernel":
+        rgb, log_t = _KernelBackground.apply(color, density, bg, origins, dirs)
+        return BackgroundOutput(rgb, log_t)
+    return _render_background_torch(bg, origins, dirs, color, density)
+
+
+def _kernel_tensors(mod, bg: Background, color: torch.Tensor, density: torch.Tensor):
+    t = mod.BackgroundTensors()
+    t.color, t.density = color.detach().contiguous(), density.detach().contiguous()
+    t.active = bg.active.to(torch.uint8).contiguous()
+    t.brightness, t.delta = float(bg.brightness), float(BACKGROUND_DELTA)
+    return t
+
+
+def _kernel_options(mod):
+    op = mod.Options()
+    op.step, op.stop_thresh, op.threads = STEP, STOP_THRESH, torch.get_num_threads()
+    return op
+
+
+class _KernelBackground(torch.autograd.Function):
+    """The fused kernel's background: forward ``background_forward``,
+    backward ``background_backward`` (which re-marches the rays)."""
+
+    @staticmethod
+    def forward(ctx, color, density, bg: Background, origins, dirs):
+        from .kernel import load_kernel
+
+        mod = load_kernel()
+        o, d = origins.to(density.dtype).contiguous(), dirs.to(density.dtype).contiguous()
+        t = _kernel_tensors(mod, bg, color, density)
+        rgb, log_t = mod.background_forward(o, d, t, _kernel_options(mod))
+        ctx.save_for_backward(color, density)
+        ctx.bg, ctx.rays = bg, (o, d)
+        return rgb, log_t
+
+    @staticmethod
+    def backward(ctx, grad_rgb, grad_log_t):
+        from .kernel import load_kernel
+
+        mod = load_kernel()
+        color, density = ctx.saved_tensors
+        o, d = ctx.rays
+        gc, gd = torch.zeros_like(color), torch.zeros_like(density)
+        grad_rgb = torch.zeros_like(o) if grad_rgb is None else grad_rgb.contiguous()
+        grad_log_t = torch.zeros(len(o), dtype=o.dtype) if grad_log_t is None else grad_log_t.contiguous()
+        mod.background_backward(
+            o, d, _kernel_tensors(mod, ctx.bg, color, density), grad_rgb, grad_log_t, gc, gd, _kernel_options(mod)
+        )
+        return gc, gd, None, None, None
+
+
+def _render_background_torch(bg: Background, origins, dirs, color, density) -> BackgroundOutput:
     s = background_samples(origins, dirs, bg)
     idx, w = _corners(s, bg)
-    w = w.to(density.dtype)
-    active = bg.active.reshape(-1)
-    flat_d = torch.where(active, density.reshape(-1), torch.zeros_like(density.reshape(-1)))
-    flat_c = color.reshape(-1, 3) * active[:, None].to(color.dtype)
-    sigma = torch.relu((flat_d[idx] * w).sum(-1))  # (B, S)
-    coeff = (flat_c[idx] * w[..., None]).sum(-2)  # (B, S, 3)
+    b, n = s.x.shape
+    rows = idx.reshape(b * n, 8)
+    # Dropped texels read zero: their corner weights are zeroed, which keeps
+    # every full-size array out of the step (the gathers touch only the
+    # samples' corners; their backward scatters into those rows only).
+    w = (w * bg.active.reshape(-1)[rows].view(b, n, 8)).to(density.dtype).reshape(b * n, 8)
+    sigma = torch.relu(_Gather.apply(density.reshape(-1, 1), rows, w)).view(b, n)
+    coeff = _Gather.apply(color.reshape(-1, 3), rows, w).view(b, n, 3)
     rgb_s = torch.clamp_min(C0 * coeff + 0.5, 0.0)
     a = sigma * s.dinv * BACKGROUND_DELTA
     excl = torch.cumsum(a, 1) - a
@@ -289,3 +350,35 @@ def background_tv(
         dx, dy, dz = data[nx] - v, data[ny] - v, data[nz] - v
         loss = loss + lam * torch.sqrt(dx * dx + dy * dy + dz * dz + 1e-9).sum() / len(idx)
     return loss
+
+
+def background_rmsprop_step(
+    bg: Background,
+    grad_color: torch.Tensor,
+    grad_density: torch.Tensor,
+    opt_color,
+    opt_density,
+    lr_color: float,
+    lr_density: float,
+    backend: str = "auto",
+) -> None:
+    """One RMSProp step of both background groups on the texels the step
+    touched (active, with a non-zero gradient), as svox2 updates. The fused
+    kernel scans the texels once on CPU; ``torch`` (or CUDA) builds the mask."""
+    from .backend import resolve_backend
+    from .kernel import load_kernel
+
+    if (
+        resolve_backend(backend, bg.density.device) == "kernel"
+        and bg.density.is_contiguous()
+        and bg.color.is_contiguous()
+    ):
+        load_kernel().background_rmsprop(
+            bg.density, grad_density.contiguous(), opt_density.avg_sq, bg.color, grad_color.contiguous(),
+            opt_color.avg_sq, bg.active.to(torch.uint8).contiguous(), lr_density, lr_color, opt_density.beta,
+            opt_density.eps, torch.get_num_threads(),
+        )  # fmt: skip
+        return
+    touched = bg.active.reshape(-1) & ((grad_color.reshape(-1, 3) != 0).any(1) | (grad_density.reshape(-1) != 0))
+    opt_density.step(bg.density.reshape(-1), grad_density.reshape(-1), lr_density, touched)
+    opt_color.step(bg.color.reshape(-1, 3), grad_color.reshape(-1, 3), lr_color, touched)

@@ -55,6 +55,9 @@ class FitConfig:
         holdout: ``"every:N"`` (every Nth frame), ``"evenly:N"`` (N evenly
             spaced frames) or ``"split"`` (the data set's own test split).
         max_frames: at most this many frames, evenly spaced.
+        object_frames: first drop the frames an object capture should not fit
+            with (image size over 10 % from the median, cameras over 5x the
+            median distance away, repeated poses; PeRFception's CO3D reading).
         checkpoint_every: steps between checkpoints (resume points).
         eval_every: steps between held-out PSNR reports on one view (0: never).
         seed: seeds ray sampling and TV voxel choice.
@@ -101,6 +104,7 @@ class FitConfig:
     max_image_side: int | None = None
     holdout: str = "every:10"
     max_frames: int = 1500
+    object_frames: bool = False
     checkpoint_every: int = 500
     eval_every: int = 0
     seed: int = 0
@@ -216,6 +220,7 @@ PRESETS = {
         eval_background="white",
         holdout="every:10",
         max_image_side=800,
+        object_frames=True,
         background_layers=16,
         background_resolution=512,
         foreground_delay_steps=1000,
@@ -237,6 +242,7 @@ PRESETS = {
         background="random",
         eval_background="white",
         max_image_side=480,
+        object_frames=True,
         holdout="every:10",
         lr_density=LRSchedule(30.0, 0.05, 3000 * 5, 300, 0.01),
         lr_sh=LRSchedule(1e-2, 5e-6, 3000 * 5, 0, 0.01),

@@ -120,16 +120,26 @@ def evaluate_views(
     backend: str = "auto",
     strips_dir: Path | None = None,
     lpips_fn=None,
+    masks: Sequence[np.ndarray] | None = None,
 ) -> dict:
     """Render each camera, compare with its target (H, W, 3) float in [0, 1].
 
     Returns ``psnr_mean``, ``ssim_mean``, ``lpips_mean`` (or None),
     ``per_view`` (name, psnr, ssim[, lpips]) and ``share_above_{15,20,25}_db``.
+    With foreground ``masks`` (H, W) bool also, per view and averaged, the
+    PSNR inside the mask (``psnr_fg``) and the IoU of the mask with the
+    rendered foreground (grid alpha above 0.1, ``mask_iou``).
     """
     per_view = []
-    for cam, gt, name in zip(cameras, targets, names):
+    for k, (cam, gt, name) in enumerate(zip(cameras, targets, names)):
         img = render_camera(grid, cam, background, backend)
         row = {"name": str(name), "psnr": psnr(img.rgb, gt), "ssim": ssim(img.rgb, gt)}
+        if masks is not None:
+            m = np.asarray(masks[k], bool)
+            row["psnr_fg"] = psnr(img.rgb[m], gt[m]) if m.any() else None
+            pred = img.alpha > 0.1
+            union = np.logical_or(pred, m).sum()
+            row["mask_iou"] = float(np.logical_and(pred, m).sum() / union) if union else None
         if lpips_fn is not None:
             row["lpips"] = float(lpips_fn(img.rgb, gt))
         per_view.append(row)
@@ -145,4 +155,8 @@ def evaluate_views(
     }
     for db in (15, 20, 25):
         out[f"share_above_{db}_db"] = float((p > db).mean()) if len(p) else None
+    if masks is not None:
+        for key in ("psnr_fg", "mask_iou"):
+            vals = [v[key] for v in per_view if v.get(key) is not None]
+            out[f"{key}_mean"] = float(np.mean(vals)) if vals else None
     return out

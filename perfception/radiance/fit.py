@@ -26,7 +26,7 @@ from ..geometry.depth_init.normalization import Normalization
 from ..io import atomic_path
 from ..progress import Progress
 from .backend import TrainStep, background_transmittance, resolve_backend, union_rows
-from .background import Background, add_background_tv_, grid_rays_to_unit, render_background
+from .background import Background, add_background_tv_, background_rmsprop_step, grid_rays_to_unit, render_background
 from .config import FitConfig, background_color
 from .grid import PlenoxelGrid
 from .losses import add_tv_grads_, sample_tv_rows, tv_norm
@@ -173,9 +173,10 @@ class Fitter:
                 bg, gc, gsig, c.lambda_tv_background_color, c.lambda_tv_background_density,
                 c.tv_background_fraction, self.generator,
             )  # fmt: skip
-        touched = bg.active.reshape(-1) & ((gc.reshape(-1, 3) != 0).any(1) | (gsig.reshape(-1) != 0))
-        self.opt_bg_density.step(bg.density.reshape(-1), gsig.reshape(-1), c.lr_background_density(self.step), touched)
-        self.opt_bg_color.step(bg.color.reshape(-1, 3), gc.reshape(-1, 3), c.lr_background_color(self.step), touched)
+        background_rmsprop_step(
+            bg, gc, gsig, self.opt_bg_color, self.opt_bg_density, c.lr_background_color(self.step),
+            c.lr_background_density(self.step), self.backend,
+        )  # fmt: skip
         clock.lap("background_optim")
         return step.foreground
 
@@ -214,8 +215,7 @@ class Fitter:
             "coords": g.coords.cpu(),
             "density": g.density.cpu(),
             "sh": g.sh.cpu(),
-            "center": np.asarray(g.normalization.center).tolist(),
-            "radius": g.normalization.radius,
+            "normalization": g.normalization.to_json(),
             "opt_density": {
                 k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_density.state_dict().items()
             },
@@ -254,7 +254,7 @@ class Fitter:
                 "was written with other fit options",
                 "resume with the same options, or delete the checkpoint to start over",
             )
-        norm = Normalization(np.asarray(state["center"]), float(state["radius"]))
+        norm = Normalization.from_json(state["normalization"])
         grid = PlenoxelGrid.from_coords(
             state["resolution"], state["coords"].numpy(), norm, dens=state["density"], sh=state["sh"]
         )
@@ -309,7 +309,8 @@ def composite_step(
     Without ``foreground`` the pixel is ``B`` alone (the start of a fit)."""
     color = background.color.detach().requires_grad_(True)
     density = background.density.detach().requires_grad_(True)
-    out = render_background(background, grid_rays_to_unit(rays.origins, grid.resolution), rays.dirs, color, density)
+    unit = grid_rays_to_unit(rays.origins, grid.resolution)
+    out = render_background(background, unit, rays.dirs, color, density, backend=train_step.backend)
     if not foreground:
         mse = torch.mean((out.rgb - target) ** 2)
         mse.backward()

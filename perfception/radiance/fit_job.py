@@ -21,6 +21,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..geometry.depth_init.occupancy import OccupancyGrid
+from ..geometry.poses import object_frames
 from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
 from .config import FitConfig, background_value
@@ -122,7 +123,10 @@ def _claim_output(out: Path, resume: bool) -> None:
 
 
 def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSet, ViewSet | None]:
-    """The training and held-out views (at most ``max_frames``, then the holdout rule)."""
+    """The training and held-out views (the object-capture filter when asked,
+    at most ``max_frames``, then the holdout rule)."""
+    if config.object_frames:
+        scene = object_frames(scene)
     frames = evenly_spaced(len(scene), config.max_frames)
     splits = scene.metadata.get("splits")
     train_pos, test_pos = split_indices(len(frames), config.holdout, [splits[i] for i in frames] if splits else None)
@@ -183,7 +187,7 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
         stored = quantized_grid(final, config.density_dtype)
         stored_bg = bg if model is None else quantized_background(model)
         metrics = evaluate_views(
-            stored, test.cameras, targets, test.names, stored_bg, config.backend, renders, lpips_fn
+            stored, test.cameras, targets, test.names, stored_bg, config.backend, renders, lpips_fn, test.masks
         )
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]

@@ -5,7 +5,16 @@
 * Dense, for inward-looking captures (objects): the cube is centred on the
   point nearest to every camera's optical axis, with the half-size the
   object can have and still fit in the narrowest view
-  (``median distance * tan(fov / 2)``), and every voxel starts at density 0.1.
+  (``median distance * tan(fov / 2)``), turned so that the cameras' mean up
+  is +z, and every voxel starts at density 0.1.
+
+  The reference (``similarity_from_cameras``) instead centres on the median
+  of the axis points nearest the world origin and scales the median camera
+  distance to 1, which puts the cameras inside the cube (hence its near
+  clip of 0.35) and spends voxels on the space around them; the look-at
+  point does not depend on where the capture's world origin happens to be,
+  and the view-sized cube keeps the cameras outside it, leaving what lies
+  beyond to the background model.
 """
 
 from __future__ import annotations
@@ -48,7 +57,20 @@ def object_normalization(cameras: Sequence[Camera], margin: float = 1.05) -> Nor
         )
     dist = np.median([np.linalg.norm(c.center - centre) for c in cameras])
     half_fov = min(min(math.atan(0.5 * c.width / c.fx), math.atan(0.5 * c.height / c.fy)) for c in cameras)
-    return Normalization(centre, float(dist * math.tan(half_fov) * margin))
+    return Normalization(centre, float(dist * math.tan(half_fov) * margin), up_rotation(cameras))
+
+
+def up_rotation(cameras: Sequence[Camera]) -> np.ndarray:
+    """The smallest rotation taking the cameras' mean up (minus the OpenCV
+    y axis) to +z, so the cube's z (and the background's latitude) is the
+    capture's up."""
+    from scipy.spatial.transform import Rotation
+
+    up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
+    if np.linalg.norm(up) < 1e-9:
+        return np.eye(3)
+    rot, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up / np.linalg.norm(up)])
+    return rot.as_matrix()
 
 
 def initial_grid(

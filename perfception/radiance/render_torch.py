@@ -45,7 +45,7 @@ class _Gather(torch.autograd.Function):
     def forward(ctx, data: torch.Tensor, rows: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(rows, weights)
         ctx.n = data.shape[0]
-        flat = data.index_select(0, rows.reshape(-1)).view(rows.shape[0], rows.shape[1], -1)
+        flat = data.index_select(0, rows.reshape(-1)).view(rows.shape[0], rows.shape[1], data.shape[1])
         return torch.einsum("sc,scd->sd", weights, flat)
 
     @staticmethod

@@ -30,12 +30,14 @@ class ViewSet:
         images: (F, H, W, 3) uint8 RGB.
         alpha: (F, H, W) uint8 coverage, or None (opaque images).
         names: the source frame names.
+        masks: (F, H, W) bool foreground masks (CO3D's), or None when no frame has one.
     """
 
     cameras: list
     images: torch.Tensor
     alpha: torch.Tensor | None
     names: list
+    masks: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -53,7 +55,7 @@ class ViewSet:
         desc: str = "views",
     ) -> ViewSet:
         """Read ``scene[i]`` for the indices, resized to ``image_size`` (W, H)."""
-        cams, imgs, alphas, names = [], [], [], []
+        cams, imgs, alphas, names, masks = [], [], [], [], []
         bar = Progress(len(indices), f"reading {desc}", enabled=show_progress)
         for _, frame in scene.iter_frames(indices):
             if isinstance(frame, Exception):
@@ -70,6 +72,7 @@ class ViewSet:
             imgs.append(frame.color)
             alphas.append(None if frame.alpha is None else np.round(frame.alpha * 255).astype(np.uint8))
             names.append(frame.name)
+            masks.append(frame.mask)
             bar.update()
         bar.close()
         alpha = None
@@ -77,7 +80,10 @@ class ViewSet:
             alpha = torch.from_numpy(
                 np.stack([a if a is not None else np.full(imgs[0].shape[:2], 255, np.uint8) for a in alphas])
             )
-        return ViewSet(cams, torch.from_numpy(np.stack(imgs)), alpha, names)
+        mask = None
+        if any(m is not None for m in masks):
+            mask = np.stack([m.astype(bool) if m is not None else np.ones(imgs[0].shape[:2], bool) for m in masks])
+        return ViewSet(cams, torch.from_numpy(np.stack(imgs)), alpha, names, mask)
 
     def target(self, i: int, background: np.ndarray) -> np.ndarray:
         """View i as float32 (H, W, 3) in [0, 1], composited over ``background`` (3,)."""

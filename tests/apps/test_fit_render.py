@@ -74,7 +74,17 @@ def test_render_takes_a_transforms_json(fitted, object_scene, tmp_path):
     cams = [c.scaled(40, 30) for c in cams]
     write_transforms(tmp_path / "cams.json", cams, ["./views/a", "views/b.jpg"])
     out = tmp_path / "out"
-    run_app("render.py", fitted / "scene.npz", "--out", out, "--cameras", tmp_path / "cams.json", "--depth", check=True)
+    run_app(
+        "render.py",
+        fitted / "scene.npz",
+        "--out",
+        out,
+        "--cameras",
+        tmp_path / "cams.json",
+        "--layers",
+        "rgb,depth",
+        check=True,
+    )
     for name in ("views/a.png", "views/b.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape == (30, 40, 3)

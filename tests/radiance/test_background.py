@@ -61,13 +61,22 @@ def test_rays_meet_the_shells_where_they_leave_them():
     torch.testing.assert_close(s.dinv.sum(1), 1 - 1 / torch.full((len(o),), float(radii[-1]), dtype=torch.float64))
 
 
+needs_kernel = pytest.mark.skipif(
+    __import__("perfception.radiance.kernel", fromlist=["load_kernel"]).load_kernel() is None,
+    reason="the fused C++ kernel could not be built here (no compiler)",
+)
+BACKENDS = ["torch", pytest.param("kernel", marks=needs_kernel)]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("scale", [0.0, 50.0, 400.0, 5000.0])
-def test_pytorch_background_matches_the_reference(scale):
+def test_both_background_renderers_match_the_reference(scale, backend):
     bg = random_background(density_scale=scale)
+    bg = bg.drop_below(float(bg.density.quantile(0.1)))  # a few dropped texels
     o, d = random_rays(30)
     # some rays start outside the unit sphere, some pointing away from it
     o[:10] *= 3.0
-    out = render_background(bg, o, d)
+    out = render_background(bg, o, d, backend=backend)
     rgb, log_t = render_background_reference(bg, o, d)
     torch.testing.assert_close(out.rgb, rgb, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(out.log_transmittance, log_t, rtol=1e-9, atol=1e-9)
@@ -75,12 +84,13 @@ def test_pytorch_background_matches_the_reference(scale):
         torch.testing.assert_close(out.rgb, torch.full_like(out.rgb, 0.5))
 
 
-def test_background_gradients_match_the_reference():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_background_gradients_match_the_reference(backend):
     bg = random_background(layers=2, height=3, density_scale=600.0)
     o, d = random_rays(12, seed=4)
     weights = torch.randn(12, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
     grads = []
-    for render in (render_background, render_background_reference):
+    for render in (lambda *a: render_background(*a, backend=backend), render_background_reference):
         c = bg.color.clone().requires_grad_(True)
         s = bg.density.clone().requires_grad_(True)
         out = render(bg, o, d, c, s)
@@ -92,13 +102,14 @@ def test_background_gradients_match_the_reference():
     assert grads[0][1].abs().sum() > 0 and grads[0][0].abs().sum() > 0
 
 
-def test_gradcheck_on_a_tiny_background():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradcheck_on_a_tiny_background(backend):
     bg = random_background(layers=2, height=2, density_scale=300.0)
     bg.density.abs_().add_(10.0)  # keep ReLU away from its kink
     o, d = random_rays(6, seed=7)
 
     def f(color, density):
-        out = render_background(bg, o, d, color, density)
+        out = render_background(bg, o, d, color, density, backend=backend)
         return out.rgb, out.log_transmittance
 
     assert torch.autograd.gradcheck(
@@ -123,13 +134,7 @@ def test_dropped_texels_read_zero_and_opaque_shells_hide_the_brightness():
     assert BACKGROUND_DELTA == pytest.approx(1 / 256)
 
 
-needs_kernel = pytest.mark.skipif(
-    __import__("perfception.radiance.kernel", fromlist=["load_kernel"]).load_kernel() is None,
-    reason="the fused C++ kernel could not be built here (no compiler)",
-)
-
-
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("sparsity,beta", [(0.0, 0.0), (1e-4, 1e-1)])
 def test_the_training_step_over_the_background_matches_the_reference(backend, sparsity, beta):
     """Both fast paths (foreground kernel or PyTorch, background PyTorch)
@@ -185,3 +190,26 @@ def test_background_tv_gradient_is_the_gradient_of_its_loss():
     last_col = torch.zeros_like(bg.density, dtype=torch.bool)
     last_col[..., -1] = True
     assert bool((gd[..., 0] != 0).any())
+
+
+@needs_kernel
+def test_the_fused_background_rmsprop_is_the_pytorch_one():
+    from perfception.radiance.background import background_rmsprop_step
+    from perfception.radiance.optim import RMSProp
+
+    results = []
+    for backend in ("torch", "kernel"):
+        bg = random_background(seed=12, layers=3, height=4, dtype=torch.float32).drop_below(50.0)
+        g = torch.Generator().manual_seed(13)
+        opt_c, opt_d = RMSProp(bg.color.reshape(-1, 3)), RMSProp(bg.density.reshape(-1))
+        for _ in range(3):
+            gc = torch.randn(bg.color.shape, generator=g) * (torch.rand(bg.density.shape, generator=g) < 0.5)[..., None]
+            gd = torch.randn(bg.density.shape, generator=g) * (torch.rand(bg.density.shape, generator=g) < 0.5)
+            background_rmsprop_step(bg, gc, gd, opt_c, opt_d, 0.1, 3.0, backend)
+        results.append((bg.color.clone(), bg.density.clone(), opt_c.avg_sq.clone(), opt_d.avg_sq.clone()))
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    untouched = (
+        results[0][1] == random_background(seed=12, layers=3, height=4, dtype=torch.float32).drop_below(50.0).density
+    )
+    assert bool(untouched.any()) and not bool(untouched.all())  # inactive texels stayed

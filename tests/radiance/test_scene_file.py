@@ -92,9 +92,47 @@ def test_wrong_version_and_bad_indices_are_refused(saved, tmp_path):
     _, _, path, _ = saved
     data = dict(np.load(path))
     for name, edit in (
-        ("v2.npz", {"format_version": np.array(2)}),
+        ("v3.npz", {"format_version": np.array(3)}),
         ("bad.npz", {"voxel_index": data["voxel_index"][::-1].copy()}),
     ):
         np.savez(tmp_path / name, **{**data, **edit})
         with pytest.raises(InputError, match=name):
             load_scene(tmp_path / name)
+
+
+def test_version_2_keeps_the_background_model_and_version_1_files_still_load(tmp_path, saved):
+    from scipy.spatial.transform import Rotation
+
+    from perfception.geometry.depth_init.normalization import Normalization
+    from perfception.radiance.background import Background
+
+    grid, cam, path, _ = saved
+    # version 1: the same file without a background model, as older perfception wrote it
+    data = dict(np.load(path))
+    np.savez(tmp_path / "v1.npz", **{**data, "format_version": np.array(1)})
+    old = load_scene(tmp_path / "v1.npz")
+    assert old.background_model is None and old.background["type"] == "constant"
+    assert torch.equal(old.grid.coords, grid.coords)
+
+    g = torch.Generator().manual_seed(2)
+    bg = Background.empty(3, 4, density=0.0)
+    bg.color.copy_(torch.randn(bg.color.shape, generator=g))
+    bg.density.copy_(torch.rand(bg.density.shape, generator=g) * 50)
+    bg = bg.drop_below(10.0)  # some texels dropped
+    assert 0 < int(bg.active.sum()) < bg.num_texels
+    rot = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_matrix()
+    import dataclasses
+
+    turned = dataclasses.replace(grid, normalization=Normalization(np.array([0.5, -1.0, 2.0]), 1.7, rot), _cache={})
+    save_scene(tmp_path / "v2.npz", SceneFile(turned, {"type": "msi"}, [cam], [cam], ["a"], ["b"], background_model=bg))
+    back = load_scene(tmp_path / "v2.npz")
+    assert int(np.load(tmp_path / "v2.npz")["format_version"]) == 2
+    m = back.background_model
+    assert m is not None and (m.nlayers, m.height, m.width) == (3, 4, 8) and m.brightness == 0.5
+    assert torch.equal(m.active, bg.active)
+    torch.testing.assert_close(m.density, bg.density, rtol=1e-3, atol=0)  # float16
+    step = (bg.color[bg.active].amax(0) - bg.color[bg.active].amin(0)) / 255
+    assert bool((((m.color - bg.color)[bg.active]).abs() <= step / 2 + 1e-6).all())
+    assert float(m.color[~bg.active].abs().max()) == 0
+    np.testing.assert_allclose(back.grid.normalization.rotation, rot, atol=1e-12)
+    np.testing.assert_allclose(back.grid.world_to_grid, turned.world_to_grid, atol=1e-12)

@@ -17,10 +17,14 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Normalization:
-    """``center`` (3,) world point mapped to 0; ``radius`` world distance mapped to 1."""
+    """``center`` (3,) world point mapped to 0; ``radius`` world distance
+    mapped to 1; ``rotation`` (3, 3), when given, turns the centred world
+    into the cube's axes (``unit = rotation @ (world - center) / radius``;
+    object scenes use it to put the cameras' mean up along +z)."""
 
     center: np.ndarray
     radius: float
+    rotation: np.ndarray | None = None
 
     @staticmethod
     def fit(points: np.ndarray, margin: float = 0.05) -> Normalization:
@@ -32,16 +36,20 @@ class Normalization:
         return Normalization(center, max(radius, 1e-6))
 
     @property
+    def _r(self) -> np.ndarray:
+        return np.eye(3) if self.rotation is None else np.asarray(self.rotation, np.float64)
+
+    @property
     def world_to_unit(self) -> np.ndarray:
         m = np.eye(4)
-        m[:3, :3] /= self.radius
-        m[:3, 3] = -np.asarray(self.center) / self.radius
+        m[:3, :3] = self._r / self.radius
+        m[:3, 3] = -(self._r @ np.asarray(self.center, np.float64)) / self.radius
         return m
 
     @property
     def unit_to_world(self) -> np.ndarray:
-        m = np.eye(4) * self.radius
-        m[3, 3] = 1.0
+        m = np.eye(4)
+        m[:3, :3] = self._r.T * self.radius
         m[:3, 3] = self.center
         return m
 
@@ -65,12 +73,30 @@ class Normalization:
         return 2.0 * self.radius / resolution
 
     def to_unit(self, points: np.ndarray) -> np.ndarray:
-        return (np.asarray(points) - self.center) / self.radius
+        return (np.asarray(points) - self.center) @ self._r.T / self.radius
 
     def to_world(self, unit: np.ndarray) -> np.ndarray:
-        return np.asarray(unit) * self.radius + self.center
+        return np.asarray(unit) * self.radius @ self._r + self.center
+
+    def to_json(self) -> dict:
+        d = {"center": np.asarray(self.center, np.float64).tolist(), "radius": float(self.radius)}
+        if self.rotation is not None:
+            d["rotation"] = np.asarray(self.rotation, np.float64).tolist()
+        return d
+
+    @staticmethod
+    def from_json(d: dict) -> Normalization:
+        rot = d.get("rotation")
+        return Normalization(
+            np.asarray(d["center"], np.float64), float(d["radius"]), None if rot is None else np.asarray(rot)
+        )
 
     @staticmethod
     def from_matrix(world_to_unit: np.ndarray) -> Normalization:
-        r = 1.0 / world_to_unit[0, 0]
-        return Normalization(-world_to_unit[:3, 3] * r, float(r))
+        m = np.asarray(world_to_unit, np.float64)
+        scale = float(np.linalg.norm(m[:3, 0]))
+        r = 1.0 / scale
+        rot = m[:3, :3] * r
+        center = -(rot.T @ m[:3, 3]) * r
+        is_identity = np.allclose(rot, np.eye(3), atol=1e-12)
+        return Normalization(center, float(r), None if is_identity else rot)

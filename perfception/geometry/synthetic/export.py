@@ -172,6 +172,8 @@ def generate_object(
     """An object-centric scene in the NeRF layout (cameras on a sphere)."""
     world = make_object_world(config)
     cams = sphere_cameras(views, width, height, upper_only=config.ground, seed=config.seed)
+    if config.environment:  # opaque images: every pixel shows a surface
+        return write_nerf_scene(out, world, cams, supersample=supersample)
     ground = [i for i, o in enumerate(world.objects) if o.name == "ground"]
     return write_nerf_scene(out, world, cams, supersample=supersample, exclude_from_alpha=tuple(ground))
 

@@ -26,12 +26,16 @@ class ObjectConfig:
     """Attributes:
     seed: everything random derives from it.
     ground: put a textured ground plane under the object.
+    environment: surround everything with a textured room-sized dome and a
+        few pillars (every ray hits something, so no constant background can
+        stand in for what is behind the object; images are opaque).
     parts: how many primitives make up the object.
     spacing: largest vertex spacing of the meshes.
     """
 
     seed: int = 0
     ground: bool = False
+    environment: bool = False
     parts: int = 4
     spacing: float = 0.03
 
@@ -57,7 +61,29 @@ def make_object_world(config: ObjectConfig = ObjectConfig()) -> World:
     if config.ground:
         ground_mat = Material((0.6, 0.6, 0.55), "checker", 0.4, (1.0, 0.0, 0.0), 0.3)
         objects.append(WorldObject("ground", nyu40_id("floor"), box([0, 0, -0.55], [6.0, 6.0, 0.1], 0.25), ground_mat))
+    if config.environment:
+        objects += _environment(rng)
     return World(objects, light=(2.0, -1.5, 3.0), ambient=0.5)
+
+
+def _environment(rng: np.random.Generator) -> list:
+    """A dome of radius 9 (waves of colour, about 1.5 m period) around the
+    origin and four pillars between it and the object, at random angles."""
+    dome_mat = Material(tuple(float(c) for c in rng.uniform(0.35, 0.8, 3)), "waves", 1.6, (0.6, 0.8, 0.0), 0.45)
+    parts = [WorldObject("dome", nyu40_id("wall"), sphere([0, 0, 0], 9.0, 0.6), dome_mat)]
+    for k in range(4):
+        a = rng.uniform(0, 2 * np.pi)
+        r = rng.uniform(5.5, 7.5)
+        mat = _material(rng)
+        parts.append(
+            WorldObject(
+                f"pillar{k}",
+                nyu40_id("otherstructure"),
+                cylinder([r * np.cos(a), r * np.sin(a), -0.6], rng.uniform(0.3, 0.6), 4.0, 0.3),
+                mat,
+            )
+        )
+    return parts
 
 
 def sphere_cameras(

@@ -4,9 +4,11 @@
 //   plenoxel/render.h  forward rendering
 //   plenoxel/train.h   the fused training step (forward + backward)
 //   plenoxel/optim.h   RMSProp on touched rows, sparse TV gradients
+//   plenoxel/background.h  the background model (multi-sphere image), forward and backward
 // Every entry point checks shapes, dtypes and index ranges and raises a
 // Python error (RuntimeError) instead of reading out of bounds.
 
+#include "plenoxel/background.h"
 #include "plenoxel/march.h"
 #include "plenoxel/optim.h"
 #include "plenoxel/render.h"
@@ -43,6 +45,16 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     py::enum_<Target>(m, "Target", "What forward_backward's target holds")
         .value("COLOR", Target::COLOR)
         .value("GRAD_COLOR", Target::GRAD_COLOR);
+    py::class_<BackgroundTensors>(m, "BackgroundTensors", "The background model: colour, density, active, brightness, delta")
+        .def(py::init<>())
+        .def_readwrite("color", &BackgroundTensors::color)
+        .def_readwrite("density", &BackgroundTensors::density)
+        .def_readwrite("active", &BackgroundTensors::active)
+        .def_readwrite("brightness", &BackgroundTensors::brightness)
+        .def_readwrite("delta", &BackgroundTensors::delta);
+    m.def("background_forward", &background_forward, "Background model rendering (CPU)");
+    m.def("background_backward", &background_backward, "Background model gradients (CPU)");
+    m.def("background_rmsprop", &background_rmsprop, "RMSProp on the touched texels of the background model (CPU)");
     m.def("render", &render, "Plenoxel forward rendering (CPU)");
     m.def("forward_backward", &forward_backward, "Plenoxel fused forward + backward (CPU)");
     m.def("rmsprop_rows", &rmsprop_rows, "RMSProp on given voxel rows (CPU)");

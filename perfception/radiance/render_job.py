@@ -1,0 +1,174 @@
+"""Rendering a scene file from any set of cameras into separable layers,
+and the background augmentation that recombines them.
+
+Layers per camera (``RenderConfig.layers``):
+
+* ``rgb``: the composite, PNG;
+* ``fg``: the foreground grid alone as RGBA PNG (colour un-premultiplied,
+  alpha = 1 - the grid's leftover transmittance);
+* ``bg``: the background alone (the background model, or the constant);
+* ``mask``: foreground alpha above 0.1 (the reference's T < 0.9), 0/255 PNG;
+* ``depth``: expected z-depth in millimetres, 16-bit PNG (0 where nothing).
+
+Every run also writes the cameras it rendered as ``transforms.json``
+(nerfstudio layout: OpenGL camera-to-world, corner-origin intrinsics), so a
+render set can be rendered again or fitted. Files land atomically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.camera import Camera
+from ..geometry.readers.nerf import write_transforms
+from ..io import atomic_path
+from ..options import ConfigError, check_fields
+from ..progress import Progress
+from .evaluate import render_camera
+from .scene_file import SceneFile
+
+LAYERS = ("rgb", "fg", "bg", "mask", "depth")
+#: foreground alpha above which a pixel belongs to the mask (T < 0.9)
+MASK_ALPHA = 0.1
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """How to render a scene file.
+
+    Attributes:
+        layers: images written per camera, any of rgb, fg, bg, mask, depth.
+        scale: every camera resized by this factor (intrinsics scaled with it).
+        background: constant background of a scene without a background model
+            (white, black or gray; none: the one the scene was fitted over).
+        backend: auto, kernel or torch.
+    """
+
+    layers: tuple[str, ...] = ("rgb",)
+    scale: float = 1.0
+    background: Literal["white", "black", "gray"] | None = None
+    backend: Literal["auto", "kernel", "torch"] = "auto"
+
+    def __post_init__(self):
+        check_fields(self, positive=("scale",))
+        unknown = [x for x in self.layers if x not in LAYERS]
+        if unknown or not self.layers:
+            raise ConfigError(
+                "layers", ",".join(self.layers), "unknown or no layers", f"choose from {', '.join(LAYERS)}"
+            )
+
+
+def scene_background(scene: SceneFile, override: str | None = None):
+    """What the scene renders over: its background model, or a named constant."""
+    if scene.background_model is not None:
+        return scene.background_model
+    if override is not None:
+        return override
+    v = float(scene.background.get("color", [0, 0, 0])[0])
+    return {1.0: "white", 0.0: "black", 0.5: "gray"}.get(v, "black")
+
+
+def _to8(x: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
+
+
+def _write(path: Path, image: np.ndarray) -> None:
+    """PNG (RGB, RGBA, grey or 16-bit) written to a temporary name, then renamed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR if image.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(".png", image)
+        if not ok:
+            raise OSError(f"could not encode {path}")
+        Path(tmp).write_bytes(buf.tobytes())
+
+
+def render_cameras(
+    scene: SceneFile,
+    cameras: Sequence[Camera],
+    names: Sequence[str],
+    out: Path,
+    config: RenderConfig = RenderConfig(),
+    show_progress: bool = True,
+) -> list[Path]:
+    """Render ``cameras`` (OpenCV camera-to-world, the scene's world frame)
+    into ``out``: ``<name>.png`` and ``<name>_<layer>.png`` per camera, and
+    ``transforms.json``. Returns the files written."""
+    if len(cameras) != len(names):
+        raise ValueError("one name per camera")
+    if len(set(names)) != len(names):
+        raise InputError(None, "two cameras would write the same file", "give the cameras distinct names")
+    out = Path(out)
+    background = scene_background(scene, config.background)
+    cams = [c if config.scale == 1.0 else c.scaled(max(1, round(c.width * config.scale)), max(1, round(c.height * config.scale))) for c in cameras]  # fmt: skip
+    written: list[Path] = []
+    bar = Progress(len(cams), "render", enabled=show_progress)
+    for cam, name in zip(cams, names):
+        img = render_camera(scene.grid, cam, background, config.backend)
+        base = out / name
+        for layer in config.layers:
+            path = base.with_name(base.name + ("" if layer == "rgb" else f"_{layer}") + ".png")
+            _write(path, _layer(img, layer, background))
+            written.append(path)
+        bar.update()
+    bar.close()
+    rgb_name = "rgb" if "rgb" in config.layers else config.layers[0]
+    files = [f"{n}.png" if rgb_name == "rgb" else f"{n}_{rgb_name}.png" for n in names]
+    write_transforms(out / "transforms.json", cams, files)
+    written.append(out / "transforms.json")
+    return written
+
+
+def _layer(img, layer: str, background) -> np.ndarray:
+    if layer == "rgb":
+        return _to8(img.rgb)
+    if layer == "mask":
+        return np.where(img.alpha > MASK_ALPHA, 255, 0).astype(np.uint8)
+    if layer == "depth":
+        return np.clip(np.round(img.depth * 1000), 0, 65535).astype(np.uint16)
+    if layer == "fg":
+        fg = img.foreground if img.foreground is not None else _foreground_over_constant(img, background)
+        a = img.alpha[..., None]
+        colour = np.where(a > 1e-6, fg / np.maximum(a, 1e-6), 0.0)
+        return np.concatenate([_to8(colour), _to8(img.alpha)[..., None]], axis=2)
+    if layer == "bg":
+        if img.background is not None:
+            return _to8(img.background)
+        from .config import background_value
+
+        return np.full(img.rgb.shape, _to8(np.array(background_value(background))), np.uint8)
+    raise ValueError(layer)
+
+
+def _foreground_over_constant(img, background) -> np.ndarray:
+    """The grid's premultiplied colour from a render over a constant: rgb - (1 - alpha) * bg."""
+    from .config import background_value
+
+    return np.clip(img.rgb - (1 - img.alpha[..., None]) * background_value(background), 0, None)
+
+
+def background_augment(
+    foreground: np.ndarray, alpha: np.ndarray, background: np.ndarray, rng: np.random.Generator, scale_range=(0.5, 1.5)
+) -> np.ndarray:
+    """PeRFception's background augmentation: a foreground render (H, W, 3,
+    colour in [0, 1], not premultiplied) with its alpha (H, W) pasted over
+    another scene's background render (resized to H x W), the foreground
+    scaled by ``U(*scale_range)`` about the image centre. Returns (H, W, 3)
+    float32 in [0, 1]; ``rng`` (numpy) makes it reproducible."""
+    h, w = alpha.shape
+    if foreground.shape[:2] != (h, w):
+        raise ValueError(f"foreground {foreground.shape[:2]} and alpha {alpha.shape} differ")
+    bg = cv2.resize(background.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) if background.shape[:2] != (h, w) else background.astype(np.float32)  # fmt: skip
+    s = float(rng.uniform(*scale_range))
+    m = np.array([[s, 0, (1 - s) * (w - 1) / 2], [0, s, (1 - s) * (h - 1) / 2]], dtype=np.float64)
+    fg = cv2.warpAffine(foreground.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
+    a = cv2.warpAffine(alpha.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)[..., None]
+    return np.clip(fg * a + bg * (1 - a), 0, 1).astype(np.float32)

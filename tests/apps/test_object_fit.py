@@ -1,0 +1,101 @@
+"""The object recipe end to end as a user runs it: a CO3D sequence (with
+masks) of an object inside an environment, fitted with the background
+model, rendered from random poses and an orbit into separable layers."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from perfception.geometry.readers import open_scene
+from perfception.geometry.readers.nerf import read_cameras
+from perfception.geometry.synthetic import ObjectConfig, make_object_world, sphere_cameras
+from perfception.geometry.synthetic.export import render_views, write_co3d_sequence
+from perfception.radiance.scene_file import load_scene
+from tests.conftest import run_app
+
+OBJECT_ARGS = [
+    "--preset", "object-quick", "--steps", "80", "--resolution", "16", "--upsample-steps", "40",
+    "--background-resolution", "8", "--batch-size", "1024", "--holdout", "every:6", "--max-image-side", "64",
+    "--checkpoint-every", "20", "--quiet",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def co3d_object(tmp_path_factory):
+    world = make_object_world(ObjectConfig(seed=2, ground=True, environment=True))
+    cams = sphere_cameras(18, 64, 48, upper_only=True, seed=2)
+    not_object = tuple(i for i, o in enumerate(world.objects) if o.name != "object")
+    views = render_views(world, cams, supersample=1, exclude_from_coverage=not_object)
+    return write_co3d_sequence(tmp_path_factory.mktemp("co3d"), "toy", "seq1", cams, views)
+
+
+@pytest.fixture(scope="module")
+def object_fit(co3d_object, tmp_path_factory):
+    out = tmp_path_factory.mktemp("object_fit") / "fit"
+    proc = run_app("fit.py", co3d_object, "--out", out, *OBJECT_ARGS, check=True)
+    assert "held-out PSNR" in proc.stdout
+    return out
+
+
+def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit):
+    m = json.loads((object_fit / "metrics.json").read_text())
+    assert m["test_views"] == 3 and m["psnr_mean"] > 10
+    assert m["psnr_fg_mean"] is not None and 0 < m["mask_iou_mean"] <= 1
+    assert all("psnr_fg" in v and "mask_iou" in v for v in m["per_view"])
+    scene = load_scene(object_fit / "scene.npz")
+    bg = scene.background_model
+    assert bg is not None and (bg.nlayers, bg.height, bg.width) == (16, 8, 16)
+    assert scene.background["type"] == "msi" and float(bg.density.abs().max()) > 0
+    assert scene.grid.normalization.rotation is not None  # turned so the cameras' up is +z
+    cfg = json.loads((object_fit / "config.json").read_text())
+    assert cfg["background_layers"] == 16 and cfg["object_frames"] is True
+
+
+def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):
+    out = tmp_path / "poses"
+    run_app(
+        "render.py", object_fit / "scene.npz", "--out", out, "--random-poses", "5", "--layers", "rgb,fg,bg,mask",
+        "--max-rotation-deg", "90", "--max-translation", "3", "--pose-longest-side", "40", "--quiet", check=True,
+    )  # fmt: skip
+    cams = read_cameras(out / "transforms.json")
+    assert len(cams) == 5 and all(max(c.width, c.height) == 40 for _, c in cams)
+    for fp, _ in cams:
+        stem = fp[: -len(".png")]
+        assert cv2.imread(str(out / fp)) is not None
+        fg = cv2.imread(str(out / f"{stem}_fg.png"), cv2.IMREAD_UNCHANGED)
+        assert fg.shape[2] == 4
+        assert (
+            cv2.imread(str(out / f"{stem}_bg.png")) is not None
+            and cv2.imread(str(out / f"{stem}_mask.png")) is not None
+        )
+    again = open_scene(out)  # a render set is a capture: it can be fitted or rendered again
+    assert len(again) == 5
+    orbit = tmp_path / "orbit"
+    run_app(
+        "render.py", object_fit / "scene.npz", "--out", orbit, "--orbit", "4", "--scale", "0.5", "--quiet", check=True
+    )
+    assert len(read_cameras(orbit / "transforms.json")) == 4
+
+
+def test_a_background_fit_resumes_exactly(co3d_object, tmp_path):
+    from perfception.radiance.config import preset
+    from perfception.radiance.fit_job import run_fit
+
+    cfg = preset(
+        "object-quick", steps=40, resolution=16, upsample_steps=(20,), background_resolution=8, batch_size=512,
+        holdout="every:6", max_image_side=48, checkpoint_every=10, foreground_delay_steps=5,
+    )  # fmt: skip
+    scene = open_scene(co3d_object)
+    full = run_fit(scene, tmp_path / "full", cfg, show_progress=False)
+    assert run_fit(scene, tmp_path / "split", cfg, show_progress=False, stop_after=15) is None  # past the delay
+    resumed = run_fit(scene, tmp_path / "split", cfg, resume=True, show_progress=False)
+    a, b = full.fitter, resumed.fitter
+    torch.testing.assert_close(a.grid.density, b.grid.density, rtol=0, atol=0)
+    torch.testing.assert_close(a.background.color, b.background.color, rtol=0, atol=0)
+    torch.testing.assert_close(a.background.density, b.background.density, rtol=0, atol=0)
+    assert torch.equal(a.background.active, b.background.active) and not bool(a.background.active.all())
+    assert resumed.metrics["psnr_mean"] == pytest.approx(full.metrics["psnr_mean"])
+    assert np.isfinite(full.metrics["psnr_mean"])
