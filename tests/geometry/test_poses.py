@@ -63,7 +63,7 @@ def test_orbit_circles_the_up_axis_at_the_cameras_distance_and_height():
     cams = ring(n=10, radius=4.0, height=1.0)
     orbit = orbit_cameras(cams, np.zeros(3), 8, longest_side=64)
     assert np.allclose(mean_up(cams), [0, 0, 1], atol=0.3)
-    for k, c in enumerate(orbit):
+    for c in orbit:
         assert np.hypot(*c.center[:2]) == pytest.approx(4.0) and c.center[2] == pytest.approx(1.0, abs=1e-6)
         assert float(c.forward @ (-c.center / np.linalg.norm(c.center))) == pytest.approx(1.0)
         assert max(c.width, c.height) == 64
