@@ -68,9 +68,10 @@ def _grid_tensors(mod, grid: PlenoxelGrid, density=None, sh=None):
     return t
 
 
-def _options(mod, grid: PlenoxelGrid, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0):
+def _options(mod, grid: PlenoxelGrid, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0, near_clip: float = 0.0):
     """The kernel's scalar ``Options`` for a call on ``grid``."""
     op = mod.Options()
+    op.near_clip = float(near_clip)
     op.delta, op.step, op.sigma_thresh, op.stop_thresh = STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH
     op.block, op.threads = BLOCK, torch.get_num_threads()
     op.lambda_sparsity, op.lambda_beta = float(lambda_sparsity), float(lambda_beta)
@@ -131,7 +132,9 @@ def render(
         return render_chunked(grid, rays, background, chunk)
     mod = load_kernel()
     rgb, log_t, depth, counts = mod.render(
-        *_ray_tensors(rays, background, grid.density.dtype), _grid_tensors(mod, grid), _options(mod, grid)
+        *_ray_tensors(rays, background, grid.density.dtype),
+        _grid_tensors(mod, grid),
+        _options(mod, grid, near_clip=rays.near_clip),
     )
     trans = torch.exp(log_t)
     return RenderOutput(rgb, trans, depth, log_t, int(counts[0]), int(counts[1]))
@@ -193,7 +196,7 @@ class TrainStep:
         if which == "torch":
             return _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta)
         mod = load_kernel()
-        op = _options(mod, grid, lambda_sparsity, lambda_beta)
+        op = _options(mod, grid, lambda_sparsity, lambda_beta, rays.near_clip)
         dtype = grid.density.dtype
         if self._buffers is None or not self._buffers.fits(grid.num_voxels, dtype, op.threads):
             self._buffers = StepBuffers.zeros(grid.num_voxels, dtype, op.threads)
@@ -244,7 +247,9 @@ class KernelRender(torch.autograd.Function):
     def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background):
         mod = load_kernel()
         rgb, _, _, _ = mod.render(
-            *_ray_tensors(rays, background, density.dtype), _grid_tensors(mod, grid, density, sh), _options(mod, grid)
+            *_ray_tensors(rays, background, density.dtype),
+            _grid_tensors(mod, grid, density, sh),
+            _options(mod, grid, near_clip=rays.near_clip),
         )
         ctx.save_for_backward(density, sh)
         ctx.grid, ctx.rays, ctx.background = grid, rays, background
@@ -254,7 +259,7 @@ class KernelRender(torch.autograd.Function):
     def backward(ctx, grad_rgb):
         density, sh = ctx.saved_tensors
         mod = load_kernel()
-        op = _options(mod, ctx.grid)
+        op = _options(mod, ctx.grid, near_clip=ctx.rays.near_clip)
         b = StepBuffers.zeros(len(density), density.dtype, op.threads)
         mod.forward_backward(
             *_ray_tensors(ctx.rays, ctx.background, density.dtype),

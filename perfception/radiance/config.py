@@ -1,9 +1,13 @@
-"""Fitting options and the presets (``scannet``, ``co3d``, ``quick``).
+"""Fitting options and the presets (``scannet``, ``co3d``, ``object-quick``, ``quick``).
 
 Values follow PeRFception's released configs on top of svox2's defaults
 (see ``../shared/reference/plenoxels-notes.md``). Where the paper and the
 code differ we take the code: ScanNet prunes at sigma < 5 (paper: 1.28),
-CO3D prunes at sigma < 20 when upsampling (paper: 1.28).
+CO3D prunes at sigma < 20 when upsampling (paper: 1.28). ``co3d`` and
+``object-quick`` fit object captures with the background model (16 shells;
+512 rows for co3d as the paper, 64 for object-quick, where at 2 CPU cores'
+step budget a finer background learns too slowly to pay: on the fox
+sample 64 rows gave 19.1 dB held-out against 18.4 dB for 128 at 3,000 steps).
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ class FitConfig:
             voxel of the cube around the cameras' target) or ``"auto"``
             (grid when one is given).
         init_density: starting density of the initial voxels (0.1).
+        object_margin: the dense object cube's half-size over the largest object
+            that fits the narrowest view (more takes in more of the surroundings).
         lr_density: the density's learning-rate schedule (RMSProp).
         lr_sh: the SH coefficients' learning-rate schedule (RMSProp).
         rms_beta: RMSProp decay.
@@ -50,6 +56,9 @@ class FitConfig:
             model it is only what transparent training images are composited over.
         eval_background: background for test renders and metrics.
         image_size: (width, height) frames are resized to, or None.
+        near_clip: rays start at this share of the camera's distance to the cube
+            centre (the reference's CO3D near clip of 0.35, whose unit is the median
+            camera distance); matters only for cameras inside the cube.
         max_image_side: without image_size: frames are resized (keeping the
             first frame's aspect) so their longest side is at most this (None: as they are).
         holdout: ``"every:N"`` (every Nth frame), ``"evenly:N"`` (N evenly
@@ -90,6 +99,7 @@ class FitConfig:
     prune_dilate: int = 2
     init: Literal["auto", "grid", "dense"] = "auto"
     init_density: float = 0.1
+    object_margin: float = 1.05
     lr_density: LRSchedule = field(default_factory=lambda: LRSchedule(30.0, 0.05, 250000, 15000, 0.01))
     lr_sh: LRSchedule = field(default_factory=lambda: LRSchedule(1e-2, 5e-6, 250000, 0, 0.01))
     rms_beta: float = 0.95
@@ -102,6 +112,7 @@ class FitConfig:
     eval_background: Background = "black"
     image_size: tuple[int, int] | None = None
     max_image_side: int | None = None
+    near_clip: float = 0.0
     holdout: str = "every:10"
     max_frames: int = 1500
     object_frames: bool = False
@@ -133,8 +144,8 @@ class FitConfig:
                 "background_brightness", "background_init_density", "background_threshold",
                 "lambda_tv_background_density", "lambda_tv_background_color", "foreground_delay_steps",
             ),
-            fraction=("rms_beta", "tv_fraction", "tv_background_fraction"),
-            at_least={"resolution": 2},
+            fraction=("rms_beta", "tv_fraction", "tv_background_fraction", "near_clip"),
+            at_least={"resolution": 2, "object_margin": 0.1},
         )  # fmt: skip
         if not _HOLDOUT.fullmatch(self.holdout):
             raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
@@ -220,6 +231,7 @@ PRESETS = {
         eval_background="white",
         holdout="every:10",
         max_image_side=800,
+        near_clip=0.35,
         object_frames=True,
         background_layers=16,
         background_resolution=512,
@@ -227,30 +239,37 @@ PRESETS = {
     ),
     # Object captures in minutes on 2 CPU cores (at most 10 at about 480 px):
     # the co3d recipe (background model, foreground delay, beta, coarse to
-    # fine) on 64^3 -> 128^3 with a compressed schedule and a 16-layer
-    # background of 64 rows.
+    # fine with co3d's upsample threshold of 20) on 64^3 -> 128^3 with a
+    # compressed schedule, a 16-layer background of 64 rows, and a cube 1.5x
+    # the object that fits the narrowest view, so the surroundings next to
+    # the object (a table, the wall behind it) are fitted by the grid, with
+    # parallax, rather than by the background shells. On the fox sample
+    # (50 photos, 1080x1920, every 10th held out) the larger cube gave 21.1 dB
+    # held-out against 19.5 dB at 1.05, in 6 minutes end to end.
     "object-quick": FitConfig(
         preset="object-quick",
         resolution=64,
-        steps=3000,
+        steps=5000,
         batch_size=4096,
-        upsample_steps=(1200,),
-        upsample_threshold=5.0,
+        upsample_steps=(2000,),
+        upsample_threshold=20.0,
         init="dense",
+        object_margin=1.5,
         lambda_beta=1e-5,
         lambda_sparsity=1e-10,
         background="random",
         eval_background="white",
         max_image_side=480,
+        near_clip=0.35,
         object_frames=True,
         holdout="every:10",
-        lr_density=LRSchedule(30.0, 0.05, 3000 * 5, 300, 0.01),
-        lr_sh=LRSchedule(1e-2, 5e-6, 3000 * 5, 0, 0.01),
-        lr_background_density=LRSchedule(3.0, 3e-3, 3000 * 5),
-        lr_background_color=LRSchedule(0.1, 5e-6, 3000 * 5),
+        lr_density=LRSchedule(30.0, 0.05, 25000, 500, 0.01),
+        lr_sh=LRSchedule(1e-2, 5e-6, 25000, 0, 0.01),
+        lr_background_density=LRSchedule(3.0, 3e-3, 25000),
+        lr_background_color=LRSchedule(0.1, 5e-6, 25000),
         background_layers=16,
         background_resolution=64,
-        foreground_delay_steps=100,
+        foreground_delay_steps=167,
         checkpoint_every=500,
     ),
     # Minutes on 2 CPU cores: a coarse grid and a compressed schedule.

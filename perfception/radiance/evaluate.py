@@ -53,13 +53,17 @@ def background_colors(bg: Background, rays, resolution: int, chunk: int = 16384)
 
 
 def render_camera(
-    grid: PlenoxelGrid, camera: Camera, background: str | Background = "black", backend: str = "auto"
+    grid: PlenoxelGrid,
+    camera: Camera,
+    background: str | Background = "black",
+    backend: str = "auto",
+    near_clip: float = 0.0,
 ) -> RenderedImage:
     """Render one camera (OpenCV camera-to-world, world frame of the data;
     distorted cameras render distorted) over a named constant background or
     a background model (then with its layers, see :class:`RenderedImage`)."""
     rays = camera_rays(camera, grid.device)
-    g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
+    g = to_grid_space(rays, grid.world_to_grid, grid.resolution, near_clip)
     h, w = camera.height, camera.width
     fg_img = bg_img = None
     if isinstance(background, Background):
@@ -121,6 +125,7 @@ def evaluate_views(
     strips_dir: Path | None = None,
     lpips_fn=None,
     masks: Sequence[np.ndarray] | None = None,
+    near_clip: float = 0.0,
 ) -> dict:
     """Render each camera, compare with its target (H, W, 3) float in [0, 1].
 
@@ -132,7 +137,7 @@ def evaluate_views(
     """
     per_view = []
     for k, (cam, gt, name) in enumerate(zip(cameras, targets, names)):
-        img = render_camera(grid, cam, background, backend)
+        img = render_camera(grid, cam, background, backend, near_clip)
         row = {"name": str(name), "psnr": psnr(img.rgb, gt), "ssim": ssim(img.rgb, gt)}
         if masks is not None:
             m = np.asarray(masks[k], bool)

@@ -115,7 +115,7 @@ class Fitter:
         bg = background_color(c.background, c.batch_size, self.generator, self.device)
         rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
         grid = self.grid
-        g = to_grid_space(rays, grid.world_to_grid, grid.resolution)
+        g = to_grid_space(rays, grid.world_to_grid, grid.resolution, c.near_clip)
         clock.lap("rays")
         if self.background is not None:
             res = self._background_step(g, target, clock)

@@ -153,7 +153,9 @@ def _longest_side(scene: Scene, max_side: int | None) -> tuple[int, int] | None:
 def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None, checkpoint: Path | None) -> Fitter:
     """The optimiser on its initial grid, continued from ``checkpoint`` when one exists."""
     occupancy = OccupancyGrid.load(init_grid) if init_grid is not None else None
-    grid = initial_grid(train.cameras, config.resolution, config.init, occupancy, config.init_density)
+    grid = initial_grid(
+        train.cameras, config.resolution, config.init, occupancy, config.init_density, config.object_margin
+    )
     fitter = Fitter(config, train, grid)
     if checkpoint is not None and checkpoint.exists():
         fitter.load_checkpoint(checkpoint)
@@ -183,12 +185,15 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
         renders.mkdir(exist_ok=True)
         model = fitter.background
         bg = config.eval_background if model is None else model
-        float_metrics = evaluate_views(final, test.cameras, targets, test.names, bg, config.backend)
+        float_metrics = evaluate_views(
+            final, test.cameras, targets, test.names, bg, config.backend, near_clip=config.near_clip
+        )
         stored = quantized_grid(final, config.density_dtype)
         stored_bg = bg if model is None else quantized_background(model)
         metrics = evaluate_views(
-            stored, test.cameras, targets, test.names, stored_bg, config.backend, renders, lpips_fn, test.masks
-        )
+            stored, test.cameras, targets, test.names, stored_bg, config.backend, renders, lpips_fn, test.masks,
+            config.near_clip,
+        )  # fmt: skip
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
     else:

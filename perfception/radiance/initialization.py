@@ -74,7 +74,12 @@ def up_rotation(cameras: Sequence[Camera]) -> np.ndarray:
 
 
 def initial_grid(
-    cameras: Sequence[Camera], resolution: int, init: str, occupancy: OccupancyGrid | None, density: float = 0.1
+    cameras: Sequence[Camera],
+    resolution: int,
+    init: str,
+    occupancy: OccupancyGrid | None,
+    density: float = 0.1,
+    margin: float = 1.05,
 ) -> PlenoxelGrid:
     """The starting grid for ``init`` = ``grid`` / ``dense`` / ``auto``."""
     mode = init
@@ -87,5 +92,5 @@ def initial_grid(
             )
         return PlenoxelGrid.from_occupancy(occupancy, density, resolution)
     if mode == "dense":
-        return PlenoxelGrid.dense(resolution, object_normalization(cameras), density)
+        return PlenoxelGrid.dense(resolution, object_normalization(cameras, margin), density)
     raise InputError(None, f"unknown init {init!r}", "use grid, dense or auto")

@@ -43,21 +43,27 @@ class RayBatch:
 class GridRays:
     """Rays in grid coordinates: ``origins`` (B, 3) in voxels, unit ``dirs``
     (B, 3), and the clipped parameter range ``tmin``/``tmax`` (B,) in voxels
-    (``tmin > tmax`` for a ray that misses the grid)."""
+    (``tmin > tmax`` for a ray that misses the grid); ``near_clip``: samples
+    start no nearer than this share of the origin's distance to the grid's
+    centre (the fused kernel recomputes the range from it)."""
 
     origins: torch.Tensor
     dirs: torch.Tensor
     tmin: torch.Tensor
     tmax: torch.Tensor
+    near_clip: float = 0.0
 
 
-def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int) -> GridRays:
+def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int, near_clip: float = 0.0) -> GridRays:
     """World rays -> grid coordinates, clipped to the box of an R^3 grid.
 
     Args:
         rays: (B, 3) world origins and (B, 3) directions (any length).
         world_to_grid: 4x4 similarity (``PlenoxelGrid.world_to_grid``).
         resolution: R.
+        near_clip: samples start at ``near_clip`` x the origin's distance to the
+            grid's centre (0: at the camera; CO3D's reference uses 0.35 of
+            the median camera distance).
 
     >>> import torch
     >>> m = np.diag([4.0, 4.0, 4.0, 1.0]); m[:3, 3] = 3.5  # [-1, 1]^3 -> an 8^3 grid
@@ -72,7 +78,9 @@ def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int) ->
     o = rays.origins @ m[:3, :3].T + m[:3, 3]
     d = rays.dirs / rays.dirs.norm(dim=1, keepdim=True)
     tmin, tmax = box_bounds(o, d, resolution)
-    return GridRays(o.contiguous(), d.contiguous(), tmin, tmax)
+    if near_clip > 0:
+        tmin = torch.maximum(tmin, near_clip * (o - 0.5 * (resolution - 1)).norm(dim=1))
+    return GridRays(o.contiguous(), d.contiguous(), tmin, tmax, float(near_clip))
 
 
 def box_bounds(o: torch.Tensor, d: torch.Tensor, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:

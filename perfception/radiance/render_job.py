@@ -112,7 +112,7 @@ def render_cameras(
     written: list[Path] = []
     bar = Progress(len(cams), "render", enabled=show_progress)
     for cam, name in zip(cams, names):
-        img = render_camera(scene.grid, cam, background, config.backend)
+        img = render_camera(scene.grid, cam, background, config.backend, float(scene.config.get("near_clip", 0.0)))
         base = out / name
         for layer in config.layers:
             path = base.with_name(base.name + ("" if layer == "rgb" else f"_{layer}") + ".png")

@@ -198,6 +198,7 @@ def render_chunked(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor,
                 rays.dirs[s : s + chunk],
                 rays.tmin[s : s + chunk],
                 rays.tmax[s : s + chunk],
+                rays.near_clip,
             )
             outs.append(render_rays(grid, sub, background[s : s + chunk]))
     return RenderOutput(

@@ -226,3 +226,29 @@ def _set(t, **fields):
     for k, v in fields.items():
         setattr(t, k, v)
     return t
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+def test_the_near_clip_is_the_same_in_every_renderer(backend):
+    """Rays from inside the grid: with a near clip the samples start at that
+    share of the origin's distance to the centre, in both fast paths as in
+    the reference (values and gradients), and the result differs without it."""
+    grid = random_grid(r=8, fill=0.5, seed=41, density_range=(-5.0, 30.0))
+    g = torch.Generator().manual_seed(42)
+    o = (torch.rand(24, 3, generator=g, dtype=torch.float64) - 0.5) * 1.2  # inside [-1, 1]^3
+    d = torch.randn(24, 3, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=1, keepdim=True)
+    rays = to_grid_space(RayBatch(o, d), grid.world_to_grid, 8, near_clip=0.5)
+    assert rays.near_clip == 0.5 and bool((rays.tmin > 0).all())
+    bg = torch.rand(24, 3, generator=g, dtype=torch.float64)
+    target = torch.rand(24, 3, generator=g, dtype=torch.float64)
+    dd = grid.density.double().requires_grad_(True)
+    ref = render_rays_reference(grid, rays, bg, dd, grid.sh.double())
+    reference_loss(ref, target).backward()
+    res = TrainStep(backend)(as_double(grid), rays, target, bg)
+    torch.testing.assert_close(res.rgb, ref.rgb.detach(), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(res.grad_density, dd.grad, rtol=1e-6, atol=1e-9 * float(dd.grad.abs().max()))
+    out = render(as_double(grid), rays, bg, backend)
+    torch.testing.assert_close(out.rgb, ref.rgb.detach(), rtol=1e-9, atol=1e-9)
+    unclipped = render(as_double(grid), to_grid_space(RayBatch(o, d), grid.world_to_grid, 8), bg, backend)
+    assert float((unclipped.rgb - out.rgb).abs().max()) > 0.05

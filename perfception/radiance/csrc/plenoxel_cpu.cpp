@@ -27,7 +27,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         .def_readwrite("block", &Options::block)
         .def_readwrite("threads", &Options::threads)
         .def_readwrite("lambda_sparsity", &Options::lambda_sparsity)
-        .def_readwrite("lambda_beta", &Options::lambda_beta);
+        .def_readwrite("lambda_beta", &Options::lambda_beta)
+        .def_readwrite("near_clip", &Options::near_clip);
     py::class_<GridTensors>(m, "GridTensors", "A grid's tensors: links, density, sh, cells, blocks")
         .def(py::init<>())
         .def_readwrite("links", &GridTensors::links)

@@ -78,13 +78,20 @@ struct Options {
     double delta = 0, step = 0.5, sigma_thresh = 1e-10, stop_thresh = 1e-7;
     int64_t block = 8, threads = 1;
     double lambda_sparsity = 0, lambda_beta = 0;
+    double near_clip = 0;  // samples start at near_clip x the ray origin's distance to the grid centre
 };
 
 // svox2's bounds: the slab test against [-0.5, R-0.5], clipped to t >= 0.
 template <typename T>
-inline bool ray_bounds(const T* o, const T* d, int R, T& tmin, T& tmax) {
+inline bool ray_bounds(const T* o, const T* d, int R, T& tmin, T& tmax, double near_clip = 0) {
     const T lo = T(-0.5), hi = T(R) - T(0.5);
+    // The near clip: t >= near_clip x the origin's distance to the grid's centre.
     tmin = T(0);
+    if (near_clip > 0) {
+        const T c = T(0.5) * T(R - 1);
+        const T dx = o[0] - c, dy = o[1] - c, dz = o[2] - c;
+        tmin = T(near_clip) * std::sqrt(dx * dx + dy * dy + dz * dz);
+    }
     tmax = std::numeric_limits<T>::max();
     for (int i = 0; i < 3; ++i) {
         if (std::abs(d[i]) <= T(1e-12)) {

@@ -22,7 +22,7 @@ void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const 
     for (int64_t ii = 0; ii < B; ++ii) {
         const int64_t i = order[ii];
         T tmin, tmax;
-        if (!ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax)) {
+        if (!ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax, op.near_clip)) {
             for (int c = 0; c < 3; ++c) out[3 * i + c] = bg[3 * i + c];
             lt[i] = 0;
             dp[i] = 0;

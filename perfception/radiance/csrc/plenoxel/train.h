@@ -127,7 +127,7 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
         for (int64_t ii = 0; ii < B; ++ii) {
             const int64_t i = order[ii];
             T tmin, tmax;
-            const bool hit = ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax);
+            const bool hit = ray_bounds(o + 3 * i, d + 3 * i, g.R, tmin, tmax, op.near_clip);
             RayResult<T> r{{bg[3 * i], bg[3 * i + 1], bg[3 * i + 2]}, 0, 0, false, 0};
             cache.clear();
             if (hit) {
