@@ -137,3 +137,11 @@ def test_the_perfception_command_dispatches_to_each_program():
     assert proc.returncode == 0 and "--batch-size" in proc.stdout
     proc = subprocess.run([sys.executable, "-m", "perfception", "nope"], capture_output=True, text=True)
     assert proc.returncode == 2 and "unknown program" in proc.stderr
+
+
+def test_the_demo_finds_its_bundled_samples():
+    import importlib
+
+    demo = importlib.import_module("perfception.apps.demo")
+
+    assert (demo.LABELFUSION / "SOURCE.md").is_file() or any(demo.LABELFUSION.iterdir())

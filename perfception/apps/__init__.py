@@ -56,15 +56,16 @@ def _entry(name: str):
         sys.argv[0] = f"perfception-{name}"
         run_program(name)
 
-    run.__name__ = name.replace("-", "_")
+    run.__name__ = name.replace("-", "_") + "_main"
     run.__doc__ = f"The ``perfception-{name}`` console script."
     return run
 
 
-demo = _entry("demo")
-fit = _entry("fit")
-init_from_depth = _entry("init-from-depth")
-make_synthetic = _entry("make-synthetic")
-render = _entry("render")
-scene_info = _entry("scene-info")
-segment = _entry("segment")
+# Named *_main so they never shadow the program modules of the same name.
+demo_main = _entry("demo")
+fit_main = _entry("fit")
+init_from_depth_main = _entry("init-from-depth")
+make_synthetic_main = _entry("make-synthetic")
+render_main = _entry("render")
+scene_info_main = _entry("scene-info")
+segment_main = _entry("segment")

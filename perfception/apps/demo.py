@@ -34,7 +34,9 @@ from perfception.learn.segmentation.train import TrainConfig, evaluate, predict,
 from perfception.radiance.config import preset
 from perfception.radiance.fit_job import run_fit
 
-REPO = Path(__file__).resolve().parents[1]
+#: the repository (this file is perfception/apps/demo.py in it)
+REPO = Path(__file__).resolve().parents[2]
+#: the bundled label-fusion frames (MIT), beside the package in the repository
 LABELFUSION = REPO / "samples" / "labelfusion"
 
 

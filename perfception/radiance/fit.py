@@ -212,7 +212,8 @@ class Fitter:
             "step": self.step,
             "config": self.config.to_json(),
             "resolution": g.resolution,
-            "coords": g.coords.cpu(),
+            # voxels as int32 linear indices (4 bytes a voxel, not 24)
+            "voxel_index": _linear_index(g.coords.cpu(), g.resolution),
             "density": g.density.cpu(),
             "sh": g.sh.cpu(),
             "normalization": g.normalization.to_json(),
@@ -256,7 +257,11 @@ class Fitter:
             )
         norm = Normalization.from_json(state["normalization"])
         grid = PlenoxelGrid.from_coords(
-            state["resolution"], state["coords"].numpy(), norm, dens=state["density"], sh=state["sh"]
+            state["resolution"],
+            _coords(state["voxel_index"], state["resolution"]),
+            norm,
+            dens=state["density"],
+            sh=state["sh"],
         )
         self.grid = grid.to(self.device)
         if "background" in state:
@@ -320,6 +325,16 @@ def composite_step(
     n = len(target)
     out.rgb.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
     return CompositeStep(res, res.mse, color.grad, density.grad)
+
+
+def _linear_index(coords: torch.Tensor, r: int) -> torch.Tensor:
+    c = coords.to(torch.int64)
+    return ((c[:, 0] * r + c[:, 1]) * r + c[:, 2]).to(torch.int32)
+
+
+def _coords(index: torch.Tensor, r: int) -> np.ndarray:
+    i = index.to(torch.int64).numpy()
+    return np.stack([i // (r * r), (i // r) % r, i % r], 1)
 
 
 class _PhaseClock:

@@ -1,8 +1,9 @@
 """Rays in world and grid space, and the sample lattice along them.
 
 A ray enters the renderer as a world-space origin and unit direction. In
-grid space (``g = world_to_grid @ x``, a uniform scale and a shift, so
-directions keep their unit length's direction) the ray is clipped to the box
+grid space (``g = world_to_grid @ x``, a similarity: a uniform scale, a
+rotation for object cubes turned to the cameras' up, and a shift; directions
+are turned with it and renormalised) the ray is clipped to the box
 ``[-0.5, R - 0.5]^3`` (svox2's bounds) and to ``t >= 0``, and sampled at
 ``t_k = t_min + k * step`` with ``step`` in voxels (0.5). Every renderer
 (reference, PyTorch, fused kernel) uses exactly this lattice.
@@ -76,7 +77,8 @@ def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int, ne
     check_shape("to_grid_space", "world_to_grid", np.asarray(world_to_grid), (4, 4))
     m = torch.as_tensor(world_to_grid, dtype=rays.origins.dtype, device=rays.origins.device)
     o = rays.origins @ m[:3, :3].T + m[:3, 3]
-    d = rays.dirs / rays.dirs.norm(dim=1, keepdim=True)
+    d = rays.dirs @ m[:3, :3].T  # a similarity: turns (object cubes) and scales the directions
+    d = d / d.norm(dim=1, keepdim=True)
     tmin, tmax = box_bounds(o, d, resolution)
     if near_clip > 0:
         tmin = torch.maximum(tmin, near_clip * (o - 0.5 * (resolution - 1)).norm(dim=1))

@@ -252,3 +252,33 @@ def test_the_near_clip_is_the_same_in_every_renderer(backend):
     torch.testing.assert_close(out.rgb, ref.rgb.detach(), rtol=1e-9, atol=1e-9)
     unclipped = render(as_double(grid), to_grid_space(RayBatch(o, d), grid.world_to_grid, 8), bg, backend)
     assert float((unclipped.rgb - out.rgb).abs().max()) > 0.05
+
+
+@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
+def test_a_turned_cube_renders_the_same_world(backend):
+    """The same voxels stored in a cube turned 90 degrees about z (object
+    cubes are turned to the cameras' up) render the same image: rays are
+    turned into the cube's frame with their origins."""
+    import dataclasses
+
+    from perfception.radiance.evaluate import render_camera
+
+    r = 8
+    a = random_grid(r=r, fill=0.4, seed=51, density_range=(-5.0, 40.0))
+    sh = torch.zeros_like(a.sh)
+    sh[:, 0::9] = torch.randn(a.num_voxels, 3, generator=torch.Generator().manual_seed(52))  # view-independent colour
+    a = a.with_data(a.density, sh)
+    i, j, k = a.coords.unbind(1)
+    turned_coords = torch.stack([r - 1 - j, i, k], 1)  # unit' = Rz(90) unit
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    b = PlenoxelGrid.from_coords(
+        r, turned_coords.numpy(), Normalization(np.zeros(3), 1.0, rot), dens=a.density, sh=a.sh
+    )
+    from perfception.geometry.camera import Camera
+    from perfception.geometry.conventions import look_at
+
+    cam = Camera(40, 30, 35.0, 35.0, 19.5, 14.5, look_at(np.array([2.2, -1.4, 1.1]), np.zeros(3)))
+    img_a = render_camera(a, cam, "white", backend).rgb
+    img_b = render_camera(dataclasses.replace(b, _cache={}), cam, "white", backend).rgb
+    assert img_a.std() > 0.05
+    np.testing.assert_allclose(img_b, img_a, atol=2e-5)
