@@ -109,6 +109,17 @@ def mean_up(cameras: Sequence[Camera]) -> np.ndarray:
     return up / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
 
 
+def up_rotation(cameras: Sequence[Camera]) -> np.ndarray:
+    """The smallest rotation taking the cameras' mean up to +z (object cubes
+    are turned with it, so the cube's z and the background's latitude are
+    the capture's up)."""
+    up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
+    if np.linalg.norm(up) < 1e-9:
+        return np.eye(3)
+    rot, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up / np.linalg.norm(up)])
+    return rot.as_matrix()
+
+
 def orbit_cameras(cameras: Sequence[Camera], center, count: int, longest_side: int | None = None) -> list:
     """``count`` cameras on a circle around the axis through ``center`` along
     the cameras' mean up: at their median distance from that axis and median

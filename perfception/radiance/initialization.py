@@ -28,6 +28,7 @@ from ..errors import InputError
 from ..geometry.camera import Camera
 from ..geometry.depth_init.normalization import Normalization
 from ..geometry.depth_init.occupancy import OccupancyGrid
+from ..geometry.poses import up_rotation
 from .grid import PlenoxelGrid
 
 
@@ -58,19 +59,6 @@ def object_normalization(cameras: Sequence[Camera], margin: float = 1.05) -> Nor
     dist = np.median([np.linalg.norm(c.center - centre) for c in cameras])
     half_fov = min(min(math.atan(0.5 * c.width / c.fx), math.atan(0.5 * c.height / c.fy)) for c in cameras)
     return Normalization(centre, float(dist * math.tan(half_fov) * margin), up_rotation(cameras))
-
-
-def up_rotation(cameras: Sequence[Camera]) -> np.ndarray:
-    """The smallest rotation taking the cameras' mean up (minus the OpenCV
-    y axis) to +z, so the cube's z (and the background's latitude) is the
-    capture's up."""
-    from scipy.spatial.transform import Rotation
-
-    up = -np.mean([c.c2w[:3, 1] for c in cameras], axis=0)
-    if np.linalg.norm(up) < 1e-9:
-        return np.eye(3)
-    rot, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up / np.linalg.norm(up)])
-    return rot.as_matrix()
 
 
 def initial_grid(
