@@ -17,7 +17,7 @@ test: lint
 	$(PY) -m pytest tests
 
 bench: setup
-	PERFCEPTION_EXTRAS=test,bench scripts/setup.sh
+	PERFCEPTION_EXTRAS=test,ray,bench scripts/setup.sh
 	for b in bench/*.py; do $(PY) $$b || exit 1; done
 
 clean:

@@ -150,6 +150,8 @@ class ConfigOptions:
     ``tuple[int, int]`` -> ``WxH``, other tuples -> comma lists, ``| None``
     -> ``none``). Only options the user gives override the base config (a
     preset), so defaults live in one place: the dataclass or the preset.
+    A ``prefix`` (``"fit."``) puts every flag under it (``--fit.steps``), for
+    a program that passes a stage's options on.
 
     >>> from perfception.geometry.depth_init.tsdf import TsdfConfig
     >>> parser = argparse.ArgumentParser(prog="demo")
@@ -167,19 +169,19 @@ class ConfigOptions:
         flags: dict[str, str] | None = None,
         positional: tuple[str, ...] = (),
         title: str | None = None,
-        _prefix: str = "",
+        prefix: str = "",
     ):
         self.cls, self.exclude, self.positional = cls, set(exclude), positional
         self.flags = dict(flags or {})
         self.title = title
-        self.prefix = _prefix
+        self.prefix = prefix
         self._dests: dict[str, str] = {}  # argparse dest -> dotted field
         self._flag_of: dict[str, str] = {}  # dotted field -> flag
 
     def _flag(self, dotted: str) -> str:
         if dotted in self.flags:
             return self.flags[dotted]
-        return "--" + ".".join(p.replace("_", "-") for p in dotted.split("."))
+        return "--" + self.prefix + ".".join(p.replace("_", "-") for p in dotted.split("."))
 
     def add_to(self, parser: argparse.ArgumentParser, base) -> None:
         """Add one option per field to ``parser``; ``base`` supplies the
@@ -199,7 +201,7 @@ class ConfigOptions:
             if dataclasses.is_dataclass(tp):
                 self._add_fields(group, tp, current, dotted + ".")
                 continue
-            dest = f"cfg:{self.cls.__name__}:{dotted}"
+            dest = f"cfg:{self.prefix}{self.cls.__name__}:{dotted}"
             self._dests[dest] = dotted
             help_text = docs.get(f.name, "").replace("``", "").replace("%", "%%")
             if dotted in self.positional:

@@ -9,12 +9,13 @@
 #   PYTHON                  the interpreter that creates it (default python3)
 #   PERFCEPTION_TORCH_INDEX a pip index for torch, e.g. https://download.pytorch.org/whl/cpu
 #                           on machines where PyPI's torch==2.13.0 would be a CUDA build
-#   PERFCEPTION_EXTRAS      extras to install (default "test"; "test,bench" adds spconv)
+#   PERFCEPTION_EXTRAS      extras to install (default "test,ray": the tests and the dataset
+#                           builder's Ray engine; "test,ray,bench" adds spconv for the benchmarks)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
-EXTRAS=${PERFCEPTION_EXTRAS:-test}
+EXTRAS=${PERFCEPTION_EXTRAS:-test,ray}
 
 say() { echo "[setup] $*" >&2; }
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "perfception"
-SUBPACKAGES = ("geometry", "radiance", "learn", "apps")
+SUBPACKAGES = ("geometry", "radiance", "learn", "dataset", "apps")
 
 
 def allowed_imports(design: Path) -> list:
@@ -58,7 +58,8 @@ def test_imports_follow_the_design_note(sub):
     bad = []
     for name, where in imports_of(sub).items():
         top = name.split(".")[0]
-        if top in sys.stdlib_module_names or name == own or name.startswith(own + "."):
+        # the package root holds only its version
+        if top in sys.stdlib_module_names or name in (own, "perfception") or name.startswith(own + "."):
             continue
         if not any(name == a or name.startswith(a + ".") for a in allowed):
             bad.append(f"{name} (in {where})")

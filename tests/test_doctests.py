@@ -13,6 +13,7 @@ MODULES = [
     "perfception.radiance.rays",
     "perfception.radiance.render_torch",
     "perfception.learn.sparse.conv",
+    "perfception.dataset.manifest",
 ]
 
 

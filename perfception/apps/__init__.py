@@ -15,6 +15,7 @@ import sys
 
 #: subcommand -> module of this package
 PROGRAMS = {
+    "build-dataset": "build_dataset",
     "demo": "demo",
     "fit": "fit",
     "init-from-depth": "init_from_depth",
@@ -62,6 +63,7 @@ def _entry(name: str):
 
 
 # Named *_main so they never shadow the program modules of the same name.
+build_dataset_main = _entry("build-dataset")
 demo_main = _entry("demo")
 fit_main = _entry("fit")
 init_from_depth_main = _entry("init-from-depth")

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from perfception.cli import ConfigOptions
 from perfception.errors import InputError
-from perfception.geometry.poses import RandomPoseConfig, orbit_cameras, random_poses
+from perfception.geometry.poses import RandomPoseConfig, orbit_cameras, pose_unit, random_poses
 from perfception.geometry.readers.nerf import read_cameras
 from perfception.radiance.render_job import RenderConfig, render_cameras
 from perfception.radiance.scene_file import load_scene
@@ -61,7 +61,6 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     config = RENDER.build(args, RenderConfig())
     scene = load_scene(args.scene_file)
-    unit = float(scene.grid.normalization.radius)
     if args.cameras:
         pairs = read_cameras(Path(args.cameras))
         names, cams = [output_name(fp) for fp, _ in pairs], [c for _, c in pairs]
@@ -70,6 +69,7 @@ def main(argv=None) -> int:
             raise InputError(args.scene_file, "holds no training cameras to draw poses from", "pass --cameras")
         poses = POSES.build(args, RandomPoseConfig())
         if args.random_poses:
+            unit = pose_unit(scene.train_cameras, scene.grid.normalization.center)
             cams = random_poses(
                 scene.train_cameras, RandomPoseConfig(**{**vars(poses), "count": args.random_poses}), unit
             )

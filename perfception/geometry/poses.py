@@ -40,7 +40,9 @@ class RandomPoseConfig:
     """Attributes:
     count: poses per scene.
     max_rotation_deg: largest relative rotation of the two cameras drawn (degrees).
-    max_translation: largest distance of their centres, in unit-cube units of the scene.
+    max_translation: largest distance of their centres, in units of the median
+        camera distance from the scene centre (the reference normalises that
+        distance to 1; see :func:`pose_unit`).
     longest_side: image size of the new cameras (longest side, pixels; aspect kept).
     seed: seeds every draw.
     """
@@ -83,7 +85,7 @@ def random_poses(cameras: Sequence[Camera], config: RandomPoseConfig = RandomPos
         raise InputError(
             None,
             f"no two training cameras are within {config.max_rotation_deg:g} degrees and "
-            f"{config.max_translation:g} unit-cube units of each other",
+            f"{config.max_translation:g} x the camera distance of each other",
             "raise --max-rotation-deg or --max-translation",
         )
     rng = np.random.default_rng(config.seed)
@@ -100,6 +102,13 @@ def random_poses(cameras: Sequence[Camera], config: RandomPoseConfig = RandomPos
         cam = Camera(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, c2w, intr.distortion)
         out.append(scaled_camera(cam, longest_side=config.longest_side))
     return out
+
+
+def pose_unit(cameras: Sequence[Camera], center) -> float:
+    """The length ``max_translation`` is measured in: the median distance of
+    the cameras from the scene centre (world units)."""
+    d = [float(np.linalg.norm(c.center - np.asarray(center, dtype=np.float64))) for c in cameras]
+    return float(np.median(d)) if d else 1.0
 
 
 def mean_up(cameras: Sequence[Camera]) -> np.ndarray:

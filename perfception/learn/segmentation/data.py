@@ -195,10 +195,20 @@ def read_voxel_labels(path: Path, n: int) -> np.ndarray:
 
 
 def discover(dataset: Path) -> list:
-    """The scene entries of a dataset folder: ('fit', folder) or ('cloud', file)."""
+    """The scene entries of a dataset folder: ('fit', folder) or ('cloud', file).
+    A builder's dataset (``dataset.json``) is read through
+    :func:`perfception.dataset.index.open_dataset`: its done scenes with
+    voxel labels (all of them when none has labels, so that a missing
+    label is reported by name)."""
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise InputError(dataset, "the dataset folder is missing", "pass a folder of fitted scenes or labelled clouds")
+    if (dataset / "dataset.json").is_file():
+        from ...dataset.index import open_dataset
+
+        scenes = open_dataset(dataset).scenes
+        labelled = [s for s in scenes if s.labels_file is not None]
+        return [("fit", s.folder) for s in (labelled or scenes)]
     entries = []
     for p in sorted(dataset.iterdir()):
         if p.name.startswith("."):

@@ -1,0 +1,211 @@
+"""The dataset index (``dataset.json``) and the one loader every app reads a
+dataset through: :func:`open_dataset`.
+
+A dataset is either a builder's folder (``dataset.json``, scenes under
+``scenes/<id>/``) or a plain folder of fitted scenes: sub-folders holding a
+``scene.npz`` (or loose ``*.npz`` scene files), with the classes, where
+there are any, in a ``labels.csv`` of ``scene,label`` rows.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import InputError
+from ..io import write_json_atomic
+from .layout import DatasetLayout
+from .manifest import SceneEntry
+from .status import StatusLog
+
+INDEX_VERSION = 1
+
+
+@dataclass(frozen=True)
+class DatasetScene:
+    """One fitted scene of a dataset.
+
+    Attributes:
+        id: its name.
+        scene_file: the ``scene.npz``.
+        label: its class, or None.
+        split: train, val or test, or None.
+        kind: scannet, rgbd, co3d, nerf (builder datasets), or None.
+        metrics: the build's figures (PSNR, SSIM, frames, ...).
+    """
+
+    id: str
+    scene_file: Path
+    label: str | None = None
+    split: str | None = None
+    kind: str | None = None
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def folder(self) -> Path:
+        return self.scene_file.parent
+
+    @property
+    def labels_file(self) -> Path | None:
+        """The voxel labels (``labels.npz`` beside the scene file), if any."""
+        p = self.folder / "labels.npz"
+        return p if p.is_file() and self.scene_file.name == "scene.npz" else None
+
+    @property
+    def poses_folder(self) -> Path | None:
+        """The random-pose renders (object scenes of a builder dataset), if any."""
+        p = self.folder / "poses"
+        return p if p.is_dir() else None
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """The scenes of a dataset folder and their classes."""
+
+    root: Path
+    scenes: tuple[DatasetScene, ...]
+    class_names: tuple[str, ...] = ()
+    info: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def split(self, name: str) -> list[DatasetScene]:
+        return [s for s in self.scenes if s.split == name]
+
+    def label_index(self, scene: DatasetScene) -> int:
+        """The class number of a scene (its place in :attr:`class_names`)."""
+        if scene.label is None:
+            raise InputError(scene.scene_file, "the scene has no label", "give it one in the manifest or labels.csv")
+        return self.class_names.index(scene.label)
+
+
+def open_dataset(path, labels_csv=None) -> Dataset:
+    """The :class:`Dataset` in ``path`` (see the module docstring);
+    ``labels_csv`` names the ``scene,label`` file of a plain folder when it
+    is not ``labels.csv`` inside it."""
+    root = Path(path)
+    if not root.is_dir():
+        raise InputError(root, "the dataset folder does not exist", "pass a folder built by apps/build_dataset.py")
+    layout = DatasetLayout(root)
+    if layout.index.is_file():
+        return _builder_dataset(layout)
+    return _plain_dataset(root, Path(labels_csv) if labels_csv else root / "labels.csv")
+
+
+def _builder_dataset(layout: DatasetLayout) -> Dataset:
+    try:
+        info = json.loads(layout.index.read_text())
+        rows = info["scenes"]
+    except (OSError, json.JSONDecodeError, KeyError) as e:
+        raise InputError(
+            layout.index, f"the dataset index cannot be read ({type(e).__name__})", "re-run the builder to rewrite it"
+        ) from None
+    scenes = []
+    for r in rows:
+        f = layout.root / r["path"] / "scene.npz"
+        if not f.is_file():
+            raise InputError(f, "a scene of the index is missing", "re-run the builder on this dataset folder")
+        scenes.append(DatasetScene(r["id"], f, r.get("label"), r.get("split"), r.get("kind"), r.get("metrics", {})))
+    return Dataset(layout.root, tuple(scenes), tuple(info.get("class_names", ())), info)
+
+
+def _plain_dataset(root: Path, labels_csv: Path) -> Dataset:
+    found = []
+    for p in sorted(root.iterdir()):
+        if p.name.startswith("."):
+            continue
+        if p.is_dir() and (p / "scene.npz").is_file():
+            found.append((p.name, p / "scene.npz"))
+        elif p.is_file() and p.suffix == ".npz" and "label" not in p.name and "prediction" not in p.name:
+            found.append((p.stem, p))
+    if not found:
+        raise InputError(
+            root,
+            "holds no fitted scene (no dataset.json, no */scene.npz, no *.npz)",
+            "build one with apps/build_dataset.py, or put scene folders there",
+        )
+    labels = _read_labels_csv(labels_csv, {n for n, _ in found}) if labels_csv.is_file() else {}
+    scenes = tuple(DatasetScene(n, f, labels.get(n)) for n, f in found)
+    names = tuple(sorted({s.label for s in scenes if s.label is not None}))
+    return Dataset(root, scenes, names, {"source": "folder"})
+
+
+def _read_labels_csv(path: Path, names: set) -> dict:
+    out = {}
+    with open(path, newline="") as f:
+        for n, row in enumerate(csv.DictReader(f), start=2):
+            if "scene" not in row or "label" not in row:
+                raise InputError(path, "needs a header row scene,label", "write scene,label then one row per scene")
+            if row["scene"] not in names:
+                raise InputError(path, f"line {n}: no scene {row['scene']!r} in the folder", "fix the name or the row")
+            out[row["scene"]] = row["label"].strip()
+    return out
+
+
+def write_index(layout: DatasetLayout, entries: Sequence[SceneEntry], build_config: dict) -> dict:
+    """``dataset.json`` from the manifest and the status file: the done
+    scenes (with their figures), class names, splits, and what is excluded
+    (rejected, defective, failed) or still to do."""
+    records = StatusLog(layout.status).read()
+    latest = {r.id: r for r in records}
+    seconds: dict = {}
+    for r in records:  # a resumed scene's time is the sum of its attempts
+        seconds[r.id] = seconds.get(r.id, 0.0) + r.seconds
+    scenes, excluded, pending = [], {}, []
+    for e in entries:
+        rec = latest.get(e.id)
+        if rec is None:
+            pending.append(e.id)
+        elif rec.state == "done" and (layout.scene(e.id) / "scene.npz").is_file():
+            scenes.append(
+                {
+                    "id": e.id,
+                    "path": f"scenes/{e.id}",
+                    "kind": e.kind,
+                    "label": e.label,
+                    "split": e.split,
+                    "labels": (layout.scene(e.id) / "labels.npz").is_file(),
+                    "random_poses": (layout.scene(e.id) / "poses").is_dir(),
+                    "metrics": {**rec.metrics, "seconds": seconds[e.id]},
+                }
+            )
+        else:
+            excluded[e.id] = {"state": rec.state, "reason": rec.reason}
+    splits: dict = {}
+    for s in scenes:
+        if s["split"]:
+            splits.setdefault(s["split"], []).append(s["id"])
+    index = {
+        "version": INDEX_VERSION,
+        "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "scenes": scenes,
+        "class_names": sorted({s["label"] for s in scenes if s["label"] is not None}),
+        "splits": splits,
+        "excluded": excluded,
+        "pending": pending,
+        "build": build_config,
+        "versions": versions(),
+    }
+    write_json_atomic(layout.index, index)
+    return index
+
+
+def versions() -> dict:
+    """The versions that built a dataset."""
+    import numpy
+
+    from .. import __version__
+
+    out = {"perfception": __version__, "python": platform.python_version(), "numpy": numpy.__version__}
+    for name in ("torch", "open3d"):
+        try:
+            out[name] = __import__(name).__version__
+        except ImportError:
+            out[name] = None
+    return out
