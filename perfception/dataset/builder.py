@@ -112,6 +112,9 @@ def build_dataset(
 
     try:
         run_jobs(todo, layout.root, config, engine, on_result)
+    except KeyboardInterrupt:
+        echo(f"stopped after {len(summary.ran)} scene(s); the same command continues the build (killed fits resume from their checkpoints)")  # fmt: skip
+        raise
     finally:
         bar.close()
         index = _write_index(layout, config)

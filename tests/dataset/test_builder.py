@@ -182,6 +182,26 @@ def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_t
     assert sorted(p.name for p in (out / "scenes").iterdir()) == ["room", "toy"]  # no half-built folder
 
 
+def test_ctrl_c_stops_the_builder_and_its_workers(small_object, tmp_path):
+    import fcntl
+
+    m = tmp_path / "m.csv"
+    m.write_text(f"id,path,kind\ntoy,{small_object},nerf\n")
+    out = tmp_path / "ds"
+    cmd = [sys.executable, str(REPO / "apps" / "build_dataset.py"), "--manifest", str(m), "--out", str(out),
+           *tiny_flags(), "--fit.steps", "100000", "--fit.checkpoint-every", "50"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    deadline = time.monotonic() + 240
+    while not (out / "work" / "toy" / "fit" / "checkpoint.pt").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "the same command continues the build" in err
+    with open(out / "work" / "toy" / ".lock") as f:  # the worker is gone: its lock is free
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    assert _records(out) == [] and json.loads((out / "dataset.json").read_text())["pending"] == ["toy"]
+
+
 def test_the_app_names_a_bad_manifest_row_and_exits_2(tmp_path):
     m = tmp_path / "m.csv"
     m.write_text("id,path,kind\ns1,nowhere,scannet\n")
