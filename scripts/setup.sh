@@ -35,6 +35,28 @@ if ! have_libusb; then
     have_libusb || { say "error: libusb-1.0-0 is still missing after apt-get"; exit 1; }
 fi
 
+# Optional system packages, for inspection (apps/export.py): Mesa's software Vulkan driver
+# lets Open3D's offscreen renderer draw without a GPU or display, and headless Chromium checks
+# the HTML report in the tests. Without them the exports still work (views fall back to
+# ray casting, the browser test is skipped with its reason); so a failure here only warns.
+have_lib() { local libs; libs=$(ldconfig -p 2>/dev/null) || true; [[ $libs == *"$1"* ]]; }
+optional=()
+have_lib libvulkan.so.1 || optional+=(libvulkan1)
+[ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] || [ -e /usr/share/vulkan/icd.d/lvp_icd.aarch64.json ] || optional+=(mesa-vulkan-drivers)
+command -v chromium-headless-shell >/dev/null || command -v chromium >/dev/null || optional+=(chromium-headless-shell)
+if [ ${#optional[@]} -gt 0 ] && [ "${PERFCEPTION_NO_SYSTEM_PACKAGES:-0}" != 1 ]; then
+    SUDO=""
+    [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null && SUDO=sudo
+    if command -v apt-get >/dev/null && { [ "$(id -u)" -eq 0 ] || [ -n "$SUDO" ]; }; then
+        say "installing ${optional[*]} (headless rendering and the report's browser test) with apt-get"
+        DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${optional[@]}" >/dev/null 2>&1 \
+            || { $SUDO apt-get update -q >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${optional[@]}" >/dev/null 2>&1; } \
+            || say "warning: could not install ${optional[*]}; views will be ray cast and the browser test skipped"
+    else
+        say "note: ${optional[*]} not installed (no apt-get or no root): views will be ray cast and the browser test skipped"
+    fi
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
     say "creating the virtual environment $VENV"
     "$PYTHON" -m venv "$VENV"

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "perfception"
-SUBPACKAGES = ("geometry", "radiance", "learn", "dataset", "apps")
+SUBPACKAGES = ("geometry", "radiance", "learn", "dataset", "export", "apps")
 
 
 def allowed_imports(design: Path) -> list:

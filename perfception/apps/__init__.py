@@ -16,7 +16,9 @@ import sys
 #: subcommand -> module of this package
 PROGRAMS = {
     "build-dataset": "build_dataset",
+    "classify": "classify",
     "demo": "demo",
+    "export": "export",
     "fit": "fit",
     "init-from-depth": "init_from_depth",
     "make-synthetic": "make_synthetic",
@@ -64,7 +66,9 @@ def _entry(name: str):
 
 # Named *_main so they never shadow the program modules of the same name.
 build_dataset_main = _entry("build-dataset")
+classify_main = _entry("classify")
 demo_main = _entry("demo")
+export_main = _entry("export")
 fit_main = _entry("fit")
 init_from_depth_main = _entry("init-from-depth")
 make_synthetic_main = _entry("make-synthetic")

@@ -37,6 +37,7 @@ class DatasetScene:
         split: train, val or test, or None.
         kind: scannet, rgbd, co3d, nerf (builder datasets), or None.
         metrics: the build's figures (PSNR, SSIM, frames, ...).
+        source: the capture it was fitted from (builder datasets), or None.
     """
 
     id: str
@@ -45,6 +46,7 @@ class DatasetScene:
     split: str | None = None
     kind: str | None = None
     metrics: dict = field(default_factory=dict)
+    source: Path | None = None
 
     @property
     def folder(self) -> Path:
@@ -111,7 +113,10 @@ def _builder_dataset(layout: DatasetLayout) -> Dataset:
         f = layout.root / r["path"] / "scene.npz"
         if not f.is_file():
             raise InputError(f, "a scene of the index is missing", "re-run the builder on this dataset folder")
-        scenes.append(DatasetScene(r["id"], f, r.get("label"), r.get("split"), r.get("kind"), r.get("metrics", {})))
+        src = Path(r["source"]) if r.get("source") else None
+        scenes.append(
+            DatasetScene(r["id"], f, r.get("label"), r.get("split"), r.get("kind"), r.get("metrics", {}), src)
+        )
     return Dataset(layout.root, tuple(scenes), tuple(info.get("class_names", ())), info)
 
 
@@ -170,6 +175,7 @@ def write_index(layout: DatasetLayout, entries: Sequence[SceneEntry], build_conf
                     "kind": e.kind,
                     "label": e.label,
                     "split": e.split,
+                    "source": str(e.path),
                     "labels": (layout.scene(e.id) / "labels.npz").is_file(),
                     "random_poses": (layout.scene(e.id) / "poses").is_dir(),
                     "metrics": {**rec.metrics, "seconds": seconds[e.id]},

@@ -2,7 +2,7 @@
 object-centric scenes in the NeRF layout, rendered exactly by ray casting."""
 
 from .export import generate_object, generate_room, render_views, write_nerf_scene, write_scannet_export
-from .objects import ObjectConfig, make_object_world, sphere_cameras
+from .objects import FAMILIES, ObjectConfig, make_object_world, sphere_cameras
 from .raycast import Raycaster, View
 from .room import RoomConfig, make_room, room_trajectory
 from .world import Material, World, WorldObject
@@ -13,6 +13,7 @@ __all__ = [
     "render_views",
     "write_nerf_scene",
     "write_scannet_export",
+    "FAMILIES",
     "ObjectConfig",
     "make_object_world",
     "sphere_cameras",

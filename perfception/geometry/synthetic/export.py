@@ -168,10 +168,12 @@ def generate_object(
     width: int = 100,
     height: int = 100,
     supersample: int = 2,
+    distance: float = 4.0,
 ) -> Path:
-    """An object-centric scene in the NeRF layout (cameras on a sphere)."""
+    """An object-centric scene in the NeRF layout (cameras on a sphere of
+    radius ``distance`` around the object)."""
     world = make_object_world(config)
-    cams = sphere_cameras(views, width, height, upper_only=config.ground, seed=config.seed)
+    cams = sphere_cameras(views, width, height, radius=distance, upper_only=config.ground, seed=config.seed)
     if config.environment:  # opaque images: every pixel shows a surface
         return write_nerf_scene(out, world, cams, supersample=supersample)
     ground = [i for i, o in enumerate(world.objects) if o.name == "ground"]

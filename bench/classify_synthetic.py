@@ -1,0 +1,134 @@
+#!/usr/bin/env python3
+"""The paper's classification claims on a generated object dataset with a
+background bias built in.
+
+    python bench/classify_synthetic.py [--json] [--keep DIR] [--per-class N]
+
+Five classes (the shape families table, snowman, tower, mug, lamp of
+``perfception.geometry.synthetic``), each object inside one of five textured
+environments (a dome with pillars). Training split: each class in "its" environment
+80 % of the time (else another); test split: every scene in an environment
+other than its class's, so a classifier that learned the background fails.
+Each scene: 40 views at 64x64, fitted with the object recipe (object-quick,
+the background model, 400 steps, 32^3 -> 64^3) by the dataset builder on 2
+workers, then 20 random-pose renders (fg/bg/mask layers) at 64 px.
+
+Then, in one run: 3D classification (ResNet14 on the voxels, every 2nd
+coordinate) with features ``none`` and ``SH+D``; 2D classification
+(resnet18 at 64x64) on the renders with background augmentation p = 0,
+0.5 and 1, tested on the held-out scenes' renders (and, for each p, on
+their original photos). Chance is 1/5. JSON keys: ``chance``, ``seconds``,
+``seconds_parts``, ``3d.none.acc1`` ... ``2d.p1.acc1``, ``2d.pP.photos.acc1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import REPO, emit
+
+from perfception.geometry.synthetic import ObjectConfig, generate_object
+
+CLASSES = ("table", "snowman", "tower", "mug", "lamp")
+BUILD = [
+    "--workers", "2", "--quiet", "--min-psnr", "10", "--min-frames", "8",
+    "--nerf-preset", "object-quick", "--fit.steps", "400", "--fit.resolution", "32", "--fit.upsample-steps", "200",
+    "--fit.image-size", "native", "--fit.holdout", "every:8", "--fit.checkpoint-every", "200",
+    "--random-poses", "20", "--poses.longest-side", "64", "--poses.max-translation", "1",
+]  # fmt: skip
+
+
+def make_dataset(root: Path, per_class: int, seed: int = 0) -> Path:
+    """Captures and a manifest whose splits carry the background bias."""
+    rng = np.random.default_rng(seed)
+    n_env = len(CLASSES)
+    n_test = max(1, per_class * 3 // 10)
+    n_val = 1
+    rows = ["id,path,kind,label,split"]
+    k = 0
+    for c, name in enumerate(CLASSES):
+        for i in range(per_class):
+            split = "test" if i < n_test else "val" if i < n_test + n_val else "train"
+            if split == "test":
+                env = int((c + 1 + rng.integers(0, n_env - 1)) % n_env)  # never the class's own
+            else:
+                env = c if rng.uniform() < 0.8 else int((c + 1 + rng.integers(0, n_env - 1)) % n_env)
+            sid = f"{name}{i:02d}_env{env}"
+            cfg = ObjectConfig(seed=1000 + k, family=name, environment=True, environment_seed=env)
+            generate_object(root / sid, cfg, views=40, width=64, height=64, distance=2.6)
+            rows.append(f"{sid},{sid},nerf,{name},{split}")
+            k += 1
+    (root / "manifest.csv").write_text("\n".join(rows) + "\n")
+    return root / "manifest.csv"
+
+
+def app(*args) -> float:
+    t = time.perf_counter()
+    subprocess.run([sys.executable, *map(str, args)], check=True, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    return time.perf_counter() - t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", default=None, help="keep the captures, dataset and runs in this folder")
+    ap.add_argument("--per-class", type=int, default=10, help="scenes per class (default 10: 6 train, 1 val, 3 test)")
+    ap.add_argument("--iterations-3d", type=int, default=300)
+    ap.add_argument("--iterations-2d", type=int, default=300)
+    args = ap.parse_args()
+    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="perfception_classify_"))
+    start = time.perf_counter()
+    parts: dict = {}
+    t = time.perf_counter()
+    manifest = make_dataset(root / "captures", args.per_class)
+    parts["generate"] = time.perf_counter() - t
+    ds = root / "dataset"
+    parts["build"] = app(REPO / "apps" / "build_dataset.py", "--manifest", manifest, "--out", ds, *BUILD)
+    index = json.loads((ds / "dataset.json").read_text())
+    result: dict = {"chance": 1 / len(CLASSES), "scenes": len(index["scenes"]), "excluded": index["excluded"]}
+    stats = json.loads((ds / "stats.json").read_text())["all"]
+    result["psnr_mean"] = stats["psnr_mean"]
+    classify = REPO / "apps" / "classify.py"
+    for feats in ("none", "SH+D"):
+        run = root / f"run3d_{feats}"
+        shutil.rmtree(run, ignore_errors=True)
+        parts[f"3d.{feats}"] = app(classify, "train", ds, "--out", run, "--task", "3d", "--features", feats, "--stride", "2", "--iterations", args.iterations_3d, "--batch-size", "8", "--quiet")  # fmt: skip
+        m = json.loads((run / "metrics.json").read_text())
+        result[f"3d.{feats}.acc1"], result[f"3d.{feats}.acc5"] = m["acc1"], m["acc5"]
+    for p in ("0", "0.5", "1"):
+        run = root / f"run2d_p{p}"
+        shutil.rmtree(run, ignore_errors=True)
+        parts[f"2d.p{p}"] = app(classify, "train", ds, "--out", run, "--task", "2d", "--bg-aug", p, "--iterations", args.iterations_2d, "--batch-size", "32", "--lr", "0.05", "--quiet")  # fmt: skip
+        m = json.loads((run / "metrics.json").read_text())
+        result[f"2d.p{p}.acc1"], result[f"2d.p{p}.acc5"] = m["acc1"], m["acc5"]
+        t = time.perf_counter()
+        app(classify, "eval", run, ds, "--on", "photos", "--quiet")
+        parts[f"2d.p{p}"] += time.perf_counter() - t
+        result[f"2d.p{p}.photos.acc1"] = json.loads((run / "metrics_test_photos.json").read_text())["acc1"]
+    result["seconds"] = time.perf_counter() - start
+    result["seconds_parts"] = parts
+    lines = [
+        f"{result['scenes']} scenes of {len(CLASSES)} classes (chance {result['chance'] * 100:.0f} %), held-out PSNR {result['psnr_mean']:.2f} dB; built in {parts['build']:.0f} s",
+        f"3D Acc@1/Acc@5: none {result['3d.none.acc1'] * 100:.1f} / {result['3d.none.acc5'] * 100:.1f} %, SH+D {result['3d.SH+D.acc1'] * 100:.1f} / {result['3d.SH+D.acc5'] * 100:.1f} %",
+        "2D Acc@1 on the shuffled test renders (photos): "
+        + ", ".join(
+            f"p={p} {result[f'2d.p{p}.acc1'] * 100:.1f} % ({result[f'2d.p{p}.photos.acc1'] * 100:.1f} %)"
+            for p in ("0", "0.5", "1")
+        ),
+        f"total {result['seconds']:.0f} s: " + ", ".join(f"{k} {v:.0f} s" for k, v in parts.items()),
+    ]
+    emit(result, args.json, lines)
+    if not args.keep:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

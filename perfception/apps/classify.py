@@ -1,0 +1,176 @@
+"""Classify fitted object scenes: 3D on their voxels, 2D on their renders (with background augmentation).
+
+    python apps/classify.py train DATASET --out RUN [--task 3d|2d] [--model M] [--features none|D|SH|SH+D]
+                                  [--bg-aug P] [--iterations N] [--train-on renders|photos] [--resume]
+    python apps/classify.py eval RUN DATASET [--split test] [--on renders|photos] [--out metrics.json]
+    python apps/classify.py predict RUN INPUT --out predictions.json
+
+DATASET is a folder built by apps/build_dataset.py (the scenes' labels and
+random-pose renders), or a folder of scene folders with a labels.csv of
+scene,label rows. The splits (80/10/10 per class, or the manifest's) are
+written once to DATASET/splits.json and shared by every run. train ends by
+evaluating the test split: RUN/metrics.json (acc1, acc5, per-class
+accuracy, confusion matrix) and RUN/confusion.png. predict takes a scene
+file or folder (3d, or 2d on its renders), an image, or a folder of images,
+and writes the top-5 classes with scores of each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from perfception.cli import ConfigOptions, run_app
+from perfception.errors import InputError
+from perfception.io import write_json_atomic
+from perfception.learn.classification import (
+    ClassifyConfig,
+    Sample,
+    classification_metrics,
+    confusion_png,
+    load_model,
+    load_samples,
+    object_voxels,
+    open_classification,
+    sample_scores,
+    top5,
+    train_run,
+)
+from perfception.learn.classification.samples import read_rgb, render_views
+from perfception.learn.models import parameter_count
+
+CLASSIFY = ConfigOptions(ClassifyConfig, exclude=("class_names",), title="training options")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def cmd_train(args) -> int:
+    cfg = CLASSIFY.build(args, ClassifyConfig())
+    cset = open_classification(args.dataset, cfg.seed)
+    cfg = replace(cfg, class_names=cset.class_names)
+    _check_split_classes(cset)
+    train = load_samples(cset, "train", cfg, args.train_on, show_progress=not args.quiet)
+    out = Path(args.out)
+    extra = {
+        "dataset": str(Path(args.dataset).resolve()),
+        "train_on": args.train_on,
+        "train_scenes": [s.id for s in train],
+    }
+    trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra)
+    shutil.copy2(Path(args.dataset) / "splits.json", out / "splits.json")
+    print(
+        f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training scenes "
+        f"of {len(cfg.class_names)} classes, {trainer.iteration} iterations in {trainer.seconds:.0f} s"
+    )
+    if trainer.iteration < cfg.iterations:
+        return 0
+    model, cfg = load_model(out)
+    metrics = _evaluate(model, cfg, cset, "test", "renders", out / "metrics.json", out / "confusion.png", args.quiet)
+    print(f"test split ({metrics['count']} {'scenes' if cfg.task == '3d' else 'images'}): Acc@1 {metrics['acc1'] * 100:.1f}%, Acc@5 {metrics['acc5'] * 100:.1f}%; wrote {out}/model.pt metrics.json confusion.png")  # fmt: skip
+    return 0
+
+
+def _check_split_classes(cset) -> None:
+    missing = sorted(set(cset.class_names) - {s.label for s in cset.scenes("train")})
+    if missing:
+        raise InputError(
+            cset.dataset.root / "splits.json",
+            f"the train split has no scene of class {', '.join(missing)}",
+            "add scenes of that class to the train split, or delete splits.json to split again",
+        )
+
+
+def _evaluate(model, cfg, cset, split: str, source: str, out: Path, png: Path, quiet: bool) -> dict:
+    samples = load_samples(cset, split, cfg, source, show_progress=not quiet)
+    if not samples:
+        raise InputError(cset.dataset.root / "splits.json", f"the {split} split is empty", "choose another --split")
+    scores, labels = [], []
+    per_scene = []
+    for s in samples:
+        p = sample_scores(model, cfg, s)
+        scores.append(p)
+        labels += [s.label] * len(p)
+        per_scene.append(
+            {"scene": s.id, "label": cfg.class_names[s.label], "acc1": float(np.mean(p.argmax(1) == s.label))}
+        )
+    metrics = classification_metrics(np.concatenate(scores), np.array(labels), cfg.class_names)
+    metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels", per_scene=per_scene)  # fmt: skip
+    write_json_atomic(out, metrics)
+    confusion_png(png, metrics["confusion"], cfg.class_names, f"{cfg.task} {cfg.network}, {split}: Acc@1 {metrics['acc1'] * 100:.1f}%")  # fmt: skip
+    return metrics
+
+
+def cmd_eval(args) -> int:
+    model, cfg = load_model(Path(args.run))
+    cset = open_classification(args.dataset, cfg.seed)
+    if cset.class_names != cfg.class_names:
+        raise InputError(Path(args.dataset), f"has classes {', '.join(cset.class_names)}, the model {', '.join(cfg.class_names)}", "evaluate on the dataset the model was trained on")  # fmt: skip
+    run = Path(args.run)
+    out = Path(args.out) if args.out else run / f"metrics_{args.split}_{args.on}.json"
+    m = _evaluate(model, cfg, cset, args.split, args.on, out, out.with_suffix(".png"), args.quiet)
+    worst = sorted((v, k) for k, v in m["per_class"].items() if v is not None)[:3]
+    print(f"{args.split} ({args.on}): Acc@1 {m['acc1'] * 100:.1f}%, Acc@5 {m['acc5'] * 100:.1f}% over {m['count']}; weakest: {', '.join(f'{k} {v * 100:.0f}%' for v, k in worst)}; wrote {out}")  # fmt: skip
+    return 0
+
+
+def cmd_predict(args) -> int:
+    model, cfg = load_model(Path(args.run))
+    src = Path(args.input)
+    results = []
+    if cfg.task == "3d" or (src.is_dir() and (src / "scene.npz").is_file()) or src.suffix == ".npz":
+        scene_file = src / "scene.npz" if src.is_dir() else src
+        if cfg.task == "3d":
+            p = sample_scores(model, cfg, Sample(src.name, -1, voxels=object_voxels(scene_file, cfg.stride, cfg.min_density)))  # fmt: skip
+            results.append({"input": str(scene_file), "top5": top5(p[0], cfg.class_names)})
+        else:
+            views = render_views(scene_file.parent / "poses", scene_file)
+            p = sample_scores(model, cfg, Sample(src.name, -1, views=views))
+            results.append({"input": str(scene_file), "views": len(views), "top5": top5(p.mean(0), cfg.class_names)})
+            results += [{"input": f"{scene_file.parent / 'poses'} view {i}", "top5": top5(q, cfg.class_names)} for i, q in enumerate(p)]  # fmt: skip
+    else:
+        files = sorted(f for f in src.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not _is_layer(f)) if src.is_dir() else [src]  # fmt: skip
+        if not files:
+            raise InputError(src, "holds no image (png/jpg)", "pass an image, a folder of images or a scene")
+        p = sample_scores(model, cfg, Sample(src.name, -1, views=[]), images=[read_rgb(f) for f in files])
+        results += [{"input": str(f), "top5": top5(q, cfg.class_names)} for f, q in zip(files, p)]
+    write_json_atomic(Path(args.out), {"model": cfg.network, "task": cfg.task, "class_names": list(cfg.class_names), "predictions": results})  # fmt: skip
+    best = results[0]["top5"][0]
+    print(f"{len(results)} prediction(s); first: {best['class']} ({best['score']:.2f}); wrote {args.out}")
+    return 0
+
+
+def _is_layer(f: Path) -> bool:
+    """A render's extra layer (``_fg``, ``_bg``, ``_mask``, ``_depth``), not an image to classify."""
+    return f.stem.rsplit("_", 1)[-1] in ("fg", "bg", "mask", "depth")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("train", help="train a 3D or 2D classifier on a dataset folder")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--train-on", choices=("renders", "photos"), default="renders", help="2d: train images (default renders)")  # fmt: skip
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    CLASSIFY.add_to(p, ClassifyConfig())
+    p = sub.add_parser("eval", help="Acc@1/5, per-class accuracy and the confusion matrix on a split")
+    p.add_argument("run")
+    p.add_argument("dataset")
+    p.add_argument("--split", choices=("train", "val", "test"), default="test")
+    p.add_argument("--on", choices=("renders", "photos"), default="renders", help="2d: test images (default renders)")
+    p.add_argument("--out", default=None, help="metrics file (default RUN/metrics_SPLIT_ON.json, and a .png beside it)")
+    p.add_argument("--quiet", action="store_true")
+    p = sub.add_parser("predict", help="top-5 classes of scenes or images")
+    p.add_argument("run")
+    p.add_argument("input", help="a scene file or folder, an image, or a folder of images")
+    p.add_argument("--out", required=True, help="predictions JSON file")
+    args = ap.parse_args(argv)
+    return {"train": cmd_train, "eval": cmd_eval, "predict": cmd_predict}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    run_app(main)

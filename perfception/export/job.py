@@ -1,0 +1,311 @@
+"""Everything :mod:`perfception.export` makes of one scene file (and,
+optionally, its voxel labels, segmentation predictions and classification
+predictions), or of a whole dataset folder.
+
+Outputs in ``out`` (each file written to a temporary name and renamed):
+
+* ``points.ply`` (x y z, red green blue from the DC term, density, and
+  ``label`` / ``prediction`` integers when given), ``points_labels.ply``,
+  ``points_predictions.ply``, ``points_errors.ply`` (ScanNet-20 palette
+  colours; errors green/red);
+* ``mesh.ply`` and ``mesh.glb`` (marching cubes at ``mesh_level``);
+* ``background/layer_XX.png`` (+ ``_density``) for a background model;
+* ``views/<mode>/<view>.png`` (modes rgb, label, prediction, error);
+* ``turntable/frame_XXXX.png`` and ``turntable/turntable.mp4``;
+* ``index.html`` (see :mod:`.report`).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.ply import write_ply
+from ..options import ConfigError, check_fields
+from ..progress import Progress
+from ..radiance.scene_file import SceneFile, load_scene
+from .geometry import VoxelPoints, align_predictions, error_colors, extract_mesh, label_colors, voxel_points, write_mesh
+
+WHAT = ("points", "mesh", "background", "views", "turntable", "report")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """What to export, and how.
+
+    Attributes:
+        what: any of points, mesh, background, views, turntable, report.
+        min_density: voxels below this density are left out of the points files.
+        view_min_density: ... and out of the views and the report's 3D view
+            (the faint voxels around surfaces hide them; 0 shows all).
+        mesh_level: the density the mesh surface is drawn at.
+        view_size: size of the geometry views (pixels).
+        views_per_kind: training cameras and orbit cameras drawn (each).
+        frames: turntable frames.
+        turntable_side: longest side of the turntable frames (pixels).
+        fps: turntable video frame rate.
+    """
+
+    what: tuple[str, ...] = WHAT
+    min_density: float = 0.0
+    view_min_density: float = 10.0
+    mesh_level: float = 10.0
+    view_size: tuple[int, int] = (320, 240)
+    views_per_kind: int = 3
+    frames: int = 36
+    turntable_side: int = 320
+    fps: int = 12
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            nonnegative=("min_density", "view_min_density"),
+            positive=("views_per_kind", "frames", "turntable_side", "fps"),
+        )
+        bad = [w for w in self.what if w not in WHAT]
+        if bad or not self.what:
+            raise ConfigError("what", ",".join(self.what), "unknown or no exports", f"choose from {', '.join(WHAT)}")
+
+
+@dataclass
+class ExportResult:
+    """The files written, by export."""
+
+    files: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    def all(self) -> list[Path]:
+        return [p for v in self.files.values() for p in v]
+
+
+def export_scene(
+    scene_file,
+    out,
+    config: ExportConfig = ExportConfig(),
+    labels=None,
+    predictions=None,
+    classification=None,
+    show_progress: bool = True,
+) -> ExportResult:
+    """Export one scene file into ``out`` (see the module docstring).
+
+    ``labels``: a ``labels.npz`` of ``segment.py label`` (one per voxel);
+    ``predictions``: a ``prediction.npz`` of ``segment.py predict``;
+    ``classification``: a predictions JSON of ``classify.py predict``.
+    """
+    scene_file, out = Path(scene_file), Path(out)
+    scene = load_scene(scene_file)
+    out.mkdir(parents=True, exist_ok=True)
+    points, keep = _points(scene, config.min_density)
+    colors = {"rgb": points.rgb}
+    lab = pred = None
+    if labels is not None:
+        from ..learn.segmentation.data import read_voxel_labels
+
+        lab = read_voxel_labels(Path(labels), scene.grid.num_voxels)[keep]
+        colors["label"] = label_colors(lab)
+    if predictions is not None:
+        pred = _read_predictions(Path(predictions), points)
+        colors["prediction"] = label_colors(pred)
+    if lab is not None and pred is not None:
+        colors["error"] = error_colors(lab, pred)
+    result = ExportResult()
+    bar = Progress(len(config.what), "export", enabled=show_progress, log_every=100 / len(config.what))
+    for what in config.what:
+        if what == "points":
+            result.files["points"] = _write_points(out, points, colors, lab, pred)
+        elif what == "mesh":
+            result.files["mesh"] = _write_mesh(scene, out, config.mesh_level, result)
+        elif what == "background":
+            result.files["background"] = _write_background(scene, out, result)
+        elif what == "views":
+            shown, cols = _visible(points, colors, config.view_min_density)
+            result.files["views"] = _write_views(scene, shown, cols, out, config)
+        elif what == "turntable":
+            from .turntable import turntable
+
+            result.files["turntable"] = turntable(scene, out / "turntable", config.frames, config.turntable_side, config.fps, show_progress=False)  # fmt: skip
+        elif what == "report":
+            shown, cols = _visible(points, colors, config.view_min_density)
+            result.files["report"] = [_write_report(scene_file, scene, shown, cols, out, result, classification)]
+        bar.update()
+    bar.close()
+    return result
+
+
+def _points(scene: SceneFile, min_density: float) -> tuple[VoxelPoints, np.ndarray]:
+    keep = scene.grid.density.numpy() >= min_density
+    if not keep.any():
+        raise InputError(None, f"no voxel has density {min_density:g} or more", "lower --min-density")
+    return voxel_points(scene.grid, min_density), keep
+
+
+def _visible(points: VoxelPoints, colors: dict, min_density: float) -> tuple[VoxelPoints, dict]:
+    """The voxels at ``min_density`` or more (all of them if none is)."""
+    keep = points.density >= min_density
+    if not keep.any():
+        return points, colors
+    shown = VoxelPoints(points.xyz[keep], points.rgb[keep], points.density[keep], points.voxel_size)
+    return shown, {k: v[keep] for k, v in colors.items()}
+
+
+def _read_predictions(path: Path, points: VoxelPoints) -> np.ndarray:
+    if not path.is_file():
+        raise InputError(
+            path, "the predictions file does not exist", "pass prediction.npz from apps/segment.py predict"
+        )
+    with np.load(path) as z:
+        if "centers" not in z or "labels" not in z:
+            raise InputError(path, "is not a segmentation prediction (no centers / labels)", "pass prediction.npz from apps/segment.py predict")  # fmt: skip
+        return align_predictions(points, z["centers"], z["labels"].astype(np.int64), points.voxel_size)
+
+
+def _write_points(out: Path, points: VoxelPoints, colors: dict, lab, pred) -> list[Path]:
+    props = {"density": points.density}
+    if lab is not None:
+        props["label"] = lab.astype(np.int32)
+    if pred is not None:
+        props["prediction"] = pred.astype(np.int32)
+    files = [out / "points.ply"]
+    write_ply(files[0], points.xyz, points.rgb, props)
+    for mode, name in (("label", "points_labels.ply"), ("prediction", "points_predictions.ply"), ("error", "points_errors.ply")):  # fmt: skip
+        if mode in colors:
+            write_ply(out / name, points.xyz, colors[mode])
+            files.append(out / name)
+    return files
+
+
+def _write_mesh(scene: SceneFile, out: Path, level: float, result: ExportResult) -> list[Path]:
+    mesh = extract_mesh(scene.grid, level)
+    files = [out / "mesh.ply", out / "mesh.glb"]
+    for f in files:
+        write_mesh(mesh, f)
+    import trimesh
+
+    closed = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=False).is_watertight
+    result.notes.append(f"mesh: {len(mesh.triangles)} triangles at density {level:g}, {'closed' if closed else 'open'}")
+    return files
+
+
+def _write_background(scene: SceneFile, out: Path, result: ExportResult) -> list[Path]:
+    import cv2
+
+    from ..io import atomic_path
+    from ..radiance.sh import C0
+
+    bg = scene.background_model
+    if bg is None:
+        result.notes.append("background: the scene has a constant background, no layers to export")
+        return []
+    files = []
+    color = np.clip(C0 * bg.color.numpy() + 0.5, 0, 1)
+    density = bg.density.numpy()
+    scale = max(float(density.max()), 1e-6)
+    for i in range(color.shape[0]):
+        for name, img in (
+            (f"layer_{i:02d}.png", color[i][..., ::-1]),
+            (f"layer_{i:02d}_density.png", density[i] / scale),
+        ):
+            path = out / "background" / name
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path) as tmp:
+                tmp.write_bytes(cv2.imencode(".png", np.round(np.clip(img, 0, 1) * 255).astype(np.uint8))[1].tobytes())
+            files.append(path)
+    return files
+
+
+def _write_views(scene: SceneFile, points: VoxelPoints, colors: dict, out: Path, config: ExportConfig) -> list[Path]:
+    import cv2
+
+    from ..io import atomic_path
+    from .views import inspection_cameras, render_views
+
+    views = inspection_cameras(points, scene.train_cameras, config.view_size, config.views_per_kind)
+    files = []
+    for mode, col in colors.items():
+        for v, img in zip(views, render_views(points, col, views, scene.train_cameras)):
+            path = out / "views" / mode / f"{v.name}.png"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path) as tmp:
+                tmp.write_bytes(cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes())
+            files.append(path)
+    return files
+
+
+def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path, result: ExportResult, classification) -> Path:  # fmt: skip
+    from .report import psnr_plot, scene_report, viewer_data
+
+    metrics = dict(scene.metrics)
+    folder = scene_file.parent
+    full = folder / "metrics.json"
+    if full.is_file():  # the fit's metrics.json has the per-view figures the scene file leaves out
+        metrics = {**metrics, **json.loads(full.read_text())}
+    strips = []
+    if (folder / "renders").is_dir():
+        dest = out / "strips"
+        dest.mkdir(exist_ok=True)
+        for f in sorted((folder / "renders").glob("*.png")):
+            shutil.copy2(f, dest / f.name)
+            strips.append(f"strips/{f.name}")
+    psnr_png = None
+    if metrics.get("per_view"):
+        psnr_plot(out / "psnr.png", metrics["per_view"])
+        psnr_png = "psnr.png"
+    views = {}
+    for p in result.files.get("views", []):
+        views.setdefault(p.parent.name, []).append(str(p.relative_to(out)))
+    extra = [("voxels shown", str(len(points))), ("background", "model" if scene.background_model is not None else "constant")]  # fmt: skip
+    if classification is not None:
+        preds = json.loads(Path(classification).read_text())["predictions"]
+        extra.append(("classified as", ", ".join(f"{t['class']} {t['score']:.2f}" for t in preds[0]["top5"][:3])))
+    extra += [("note", n) for n in result.notes]
+    tt = "turntable/turntable.mp4" if result.files.get("turntable") else None
+    return scene_report(out, f"{folder.name}: {scene_file.name}", metrics, viewer_data(points, colors), strips, views, extra, psnr_png, tt)  # fmt: skip
+
+
+def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_progress: bool = True) -> Path:
+    """A page of a builder's dataset (every scene with its gate state) and a
+    report per done scene under ``out/scenes/<id>/``. Returns the page."""
+    from ..dataset.layout import DatasetLayout
+    from ..dataset.status import StatusLog
+    from .report import dataset_report
+
+    layout = DatasetLayout(dataset)
+    if not layout.index.is_file():
+        raise InputError(
+            layout.index, "no dataset index here", "point --dataset at a folder built by apps/build_dataset.py"
+        )
+    index = json.loads(layout.index.read_text())
+    latest = StatusLog(layout.status).latest()
+    out = Path(out)
+    rows = []
+    done = {s["id"]: s for s in index["scenes"]}
+    ids = list(done) + [i for i in index.get("excluded", {}) if i not in done]
+    bar = Progress(len(done), "scene reports", enabled=show_progress)
+    per_scene = ExportConfig(**{**config.__dict__, "what": tuple(w for w in config.what if w in ("views", "report")) or ("report",), "views_per_kind": 1})  # fmt: skip
+    for sid in ids:
+        rec = latest.get(sid)
+        row = {"id": sid, "state": rec.state if rec else "to do", "reason": rec.reason if rec else ""}
+        if sid in done:
+            scene_dir = out / "scenes" / sid
+            labels = layout.scene(sid) / "labels.npz"
+            res = export_scene(layout.scene(sid) / "scene.npz", scene_dir, per_scene, labels if labels.is_file() else None, show_progress=False)  # fmt: skip
+            m = done[sid]["metrics"]
+            thumb = next((p for p in res.files.get("views", []) if p.parent.name == "rgb"), None)
+            strips = sorted((scene_dir / "strips").glob("*.png")) if (scene_dir / "strips").is_dir() else []
+            thumb = thumb or (strips[0] if strips else None)
+            row.update(psnr=m.get("psnr"), ssim=m.get("ssim"), voxels=m.get("voxels"), link=f"scenes/{sid}/index.html", thumbnail=str(thumb.relative_to(out)) if thumb else None)  # fmt: skip
+            bar.update()
+        elif rec is not None:
+            row.update(psnr=rec.metrics.get("psnr"), ssim=rec.metrics.get("ssim"))
+        rows.append(row)
+    bar.close()
+    return dataset_report(out, f"dataset {layout.root.name}", rows)
+
+
+__all__ = ["WHAT", "ExportConfig", "ExportResult", "export_dataset", "export_scene"]

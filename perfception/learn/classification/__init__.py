@@ -1,0 +1,35 @@
+"""Scene classification on object datasets (PeRFception-CO3D's tasks): 3D
+on the Plenoxel voxels with sparse ResNets, 2D on random-pose renders with
+background augmentation."""
+
+from .data import ClassificationSet, load_samples, open_classification, photo_views
+from .metrics import classification_metrics, confusion_png, topk_correct
+from .samples import Augment2dConfig, Augment3dConfig, augment_image, background_swap, object_voxels, voxel_batch
+from .splits import load_or_make_splits, make_splits
+from .train import ClassifierTrainer, ClassifyConfig, Sample, evaluate, load_model, sample_scores, top5, train_run
+
+__all__ = [
+    "Augment2dConfig",
+    "Augment3dConfig",
+    "ClassificationSet",
+    "ClassifierTrainer",
+    "ClassifyConfig",
+    "Sample",
+    "augment_image",
+    "background_swap",
+    "classification_metrics",
+    "confusion_png",
+    "evaluate",
+    "load_model",
+    "load_or_make_splits",
+    "load_samples",
+    "make_splits",
+    "object_voxels",
+    "open_classification",
+    "photo_views",
+    "sample_scores",
+    "top5",
+    "topk_correct",
+    "train_run",
+    "voxel_batch",
+]

@@ -1,0 +1,102 @@
+"""A classification dataset: the scenes of a dataset folder (through
+:func:`perfception.dataset.index.open_dataset`), their classes, the shared
+splits, and the :class:`~.train.Sample` each task reads.
+
+Images come from the scenes' random-pose renders (``renders``) or, where
+the dataset knows the capture a scene was fitted from, its original photos
+(``photos``: the paper's cross table trains on one and tests on the other).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ...dataset.index import Dataset, DatasetScene, open_dataset
+from ...errors import InputError
+from ...progress import Progress
+from .samples import ImageView, object_voxels, render_views
+from .splits import load_or_make_splits
+from .train import ClassifyConfig, Sample
+
+Source = Literal["renders", "photos"]
+
+
+@dataclass(frozen=True)
+class ClassificationSet:
+    """A dataset's scenes with classes and splits."""
+
+    dataset: Dataset
+    class_names: tuple[str, ...]
+    splits: dict
+
+    def scenes(self, split: str) -> list[DatasetScene]:
+        ids = set(self.splits[split])
+        return [s for s in self.dataset.scenes if s.id in ids]
+
+
+def open_classification(path, seed: int = 0, labels_csv=None, splits_file: Path | None = None) -> ClassificationSet:
+    """The dataset in ``path`` with its ``splits.json`` (made on first use:
+    the manifest's splits when every scene has one, else 80/10/10 per class)."""
+    ds = open_dataset(path, labels_csv)
+    unlabelled = [s.id for s in ds.scenes if s.label is None]
+    if unlabelled:
+        raise InputError(
+            ds.root,
+            f"{len(unlabelled)} scene(s) have no label ({', '.join(unlabelled[:5])})",
+            "give every scene a label: the manifest's label column, or a labels.csv of scene,label rows",
+        )
+    splits = load_or_make_splits(
+        splits_file or ds.root / "splits.json",
+        [s.id for s in ds.scenes],
+        [s.label for s in ds.scenes],
+        seed,
+        [s.split for s in ds.scenes],
+    )
+    return ClassificationSet(ds, tuple(sorted({s.label for s in ds.scenes})), splits)
+
+
+def load_samples(
+    cset: ClassificationSet, split: str, cfg: ClassifyConfig, source: Source = "renders", show_progress: bool = False
+) -> list[Sample]:
+    """The split's scenes as samples of ``cfg.task`` (3d: voxels; 2d: ``source`` images)."""
+    scenes = cset.scenes(split)
+    out = []
+    bar = Progress(len(scenes), f"loading {split} scenes", enabled=show_progress)
+    for s in scenes:
+        label = cset.class_names.index(s.label)
+        if cfg.task == "3d":
+            out.append(Sample(s.id, label, voxels=object_voxels(s.scene_file, cfg.stride, cfg.min_density, s.id)))
+        elif source == "photos":
+            out.append(Sample(s.id, label, views=photo_views(s, cfg.image_size)))
+        else:
+            out.append(Sample(s.id, label, views=render_views(s.poses_folder, s.scene_file)))
+        bar.update()
+    bar.close()
+    return out
+
+
+def photo_views(scene: DatasetScene, size: int) -> list[ImageView]:
+    """The original photos of a scene (its capture), shorter side ``size``."""
+    import cv2
+
+    from ...geometry.readers import open_scene
+
+    if scene.source is None or not Path(scene.source).exists():
+        raise InputError(
+            scene.folder,
+            "the dataset does not know (or no longer has) the photos this scene was fitted from",
+            "test on renders, or build the dataset where its captures are",
+        )
+    views = []
+    for frame in open_scene(scene.source):
+        img = frame.color.astype(np.float32) / 255
+        if frame.alpha is not None:  # transparent captures over white, as they were fitted
+            img = img * frame.alpha[..., None] + (1 - frame.alpha[..., None])
+        h, w = img.shape[:2]
+        s = size / min(h, w)
+        views.append(ImageView(cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)))  # fmt: skip
+    return views

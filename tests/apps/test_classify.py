@@ -1,0 +1,94 @@
+"""apps/classify.py on a tiny built object dataset: train, resume after a kill, eval, predict, errors."""
+
+import json
+import shutil
+import sys
+
+import numpy as np
+import pytest
+
+from perfception.dataset import DatasetLayout, SceneEntry, StatusLog, StatusRecord, build_scene
+from perfception.dataset.index import write_index
+from perfception.geometry.readers import SourceConfig
+from perfception.geometry.synthetic import ObjectConfig, generate_object
+
+from ..conftest import REPO, kill_when, run_app
+from ..dataset.conftest import tiny_config
+
+FAMILIES = ("table", "snowman", "tower")
+
+
+@pytest.fixture(scope="module")
+def object_dataset(tmp_path_factory):
+    """3 classes x 3 objects, fitted in seconds, with 3 random-pose renders each."""
+    root = tmp_path_factory.mktemp("cls")
+    ds = root / "dataset"
+    layout = DatasetLayout(ds)
+    entries = []
+    for k, fam in enumerate(FAMILIES):
+        for i in range(3):
+            sid = f"{fam}{i}"
+            cap = generate_object(root / sid, ObjectConfig(seed=10 * k + i, family=fam), views=40, width=48, height=48, distance=2.6)  # fmt: skip
+            e = SceneEntry(sid, "nerf", SourceConfig(cap), label=fam)
+            out = build_scene(e, ds, tiny_config())
+            assert out.state == "done", out.reason
+            StatusLog(layout.status).append(StatusRecord(sid, out.state, out.reason, out.seconds, out.metrics))
+            entries.append(e)
+    write_index(layout, entries, {})
+    return ds
+
+
+def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dataset, tmp_path):
+    run = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "apps" / "classify.py"), "train", str(object_dataset), "--out", str(run),
+           "--task", "3d", "--features", "SH+D", "--iterations", "30", "--batch-size", "2", "--checkpoint-every", "2"]  # fmt: skip
+    kill_when(run / "checkpoint.pt", cmd)
+    splits = json.loads((object_dataset / "splits.json").read_text())["splits"]
+    assert [len(splits[s]) for s in ("train", "val", "test")] == [3, 3, 3]  # 1/1/1 per class
+    run_app("classify.py", *cmd[2:], "--resume", check=True)
+    log = [json.loads(x)["iteration"] for x in (run / "train_log.jsonl").read_text().splitlines()]
+    assert log == list(range(1, 31))  # every iteration once, none lost
+    import torch
+
+    assert torch.load(run / "model.pt", weights_only=False)["iteration"] == 30
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["count"] == 3 and set(m["per_class"]) == set(FAMILIES) and len(m["confusion"]) == 3
+    assert (run / "confusion.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((run / "splits.json").read_text())["splits"] == splits
+
+    pred = run_app("classify.py", "predict", run, object_dataset / "scenes" / "table0", "--out", tmp_path / "p.json", check=True)  # fmt: skip
+    top = json.loads((tmp_path / "p.json").read_text())["predictions"][0]["top5"]
+    assert len(top) == 3 and abs(sum(t["score"] for t in top) - 1) < 1e-5 and "prediction" in pred.stdout
+
+
+def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, tmp_path):
+    run = tmp_path / "run2d"
+    run_app("classify.py", "train", object_dataset, "--out", run, "--task", "2d", "--iterations", "3", "--batch-size", "4", "--image-size", "32", "--bg-aug", "0.5", "--quiet", check=True)  # fmt: skip
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["count"] == 9 and m["source"] == "renders"  # 3 test scenes x 3 renders
+    run_app("classify.py", "eval", run, object_dataset, "--on", "photos", "--quiet", check=True)
+    photos = json.loads((run / "metrics_test_photos.json").read_text())
+    assert photos["count"] == 3 * 40 and photos["source"] == "photos"
+    out = tmp_path / "img.json"
+    run_app("classify.py", "predict", run, object_dataset / "scenes" / "tower1" / "poses", "--out", out, check=True)
+    assert len(json.loads(out.read_text())["predictions"]) == 3
+
+
+def test_clear_errors_for_missing_labels_small_classes_and_missing_renders(object_dataset, tmp_path):
+    plain = tmp_path / "plain"
+    for sid in ("table0", "table1", "snowman0", "snowman1", "snowman2", "table2"):
+        (plain / sid).mkdir(parents=True)
+        shutil.copy2(object_dataset / "scenes" / sid / "scene.npz", plain / sid / "scene.npz")
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r1", "--iterations", "2")
+    assert proc.returncode == 2 and "have no label" in proc.stderr and "labels.csv" in proc.stderr
+    (plain / "labels.csv").write_text(
+        "scene,label\ntable0,table\ntable1,table\nsnowman0,s\nsnowman1,s\nsnowman2,s\ntable2,x\n"
+    )
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r2", "--iterations", "2")
+    assert proc.returncode == 2 and "class 'table' has 2 scene(s)" in proc.stderr
+    (plain / "labels.csv").write_text("scene,label\ntable0,t\ntable1,t\ntable2,t\nsnowman0,s\nsnowman1,s\nsnowman2,s\n")
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r3", "--task", "2d", "--iterations", "2")
+    assert proc.returncode == 2 and "no random-pose renders" in proc.stderr
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r4", "--min-density", "1e9", "--iterations", "2")
+    assert proc.returncode == 2 and "no voxels to classify" in proc.stderr
+    assert np.load(plain / "table0" / "scene.npz")  # nothing was written over the inputs
