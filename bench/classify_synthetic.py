@@ -11,7 +11,12 @@ environments (a dome with pillars). Training split: each class in "its" environm
 other than its class's, so a classifier that learned the background fails.
 Each scene: 40 views at 64x64, fitted with the object recipe (object-quick,
 the background model, 400 steps, 32^3 -> 64^3) by the dataset builder on 2
-workers, then 20 random-pose renders (fg/bg/mask layers) at 64 px.
+workers, then 20 random-pose renders (fg/bg/mask layers) at 64 px. Two
+changes to object-quick make 400 steps enough to separate object and
+environment: a tighter cube (margin 0.6 of the narrowest view instead of
+1.5) and the first 150 steps fitting the background alone; with
+object-quick as it is, the grid took the whole environment in (its fg
+layer was the room) and every 2D classifier learned the backgrounds.
 
 Then, in one run: 3D classification (ResNet14 on the voxels, every 2nd
 coordinate) with features ``none`` and ``SH+D``; 2D classification
@@ -42,6 +47,7 @@ BUILD = [
     "--workers", "2", "--quiet", "--min-psnr", "10", "--min-frames", "8",
     "--nerf-preset", "object-quick", "--fit.steps", "400", "--fit.resolution", "32", "--fit.upsample-steps", "200",
     "--fit.image-size", "native", "--fit.holdout", "every:8", "--fit.checkpoint-every", "200",
+    "--fit.object-margin", "0.6", "--fit.foreground-delay-steps", "150",
     "--random-poses", "20", "--poses.longest-side", "64", "--poses.max-translation", "1",
 ]  # fmt: skip
 

@@ -41,7 +41,7 @@ def object_dataset(tmp_path_factory):
 def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dataset, tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, str(REPO / "apps" / "classify.py"), "train", str(object_dataset), "--out", str(run),
-           "--task", "3d", "--features", "SH+D", "--iterations", "30", "--batch-size", "2", "--checkpoint-every", "2"]  # fmt: skip
+           "--task", "3d", "--features", "SH+D", "--stride", "2", "--iterations", "30", "--batch-size", "2", "--checkpoint-every", "2"]  # fmt: skip
     kill_when(run / "checkpoint.pt", cmd)
     splits = json.loads((object_dataset / "splits.json").read_text())["splits"]
     assert [len(splits[s]) for s in ("train", "val", "test")] == [3, 3, 3]  # 1/1/1 per class

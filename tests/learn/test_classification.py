@@ -112,7 +112,7 @@ def test_the_schedule_warms_up_linearly_then_follows_a_cosine():
     cfg = ClassifyConfig(task="2d", iterations=100, warmup=0.1)
     assert [round(lr_factor(i, cfg), 3) for i in (0, 4, 9)] == [0.1, 0.5, 1.0]
     assert lr_factor(10, cfg) == pytest.approx(1.0) and lr_factor(55, cfg) == pytest.approx(0.5)
-    assert lr_factor(0, ClassifyConfig(task="3d", iterations=100)) == 1.0  # no warm-up in 3d
+    assert lr_factor(0, ClassifyConfig(task="3d", iterations=100, warmup=0.0)) == 1.0
 
 
 TORCHVISION_PARAMETERS = {  # torchvision.models.<name>(): sum(p.numel() for p in m.parameters())

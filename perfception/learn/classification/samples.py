@@ -132,7 +132,7 @@ def voxel_batch(
     pts, feats, batch = [], [], []
     for b, s in enumerate(scenes):
         p, f = augment_voxels(s.centers, s.features(features), features, augment, rng)
-        pts.append(p)
+        pts.append(p - p.min(0))  # non-negative voxel coordinates, as the segmentation batches have
         feats.append(f)
         batch.append(np.full(len(p), b, np.int64))
     v = voxelize(

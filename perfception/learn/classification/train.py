@@ -2,7 +2,7 @@
 tasks): 3D on a scene's voxels, 2D on its renders.
 
 3D: a sparse ResNet (14/18/34/50/101) with global pooling; SGD, learning
-rate 0.1, momentum 0.9, weight decay 1e-4, cosine schedule; a batch is
+rate 0.1, momentum 0.9, weight decay 1e-4, a short linear warm-up, then a cosine schedule; a batch is
 ``batch_size`` training scenes, augmented (:mod:`.samples`).
 
 2D: a torchvision-layout ResNet / ResNeXt / WideResNet; the paper's recipe:
@@ -78,7 +78,9 @@ class ClassifyConfig:
         lr: initial learning rate.
         momentum: SGD momentum.
         weight_decay: SGD weight decay (2d: not on biases and batch norms).
-        warmup: 2d: share of the iterations with a linear warm-up.
+        warmup: share of the iterations with a linear warm-up (the paper's 2D
+            recipe; 3D too: at 0.1 from the first step, 3D runs on the
+            synthetic bench jumped to a loss of 230 and never recovered).
         label_smoothing: 2d: cross-entropy label smoothing.
         augment3d: the 3d augmentations.
         augment2d: the 2d augmentations.
@@ -156,7 +158,9 @@ def build_model(cfg: ClassifyConfig) -> torch.nn.Module:
     if n < 2:
         raise InputError(None, f"{n} class(es) in the training scenes", "a classifier needs at least 2 classes")
     if cfg.task == "3d":
-        return resnet3d(cfg.network, in_channels(cfg.features), n).to(cfg.device)
+        return resnet3d(cfg.network, in_channels(cfg.features), n, pool="avg").to(
+            cfg.device
+        )  # the reference: global average pooling
     return resnet2d(cfg.network, n, zero_init_residual=True).to(cfg.device)
 
 
@@ -170,9 +174,9 @@ def _param_groups(model: torch.nn.Module, cfg: ClassifyConfig) -> list:
 
 
 def lr_factor(it: int, cfg: ClassifyConfig) -> float:
-    """The learning-rate multiplier at iteration ``it``: linear warm-up (2d)
-    over ``warmup`` of the run, then cosine to 0."""
-    warm = int(round(cfg.warmup * cfg.iterations)) if cfg.task == "2d" else 0
+    """The learning-rate multiplier at iteration ``it``: linear warm-up over
+    ``warmup`` of the run, then cosine to 0."""
+    warm = int(round(cfg.warmup * cfg.iterations))
     if it < warm:
         return (it + 1) / warm
     t = (it - warm) / max(1, cfg.iterations - warm)
