@@ -182,9 +182,7 @@ def test_a_state_dict_in_torchvisions_layout_loads_strictly(name, blocks, bottle
 
 def test_zero_init_residual_makes_every_block_start_as_the_identity_branch():
     m = resnet2d("resnet50", 3, zero_init_residual=True)
-    assert all(
-        float(b.bn3.weight.abs().sum()) == 0 for layer in (m.layer1, m.layer2, m.layer3, m.layer4) for b in layer
-    )
+    assert all(not b.bn3.weight.detach().any() for layer in (m.layer1, m.layer2, m.layer3, m.layer4) for b in layer)
 
 
 def _shape_scene(kind: int, rng) -> VoxelScene:
@@ -235,6 +233,6 @@ def test_a_voxel_batch_is_one_sparse_tensor_with_a_batch_index_per_scene():
     rng = np.random.default_rng(0)
     scenes = [_shape_scene(k, rng) for k in range(3)]
     x = voxel_batch(scenes, "SH+D", Augment3dConfig(enabled=False), rng)
-    counts = torch.bincount(x.coords[:, 0]).tolist()
+    counts = torch.bincount(x.coords.coords[:, 0].long()).tolist()
     assert counts == [len(s) for s in scenes] and x.feats.shape[1] == 28
     assert json.dumps(ClassifyConfig().to_json())  # the config is plain JSON
