@@ -229,3 +229,10 @@ def test_the_ray_engine_builds_the_same_dataset_as_the_local_one(manifest, built
     local = {r.id: r.metrics.get("psnr") for r in StatusLog(ref / "status.jsonl").read()}
     ray = {r.id: r.metrics.get("psnr") for r in StatusLog(tmp_path / "status.jsonl").read()}
     assert ray == pytest.approx(local, abs=1e-6)
+
+
+def test_list_prints_each_scene_and_its_state(manifest, built):
+    out, _ = built
+    proc = run_app("build_dataset.py", "--manifest", manifest, "--out", out, "--list", check=True)
+    rows = [ln.split("\t") for ln in proc.stdout.splitlines()]
+    assert [(r[0], r[3]) for r in rows] == [("room", "done"), ("toy", "done"), ("broken", "defective")]
