@@ -38,6 +38,7 @@ from ...progress import Progress
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
+from ..runlog import keep_log_until
 from ..segmentation.data import VoxelScene
 from .metrics import classification_metrics, topk_correct
 from .samples import (
@@ -303,28 +304,13 @@ def train_run(
     trainer = ClassifierTrainer(cfg, samples)
     if resume and ckpt.exists():
         trainer.load_checkpoint(ckpt)
-        _keep_log_until(run_dir / "train_log.jsonl", trainer.iteration)
+        keep_log_until(run_dir / "train_log.jsonl", trainer.iteration)
     write_json_atomic(run_dir / "config.json", {**cfg.to_json(), **(extra or {})})
     until = None if stop_after is None else trainer.iteration + stop_after
     trainer.run(run_dir, show_progress, until)
     if trainer.iteration >= cfg.iterations:
         trainer.save(run_dir / "model.pt", MODEL_FORMAT)
     return trainer
-
-
-def _keep_log_until(path: Path, iteration: int) -> None:
-    from ...io import write_text_atomic
-
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            if json.loads(line)["iteration"] <= iteration:
-                kept.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):
-            continue
-    write_text_atomic(path, "".join(k + "\n" for k in kept))
 
 
 def load_model(run_or_file: Path) -> tuple[torch.nn.Module, ClassifyConfig]:

@@ -24,11 +24,12 @@ import torch.nn.functional as F
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...io import atomic_path, write_json_atomic, write_text_atomic
+from ...io import atomic_path, write_json_atomic
 from ...options import ConfigError, check_fields
 from ...progress import Progress
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
+from ..runlog import keep_log_until
 from ..sparse import SparseTensor, voxelize
 from .augment import NO_AUGMENT, AugmentConfig, augment_points
 from .data import FEATURE_MODES, VoxelScene
@@ -274,30 +275,13 @@ def train_run(
     trainer = Trainer(cfg, scenes)
     if resume and ckpt.exists():
         trainer.load_checkpoint(ckpt)
-        _truncate_log(run_dir / "train_log.jsonl", trainer.iteration)
+        keep_log_until(run_dir / "train_log.jsonl", trainer.iteration)
     write_json_atomic(run_dir / "config.json", {**cfg.to_json(), "scenes": [str(s.source or s.name) for s in scenes]})
     until = None if stop_after is None else trainer.iteration + stop_after
     trainer.run(run_dir, show_progress, until)
     if trainer.iteration >= cfg.iterations:
         trainer.save_model(run_dir / "model.pt")
     return trainer
-
-
-def _truncate_log(path: Path, iteration: int) -> None:
-    """Keep the log lines up to the checkpoint's ``iteration``: a run killed
-    after it logged later iterations (or in the middle of a line) repeats
-    them on resume, and each iteration must appear once."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(entry, dict) and entry.get("iteration", iteration + 1) <= iteration:
-            kept.append(line)
-    write_text_atomic(path, "".join(k + "\n" for k in kept))
 
 
 def load_model(run_or_file: Path):
