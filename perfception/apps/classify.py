@@ -22,16 +22,14 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
 from perfception.cli import ConfigOptions, run_app
 from perfception.errors import InputError
 from perfception.io import write_json_atomic
 from perfception.learn.classification import (
     ClassifyConfig,
     Sample,
-    classification_metrics,
     confusion_png,
+    evaluate,
     load_model,
     load_samples,
     object_voxels,
@@ -87,17 +85,8 @@ def _evaluate(model, cfg, cset, split: str, source: str, out: Path, png: Path, q
     samples = load_samples(cset, split, cfg, source, show_progress=not quiet)
     if not samples:
         raise InputError(cset.dataset.root / "splits.json", f"the {split} split is empty", "choose another --split")
-    scores, labels = [], []
-    per_scene = []
-    for s in samples:
-        p = sample_scores(model, cfg, s)
-        scores.append(p)
-        labels += [s.label] * len(p)
-        per_scene.append(
-            {"scene": s.id, "label": cfg.class_names[s.label], "acc1": float(np.mean(p.argmax(1) == s.label))}
-        )
-    metrics = classification_metrics(np.concatenate(scores), np.array(labels), cfg.class_names)
-    metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels", per_scene=per_scene)  # fmt: skip
+    metrics = evaluate(model, cfg, samples)
+    metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels")  # fmt: skip
     write_json_atomic(out, metrics)
     confusion_png(png, metrics["confusion"], cfg.class_names, f"{cfg.task} {cfg.network}, {split}: Acc@1 {metrics['acc1'] * 100:.1f}%")  # fmt: skip
     return metrics

@@ -341,13 +341,15 @@ def sample_scores(model, cfg: ClassifyConfig, sample: Sample, images: Sequence[n
 
 def evaluate(model, cfg: ClassifyConfig, samples: Sequence[Sample]) -> dict:
     """Acc@1/5, per-class accuracy and the confusion matrix over every scene
-    (3d) or every view (2d) of ``samples``."""
-    scores, labels = [], []
+    (3d) or every view (2d) of ``samples``, and each scene's Acc@1 (``per_scene``)."""
+    scores, labels, per_scene = [], [], []
     for s in samples:
         p = sample_scores(model, cfg, s)
         scores.append(p)
         labels += [s.label] * len(p)
-    return classification_metrics(np.concatenate(scores), np.array(labels), cfg.class_names)
+        per_scene.append({"scene": s.id, "label": cfg.class_names[s.label], "acc1": float(np.mean(p.argmax(1) == s.label))})  # fmt: skip
+    metrics = classification_metrics(np.concatenate(scores), np.array(labels), cfg.class_names)
+    return {**metrics, "per_scene": per_scene}
 
 
 def top5(probabilities: np.ndarray, class_names: Sequence[str]) -> list[dict]:
