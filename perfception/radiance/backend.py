@@ -86,13 +86,14 @@ def _ray_tensors(rays: GridRays, background: torch.Tensor, dtype) -> tuple:
 class StepBuffers:
     """The fused step's outputs and scratch, kept between calls: gradients
     ``grad_density`` (N,) and ``grad_sh`` (N, 27), zero except on
-    ``dirty_rows`` (cleared by the next call); per-thread gradient
-    ``workspace`` (threads, N * 28) and row ``marks`` (threads + 1, N) uint8,
-    always left zeroed."""
+    ``dirty_rows`` (cleared by the next call); per-thread row ``slots``
+    (threads, N) int32, always left -1, and row ``marks`` (N,) uint8, always
+    left zeroed. (Threads other than the first sum their gradients in
+    compact buffers of the rows they touched, kept by the kernel.)"""
 
     grad_density: torch.Tensor
     grad_sh: torch.Tensor
-    workspace: torch.Tensor
+    slots: torch.Tensor
     marks: torch.Tensor
     dirty_rows: torch.Tensor
 
@@ -101,22 +102,20 @@ class StepBuffers:
         return StepBuffers(
             torch.zeros(n, dtype=dtype),
             torch.zeros(n, 27, dtype=dtype),
-            torch.zeros(threads, n * 28, dtype=dtype),
-            torch.zeros(threads + 1, n, dtype=torch.uint8),
+            torch.full((threads, n), -1, dtype=torch.int32),
+            torch.zeros(n, dtype=torch.uint8),
             torch.zeros(0, dtype=torch.int64),
         )
 
     def fits(self, n: int, dtype, threads: int) -> bool:
-        return (
-            self.grad_density.shape[0] == n and self.grad_density.dtype == dtype and self.workspace.shape[0] >= threads
-        )
+        return self.grad_density.shape[0] == n and self.grad_density.dtype == dtype and self.slots.shape[0] >= threads
 
     def for_kernel(self, mod):
         b = mod.StepBuffers()
-        b.grad_density, b.grad_sh, b.workspace, b.marks, b.dirty_rows = (
+        b.grad_density, b.grad_sh, b.slots, b.marks, b.dirty_rows = (
             self.grad_density,
             self.grad_sh,
-            self.workspace,
+            self.slots,
             self.marks,
             self.dirty_rows,
         )
@@ -165,8 +164,8 @@ class TrainStep:
     """The fused training step.
 
     Keeps its buffers between calls: the gradients (zero except on the rows
-    the last step wrote, which the kernel clears first), per-thread scratch
-    and marks (always left zeroed). A caller that writes more rows into the
+    the last step wrote, which the kernel clears first), per-thread row
+    slots and marks (always left as they were). A caller that writes more rows into the
     returned gradients (TV) tells :meth:`dirty` so they are cleared too.
     """
 

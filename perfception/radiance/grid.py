@@ -70,24 +70,27 @@ class PlenoxelGrid:
         if len(c) and (int(c.min()) < 0 or int(c.max()) >= r):
             raise ValueError("voxel coordinates outside the grid")
         flat = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
-        flat, order = torch.sort(flat)
-        if len(flat) > 1 and bool((flat[1:] == flat[:-1]).any()):
-            raise ValueError("voxel coordinates repeat")
-        c = c[order]
-        links = torch.full((r * r * r,), -1, dtype=torch.int32)
-        links[flat] = torch.arange(len(c), dtype=torch.int32)
         n = len(c)
-        d = (
-            torch.full((n,), float(density), dtype=torch.float32)
-            if dens is None
-            else torch.as_tensor(dens, dtype=torch.float32)[order].clone()
-        )
-        s = (
-            torch.zeros(n, SH_CHANNELS, dtype=torch.float32)
-            if sh is None
-            else torch.as_tensor(sh, dtype=torch.float32)[order].clone()
-        )
-        return PlenoxelGrid(r, links.view(r, r, r), c, d, s, normalization)
+        d = torch.full((n,), float(density), dtype=torch.float32) if dens is None else torch.as_tensor(dens)
+        s = torch.zeros(n, SH_CHANNELS, dtype=torch.float32) if sh is None else torch.as_tensor(sh)
+        if n > 1 and not bool((flat[1:] > flat[:-1]).all()):
+            flat, order = torch.sort(flat)
+            if bool((flat[1:] == flat[:-1]).any()):
+                raise ValueError("voxel coordinates repeat")
+            c, d, s = c[order], d[order], s[order]  # indexing copies
+        else:  # already in row order: one copy, so the grid never shares the caller's tensors
+            d, s = d.clone(), s.clone()
+        return PlenoxelGrid._from_sorted(r, c, flat, d.to(torch.float32), s.to(torch.float32), normalization)
+
+    @staticmethod
+    def _from_sorted(
+        r: int, coords: torch.Tensor, flat: torch.Tensor, density: torch.Tensor, sh: torch.Tensor, normalization
+    ) -> PlenoxelGrid:
+        """A grid that takes ``coords`` (N, 3) int64 in row order, their row-major
+        indices ``flat`` (N,) and the values (no copies)."""
+        links = torch.full((r * r * r,), -1, dtype=torch.int32)
+        links[flat] = torch.arange(len(coords), dtype=torch.int32)
+        return PlenoxelGrid(r, links.view(r, r, r), coords, density, sh, normalization)
 
     @staticmethod
     def dense(resolution: int, normalization: Normalization, density: float = 0.1) -> PlenoxelGrid:
@@ -196,7 +199,9 @@ class PlenoxelGrid:
             self.resolution, c.cpu().numpy(), self.normalization, dens=self.density[keep].cpu(), sh=self.sh[keep].cpu()
         ).to(self.device)
 
-    def resample(self, resolution: int, threshold: float | None = None, dilate: int = 2) -> PlenoxelGrid:
+    def resample(
+        self, resolution: int, threshold: float | None = None, dilate: int = 2, chunk: int = 1 << 16
+    ) -> PlenoxelGrid:
         """Trilinearly resample onto an R'^3 grid (the svox2 upsample).
 
         Candidate voxels are the new voxels within the old occupied region;
@@ -205,40 +210,47 @@ class PlenoxelGrid:
         kept voxel takes the interpolated values at its centre.
         """
         r2 = int(resolution)
-        norm = self.normalization
-        old = self.coords.cpu().numpy()
-        # Candidates: the new voxels whose centres lie inside an old voxel's cube
-        # (the dilation below reaches the rest of the trilinear support).
         scale = r2 / self.resolution
-        lo = np.ceil(old * scale - 0.5).astype(np.int64)
         span = max(1, int(np.floor(scale + 1e-9)))
         offs = np.stack(np.meshgrid(*(np.arange(span),) * 3, indexing="ij"), -1).reshape(-1, 3)
-        cand = (lo[:, None, :] + offs[None]).reshape(-1, 3)
-        cand = cand[np.all((cand >= 0) & (cand < r2), axis=1)]
-        flat = np.unique((cand[:, 0] * r2 + cand[:, 1]) * r2 + cand[:, 2])
-        cand = np.stack([flat // (r2 * r2), (flat // r2) % r2, flat % r2], 1)
-        pos_old = torch.from_numpy((cand + 0.5) / scale - 0.5).to(self.device, torch.float32)
-        sig, sh = self._interpolate_chunked(pos_old)
-        keep = torch.ones(len(cand), dtype=torch.bool) if threshold is None else (sig.cpu() >= threshold)
-        kept = cand[keep.numpy()]
-        if dilate > 0 and len(kept):
-            kept = _dilate_coords(kept, r2, dilate)
-            pos_k = torch.from_numpy((kept + 0.5) / scale - 0.5).to(self.device, torch.float32)
-            sig, sh = self._interpolate_chunked(pos_k)
-        else:
-            sig, sh = sig[keep.to(sig.device)], sh[keep.to(sh.device)]
-        return PlenoxelGrid.from_coords(r2, kept, norm, dens=sig.cpu(), sh=sh.cpu()).to(self.device)
-
-    def _interpolate_chunked(self, pos: torch.Tensor, chunk: int = 1 << 18):
-        sig, sh = [], []
+        # Candidates: the new voxels whose centres lie inside an old voxel's cube
+        # (the dilation below reaches the rest of the trilinear support). Made,
+        # tested and marked chunk by chunk on a dense bool grid, and the SH
+        # interpolated only for the voxels kept: an upsample from a dense 128^3
+        # has 16 M candidates, whose SH alone would take 1.7 GB.
+        occ = np.zeros((r2, r2, r2), dtype=bool)
+        old = self.coords.cpu().numpy()
+        for s in range(0, len(old), chunk):
+            lo = np.ceil(old[s : s + chunk] * scale - 0.5).astype(np.int64)
+            cand = (lo[:, None, :] + offs[None]).reshape(-1, 3)
+            cand = cand[np.all((cand >= 0) & (cand < r2), axis=1)]
+            if threshold is not None:
+                sig = self._interpolate_density(self._positions(cand, scale))
+                cand = cand[(sig >= threshold).cpu().numpy()]
+            occ[cand[:, 0], cand[:, 1], cand[:, 2]] = True
+        if dilate > 0:
+            occ = dilate_dense(occ, dilate)
+        kept = torch.from_numpy(np.argwhere(occ).astype(np.int64))  # row order
+        del occ
+        n = len(kept)
+        density = torch.empty(n, dtype=torch.float32, device=self.device)
+        sh = torch.empty(n, SH_CHANNELS, dtype=torch.float32, device=self.device)
         with torch.no_grad():
-            for s in range(0, len(pos), chunk):
-                a, b = self.interpolate(pos[s : s + chunk])
-                sig.append(a)
-                sh.append(b)
-        if not sig:
-            return torch.zeros(0), torch.zeros(0, SH_CHANNELS)
-        return torch.cat(sig), torch.cat(sh)
+            for s in range(0, n, chunk):
+                density[s : s + chunk], sh[s : s + chunk] = self.interpolate(
+                    self._positions(kept[s : s + chunk].numpy(), scale)
+                )
+        flat = (kept[:, 0] * r2 + kept[:, 1]) * r2 + kept[:, 2]
+        return PlenoxelGrid._from_sorted(r2, kept, flat, density.cpu(), sh.cpu(), self.normalization).to(self.device)
+
+    def _positions(self, coords: np.ndarray, scale: float) -> torch.Tensor:
+        """Old-grid positions (M, 3) of new-grid voxel centres ``coords``."""
+        return torch.from_numpy((coords + 0.5) / scale - 0.5).to(self.device, torch.float32)
+
+    def _interpolate_density(self, pos: torch.Tensor) -> torch.Tensor:
+        rows, w = self.corner_rows(pos)
+        with torch.no_grad():
+            return (self.density[rows.clamp(min=0)] * (w * (rows >= 0).to(w.dtype))).sum(1)
 
     def prune(self, threshold: float, dilate: int = 2) -> PlenoxelGrid:
         """Keep voxels with raw density >= ``threshold`` and their ``dilate``-step

@@ -74,20 +74,32 @@ class SceneFile:
     background_model: Background | None = None
 
 
-def quantize_sh(sh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 27) float -> uint8 codes, per-channel min and scale."""
+#: Rows quantised per pass: bounds the float temporaries (a 256^3 object grid
+#: has millions of rows; its SH alone are hundreds of MB).
+_QUANT_CHUNK = 1 << 18
+
+
+def quantize_sh(sh: np.ndarray, order: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 27) float -> uint8 codes, per-channel min and scale; the codes'
+    rows are ``sh[order]`` when ``order`` is given."""
     if len(sh) == 0:
         return np.zeros((0, sh.shape[1]), np.uint8), np.zeros(sh.shape[1], np.float32), np.ones(sh.shape[1], np.float32)
     lo = sh.min(0).astype(np.float32)
     hi = sh.max(0).astype(np.float32)
     scale = ((hi - lo) / 255.0).astype(np.float32)
-    safe = np.where(scale > 0, scale, 1.0)
-    q = np.clip(np.round((sh - lo) / safe), 0, 255).astype(np.uint8)
+    safe = np.where(scale > 0, scale, 1.0).astype(np.float32)
+    q = np.empty(sh.shape, np.uint8)
+    for s in range(0, len(sh), _QUANT_CHUNK):
+        part = sh[s : s + _QUANT_CHUNK] if order is None else sh[order[s : s + _QUANT_CHUNK]]
+        q[s : s + _QUANT_CHUNK] = np.clip(np.round((part - lo) / safe), 0, 255)
     return q, lo, scale
 
 
 def dequantize_sh(q: np.ndarray, lo: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    return q.astype(np.float32) * scale[None] + lo[None]
+    out = np.empty(q.shape, np.float32)
+    for s in range(0, len(q), _QUANT_CHUNK):
+        out[s : s + _QUANT_CHUNK] = q[s : s + _QUANT_CHUNK].astype(np.float32) * scale[None] + lo[None]
+    return out
 
 
 def quantized_grid(grid: PlenoxelGrid, density_dtype: str = "float32") -> PlenoxelGrid:
@@ -155,16 +167,18 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
     r = g.resolution
     c = g.coords.cpu().numpy().astype(np.int64)
     index = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
-    order = np.argsort(index)
-    q, lo, sc = quantize_sh(g.sh.cpu().numpy()[order])
+    order = np.argsort(index, kind="stable")  # grids keep row order already: usually the identity
+    if np.array_equal(order, np.arange(len(order))):
+        order = None
+    q, lo, sc = quantize_sh(g.sh.cpu().numpy(), order)
     arrays = dict(
         format=np.array(FORMAT),
         format_version=np.array(FORMAT_VERSION),
         resolution=np.array(r),
         world_to_unit=g.normalization.world_to_unit,
         world_to_grid=g.world_to_grid,
-        voxel_index=index[order].astype(np.int32),
-        density=g.density.cpu().numpy()[order].astype(density_dtype),
+        voxel_index=(index if order is None else index[order]).astype(np.int32),
+        density=(g.density.cpu().numpy() if order is None else g.density.cpu().numpy()[order]).astype(density_dtype),
         sh_quantized=q,
         sh_min=lo,
         sh_scale=sc,

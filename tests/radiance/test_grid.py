@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from perfception.geometry.depth_init.normalization import Normalization
@@ -86,3 +87,49 @@ def test_prune_keeps_dense_voxels_and_their_neighbourhood():
         (8 + i, 8 + j, 8 + k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
     }
     assert float(pruned.density.max()) == 50.0
+
+
+def test_thresholded_upsample_in_chunks_matches_a_dense_reference():
+    # A sparse random grid, upsampled with a threshold and a dilation in tiny
+    # chunks, against the definition done densely: every new voxel whose centre
+    # lies in an old voxel's cube and whose interpolated density reaches the
+    # threshold, dilated by 3x3x3, each kept voxel taking the interpolated values.
+    from perfception.geometry.depth_init.occupancy import dilate_dense
+
+    g = torch.Generator().manual_seed(7)
+    r = 10
+    coords = torch.randint(0, r, (300, 3), generator=g).unique(dim=0)
+    grid = PlenoxelGrid.from_coords(r, coords.numpy(), Normalization(np.zeros(3), 1.0))
+    grid = grid.with_data(torch.rand(grid.num_voxels, generator=g) * 40, torch.randn(grid.num_voxels, 27, generator=g))
+    up = grid.resample(2 * r, threshold=15.0, dilate=1, chunk=37)
+    idx = np.arange(2 * r)
+    new = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), -1).reshape(-1, 3)
+    pos = torch.from_numpy((new + 0.5) / 2 - 0.5).float()
+    sig, sh = grid.interpolate(pos)
+    inside = torch.zeros(r, r, r, dtype=torch.bool)
+    inside[tuple(coords.T)] = True
+    parent = np.clip(np.floor(new / 2).astype(int), 0, r - 1)
+    candidate = inside[tuple(torch.from_numpy(parent).T)].numpy()
+    occ = (candidate & (sig.numpy() >= 15.0)).reshape(2 * r, 2 * r, 2 * r)
+    expect = np.argwhere(dilate_dense(occ, 1))
+    assert 0 < len(expect) < len(new)
+    np.testing.assert_array_equal(up.coords.numpy(), expect)
+    flat = (expect[:, 0] * 2 * r + expect[:, 1]) * 2 * r + expect[:, 2]
+    torch.testing.assert_close(up.density, sig[flat], rtol=0, atol=1e-5)
+    torch.testing.assert_close(up.sh, sh[flat], rtol=0, atol=1e-5)
+
+
+def test_from_coords_sorts_rows_and_never_shares_the_callers_tensors():
+    coords = np.array([[2, 0, 1], [0, 1, 0], [1, 1, 1]])
+    dens = torch.tensor([3.0, 1.0, 2.0])
+    sh = torch.arange(81, dtype=torch.float32).reshape(3, 27)
+    grid = PlenoxelGrid.from_coords(3, coords, Normalization(np.zeros(3), 1.0), dens=dens, sh=sh)
+    assert grid.coords.tolist() == [[0, 1, 0], [1, 1, 1], [2, 0, 1]]
+    assert grid.density.tolist() == [1.0, 2.0, 3.0] and grid.sh[0, 0] == 27.0
+    assert int(grid.links[2, 0, 1]) == 2 and int(grid.links[0, 0, 0]) == -1
+    in_order = PlenoxelGrid.from_coords(3, grid.coords.numpy(), grid.normalization, dens=dens, sh=sh)
+    in_order.density += 1
+    in_order.sh += 1
+    assert dens.tolist() == [3.0, 1.0, 2.0] and float(sh[0, 0]) == 0.0
+    with pytest.raises(ValueError, match="repeat"):
+        PlenoxelGrid.from_coords(3, np.array([[1, 1, 1], [0, 0, 0], [1, 1, 1]]), grid.normalization)

@@ -184,6 +184,33 @@ def test_reused_training_step_buffers_stay_exact():
 
 
 @needs_kernel
+@pytest.mark.parametrize("threads", [2, 5])
+def test_the_step_sums_every_threads_rows_like_one_thread(threads):
+    # Thread 0 adds into the outputs, the others into compact buffers of their
+    # touched rows: the sums must equal one thread's, and the per-thread row
+    # slots must be left at -1 for the next step.
+    grid = random_grid(r=12, fill=0.4, seed=21, density_range=(0.0, 30.0))
+    old = torch.get_num_threads()
+    try:
+        results = {}
+        for n in (1, threads):
+            torch.set_num_threads(n)
+            step = TrainStep("kernel")
+            for seed in (22, 23):  # the second step reuses the buffers
+                rays, bg = random_rays(grid, n=200, seed=seed)
+                target = torch.rand(200, 3, generator=torch.Generator().manual_seed(seed))
+                out = step(grid, rays, target, bg)
+            assert bool((step._buffers.slots == -1).all()) and not bool(step._buffers.marks.any())
+            results[n] = (out.grad_density.clone(), out.grad_sh.clone(), torch.sort(out.rows).values)
+    finally:
+        torch.set_num_threads(old)
+    (d1, s1, r1), (dn, sn, rn) = results[1], results[threads]
+    assert torch.equal(r1, rn) and len(r1) > 100
+    torch.testing.assert_close(dn, d1, rtol=1e-5, atol=1e-6 * float(d1.abs().max()))
+    torch.testing.assert_close(sn, s1, rtol=1e-5, atol=1e-6 * float(s1.abs().max()))
+
+
+@needs_kernel
 def test_kernel_entry_points_check_shapes_dtypes_and_rows():
     from perfception.radiance.backend import _grid_tensors, _options, _ray_tensors
 

@@ -40,7 +40,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         .def(py::init<>())
         .def_readwrite("grad_density", &StepBuffers::grad_density)
         .def_readwrite("grad_sh", &StepBuffers::grad_sh)
-        .def_readwrite("workspace", &StepBuffers::workspace)
+        .def_readwrite("slots", &StepBuffers::slots)
         .def_readwrite("marks", &StepBuffers::marks)
         .def_readwrite("dirty_rows", &StepBuffers::dirty_rows);
     py::enum_<Target>(m, "Target", "What forward_backward's target holds")

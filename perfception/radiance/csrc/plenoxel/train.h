@@ -1,5 +1,5 @@
 // The fused training step: forward, loss gradient, backward into per-thread
-// buffers, reduction over the touched rows. Included by plenoxel_cpu.cpp.
+// accumulators, reduction over the touched rows. Included by plenoxel_cpu.cpp.
 #pragma once
 
 #include "march.h"
@@ -12,29 +12,49 @@ enum class Target { COLOR = 0, GRAD_COLOR = 1 };
 
 // The step's gradient outputs and scratch (pybind class `StepBuffers`):
 // grad_density (N), grad_sh (N, 27), zero except on `dirty_rows` (cleared
-// first); workspace (threads, N * 28) and marks (threads + 1, N) uint8,
-// zeroed on entry and left zeroed.
+// first); slots (threads, N) int32, -1 on entry and left -1; marks (N)
+// uint8, zeroed on entry and left zeroed.
 struct StepBuffers {
-    torch::Tensor grad_density, grad_sh, workspace, marks, dirty_rows;
+    torch::Tensor grad_density, grad_sh, slots, marks, dirty_rows;
 };
+
+// Where one thread sums its gradients. Thread 0 adds into the outputs
+// directly; every other thread into a compact buffer of the rows it touched
+// (28 values per row, `slot` maps a row to its place), summed into the
+// outputs after the march. So the scratch costs 4 bytes per voxel and thread
+// plus 112 bytes per touched row, not 112 bytes per voxel and thread (a
+// 256^3 object grid has millions of voxels; one step touches a few percent).
+template <typename T>
+struct Accumulator {
+    int32_t* slot;            // (N), -1 where untouched
+    std::vector<int64_t> rows;  // touched rows, in first-touch order
+    T* gd = nullptr;          // direct: the outputs (thread 0)
+    T* gs = nullptr;
+    std::vector<T>* local = nullptr;  // compact: (rows, 28)
+
+    inline void touch(int64_t r) {
+        if (slot[r] >= 0) return;
+        slot[r] = static_cast<int32_t>(rows.size());
+        rows.push_back(r);
+        if (local) local->resize(local->size() + SH_CH + 1, T(0));
+    }
+    // The row's density gradient and its 27 SH gradients (touched first).
+    inline T* density(int64_t r) { return local ? local->data() + int64_t(slot[r]) * (SH_CH + 1) : gd + r; }
+    inline T* sh(int64_t r) { return local ? local->data() + int64_t(slot[r]) * (SH_CH + 1) + 1 : gs + r * SH_CH; }
+};
+
+// A thread's compact buffer, kept between steps so a step does not allocate
+// (and page-fault) it again; it holds at most the rows of the largest step.
+template <typename T>
+inline std::vector<T>& thread_workspace() {
+    static thread_local std::vector<T> v;
+    return v;
+}
 
 // Backward of one ray from its cached samples, given dL/dC (gout).
-// The rows a thread has written this step: its buffers are zeroed and summed
-// only there, so a step costs O(touched voxels), not O(all voxels).
-struct Touched {
-    uint8_t* mark;
-    std::vector<int64_t> rows;
-    inline void add(int64_t r) {
-        if (!mark[r]) {
-            mark[r] = 1;
-            rows.push_back(r);
-        }
-    }
-};
-
 template <typename T>
 inline void backward_cached(const std::vector<CachedSample<T>>& cache, const Options& op, const T* d, const RayResult<T>& fwd, const T* gout,
-                            T lambda_sparsity, T beta_grad, T* gden, T* gsh, Touched& touched) {
+                            T lambda_sparsity, T beta_grad, Accumulator<T>& acc) {
     T Y[SH_DIM];
     sh_basis(d, Y);
     const T delta = T(op.delta);
@@ -45,7 +65,7 @@ inline void backward_cached(const std::vector<CachedSample<T>>& cache, const Opt
         // Consecutive samples in one cell share its corners: mark them once.
         if (s.base != last_base) {
             for (int c = 0; c < 8; ++c)
-                if (s.rows[c] >= 0) touched.add(s.rows[c]);
+                if (s.rows[c] >= 0) acc.touch(s.rows[c]);
             last_base = s.base;
         }
         const T a = s.sigma * delta;
@@ -69,8 +89,8 @@ inline void backward_cached(const std::vector<CachedSample<T>>& cache, const Opt
             if (s.rows[c] < 0) continue;
             const int64_t row = s.rows[c];
             const T wc = s.w[c];
-            gden[row] += wc * gsig;
-            T* dst = gsh + row * SH_CH;
+            *acc.density(row) += wc * gsig;
+            T* dst = acc.sh(row);
             for (int q = 0; q < SH_CH; ++q) dst[q] += wc * gy[q];
         }
     }
@@ -79,7 +99,7 @@ inline void backward_cached(const std::vector<CachedSample<T>>& cache, const Opt
 template <typename T>
 void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& background, const torch::Tensor& target,
                            Target mode, const Grid<T>& g, const Options& op, torch::Tensor& grad_density, torch::Tensor& grad_sh,
-                           torch::Tensor& workspace, torch::Tensor& marks, const torch::Tensor& prev_rows, double lambda_sparsity,
+                           torch::Tensor& slots, torch::Tensor& marks, const torch::Tensor& prev_rows, double lambda_sparsity,
                            double lambda_beta, int64_t n_threads, torch::Tensor& rgb, torch::Tensor& log_t_out, torch::Tensor& stats,
                            std::vector<int64_t>& rows_out) {
     const int64_t B = origins.size(0);
@@ -92,11 +112,10 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
     T* lt_out = log_t_out.data_ptr<T>();
     T* gd0 = grad_density.data_ptr<T>();
     T* gs0 = grad_sh.data_ptr<T>();
-    T* ws = workspace.data_ptr<T>();
-    uint8_t* mk = marks.data_ptr<uint8_t>();
+    int32_t* sl = slots.data_ptr<int32_t>();
+    uint8_t* gmark = marks.data_ptr<uint8_t>();
     const int64_t* prev = prev_rows.data_ptr<int64_t>();
     const int64_t n_prev = prev_rows.numel();
-    const int64_t stride = N * (SH_CH + 1);
     // The outputs hold last step's rows: clear exactly those.
 #pragma omp parallel for schedule(static) num_threads(n_threads)
     for (int64_t k = 0; k < n_prev; ++k) {
@@ -110,6 +129,7 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
     double sse = 0;
     int64_t in_box = 0, evaluated = 0;
     std::vector<std::vector<int64_t>> thread_rows(n_threads);
+    std::vector<std::vector<T>*> thread_local_sums(n_threads, nullptr);
     int used_threads = 1;
     const std::vector<int64_t> order = locality_order(g, o, d, B);
 #pragma omp parallel num_threads(n_threads) reduction(+ : sse, in_box, evaluated)
@@ -117,10 +137,16 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
         const int tid = omp_get_thread_num();
 #pragma omp single
         used_threads = omp_get_num_threads();
-        T* gden = ws + tid * stride;  // zero on entry (an invariant kept below)
-        T* gsh = gden + N;
-        Touched touched{mk + tid * N, {}};
-        touched.rows.reserve(1 << 16);
+        Accumulator<T> acc{sl + tid * N, {}};
+        acc.rows.reserve(1 << 16);
+        if (tid == 0) {
+            acc.gd = gd0;
+            acc.gs = gs0;
+        } else {
+            acc.local = &thread_workspace<T>();
+            acc.local->clear();
+            thread_local_sums[tid] = acc.local;
+        }
         std::vector<CachedSample<T>> cache;
         cache.reserve(256);
 #pragma omp for schedule(static, 4)
@@ -153,33 +179,30 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
                 const T tr = std::exp(r.log_t);  // d/dlogT of log T + log(1 - T + 1e-3)
                 beta_grad = beta_scale * (T(1) - tr / (T(1) - tr + T(1e-3)));
             }
-            backward_cached(cache, op, d + 3 * i, r, gout, T(lambda_sparsity), beta_grad, gden, gsh, touched);
+            backward_cached(cache, op, d + 3 * i, r, gout, T(lambda_sparsity), beta_grad, acc);
         }
-        thread_rows[tid] = std::move(touched.rows);
+        thread_rows[tid] = std::move(acc.rows);
     }
-    // Sum each thread's rows into the outputs, thread by thread (reproducible),
-    // and restore the zero invariant of the thread buffers and marks.
-    for (int t = 0; t < used_threads; ++t) {
+    // Sum the other threads' rows into the outputs, thread by thread
+    // (reproducible: the same order of additions as one buffer per thread),
+    // and restore the -1 invariant of the slots.
+    for (int t = 1; t < used_threads; ++t) {
         const std::vector<int64_t>& rows = thread_rows[t];
-        T* wd = ws + t * stride;
-        T* wsh = wd + N;
-        uint8_t* m = mk + t * N;
+        const T* src0 = thread_local_sums[t]->data();
         const int64_t n = static_cast<int64_t>(rows.size());
 #pragma omp parallel for schedule(static) num_threads(n_threads)
         for (int64_t k = 0; k < n; ++k) {
             const int64_t r = rows[k];
-            gd0[r] += wd[r];
-            wd[r] = 0;
-            T* src = wsh + r * SH_CH;
+            const T* src = src0 + k * (SH_CH + 1);
+            gd0[r] += src[0];
             T* dst = gs0 + r * SH_CH;
-            for (int q = 0; q < SH_CH; ++q) {
-                dst[q] += src[q];
-                src[q] = 0;
-            }
-            m[r] = 0;
+            for (int q = 0; q < SH_CH; ++q) dst[q] += src[1 + q];
         }
     }
-    uint8_t* gmark = mk + n_threads * N;
+    for (int t = 0; t < used_threads; ++t) {
+        int32_t* s = sl + t * N;
+        for (int64_t r : thread_rows[t]) s[r] = -1;
+    }
     for (int t = 0; t < used_threads; ++t)
         for (int64_t r : thread_rows[t])
             if (!gmark[r]) {
@@ -206,11 +229,10 @@ inline std::vector<torch::Tensor> forward_backward(torch::Tensor origins, torch:
                     buf.grad_density.scalar_type() == grid.density.scalar_type() && buf.grad_sh.scalar_type() == grid.sh.scalar_type() &&
                     buf.grad_density.is_contiguous() && buf.grad_sh.is_contiguous(),
                 "grad_density (N,) and grad_sh (N, 27) must be contiguous, of density's dtype");
-    TORCH_CHECK(buf.workspace.is_contiguous() && buf.workspace.scalar_type() == grid.density.scalar_type() &&
-                    buf.workspace.numel() >= op.threads * N * (SH_CH + 1),
-                "workspace must hold threads x N x 28 values of density's dtype");
-    TORCH_CHECK(buf.marks.is_contiguous() && buf.marks.scalar_type() == torch::kUInt8 && buf.marks.numel() >= (op.threads + 1) * N,
-                "marks must be (threads + 1, N) uint8");
+    TORCH_CHECK(N < std::numeric_limits<int32_t>::max(), "at most 2^31 - 1 voxels");
+    TORCH_CHECK(buf.slots.is_contiguous() && buf.slots.scalar_type() == torch::kInt32 && buf.slots.numel() >= op.threads * N,
+                "slots must be (threads, N) int32, -1 everywhere");
+    TORCH_CHECK(buf.marks.is_contiguous() && buf.marks.scalar_type() == torch::kUInt8 && buf.marks.numel() >= N, "marks must be (N) uint8");
     check_row_list(buf.dirty_rows, N, "dirty_rows");
     auto rgb = torch::empty({origins.size(0), 3}, origins.options());
     auto log_t = torch::empty({origins.size(0)}, origins.options());
@@ -219,7 +241,7 @@ inline std::vector<torch::Tensor> forward_backward(torch::Tensor origins, torch:
     int bad = 0;
     AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "plenoxel_forward_backward", [&] {
         const Grid<scalar_t> g = make_grid<scalar_t>(grid, op, &bad);
-        forward_backward_impl<scalar_t>(origins, dirs, background, target, mode, g, op, buf.grad_density, buf.grad_sh, buf.workspace, buf.marks,
+        forward_backward_impl<scalar_t>(origins, dirs, background, target, mode, g, op, buf.grad_density, buf.grad_sh, buf.slots, buf.marks,
                                         buf.dirty_rows, op.lambda_sparsity, op.lambda_beta, op.threads, rgb, log_t, stats, rows);
     });
     check_links_read(bad);

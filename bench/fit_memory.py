@@ -1,0 +1,86 @@
+#!/usr/bin/env python3
+"""Peak memory of a 256^3 object fit, end to end, against what it must hold.
+
+    python bench/fit_memory.py [--json] [--steps N] [--capture PATH]
+
+Runs ``apps/fit.py CAPTURE --preset co3d --steps N --max-image-side 400`` in
+a child process (default: the fox sample, 50 photos; N = 240, so the co3d
+schedule, rescaled, upsamples its dense 128^3 start to 256^3 at step 80 and
+the evaluation and the scene file follow) and reports the child's peak
+resident memory (``ru_maxrss``). Beside it, in the same run: a child that
+only imports what the fit imports (the interpreter, torch, Open3D), and the
+state a fit cannot do without: per voxel the density and 27 SH (112 bytes),
+their gradients (112) and RMSProp's running squares (112).
+
+JSON keys: ``peak_rss_gb``, ``import_rss_gb``, ``voxels``, ``resolution``,
+``bytes_per_voxel`` ((peak - import) / voxels), ``state_bytes_per_voxel``
+(336), ``seconds``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import REPO, SHARED_DATA, emit, require
+
+FOX = SHARED_DATA / "ingp-fox-50"
+STATE_BYTES = 3 * 4 * 28
+
+
+def child_peak_kb(cmd: list[str]) -> tuple[int, float]:
+    """Run ``cmd`` (fails loudly) and return its peak RSS in kB and its seconds.
+    Each measurement is a fresh child, and ru_maxrss of RUSAGE_CHILDREN is the
+    largest over waited children: so the import-only child runs first."""
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, cwd=REPO)
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, time.perf_counter() - t
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--steps", type=int, default=240)
+    ap.add_argument("--capture", type=Path, default=FOX)
+    args = ap.parse_args()
+    capture = require(args.capture, "the capture")
+    imports = "import torch, open3d; import perfception.apps.fit"
+    import_kb, _ = child_peak_kb([sys.executable, "-c", imports])
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fit"
+        fit = [sys.executable, "apps/fit.py", str(capture), "--out", str(out), "--preset", "co3d"]
+        fit += ["--steps", str(args.steps), "--max-image-side", "400", "--quiet"]
+        peak_kb, seconds = child_peak_kb(fit)
+        metrics = json.loads((out / "metrics.json").read_text())
+    voxels = int(metrics["num_voxels"])
+    result = {
+        "peak_rss_gb": peak_kb / 1024**2,
+        "import_rss_gb": import_kb / 1024**2,
+        "voxels": voxels,
+        "resolution": int(metrics["resolution"]),
+        "bytes_per_voxel": (peak_kb - import_kb) * 1024 / max(voxels, 1),
+        "state_bytes_per_voxel": STATE_BYTES,
+        "psnr_mean": metrics["psnr_mean"],
+        "seconds": seconds,
+    }
+    emit(
+        result,
+        args.json,
+        [
+            f"co3d preset, {args.steps} steps, {capture.name}: {voxels} voxels at {result['resolution']}^3",
+            f"peak RSS {result['peak_rss_gb']:.2f} GB (imports alone {result['import_rss_gb']:.2f} GB)",
+            f"{result['bytes_per_voxel']:.0f} bytes per voxel above the imports; "
+            f"the state a fit must hold is {STATE_BYTES} (values, gradients, RMSProp)",
+            f"{seconds:.0f} s end to end; held-out {result['psnr_mean']:.2f} dB",
+        ],
+    )
+
+
+if __name__ == "__main__":
+    main()
