@@ -17,6 +17,10 @@ environment: a tighter cube (margin 0.6 of the narrowest view instead of
 1.5) and the first 150 steps fitting the background alone; with
 object-quick as it is, the grid took the whole environment in (its fg
 layer was the room) and every 2D classifier learned the backgrounds.
+At this size the fitted density is still a fog around the object rather
+than its shape (a table's top and legs appear only with a 256-row
+background and 1,000 steps), which is what holds the 3D figures near
+chance; the 2D claim needs only the fg/bg separation.
 
 Then, in one run: 3D classification (ResNet14 on the voxels, every 2nd
 coordinate) with features ``none`` and ``SH+D``; 2D classification

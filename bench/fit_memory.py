@@ -1,20 +1,20 @@
 #!/usr/bin/env python3
 """Peak memory of a 256^3 object fit, end to end, against what it must hold.
 
-    python bench/fit_memory.py [--json] [--steps N] [--capture PATH]
+    python bench/fit_memory.py [--json] [--steps N] [--capture PATH] [--max-image-side PX]
 
-Runs ``apps/fit.py CAPTURE --preset co3d --steps N --max-image-side 400`` in
-a child process (default: the fox sample, 50 photos; N = 240, so the co3d
-schedule, rescaled, upsamples its dense 128^3 start to 256^3 at step 80 and
-the evaluation and the scene file follow) and reports the child's peak
-resident memory (``ru_maxrss``). Beside it, in the same run: a child that
+Runs ``apps/fit.py CAPTURE --preset co3d --steps N --max-image-side PX`` in
+a child process (default: the fox sample, 50 photos; PX = 800, the preset's
+own; N = 240, so the co3d schedule, rescaled, upsamples its dense 128^3
+start to 256^3 at step 80, and the evaluation and the scene file follow)
+and reports the child's peak resident memory (``ru_maxrss``). Beside it, in the same run: a child that
 only imports what the fit imports (the interpreter, torch, Open3D), and the
 state a fit cannot do without: per voxel the density and 27 SH (112 bytes),
 their gradients (112) and RMSProp's running squares (112).
 
 JSON keys: ``peak_rss_gb``, ``import_rss_gb``, ``voxels``, ``resolution``,
 ``bytes_per_voxel`` ((peak - import) / voxels), ``state_bytes_per_voxel``
-(336), ``seconds``.
+(336), ``max_image_side``, ``psnr_mean``, ``seconds``.
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--steps", type=int, default=240)
     ap.add_argument("--capture", type=Path, default=FOX)
+    ap.add_argument("--max-image-side", type=int, default=800)
     args = ap.parse_args()
     capture = require(args.capture, "the capture")
     imports = "import torch, open3d; import perfception.apps.fit"
@@ -55,7 +56,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "fit"
         fit = [sys.executable, "apps/fit.py", str(capture), "--out", str(out), "--preset", "co3d"]
-        fit += ["--steps", str(args.steps), "--max-image-side", "400", "--quiet"]
+        fit += ["--steps", str(args.steps), "--max-image-side", str(args.max_image_side), "--quiet"]
         peak_kb, seconds = child_peak_kb(fit)
         metrics = json.loads((out / "metrics.json").read_text())
     voxels = int(metrics["num_voxels"])
@@ -66,6 +67,7 @@ def main() -> None:
         "resolution": int(metrics["resolution"]),
         "bytes_per_voxel": (peak_kb - import_kb) * 1024 / max(voxels, 1),
         "state_bytes_per_voxel": STATE_BYTES,
+        "max_image_side": args.max_image_side,
         "psnr_mean": metrics["psnr_mean"],
         "seconds": seconds,
     }
@@ -73,7 +75,8 @@ def main() -> None:
         result,
         args.json,
         [
-            f"co3d preset, {args.steps} steps, {capture.name}: {voxels} voxels at {result['resolution']}^3",
+            f"co3d preset, {args.steps} steps, {capture.name} at {args.max_image_side} px: "
+            f"{voxels} voxels at {result['resolution']}^3",
             f"peak RSS {result['peak_rss_gb']:.2f} GB (imports alone {result['import_rss_gb']:.2f} GB)",
             f"{result['bytes_per_voxel']:.0f} bytes per voxel above the imports; "
             f"the state a fit must hold is {STATE_BYTES} (values, gradients, RMSProp)",
