@@ -182,13 +182,16 @@ class PlenoxelGrid:
         differentiable in ``density`` and ``sh`` (default: the grid's)."""
         density = self.density if density is None else density
         sh = self.sh if sh is None else sh
-        rows, w = self.corner_rows(pos)
-        present = rows >= 0
-        safe = rows.clamp(min=0)
-        w = w * present.to(w.dtype)
+        safe, w = self._present_corners(pos)
         sig = (density[safe] * w).sum(1)
         shv = (sh[safe] * w[..., None]).sum(1)
         return sig, shv
+
+    def _present_corners(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Corner rows (M, 8) with empty corners pointed at row 0, and their
+        trilinear weights (M, 8) with empty corners weighted 0."""
+        rows, w = self.corner_rows(pos)
+        return rows.clamp(min=0), w * (rows >= 0).to(w.dtype)
 
     # -- editing ------------------------------------------------------------
     def select(self, keep: torch.Tensor) -> PlenoxelGrid:
@@ -248,9 +251,10 @@ class PlenoxelGrid:
         return torch.from_numpy((coords + 0.5) / scale - 0.5).to(self.device, torch.float32)
 
     def _interpolate_density(self, pos: torch.Tensor) -> torch.Tensor:
-        rows, w = self.corner_rows(pos)
+        """Trilinear raw density (M,) alone (no SH gathered)."""
+        safe, w = self._present_corners(pos)
         with torch.no_grad():
-            return (self.density[rows.clamp(min=0)] * (w * (rows >= 0).to(w.dtype))).sum(1)
+            return (self.density[safe] * w).sum(1)
 
     def prune(self, threshold: float, dilate: int = 2) -> PlenoxelGrid:
         """Keep voxels with raw density >= ``threshold`` and their ``dilate``-step
@@ -258,10 +262,3 @@ class PlenoxelGrid:
         return (
             self.resample(self.resolution, threshold, dilate) if dilate > 0 else self.select(self.density >= threshold)
         )
-
-
-def _dilate_coords(coords: np.ndarray, r: int, steps: int) -> np.ndarray:
-    """3x3x3 dilation of integer voxel coordinates, ``steps`` times, inside [0, r)."""
-    occ = np.zeros((r, r, r), dtype=bool)
-    occ[coords[:, 0], coords[:, 1], coords[:, 2]] = True
-    return np.argwhere(dilate_dense(occ, steps)).astype(np.int64)
