@@ -87,10 +87,12 @@ class PlenoxelGrid:
         r: int, coords: torch.Tensor, flat: torch.Tensor, density: torch.Tensor, sh: torch.Tensor, normalization
     ) -> PlenoxelGrid:
         """A grid that takes ``coords`` (N, 3) int64 in row order, their row-major
-        indices ``flat`` (N,) and the values (no copies)."""
+        indices ``flat`` (N,) and the values (no copies of the values)."""
         links = torch.full((r * r * r,), -1, dtype=torch.int32)
         links[flat] = torch.arange(len(coords), dtype=torch.int32)
-        return PlenoxelGrid(r, links.view(r, r, r), coords, density, sh, normalization)
+        # np.argwhere gives column-major coordinates; the kernels want rows, and
+        # a view here would be copied by every TV call instead of once.
+        return PlenoxelGrid(r, links.view(r, r, r), coords.contiguous(), density, sh, normalization)
 
     @staticmethod
     def dense(resolution: int, normalization: Normalization, density: float = 0.1) -> PlenoxelGrid:
