@@ -165,8 +165,9 @@ class TrainStep:
 
     Keeps its buffers between calls: the gradients (zero except on the rows
     the last step wrote, which the kernel clears first), per-thread row
-    slots and marks (always left as they were). A caller that writes more rows into the
-    returned gradients (TV) tells :meth:`dirty` so they are cleared too.
+    slots and marks (always left as they were). A caller that writes more
+    rows into the returned gradients (TV) tells :meth:`dirty` so they are
+    cleared too.
     """
 
     def __init__(self, backend: str = "auto"):

@@ -39,7 +39,9 @@ class PlenoxelGrid:
     Attributes:
         resolution: R; the grid has R^3 voxels over [-1, 1]^3.
         links: (R, R, R) int32 row of each voxel in the data arrays, -1 where empty.
-        coords: (N, 3) int64 grid index of each data row (the inverse of ``links``).
+        coords: (N, 3) int64 grid index of each data row (the inverse of ``links``),
+            contiguous, rows in row-major order of the grid (every constructor
+            goes through :meth:`from_coords` or :meth:`_from_sorted`).
         density: (N,) float32 raw density (ReLU is applied when rendering).
         sh: (N, 27) float32 SH coefficients, channel-major.
         normalization: world -> [-1, 1]^3 similarity.
@@ -199,9 +201,11 @@ class PlenoxelGrid:
     def select(self, keep: torch.Tensor) -> PlenoxelGrid:
         """The grid with only the voxels where ``keep`` (N,) bool is true."""
         keep = keep.to(torch.bool)
-        c = self.coords[keep]
-        return PlenoxelGrid.from_coords(
-            self.resolution, c.cpu().numpy(), self.normalization, dens=self.density[keep].cpu(), sh=self.sh[keep].cpu()
+        c = self.coords[keep].cpu()  # a subset of rows in row order stays in row order
+        r = self.resolution
+        flat = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+        return PlenoxelGrid._from_sorted(
+            r, c, flat, self.density[keep].cpu(), self.sh[keep].cpu(), self.normalization
         ).to(self.device)
 
     def resample(

@@ -79,9 +79,8 @@ class SceneFile:
 _QUANT_CHUNK = 1 << 18
 
 
-def quantize_sh(sh: np.ndarray, order: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 27) float -> uint8 codes, per-channel min and scale; the codes'
-    rows are ``sh[order]`` when ``order`` is given."""
+def quantize_sh(sh: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 27) float -> uint8 codes, per-channel min and scale."""
     if len(sh) == 0:
         return np.zeros((0, sh.shape[1]), np.uint8), np.zeros(sh.shape[1], np.float32), np.ones(sh.shape[1], np.float32)
     lo = sh.min(0).astype(np.float32)
@@ -90,8 +89,7 @@ def quantize_sh(sh: np.ndarray, order: np.ndarray | None = None) -> tuple[np.nda
     safe = np.where(scale > 0, scale, 1.0).astype(np.float32)
     q = np.empty(sh.shape, np.uint8)
     for s in range(0, len(sh), _QUANT_CHUNK):
-        part = sh[s : s + _QUANT_CHUNK] if order is None else sh[order[s : s + _QUANT_CHUNK]]
-        q[s : s + _QUANT_CHUNK] = np.clip(np.round((part - lo) / safe), 0, 255)
+        q[s : s + _QUANT_CHUNK] = np.clip(np.round((sh[s : s + _QUANT_CHUNK] - lo) / safe), 0, 255)
     return q, lo, scale
 
 
@@ -167,18 +165,17 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
     r = g.resolution
     c = g.coords.cpu().numpy().astype(np.int64)
     index = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
-    order = np.argsort(index, kind="stable")  # grids keep row order already: usually the identity
-    if np.array_equal(order, np.arange(len(order))):
-        order = None
-    q, lo, sc = quantize_sh(g.sh.cpu().numpy(), order)
+    # The grid's rows are in row-major order (PlenoxelGrid's invariant): the
+    # file's voxel_index comes out sorted without a sort.
+    q, lo, sc = quantize_sh(g.sh.cpu().numpy())
     arrays = dict(
         format=np.array(FORMAT),
         format_version=np.array(FORMAT_VERSION),
         resolution=np.array(r),
         world_to_unit=g.normalization.world_to_unit,
         world_to_grid=g.world_to_grid,
-        voxel_index=(index if order is None else index[order]).astype(np.int32),
-        density=(g.density.cpu().numpy() if order is None else g.density.cpu().numpy()[order]).astype(density_dtype),
+        voxel_index=index.astype(np.int32),
+        density=g.density.cpu().numpy().astype(density_dtype),
         sh_quantized=q,
         sh_min=lo,
         sh_scale=sc,

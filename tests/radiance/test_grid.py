@@ -128,6 +128,10 @@ def test_from_coords_sorts_rows_and_never_shares_the_callers_tensors():
     # np.argwhere's column-major coordinates come out row-major (the kernels read rows)
     column_major = PlenoxelGrid.from_coords(3, np.argwhere(np.ones((3, 3, 3))), grid.normalization)
     assert column_major.coords.is_contiguous() and grid.resample(6).coords.is_contiguous()
+    # select keeps the row order (the scene file writes rows as they are)
+    picked = grid.select(torch.tensor([True, False, True]))
+    assert picked.coords.tolist() == [[0, 1, 0], [2, 0, 1]] and picked.density.tolist() == [1.0, 3.0]
+    assert int(picked.links[2, 0, 1]) == 1 and int(picked.links[1, 1, 1]) == -1
     assert grid.density.tolist() == [1.0, 2.0, 3.0] and grid.sh[0, 0] == 27.0
     assert int(grid.links[2, 0, 1]) == 2 and int(grid.links[0, 0, 0]) == -1
     in_order = PlenoxelGrid.from_coords(3, grid.coords.numpy(), grid.normalization, dens=dens, sh=sh)

@@ -184,8 +184,7 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
         thread_rows[tid] = std::move(acc.rows);
     }
     // Sum the other threads' rows into the outputs, thread by thread
-    // (reproducible: the same order of additions as one buffer per thread),
-    // and restore the -1 invariant of the slots.
+    // (reproducible: the same order of additions as one buffer per thread).
     for (int t = 1; t < used_threads; ++t) {
         const std::vector<int64_t>& rows = thread_rows[t];
         const T* src0 = thread_local_sums[t]->data();
@@ -199,16 +198,17 @@ void forward_backward_impl(const torch::Tensor& origins, const torch::Tensor& di
             for (int q = 0; q < SH_CH; ++q) dst[q] += src[1 + q];
         }
     }
+    // The union of the threads' rows, each once; the slots back to -1.
     for (int t = 0; t < used_threads; ++t) {
         int32_t* s = sl + t * N;
-        for (int64_t r : thread_rows[t]) s[r] = -1;
-    }
-    for (int t = 0; t < used_threads; ++t)
-        for (int64_t r : thread_rows[t])
+        for (int64_t r : thread_rows[t]) {
+            s[r] = -1;
             if (!gmark[r]) {
                 gmark[r] = 1;
                 rows_out.push_back(r);
             }
+        }
+    }
     for (int64_t r : rows_out) gmark[r] = 0;
     stats[0] = sse;
     stats[1] = static_cast<double>(in_box);
