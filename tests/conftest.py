@@ -68,3 +68,26 @@ def object_scene(tmp_path_factory) -> Path:
     return generate_object(
         tmp_path_factory.mktemp("object") / "scene", ObjectConfig(seed=1), views=20, width=64, height=64
     )
+
+
+@pytest.fixture(scope="session")
+def jittered_object(object_scene, tmp_path_factory) -> Path:
+    """:func:`object_scene` with every camera turned by 1.5 degrees about a
+    random axis through its centre (poses to be aligned)."""
+    import json
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    out = tmp_path_factory.mktemp("jittered")
+    for name in ("images", "depth"):
+        (out / name).symlink_to(object_scene / name)
+    meta = json.loads((object_scene / "transforms.json").read_text())
+    rng = np.random.default_rng(4)
+    for f in meta["frames"]:
+        axis = rng.normal(size=3)
+        turn = np.eye(4)
+        turn[:3, :3] = Rotation.from_rotvec(np.radians(1.5) * axis / np.linalg.norm(axis)).as_matrix()
+        f["transform_matrix"] = (np.array(f["transform_matrix"]) @ turn).tolist()
+    (out / "transforms.json").write_text(json.dumps(meta))
+    return out

@@ -69,6 +69,17 @@ def main(argv=None) -> int:
         print(
             f"held-out PSNR {m['psnr_mean']:.2f} dB, SSIM {m['ssim_mean']:.3f} over {m['test_views']} views (quantisation cost {m['quantization_loss_db']:.3f} dB)"
         )
+    if m.get("aligned_psnr_mean") is not None:
+        a = m["test_alignment"]
+        print(
+            f"held-out PSNR with each test camera aligned to the scene {m['aligned_psnr_mean']:.2f} dB, SSIM {m['aligned_ssim_mean']:.3f} "
+            f"(cameras moved {a['translation_rms']:.3g} world units and {a['rotation_rms_deg']:.2f} deg RMS)"
+        )
+    for a in m.get("camera_alignment", []):
+        print(
+            f"step {a['step']}: {a['moved']} of {a['cameras']} training cameras aligned "
+            f"({a['translation_rms']:.3g} world units, {a['rotation_rms_deg']:.2f} deg RMS; MSE {a['mse_before']:.5f} -> {a['mse_after']:.5f})"
+        )
     print(
         f"{m['steps']} steps in {m['train_seconds']:.1f} s ({m['backend']} backend, {m['samples_per_second'] / 1e6:.1f} M samples/s); {m['num_voxels']} voxels at {m['resolution']}^3; scene file {m['file_bytes'] / 1e6:.2f} MB"
     )

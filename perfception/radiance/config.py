@@ -86,6 +86,14 @@ class FitConfig:
         tv_background_fraction: share of the texels whose TV enters each step.
         foreground_delay_steps: steps at the start that render and fit the
             background alone (the foreground is skipped so the background settles first).
+        align_steps: steps at which every training camera is aligned to the
+            grid so far (photometric pose refinement, see ``radiance/camera_alignment.py``);
+            for scans whose poses come from depth tracking.
+        align_max_side: longest image side, in pixels, the alignment renders at.
+        eval_align: also score every held-out view after aligning its camera to
+            the fitted scene (the pose-refined protocol of BARF and nerfstudio's
+            camera optimiser), reported beside the recorded poses' figures as
+            ``aligned_psnr_mean``; ``psnr_mean`` stays that of the recorded poses.
     """
 
     preset: str = "quick"
@@ -133,11 +141,14 @@ class FitConfig:
     lambda_tv_background_color: float = 1e-3
     tv_background_fraction: float = 0.01
     foreground_delay_steps: int = 0
+    align_steps: tuple[int, ...] = ()
+    align_max_side: int = 320
+    eval_align: bool = False
 
     def __post_init__(self):
         check_fields(
             self,
-            positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side"),
+            positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side", "align_max_side"),
             nonnegative=(
                 "upsample_threshold", "prune_threshold", "prune_dilate", "init_density", "lambda_tv_density",
                 "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "background_layers",
@@ -158,7 +169,7 @@ class FitConfig:
             )
         if self.image_size is not None and min(self.image_size) <= 0:
             raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
-        for name in ("upsample_steps", "prune_steps"):
+        for name in ("upsample_steps", "prune_steps", "align_steps"):
             if any(s < 0 or s > self.steps for s in getattr(self, name)):
                 raise ConfigError(name, getattr(self, name), f"must lie in [0, steps={self.steps}]", "move the steps")
 
@@ -171,7 +182,7 @@ class FitConfig:
         for k in ("lr_density", "lr_sh", "lr_background_density", "lr_background_color"):
             if isinstance(d.get(k), dict):
                 d[k] = LRSchedule(**d[k])
-        for k in ("upsample_steps", "prune_steps", "image_size"):
+        for k in ("upsample_steps", "prune_steps", "align_steps", "image_size"):
             if isinstance(d.get(k), list):
                 d[k] = tuple(d[k])
         known = {f.name for f in fields(FitConfig)}
@@ -194,6 +205,7 @@ def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
         steps=steps,
         upsample_steps=tuple(int(round(x * s)) for x in cfg.upsample_steps),
         prune_steps=tuple(int(round(x * s)) for x in cfg.prune_steps),
+        align_steps=tuple(int(round(x * s)) for x in cfg.align_steps),
         foreground_delay_steps=int(round(cfg.foreground_delay_steps * s)),
         lr_density=sched(cfg.lr_density),
         lr_sh=sched(cfg.lr_sh),

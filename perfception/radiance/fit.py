@@ -4,8 +4,9 @@ Each step draws a batch of training rays (:class:`~.views.RaySampler`), runs
 the fused training step (colour MSE, Cauchy sparsity and beta losses, both
 backends behind :class:`~.backend.TrainStep`), adds the sparse TV gradient,
 and takes one RMSProp step per parameter group on the voxels the step
-touched. Upsampling and pruning happen at configured steps. The state
-(grid, optimiser, random generator, step) is checkpointed atomically every
+touched. Upsampling, pruning and the alignment of the training cameras to
+the grid (:mod:`.camera_alignment`) happen at configured steps. The state
+(grid, optimiser, random generator, step, camera poses) is checkpointed atomically every
 ``checkpoint_every`` steps so a killed run resumes where it stopped and
 continues exactly the same run.
 """
@@ -15,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,8 @@ from ..io import atomic_path
 from ..progress import Progress
 from .backend import TrainStep, background_transmittance, resolve_backend, union_rows
 from .background import Background, add_background_tv_, background_rmsprop_step, grid_rays_to_unit, render_background
-from .config import FitConfig, background_color
+from .camera_alignment import AlignConfig, align_cameras, summarize
+from .config import FitConfig, background_color, background_value
 from .grid import PlenoxelGrid
 from .losses import add_tv_grads_, sample_tv_rows, tv_norm
 from .optim import RMSProp, rmsprop_step_rows
@@ -79,6 +81,9 @@ class Fitter:
         self.resumed_from: list = []
         #: seconds spent in each phase of a step, summed over this process's steps
         self.phase_seconds: dict = {}
+        #: one summary per camera-alignment pass (:func:`.camera_alignment.summarize` and its step)
+        self.alignments: list = []
+        self._show_progress = False
 
     def _new_optimizers(self) -> None:
         self.opt_density = RMSProp(self.grid.density, self.config.rms_beta)
@@ -112,6 +117,9 @@ class Fitter:
         clock = _PhaseClock(self.phase_seconds)
         self._events()
         clock.lap("events")
+        if self.step in c.align_steps:
+            self.align_cameras()
+            clock.lap("align")
         bg = background_color(c.background, c.batch_size, self.generator, self.device)
         rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
         grid = self.grid
@@ -150,6 +158,29 @@ class Fitter:
         self.samples_in_box += res.samples_in_box
         self.samples_used += res.samples_used
         return self._log(res.mse, res.samples_in_box, res.samples_used)
+
+    def align_cameras(self) -> dict:
+        """Align every training camera to the grid as it is now (see
+        :mod:`.camera_alignment`); rays are drawn from the aligned poses from
+        then on. Returns the pass's figures (also kept in ``alignments``)."""
+        c = self.config
+        background = c.eval_background if self.background is None else self.background
+        behind = np.full(3, background_value(c.eval_background, random_as=0.5), np.float32)
+        images = (self.views.target(i, behind) for i in range(len(self.views)))
+        bar = Progress(len(self.views), "aligning cameras", enabled=self._show_progress)
+        found = align_cameras(
+            self.grid, self.views.cameras, images, background, AlignConfig(max_side=c.align_max_side),
+            self.backend, c.near_clip, on_camera=bar.update,
+        )  # fmt: skip
+        bar.close()
+        self._set_cameras([a.camera for a in found])
+        entry = {"step": self.step, **summarize(found)}
+        self.alignments.append(entry)
+        return entry
+
+    def _set_cameras(self, cameras: list) -> None:
+        self.views = replace(self.views, cameras=cameras)
+        self.sampler.set_cameras(cameras)
 
     def _log(self, mse: float, in_box: int, used: int) -> StepLog:
         log = StepLog(self.step, mse, -10 * math.log10(max(mse, 1e-12)), self.grid.num_voxels, in_box, used)
@@ -190,6 +221,7 @@ class Fitter:
         """Advance to step ``until`` (default: the configured total)."""
         c = self.config
         until = c.steps if until is None else min(until, c.steps)
+        self._show_progress = show_progress
         bar = Progress(c.steps, "fit", enabled=show_progress, initial=self.step, log_every=5.0)
         ema = None
         while self.step < until:
@@ -225,6 +257,8 @@ class Fitter:
             "train_seconds": self.train_seconds,
             "samples": [self.samples_in_box, self.samples_used],
             "resumed_from": self.resumed_from,
+            "train_c2w": torch.from_numpy(np.stack([cam.c2w for cam in self.views.cameras])),
+            "alignments": self.alignments,
         }
         if self.background is not None:
             b = self.background
@@ -282,6 +316,16 @@ class Fitter:
         self.train_seconds = float(state["train_seconds"])
         self.samples_in_box, self.samples_used = state["samples"]
         self.resumed_from = list(state.get("resumed_from", [])) + [self.step]
+        if "train_c2w" in state:  # checkpoints before camera alignment have the scene's poses
+            poses = state["train_c2w"].numpy()
+            if len(poses) != len(self.views):
+                raise InputError(
+                    path,
+                    f"holds {len(poses)} training cameras, the scene has {len(self.views)}",
+                    "resume on the scene it was written for, or delete the checkpoint to start over",
+                )
+            self._set_cameras([replace(cam, c2w=m) for cam, m in zip(self.views.cameras, poses)])
+            self.alignments = list(state["alignments"])
 
 
 @dataclass

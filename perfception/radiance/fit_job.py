@@ -6,7 +6,10 @@ Outputs in ``out``:
 * ``scene.npz``: the fitted scene (see :mod:`.scene_file`), quantised;
 * ``metrics.json``: held-out PSNR/SSIM (per view and mean, of the saved,
   quantised scene), the PSNR lost to quantisation, train time, steps,
-  voxels, file size, throughput;
+  voxels, file size, throughput; with camera alignment its passes
+  (``camera_alignment``) and, with ``eval_align``, the held-out figures
+  after aligning each test camera (``aligned_psnr_mean``, ``aligned_ssim_mean``,
+  ``aligned_per_view``, ``test_alignment``);
 * ``config.json``: every option as resolved, with the input paths;
 * ``renders/test_<name>.png``: render | ground truth | error strips;
 * ``checkpoint.pt``: the resume point (removed when the fit completes,
@@ -24,6 +27,7 @@ from ..geometry.depth_init.occupancy import OccupancyGrid
 from ..geometry.poses import object_frames
 from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
+from .camera_alignment import AlignConfig, align_cameras, summarize
 from .config import FitConfig, background_value
 from .evaluate import evaluate_views
 from .fit import CHECKPOINT, Fitter, split_indices
@@ -104,7 +108,7 @@ def run_fit(
         return None
     metrics = _evaluate(fitter, config, test, out / "renders", lpips_fn)
     path = out / "scene.npz"
-    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, train, test, metrics), config.density_dtype)
+    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, metrics), config.density_dtype)
     write_json_atomic(out / "metrics.json", metrics)
     if (out / CHECKPOINT).exists() and not keep_checkpoint:
         (out / CHECKPOINT).unlink()
@@ -196,6 +200,8 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
         )  # fmt: skip
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
+        if config.eval_align:
+            metrics.update(_aligned_metrics(stored, stored_bg, config, test, targets))
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
     if metrics.get("lpips_mean") is None:
@@ -216,19 +222,44 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
         samples_per_second=fitter.samples_in_box / seconds,
         occupied_samples_per_second=fitter.samples_used / seconds,
     )
+    if config.align_steps:
+        metrics["camera_alignment"] = fitter.alignments
     return metrics
 
 
-def _scene_file(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet | None, metrics: dict) -> SceneFile:
+def _aligned_metrics(grid, background, config: FitConfig, test: ViewSet, targets: list) -> dict:
+    """Held-out figures after each test camera is aligned to the stored scene
+    (the grid is frozen; each camera's 6 pose parameters are fitted to its own
+    photograph, BARF's protocol for pose-refined fits)."""
+    found = align_cameras(
+        grid, test.cameras, targets, background, AlignConfig(max_side=config.align_max_side), config.backend,
+        config.near_clip,
+    )  # fmt: skip
+    got = evaluate_views(
+        grid, [a.camera for a in found], targets, test.names, background, config.backend, near_clip=config.near_clip
+    )
+    per_view = [
+        {**row, "translation": a.translation, "rotation_deg": a.rotation_deg} for row, a in zip(got["per_view"], found)
+    ]
+    return {
+        "aligned_psnr_mean": got["psnr_mean"],
+        "aligned_ssim_mean": got["ssim_mean"],
+        "aligned_per_view": per_view,
+        "test_alignment": summarize(found),
+    }
+
+
+def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, metrics: dict) -> SceneFile:
+    # the training cameras as fitted (aligned when align_steps), the test cameras as recorded
     return SceneFile(
         grid=fitter.grid,
         background={"type": "constant", "color": [_bg_value(config.eval_background)] * 3},
-        train_cameras=train.cameras,
+        train_cameras=fitter.views.cameras,
         test_cameras=[] if test is None else test.cameras,
-        train_names=train.names,
+        train_names=fitter.views.names,
         test_names=[] if test is None else test.names,
         config=config.to_json(),
-        metrics={k: v for k, v in metrics.items() if k != "per_view"},
+        metrics={k: v for k, v in metrics.items() if k not in ("per_view", "aligned_per_view")},
         background_model=fitter.background,
     )
 

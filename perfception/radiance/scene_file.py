@@ -23,6 +23,7 @@ bg_color_quantized    uint8 (M, 3)     their degree-0 colour coefficients (colou
 bg_color_min, ..scale f4 (3,)          dequantise as the SH: ``c = q * scale + min``
 bg_density            f2 (M,)          their raw density (see :mod:`.background`); the others are dropped (0)
 train_c2w, test_c2w   f8 (F, 4, 4)     cameras, camera-to-world, OpenCV axes, world frame of the data
+                                       (training cameras as fitted: aligned when the fit aligned them)
 train_intrinsics ...  f8 (F, 4)        fx fy cx cy (pixels, centre of pixel (0, 0) at 0); also
                                        ``*_size`` int64 (F, 2) width height, ``*_distortion`` f8 (F, 5)
 train_names, ...      str (JSON)       source frame names

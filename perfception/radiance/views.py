@@ -105,9 +105,9 @@ class RaySampler:
         self.views = views
         self.device = torch.device(device)
         cams = views.cameras
-        self.c2w = torch.tensor(np.stack([c.c2w[:3] for c in cams]), dtype=torch.float32, device=self.device)
         self.K = torch.tensor([[c.fx, c.fy, c.cx, c.cy] for c in cams], dtype=torch.float32, device=self.device)
         self.w, self.h = views.size
+        self.set_cameras(cams)
         self._tables = {}
         self._table_of = torch.full((len(cams),), -1, dtype=torch.int64)
         for i, c in enumerate(cams):
@@ -120,6 +120,13 @@ class RaySampler:
         self._table_list = [v[1] for v in sorted(self._tables.values(), key=lambda x: x[0])]
         self.images = views.images.to(self.device)
         self.alpha = None if views.alpha is None else views.alpha.to(self.device)
+
+    def set_cameras(self, cameras: Sequence[Camera]) -> None:
+        """Draw rays from these poses (OpenCV c2w) from now on; the intrinsics
+        and image sizes stay those of the views."""
+        if len(cameras) != len(self.views):
+            raise ValueError(f"{len(cameras)} cameras for {len(self.views)} views")
+        self.c2w = torch.tensor(np.stack([c.c2w[:3] for c in cameras]), dtype=torch.float32, device=self.device)
 
     def rays_for(self, frame: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> RayBatch:
         """World rays through pixel centres ``(u, v)`` of frames ``frame`` (all (B,) int64)."""

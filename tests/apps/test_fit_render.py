@@ -130,3 +130,35 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
     assert "already complete" in proc.stdout and (out / "scene.npz").stat().st_mtime_ns == before
     proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS, "--steps", "250", "--resume")
     assert proc.returncode == 2 and "other fit options" in proc.stderr
+
+
+def test_fit_aligns_cameras_and_reports_the_aligned_scores(jittered_object, tmp_path):
+    from perfception.radiance.fit import split_indices
+    from perfception.radiance.scene_file import load_scene
+
+    out = tmp_path / "aligned"
+    proc = run_app(
+        "fit.py",
+        jittered_object,
+        "--out",
+        out,
+        *FIT_ARGS,
+        "--steps",
+        "60",
+        "--align-steps",
+        "30",
+        "--eval-align",
+        check=True,
+    )
+    m = json.loads((out / "metrics.json").read_text())
+    (entry,) = m["camera_alignment"]
+    assert f"{entry['moved']} of {entry['cameras']} training cameras aligned" in proc.stdout
+    assert f"aligned to the scene {m['aligned_psnr_mean']:.2f} dB" in proc.stdout
+    assert m["aligned_psnr_mean"] >= m["psnr_mean"] and len(m["aligned_per_view"]) == m["test_views"]
+    # the scene file keeps the training cameras as aligned, the test cameras as recorded
+    stored, cams = load_scene(out / "scene.npz"), open_scene(jittered_object).cameras
+    train, test = split_indices(len(cams), "every:5")
+    changed = [not np.allclose(c.c2w, cams[i].c2w, atol=1e-6) for c, i in zip(stored.train_cameras, train)]
+    assert sum(changed) == entry["moved"] > 0
+    for c, i in zip(stored.test_cameras, test):
+        np.testing.assert_allclose(c.c2w, cams[i].c2w, atol=1e-6)

@@ -1,0 +1,237 @@
+"""Aligning cameras to a fitted grid: photometric pose refinement.
+
+Poses of real scans come from depth tracking (7-Scenes' KinectFusion,
+ScanNet's BundleFusion) and are off by centimetres and about a degree for
+the colour camera (Brachmann et al., "On the Limits of Pseudo Ground Truth
+in Visual Camera Re-localisation", ICCV 2021; on the kitchen sample the
+alignment below moves held-out cameras by 1.9 cm and 0.55 degrees RMS).
+A grid fitted to such views blurs, and a held-out view scored at its
+recorded pose carries its own pose error into the figure.
+
+:func:`align_camera` moves one camera so that the grid's render matches
+its photograph: the grid is rendered at the current pose (colour and
+expected depth), and Open3D's RGB-D odometry with the photometric term
+only (Steinbruecker et al. 2011) warps that render into the photograph,
+coarse to fine, and returns the rigid motion that minimises the intensity
+difference. Render and align again for ``rounds`` rounds; each round is
+kept only if the render's MSE against the photograph went down and the
+total correction stays within bounds, so alignment never makes a camera
+worse by the measure it is scored with. The odometry treats the camera as
+an ideal pinhole (render and photograph are both distorted alike, so
+mild lens distortion only weakens the warp's accuracy at the borders).
+
+All poses are OpenCV camera-to-world; a correction ``C`` is the motion in
+the camera's own frame, ``aligned.c2w = camera.c2w @ C``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from ..geometry.camera import Camera
+from ..options import check_fields
+from .evaluate import render_camera
+from .grid import PlenoxelGrid
+
+
+@dataclass(frozen=True)
+class AlignConfig:
+    """Options of the photometric alignment.
+
+    Attributes:
+        max_side: renders and photographs are resized so their longest side
+            is at most this many pixels (the odometry adds its own pyramid).
+        rounds: render-then-align rounds per camera.
+        iterations: Gauss-Newton iterations per pyramid level, coarse to fine
+            (levels whose short side would fall under 48 pixels are left out:
+            so few pixels make the warp diverge).
+        max_rotation_deg: a correction rotating the camera more than this is refused.
+        max_translation: a correction moving the camera more than this share
+            of the render's median depth is refused.
+        depth_diff: share of the median depth within which a warped pixel's
+            depth must agree with the render's depth there to be used
+            (occlusion test).
+        min_alpha: pixels the grid covers less than this are not used (holes
+            and background).
+    """
+
+    max_side: int = 320
+    rounds: int = 2
+    iterations: tuple[int, ...] = (20, 10, 5)
+    max_rotation_deg: float = 5.0
+    max_translation: float = 0.1
+    depth_diff: float = 0.035
+    min_alpha: float = 0.5
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            positive=("max_side", "rounds", "max_rotation_deg", "max_translation", "depth_diff"),
+            fraction=("min_alpha",),
+        )
+
+
+@dataclass(frozen=True)
+class CameraAlignment:
+    """One camera's alignment.
+
+    Attributes:
+        camera: the aligned camera (the input's size and intrinsics, OpenCV c2w).
+        correction: (4, 4) motion in the camera frame, ``camera.c2w = before.c2w @ correction``
+            (the identity when nothing was accepted).
+        mse_before, mse_after: the render's MSE against the photograph at the
+            alignment size, at the input pose and at the returned one.
+        rounds_accepted: how many rounds improved the MSE and were kept.
+    """
+
+    camera: Camera
+    correction: np.ndarray
+    mse_before: float
+    mse_after: float
+    rounds_accepted: int
+
+    @property
+    def rotation_deg(self) -> float:
+        """The correction's rotation angle in degrees."""
+        c = np.clip((np.trace(self.correction[:3, :3]) - 1) / 2, -1.0, 1.0)
+        return float(np.degrees(np.arccos(c)))
+
+    @property
+    def translation(self) -> float:
+        """The correction's camera displacement, in world units."""
+        return float(np.linalg.norm(self.correction[:3, 3]))
+
+
+def align_camera(
+    grid: PlenoxelGrid,
+    camera: Camera,
+    image: np.ndarray,
+    background="black",
+    config: AlignConfig | None = None,
+    backend: str = "auto",
+    near_clip: float = 0.0,
+) -> CameraAlignment:
+    """Align ``camera`` (OpenCV c2w, world frame of the grid) to its
+    photograph ``image`` (H, W, 3) float in [0, 1] at the camera's size,
+    rendering the grid over ``background`` (a name or a background model)."""
+    import open3d as o3d
+
+    cfg = config or AlignConfig()
+    small = _alignment_size(camera, cfg.max_side)
+    cam = camera.scaled(*small)
+    target = _resize(image, small)
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+    jacobian = o3d.pipelines.odometry.RGBDOdometryJacobianFromColorTerm()
+    iterations = _pyramid(cfg.iterations, min(small))
+    best = np.eye(4)
+    render = render_camera(grid, cam, background, backend, near_clip)
+    mse_before = best_mse = _mse(render.rgb, target)
+    accepted = 0
+    for _ in range(cfg.rounds):
+        depth = np.where(render.alpha >= cfg.min_alpha, render.depth, 0.0).astype(np.float32)
+        valid = depth[depth > 0]
+        if len(valid) < 64:  # too little of the grid in view to align against
+            break
+        median = float(np.median(valid))
+        option = o3d.pipelines.odometry.OdometryOption(
+            o3d.utility.IntVector(iterations), cfg.depth_diff * median, 0.0, float(valid.max()) * 1.01
+        )
+        ok, motion, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+            _rgbd(render.rgb, depth), _rgbd(target, depth), intrinsic, np.eye(4), jacobian, option
+        )
+        if not ok:
+            break
+        # odometry maps points of the render's camera into the photograph's: the photograph's pose is c2w @ motion^-1
+        trial = best @ np.linalg.inv(motion)
+        if not _within(trial, median, cfg):
+            break
+        moved = replace(cam, c2w=camera.c2w @ trial)
+        render_t = render_camera(grid, moved, background, backend, near_clip)
+        mse = _mse(render_t.rgb, target)
+        if mse >= best_mse:
+            break
+        best, best_mse, render, accepted = trial, mse, render_t, accepted + 1
+    return CameraAlignment(replace(camera, c2w=camera.c2w @ best), best, mse_before, best_mse, accepted)
+
+
+def align_cameras(
+    grid: PlenoxelGrid,
+    cameras: Sequence[Camera],
+    images: Sequence[np.ndarray],
+    background="black",
+    config: AlignConfig | None = None,
+    backend: str = "auto",
+    near_clip: float = 0.0,
+    on_camera=None,
+) -> list[CameraAlignment]:
+    """:func:`align_camera` for each camera and its image (``on_camera()``
+    is called after each, for progress)."""
+    out = []
+    for cam, img in zip(cameras, images):
+        out.append(align_camera(grid, cam, img, background, config, backend, near_clip))
+        if on_camera is not None:
+            on_camera()
+    return out
+
+
+def summarize(alignments: Sequence[CameraAlignment]) -> dict:
+    """Figures of a set of alignments: cameras moved, RMS translation (world
+    units) and rotation (degrees), mean MSE before and after."""
+    if not alignments:
+        return {"cameras": 0, "moved": 0}
+    t = np.array([a.translation for a in alignments])
+    r = np.array([a.rotation_deg for a in alignments])
+    return {
+        "cameras": len(alignments),
+        "moved": int(sum(a.rounds_accepted > 0 for a in alignments)),
+        "translation_rms": float(np.sqrt(np.mean(t**2))),
+        "rotation_rms_deg": float(np.sqrt(np.mean(r**2))),
+        "mse_before": float(np.mean([a.mse_before for a in alignments])),
+        "mse_after": float(np.mean([a.mse_after for a in alignments])),
+    }
+
+
+def _alignment_size(camera: Camera, max_side: int) -> tuple[int, int]:
+    s = min(1.0, max_side / max(camera.width, camera.height))
+    return max(8, round(camera.width * s)), max(8, round(camera.height * s))
+
+
+def _pyramid(iterations: tuple, short_side: int, min_side: int = 48) -> list:
+    """The finest levels of ``iterations`` whose coarsest level keeps ``min_side`` pixels."""
+    levels = len(iterations)
+    while levels > 1 and short_side / 2 ** (levels - 1) < min_side:
+        levels -= 1
+    return list(iterations[-levels:])
+
+
+def _resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    img = np.asarray(image, np.float32)
+    if (img.shape[1], img.shape[0]) == size:
+        return img
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def _rgbd(rgb: np.ndarray, depth: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(np.clip(rgb, 0, 1), dtype=np.float32)),
+        o3d.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+        depth_scale=1.0,
+        depth_trunc=float(np.inf),
+        convert_rgb_to_intensity=True,
+    )
+
+
+def _mse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.mean((np.clip(a, 0, 1) - b) ** 2))
+
+
+def _within(correction: np.ndarray, median_depth: float, cfg: AlignConfig) -> bool:
+    c = np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1.0, 1.0)
+    rot = np.degrees(np.arccos(c))
+    return rot <= cfg.max_rotation_deg and np.linalg.norm(correction[:3, 3]) <= cfg.max_translation * median_depth

@@ -1,0 +1,141 @@
+"""Photometric camera alignment: a perturbed camera goes back to where its
+photograph was taken, a worse pose is never returned, and the fitter's
+alignment passes survive a resume."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from perfception.geometry.camera import Camera
+from perfception.geometry.depth_init.normalization import Normalization
+from perfception.geometry.readers import open_scene
+from perfception.radiance.camera_alignment import AlignConfig, align_camera
+from perfception.radiance.config import preset
+from perfception.radiance.evaluate import render_camera
+from perfception.radiance.fit import split_indices
+from perfception.radiance.fit_job import run_fit
+from perfception.radiance.grid import PlenoxelGrid
+from perfception.radiance.sh import rgb_to_sh_dc
+
+R = 64
+
+
+@pytest.fixture(scope="module")
+def textured_room() -> PlenoxelGrid:
+    """A textured back wall and a box in front of it (opaque, view-independent
+    colour), so that rotation and translation are not confused."""
+    idx = np.arange(R)
+    coords = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), -1).reshape(-1, 3)
+    norm = Normalization(np.zeros(3), 1.0)
+    x, y, z = norm.grid_points_to_world(coords, R).T
+    wall = (z > 0.6) & (z < 0.7)
+    box = (np.abs(x + 0.1) < 0.2) & (np.abs(y - 0.05) < 0.25) & (np.abs(z - 0.1) < 0.1)
+    keep = wall | box
+    grid = PlenoxelGrid.from_coords(R, coords[keep], norm)
+    p = norm.grid_points_to_world(grid.coords.numpy(), R)
+    rgb = np.stack(
+        [
+            0.5 + 0.35 * np.sin(2 * np.pi * (p[:, 0] / 0.37 + k / 3)) * np.cos(2 * np.pi * (p[:, 1] / 0.29 - k / 5))
+            for k in range(3)
+        ],
+        1,
+    )
+    rgb[box[keep]] = 1.0 - rgb[box[keep]]
+    dens = torch.full((grid.num_voxels,), 400.0)
+    return grid.with_data(dens, rgb_to_sh_dc(torch.from_numpy(rgb).float()))
+
+
+def camera(c2w: np.ndarray) -> Camera:
+    return Camera(160, 120, 140.0, 140.0, 79.5, 59.5, c2w)
+
+
+def pose(rotvec_deg, t) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
+    m[:3, 3] = t
+    return m
+
+
+def errors(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(a) @ b
+    return np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))), np.linalg.norm(d[:3, 3])
+
+
+def test_a_perturbed_camera_goes_back_to_its_photographs_pose(textured_room):
+    truth = camera(pose([2.0, -3.0, 1.0], [0.05, -0.04, -1.2]))
+    photo = render_camera(textured_room, truth).rgb
+    start = dataclasses.replace(truth, c2w=truth.c2w @ pose([0.4, 0.8, -0.3], [0.02, -0.015, 0.01]))
+    rot0, t0 = errors(truth.c2w, start.c2w)
+    got = align_camera(textured_room, start, photo, config=AlignConfig(rounds=3))
+    rot1, t1 = errors(truth.c2w, got.camera.c2w)
+    assert got.rounds_accepted >= 1
+    # 0.94 deg and 2.7 cm at the start; about 0.17 deg and 0.8 cm are left (the
+    # render's blurred depth edges bias the warp a little)
+    assert rot1 < 0.25 * rot0 and t1 < 0.4 * t0, (rot0, rot1, t0, t1)
+    assert got.mse_after < 0.05 * got.mse_before
+    np.testing.assert_allclose(got.camera.c2w, start.c2w @ got.correction, atol=1e-12)
+    # the returned MSE is that of the returned pose
+    assert np.mean((render_camera(textured_room, got.camera).rgb - photo) ** 2) == pytest.approx(
+        got.mse_after, rel=1e-4
+    )
+    assert (got.camera.fx, got.camera.width) == (start.fx, start.width)
+
+
+def test_alignment_never_returns_a_worse_pose_and_keeps_to_its_bounds(textured_room):
+    truth = camera(pose([0.0, 2.0, 0.0], [0.0, 0.0, -1.2]))
+    photo = render_camera(textured_room, truth).rgb
+    start = dataclasses.replace(truth, c2w=truth.c2w @ pose([0.0, 1.0, 0.0], [0.02, 0.0, 0.0]))
+    # a correction of more than 0.01 degrees is refused: the camera stays put
+    held = align_camera(textured_room, start, photo, config=AlignConfig(max_rotation_deg=0.01))
+    assert held.rounds_accepted == 0
+    np.testing.assert_array_equal(held.correction, np.eye(4))
+    np.testing.assert_array_equal(held.camera.c2w, start.c2w)
+    assert held.mse_after == held.mse_before
+    # a photograph of something else: whatever is returned is no worse than the start
+    noise = np.random.default_rng(0).random(photo.shape).astype(np.float32)
+    got = align_camera(textured_room, start, noise)
+    assert got.mse_after <= got.mse_before
+    assert np.mean((render_camera(textured_room, got.camera).rgb - noise) ** 2) == pytest.approx(
+        got.mse_after, rel=1e-4
+    )
+
+
+TINY = dict(
+    resolution=32,
+    steps=60,
+    batch_size=2048,
+    background="white",
+    eval_background="white",
+    holdout="every:5",
+    checkpoint_every=20,
+)
+
+
+def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jittered_object, tmp_path):
+    scene = open_scene(jittered_object)
+    cfg = preset("quick", **TINY, align_steps=(30,), eval_align=True)
+    full = run_fit(scene, tmp_path / "full", cfg, show_progress=False)
+    (entry,) = full.metrics["camera_alignment"]
+    assert entry["step"] == 30 and entry["cameras"] == len(full.fitter.views) and entry["moved"] > 0
+    assert entry["mse_after"] < entry["mse_before"]
+    train, _ = split_indices(len(scene), cfg.holdout)
+    moved = [not np.array_equal(a.c2w, scene.cameras[i].c2w) for a, i in zip(full.fitter.views.cameras, train)]
+    assert sum(moved) == entry["moved"]
+    # stopped after the alignment (checkpoint at 40), resumed: the same run, poses included
+    assert run_fit(scene, tmp_path / "split", cfg, show_progress=False, stop_after=40) is None
+    resumed = run_fit(scene, tmp_path / "split", cfg, resume=True, show_progress=False)
+    # (Open3D's odometry sums in parallel: two runs agree to about 1e-12, not bit for bit)
+    for a, b in zip(full.fitter.views.cameras, resumed.fitter.views.cameras):
+        np.testing.assert_allclose(a.c2w, b.c2w, rtol=0, atol=1e-9)
+    torch.testing.assert_close(full.fitter.grid.density, resumed.fitter.grid.density, rtol=1e-4, atol=1e-4)
+    (again,) = resumed.metrics["camera_alignment"]
+    assert again["moved"] == entry["moved"] and again["mse_after"] == pytest.approx(entry["mse_after"], rel=1e-6)
+    # each held-out view scores at least as well after its camera is aligned
+    m = full.metrics
+    for raw, aligned in zip(m["per_view"], m["aligned_per_view"]):
+        assert aligned["psnr"] >= raw["psnr"] - 1e-9
+    assert m["aligned_psnr_mean"] >= m["psnr_mean"]
+    assert m["test_alignment"]["cameras"] == m["test_views"]
