@@ -19,6 +19,7 @@ from perfception.radiance.fit import split_indices
 from perfception.radiance.fit_job import run_fit
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.sh import rgb_to_sh_dc
+from tests.radiance.test_fit import TINY
 
 R = 64
 
@@ -101,17 +102,6 @@ def test_alignment_never_returns_a_worse_pose_and_keeps_to_its_bounds(textured_r
     assert np.mean((render_camera(textured_room, got.camera).rgb - noise) ** 2) == pytest.approx(
         got.mse_after, rel=1e-4
     )
-
-
-TINY = dict(
-    resolution=32,
-    steps=60,
-    batch_size=2048,
-    background="white",
-    eval_background="white",
-    holdout="every:5",
-    checkpoint_every=20,
-)
 
 
 def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jittered_object, tmp_path):
