@@ -4,7 +4,8 @@ Poses of real scans come from depth tracking (7-Scenes' KinectFusion,
 ScanNet's BundleFusion) and are off by centimetres and about a degree for
 the colour camera (Brachmann et al., "On the Limits of Pseudo Ground Truth
 in Visual Camera Re-localisation", ICCV 2021; on the kitchen sample the
-alignment below moves held-out cameras by 1.9 cm and 0.55 degrees RMS).
+first alignment pass below moves the training cameras by 1.9 cm and 0.55
+degrees RMS).
 A grid fitted to such views blurs, and a held-out view scored at its
 recorded pose carries its own pose error into the figure.
 
