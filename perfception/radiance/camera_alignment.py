@@ -98,8 +98,7 @@ class CameraAlignment:
     @property
     def rotation_deg(self) -> float:
         """The correction's rotation angle in degrees."""
-        c = np.clip((np.trace(self.correction[:3, :3]) - 1) / 2, -1.0, 1.0)
-        return float(np.degrees(np.arccos(c)))
+        return _angle_deg(self.correction)
 
     @property
     def translation(self) -> float:
@@ -232,7 +231,13 @@ def _mse(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean((np.clip(a, 0, 1) - b) ** 2))
 
 
+def _angle_deg(motion: np.ndarray) -> float:
+    """The rotation angle of a (4, 4) rigid motion, in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3]) - 1) / 2, -1.0, 1.0))))
+
+
 def _within(correction: np.ndarray, median_depth: float, cfg: AlignConfig) -> bool:
-    c = np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1.0, 1.0)
-    rot = np.degrees(np.arccos(c))
-    return rot <= cfg.max_rotation_deg and np.linalg.norm(correction[:3, 3]) <= cfg.max_translation * median_depth
+    return (
+        _angle_deg(correction) <= cfg.max_rotation_deg
+        and np.linalg.norm(correction[:3, 3]) <= cfg.max_translation * median_depth
+    )
