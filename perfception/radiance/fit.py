@@ -70,6 +70,8 @@ class Fitter:
         self._background_dropped = False
         self.step = 0
         self.train_seconds = 0.0
+        #: the part of ``train_seconds`` spent aligning cameras (not stepping)
+        self.align_seconds = 0.0
         self.samples_in_box = 0
         self.samples_used = 0
         self.generator = torch.Generator().manual_seed(config.seed)
@@ -118,7 +120,9 @@ class Fitter:
         self._events()
         clock.lap("events")
         if self.step in c.align_steps:
+            start = time.perf_counter()
             self.align_cameras()
+            self.align_seconds += time.perf_counter() - start
             clock.lap("align")
         bg = background_color(c.background, c.batch_size, self.generator, self.device)
         rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
@@ -255,6 +259,7 @@ class Fitter:
             "opt_sh": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_sh.state_dict().items()},
             "generator": self.generator.get_state(),
             "train_seconds": self.train_seconds,
+            "align_seconds": self.align_seconds,
             "samples": [self.samples_in_box, self.samples_used],
             "resumed_from": self.resumed_from,
             "train_c2w": torch.from_numpy(np.stack([cam.c2w for cam in self.views.cameras])),
@@ -314,6 +319,7 @@ class Fitter:
         self.generator.set_state(state["generator"])
         self.step = int(state["step"])
         self.train_seconds = float(state["train_seconds"])
+        self.align_seconds = float(state.get("align_seconds", 0.0))
         self.samples_in_box, self.samples_used = state["samples"]
         self.resumed_from = list(state.get("resumed_from", [])) + [self.step]
         if "train_c2w" in state:  # checkpoints before camera alignment have the scene's poses

@@ -6,8 +6,9 @@ Outputs in ``out``:
 * ``scene.npz``: the fitted scene (see :mod:`.scene_file`), quantised;
 * ``metrics.json``: held-out PSNR/SSIM (per view and mean, of the saved,
   quantised scene), the PSNR lost to quantisation, train time, steps,
-  voxels, file size, throughput; with camera alignment its passes
-  (``camera_alignment``) and, with ``eval_align``, the held-out figures
+  voxels, file size, throughput (of the steps); with camera alignment its
+  passes (``camera_alignment``) and their time (``align_seconds``, part of
+  ``train_seconds``) and, with ``eval_align``, the held-out figures
   after aligning each test camera (``aligned_psnr_mean``, ``aligned_ssim_mean``,
   ``aligned_per_view``, ``test_alignment``);
 * ``config.json``: every option as resolved, with the input paths;
@@ -208,7 +209,7 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
         metrics["lpips_note"] = (
             "LPIPS not computed: pass --lpips-weights with local AlexNet + LPIPS weights (none can be downloaded here)"
         )
-    seconds = max(fitter.train_seconds, 1e-9)
+    seconds = max(fitter.train_seconds - fitter.align_seconds, 1e-9)  # throughput of the steps alone
     metrics.update(
         train_seconds=fitter.train_seconds,
         steps=fitter.step,
@@ -224,6 +225,7 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
     )
     if config.align_steps:
         metrics["camera_alignment"] = fitter.alignments
+        metrics["align_seconds"] = fitter.align_seconds
     return metrics
 
 

@@ -121,6 +121,12 @@ def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jitte
     for a, b in zip(full.fitter.views.cameras, resumed.fitter.views.cameras):
         np.testing.assert_allclose(a.c2w, b.c2w, rtol=0, atol=1e-9)
     torch.testing.assert_close(full.fitter.grid.density, resumed.fitter.grid.density, rtol=1e-4, atol=1e-4)
+    # the alignment's time is checkpointed too, and the throughput leaves it out
+    m, r = full.metrics, resumed.metrics
+    assert 0 < m["align_seconds"] < m["train_seconds"] and 0 < r["align_seconds"] < r["train_seconds"]
+    assert m["samples_per_second"] == pytest.approx(
+        full.fitter.samples_in_box / (m["train_seconds"] - m["align_seconds"])
+    )
     (again,) = resumed.metrics["camera_alignment"]
     assert again["moved"] == entry["moved"] and again["mse_after"] == pytest.approx(entry["mse_after"], rel=1e-6)
     # each held-out view scores at least as well after its camera is aligned
