@@ -122,6 +122,12 @@ class Camera:
         """(width, height) in pixels."""
         return self.width, self.height
 
+    def size_within(self, max_side: int) -> tuple[int, int]:
+        """(width, height) in pixels shrunk, aspect kept, so the longest side
+        is at most ``max_side`` (never enlarged; at least 1 pixel each)."""
+        s = min(1.0, max_side / max(self.width, self.height))
+        return max(1, round(self.width * s)), max(1, round(self.height * s))
+
     def scaled(self, width: int, height: int) -> Camera:
         """The same camera for the image resized to ``width`` x ``height``.
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..geometry.camera import Camera
 from ..options import check_fields
-from .evaluate import render_camera
+from .evaluate import mse, render_camera
 from .grid import PlenoxelGrid
 
 
@@ -129,7 +129,7 @@ def align_camera(
     iterations = _pyramid(cfg.iterations, min(small))
     best = np.eye(4)
     render = render_camera(grid, cam, background, backend, near_clip)
-    mse_before = best_mse = _mse(render.rgb, target)
+    mse_before = best_mse = mse(render.rgb, target)
     accepted = 0
     for _ in range(cfg.rounds):
         depth = np.where(render.alpha >= cfg.min_alpha, render.depth, 0.0).astype(np.float32)
@@ -151,10 +151,10 @@ def align_camera(
             break
         moved = replace(cam, c2w=camera.c2w @ trial)
         render_t = render_camera(grid, moved, background, backend, near_clip)
-        mse = _mse(render_t.rgb, target)
-        if mse >= best_mse:
+        err = mse(render_t.rgb, target)
+        if err >= best_mse:
             break
-        best, best_mse, render, accepted = trial, mse, render_t, accepted + 1
+        best, best_mse, render, accepted = trial, err, render_t, accepted + 1
     return CameraAlignment(replace(camera, c2w=camera.c2w @ best), best, mse_before, best_mse, accepted)
 
 
@@ -196,8 +196,8 @@ def summarize(alignments: Sequence[CameraAlignment]) -> dict:
 
 
 def _alignment_size(camera: Camera, max_side: int) -> tuple[int, int]:
-    s = min(1.0, max_side / max(camera.width, camera.height))
-    return max(8, round(camera.width * s)), max(8, round(camera.height * s))
+    w, h = camera.size_within(max_side)
+    return max(8, w), max(8, h)
 
 
 def _pyramid(iterations: tuple, short_side: int, min_side: int = 48) -> list:
@@ -225,10 +225,6 @@ def _rgbd(rgb: np.ndarray, depth: np.ndarray):
         depth_trunc=float(np.inf),
         convert_rgb_to_intensity=True,
     )
-
-
-def _mse(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.mean((np.clip(a, 0, 1) - b) ** 2))
 
 
 def _angle_deg(motion: np.ndarray) -> float:

@@ -90,9 +90,14 @@ def render_camera(
     return RenderedImage(rgb, alpha, depth.reshape(h, w).astype(np.float32), fg_img, bg_img)
 
 
+def mse(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean squared error of a render (clipped to [0, 1]) against its target."""
+    return float(np.mean((np.clip(pred, 0, 1) - gt) ** 2))
+
+
 def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
-    mse = float(np.mean((np.clip(pred, 0, 1) - gt) ** 2))
-    return float("inf") if mse == 0 else -10.0 * np.log10(mse)
+    err = mse(pred, gt)
+    return float("inf") if err == 0 else -10.0 * np.log10(err)
 
 
 def ssim(pred: np.ndarray, gt: np.ndarray) -> float:

@@ -150,9 +150,7 @@ def _longest_side(scene: Scene, max_side: int | None) -> tuple[int, int] | None:
     """The first frame's size shrunk (aspect kept) so its longest side is at most ``max_side``."""
     if max_side is None or len(scene) == 0:
         return None
-    cam = scene.records[0].camera
-    s = min(1.0, max_side / max(cam.width, cam.height))
-    return (max(1, round(cam.width * s)), max(1, round(cam.height * s)))
+    return scene.records[0].camera.size_within(max_side)
 
 
 def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None, checkpoint: Path | None) -> Fitter:
