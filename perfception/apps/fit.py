@@ -75,10 +75,21 @@ def main(argv=None) -> int:
             f"held-out PSNR with each test camera aligned to the scene {m['aligned_psnr_mean']:.2f} dB, SSIM {m['aligned_ssim_mean']:.3f} "
             f"(cameras moved {a['translation_rms']:.3g} world units and {a['rotation_rms_deg']:.2f} deg RMS)"
         )
+    if m.get("interpolated_psnr_mean") is not None:
+        a = m["test_interpolation"]
+        print(
+            f"held-out PSNR at poses interpolated from the aligned training cameras {m['interpolated_psnr_mean']:.2f} dB, "
+            f"SSIM {m['interpolated_ssim_mean']:.3f} (cameras moved {a['translation_rms']:.3g} world units and {a['rotation_rms_deg']:.2f} deg RMS)"
+        )
     for a in m.get("camera_alignment", []):
         print(
             f"step {a['step']}: {a['moved']} of {a['cameras']} training cameras aligned "
             f"({a['translation_rms']:.3g} world units, {a['rotation_rms_deg']:.2f} deg RMS; MSE {a['mse_before']:.5f} -> {a['mse_after']:.5f})"
+        )
+    if (d := m.get("correction_drift")) and d["translation_lag1"] is not None:
+        print(
+            f"the training cameras' corrections drift along the capture: lag-one correlation "
+            f"{d['translation_lag1']:.2f} (translation), {d['rotation_lag1']:.2f} (rotation)"
         )
     print(
         f"{m['steps']} steps in {m['train_seconds']:.1f} s ({m['backend']} backend, {m['samples_per_second'] / 1e6:.1f} M samples/s); {m['num_voxels']} voxels at {m['resolution']}^3; scene file {m['file_bytes'] / 1e6:.2f} MB"

@@ -3,9 +3,9 @@
 Poses of real scans come from depth tracking (7-Scenes' KinectFusion,
 ScanNet's BundleFusion) and are off by centimetres and about a degree for
 the colour camera (Brachmann et al., "On the Limits of Pseudo Ground Truth
-in Visual Camera Re-localisation", ICCV 2021; on the kitchen sample the
-first alignment pass below moves the training cameras by 1.9 cm and 0.55
-degrees RMS).
+in Visual Camera Re-localisation", ICCV 2021; on the kitchen sample a
+first alignment pass at 5 % of the fit moves the training cameras by 2.4 cm
+and 0.70 degrees RMS).
 A grid fitted to such views blurs, and a held-out view scored at its
 recorded pose carries its own pose error into the figure.
 
@@ -21,6 +21,14 @@ worse by the measure it is scored with. The odometry treats the camera as
 an ideal pinhole (render and photograph are both distorted alike, so
 mild lens distortion only weakens the warp's accuracy at the borders).
 
+Cameras whose photographs must not be used (held-out views of a
+sequence) can borrow the corrections instead: :func:`interpolated_cameras`
+moves each by the training cameras' corrections interpolated in capture
+order. Depth-tracked pose errors drift rather than jump: on the kitchen
+sample a training camera's correction correlates 0.80 (translation) and
+0.85 (rotation) with the next one's, a third of a second later
+(:func:`drift_correlation`, reported by the fitter as ``correction_drift``).
+
 All poses are OpenCV camera-to-world; a correction ``C`` is the motion in
 the camera's own frame, ``aligned.c2w = camera.c2w @ C``.
 """
@@ -32,6 +40,7 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from ..geometry.camera import Camera
 from ..options import check_fields
@@ -98,7 +107,7 @@ class CameraAlignment:
     @property
     def rotation_deg(self) -> float:
         """The correction's rotation angle in degrees."""
-        return _angle_deg(self.correction)
+        return motion_angle_deg(self.correction)
 
     @property
     def translation(self) -> float:
@@ -195,6 +204,77 @@ def summarize(alignments: Sequence[CameraAlignment]) -> dict:
     }
 
 
+def interpolate_corrections(
+    known_at: Sequence[float], corrections: Sequence[np.ndarray], query_at: Sequence[float]
+) -> list[np.ndarray]:
+    """Corrections ((4, 4) rigid motions) at the times ``query_at``, from
+    those known at the distinct times ``known_at``: linear in time between
+    the nearest known times on either side (the rotation along the geodesic,
+    the translation along the line), the nearest known one beyond the ends,
+    the identity when none is known. Times are any increasing measure of
+    capture order (frame indices)."""
+    if not len(corrections):
+        return [np.eye(4) for _ in query_at]
+    order = np.argsort(np.asarray(known_at, np.float64), kind="stable")
+    t = np.asarray(known_at, np.float64)[order]
+    if np.any(np.diff(t) == 0):
+        raise ValueError(f"two corrections are known at the same time: {sorted(known_at)}")
+    m = np.stack([np.asarray(corrections[i], np.float64) for i in order])
+    q = np.clip(np.asarray(query_at, np.float64), t[0], t[-1])
+    out = np.tile(np.eye(4), (len(q), 1, 1))
+    if len(t) == 1:
+        out[:, :3] = m[0, :3]
+        return list(out)
+    out[:, :3, :3] = Slerp(t, Rotation.from_matrix(m[:, :3, :3]))(q).as_matrix()
+    for axis in range(3):
+        out[:, axis, 3] = np.interp(q, t, m[:, axis, 3])
+    return list(out)
+
+
+def interpolated_cameras(
+    recorded: Sequence[Camera],
+    aligned: Sequence[Camera],
+    frames: Sequence[int],
+    cameras: Sequence[Camera],
+    camera_frames: Sequence[int],
+) -> list[Camera]:
+    """``cameras`` (at the sequence's frame indices ``camera_frames``) moved
+    by the corrections that took the ``recorded`` cameras at ``frames`` to
+    their ``aligned`` poses, interpolated in capture order
+    (:func:`interpolate_corrections`). No photograph of ``cameras`` is used,
+    so held-out views scored at these poses stay held out. All OpenCV
+    camera-to-world, corrections in each camera's own frame."""
+    moves = interpolate_corrections(frames, corrections_between(recorded, aligned), camera_frames)
+    return [replace(cam, c2w=cam.c2w @ m) for cam, m in zip(cameras, moves)]
+
+
+def corrections_between(before: Sequence[Camera], after: Sequence[Camera]) -> list[np.ndarray]:
+    """Each camera's (4, 4) motion in its own frame, ``after.c2w = before.c2w @ C``."""
+    return [np.linalg.inv(b.c2w) @ a.c2w for b, a in zip(before, after)]
+
+
+def drift_correlation(corrections: Sequence[np.ndarray]) -> dict:
+    """How smoothly corrections (in capture order) drift: the lag-one
+    correlation of successive corrections' translations and of their rotation
+    vectors, each with its mean removed (None with fewer than 3, or when
+    nothing moved). Near 1, neighbours share their errors and
+    :func:`interpolated_cameras` carries them over; near 0, each frame's
+    error is its own and interpolation cannot help."""
+    out = {"translation_lag1": None, "rotation_lag1": None}
+    if len(corrections) < 3:
+        return out
+    m = np.stack([np.asarray(c, np.float64) for c in corrections])
+    for key, y in (
+        ("translation_lag1", m[:, :3, 3]),
+        ("rotation_lag1", Rotation.from_matrix(m[:, :3, :3]).as_rotvec()),
+    ):
+        y = y - y.mean(0)
+        scale = np.sqrt((y[:-1] ** 2).sum() * (y[1:] ** 2).sum())
+        if scale > 1e-18:
+            out[key] = float((y[:-1] * y[1:]).sum() / scale)
+    return out
+
+
 def _alignment_size(camera: Camera, max_side: int) -> tuple[int, int]:
     w, h = camera.size_within(max_side)
     return max(8, w), max(8, h)
@@ -227,13 +307,13 @@ def _rgbd(rgb: np.ndarray, depth: np.ndarray):
     )
 
 
-def _angle_deg(motion: np.ndarray) -> float:
+def motion_angle_deg(motion: np.ndarray) -> float:
     """The rotation angle of a (4, 4) rigid motion, in degrees."""
     return float(np.degrees(np.arccos(np.clip((np.trace(motion[:3, :3]) - 1) / 2, -1.0, 1.0))))
 
 
 def _within(correction: np.ndarray, median_depth: float, cfg: AlignConfig) -> bool:
     return (
-        _angle_deg(correction) <= cfg.max_rotation_deg
+        motion_angle_deg(correction) <= cfg.max_rotation_deg
         and np.linalg.norm(correction[:3, 3]) <= cfg.max_translation * median_depth
     )

@@ -94,6 +94,11 @@ class FitConfig:
             the fitted scene (the pose-refined protocol of BARF and nerfstudio's
             camera optimiser), reported beside the recorded poses' figures as
             ``aligned_psnr_mean``; ``psnr_mean`` stays that of the recorded poses.
+        eval_interpolate: also score every held-out view at its recorded pose
+            moved by the training cameras' alignment corrections, interpolated
+            in capture order between the aligned frames before and after it
+            (no held-out photograph is used; for sequences, whose pose errors
+            drift), reported as ``interpolated_psnr_mean``; needs ``align_steps``.
     """
 
     preset: str = "quick"
@@ -144,6 +149,7 @@ class FitConfig:
     align_steps: tuple[int, ...] = ()
     align_max_side: int = 320
     eval_align: bool = False
+    eval_interpolate: bool = False
 
     def __post_init__(self):
         check_fields(
@@ -169,6 +175,13 @@ class FitConfig:
             )
         if self.image_size is not None and min(self.image_size) <= 0:
             raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
+        if self.eval_interpolate and not self.align_steps:
+            raise ConfigError(
+                "eval_interpolate",
+                self.eval_interpolate,
+                "has no corrections to interpolate without align_steps",
+                "give align_steps too (e.g. --align-steps 450,900,1800,3600,5400 for 9,000 steps)",
+            )
         for name in ("upsample_steps", "prune_steps", "align_steps"):
             if any(s < 0 or s > self.steps for s in getattr(self, name)):
                 raise ConfigError(name, getattr(self, name), f"must lie in [0, steps={self.steps}]", "move the steps")

@@ -7,10 +7,14 @@ Outputs in ``out``:
 * ``metrics.json``: held-out PSNR/SSIM (per view and mean, of the saved,
   quantised scene), the PSNR lost to quantisation, train time, steps,
   voxels, file size, throughput (of the steps); with camera alignment its
-  passes (``camera_alignment``) and their time (``align_seconds``, part of
-  ``train_seconds``) and, with ``eval_align``, the held-out figures
+  passes (``camera_alignment``), their time (``align_seconds``, part of
+  ``train_seconds``), how smoothly the training cameras' corrections drift
+  along the capture (``correction_drift``) and, with ``eval_align``, the held-out figures
   after aligning each test camera (``aligned_psnr_mean``, ``aligned_ssim_mean``,
-  ``aligned_per_view``, ``test_alignment``);
+  ``aligned_per_view``, ``test_alignment``) and, with ``eval_interpolate``,
+  those at poses interpolated from the training cameras' corrections
+  (``interpolated_psnr_mean``, ``interpolated_ssim_mean``,
+  ``interpolated_per_view``, ``test_interpolation``);
 * ``config.json``: every option as resolved, with the input paths;
 * ``renders/test_<name>.png``: render | ground truth | error strips;
 * ``checkpoint.pt``: the resume point (removed when the fit completes,
@@ -23,12 +27,22 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import InputError
 from ..geometry.depth_init.occupancy import OccupancyGrid
 from ..geometry.poses import object_frames
 from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
-from .camera_alignment import AlignConfig, align_cameras, summarize
+from .camera_alignment import (
+    AlignConfig,
+    align_cameras,
+    corrections_between,
+    drift_correlation,
+    interpolated_cameras,
+    motion_angle_deg,
+    summarize,
+)
 from .config import FitConfig, background_value
 from .evaluate import evaluate_views
 from .fit import CHECKPOINT, Fitter, split_indices
@@ -107,7 +121,7 @@ def run_fit(
     fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
     if fitter.step < config.steps:
         return None
-    metrics = _evaluate(fitter, config, test, out / "renders", lpips_fn)
+    metrics = _evaluate(fitter, config, train, test, out / "renders", lpips_fn)
     path = out / "scene.npz"
     metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, metrics), config.density_dtype)
     write_json_atomic(out / "metrics.json", metrics)
@@ -178,9 +192,10 @@ def _write_config(out: Path, config: FitConfig, scene: Scene, init_grid: Path | 
     )
 
 
-def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: Path, lpips_fn) -> dict:
+def _evaluate(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet | None, renders: Path, lpips_fn) -> dict:
     """Held-out metrics of the scene as it will be stored (quantised), the
-    float grid's PSNR beside them, and the run's figures."""
+    float grid's PSNR beside them, and the run's figures (``train`` holds the
+    training views at their recorded poses)."""
     final = fitter.grid
     metrics: dict = {}
     if test is not None:
@@ -201,6 +216,9 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
         if config.eval_align:
             metrics.update(_aligned_metrics(stored, stored_bg, config, test, targets))
+        if config.eval_interpolate:
+            moved = interpolated_cameras(train.cameras, fitter.views.cameras, train.frames, test.cameras, test.frames)
+            metrics.update(_interpolated_metrics(stored, stored_bg, config, test, targets, moved))
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
     if metrics.get("lpips_mean") is None:
@@ -224,6 +242,7 @@ def _evaluate(fitter: Fitter, config: FitConfig, test: ViewSet | None, renders: 
     if config.align_steps:
         metrics["camera_alignment"] = fitter.alignments
         metrics["align_seconds"] = fitter.align_seconds
+        metrics["correction_drift"] = drift_correlation(corrections_between(train.cameras, fitter.views.cameras))
     return metrics
 
 
@@ -249,6 +268,26 @@ def _aligned_metrics(grid, background, config: FitConfig, test: ViewSet, targets
     }
 
 
+def _interpolated_metrics(grid, background, config: FitConfig, test: ViewSet, targets: list, moved: list) -> dict:
+    """Held-out figures at the recorded poses moved by the interpolated
+    training corrections (``moved``, see :func:`.camera_alignment.interpolated_cameras`)."""
+    got = evaluate_views(grid, moved, targets, test.names, background, config.backend, near_clip=config.near_clip)
+    shifts = corrections_between(test.cameras, moved)
+    t = np.array([np.linalg.norm(m[:3, 3]) for m in shifts])
+    r = np.array([motion_angle_deg(m) for m in shifts])
+    per_view = [{**row, "translation": float(a), "rotation_deg": float(b)} for row, a, b in zip(got["per_view"], t, r)]
+    return {
+        "interpolated_psnr_mean": got["psnr_mean"],
+        "interpolated_ssim_mean": got["ssim_mean"],
+        "interpolated_per_view": per_view,
+        "test_interpolation": {
+            "cameras": len(moved),
+            "translation_rms": float(np.sqrt(np.mean(t**2))),
+            "rotation_rms_deg": float(np.sqrt(np.mean(r**2))),
+        },
+    }
+
+
 def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, metrics: dict) -> SceneFile:
     # the training cameras as fitted (aligned when align_steps), the test cameras as recorded
     return SceneFile(
@@ -259,7 +298,7 @@ def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, metrics
         train_names=fitter.views.names,
         test_names=[] if test is None else test.names,
         config=config.to_json(),
-        metrics={k: v for k, v in metrics.items() if k not in ("per_view", "aligned_per_view")},
+        metrics={k: v for k, v in metrics.items() if not k.endswith("per_view")},
         background_model=fitter.background,
     )
 

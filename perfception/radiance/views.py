@@ -31,6 +31,8 @@ class ViewSet:
         alpha: (F, H, W) uint8 coverage, or None (opaque images).
         names: the source frame names.
         masks: (F, H, W) bool foreground masks (CO3D's), or None when no frame has one.
+        frames: each view's index in the scene it was read from (capture
+            order for a sequence), or None.
     """
 
     cameras: list
@@ -38,6 +40,7 @@ class ViewSet:
     alpha: torch.Tensor | None
     names: list
     masks: np.ndarray | None = None
+    frames: list | None = None
 
     def __len__(self) -> int:
         return len(self.cameras)
@@ -83,7 +86,7 @@ class ViewSet:
         mask = None
         if any(m is not None for m in masks):
             mask = np.stack([m.astype(bool) if m is not None else np.ones(imgs[0].shape[:2], bool) for m in masks])
-        return ViewSet(cams, torch.from_numpy(np.stack(imgs)), alpha, names, mask)
+        return ViewSet(cams, torch.from_numpy(np.stack(imgs)), alpha, names, mask, [int(i) for i in indices])
 
     def target(self, i: int, background: np.ndarray) -> np.ndarray:
         """View i as float32 (H, W, 3) in [0, 1], composited over ``background`` (3,)."""

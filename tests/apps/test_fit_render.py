@@ -132,7 +132,13 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
     assert proc.returncode == 2 and "other fit options" in proc.stderr
 
 
-def test_fit_aligns_cameras_and_reports_the_aligned_scores(jittered_object, tmp_path):
+def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jittered_object, tmp_path):
+    from perfception.radiance.camera_alignment import (
+        corrections_between,
+        drift_correlation,
+        interpolated_cameras,
+        motion_angle_deg,
+    )
     from perfception.radiance.fit import split_indices
     from perfception.radiance.scene_file import load_scene
 
@@ -148,6 +154,7 @@ def test_fit_aligns_cameras_and_reports_the_aligned_scores(jittered_object, tmp_
         "--align-steps",
         "30",
         "--eval-align",
+        "--eval-interpolate",
         check=True,
     )
     m = json.loads((out / "metrics.json").read_text())
@@ -162,3 +169,13 @@ def test_fit_aligns_cameras_and_reports_the_aligned_scores(jittered_object, tmp_
     assert sum(changed) == entry["moved"] > 0
     for c, i in zip(stored.test_cameras, test):
         np.testing.assert_allclose(c.c2w, cams[i].c2w, atol=1e-6)
+    # the held-out cameras took the recorded-to-aligned corrections of their neighbours in capture order
+    assert f"interpolated from the aligned training cameras {m['interpolated_psnr_mean']:.2f} dB" in proc.stdout
+    moved = interpolated_cameras([cams[i] for i in train], stored.train_cameras, train, [cams[i] for i in test], test)
+    turned = [motion_angle_deg(np.linalg.inv(cams[i].c2w) @ c.c2w) for c, i in zip(moved, test)]
+    assert max(turned) > 0.1
+    drift = m["correction_drift"]
+    expected = drift_correlation(corrections_between([cams[i] for i in train], stored.train_cameras))
+    assert drift == pytest.approx(expected, abs=1e-4)
+    assert f"lag-one correlation {drift['translation_lag1']:.2f} (translation)" in proc.stdout
+    np.testing.assert_allclose([v["rotation_deg"] for v in m["interpolated_per_view"]], turned, atol=1e-4)

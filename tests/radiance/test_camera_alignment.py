@@ -1,6 +1,7 @@
 """Photometric camera alignment: a perturbed camera goes back to where its
-photograph was taken, a worse pose is never returned, and the fitter's
-alignment passes survive a resume."""
+photograph was taken, a worse pose is never returned, the fitter's
+alignment passes survive a resume, and held-out cameras borrow the
+training cameras' corrections, interpolated in capture order."""
 
 import dataclasses
 
@@ -12,8 +13,17 @@ from scipy.spatial.transform import Rotation
 from perfception.geometry.camera import Camera
 from perfception.geometry.depth_init.normalization import Normalization
 from perfception.geometry.readers import open_scene
-from perfception.radiance.camera_alignment import AlignConfig, align_camera
-from perfception.radiance.config import preset
+from perfception.options import ConfigError
+from perfception.radiance.camera_alignment import (
+    AlignConfig,
+    align_camera,
+    corrections_between,
+    drift_correlation,
+    interpolate_corrections,
+    interpolated_cameras,
+    motion_angle_deg,
+)
+from perfception.radiance.config import FitConfig, preset
 from perfception.radiance.evaluate import render_camera
 from perfception.radiance.fit import split_indices
 from perfception.radiance.fit_job import run_fit
@@ -135,3 +145,94 @@ def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jitte
         assert aligned["psnr"] >= raw["psnr"] - 1e-9
     assert m["aligned_psnr_mean"] >= m["psnr_mean"]
     assert m["test_alignment"]["cameras"] == m["test_views"]
+
+
+def test_corrections_interpolate_along_the_geodesic_and_hold_beyond_the_ends():
+    a, b = pose([0.0, 0.0, 1.0], [0.01, 0.0, 0.0]), pose([0.0, 0.0, 3.0], [0.03, 0.02, -0.01])
+    # known out of order: sorted by time first
+    mid, before, after, at_b = interpolate_corrections([10, 0], [b, a], [5, -3, 14, 10])
+    np.testing.assert_allclose(mid, pose([0.0, 0.0, 2.0], [0.02, 0.01, -0.005]), atol=1e-12)
+    np.testing.assert_allclose(before, a, atol=1e-12)
+    np.testing.assert_allclose(after, b, atol=1e-12)
+    np.testing.assert_allclose(at_b, b, atol=1e-12)
+    # about different axes: a quarter of the way is a quarter of the angle between them, on the geodesic
+    c, d = pose([2.0, 0.0, 0.0], [0, 0, 0]), pose([0.0, -3.0, 1.0], [0, 0, 0])
+    (q,) = interpolate_corrections([0, 4], [c, d], [1])
+    whole = motion_angle_deg(np.linalg.inv(c) @ d)
+    assert motion_angle_deg(np.linalg.inv(c) @ q) == pytest.approx(whole / 4, rel=1e-9)
+    assert motion_angle_deg(np.linalg.inv(q) @ d) == pytest.approx(3 * whole / 4, rel=1e-9)
+    # one known correction holds everywhere; none is the identity
+    np.testing.assert_allclose(interpolate_corrections([3], [b], [0, 9])[1], b, atol=1e-12)
+    np.testing.assert_array_equal(interpolate_corrections([], [], [2])[0], np.eye(4))
+    with pytest.raises(ValueError, match="same time"):
+        interpolate_corrections([1, 1], [a, b], [0])
+
+
+def test_held_out_cameras_take_the_drift_of_their_neighbours():
+    """A trajectory whose pose error drifts linearly in time (a turn about a
+    fixed axis and a shift, both growing per frame): the training cameras'
+    corrections, interpolated, give the held-out cameras their true poses."""
+
+    def error(i):
+        return pose([0.1 * i, -0.05 * i, 0.02 * i], [0.002 * i, 0.0, -0.001 * i])
+
+    truth = [camera(pose([0.0, 3.0 * i, 0.0], [0.1 * i, 0.0, -1.2])) for i in range(10)]
+    recorded = [dataclasses.replace(c, c2w=c.c2w @ np.linalg.inv(error(i))) for i, c in enumerate(truth)]
+    train, test = [1, 2, 4, 6, 7, 9], [0, 3, 5, 8]
+    moved = interpolated_cameras(
+        [recorded[i] for i in train], [truth[i] for i in train], train, [recorded[i] for i in test], test
+    )
+    for i, cam in zip(test[1:], moved[1:]):
+        np.testing.assert_allclose(cam.c2w, truth[i].c2w, atol=1e-12)
+        assert errors(recorded[i].c2w, truth[i].c2w)[0] > 0.1  # it was off before
+    # frame 0 lies before the first training frame: it takes frame 1's correction
+    np.testing.assert_allclose(moved[0].c2w, recorded[0].c2w @ error(1), atol=1e-12)
+    assert (moved[0].fx, moved[0].width) == (recorded[0].fx, recorded[0].width)
+
+
+def test_drift_correlation_tells_a_drift_from_independent_errors():
+    drift = [pose([0.5 * np.sin(i / 8), 0.02 * i, 0.0], [0.001 * i, 0.01 * np.cos(i / 5), 0.0]) for i in range(40)]
+    rng = np.random.default_rng(0)
+    jitter = [pose(rng.normal(size=3), 0.01 * rng.normal(size=3)) for _ in range(400)]
+    smooth, rough = drift_correlation(drift), drift_correlation(jitter)
+    assert smooth["translation_lag1"] > 0.9 and smooth["rotation_lag1"] > 0.9, smooth
+    assert abs(rough["translation_lag1"]) < 0.15 and abs(rough["rotation_lag1"]) < 0.15, rough
+    # alternating errors anticorrelate
+    flip = drift_correlation([pose([(-1) ** i, 0, 0], [0.01 * (-1) ** i, 0, 0]) for i in range(10)])
+    assert flip["translation_lag1"] < -0.9 and flip["rotation_lag1"] < -0.9, flip
+    # too few, or nothing moved: no figure
+    assert drift_correlation(drift[:2]) == {"translation_lag1": None, "rotation_lag1": None}
+    assert drift_correlation([np.eye(4)] * 5)["rotation_lag1"] is None
+    # corrections_between inverts the composition
+    a, b = camera(drift[3]), camera(drift[7])
+    np.testing.assert_allclose(a.c2w @ corrections_between([a], [b])[0], b.c2w, atol=1e-12)
+
+
+def test_interpolated_scores_need_aligned_training_cameras():
+    with pytest.raises(ConfigError, match="eval_interpolate.*align_steps"):
+        FitConfig(eval_interpolate=True)
+
+
+def test_held_out_cameras_borrowing_aligned_neighbours_corrections_come_closer(textured_room):
+    """A pass along the wall whose pose error drifts (0.8 to 1.5 degrees,
+    2 to 3.5 cm): the training cameras are aligned to their photographs, and the
+    held-out cameras, never aligned, get nearer their true poses and render
+    nearer their photographs with the interpolated corrections."""
+
+    def error(i):
+        return pose([0.6 + 0.08 * i, -0.4 - 0.05 * i, 0.2], [0.015 + 0.002 * i, -0.01 - 0.001 * i, 0.005])
+
+    truth = [camera(pose([0.0, 2.0 * i - 8.0, 0.0], [0.03 * i - 0.12, 0.0, -1.2])) for i in range(9)]
+    recorded = [dataclasses.replace(c, c2w=c.c2w @ error(i)) for i, c in enumerate(truth)]
+    photos = [render_camera(textured_room, c).rgb for c in truth]
+    train, test = [0, 1, 3, 4, 6, 8], [2, 5, 7]
+    aligned = [align_camera(textured_room, recorded[i], photos[i], config=AlignConfig(rounds=3)).camera for i in train]
+    moved = interpolated_cameras([recorded[i] for i in train], aligned, train, [recorded[i] for i in test], test)
+    for i, cam in zip(test, moved):
+        rot0, t0 = errors(truth[i].c2w, recorded[i].c2w)
+        rot1, t1 = errors(truth[i].c2w, cam.c2w)
+        before = np.mean((render_camera(textured_room, recorded[i]).rgb - photos[i]) ** 2)
+        after = np.mean((render_camera(textured_room, cam).rgb - photos[i]) ** 2)
+        # measured: rotation error down 8-17x, translation 4-13x, MSE 5-45x
+        assert rot1 < 0.25 * rot0 and t1 < 0.35 * t0, (i, rot0, rot1, t0, t1)
+        assert after < 0.3 * before, (i, before, after)
