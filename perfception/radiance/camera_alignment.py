@@ -192,13 +192,10 @@ def summarize(alignments: Sequence[CameraAlignment]) -> dict:
     units) and rotation (degrees), mean MSE before and after."""
     if not alignments:
         return {"cameras": 0, "moved": 0}
-    t = np.array([a.translation for a in alignments])
-    r = np.array([a.rotation_deg for a in alignments])
     return {
         "cameras": len(alignments),
         "moved": int(sum(a.rounds_accepted > 0 for a in alignments)),
-        "translation_rms": float(np.sqrt(np.mean(t**2))),
-        "rotation_rms_deg": float(np.sqrt(np.mean(r**2))),
+        **motion_rms([a.correction for a in alignments]),
         "mse_before": float(np.mean([a.mse_before for a in alignments])),
         "mse_after": float(np.mean([a.mse_after for a in alignments])),
     }
@@ -273,6 +270,13 @@ def drift_correlation(corrections: Sequence[np.ndarray]) -> dict:
         if scale > 1e-18:
             out[key] = float((y[:-1] * y[1:]).sum() / scale)
     return out
+
+
+def motion_rms(motions: Sequence[np.ndarray]) -> dict:
+    """RMS displacement (world units) and rotation angle (degrees) of (4, 4) rigid motions."""
+    t = np.array([np.linalg.norm(m[:3, 3]) for m in motions])
+    r = np.array([motion_angle_deg(m) for m in motions])
+    return {"translation_rms": float(np.sqrt(np.mean(t**2))), "rotation_rms_deg": float(np.sqrt(np.mean(r**2)))}
 
 
 def _alignment_size(camera: Camera, max_side: int) -> tuple[int, int]:

@@ -41,6 +41,7 @@ from .camera_alignment import (
     drift_correlation,
     interpolated_cameras,
     motion_angle_deg,
+    motion_rms,
     summarize,
 )
 from .config import FitConfig, background_value
@@ -273,18 +274,15 @@ def _interpolated_metrics(grid, background, config: FitConfig, test: ViewSet, ta
     training corrections (``moved``, see :func:`.camera_alignment.interpolated_cameras`)."""
     got = evaluate_views(grid, moved, targets, test.names, background, config.backend, near_clip=config.near_clip)
     shifts = corrections_between(test.cameras, moved)
-    t = np.array([np.linalg.norm(m[:3, 3]) for m in shifts])
-    r = np.array([motion_angle_deg(m) for m in shifts])
-    per_view = [{**row, "translation": float(a), "rotation_deg": float(b)} for row, a, b in zip(got["per_view"], t, r)]
+    per_view = [
+        {**row, "translation": float(np.linalg.norm(m[:3, 3])), "rotation_deg": motion_angle_deg(m)}
+        for row, m in zip(got["per_view"], shifts)
+    ]
     return {
         "interpolated_psnr_mean": got["psnr_mean"],
         "interpolated_ssim_mean": got["ssim_mean"],
         "interpolated_per_view": per_view,
-        "test_interpolation": {
-            "cameras": len(moved),
-            "translation_rms": float(np.sqrt(np.mean(t**2))),
-            "rotation_rms_deg": float(np.sqrt(np.mean(r**2))),
-        },
+        "test_interpolation": {"cameras": len(moved), **motion_rms(shifts)},
     }
 
 
