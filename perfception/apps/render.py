@@ -1,14 +1,17 @@
 """Render a fitted scene file, without the source data, into separable layers.
 
     python apps/render.py SCENE_FILE --out DIR [--cameras transforms.json | --test-views | --train-views
-                          | --random-poses N | --orbit N] [--layers rgb,fg,bg,mask,depth] [--scale S]
+                          | --random-poses N | --orbit N] [--test-poses recorded|aligned|interpolated]
+                          [--layers rgb,fg,bg,mask,depth] [--scale S]
 
 --cameras takes a nerfstudio/instant-ngp transforms.json (OpenGL camera-to-world,
 corner-origin intrinsics, w and h given) in the world frame of the data the
 scene was fitted on, and writes one PNG per camera named after its file_path.
 --random-poses draws PeRFception's random poses between pairs of training
-cameras; --orbit circles the scene's up axis. Every run writes the cameras it
-rendered as DIR/transforms.json.
+cameras; --orbit circles the scene's up axis. --test-poses picks the held-out
+cameras' poses: as recorded (default), or where a fit with --eval-align or
+--eval-interpolate scored them. Every run writes the cameras it rendered as
+DIR/transforms.json.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from perfception.errors import InputError
 from perfception.geometry.poses import RandomPoseConfig, orbit_cameras, pose_unit, random_poses
 from perfception.geometry.readers.nerf import read_cameras
 from perfception.radiance.render_job import RenderConfig, render_cameras
-from perfception.radiance.scene_file import load_scene
+from perfception.radiance.scene_file import REFINED_POSES, load_scene
 
 RENDER = ConfigOptions(RenderConfig, title="render options")
 POSES = ConfigOptions(
@@ -51,6 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--train-views", action="store_true", help="the scene file's training cameras")
     src.add_argument("--random-poses", type=int, metavar="N", help="N random poses between training cameras")
     src.add_argument("--orbit", type=int, metavar="N", help="N cameras on a circle around the scene's up axis")
+    ap.add_argument(
+        "--test-poses",
+        choices=("recorded", *REFINED_POSES),
+        default="recorded",
+        help="the held-out cameras' poses: as recorded, aligned to their photographs (fit --eval-align), or moved "
+        "by the training cameras' corrections (fit --eval-interpolate)",
+    )
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     RENDER.add_to(ap, RenderConfig())
     POSES.add_to(ap, RandomPoseConfig())
@@ -58,7 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.test_poses != "recorded" and (args.cameras or args.train_views or args.random_poses or args.orbit):
+        parser.error("--test-poses picks the held-out cameras' poses: give it with --test-views (or alone)")
     config = RENDER.build(args, RenderConfig())
     scene = load_scene(args.scene_file)
     if args.cameras:
@@ -85,8 +98,20 @@ def main(argv=None) -> int:
         if not cams:
             raise InputError(args.scene_file, "holds no cameras of that split", "pass --cameras transforms.json")
         prefix = "train" if args.train_views else "test"
+        if args.test_poses != "recorded":
+            cams = _refined_test_cameras(args.scene_file, scene, args.test_poses)
+            prefix = f"test_{args.test_poses}"
         names = [f"{prefix}_{str(n).replace('/', '_')}" for n in frame_names]
     written = render_cameras(scene, cams, names, Path(args.out), config, show_progress=not args.quiet)
     layers = ", ".join(config.layers)
     print(f"rendered {len(cams)} cameras ({layers}) into {args.out}/: {len(written)} files, transforms.json")
     return 0
+
+
+def _refined_test_cameras(path, scene, kind: str) -> list:
+    if kind not in scene.refined_test_cameras:
+        flag = {"aligned": "--eval-align", "interpolated": "--eval-interpolate --align-steps ..."}[kind]
+        raise InputError(
+            path, f"holds no {kind} test cameras", f"fit the scene with {flag}, or render --test-poses recorded"
+        )
+    return scene.refined_test_cameras[kind]

@@ -90,6 +90,10 @@ class FitConfig:
             grid so far (photometric pose refinement, see ``radiance/camera_alignment.py``);
             for scans whose poses come from depth tracking.
         align_max_side: longest image side, in pixels, the alignment renders at.
+        align_rounds: render-then-align rounds per training camera and pass.
+            One round takes about two thirds of the time of two (a render
+            fewer); on the kitchen sample (five passes) it cost 0.14 dB at the
+            interpolated held-out poses for 17 s less aligning.
         eval_align: also score every held-out view after aligning its camera to
             the fitted scene (the pose-refined protocol of BARF and nerfstudio's
             camera optimiser), reported beside the recorded poses' figures as
@@ -148,13 +152,17 @@ class FitConfig:
     foreground_delay_steps: int = 0
     align_steps: tuple[int, ...] = ()
     align_max_side: int = 320
+    align_rounds: int = 2
     eval_align: bool = False
     eval_interpolate: bool = False
 
     def __post_init__(self):
         check_fields(
             self,
-            positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side", "align_max_side"),
+            positive=(
+                "steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side", "align_max_side",
+                "align_rounds",
+            ),
             nonnegative=(
                 "upsample_threshold", "prune_threshold", "prune_dilate", "init_density", "lambda_tv_density",
                 "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "background_layers",

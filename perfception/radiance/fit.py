@@ -172,10 +172,10 @@ class Fitter:
         behind = np.full(3, background_value(c.eval_background, random_as=0.5), np.float32)
         images = (self.views.target(i, behind) for i in range(len(self.views)))
         bar = Progress(len(self.views), "aligning cameras", enabled=self._show_progress)
+        align = AlignConfig(max_side=c.align_max_side, rounds=c.align_rounds)
         found = align_cameras(
-            self.grid, self.views.cameras, images, background, AlignConfig(max_side=c.align_max_side),
-            self.backend, c.near_clip, on_camera=bar.update,
-        )  # fmt: skip
+            self.grid, self.views.cameras, images, background, align, self.backend, c.near_clip, on_camera=bar.update
+        )
         bar.close()
         self._set_cameras([a.camera for a in found])
         entry = {"step": self.step, **summarize(found)}

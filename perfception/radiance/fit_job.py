@@ -3,7 +3,8 @@ init grid and the config, writing one output folder.
 
 Outputs in ``out``:
 
-* ``scene.npz``: the fitted scene (see :mod:`.scene_file`), quantised;
+* ``scene.npz``: the fitted scene (see :mod:`.scene_file`), quantised, with
+  the held-out cameras as recorded and, where scored, aligned and interpolated;
 * ``metrics.json``: held-out PSNR/SSIM (per view and mean, of the saved,
   quantised scene), the PSNR lost to quantisation, train time, steps,
   voxels, file size, throughput (of the steps); with camera alignment its
@@ -122,9 +123,9 @@ def run_fit(
     fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
     if fitter.step < config.steps:
         return None
-    metrics = _evaluate(fitter, config, train, test, out / "renders", lpips_fn)
-    path = out / "scene.npz"
-    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, metrics), config.density_dtype)
+    done = _evaluate(fitter, config, train, test, out / "renders", lpips_fn)
+    metrics, path = done.metrics, out / "scene.npz"
+    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, done), config.density_dtype)
     write_json_atomic(out / "metrics.json", metrics)
     if (out / CHECKPOINT).exists() and not keep_checkpoint:
         (out / CHECKPOINT).unlink()
@@ -193,12 +194,24 @@ def _write_config(out: Path, config: FitConfig, scene: Scene, init_grid: Path | 
     )
 
 
-def _evaluate(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet | None, renders: Path, lpips_fn) -> dict:
+@dataclass
+class _Evaluation:
+    """The metrics of a finished fit, and the held-out cameras at the other
+    evaluation poses (``aligned``, ``interpolated``) where they were scored."""
+
+    metrics: dict
+    refined_test_cameras: dict
+
+
+def _evaluate(
+    fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet | None, renders: Path, lpips_fn
+) -> _Evaluation:
     """Held-out metrics of the scene as it will be stored (quantised), the
     float grid's PSNR beside them, and the run's figures (``train`` holds the
     training views at their recorded poses)."""
     final = fitter.grid
     metrics: dict = {}
+    refined: dict = {}
     if test is not None:
         targets = [test.target(i, _bg_value(config.eval_background)) for i in range(len(test))]
         renders.mkdir(exist_ok=True)
@@ -216,9 +229,16 @@ def _evaluate(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet |
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
         if config.eval_align:
-            metrics.update(_aligned_metrics(stored, stored_bg, config, test, targets))
+            # the grid is frozen; each camera's 6 pose parameters are fitted to its own photograph
+            found = align_cameras(
+                stored, test.cameras, targets, stored_bg, AlignConfig(max_side=config.align_max_side), config.backend,
+                config.near_clip,
+            )  # fmt: skip
+            refined["aligned"] = [a.camera for a in found]
+            metrics.update(_aligned_metrics(stored, stored_bg, config, test, targets, found))
         if config.eval_interpolate:
             moved = interpolated_cameras(train.cameras, fitter.views.cameras, train.frames, test.cameras, test.frames)
+            refined["interpolated"] = moved
             metrics.update(_interpolated_metrics(stored, stored_bg, config, test, targets, moved))
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
@@ -244,17 +264,12 @@ def _evaluate(fitter: Fitter, config: FitConfig, train: ViewSet, test: ViewSet |
         metrics["camera_alignment"] = fitter.alignments
         metrics["align_seconds"] = fitter.align_seconds
         metrics["correction_drift"] = drift_correlation(corrections_between(train.cameras, fitter.views.cameras))
-    return metrics
+    return _Evaluation(metrics, refined)
 
 
-def _aligned_metrics(grid, background, config: FitConfig, test: ViewSet, targets: list) -> dict:
-    """Held-out figures after each test camera is aligned to the stored scene
-    (the grid is frozen; each camera's 6 pose parameters are fitted to its own
-    photograph, BARF's protocol for pose-refined fits)."""
-    found = align_cameras(
-        grid, test.cameras, targets, background, AlignConfig(max_side=config.align_max_side), config.backend,
-        config.near_clip,
-    )  # fmt: skip
+def _aligned_metrics(grid, background, config: FitConfig, test: ViewSet, targets: list, found: list) -> dict:
+    """Held-out figures after each test camera was aligned to the stored
+    scene (``found``, BARF's protocol for pose-refined fits)."""
     got = evaluate_views(
         grid, [a.camera for a in found], targets, test.names, background, config.backend, near_clip=config.near_clip
     )
@@ -286,8 +301,9 @@ def _interpolated_metrics(grid, background, config: FitConfig, test: ViewSet, ta
     }
 
 
-def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, metrics: dict) -> SceneFile:
-    # the training cameras as fitted (aligned when align_steps), the test cameras as recorded
+def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, done: _Evaluation) -> SceneFile:
+    # the training cameras as fitted (aligned when align_steps), the test cameras as recorded and
+    # at the other evaluation poses
     return SceneFile(
         grid=fitter.grid,
         background={"type": "constant", "color": [_bg_value(config.eval_background)] * 3},
@@ -296,8 +312,9 @@ def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, metrics
         train_names=fitter.views.names,
         test_names=[] if test is None else test.names,
         config=config.to_json(),
-        metrics={k: v for k, v in metrics.items() if not k.endswith("per_view")},
+        metrics={k: v for k, v in done.metrics.items() if not k.endswith("per_view")},
         background_model=fitter.background,
+        refined_test_cameras=done.refined_test_cameras,
     )
 
 

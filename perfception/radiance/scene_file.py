@@ -26,6 +26,9 @@ train_c2w, test_c2w   f8 (F, 4, 4)     cameras, camera-to-world, OpenCV axes, wo
                                        (training cameras as fitted: aligned when the fit aligned them)
 train_intrinsics ...  f8 (F, 4)        fx fy cx cy (pixels, centre of pixel (0, 0) at 0); also
                                        ``*_size`` int64 (F, 2) width height, ``*_distortion`` f8 (F, 5)
+test_aligned_*,       (as test_*)      optional: the held-out cameras at the fit's other evaluation poses,
+test_interpolated_*                    each aligned to its photograph (``eval_align``), or moved by the
+                                       training cameras' interpolated corrections (``eval_interpolate``)
 train_names, ...      str (JSON)       source frame names
 config, metrics       str (JSON)       the fit's resolved config and its metrics
 ===================== ================ =======================================================
@@ -62,7 +65,10 @@ class SceneFile:
     """A fitted scene as stored: the grid (dequantised), cameras, background, config and metrics.
 
     ``background`` describes the background (see the module docstring);
-    ``background_model`` is the model itself when it is one (dequantised), else None."""
+    ``background_model`` is the model itself when it is one (dequantised), else None.
+    ``test_cameras`` are the held-out cameras as recorded; ``refined_test_cameras``
+    holds them at the fit's other evaluation poses, by protocol (:data:`REFINED_POSES`),
+    where the fit evaluated them (same order, names and intrinsics)."""
 
     grid: PlenoxelGrid
     background: dict
@@ -73,6 +79,13 @@ class SceneFile:
     config: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     background_model: Background | None = None
+    refined_test_cameras: dict = field(default_factory=dict)
+
+
+#: the evaluation poses a scene file may hold beside the recorded test cameras:
+#: ``aligned`` (each camera aligned to its own photograph) and ``interpolated``
+#: (moved by the training cameras' corrections, no held-out photograph used)
+REFINED_POSES = ("aligned", "interpolated")
 
 
 #: Rows quantised per pass: bounds the float temporaries (a 256^3 object grid
@@ -186,7 +199,12 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
         config=np.array(json.dumps(scene.config)),
         metrics=np.array(json.dumps(scene.metrics)),
     )
-    for prefix, cams in (("train", scene.train_cameras), ("test", scene.test_cameras)):
+    for kind, cams in scene.refined_test_cameras.items():
+        if kind not in REFINED_POSES or len(cams) != len(scene.test_cameras):
+            raise ValueError(f"refined test cameras {kind!r}: give one per test camera, under one of {REFINED_POSES}")
+    sets = {"train": scene.train_cameras, "test": scene.test_cameras}
+    sets.update({f"test_{k}": v for k, v in scene.refined_test_cameras.items()})
+    for prefix, cams in sets.items():
         for k, v in camera_to_tensors(cams).items():
             arrays[f"{prefix}_{k}"] = v
     if scene.background_model is not None:
@@ -294,4 +312,18 @@ def load_scene(path, device="cpu") -> SceneFile:
         js("config", {}),
         js("metrics", {}),
         model,
+        _refined_test_cameras(path, cams, len(data.get("test_c2w", ()))),
     )
+
+
+def _refined_test_cameras(path: Path, cams, count: int) -> dict:
+    out = {k: cams(f"test_{k}") for k in REFINED_POSES}
+    out = {k: v for k, v in out.items() if v}
+    for kind, c in out.items():
+        if len(c) != count:
+            raise InputError(
+                path,
+                f"holds {len(c)} {kind} test cameras for {count} test cameras",
+                "the file is damaged; fit it again",
+            )
+    return out

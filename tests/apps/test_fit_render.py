@@ -179,3 +179,30 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
     assert drift == pytest.approx(expected, abs=1e-4)
     assert f"lag-one correlation {drift['translation_lag1']:.2f} (translation)" in proc.stdout
     np.testing.assert_allclose([v["rotation_deg"] for v in m["interpolated_per_view"]], turned, atol=1e-4)
+    # ... and the scene file holds them, and the aligned ones, beside the recorded test cameras
+    for c, want in zip(stored.refined_test_cameras["interpolated"], moved):
+        np.testing.assert_allclose(c.c2w, want.c2w, atol=1e-9)
+    aligned = stored.refined_test_cameras["aligned"]
+    np.testing.assert_allclose(
+        [motion_angle_deg(np.linalg.inv(cams[i].c2w) @ c.c2w) for c, i in zip(aligned, test)],
+        [v["rotation_deg"] for v in m["aligned_per_view"]],
+        atol=1e-4,
+    )
+    # render renders the held-out views at either: the same pixels as a render at those cameras
+    from perfception.radiance.evaluate import render_camera
+
+    shown = tmp_path / "shown"
+    run_app("render.py", out / "scene.npz", "--out", shown, "--test-poses", "interpolated", "--quiet", check=True)
+    for cam, name in zip(moved, stored.test_names):
+        want = np.clip(np.round(render_camera(stored.grid, cam, "white").rgb * 255), 0, 255).astype(np.uint8)
+        got = cv2.imread(str(shown / f"test_interpolated_{name.replace('/', '_')}.png"))
+        assert got is not None, name
+        assert np.abs(got[..., ::-1].astype(int) - want).max() <= 1
+    proc = run_app("render.py", out / "scene.npz", "--out", shown, "--train-views", "--test-poses", "aligned")
+    assert proc.returncode == 2 and "--test-views" in proc.stderr
+
+
+def test_render_refuses_test_poses_the_fit_did_not_score(fitted, tmp_path):
+    proc = run_app("render.py", fitted / "scene.npz", "--out", tmp_path, "--test-poses", "interpolated")
+    assert proc.returncode == 2 and "scene.npz" in proc.stderr and "--eval-interpolate" in proc.stderr
+    assert not list(tmp_path.iterdir())

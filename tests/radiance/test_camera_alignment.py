@@ -25,10 +25,11 @@ from perfception.radiance.camera_alignment import (
 )
 from perfception.radiance.config import FitConfig, preset
 from perfception.radiance.evaluate import render_camera
-from perfception.radiance.fit import split_indices
+from perfception.radiance.fit import Fitter, split_indices
 from perfception.radiance.fit_job import run_fit
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.sh import rgb_to_sh_dc
+from perfception.radiance.views import ViewSet
 from tests.radiance.test_fit import TINY
 
 R = 64
@@ -145,6 +146,34 @@ def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jitte
         assert aligned["psnr"] >= raw["psnr"] - 1e-9
     assert m["aligned_psnr_mean"] >= m["psnr_mean"]
     assert m["test_alignment"]["cameras"] == m["test_views"]
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_a_fitters_pass_aligns_each_camera_with_the_configured_rounds(textured_room, rounds):
+    truths = [camera(pose([2.0, -3.0 + k, 1.0], [0.05 * k, -0.04, -1.2])) for k in range(3)]
+    photos = [render_camera(textured_room, c, "black").rgb for c in truths]
+    starts = [dataclasses.replace(c, c2w=c.c2w @ pose([0.4, 0.8, -0.3], [0.02, -0.015, 0.01])) for c in truths]
+    views = ViewSet(
+        starts, torch.from_numpy(np.stack([np.round(p * 255) for p in photos]).astype(np.uint8)), None, "abc"
+    )
+    cfg = FitConfig(background="black", eval_background="black", align_rounds=rounds)
+    fitter = Fitter(cfg, views, textured_room)
+    expected = [
+        align_camera(textured_room, cam, views.target(i, np.zeros(3)), "black", AlignConfig(rounds=rounds))
+        for i, cam in enumerate(starts)
+    ]
+    fitter.align_cameras()
+    # (Open3D's odometry sums in parallel: two runs agree to about 1e-12, not bit for bit)
+    for got, want in zip(fitter.views.cameras, expected):
+        np.testing.assert_allclose(got.c2w, want.camera.c2w, rtol=0, atol=1e-9)
+    # every camera moves; a second round is taken where it helps, and only when allowed
+    accepted = [a.rounds_accepted for a in expected]
+    assert min(accepted) >= 1 and max(accepted) == rounds, accepted
+
+
+def test_alignment_rounds_must_be_positive():
+    with pytest.raises(ConfigError, match="align_rounds"):
+        FitConfig(align_rounds=0)
 
 
 def test_corrections_interpolate_along_the_geodesic_and_hold_beyond_the_ends():

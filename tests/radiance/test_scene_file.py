@@ -136,3 +136,30 @@ def test_version_2_keeps_the_background_model_and_version_1_files_still_load(tmp
     assert float(m.color[~bg.active].abs().max()) == 0
     np.testing.assert_allclose(back.grid.normalization.rotation, rot, atol=1e-12)
     np.testing.assert_allclose(back.grid.world_to_grid, turned.world_to_grid, atol=1e-12)
+
+
+def test_the_test_cameras_at_other_evaluation_poses_round_trip_and_are_checked(saved, tmp_path):
+    grid, cam, path, _ = saved
+    assert load_scene(path).refined_test_cameras == {}  # none stored, none loaded
+    turned = np.eye(4)
+    turned[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    moved = Camera(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.c2w @ turned)
+    sf = SceneFile(
+        grid, {"type": "constant", "color": [1.0] * 3}, [cam], [cam], refined_test_cameras={"aligned": [moved]}
+    )
+    save_scene(tmp_path / "r.npz", sf)
+    back = load_scene(tmp_path / "r.npz")
+    assert list(back.refined_test_cameras) == ["aligned"]
+    np.testing.assert_allclose(back.refined_test_cameras["aligned"][0].c2w, moved.c2w)
+    np.testing.assert_allclose(back.test_cameras[0].c2w, cam.c2w)  # the recorded ones stay as they were
+    with pytest.raises(ValueError, match="one per test camera"):
+        save_scene(tmp_path / "x.npz", SceneFile(grid, {}, [cam], [cam], refined_test_cameras={"aligned": []}))
+    with pytest.raises(ValueError, match="'guessed'"):
+        save_scene(tmp_path / "x.npz", SceneFile(grid, {}, [cam], [cam], refined_test_cameras={"guessed": [moved]}))
+    # a file whose sets disagree is refused on load, naming it
+    data = dict(np.load(tmp_path / "r.npz"))
+    for k in ("c2w", "intrinsics", "size", "distortion"):
+        data[f"test_aligned_{k}"] = np.concatenate([data[f"test_aligned_{k}"]] * 2)
+    np.savez(tmp_path / "bad.npz", **data)
+    with pytest.raises(InputError, match="bad.npz.*2 aligned test cameras for 1"):
+        load_scene(tmp_path / "bad.npz")
