@@ -12,6 +12,14 @@ void rmsprop_rows_impl(const int64_t* rr, int64_t n, T* p, const T* g, T* a, T* 
     const T b = T(beta), ib = T(1) - T(beta), e = T(eps), ld = T(lr_density), ls = T(lr_sh);
 #pragma omp parallel for schedule(static, 256) num_threads(n_threads)
     for (int64_t k = 0; k < n; ++k) {
+        if (k + 8 < n) {  // the touched rows are sparse: a later row's SH lines, ahead of the hardware prefetcher
+            const int64_t j = rr[k + 8] * SH_CH;
+            for (int64_t off = 0; off < SH_CH; off += 64 / static_cast<int64_t>(sizeof(T))) {
+                __builtin_prefetch(gs + j + off, 0);
+                __builtin_prefetch(as + j + off, 1);
+                __builtin_prefetch(ps + j + off, 1);
+            }
+        }
         const int64_t i = rr[k];
         a[i] = b * a[i] + ib * g[i] * g[i];
         p[i] -= ld * g[i] / (std::sqrt(a[i]) + e);
@@ -59,30 +67,53 @@ inline int64_t rmsprop_rows(torch::Tensor rows, torch::Tensor density, torch::Te
 // base row b and channel ch, forward differences d_a = v[n_a] - v[b] to the
 // +x/+y/+z neighbours n_a (0 where empty or outside), r = sqrt(1e-9 + sum d_a^2),
 // and with k = scale * weight / r: grad[n_a] += k d_a, grad[b] -= k sum d_a.
-// Single-threaded: a step draws a few thousand rows, and repeats must add up.
+// `nbr` holds each base row's three neighbour rows (-1: none), found once for
+// every group. Single-threaded: a step draws a few thousand rows, and repeats
+// must add up in a fixed order. Each stage runs over all channels at once
+// (differences, then k, then the writes), so it vectorises; every gradient
+// element still gets its adds in the same order as one channel at a time.
 template <typename T>
-void tv_channels(const int32_t* links, const int64_t* coords, int64_t R, const int64_t* base, int64_t m, const T* v, T* grad, int C,
-                 T k_scale) {
-    std::vector<T> d(3 * C);
-    for (int64_t i = 0; i < m; ++i) {
-        const int64_t b = base[i];
-        const int64_t* c = coords + 3 * b;
-        int64_t nbr[3];
-        for (int a = 0; a < 3; ++a) {
-            int64_t q[3] = {c[0], c[1], c[2]};
-            q[a] += 1;
-            nbr[a] = q[a] < R ? links[(q[0] * R + q[1]) * R + q[2]] : -1;
+void tv_channels(const int64_t* base, const int32_t* nbr, int64_t m, const T* v, T* grad, int C, T k_scale) {
+    std::vector<T> buf(4 * C);
+    T* __restrict d = buf.data();
+    T* __restrict k = d + 3 * C;
+    constexpr int64_t ahead = 8;  // rows are random: fetch a later base row's four rows while this one computes
+    const int64_t row_bytes = static_cast<int64_t>(sizeof(T)) * C;
+    auto fetch = [&](int64_t r) {
+        for (int64_t off = 0; off < row_bytes; off += 64) {
+            __builtin_prefetch(reinterpret_cast<const char*>(v + r * C) + off, 0);
+            __builtin_prefetch(reinterpret_cast<const char*>(grad + r * C) + off, 1);
         }
-        const T* v0 = v + b * C;
-        for (int a = 0; a < 3; ++a)
-            for (int ch = 0; ch < C; ++ch) d[a * C + ch] = (nbr[a] >= 0 ? v[nbr[a] * C + ch] : T(0)) - v0[ch];
-        T* g0 = grad + b * C;
+    };
+    for (int64_t i = 0; i < m; ++i) {
+        if (i + ahead < m) {
+            fetch(base[i + ahead]);
+            for (int a = 0; a < 3; ++a)
+                if (nbr[3 * (i + ahead) + a] >= 0) fetch(nbr[3 * (i + ahead) + a]);
+        }
+        const int64_t b = base[i];
+        const int32_t* n = nbr + 3 * i;
+        const T* __restrict v0 = v + b * C;
+        for (int a = 0; a < 3; ++a) {
+            T* __restrict da = d + a * C;
+            if (n[a] >= 0) {
+                const T* __restrict vn = v + static_cast<int64_t>(n[a]) * C;
+                for (int ch = 0; ch < C; ++ch) da[ch] = vn[ch] - v0[ch];
+            } else {
+                for (int ch = 0; ch < C; ++ch) da[ch] = -v0[ch];
+            }
+        }
         for (int ch = 0; ch < C; ++ch) {
             const T d0 = d[ch], d1 = d[C + ch], d2 = d[2 * C + ch];
-            const T k = k_scale / std::sqrt(T(1e-9) + d0 * d0 + d1 * d1 + d2 * d2);
-            g0[ch] -= k * (d0 + d1 + d2);
-            for (int a = 0; a < 3; ++a)
-                if (nbr[a] >= 0) grad[nbr[a] * C + ch] += k * d[a * C + ch];
+            k[ch] = k_scale / std::sqrt(T(1e-9) + d0 * d0 + d1 * d1 + d2 * d2);
+        }
+        T* __restrict g0 = grad + b * C;
+        for (int ch = 0; ch < C; ++ch) g0[ch] -= k[ch] * (d[ch] + d[C + ch] + d[2 * C + ch]);
+        for (int a = 0; a < 3; ++a) {
+            if (n[a] < 0) continue;
+            T* __restrict gn = grad + static_cast<int64_t>(n[a]) * C;
+            const T* __restrict da = d + a * C;
+            for (int ch = 0; ch < C; ++ch) gn[ch] += k[ch] * da[ch];
         }
     }
 }
@@ -112,24 +143,26 @@ inline torch::Tensor tv_grad(torch::Tensor links, torch::Tensor coords, torch::T
     const int64_t* bp = base.data_ptr<int64_t>();
     const int32_t* lk = links.data_ptr<int32_t>();
     const int64_t* cp = coords.data_ptr<int64_t>();
-    AT_DISPATCH_FLOATING_TYPES(density.scalar_type(), "tv_grad", [&] {
-        using T = scalar_t;
-        if (scale_density != 0)
-            tv_channels<T>(lk, cp, R, bp, m, density.data_ptr<T>(), grad_density.data_ptr<T>(), 1, T(scale_density));
-        if (scale_sh != 0) tv_channels<T>(lk, cp, R, bp, m, sh.data_ptr<T>(), grad_sh.data_ptr<T>(), SH_CH, T(scale_sh));
-    });
+    // the neighbours once for both groups; the rows written: the base rows, then the present neighbours
+    std::vector<int32_t> nbr(3 * m);
     std::vector<int64_t> rows(bp, bp + m);
+    rows.reserve(4 * m);
     for (int64_t i = 0; i < m; ++i) {
         const int64_t* c = cp + 3 * bp[i];
         for (int a = 0; a < 3; ++a) {
             int64_t q[3] = {c[0], c[1], c[2]};
             q[a] += 1;
-            if (q[a] < R) {
-                const int32_t n = lk[(q[0] * R + q[1]) * R + q[2]];
-                if (n >= 0) rows.push_back(n);
-            }
+            const int32_t n = q[a] < R ? lk[(q[0] * R + q[1]) * R + q[2]] : -1;
+            nbr[3 * i + a] = n;
+            if (n >= 0) rows.push_back(n);
         }
     }
+    AT_DISPATCH_FLOATING_TYPES(density.scalar_type(), "tv_grad", [&] {
+        using T = scalar_t;
+        if (scale_density != 0)
+            tv_channels<T>(bp, nbr.data(), m, density.data_ptr<T>(), grad_density.data_ptr<T>(), 1, T(scale_density));
+        if (scale_sh != 0) tv_channels<T>(bp, nbr.data(), m, sh.data_ptr<T>(), grad_sh.data_ptr<T>(), SH_CH, T(scale_sh));
+    });
     return torch::from_blob(rows.data(), {static_cast<int64_t>(rows.size())}, torch::dtype(torch::kInt64)).clone();
 }
 
