@@ -26,9 +26,16 @@ FLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=fast", "-fno-math-er
 
 @dataclass
 class CppKernel:
-    """One lazily built extension: ``name`` (torch's cache key), its ``source``
-    file, ``what`` it is (for the warning) and the ``headers`` it includes
-    (their contents join the build flags, so that editing one rebuilds)."""
+    """One lazily built extension: ``name``, its ``source`` file, ``what`` it
+    is (for the warning) and the ``headers`` it includes (their contents join
+    the build flags, so that editing one rebuilds).
+
+    The build lives under :attr:`build_name`, ``name`` plus a digest of the
+    source's location and the torch it builds against: ninja rebuilds when
+    the compile command changes, and two checkouts (or two virtual
+    environments) sharing torch's cache under one name would rebuild each
+    other's kernel on every switch (35 s on 2 cores).
+    """
 
     name: str
     source: Path
@@ -54,7 +61,7 @@ class CppKernel:
                 self._clear_stale_lock()
 
                 self._module = load(
-                    name=self.name,
+                    name=self.build_name,
                     sources=[str(self.source)],
                     extra_cflags=FLAGS + self._header_flag(),
                     extra_ldflags=["-fopenmp"],
@@ -78,7 +85,7 @@ class CppKernel:
         takes minutes here), with a warning."""
         from torch.utils.cpp_extension import get_default_build_root
 
-        lock = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / self.name / "lock"
+        lock = Path(os.environ.get("TORCH_EXTENSIONS_DIR") or get_default_build_root()) / self.build_name / "lock"
         try:
             age = time.time() - lock.stat().st_mtime
         except FileNotFoundError:
@@ -90,6 +97,14 @@ class CppKernel:
                 stacklevel=4,
             )
             lock.unlink(missing_ok=True)
+
+    @property
+    def build_name(self) -> str:
+        """The name torch builds and caches the module under (see the class docstring)."""
+        import torch
+
+        where = f"{Path(self.source).resolve()}|{Path(torch.__file__).resolve().parent}|{torch.__version__}"
+        return f"{self.name}_{hashlib.sha1(where.encode()).hexdigest()[:10]}"
 
     def _header_flag(self) -> list:
         if not self.headers:

@@ -31,7 +31,7 @@ def test_a_killed_build_s_lock_is_cleared(monkeypatch, tmp_path):
     # torch waits forever on a lock a killed build left; an old one is removed.
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     k = CppKernel("perfception_test_lock", tmp_path / "x.cpp", "test kernel")
-    lock = tmp_path / "perfception_test_lock" / "lock"
+    lock = tmp_path / k.build_name / "lock"
     lock.parent.mkdir()
     lock.write_text("")
     k._clear_stale_lock()
@@ -40,6 +40,18 @@ def test_a_killed_build_s_lock_is_cleared(monkeypatch, tmp_path):
     with pytest.warns(RuntimeWarning, match="stale build lock"):
         k._clear_stale_lock()
     assert not lock.exists()
+
+
+def test_checkouts_and_environments_build_apart(tmp_path, monkeypatch):
+    # Two trees (or two torch installs) must not share one build folder: ninja
+    # would rebuild the other's kernel at every switch.
+    a = CppKernel("perfception_test", tmp_path / "a" / "x.cpp", "test kernel")
+    b = CppKernel("perfception_test", tmp_path / "b" / "x.cpp", "test kernel")
+    assert a.build_name != b.build_name and a.build_name.startswith("perfception_test_")
+    assert a.build_name == CppKernel("perfception_test", tmp_path / "a" / "x.cpp", "other").build_name
+    before = a.build_name
+    monkeypatch.setattr(torch, "__version__", "0.0.0")
+    assert a.build_name != before  # another torch: another build
 
 
 def test_disabled_by_the_environment(monkeypatch, tmp_path):
