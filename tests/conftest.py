@@ -22,20 +22,6 @@ needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason=f"the 7-Scenes k
 needs_lego = pytest.mark.skipif(not LEGO.is_dir(), reason=f"the lego sample is not at {LEGO}")
 
 
-@pytest.fixture(scope="session", autouse=True)
-def built_kernels():
-    """Build the C++ kernels once, in this process, before any test: a test
-    that kills a child process (a resume test, Ctrl-C) must never kill it
-    while it compiles a kernel (the orphaned compiler runs on and torch's
-    build lock stays behind), which on a fresh machine stalled the builder's
-    Ctrl-C test past its deadline."""
-    from perfception.learn.sparse.conv import _KERNEL as conv_kernel
-    from perfception.radiance.kernel import load_kernel
-
-    load_kernel()
-    conv_kernel.load()
-
-
 def run_app(script: str, *args, check: bool = False, timeout: float = 600) -> subprocess.CompletedProcess:
     """Run ``apps/<script>`` in a fresh interpreter, as a user would."""
     proc = subprocess.run(
