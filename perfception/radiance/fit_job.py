@@ -235,11 +235,15 @@ def _evaluate(
                 config.near_clip,
             )  # fmt: skip
             refined["aligned"] = [a.camera for a in found]
-            metrics.update(_aligned_metrics(stored, stored_bg, config, test, targets, found))
+            shifts = [a.correction for a in found]
+            metrics.update(_scored_at(stored, stored_bg, config, test, targets, refined["aligned"], shifts, "aligned"))
+            metrics["test_alignment"] = summarize(found)
         if config.eval_interpolate:
             moved = interpolated_cameras(train.cameras, fitter.views.cameras, train.frames, test.cameras, test.frames)
             refined["interpolated"] = moved
-            metrics.update(_interpolated_metrics(stored, stored_bg, config, test, targets, moved))
+            shifts = corrections_between(test.cameras, moved)
+            metrics.update(_scored_at(stored, stored_bg, config, test, targets, moved, shifts, "interpolated"))
+            metrics["test_interpolation"] = {"cameras": len(moved), **motion_rms(shifts)}
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
     if metrics.get("lpips_mean") is None:
@@ -267,37 +271,22 @@ def _evaluate(
     return _Evaluation(metrics, refined)
 
 
-def _aligned_metrics(grid, background, config: FitConfig, test: ViewSet, targets: list, found: list) -> dict:
-    """Held-out figures after each test camera was aligned to the stored
-    scene (``found``, BARF's protocol for pose-refined fits)."""
-    got = evaluate_views(
-        grid, [a.camera for a in found], targets, test.names, background, config.backend, near_clip=config.near_clip
-    )
-    per_view = [
-        {**row, "translation": a.translation, "rotation_deg": a.rotation_deg} for row, a in zip(got["per_view"], found)
-    ]
-    return {
-        "aligned_psnr_mean": got["psnr_mean"],
-        "aligned_ssim_mean": got["ssim_mean"],
-        "aligned_per_view": per_view,
-        "test_alignment": summarize(found),
-    }
-
-
-def _interpolated_metrics(grid, background, config: FitConfig, test: ViewSet, targets: list, moved: list) -> dict:
-    """Held-out figures at the recorded poses moved by the interpolated
-    training corrections (``moved``, see :func:`.camera_alignment.interpolated_cameras`)."""
-    got = evaluate_views(grid, moved, targets, test.names, background, config.backend, near_clip=config.near_clip)
-    shifts = corrections_between(test.cameras, moved)
+def _scored_at(
+    grid, background, config: FitConfig, test: ViewSet, targets: list, cameras: list, shifts: list, prefix: str
+) -> dict:
+    """Held-out figures with the test views at ``cameras`` (each the recorded
+    camera moved by its (4, 4) camera-frame motion in ``shifts``): the
+    ``<prefix>_psnr_mean``, ``<prefix>_ssim_mean`` and ``<prefix>_per_view``
+    (each view's figures with its shift's translation and rotation)."""
+    got = evaluate_views(grid, cameras, targets, test.names, background, config.backend, near_clip=config.near_clip)
     per_view = [
         {**row, "translation": float(np.linalg.norm(m[:3, 3])), "rotation_deg": motion_angle_deg(m)}
         for row, m in zip(got["per_view"], shifts)
     ]
     return {
-        "interpolated_psnr_mean": got["psnr_mean"],
-        "interpolated_ssim_mean": got["ssim_mean"],
-        "interpolated_per_view": per_view,
-        "test_interpolation": {"cameras": len(moved), **motion_rms(shifts)},
+        f"{prefix}_psnr_mean": got["psnr_mean"],
+        f"{prefix}_ssim_mean": got["ssim_mean"],
+        f"{prefix}_per_view": per_view,
     }
 
 
