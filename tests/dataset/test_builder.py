@@ -190,7 +190,14 @@ def test_ctrl_c_stops_the_builder_and_its_workers(small_object, tmp_path):
     out = tmp_path / "ds"
     cmd = [sys.executable, str(REPO / "apps" / "build_dataset.py"), "--manifest", str(m), "--out", str(out),
            *tiny_flags(), "--fit.steps", "100000", "--fit.checkpoint-every", "50"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    # A shell without job control starts background commands with SIGINT
+    # ignored, and Python keeps an inherited SIG_IGN, so under `make test &`
+    # or nohup the builder would rightly not hear Ctrl-C: give it the
+    # disposition an interactive terminal gives.
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
     deadline = time.monotonic() + 240
     while not (out / "work" / "toy" / "fit" / "checkpoint.pt").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
