@@ -68,6 +68,10 @@ class FitConfig:
             with (image size over 10 % from the median, cameras over 5x the
             median distance away, repeated poses; PeRFception's CO3D reading).
         checkpoint_every: steps between checkpoints (resume points).
+        checkpoint_seconds: at least this many seconds (wall clock) between
+            checkpoints: the next is written at the first multiple of
+            ``checkpoint_every`` this long after the last (a run's first one,
+            and the one where it stops, always); 0: at every multiple.
         eval_every: steps between held-out PSNR reports on one view (0: never).
         seed: seeds ray sampling and TV voxel choice.
         backend: ``auto``, ``kernel`` or ``torch``.
@@ -134,6 +138,7 @@ class FitConfig:
     max_frames: int = 1500
     object_frames: bool = False
     checkpoint_every: int = 500
+    checkpoint_seconds: float = 60.0
     eval_every: int = 0
     seed: int = 0
     backend: Literal["auto", "kernel", "torch"] = "auto"
@@ -168,6 +173,7 @@ class FitConfig:
                 "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "background_layers",
                 "background_brightness", "background_init_density", "background_threshold",
                 "lambda_tv_background_density", "lambda_tv_background_color", "foreground_delay_steps",
+                "checkpoint_seconds",
             ),
             fraction=("rms_beta", "tv_fraction", "tv_background_fraction", "near_clip"),
             at_least={"resolution": 2, "object_margin": 0.1},

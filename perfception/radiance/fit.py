@@ -7,8 +7,8 @@ and takes one RMSProp step per parameter group on the voxels the step
 touched. Upsampling, pruning and the alignment of the training cameras to
 the grid (:mod:`.camera_alignment`) happen at configured steps. The state
 (grid, optimiser, random generator, step, camera poses) is checkpointed atomically every
-``checkpoint_every`` steps so a killed run resumes where it stopped and
-continues exactly the same run.
+``checkpoint_every`` steps, at most one per ``checkpoint_seconds``, so a killed run
+resumes where it stopped and continues exactly the same run.
 """
 
 from __future__ import annotations
@@ -51,6 +51,9 @@ class StepLog:
 
 class Fitter:
     """The optimisation state of one fit and the loop that advances it."""
+
+    #: the wall clock (seconds) that spaces checkpoints; tests replace it
+    clock: Callable[[], float] = staticmethod(time.monotonic)
 
     def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid, background: Background | None = None):
         self.config = config
@@ -228,6 +231,7 @@ class Fitter:
         self._show_progress = show_progress
         bar = Progress(c.steps, "fit", enabled=show_progress, initial=self.step, log_every=5.0)
         ema = None
+        last_checkpoint = -math.inf  # a run's first due checkpoint is always written
         while self.step < until:
             log = self.advance()
             ema = log.mse if ema is None else 0.95 * ema + 0.05 * log.mse
@@ -236,11 +240,21 @@ class Fitter:
             bar.update(
                 postfix=f"loss {log.mse:.5f} psnr {-10 * math.log10(max(ema, 1e-12)):.2f} dB, {log.num_voxels} voxels"
             )
-            if checkpoint_dir is not None and (self.step % c.checkpoint_every == 0 or self.step == until):
+            if checkpoint_dir is not None and self._checkpoint_due(until, last_checkpoint):
                 self.save_checkpoint(Path(checkpoint_dir) / CHECKPOINT)
+                last_checkpoint = self.clock()
         bar.close()
 
     # -- checkpoints -----------------------------------------------------------
+    def _checkpoint_due(self, until: int, last_checkpoint: float) -> bool:
+        """At ``until`` (where this run stops), or at a multiple of
+        ``checkpoint_every`` at least ``checkpoint_seconds`` after the last
+        checkpoint (``last_checkpoint``, on :attr:`clock`)."""
+        c = self.config
+        if self.step == until:
+            return True
+        return self.step % c.checkpoint_every == 0 and self.clock() - last_checkpoint >= c.checkpoint_seconds
+
     def save_checkpoint(self, path: Path) -> None:
         g = self.grid
         state = {

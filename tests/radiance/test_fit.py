@@ -93,3 +93,27 @@ def test_a_leftover_checkpoint_is_not_silently_overwritten(object_scene, tmp_pat
     other = dataclasses.replace(cfg, lambda_tv_sh=0.1)
     with pytest.raises(InputError, match="other fit options"):
         run_fit(scene, tmp_path / "x", other, resume=True, show_progress=False)
+
+
+@pytest.mark.parametrize(
+    "seconds, until, expected",
+    [(0.0, None, [2, 4, 6, 8, 10, 12]), (5.0, None, [2, 8, 12]), (5.0, 7, [2, 7]), (1e9, None, [2, 12])],
+)
+def test_checkpoints_are_spaced_by_steps_and_by_wall_time(object_scene, tmp_path, seconds, until, expected):
+    cfg = preset(
+        "quick", **{**TINY, "steps": 12, "batch_size": 256, "checkpoint_every": 2, "checkpoint_seconds": seconds}
+    )
+    views = ViewSet.from_scene(open_scene(object_scene), list(range(1, 20)))
+    fitter = Fitter(cfg, views, initial_grid(views.cameras, cfg.resolution, "dense", None))
+    fitter.clock = lambda: float(fitter.step)  # one second a step
+    written = []
+    fitter.save_checkpoint = lambda path: written.append(fitter.step)
+    fitter.run(until, checkpoint_dir=tmp_path, show_progress=False)
+    assert written == expected  # the first due one, then none within `seconds`, and the last
+
+
+def test_checkpoint_seconds_must_not_be_negative():
+    from perfception.options import ConfigError
+
+    with pytest.raises(ConfigError, match="checkpoint_seconds"):
+        preset("quick", checkpoint_seconds=-1.0)
