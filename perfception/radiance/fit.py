@@ -84,7 +84,8 @@ class Fitter:
         self.history: list = []
         #: the steps this run was resumed from (one entry per resume of a killed run)
         self.resumed_from: list = []
-        #: seconds spent in each phase of a step, summed over this process's steps
+        #: seconds spent in each phase of a step, summed over this process's steps, and
+        #: writing checkpoints (``checkpoint``, which ``train_seconds`` leaves out)
         self.phase_seconds: dict = {}
         #: one summary per camera-alignment pass (:func:`.camera_alignment.summarize` and its step)
         self.alignments: list = []
@@ -241,7 +242,9 @@ class Fitter:
                 postfix=f"loss {log.mse:.5f} psnr {-10 * math.log10(max(ema, 1e-12)):.2f} dB, {log.num_voxels} voxels"
             )
             if checkpoint_dir is not None and self._checkpoint_due(until, last_checkpoint):
+                writing = _PhaseClock(self.phase_seconds)
                 self.save_checkpoint(Path(checkpoint_dir) / CHECKPOINT)
+                writing.lap("checkpoint")
                 last_checkpoint = self.clock()
         bar.close()
 

@@ -110,6 +110,7 @@ def test_checkpoints_are_spaced_by_steps_and_by_wall_time(object_scene, tmp_path
     fitter.save_checkpoint = lambda path: written.append(fitter.step)
     fitter.run(until, checkpoint_dir=tmp_path, show_progress=False)
     assert written == expected  # the first due one, then none within `seconds`, and the last
+    assert fitter.phase_seconds["checkpoint"] >= 0.0  # their time is reported beside the steps' phases
 
 
 def test_checkpoint_seconds_must_not_be_negative():
