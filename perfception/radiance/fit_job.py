@@ -74,16 +74,16 @@ def completed_fit(out: Path, config: FitConfig) -> FitResult | None:
     if (out / CHECKPOINT).exists() or not (scene.is_file() and metrics_path.is_file() and config_path.is_file()):
         return None
     try:
-        saved = json.loads(config_path.read_text())
+        # read as the checkpoint's options are: an option newer than the fit takes its default
+        saved = FitConfig.from_json(json.loads(config_path.read_text()))
         metrics = json.loads(metrics_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, ValueError, TypeError) as e:  # JSONDecodeError and ConfigError are ValueErrors
         raise InputError(
             config_path,
             f"a finished fit's files cannot be read ({type(e).__name__})",
             "delete the output folder to fit again",
         ) from None
-    wanted = json.loads(json.dumps(config.to_json()))
-    if {k: saved.get(k) for k in wanted} != wanted:
+    if saved.to_json() != config.to_json():
         raise InputError(
             config_path,
             "the finished fit in this folder was made with other fit options",

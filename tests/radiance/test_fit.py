@@ -118,3 +118,24 @@ def test_checkpoint_seconds_must_not_be_negative():
 
     with pytest.raises(ConfigError, match="checkpoint_seconds"):
         preset("quick", checkpoint_seconds=-1.0)
+
+
+def test_a_finished_fit_is_recognised_and_an_option_newer_than_it_takes_its_default(object_scene, tmp_path):
+    import json
+
+    from perfception.errors import InputError
+    from perfception.radiance.fit_job import completed_fit
+
+    cfg = preset("quick", **{**TINY, "steps": 20})
+    out = tmp_path / "done"
+    run_fit(open_scene(object_scene), out, cfg, show_progress=False)
+    assert completed_fit(out, cfg).already_complete
+    saved = json.loads((out / "config.json").read_text())
+    del saved["checkpoint_seconds"]  # as a fit written before the option existed
+    (out / "config.json").write_text(json.dumps(saved))
+    assert completed_fit(out, cfg).already_complete
+    with pytest.raises(InputError, match="other fit options"):
+        completed_fit(out, dataclasses.replace(cfg, checkpoint_seconds=5.0))
+    (out / "config.json").write_text(json.dumps({**saved, "steps": -3}))
+    with pytest.raises(InputError, match="cannot be read"):
+        completed_fit(out, cfg)
