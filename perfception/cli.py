@@ -23,13 +23,30 @@ from .errors import InputError, PerfceptionError
 from .options import ConfigError, apply_overrides, config_types, field_docs, literal_choices
 
 
+#: each config field's flag in the running program (``ConfigOptions.add_to`` fills it),
+#: so that an error naming a field (``${resume}``, ``${align.steps}``) names its flag
+_FLAGS: dict[str, str] = {}
+
+
+def flag_for(field: str) -> str:
+    """The flag of a field in this program: the one a :class:`ConfigOptions`
+    gave it, else ``--`` and the field with dashes (``resume`` -> ``--resume``)."""
+    return _FLAGS.get(field) or "--" + field.replace("_", "-")
+
+
+def error_line(e: PerfceptionError) -> str:
+    """The one line a program prints for an error (options named by their flags)."""
+    text = e.message(flag_for) if isinstance(e, InputError) else str(e)
+    return "error: " + " ".join(text.split())
+
+
 def run_app(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> None:
     """Run ``main(argv)`` and exit with its status; a :class:`PerfceptionError`
     becomes a one-line ``error: ...`` on stderr and its own exit code."""
     try:
         rc = main(argv)
     except PerfceptionError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(error_line(e), file=sys.stderr)
         sys.exit(e.exit_code)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
@@ -211,6 +228,8 @@ class ConfigOptions:
                 continue
             flag = self._flag(dotted)
             self._flag_of[dotted] = flag
+            _FLAGS[dotted] = flag
+            _FLAGS.setdefault(f.name, flag)
             parse, is_bool = _value_parser(tp, flag)
             shown = f"{help_text.rstrip('.')} (default: {_show(current)})".strip()
             if is_bool:

@@ -5,7 +5,10 @@ preset (nested configs included).
 The configs are frozen dataclasses and the single source of truth for an
 option: its name, type, default and help text (the ``Attributes:`` section of
 the class docstring, Google style). :mod:`perfception.cli` turns them into
-command-line options; this module has nothing to do with ``argparse``.
+command-line options; this module has nothing to do with ``argparse``. One
+codec writes every config as JSON and reads it back (:func:`config_to_json`,
+:func:`config_from_json`, and the :class:`JsonConfig` mixin that gives a
+config ``to_json`` / ``from_json``), nested configs and tuples included.
 
 >>> from dataclasses import dataclass
 >>> @dataclass(frozen=True)
@@ -29,11 +32,15 @@ perfception.options.ConfigError: size = 0: must be positive. Fix: give a value a
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
 import re
 import typing
 from collections.abc import Iterable
 from functools import cache
-from typing import Any, Literal, get_args, get_origin
+from pathlib import Path
+from types import UnionType
+from typing import Any, Literal, Union, get_args, get_origin
 
 from .errors import InputError
 
@@ -111,12 +118,16 @@ def check_fields(
 ) -> None:
     """Raise :class:`ConfigError` for the first field out of its range; every
     ``Literal`` field is checked against its choices. Call it from a config's
-    ``__post_init__``, so a config cannot exist with a bad value."""
+    ``__post_init__``, so a config cannot exist with a bad value. Every
+    float field must be finite (NaN passes no comparison, so a range check
+    alone would let it through where no range is given)."""
     for name, tp in config_types(type(cfg)).items():
         choices = literal_choices(tp)
         value = getattr(cfg, name)
         if choices is not None and value not in choices and value is not None:
             raise ConfigError(name, value, "not an allowed value", f"use one of {', '.join(map(str, choices))}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(name, value, "is not a finite number", "give a number")
     for name in positive:
         v = getattr(cfg, name)
         if v is not None and not v > 0:
@@ -152,3 +163,75 @@ def apply_overrides(cfg: Any, overrides: dict[str, Any]) -> Any:
                 raise e.nested(name) from None
         changes[name] = value
     return dataclasses.replace(cfg, **changes)
+
+
+# --- JSON codec ----------------------------------------------------------------
+
+
+def config_to_json(cfg: Any) -> dict:
+    """A config as plain JSON values (nested configs as objects, tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def config_from_json(cls: type, data: dict, where: str = "") -> Any:
+    """The ``cls`` config that :func:`config_to_json` wrote as ``data``.
+
+    Types come from the annotations: nested configs, tuples (of any depth) and
+    paths are rebuilt. A field ``data`` lacks (an option newer than the file)
+    takes its default; a key ``cls`` lacks (an option since removed) is
+    ignored. A value of the wrong kind, or out of range, is a
+    :class:`ConfigError` naming the dotted field."""
+    if not isinstance(data, dict):
+        raise ConfigError(where or cls.__name__, data, "is not a JSON object", "write the config as an object")
+    types = config_types(cls)
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.init and f.name in data:
+            kwargs[f.name] = _decode(types[f.name], data[f.name], f"{where}{f.name}")
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        raise (e.nested(where.rstrip(".")) if where else e) from None
+
+
+def _decode(tp: Any, value: Any, where: str) -> Any:
+    if get_origin(tp) in (Union, UnionType):
+        if value is None and type(None) in get_args(tp):
+            return None
+        rest = [a for a in get_args(tp) if a is not type(None)]
+        tp = rest[0] if len(rest) == 1 else Any
+    if dataclasses.is_dataclass(tp):
+        return config_from_json(tp, value, where + ".")
+    if tp is tuple or get_origin(tp) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(where, value, "is not a list", "write a JSON list")
+        args = get_args(tp)
+        if not args:
+            return _frozen(value)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_decode(args[0], v, where) for v in value)
+        if len(args) != len(value):
+            raise ConfigError(where, value, f"needs {len(args)} values", f"write a list of {len(args)}")
+        return tuple(_decode(a, v, where) for a, v in zip(args, value))
+    if tp is Path:
+        return Path(value)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, float, str, bool) and not (isinstance(value, tp) and (tp is bool or not isinstance(value, bool))):
+        raise ConfigError(where, value, f"is not a{'n' if tp is int else ''} {tp.__name__}", "fix the value")
+    return value
+
+
+def _frozen(value: Any) -> Any:
+    return tuple(_frozen(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+class JsonConfig:
+    """Gives a config dataclass ``to_json`` and ``from_json`` (the codec above)."""
+
+    def to_json(self) -> dict:
+        return config_to_json(self)
+
+    @classmethod
+    def from_json(cls, data: dict):
+        return config_from_json(cls, data)

@@ -61,9 +61,9 @@ def cmd_train(args) -> int:
     shutil.copy2(Path(args.dataset) / "splits.json", out / "splits.json")
     print(
         f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training scenes "
-        f"of {len(cfg.class_names)} classes, {trainer.iteration} iterations in {trainer.seconds:.0f} s"
+        f"of {len(cfg.class_names)} classes, {trainer.step} iterations in {trainer.seconds:.0f} s"
     )
-    if trainer.iteration < cfg.iterations:
+    if trainer.step < cfg.iterations:
         return 0
     model, cfg = load_model(out)
     metrics = _evaluate(model, cfg, cset, "test", "renders", out / "metrics.json", out / "confusion.png", args.quiet)

@@ -81,7 +81,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
         {"label": pred.astype(np.uint16), "confidence": prob.max(1).astype(np.float32)},
     )
     log(
-        f"room: Res16UNet14A trained {trainer.iteration} iterations ({trainer.seconds:.0f} s), mIoU on this room {metrics['miou'] * 100:.1f}% (a fit, not a held-out score)"
+        f"room: Res16UNet14A trained {trainer.step} iterations ({trainer.seconds:.0f} s), mIoU on this room {metrics['miou'] * 100:.1f}% (a fit, not a held-out score)"
     )
     return {
         "psnr_mean": fit.metrics["psnr_mean"],

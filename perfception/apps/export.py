@@ -17,6 +17,7 @@ from pathlib import Path
 from perfception.cli import ConfigOptions, run_app
 from perfception.errors import InputError
 from perfception.export import ExportConfig, export_dataset, export_scene
+from perfception.run.folder import resolve
 
 EXPORT = ConfigOptions(ExportConfig, title="export options")
 
@@ -45,8 +46,9 @@ def main(argv=None) -> int:
         raise InputError(scene, "no scene file here", "pass scene.npz written by apps/fit.py")
     labels = args.labels or (scene.with_name("labels.npz") if scene.with_name("labels.npz").is_file() else None)
     res = export_scene(scene, Path(args.out), config, labels, args.predictions, args.classification, not args.quiet)
+    out = resolve(args.out)
     for what, files in res.files.items():
-        shown = ", ".join(str(f.relative_to(args.out)) for f in files[:4]) + (f", ... ({len(files)} files)" if len(files) > 4 else "")  # fmt: skip
+        shown = ", ".join(str(f.relative_to(out)) for f in files[:4]) + (f", ... ({len(files)} files)" if len(files) > 4 else "")  # fmt: skip
         print(f"{what}: {shown or 'nothing'}")
     for n in res.notes:
         print(n)

@@ -18,6 +18,7 @@ from perfception.cli import ConfigOptions, run_app
 from perfception.errors import DefectiveSceneError
 from perfception.geometry.depth_init import InitConfig, config_to_json, run_init, write_defective, write_outputs
 from perfception.geometry.readers import SourceConfig, open_source
+from perfception.run.folder import check_replaceable
 
 SOURCE = ConfigOptions(SourceConfig, positional=("path",), title="capture")
 INIT = ConfigOptions(InitConfig, exclude=("tsdf.max_depth",), title="init options")
@@ -36,14 +37,16 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     source = SOURCE.build(args, SourceConfig(Path(".")))
     config = INIT.build(args, InitConfig())
+    inputs = (source.path,)
+    check_replaceable(args.out, inputs)  # a refused output is said before the work, not after
     scene = open_source(source)
     cfg_json = {**config_to_json(config, scene), "depth_encoding": source.depth_encoding}
     try:
         result = run_init(scene, config, show_progress=not args.quiet)
     except DefectiveSceneError as e:
-        write_defective(args.out, e.summary, cfg_json)
+        write_defective(args.out, e.summary, cfg_json, inputs)
         raise
-    write_outputs(args.out, result, cfg_json)
+    write_outputs(args.out, result, cfg_json, inputs)
     for w in result.warnings:
         print(w, file=sys.stderr)
     s = result.summary
@@ -54,8 +57,9 @@ def main(argv=None) -> int:
     )
     if "tsdf_check" in s:
         t = s["tsdf_check"]
+        chamfer = "none" if t["chamfer_m"] is None else f"{t['chamfer_m'] * 100:.2f} cm"
         print(
-            f"TSDF check: precision {t['precision']:.3f}, recall {t['recall']:.3f} at {t['threshold_m'] * 100:.0f} cm, Chamfer {t['chamfer_m'] * 100:.2f} cm"
+            f"TSDF check: precision {t['precision']:.3f}, recall {t['recall']:.3f} at {t['threshold_m'] * 100:.0f} cm, Chamfer {chamfer}"
         )
     print(f"wrote {args.out}/: init.ply removed.ply grid.npz summary.json config.json")
     return 0

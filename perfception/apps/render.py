@@ -102,7 +102,9 @@ def main(argv=None) -> int:
             cams = _refined_test_cameras(args.scene_file, scene, args.test_poses)
             prefix = f"test_{args.test_poses}"
         names = [f"{prefix}_{str(n).replace('/', '_')}" for n in frame_names]
-    written = render_cameras(scene, cams, names, Path(args.out), config, show_progress=not args.quiet)
+    written = render_cameras(
+        scene, cams, names, Path(args.out), config, show_progress=not args.quiet, inputs=(args.scene_file, args.cameras)
+    )
     layers = ", ".join(config.layers)
     print(f"rendered {len(cams)} cameras ({layers}) into {args.out}/: {len(written)} files, transforms.json")
     return 0

@@ -52,7 +52,7 @@ def cmd_train(args) -> int:
     )
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
     print(
-        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.iteration} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
+        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.step} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
     )
     return 0
 

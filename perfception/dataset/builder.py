@@ -19,6 +19,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..progress import Progress
+from ..run.folder import claim
 from .engine import BUSY, EngineConfig, run_jobs
 from .index import write_index
 from .job import BuildConfig, SceneOutcome
@@ -83,8 +84,7 @@ def build_dataset(
     line; then ``dataset.json`` and the stats are rewritten. ``echo`` gets
     one line per finished scene (stderr by default)."""
     echo = echo or (lambda s: print(s, file=sys.stderr, flush=True))
-    layout = DatasetLayout(dataset)
-    layout.root.mkdir(parents=True, exist_ok=True)
+    layout = DatasetLayout(claim(dataset, "build-dataset"))
     _check_same_entries(layout, entries)
     write_manifest(layout.manifest, entries)
     status = StatusLog(layout.status)

@@ -20,7 +20,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..io import write_json_atomic
 from .layout import DatasetLayout
-from .manifest import SceneEntry
+from .manifest import SceneEntry, id_problem
 from .status import StatusLog
 
 INDEX_VERSION = 1
@@ -104,19 +104,28 @@ def _builder_dataset(layout: DatasetLayout) -> Dataset:
     try:
         info = json.loads(layout.index.read_text())
         rows = info["scenes"]
-    except (OSError, json.JSONDecodeError, KeyError) as e:
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise InputError(
             layout.index, f"the dataset index cannot be read ({type(e).__name__})", "re-run the builder to rewrite it"
         ) from None
     scenes = []
-    for r in rows:
-        f = layout.root / r["path"] / "scene.npz"
+    for n, r in enumerate(rows if isinstance(rows, list) else [None]):
+        if not isinstance(r, dict) or "id" not in r:
+            raise InputError(layout.index, f"scene {n} of the index is not an object with an id", "re-run the builder to rewrite it")  # fmt: skip
+        if (problem := id_problem(r["id"])) is not None or r.get("path", f"scenes/{r['id']}") != f"scenes/{r['id']}":
+            raise InputError(
+                layout.index,
+                problem or f"scene {r['id']} points at {r['path']!r}, outside its scenes/{r['id']} folder",
+                "re-run the builder to rewrite the index (it names only folders under scenes/)",
+            )
+        f = layout.scene(r["id"]) / "scene.npz"
         if not f.is_file():
             raise InputError(f, "a scene of the index is missing", "re-run the builder on this dataset folder")
         src = Path(r["source"]) if r.get("source") else None
-        scenes.append(
-            DatasetScene(r["id"], f, r.get("label"), r.get("split"), r.get("kind"), r.get("metrics", {}), src)
-        )
+        label, split = r.get("label"), r.get("split")
+        if not (label is None or isinstance(label, str)) or split not in (None, "train", "val", "test"):
+            raise InputError(layout.index, f"scene {r['id']}: label {label!r} or split {split!r} is not valid", "re-run the builder to rewrite the index")  # fmt: skip
+        scenes.append(DatasetScene(r["id"], f, label, split, r.get("kind"), r.get("metrics", {}), src))
     return Dataset(layout.root, tuple(scenes), tuple(info.get("class_names", ())), info)
 
 

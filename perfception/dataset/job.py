@@ -28,7 +28,9 @@ from pathlib import Path
 from ..errors import DefectiveSceneError, InputError
 from ..geometry.depth_init import InitConfig
 from ..geometry.poses import RandomPoseConfig
+from ..io import write_json_atomic
 from ..options import ConfigError, check_fields
+from ..run.folder import atomic_folder, stale_temporaries
 from .layout import DatasetLayout
 from .manifest import SceneEntry
 
@@ -210,14 +212,14 @@ def _depth_init(scene, out: Path, config: InitConfig) -> Path:
 
 def _assemble(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, work: Path, metrics: dict) -> Path:
     """Everything of a done scene in a temporary folder beside ``scenes/<id>``,
-    then renamed into place (replacing a folder a lost status line left)."""
+    then renamed into place (:func:`perfception.run.folder.atomic_folder`:
+    a folder a lost status line left is replaced only when it is ours)."""
     fit = work / "fit"
     final = layout.scene(entry.id)
-    tmp = final.with_name(f".{entry.id}.{os.getpid()}.tmp")
-    for stale in final.parent.glob(f".{entry.id}.*"):  # a killed attempt's (we hold the scene's lock)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    for stale in stale_temporaries(final):  # a killed attempt's: exactly this id's, and we hold its lock
         shutil.rmtree(stale, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_folder(final, "build-dataset", (entry.path,)) as tmp:
         for name in ("scene.npz", "metrics.json", "config.json"):
             shutil.copy2(fit / name, tmp / name)
         if (fit / "renders").is_dir():
@@ -232,19 +234,7 @@ def _assemble(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, wor
             metrics["labelled_share"] = float(res.labels.share_labelled)
         if entry.spec.object_centric and config.random_poses:
             metrics["random_poses"] = _random_pose_renders(tmp / "scene.npz", tmp / "poses", config)
-        from ..io import write_json_atomic
-
         write_json_atomic(tmp / "build.json", {"entry": entry.to_json(), "metrics": metrics, "build": config.to_json()})
-        if final.exists():
-            old = final.with_name(f".{entry.id}.{os.getpid()}.old")
-            final.rename(old)
-            tmp.rename(final)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

@@ -56,6 +56,18 @@ KIND_OF_FORMAT = {fmt: k.name for k in KINDS.values() for fmt in k.formats}
 SPLITS = ("train", "val", "test")
 COLUMNS = ("id", "path", "kind", "label", "split", "preset", "format", "depth_encoding", "color_intrinsics", "sequence", "nerf_split")  # fmt: skip
 _ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
+#: the id rule in words, for messages
+ID_RULE = "letters, digits and _ . + - (not starting with . or -; no spaces or slashes)"
+
+
+def id_problem(sid) -> str | None:
+    """Why ``sid`` cannot name a scene folder ``scenes/<id>``, or None. Every
+    id passes this rule however it arrives (a manifest row, discovery, or
+    read back from a dataset's own files), so none can name a path outside
+    the dataset."""
+    if not isinstance(sid, str) or not _ID.match(sid) or len(sid) > 200:
+        return f"scene id {sid!r} is not a folder name"
+    return None
 
 
 @dataclass(frozen=True)
@@ -78,6 +90,11 @@ class SceneEntry:
     label: str | None = None
     split: str | None = None
     preset: str | None = None
+
+    def __post_init__(self):
+        problem = id_problem(self.id)
+        if problem is not None:
+            raise InputError(self.source.path, problem, f"give it an id of {ID_RULE}")
 
     @property
     def path(self) -> Path:
@@ -126,8 +143,8 @@ def entry_from_row(row: dict, where: str, base: Path, check_path: bool = True) -
         if col not in row:
             raise bad(f"has no {col}", "every row needs id, path and kind")
     sid, kind = str(row["id"]), str(row["kind"])
-    if not _ID.match(sid):
-        raise bad(f"id {sid!r} is not a folder name", "use letters, digits and _ . + - (no spaces or slashes)")
+    if id_problem(sid) is not None:
+        raise bad(f"id {sid!r} is not a folder name", f"use {ID_RULE}")
     if kind not in KINDS:
         raise bad(f"unknown kind {kind!r} (id {sid})", f"use one of {', '.join(KINDS)}")
     path = Path(str(row["path"])).expanduser()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import statistics
 from pathlib import Path
 
-from ..io import atomic_path, write_json_atomic, write_text_atomic
+from ..io import png_figure, write_json_atomic, write_text_atomic
 from .layout import DatasetLayout
 from .status import StatusLog
 
@@ -101,26 +101,17 @@ def stats_markdown(stats: dict) -> str:
 
 
 def _plots(root: Path, scenes: list) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     for name, key, xlabel in (
         ("psnr.png", "psnr", "held-out PSNR (dB)"),
         ("seconds.png", "seconds", "seconds per scene"),
     ):
         values = [s["metrics"][key] for s in scenes if s["metrics"].get(key) is not None]
-        fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
-        if values:
-            ax.hist(values, bins=min(30, max(5, len(values))), color="#3b7dd8")
-        if key == "psnr":
-            for t in THRESHOLDS_DB:
-                ax.axvline(t, color="#999", lw=0.8, ls="--")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("scenes")
-        ax.set_title(f"{len(values)} scenes")
-        fig.tight_layout()
-        with atomic_path(root / name) as tmp:
-            fig.savefig(tmp, format="png")
-        plt.close(fig)
+        with png_figure(root / name, (5, 3)) as (_, ax):
+            if values:
+                ax.hist(values, bins=min(30, max(5, len(values))), color="#3b7dd8")
+            if key == "psnr":
+                for t in THRESHOLDS_DB:
+                    ax.axvline(t, color="#999", lw=0.8, ls="--")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("scenes")
+            ax.set_title(f"{len(values)} scenes")

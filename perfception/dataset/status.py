@@ -79,12 +79,18 @@ class StatusLog:
         """Every complete record, in the order written."""
         if not self.path.is_file():
             return []
+        from ..errors import InputError
+        from .manifest import id_problem
+
         records = []
-        for line in self.path.read_text(errors="replace").splitlines():
+        for n, line in enumerate(self.path.read_text(errors="replace").splitlines(), start=1):
             try:
-                records.append(StatusRecord(**json.loads(line)))
+                rec = StatusRecord(**json.loads(line))
             except (json.JSONDecodeError, TypeError, ValueError):
                 continue  # a line cut short by a kill
+            if (problem := id_problem(rec.id)) is not None:
+                raise InputError(self.path, f"line {n}: {problem}", "delete the line (the builder never writes one)")
+            records.append(rec)
         return records
 
     def latest(self) -> dict[str, StatusRecord]:

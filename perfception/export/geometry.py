@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.classes import IGNORE_LABEL, palette_colors
+from ..io import to_uint8
 from ..radiance.grid import PlenoxelGrid
 from ..radiance.sh import C0 as SH_C0
 
@@ -39,8 +40,7 @@ class VoxelPoints:
 
 def dc_rgb(sh: np.ndarray) -> np.ndarray:
     """(N, 27) channel-major SH -> (N, 3) uint8 colour of the DC term (``SH_C0 * c + 0.5``, clipped)."""
-    rgb = np.clip(SH_C0 * sh[:, 0::9] + 0.5, 0, 1)
-    return np.round(rgb * 255).astype(np.uint8)
+    return to_uint8(SH_C0 * sh[:, 0::9] + 0.5)
 
 
 def voxel_points(grid: PlenoxelGrid, min_density: float = 0.0) -> VoxelPoints:
@@ -131,7 +131,7 @@ def write_mesh(mesh, path: Path) -> None:
         if path.suffix.lower() == ".glb":
             import trimesh
 
-            colors = np.round(np.asarray(mesh.vertex_colors) * 255).astype(np.uint8)
+            colors = to_uint8(np.asarray(mesh.vertex_colors))
             alpha = np.full((len(colors), 1), 255, np.uint8)
             tm = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), vertex_colors=np.hstack([colors, alpha]), process=False)  # fmt: skip
             tmp.write_bytes(tm.export(file_type="glb"))

@@ -26,9 +26,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.ply import write_ply
+from ..io import read_npz, write_image
 from ..options import ConfigError, check_fields
 from ..progress import Progress
 from ..radiance.scene_file import SceneFile, load_scene
+from ..run.folder import claim
 from .geometry import VoxelPoints, align_predictions, error_colors, extract_mesh, label_colors, voxel_points, write_mesh
 
 WHAT = ("points", "mesh", "background", "views", "turntable", "report")
@@ -98,9 +100,9 @@ def export_scene(
     ``predictions``: a ``prediction.npz`` of ``segment.py predict``;
     ``classification``: a predictions JSON of ``classify.py predict``.
     """
-    scene_file, out = Path(scene_file), Path(out)
+    scene_file = Path(scene_file)
     scene = load_scene(scene_file)
-    out.mkdir(parents=True, exist_ok=True)
+    out = claim(out, "export", (scene_file, labels, predictions, classification))
     points, keep = _points(scene, config.min_density)
     colors = {"rgb": points.rgb}
     lab = pred = None
@@ -159,10 +161,8 @@ def _read_predictions(path: Path, points: VoxelPoints) -> np.ndarray:
         raise InputError(
             path, "the predictions file does not exist", "pass prediction.npz from apps/segment.py predict"
         )
-    with np.load(path) as z:
-        if "centers" not in z or "labels" not in z:
-            raise InputError(path, "is not a segmentation prediction (no centers / labels)", "pass prediction.npz from apps/segment.py predict")  # fmt: skip
-        return align_predictions(points, z["centers"], z["labels"].astype(np.int64), points.voxel_size)
+    z = read_npz(path, "segmentation prediction", "pass prediction.npz from apps/segment.py predict", required=("centers", "labels"))  # fmt: skip
+    return align_predictions(points, z["centers"], z["labels"].astype(np.int64), points.voxel_size)
 
 
 def _write_points(out: Path, points: VoxelPoints, colors: dict, lab, pred) -> list[Path]:
@@ -193,9 +193,6 @@ def _write_mesh(scene: SceneFile, out: Path, level: float, result: ExportResult)
 
 
 def _write_background(scene: SceneFile, out: Path, result: ExportResult) -> list[Path]:
-    import cv2
-
-    from ..io import atomic_path
     from ..radiance.sh import C0
 
     bg = scene.background_model
@@ -208,21 +205,16 @@ def _write_background(scene: SceneFile, out: Path, result: ExportResult) -> list
     scale = max(float(density.max()), 1e-6)
     for i in range(color.shape[0]):
         for name, img in (
-            (f"layer_{i:02d}.png", color[i][..., ::-1]),
+            (f"layer_{i:02d}.png", color[i]),
             (f"layer_{i:02d}_density.png", density[i] / scale),
         ):
             path = out / "background" / name
             path.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(path) as tmp:
-                tmp.write_bytes(cv2.imencode(".png", np.round(np.clip(img, 0, 1) * 255).astype(np.uint8))[1].tobytes())
-            files.append(path)
+            files.append(write_image(path, img))
     return files
 
 
 def _write_views(scene: SceneFile, points: VoxelPoints, colors: dict, out: Path, config: ExportConfig) -> list[Path]:
-    import cv2
-
-    from ..io import atomic_path
     from .views import inspection_cameras, render_views
 
     views = inspection_cameras(points, scene.train_cameras, config.view_size, config.views_per_kind)
@@ -231,9 +223,7 @@ def _write_views(scene: SceneFile, points: VoxelPoints, colors: dict, out: Path,
         for v, img in zip(views, render_views(points, col, views, scene.train_cameras)):
             path = out / "views" / mode / f"{v.name}.png"
             path.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(path) as tmp:
-                tmp.write_bytes(cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))[1].tobytes())
-            files.append(path)
+            files.append(write_image(path, img))
     return files
 
 
@@ -270,8 +260,13 @@ def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path,
 
 def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_progress: bool = True) -> Path:
     """A page of a builder's dataset (every scene with its gate state) and a
-    report per done scene under ``out/scenes/<id>/``. Returns the page."""
+    report per done scene under ``out/scenes/<id>/``. Returns the page. The
+    dataset is read through :func:`perfception.dataset.index.open_dataset`
+    (every id checked, every path under the dataset); ``out`` is claimed
+    (:func:`perfception.run.folder.claim`) and never the dataset."""
+    from ..dataset.index import open_dataset
     from ..dataset.layout import DatasetLayout
+    from ..dataset.manifest import id_problem
     from ..dataset.status import StatusLog
     from .report import dataset_report
 
@@ -280,12 +275,16 @@ def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_pro
         raise InputError(
             layout.index, "no dataset index here", "point --dataset at a folder built by apps/build_dataset.py"
         )
-    index = json.loads(layout.index.read_text())
+    data = open_dataset(layout.root)
+    excluded = data.info.get("excluded", {})
+    bad = [i for i in excluded if id_problem(i) is not None] if isinstance(excluded, dict) else ["(not a table)"]
+    if bad:
+        raise InputError(layout.index, f"names an excluded scene {bad[0]!r} that is not a scene id", "re-run the builder to rewrite the index")  # fmt: skip
+    out = claim(out, "export", (layout.root,))
     latest = StatusLog(layout.status).latest()
-    out = Path(out)
     rows = []
-    done = {s["id"]: s for s in index["scenes"]}
-    ids = list(done) + [i for i in index.get("excluded", {}) if i not in done]
+    done = {s.id: s for s in data.scenes}
+    ids = list(done) + [i for i in excluded if i not in done]
     bar = Progress(len(done), "scene reports", enabled=show_progress)
     per_scene = ExportConfig(**{**config.__dict__, "what": tuple(w for w in config.what if w in ("views", "report")) or ("report",), "views_per_kind": 1})  # fmt: skip
     for sid in ids:
@@ -293,9 +292,9 @@ def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_pro
         row = {"id": sid, "state": rec.state if rec else "to do", "reason": rec.reason if rec else ""}
         if sid in done:
             scene_dir = out / "scenes" / sid
-            labels = layout.scene(sid) / "labels.npz"
-            res = export_scene(layout.scene(sid) / "scene.npz", scene_dir, per_scene, labels if labels.is_file() else None, show_progress=False)  # fmt: skip
-            m = done[sid]["metrics"]
+            labels = done[sid].labels_file
+            res = export_scene(done[sid].scene_file, scene_dir, per_scene, labels, show_progress=False)
+            m = done[sid].metrics
             thumb = next((p for p in res.files.get("views", []) if p.parent.name == "rgb"), None)
             strips = sorted((scene_dir / "strips").glob("*.png")) if (scene_dir / "strips").is_dir() else []
             thumb = thumb or (strips[0] if strips else None)

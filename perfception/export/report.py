@@ -6,20 +6,20 @@ is embedded in the page). A dataset gets a page of its scenes (thumbnail,
 gate state, figures) linking to each scene's page.
 
 The page records what its script did on ``<body>``: ``data-js-errors``
-(uncaught errors) and ``data-canvas-pixels`` (pixels the viewer drew), so a
-headless browser can check it.
+(uncaught errors), ``data-canvas-pixels`` (pixels the viewer drew) and, for
+the turntable video, ``data-video-ready-state``, ``data-video-duration`` and
+``data-video-error`` (a MediaError code), so a headless browser can check it.
 """
 
 from __future__ import annotations
 
 import html
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_path, write_text_atomic
+from ..io import json_text, png_figure, write_text_atomic
 from .geometry import VoxelPoints
 
 MAX_VIEWER_POINTS = 20_000
@@ -72,6 +72,17 @@ _VIEWER_JS = r"""
 })();
 """
 
+_VIDEO_JS = r"""
+(function(){
+  var v = document.querySelector('video');
+  if (!v) return;
+  function rec(){ document.body.dataset.videoReadyState = v.readyState; document.body.dataset.videoDuration = v.duration; }
+  v.addEventListener('loadeddata', rec); v.addEventListener('canplay', rec);
+  v.addEventListener('error', function(){ document.body.dataset.videoError = v.error ? v.error.code : -1; });
+  rec();
+})();
+"""
+
 _ERRORS_JS = """document.body.dataset.jsErrors = 0;
 window.onerror = function(){ document.body.dataset.jsErrors = Number(document.body.dataset.jsErrors) + 1; };"""
 
@@ -94,21 +105,12 @@ def viewer_data(points: VoxelPoints, colors: dict, seed: int = 0) -> dict:
 
 def psnr_plot(path: Path, per_view: Sequence[dict]) -> None:
     """Held-out PSNR per view, a bar per view (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 2.6), dpi=100)
     names = [str(v["name"]) for v in per_view]
-    ax.bar(range(len(names)), [v["psnr"] for v in per_view], color="#3b7dd8")
-    ax.set_xticks(range(len(names)), names, rotation=90, fontsize=6)
-    ax.set_ylabel("PSNR (dB)")
-    ax.set_title("held-out views")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    with png_figure(path, (6, 2.6)) as (_, ax):
+        ax.bar(range(len(names)), [v["psnr"] for v in per_view], color="#3b7dd8")
+        ax.set_xticks(range(len(names)), names, rotation=90, fontsize=6)
+        ax.set_ylabel("PSNR (dB)")
+        ax.set_title("held-out views")
 
 
 def _figure(src: str, caption: str, width: int | None = None) -> str:
@@ -121,11 +123,17 @@ def _table(rows: Sequence[tuple[str, str]]) -> str:
 
 
 def _fmt(v) -> str:
+    """A figure as text (escape it where it goes into the page: a value read
+    from a status line or a file is text, never markup)."""
     if v is None:
         return "-"
     if isinstance(v, float):
         return f"{v:.3f}" if abs(v) < 10 else f"{v:.2f}"
     return str(v)
+
+
+def _cell(v) -> str:
+    return html.escape(_fmt(v))
 
 
 def scene_report(out: Path, title: str, metrics: dict, points_data: dict, strips: Sequence[str], views: dict, extra: Sequence[tuple[str, str]] = (), psnr_png: str | None = None, turntable: str | None = None) -> Path:  # fmt: skip
@@ -143,15 +151,15 @@ def scene_report(out: Path, title: str, metrics: dict, points_data: dict, strips
         "<h2>3D view</h2>",
         '<p>Drag to turn, wheel to zoom. Colour: <select id="mode"></select></p>',
         '<canvas id="viewer" width="720" height="480"></canvas>',
-        f'<script type="application/json" id="points">{json.dumps(points_data)}</script>',
+        f'<script type="application/json" id="points">{_script_json(points_data)}</script>',
     ]
     for mode, files in views.items():
         parts += [f"<h2>Geometry views: {html.escape(mode)}</h2>", '<div class="grid">']
         parts += [_figure(f, Path(f).stem, 240) for f in files]
         parts.append("</div>")
     if turntable:
-        parts += ["<h2>Turntable</h2>", f'<video src="{html.escape(turntable)}" controls loop width="480"></video>']
-    page = _page(title, "\n".join(parts), _VIEWER_JS)
+        parts += ["<h2>Turntable</h2>", f'<video src="{html.escape(turntable)}" controls loop muted preload="auto" width="480"></video>']  # fmt: skip
+    page = _page(title, "\n".join(parts), _VIEWER_JS + _VIDEO_JS)
     path = Path(out) / "index.html"
     write_text_atomic(path, page)
     return path
@@ -169,8 +177,8 @@ def dataset_report(out: Path, title: str, rows: Sequence[dict]) -> Path:
         )
         thumb = f'<img src="{html.escape(r["thumbnail"])}" width="160">' if r.get("thumbnail") else ""
         body.append(
-            f"<tr><td class='l'>{link}</td><td class='l'>{state}</td><td>{_fmt(r.get('psnr'))}</td><td>{_fmt(r.get('ssim'))}</td>"
-            f"<td>{_fmt(r.get('voxels'))}</td><td class='l'>{thumb}</td><td class='l'>{html.escape(r.get('reason') or '')}</td></tr>"
+            f"<tr><td class='l'>{link}</td><td class='l'>{state}</td><td>{_cell(r.get('psnr'))}</td><td>{_cell(r.get('ssim'))}</td>"
+            f"<td>{_cell(r.get('voxels'))}</td><td class='l'>{thumb}</td><td class='l'>{html.escape(r.get('reason') or '')}</td></tr>"
         )
     done = sum(r["state"] == "done" for r in rows)
     content = (
@@ -179,6 +187,12 @@ def dataset_report(out: Path, title: str, rows: Sequence[dict]) -> Path:
     path = Path(out) / "index.html"
     write_text_atomic(path, _page(title, content, ""))
     return path
+
+
+def _script_json(data) -> str:
+    """JSON to embed in a ``<script>`` element: ``<`` escaped, so no value
+    (a class name, a file name) can close the element and start markup."""
+    return json_text(data, indent=None).replace("<", "\\u003c")
 
 
 def _page(title: str, body: str, script: str) -> str:

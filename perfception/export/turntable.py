@@ -1,15 +1,15 @@
-"""Radiance renders along an orbit: PNG frames and an MP4 (OpenCV's
-``VideoWriter``, MPEG-4 part 2, which every OpenCV wheel can write)."""
+"""Radiance renders along an orbit: PNG frames and an MP4 that browsers
+play: H.264 (``avc1``, yuv420p, ``faststart`` so playback starts before the
+whole file has loaded), encoded by PyAV (FFmpeg's libx264, shipped in its
+wheel). OpenCV's writer only has MPEG-4 part 2 (``mp4v``), which no
+browser decodes."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from ..geometry.poses import orbit_cameras
-from ..io import atomic_path
+from ..io import atomic_path, to_uint8, write_image
 from ..progress import Progress
 from ..radiance.evaluate import render_camera
 from ..radiance.render_job import scene_background
@@ -32,26 +32,34 @@ def turntable(scene: SceneFile, out: Path, frames: int = 36, longest_side: int =
     written, images = [], []
     bar = Progress(len(cams), "turntable", enabled=show_progress)
     for i, cam in enumerate(cams):
-        rgb = np.round(np.clip(render_camera(scene.grid, cam, bg, "auto", near).rgb, 0, 1) * 255).astype(np.uint8)
-        bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-        path = out / f"frame_{i:04d}.png"
-        with atomic_path(path) as tmp:
-            ok, buf = cv2.imencode(".png", bgr)
-            tmp.write_bytes(buf.tobytes())
-        written.append(path)
-        images.append(bgr)
+        rgb = to_uint8(render_camera(scene.grid, cam, bg, "auto", near).rgb)
+        written.append(write_image(out / f"frame_{i:04d}.png", rgb))
+        images.append(rgb)
         bar.update()
     bar.close()
     video = out / "turntable.mp4"
-    with atomic_path(video) as tmp:
-        tmp_mp4 = tmp.with_name(tmp.name + ".mp4")  # the container is chosen by suffix
-        h, w = images[0].shape[:2]
-        writer = cv2.VideoWriter(str(tmp_mp4), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise OSError("OpenCV cannot write MP4 here (no mp4v encoder)")
-        for img in images:
-            writer.write(img)
-        writer.release()
-        tmp_mp4.replace(tmp)
+    write_video(video, images, fps)
     written.append(video)
     return written
+
+
+def write_video(path: Path, frames: list, fps: int) -> None:
+    """Write RGB uint8 frames (H, W, 3) as an H.264 MP4 (see the module
+    docstring); odd sizes are padded to even (yuv420p needs them)."""
+    import av
+    import numpy as np
+
+    h, w = frames[0].shape[:2]
+    ph, pw = h + h % 2, w + w % 2
+    with atomic_path(path) as tmp:  # faststart rewrites the file by name: a path, not a file object
+        with av.open(str(tmp), mode="w", format="mp4", options={"movflags": "+faststart"}) as container:
+            stream = container.add_stream("libx264", rate=fps)
+            stream.width, stream.height, stream.pix_fmt = pw, ph, "yuv420p"
+            stream.options = {"crf": "20", "preset": "medium"}
+            for img in frames:
+                if (ph, pw) != (h, w):
+                    img = np.pad(img, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge")
+                for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+                    container.mux(packet)
+            for packet in stream.encode():
+                container.mux(packet)

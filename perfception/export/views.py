@@ -21,6 +21,7 @@ import numpy as np
 
 from ..geometry.camera import Camera
 from ..geometry.conventions import look_at
+from ..io import to_uint8
 from .geometry import VoxelPoints
 
 _WARNED: dict = {}
@@ -78,18 +79,27 @@ def renderer_name() -> str:
     return "raycasting" if _WARNED.get("filament") else "filament"
 
 
+#: the process's one offscreen renderer and its canvas size: Filament aborts the process
+#: (exit 134, "destroying MaterialInstance ... still in use") when a second renderer is
+#: made or one is destroyed, so there is one, never released, and every view is drawn
+#: into the top-left corner of its canvas (the same intrinsics, cropped)
 _RENDERER: dict = {}
+#: the smallest canvas: views up to this size share the first renderer
+MIN_CANVAS = 640
 
 
 def _offscreen(w: int, h: int):
+    """The renderer, created on first use with a canvas of at least ``w`` x ``h``
+    (None when a view is larger than the canvas it was made with)."""
     import open3d as o3d
 
-    key = (w, h)
-    if key not in _RENDERER:
-        r = o3d.visualization.rendering.OffscreenRenderer(w, h)
+    if "renderer" not in _RENDERER:
+        size = (max(w, MIN_CANVAS), max(h, MIN_CANVAS))
+        r = o3d.visualization.rendering.OffscreenRenderer(*size)
         r.scene.view.set_post_processing(False)  # no tone mapping: unlit colours come out as given
-        _RENDERER[key] = r
-    return _RENDERER[key]
+        _RENDERER.update(renderer=r, size=size)
+    cw, ch = _RENDERER["size"]
+    return _RENDERER["renderer"] if w <= cw and h <= ch else None
 
 
 def _render_filament(points: VoxelPoints, colors, views, frusta) -> list[np.ndarray]:
@@ -100,6 +110,9 @@ def _render_filament(points: VoxelPoints, colors, views, frusta) -> list[np.ndar
     for v in views:
         cam = v.camera
         r = _offscreen(cam.width, cam.height)
+        if r is None:  # larger than the canvas: a renderer of its own would abort the process
+            out.append(_render_raycast(points, colors, cam))
+            continue
         scene = r.scene
         scene.clear_geometry()
         scene.set_background([*BACKGROUND, 1.0])
@@ -115,8 +128,10 @@ def _render_filament(points: VoxelPoints, colors, views, frusta) -> list[np.ndar
             lines.line_width = 1.5
             scene.add_geometry("frusta", _frusta(frusta, points), lines)
         K = np.array([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
-        r.setup_camera(K, np.linalg.inv(cam.c2w), cam.width, cam.height)
-        out.append(np.asarray(r.render_to_image())[..., :3].copy())
+        cw, ch = _RENDERER["size"]
+        r.setup_camera(K, np.linalg.inv(cam.c2w), cw, ch)
+        out.append(np.asarray(r.render_to_image())[: cam.height, : cam.width, :3].copy())
+        scene.clear_geometry()
     return out
 
 
@@ -156,7 +171,7 @@ def _render_raycast(points: VoxelPoints, colors, cam: Camera, max_voxels: int = 
     light = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
     shade = 0.45 + 0.55 * np.abs(normal[ok] @ light)
     img[ok] = np.asarray(colors)[idx][prim[ok] // 12] / 255 * shade[:, None]
-    return np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
+    return to_uint8(img)
 
 
 def _cubes(centers: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:

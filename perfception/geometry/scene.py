@@ -54,6 +54,7 @@ SKIP_NO_DEPTH = "no_depth"
 SKIP_IMAGE_SIZE = "image_size"
 SKIP_FAR_CAMERA = "far_camera"
 SKIP_DUPLICATE_POSE = "duplicate_pose"
+SKIP_DUPLICATE_FRAME = "duplicate_frame"
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ background only (``B``).
 Equirectangular axes: longitude ``atan2(y, x)`` of the unit-cube frame
 (texel column ``(lon / 2pi + 0.5) W - 0.5``), latitude ``asin(z)`` (row
 ``(0.5 - lat / pi) H - 0.5``, row 0 at +z). For object scenes normalised
-by :func:`~perfception.geometry.depth_init.normalization` the mean camera up
+by :func:`~perfception.geometry.normalization` the mean camera up
 is +z, so rows are the scene's elevations.
 """
 

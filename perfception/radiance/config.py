@@ -13,18 +13,18 @@ sample 64 rows gave 19.1 dB held-out against 18.4 dB for 128 at 3,000 steps).
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 from ..errors import InputError
-from ..options import ConfigError, apply_overrides, check_fields
+from ..options import ConfigError, JsonConfig, apply_overrides, check_fields
 from .optim import LRSchedule
 
 Background = Literal["white", "black", "gray", "random"]
 
 
 @dataclass(frozen=True)
-class FitConfig:
+class FitConfig(JsonConfig):
     """Every option of a fit.
 
     Attributes:
@@ -199,21 +199,6 @@ class FitConfig:
         for name in ("upsample_steps", "prune_steps", "align_steps"):
             if any(s < 0 or s > self.steps for s in getattr(self, name)):
                 raise ConfigError(name, getattr(self, name), f"must lie in [0, steps={self.steps}]", "move the steps")
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-    @staticmethod
-    def from_json(d: dict) -> FitConfig:
-        d = dict(d)
-        for k in ("lr_density", "lr_sh", "lr_background_density", "lr_background_color"):
-            if isinstance(d.get(k), dict):
-                d[k] = LRSchedule(**d[k])
-        for k in ("upsample_steps", "prune_steps", "align_steps", "image_size"):
-            if isinstance(d.get(k), list):
-                d[k] = tuple(d[k])
-        known = {f.name for f in fields(FitConfig)}
-        return FitConfig(**{k: v for k, v in d.items() if k in known})
 
 
 _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")

@@ -18,6 +18,7 @@ import torch
 from skimage.metrics import structural_similarity
 
 from ..geometry.camera import Camera
+from ..io import to_uint8, write_image
 from .backend import background_transmittance, render
 from .background import Background, grid_rays_to_unit, render_background
 from .config import background_value
@@ -95,9 +96,14 @@ def mse(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.mean((np.clip(pred, 0, 1) - gt) ** 2))
 
 
+#: the PSNR of an exact match (dB): an MSE of 1e-10, so the figure is a number JSON can hold
+PSNR_EXACT = 100.0
+
+
 def psnr(pred: np.ndarray, gt: np.ndarray) -> float:
-    err = mse(pred, gt)
-    return float("inf") if err == 0 else -10.0 * np.log10(err)
+    """PSNR (dB) of a render against its target, both in [0, 1]; at most
+    :data:`PSNR_EXACT`."""
+    return float(-10.0 * np.log10(max(mse(pred, gt), 10 ** (-PSNR_EXACT / 10))))
 
 
 def ssim(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -108,16 +114,7 @@ def error_strip(pred: np.ndarray, gt: np.ndarray, max_error: float = 0.25) -> np
     """uint8 RGB strip: render | ground truth | error map (|difference|, JET, 0-``max_error``)."""
     err = np.abs(np.clip(pred, 0, 1) - gt).mean(2)
     heat = cv2.applyColorMap(np.clip(err / max_error * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
-    to8 = lambda x: np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
-    return np.concatenate([to8(pred), to8(gt), heat], axis=1)
-
-
-def write_png(path, rgb_u8: np.ndarray) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb_u8, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
-    tmp.replace(path)
+    return np.concatenate([to_uint8(pred), to_uint8(gt), heat], axis=1)
 
 
 def evaluate_views(
@@ -155,7 +152,7 @@ def evaluate_views(
         per_view.append(row)
         if strips_dir is not None:
             safe = str(name).replace("/", "_")
-            write_png(Path(strips_dir) / f"test_{safe}.png", error_strip(img.rgb, gt))
+            write_image(Path(strips_dir) / f"test_{safe}.png", error_strip(img.rgb, gt))
     p = np.array([v["psnr"] for v in per_view]) if per_view else np.zeros(0)
     out = {
         "psnr_mean": float(p.mean()) if len(p) else None,

@@ -15,23 +15,23 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..errors import InputError
-from ..geometry.depth_init.normalization import Normalization
-from ..io import atomic_path
+from ..geometry.normalization import Normalization
+from ..geometry.voxel_index import grid_coords, linear_index
 from ..progress import Progress
+from ..resources import require_memory
 from .backend import TrainStep, background_transmittance, resolve_backend, union_rows
 from .background import Background, add_background_tv_, background_rmsprop_step, grid_rays_to_unit, render_background
 from .camera_alignment import AlignConfig, align_cameras, summarize
 from .config import FitConfig, background_color, background_value
 from .grid import PlenoxelGrid
 from .losses import add_tv_grads_, sample_tv_rows, tv_norm
+from .memory import grid_bytes
 from .optim import RMSProp, rmsprop_step_rows
 from .rays import to_grid_space
 from .views import RaySampler, ViewSet
@@ -39,21 +39,8 @@ from .views import RaySampler, ViewSet
 CHECKPOINT = "checkpoint.pt"
 
 
-@dataclass
-class StepLog:
-    step: int
-    mse: float
-    psnr: float
-    num_voxels: int
-    samples_in_box: int
-    samples_used: int
-
-
 class Fitter:
     """The optimisation state of one fit and the loop that advances it."""
-
-    #: the wall clock (seconds) that spaces checkpoints; tests replace it
-    clock: Callable[[], float] = staticmethod(time.monotonic)
 
     def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid, background: Background | None = None):
         self.config = config
@@ -118,7 +105,9 @@ class Fitter:
             )
 
     # -- one step --------------------------------------------------------------
-    def advance(self) -> StepLog:
+    def advance(self) -> dict:
+        """One step; returns its log entry (the step number after it, the
+        batch's MSE, the voxel count, the lattice samples in the box and used)."""
         c = self.config
         clock = _PhaseClock(self.phase_seconds)
         self._events()
@@ -190,10 +179,10 @@ class Fitter:
         self.views = replace(self.views, cameras=cameras)
         self.sampler.set_cameras(cameras)
 
-    def _log(self, mse: float, in_box: int, used: int) -> StepLog:
-        log = StepLog(self.step, mse, -10 * math.log10(max(mse, 1e-12)), self.grid.num_voxels, in_box, used)
+    def _log(self, mse: float, in_box: int, used: int) -> dict:
+        entry = {"step": self.step + 1, "mse": mse, "voxels": self.grid.num_voxels, "samples": in_box, "used": used}
         self.step += 1
-        return log
+        return entry
 
     def _background_step(self, g, target: torch.Tensor, clock):
         """The background model's part of a step (:func:`composite_step`),
@@ -219,61 +208,49 @@ class Fitter:
         clock.lap("background_optim")
         return step.foreground
 
+    # -- the run layer's interface ---------------------------------------------
     def run(
         self,
         until: int | None = None,
-        checkpoint_dir: Path | None = None,
+        folder=None,
+        checkpointer=None,
         show_progress: bool = True,
-        on_step: Callable | None = None,
     ) -> None:
-        """Advance to step ``until`` (default: the configured total)."""
+        """Advance to step ``until`` (default: the configured total), through
+        :func:`perfception.run.job.run_steps`: checkpoints into ``folder``
+        (a :class:`~perfception.run.job.RunFolder`) when ``checkpointer`` says."""
+        from ..run.job import run_steps
+
         c = self.config
         until = c.steps if until is None else min(until, c.steps)
         self._show_progress = show_progress
-        bar = Progress(c.steps, "fit", enabled=show_progress, initial=self.step, log_every=5.0)
-        ema = None
-        last_checkpoint = -math.inf  # a run's first due checkpoint is always written
-        while self.step < until:
-            log = self.advance()
-            ema = log.mse if ema is None else 0.95 * ema + 0.05 * log.mse
-            if on_step is not None:
-                on_step(self, log)
-            bar.update(
-                postfix=f"loss {log.mse:.5f} psnr {-10 * math.log10(max(ema, 1e-12)):.2f} dB, {log.num_voxels} voxels"
-            )
-            if checkpoint_dir is not None and self._checkpoint_due(until, last_checkpoint):
-                writing = _PhaseClock(self.phase_seconds)
-                self.save_checkpoint(Path(checkpoint_dir) / CHECKPOINT)
-                writing.lap("checkpoint")
-                last_checkpoint = self.clock()
-        bar.close()
+        ema = [None]
 
-    # -- checkpoints -----------------------------------------------------------
-    def _checkpoint_due(self, until: int, last_checkpoint: float) -> bool:
-        """At ``until`` (where this run stops), or at a multiple of
-        ``checkpoint_every`` at least ``checkpoint_seconds`` after the last
-        checkpoint (``last_checkpoint``, on :attr:`clock`)."""
-        c = self.config
-        if self.step == until:
-            return True
-        return self.step % c.checkpoint_every == 0 and self.clock() - last_checkpoint >= c.checkpoint_seconds
+        def postfix(entry: dict) -> str:
+            ema[0] = entry["mse"] if ema[0] is None else 0.95 * ema[0] + 0.05 * entry["mse"]
+            return f"loss {entry['mse']:.5f} psnr {_psnr(ema[0]):.2f} dB, {entry['voxels']} voxels"
 
-    def save_checkpoint(self, path: Path) -> None:
+        def timed(seconds: float) -> None:
+            self.phase_seconds["checkpoint"] = self.phase_seconds.get("checkpoint", 0.0) + seconds
+
+        run_steps(
+            self, until, c.steps, folder, c, checkpointer,
+            desc="fit", show_progress=show_progress, postfix=postfix, on_checkpoint=timed,
+        )  # fmt: skip
+
+    def state_dict(self) -> dict:
+        """Everything a resumed fit needs (tensors and plain values)."""
         g = self.grid
         state = {
-            "format": "perfception-checkpoint",
             "step": self.step,
-            "config": self.config.to_json(),
             "resolution": g.resolution,
             # voxels as int32 linear indices (4 bytes a voxel, not 24)
-            "voxel_index": _linear_index(g.coords.cpu(), g.resolution),
+            "voxel_index": linear_index(g.coords.cpu(), g.resolution).to(torch.int32),
             "density": g.density.cpu(),
             "sh": g.sh.cpu(),
             "normalization": g.normalization.to_json(),
-            "opt_density": {
-                k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_density.state_dict().items()
-            },
-            "opt_sh": {k: (v.cpu() if torch.is_tensor(v) else v) for k, v in self.opt_sh.state_dict().items()},
+            "opt_density": self.opt_density.state_dict(),
+            "opt_sh": self.opt_sh.state_dict(),
             "generator": self.generator.get_state(),
             "train_seconds": self.train_seconds,
             "align_seconds": self.align_seconds,
@@ -293,32 +270,36 @@ class Fitter:
                 "opt_density": self.opt_bg_density.avg_sq.cpu(),
                 "opt_color": self.opt_bg_color.avg_sq.cpu(),
             }
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
+        return state
 
-    def load_checkpoint(self, path: Path) -> None:
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict`'s state (a checkpoint of this fit's
+        options: the run layer checks them). A state whose arrays do not fit
+        together, or that holds another number of training cameras, is an
+        :class:`InputError`."""
         try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as e:
+            self._load_state(state)
+        except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as e:
+            if isinstance(e, InputError):
+                raise
             raise InputError(
-                path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over"
+                None, f"the fit checkpoint's contents are inconsistent ({type(e).__name__})", "delete it to start over"
             ) from None
-        if not isinstance(state, dict) or state.get("format") != "perfception-checkpoint":
-            raise InputError(path, "is not a perfception checkpoint", "delete it to start over")
-        if FitConfig.from_json(state["config"]).to_json() != self.config.to_json():
-            raise InputError(
-                path,
-                "was written with other fit options",
-                "resume with the same options, or delete the checkpoint to start over",
-            )
+
+    def _load_state(self, state: dict) -> None:
+        r = int(state["resolution"])
+        require_memory(grid_bytes(r, len(state["voxel_index"])), f"the fit checkpoint's {r}^3 grid")
         norm = Normalization.from_json(state["normalization"])
         grid = PlenoxelGrid.from_coords(
-            state["resolution"],
-            _coords(state["voxel_index"], state["resolution"]),
-            norm,
-            dens=state["density"],
-            sh=state["sh"],
+            r, grid_coords(state["voxel_index"], r), norm, dens=state["density"], sh=state["sh"]
         )
+        poses = state["train_c2w"].numpy()
+        if len(poses) != len(self.views):
+            raise InputError(
+                None,
+                f"the fit checkpoint holds {len(poses)} training cameras, the scene has {len(self.views)}",
+                "resume on the scene it was written for, or delete the checkpoint to start over",
+            )
         self.grid = grid.to(self.device)
         if "background" in state:
             b = state["background"]
@@ -336,19 +317,15 @@ class Fitter:
         self.generator.set_state(state["generator"])
         self.step = int(state["step"])
         self.train_seconds = float(state["train_seconds"])
-        self.align_seconds = float(state.get("align_seconds", 0.0))
-        self.samples_in_box, self.samples_used = state["samples"]
-        self.resumed_from = list(state.get("resumed_from", [])) + [self.step]
-        if "train_c2w" in state:  # checkpoints before camera alignment have the scene's poses
-            poses = state["train_c2w"].numpy()
-            if len(poses) != len(self.views):
-                raise InputError(
-                    path,
-                    f"holds {len(poses)} training cameras, the scene has {len(self.views)}",
-                    "resume on the scene it was written for, or delete the checkpoint to start over",
-                )
-            self._set_cameras([replace(cam, c2w=m) for cam, m in zip(self.views.cameras, poses)])
-            self.alignments = list(state["alignments"])
+        self.align_seconds = float(state["align_seconds"])
+        self.samples_in_box, self.samples_used = (int(v) for v in state["samples"])
+        self.resumed_from = [int(v) for v in state["resumed_from"]] + [self.step]
+        self._set_cameras([replace(cam, c2w=m) for cam, m in zip(self.views.cameras, poses)])
+        self.alignments = list(state["alignments"])
+
+
+def _psnr(mse: float) -> float:
+    return -10 * math.log10(max(mse, 1e-12))
 
 
 @dataclass
@@ -392,16 +369,6 @@ def composite_step(
     n = len(target)
     out.rgb.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
     return CompositeStep(res, res.mse, color.grad, density.grad)
-
-
-def _linear_index(coords: torch.Tensor, r: int) -> torch.Tensor:
-    c = coords.to(torch.int64)
-    return ((c[:, 0] * r + c[:, 1]) * r + c[:, 2]).to(torch.int32)
-
-
-def _coords(index: torch.Tensor, r: int) -> np.ndarray:
-    i = index.to(torch.int64).numpy()
-    return np.stack([i // (r * r), (i // r) % r, i % r], 1)
 
 
 class _PhaseClock:

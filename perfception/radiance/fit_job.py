@@ -31,10 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.depth_init.occupancy import OccupancyGrid
+from ..geometry.occupancy import OccupancyGrid
 from ..geometry.poses import object_frames
 from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
+from ..run.job import Checkpointer, RunFolder
 from .camera_alignment import (
     AlignConfig,
     align_cameras,
@@ -47,8 +48,9 @@ from .camera_alignment import (
 )
 from .config import FitConfig, background_value
 from .evaluate import evaluate_views
-from .fit import CHECKPOINT, Fitter, split_indices
+from .fit import Fitter, split_indices
 from .initialization import initial_grid
+from .memory import check_fit_memory, check_image_memory
 from .scene_file import SceneFile, quantized_background, quantized_grid, save_scene
 from .views import ViewSet
 
@@ -65,31 +67,34 @@ class FitResult:
     already_complete: bool = False
 
 
+#: a fit's checkpoint format tag
+CHECKPOINT_FORMAT = "perfception-checkpoint"
+#: what a finished fit leaves beside ``config.json``
+RESULTS = ("scene.npz", "metrics.json")
+
+
+def fit_folder(out: Path, resume: bool = False, inputs=()) -> RunFolder:
+    """The run folder of a fit in ``out`` (claimed; see :mod:`perfception.run.folder`)."""
+    return RunFolder.open(out, "fit", CHECKPOINT_FORMAT, "fit", inputs, resume)
+
+
 def completed_fit(out: Path, config: FitConfig) -> FitResult | None:
     """The fit already finished in ``out`` with ``config`` (no checkpoint left,
-    scene file and metrics written), or None if there is none. A finished fit
-    with other options is an error: resuming would not continue it."""
-    out = Path(out)
-    scene, metrics_path, config_path = out / "scene.npz", out / "metrics.json", out / "config.json"
-    if (out / CHECKPOINT).exists() or not (scene.is_file() and metrics_path.is_file() and config_path.is_file()):
+    scene file, metrics and options written), or None if there is none. A
+    finished fit with other options is an error: resuming would not continue
+    it, and starting over would overwrite it."""
+    folder = RunFolder(Path(out), CHECKPOINT_FORMAT, "fit")
+    if not folder.finished(config, RESULTS):
         return None
     try:
-        # read as the checkpoint's options are: an option newer than the fit takes its default
-        saved = FitConfig.from_json(json.loads(config_path.read_text()))
-        metrics = json.loads(metrics_path.read_text())
-    except (OSError, ValueError, TypeError) as e:  # JSONDecodeError and ConfigError are ValueErrors
+        metrics = json.loads((folder.path / "metrics.json").read_text())
+    except (OSError, ValueError) as e:
         raise InputError(
-            config_path,
-            f"a finished fit's files cannot be read ({type(e).__name__})",
+            folder.path / "metrics.json",
+            f"a finished fit's metrics cannot be read ({type(e).__name__})",
             "delete the output folder to fit again",
         ) from None
-    if saved.to_json() != config.to_json():
-        raise InputError(
-            config_path,
-            "the finished fit in this folder was made with other fit options",
-            "fit into another --out, or delete this folder to fit again",
-        )
-    return FitResult(scene, metrics, None, already_complete=True)
+    return FitResult(folder.path / "scene.npz", metrics, None, already_complete=True)
 
 
 def run_fit(
@@ -110,37 +115,32 @@ def run_fit(
     ends the run (with a checkpoint) after that many steps, as a crash would;
     a later call with ``resume=True`` continues it. Returns None when stopped
     early. With ``resume`` a fit that already finished in ``out`` is not run
-    again (see :func:`completed_fit`).
+    again (see :func:`completed_fit`); without it a finished fit is refused,
+    as is one of other options either way (:meth:`RunFolder.begin`).
     """
-    out = Path(out)
-    if resume and (done := completed_fit(out, config)) is not None:
-        return done
-    _claim_output(out, resume)
+    folder = fit_folder(out, resume, (scene.root, init_grid))
+    if folder.begin(config, RESULTS, resume, leftovers=("renders",)):
+        return completed_fit(folder.path, config)
     train, test = _views(scene, config, show_progress)
-    fitter = _fitter(config, train, init_grid, out / CHECKPOINT if resume else None)
-    _write_config(out, config, scene, init_grid, fitter.backend)
+    fitter = _fitter(config, train, init_grid)
+    if resume:
+        folder.resume(fitter, config)
     until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
-    fitter.run(until, checkpoint_dir=out, show_progress=show_progress)
+    fitter.run(until, folder, Checkpointer(config.checkpoint_every, config.checkpoint_seconds), show_progress)
     if fitter.step < config.steps:
         return None
-    done = _evaluate(fitter, config, train, test, out / "renders", lpips_fn)
-    metrics, path = done.metrics, out / "scene.npz"
+    done = _evaluate(fitter, config, train, test, folder.path / "renders", lpips_fn)
+    metrics, path = done.metrics, folder.path / "scene.npz"
     metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, done), config.density_dtype)
-    write_json_atomic(out / "metrics.json", metrics)
-    if (out / CHECKPOINT).exists() and not keep_checkpoint:
-        (out / CHECKPOINT).unlink()
+    write_json_atomic(folder.path / "metrics.json", metrics)
+    extra = {
+        "scene": str(scene.root),
+        "format": scene.format,
+        "init_grid": str(init_grid) if init_grid else None,
+        "backend_used": fitter.backend,
+    }
+    folder.finish(config, extra, keep_checkpoint)
     return FitResult(path, metrics, fitter)
-
-
-def _claim_output(out: Path, resume: bool) -> None:
-    """Create ``out``; a checkpoint there without ``resume`` is refused."""
-    out.mkdir(parents=True, exist_ok=True)
-    if (out / CHECKPOINT).exists() and not resume:
-        raise InputError(
-            out / CHECKPOINT,
-            "a previous fit's checkpoint is in the output folder",
-            "pass --resume to continue it, or choose another --out",
-        )
 
 
 def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSet, ViewSet | None]:
@@ -156,6 +156,7 @@ def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSe
             scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)"
         )
     size = config.image_size or _longest_side(scene, config.max_image_side)
+    check_image_memory(len(frames), size or scene.records[frames[0]].camera.size)
     train = ViewSet.from_scene(scene, [frames[i] for i in train_pos], size, show_progress, "training views")
     if not test_pos:
         return train, None
@@ -169,29 +170,14 @@ def _longest_side(scene: Scene, max_side: int | None) -> tuple[int, int] | None:
     return scene.records[0].camera.size_within(max_side)
 
 
-def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None, checkpoint: Path | None) -> Fitter:
-    """The optimiser on its initial grid, continued from ``checkpoint`` when one exists."""
+def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None) -> Fitter:
+    """The optimiser on its initial grid (its memory checked first)."""
     occupancy = OccupancyGrid.load(init_grid) if init_grid is not None else None
+    check_fit_memory(config, train, occupancy)
     grid = initial_grid(
         train.cameras, config.resolution, config.init, occupancy, config.init_density, config.object_margin
     )
-    fitter = Fitter(config, train, grid)
-    if checkpoint is not None and checkpoint.exists():
-        fitter.load_checkpoint(checkpoint)
-    return fitter
-
-
-def _write_config(out: Path, config: FitConfig, scene: Scene, init_grid: Path | None, backend: str) -> None:
-    write_json_atomic(
-        out / "config.json",
-        {
-            **config.to_json(),
-            "scene": str(scene.root),
-            "format": scene.format,
-            "init_grid": str(init_grid) if init_grid else None,
-            "backend_used": backend,
-        },
-    )
+    return Fitter(config, train, grid)
 
 
 @dataclass

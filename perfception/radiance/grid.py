@@ -2,7 +2,7 @@
 compact arrays of density and SH coefficients.
 
 Coordinates. World points map into the normalised cube [-1, 1]^3 by the
-scene's :class:`~perfception.geometry.depth_init.normalization.Normalization`, and from
+scene's :class:`~perfception.geometry.normalization.Normalization`, and from
 there into grid coordinates ``g = (u + 1) * R / 2 - 0.5``: voxel ``(i, j,
 k)`` is centred at integer ``g``, and sits in ``links[i, j, k]`` (x, y, z
 order). Values between voxel centres are trilinear; a corner without a
@@ -22,8 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..geometry.depth_init.normalization import Normalization
-from ..geometry.depth_init.occupancy import OccupancyGrid, dilate_dense
+from ..geometry.normalization import Normalization
+from ..geometry.occupancy import OccupancyGrid, dilate_dense
+from ..geometry.voxel_index import linear_index
 from .sh import SH_CHANNELS
 
 #: Cells grouped per empty-space-skipping block edge.
@@ -71,7 +72,7 @@ class PlenoxelGrid:
         r = int(resolution)
         if len(c) and (int(c.min()) < 0 or int(c.max()) >= r):
             raise ValueError("voxel coordinates outside the grid")
-        flat = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+        flat = linear_index(c, r)
         n = len(c)
         d = torch.full((n,), float(density), dtype=torch.float32) if dens is None else torch.as_tensor(dens)
         s = torch.zeros(n, SH_CHANNELS, dtype=torch.float32) if sh is None else torch.as_tensor(sh)
@@ -203,7 +204,7 @@ class PlenoxelGrid:
         keep = keep.to(torch.bool)
         c = self.coords[keep].cpu()  # a subset of rows in row order stays in row order
         r = self.resolution
-        flat = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+        flat = linear_index(c, r)
         return PlenoxelGrid._from_sorted(
             r, c, flat, self.density[keep].cpu(), self.sh[keep].cpu(), self.normalization
         ).to(self.device)

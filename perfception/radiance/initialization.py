@@ -26,8 +26,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import Camera
-from ..geometry.depth_init.normalization import Normalization
-from ..geometry.depth_init.occupancy import OccupancyGrid
+from ..geometry.normalization import Normalization
+from ..geometry.occupancy import OccupancyGrid
 from ..geometry.poses import up_rotation
 from .grid import PlenoxelGrid
 

@@ -28,9 +28,10 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.camera import Camera
 from ..geometry.readers.nerf import write_transforms
-from ..io import atomic_path
+from ..io import to_uint8, write_image
 from ..options import ConfigError, check_fields
 from ..progress import Progress
+from ..run.folder import claim
 from .evaluate import render_camera
 from .scene_file import SceneFile
 
@@ -75,22 +76,6 @@ def scene_background(scene: SceneFile, override: str | None = None):
     return {1.0: "white", 0.0: "black", 0.5: "gray"}.get(v, "black")
 
 
-def _to8(x: np.ndarray) -> np.ndarray:
-    return np.clip(np.round(x * 255), 0, 255).astype(np.uint8)
-
-
-def _write(path: Path, image: np.ndarray) -> None:
-    """PNG (RGB, RGBA, grey or 16-bit) written to a temporary name, then renamed."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR if image.shape[2] == 3 else cv2.COLOR_RGBA2BGRA)
-    with atomic_path(path) as tmp:
-        ok, buf = cv2.imencode(".png", image)
-        if not ok:
-            raise OSError(f"could not encode {path}")
-        Path(tmp).write_bytes(buf.tobytes())
-
-
 def render_cameras(
     scene: SceneFile,
     cameras: Sequence[Camera],
@@ -98,15 +83,18 @@ def render_cameras(
     out: Path,
     config: RenderConfig = RenderConfig(),
     show_progress: bool = True,
+    inputs=(),
 ) -> list[Path]:
     """Render ``cameras`` (OpenCV camera-to-world, the scene's world frame)
     into ``out``: ``<name>.png`` and ``<name>_<layer>.png`` per camera, and
-    ``transforms.json``. Returns the files written."""
+    ``transforms.json``. ``out`` is claimed first (:func:`perfception.run.folder.claim`:
+    a folder of someone else's files, a capture's among them, is refused).
+    Returns the files written."""
     if len(cameras) != len(names):
         raise ValueError("one name per camera")
     if len(set(names)) != len(names):
         raise InputError(None, "two cameras would write the same file", "give the cameras distinct names")
-    out = Path(out)
+    out = claim(out, "render", inputs)
     background = scene_background(scene, config.background)
     cams = [c if config.scale == 1.0 else c.scaled(max(1, round(c.width * config.scale)), max(1, round(c.height * config.scale))) for c in cameras]  # fmt: skip
     written: list[Path] = []
@@ -116,7 +104,8 @@ def render_cameras(
         base = out / name
         for layer in config.layers:
             path = base.with_name(base.name + ("" if layer == "rgb" else f"_{layer}") + ".png")
-            _write(path, _layer(img, layer, background))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_image(path, _layer(img, layer, background))
             written.append(path)
         bar.update()
     bar.close()
@@ -129,7 +118,7 @@ def render_cameras(
 
 def _layer(img, layer: str, background) -> np.ndarray:
     if layer == "rgb":
-        return _to8(img.rgb)
+        return to_uint8(img.rgb)
     if layer == "mask":
         return np.where(img.alpha > MASK_ALPHA, 255, 0).astype(np.uint8)
     if layer == "depth":
@@ -138,13 +127,13 @@ def _layer(img, layer: str, background) -> np.ndarray:
         fg = img.foreground if img.foreground is not None else _foreground_over_constant(img, background)
         a = img.alpha[..., None]
         colour = np.where(a > 1e-6, fg / np.maximum(a, 1e-6), 0.0)
-        return np.concatenate([_to8(colour), _to8(img.alpha)[..., None]], axis=2)
+        return np.concatenate([to_uint8(colour), to_uint8(img.alpha)[..., None]], axis=2)
     if layer == "bg":
         if img.background is not None:
-            return _to8(img.background)
+            return to_uint8(img.background)
         from .config import background_value
 
-        return np.full(img.rgb.shape, _to8(np.array(background_value(background))), np.uint8)
+        return np.full(img.rgb.shape, to_uint8(np.array(background_value(background))), np.uint8)
     raise ValueError(layer)
 
 

@@ -110,7 +110,7 @@ def render_rays(
     opaque; a ray that misses the grid shows the background:
 
     >>> import numpy as np, torch
-    >>> from perfception.geometry.depth_init.normalization import Normalization
+    >>> from perfception.geometry.normalization import Normalization
     >>> from perfception.radiance.rays import RayBatch, to_grid_space
     >>> grid = PlenoxelGrid.dense(8, Normalization(np.zeros(3), 1.0), density=50.0)
     >>> rays = RayBatch(torch.tensor([[0.0, 0, -3], [0, 3, -3]]), torch.tensor([[0.0, 0, 1], [0, 0, 1]]))

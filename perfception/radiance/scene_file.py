@@ -48,10 +48,13 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..geometry.depth_init.normalization import Normalization
-from ..io import savez_atomic
+from ..geometry.normalization import Normalization
+from ..geometry.voxel_index import grid_coords, linear_index
+from ..io import read_npz, savez_atomic
+from ..resources import require_memory
 from .background import Background
 from .grid import PlenoxelGrid
+from .memory import grid_bytes
 from .views import camera_to_tensors, cameras_from_tensors
 
 FORMAT = "perfception-plenoxel"
@@ -177,8 +180,7 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
     """Write the scene file atomically; returns its size in bytes."""
     g = scene.grid
     r = g.resolution
-    c = g.coords.cpu().numpy().astype(np.int64)
-    index = (c[:, 0] * r + c[:, 1]) * r + c[:, 2]
+    index = linear_index(g.coords.cpu().numpy(), r)
     # The grid's rows are in row-major order (PlenoxelGrid's invariant): the
     # file's voxel_index comes out sorted without a sort.
     q, lo, sc = quantize_sh(g.sh.cpu().numpy())
@@ -234,37 +236,25 @@ REQUIRED = (
 
 
 def load_scene(path, device="cpu") -> SceneFile:
-    """Read and validate a scene file."""
+    """Read and validate a scene file: format and version, shapes, ranges,
+    every float array finite, and the grid's size against the memory it
+    needs (a file claiming a huge resolution is refused before anything is
+    allocated)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "the scene file is missing", "pass the scene.npz written by apps/fit.py")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as e:  # zipfile/npy errors: truncated or not an npz at all
-        raise InputError(
-            path,
-            f"cannot be read as a scene file ({type(e).__name__}: {e})",
-            "the file is truncated or not a perfception scene; fit it again",
-        ) from None
-    if str(data.get("format", "")) != FORMAT:
-        raise InputError(path, "is not a perfception Plenoxel scene file", "pass the scene.npz written by apps/fit.py")
-    missing = [k for k in REQUIRED if k not in data]
-    if missing:
-        raise InputError(path, f"lacks {', '.join(missing)}", "the file is damaged; fit the scene again")
-    version = int(data["format_version"])
-    if version not in READABLE_VERSIONS:
-        raise InputError(
-            path,
-            f"has format version {version}; this perfception reads versions {', '.join(map(str, READABLE_VERSIONS))}",
-            "read it with the perfception that wrote it, or fit the scene again",
-        )
+    fix = "pass a scene.npz written by apps/fit.py (the file may be damaged: fit the scene again)"
+    data = read_npz(path, "perfception Plenoxel scene file", fix, FORMAT, READABLE_VERSIONS, REQUIRED)
+    bad = [k for k, v in data.items() if v.dtype.kind in "fc" and not np.all(np.isfinite(v))]
+    if bad:
+        raise InputError(path, f"holds non-finite numbers (NaN or infinity) in {', '.join(bad)}", fix)
     r = int(data["resolution"])
     idx = data["voxel_index"].astype(np.int64)
     n = len(idx)
+    if r < 2:
+        raise InputError(path, f"claims a grid resolution of {r}", fix)
+    require_memory(grid_bytes(r, n), f"the scene's {r}^3 grid of {n:,} voxels", path, "load it on a larger machine")
     dens = data["density"].astype(np.float32)
     q = data["sh_quantized"]
-    if r < 2 or idx.ndim != 1 or dens.shape != (n,) or q.shape != (n, 27) or q.dtype != np.uint8:
+    if idx.ndim != 1 or dens.shape != (n,) or q.shape != (n, 27) or q.dtype != np.uint8:
         raise InputError(
             path,
             f"inconsistent arrays (R={r}, {n} voxel indices, density {dens.shape}, sh {q.shape} {q.dtype})",
@@ -275,16 +265,20 @@ def load_scene(path, device="cpu") -> SceneFile:
             path, "voxel indices are out of range or not strictly ascending", "the file is damaged; fit the scene again"
         )
     lo, sc = data["sh_min"].astype(np.float32), data["sh_scale"].astype(np.float32)
-    if (
-        lo.shape != (27,)
-        or sc.shape != (27,)
-        or np.any(sc < 0)
-        or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(sc)) and np.all(np.isfinite(dens)))
-    ):
+    if lo.shape != (27,) or sc.shape != (27,) or np.any(sc < 0):
         raise InputError(
             path, "SH quantisation ranges or densities are invalid", "the file is damaged; fit the scene again"
         )
-    coords = np.stack([idx // (r * r), (idx // r) % r, idx % r], 1)
+    try:
+        return _scene_from_arrays(path, data, r, idx, dens, q, lo, sc, device)
+    except InputError:
+        raise
+    except (ValueError, KeyError, TypeError, IndexError) as e:  # shapes or JSON that do not fit together
+        raise InputError(path, f"its arrays do not fit together ({type(e).__name__}: {e})", fix) from None
+
+
+def _scene_from_arrays(path: Path, data: dict, r: int, idx, dens, q, lo, sc, device) -> SceneFile:
+    coords = grid_coords(idx, r)
     norm = Normalization.from_matrix(data["world_to_unit"])
     grid = PlenoxelGrid.from_coords(
         r, coords, norm, dens=torch.from_numpy(dens), sh=torch.from_numpy(dequantize_sh(q, lo, sc))

@@ -46,11 +46,11 @@ def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dat
     splits = json.loads((object_dataset / "splits.json").read_text())["splits"]
     assert [len(splits[s]) for s in ("train", "val", "test")] == [3, 3, 3]  # 1/1/1 per class
     run_app("classify.py", *cmd[2:], "--resume", check=True)
-    log = [json.loads(x)["iteration"] for x in (run / "train_log.jsonl").read_text().splitlines()]
+    log = [json.loads(x)["step"] for x in (run / "train_log.jsonl").read_text().splitlines()]
     assert log == list(range(1, 31))  # every iteration once, none lost
     import torch
 
-    assert torch.load(run / "model.pt", weights_only=False)["iteration"] == 30
+    assert torch.load(run / "model.pt", weights_only=True)["step"] == 30
     m = json.loads((run / "metrics.json").read_text())
     assert m["count"] == 3 and set(m["per_class"]) == set(FAMILIES) and len(m["confusion"]) == 3
     assert (run / "confusion.png").read_bytes()[:4] == b"\x89PNG"

@@ -9,6 +9,7 @@ import pytest
 
 from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
+from perfception.run.folder import write_marker
 from tests.conftest import REPO, kill_when, run_app
 
 FIT_ARGS = [
@@ -101,6 +102,7 @@ def test_bad_scene_file_exits_with_a_message(tmp_path):
 def test_fit_refuses_to_overwrite_a_run_in_progress(object_scene, tmp_path):
     out = tmp_path / "o"
     out.mkdir()
+    write_marker(out, "fit")  # an earlier fit's folder, killed mid-run
     (out / "checkpoint.pt").write_bytes(b"x")
     proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS)
     assert proc.returncode == 2 and "--resume" in proc.stderr
@@ -115,7 +117,7 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
         out / "checkpoint.pt",
         [sys.executable, str(REPO / "apps" / "fit.py"), str(object_scene), "--out", str(out), *args],
     )
-    step = torch.load(out / "checkpoint.pt", weights_only=False)["step"]
+    step = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
     assert 0 < step < 240 and not (out / "scene.npz").exists()
     run_app("fit.py", object_scene, "--out", out, *args, "--resume", check=True)
     m = json.loads((out / "metrics.json").read_text())
@@ -129,7 +131,10 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
     proc = run_app("fit.py", object_scene, "--out", out, *args, "--resume", check=True)
     assert "already complete" in proc.stdout and (out / "scene.npz").stat().st_mtime_ns == before
     proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS, "--steps", "250", "--resume")
-    assert proc.returncode == 2 and "other fit options" in proc.stderr
+    assert proc.returncode == 2 and "other options" in proc.stderr
+    proc = run_app("fit.py", object_scene, "--out", out, *args)  # without --resume a finished fit is kept, not refitted
+    assert proc.returncode == 2 and "finished fit" in proc.stderr and "--resume" in proc.stderr
+    assert (out / "scene.npz").stat().st_mtime_ns == before
 
 
 def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jittered_object, tmp_path):

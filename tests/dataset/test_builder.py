@@ -22,6 +22,7 @@ from perfception.dataset.engine import _death, run_logged
 from perfception.errors import InputError
 from perfception.geometry.readers import SourceConfig
 from perfception.learn.segmentation.data import discover
+from perfception.run.folder import claim
 
 from ..conftest import REPO, run_app
 from .conftest import tiny_config, tiny_flags
@@ -102,6 +103,7 @@ def test_a_plain_folder_with_labels_csv_loads_too(built, tmp_path):
 
 def test_a_rerun_skips_finished_scenes_and_retries_failed_ones_only_when_asked(manifest, tmp_path):
     entries = read_manifest(manifest)[:2]
+    claim(tmp_path, "build-dataset")  # an earlier build's folder, whose status says toy failed
     StatusLog(tmp_path / "status.jsonl").append(StatusRecord("toy", "failed", "killed by the OOM killer"))
     cfg, eng = tiny_config(), EngineConfig(workers=1, threads_per_worker=1)
     first = build_dataset(entries, tmp_path, cfg, eng, show_progress=False)

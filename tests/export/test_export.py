@@ -11,7 +11,7 @@ import torch
 
 from perfception.export import ExportConfig, export_scene
 from perfception.export.geometry import extract_mesh
-from perfception.geometry.depth_init.normalization import Normalization
+from perfception.geometry.normalization import Normalization
 from perfception.geometry.synthetic import sphere_cameras
 from perfception.learn.segmentation.data import write_voxel_labels
 from perfception.radiance.background import Background
@@ -147,8 +147,12 @@ def test_the_report_runs_in_a_real_browser_without_errors(exported, tmp_path):
     subprocess.run([*args, "--window-size=1000,1600", f"--screenshot={shot}", page], capture_output=True, timeout=120)
     img = cv2.imread(str(shot))
     assert img is not None and img.std() > 10
-    assert "strips" not in dom or True  # no held-out strips beside this scene file
+    assert "Held-out views" not in dom and "strips/" not in dom  # no renders/ beside this scene file
     assert "views/label/top.png" in dom and "turntable/turntable.mp4" in dom
+    # the turntable plays: the browser decoded its header and first frames (H.264; mp4v fails with MediaError 4)
+    assert "data-video-error" not in dom, dom[dom.find("data-video") - 20 : dom.find("data-video") + 120]
+    assert int(dom.split('data-video-ready-state="')[1].split('"')[0]) >= 2
+    assert float(dom.split('data-video-duration="')[1].split('"')[0]) == pytest.approx(6 / 12, abs=0.1)
 
 
 def test_the_app_exports_and_says_what_it_wrote(scene_file, tmp_path):

@@ -24,6 +24,7 @@ from perfception.learn.classification.samples import Augment2dConfig, ImageView,
 from perfception.learn.classification.train import lr_factor
 from perfception.learn.models.resnet2d import CONFIGS_2D, resnet2d
 from perfception.learn.segmentation.data import VoxelScene
+from perfception.run.job import run_steps
 
 
 def test_splits_are_per_class_80_10_10_and_depend_only_on_the_seed():
@@ -201,7 +202,7 @@ def test_a_short_3d_run_learns_an_easy_set_well_above_chance():
     test = [Sample(f"v{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(9)]
     cfg = ClassifyConfig(task="3d", features="none", iterations=80, batch_size=12, lr=0.1, class_names=("ball", "pole", "plate"))  # fmt: skip
     t = ClassifierTrainer(cfg, train)
-    t.run(show_progress=False)
+    run_steps(t, cfg.iterations, cfg.iterations, show_progress=False)
     m = evaluate(t.model, cfg, test)
     assert m["acc1"] >= 0.75, m  # chance is 1/3
 
@@ -224,7 +225,7 @@ def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
         augment2d=Augment2dConfig(crop_scale=(0.8, 1.0), color_jitter=0.1), class_names=("disk", "square", "bar"),
     )  # fmt: skip
     t = ClassifierTrainer(cfg, train)
-    t.run(show_progress=False)
+    run_steps(t, cfg.iterations, cfg.iterations, show_progress=False)
     m = evaluate(t.model, cfg, test)
     assert m["acc1"] >= 0.7, m  # chance is 1/3
 

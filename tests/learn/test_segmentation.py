@@ -155,7 +155,7 @@ def test_a_few_training_steps_lower_the_loss():
     scene = room_scene()
     cfg = TrainConfig(features="RGB", iterations=12, batch_size=1, augment=NO_AUGMENT, lr=0.05)
     trainer = Trainer(cfg, [scene])
-    losses = [trainer.step()[0] for _ in range(12)]
+    losses = [trainer.advance()["loss"] for _ in range(12)]
     assert np.mean(losses[-3:]) < 0.6 * np.mean(losses[:3])
     batch = make_batch([scene, scene], "RGB", NO_AUGMENT, np.random.default_rng(0))
     assert batch.x.batch_size == 2 and batch.sizes[0] == batch.sizes[1] == len(scene)

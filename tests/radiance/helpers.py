@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from perfception.geometry.depth_init.normalization import Normalization
+from perfception.geometry.normalization import Normalization
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.rays import RayBatch, to_grid_space
 

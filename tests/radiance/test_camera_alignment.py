@@ -11,7 +11,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from perfception.geometry.camera import Camera
-from perfception.geometry.depth_init.normalization import Normalization
+from perfception.geometry.normalization import Normalization
 from perfception.geometry.readers import open_scene
 from perfception.options import ConfigError
 from perfception.radiance.camera_alignment import (

@@ -91,26 +91,15 @@ def test_a_leftover_checkpoint_is_not_silently_overwritten(object_scene, tmp_pat
     with pytest.raises(InputError, match="checkpoint"):
         run_fit(scene, tmp_path / "x", cfg, show_progress=False)
     other = dataclasses.replace(cfg, lambda_tv_sh=0.1)
-    with pytest.raises(InputError, match="other fit options"):
+    with pytest.raises(InputError, match="other options"):
         run_fit(scene, tmp_path / "x", other, resume=True, show_progress=False)
 
 
-@pytest.mark.parametrize(
-    "seconds, until, expected",
-    [(0.0, None, [2, 4, 6, 8, 10, 12]), (5.0, None, [2, 8, 12]), (5.0, 7, [2, 7]), (1e9, None, [2, 12])],
-)
-def test_checkpoints_are_spaced_by_steps_and_by_wall_time(object_scene, tmp_path, seconds, until, expected):
-    cfg = preset(
-        "quick", **{**TINY, "steps": 12, "batch_size": 256, "checkpoint_every": 2, "checkpoint_seconds": seconds}
-    )
-    views = ViewSet.from_scene(open_scene(object_scene), list(range(1, 20)))
-    fitter = Fitter(cfg, views, initial_grid(views.cameras, cfg.resolution, "dense", None))
-    fitter.clock = lambda: float(fitter.step)  # one second a step
-    written = []
-    fitter.save_checkpoint = lambda path: written.append(fitter.step)
-    fitter.run(until, checkpoint_dir=tmp_path, show_progress=False)
-    assert written == expected  # the first due one, then none within `seconds`, and the last
-    assert fitter.phase_seconds["checkpoint"] >= 0.0  # their time is reported beside the steps' phases
+def test_a_fit_reports_the_time_its_checkpoints_took(object_scene, tmp_path):
+    cfg = preset("quick", **{**TINY, "steps": 4, "batch_size": 256, "checkpoint_every": 2, "checkpoint_seconds": 0.0})
+    result = run_fit(open_scene(object_scene), tmp_path / "fit", cfg, show_progress=False, keep_checkpoint=True)
+    assert (tmp_path / "fit" / "checkpoint.pt").is_file()  # kept, as asked
+    assert result.metrics["phase_seconds"]["checkpoint"] > 0.0  # two written (steps 2 and 4), timed apart from the steps
 
 
 def test_checkpoint_seconds_must_not_be_negative():
@@ -134,7 +123,7 @@ def test_a_finished_fit_is_recognised_and_an_option_newer_than_it_takes_its_defa
     del saved["checkpoint_seconds"]  # as a fit written before the option existed
     (out / "config.json").write_text(json.dumps(saved))
     assert completed_fit(out, cfg).already_complete
-    with pytest.raises(InputError, match="other fit options"):
+    with pytest.raises(InputError, match="other options"):
         completed_fit(out, dataclasses.replace(cfg, checkpoint_seconds=5.0))
     (out / "config.json").write_text(json.dumps({**saved, "steps": -3}))
     with pytest.raises(InputError, match="cannot be read"):

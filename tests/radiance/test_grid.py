@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from perfception.geometry.depth_init.normalization import Normalization
+from perfception.geometry.normalization import Normalization
 from perfception.radiance.grid import PlenoxelGrid
 
 
@@ -94,7 +94,7 @@ def test_thresholded_upsample_in_chunks_matches_a_dense_reference():
     # chunks, against the definition done densely: every new voxel whose centre
     # lies in an old voxel's cube and whose interpolated density reaches the
     # threshold, dilated by 3x3x3, each kept voxel taking the interpolated values.
-    from perfception.geometry.depth_init.occupancy import dilate_dense
+    from perfception.geometry.occupancy import dilate_dense
 
     g = torch.Generator().manual_seed(7)
     r = 10

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from perfception.geometry.depth_init.normalization import Normalization
+from perfception.geometry.normalization import Normalization
 from perfception.radiance.backend import KernelRender, TrainStep, render
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.kernel import load_kernel

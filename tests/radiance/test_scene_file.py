@@ -103,7 +103,7 @@ def test_wrong_version_and_bad_indices_are_refused(saved, tmp_path):
 def test_version_2_keeps_the_background_model_and_version_1_files_still_load(tmp_path, saved):
     from scipy.spatial.transform import Rotation
 
-    from perfception.geometry.depth_init.normalization import Normalization
+    from perfception.geometry.normalization import Normalization
     from perfception.radiance.background import Background
 
     grid, cam, path, _ = saved

@@ -3,9 +3,11 @@
 
 Files, in the stage's order: ``blur`` (sharp-frame filter), ``pointcloud``
 (Open3D unprojection), ``voxels`` (5 cm voxels and their connected
-components), ``normalization`` (world <-> unit cube), ``occupancy`` (the
-grid the fitter starts from), ``tsdf`` (the Open3D VoxelBlockGrid
-cross-check) and ``stage`` (:func:`run_init`, its config and output folder).
+components), ``tsdf`` (the Open3D VoxelBlockGrid cross-check) and
+``stage`` (:func:`run_init`, its config and output folder). The frame it
+writes the grid in and the grid itself are core types of the package,
+:mod:`perfception.geometry.normalization` and
+:mod:`perfception.geometry.occupancy`.
 """
 
 from .stage import (

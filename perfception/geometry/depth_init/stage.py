@@ -30,14 +30,15 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import DefectiveSceneError, InputError
-from ...io import atomic_folder, write_json_atomic
+from ...io import write_json_atomic
 from ...options import ConfigError, check_fields
 from ...progress import Progress
+from ...run.folder import atomic_folder
+from ..normalization import Normalization
+from ..occupancy import OccupancyGrid
 from ..readers.common import EmptyDepthError
 from ..scene import SKIP_BAD_POSE, Scene, evenly_spaced
 from .blur import laplacian_variance
-from .normalization import Normalization
-from .occupancy import OccupancyGrid
 from .pointcloud import PointCloud, unproject_frame, write_point_cloud
 from .tsdf import SurfaceAgreement, TsdfConfig, TsdfIntegrator, compare_points
 from .voxels import connected_components, voxel_downsample
@@ -259,9 +260,10 @@ def _tsdf_check(tsdf: TsdfIntegrator, kept_raw: np.ndarray, config: InitConfig) 
     }
     if min(agree.precision, agree.recall) >= config.warn_below:
         return check, None
+    chamfer = "none (an empty set)" if agree.chamfer_m is None else f"{agree.chamfer_m * 100:.1f} cm"
     return check, (
         f"warning: the depth points and the TSDF surface disagree (precision {agree.precision:.2f}, "
-        f"recall {agree.recall:.2f} at {agree.threshold_m * 100:.0f} cm, Chamfer {agree.chamfer_m * 100:.1f} cm): "
+        f"recall {agree.recall:.2f} at {agree.threshold_m * 100:.0f} cm, Chamfer {chamfer}): "
         "check the poses and the depth unit"
     )
 
@@ -326,11 +328,12 @@ def config_to_json(config: InitConfig, scene: Scene | None = None) -> dict:
     return d
 
 
-def write_outputs(out: Path, result: InitResult, config_json: dict) -> None:
+def write_outputs(out: Path, result: InitResult, config_json: dict, inputs=()) -> None:
     """Write ``init.ply``, ``removed.ply``, ``grid.npz``, ``summary.json`` and
     ``config.json`` into ``out`` at once (a previous run there is replaced
-    only when everything has been written)."""
-    with atomic_folder(out) as tmp:
+    only when everything has been written; see :mod:`perfception.run.folder`
+    for which folders may be replaced; ``inputs`` are the capture's)."""
+    with atomic_folder(out, "init-from-depth", inputs) as tmp:
         write_point_cloud(tmp / "init.ply", result.kept)
         write_point_cloud(tmp / "removed.ply", result.removed)
         result.grid.save(tmp / "grid.npz")
@@ -338,8 +341,8 @@ def write_outputs(out: Path, result: InitResult, config_json: dict) -> None:
         write_json_atomic(tmp / "config.json", config_json)
 
 
-def write_defective(out: Path, summary: dict, config_json: dict) -> None:
+def write_defective(out: Path, summary: dict, config_json: dict, inputs=()) -> None:
     """A defective scene's folder: ``summary.json`` (with ``defective``: why) and ``config.json``."""
-    with atomic_folder(out) as tmp:
+    with atomic_folder(out, "init-from-depth", inputs) as tmp:
         write_json_atomic(tmp / "summary.json", summary)
         write_json_atomic(tmp / "config.json", config_json)

@@ -92,7 +92,7 @@ class SurfaceAgreement:
 
     precision: float
     recall: float
-    chamfer_m: float
+    chamfer_m: float | None
     threshold_m: float
     points: int
     surface_points: int
@@ -110,7 +110,7 @@ def compare_points(
 
     a, b = sub(points), sub(surface)
     if len(a) == 0 or len(b) == 0:
-        return SurfaceAgreement(0.0, 0.0, float("inf"), threshold, len(a), len(b))
+        return SurfaceAgreement(0.0, 0.0, None, threshold, len(a), len(b))  # no distance between empty sets
     d_ab, _ = cKDTree(b).query(a, workers=-1)
     d_ba, _ = cKDTree(a).query(b, workers=-1)
     return SurfaceAgreement(

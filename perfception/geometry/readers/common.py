@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ...errors import InputError
+from ..camera import Camera
 from ..conventions import rigidity_error
 from .image_file import read_image
 
@@ -228,6 +229,34 @@ def require_valid_pose(m: np.ndarray, path: Path) -> np.ndarray:
             path, res.reason, "poses must be finite rigid 4x4 camera-to-world matrices; fix or remove this frame"
         )
     return m
+
+
+def intrinsics_problem(cam: Camera) -> str | None:
+    """Why a camera's intrinsics are unusable, or None: the size must be
+    whole positive pixels, the focal lengths finite and positive, the
+    principal point finite and inside the image (centre-origin pixels:
+    ``[-0.5, W - 0.5]``), the distortion finite."""
+    if cam.width < 1 or cam.height < 1:
+        return f"image size {cam.width} x {cam.height} is not positive"
+    for name, v in (("fx", cam.fx), ("fy", cam.fy)):
+        if not (np.isfinite(v) and v > 0):
+            return f"focal length {name} = {v!r} is not a finite positive number of pixels"
+    for name, v, side in (("cx", cam.cx, cam.width), ("cy", cam.cy, cam.height)):
+        if not (np.isfinite(v) and -0.5 <= v <= side - 0.5):
+            return f"principal point {name} = {v + 0.5!r} (from the image corner) is not inside the {side}-pixel image"
+    if cam.distortion is not None and not np.all(np.isfinite(cam.distortion.as_array())):
+        return "the distortion coefficients are not finite"
+    return None
+
+
+def checked_camera(size, fx, fy, cx, cy, c2w, distortion, path: Path, where: str) -> Camera:
+    """A :class:`Camera` (centre-origin intrinsics) whose intrinsics pass
+    :func:`intrinsics_problem`, else an :class:`InputError` naming the file and frame."""
+    cam = Camera(size[0], size[1], fx, fy, cx, cy, c2w, distortion)
+    problem = intrinsics_problem(cam)
+    if problem is not None:
+        raise InputError(path, f"{where}: {problem}", "fix the camera intrinsics")
+    return cam
 
 
 def check_same_size(color_shape, depth_shape, path: Path) -> None:

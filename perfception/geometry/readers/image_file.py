@@ -84,10 +84,17 @@ def image_problem(data: bytes) -> str | None:
 def decode_image(data: bytes, flags: int, source: Path, what: str) -> np.ndarray:
     """Decode an encoded image held in memory (``what`` from ``source``, which
     error messages name); refuses a truncated or undecodable one."""
+    if not data:
+        raise InputError(
+            source, f"the {what} is empty (0 bytes)", "re-export or replace this file (or delete the frame)"
+        )
     problem = image_problem(data)
     if problem is not None:
         raise InputError(source, f"the {what} {problem}", "re-export or replace this file (or delete the frame)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error:
+        img = None
     if img is None or img.size == 0:
         raise InputError(source, f"the {what} cannot be decoded (empty or corrupt)", "re-export or replace this file")
     return img

@@ -9,7 +9,10 @@ millimetres) and ``mask_path``; an RGBA image's alpha becomes the mask.
 Conversions, done here once: poses to OpenCV axes (y and z flipped), and the
 principal point from corner-origin pixel coordinates (nerfstudio's) to
 centre-origin ones (ours), i.e. ``cx_ours = cx - 0.5``. Frames whose image is
-missing are skipped and counted.
+missing, or that list an image already listed, are skipped and counted.
+Every path must stay inside the capture folder; every number must be a
+finite JSON number, focal lengths positive and the principal point inside
+the image.
 
 The writer (:func:`write_transforms`) does the inverse and is what the
 synthetic object scenes and ``apps/render.py`` camera files use.
@@ -29,8 +32,9 @@ from ...io import write_text_atomic
 from ..camera import Camera, Distortion
 from ..conventions import opencv_to_opengl, opengl_to_opencv
 from ..frame import FrameFiles
-from ..scene import DEPTH_CONVENTION, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
-from .common import DepthEncoding, accept_pose, require_valid_pose
+from ..scene import DEPTH_CONVENTION, SKIP_DUPLICATE_FRAME, SKIP_MISSING, FrameRecord, Scene, SkippedFrame
+from .common import DepthEncoding, accept_pose, checked_camera, require_valid_pose
+from .image_file import read_image
 from .image_loader import ImageFrameSource, load_image_frame
 from .util import finish_scene
 
@@ -61,6 +65,8 @@ def _load_json(path: Path) -> dict:
             data = json.load(f)
     except json.JSONDecodeError as e:
         raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})", "fix or regenerate the file") from None
+    except UnicodeDecodeError:
+        raise InputError(path, "is not a text (UTF-8 JSON) file", "point the reader at the transforms.json") from None
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
         raise InputError(
             path, "has no 'frames' list", "a transforms file needs a 'frames' list of {file_path, transform_matrix}"
@@ -69,46 +75,105 @@ def _load_json(path: Path) -> dict:
 
 
 def _image_size(path: Path) -> tuple[int, int]:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(
-            path, "cannot be decoded as an image (empty, truncated or corrupt)", "re-export or replace this file"
-        )
+    img = read_image(path, "image")
     return img.shape[1], img.shape[0]
 
 
+def _number(value, key: str, path: Path, where: str) -> float:
+    """A JSON number (not a bool, a string or a list), else an InputError naming the key."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(path, f"{where}: {key} is {value!r}, not a number", f"write {key} as a JSON number")
+    return float(value)
+
+
 def _intrinsics(
-    d: dict, top: dict, size: tuple[int, int], path: Path
+    d: dict, top: dict, size: tuple[int, int], path: Path, where: str
 ) -> tuple[float, float, float, float, Distortion | None]:
     def get(key):
-        return d.get(key, top.get(key))
+        v = d.get(key, top.get(key))
+        return None if v is None else _number(v, key, path, where)
 
     w, h = size
     if get("fl_x") is not None:
-        fx = float(get("fl_x"))
-        fy = float(get("fl_y") if get("fl_y") is not None else fx)
+        fx = get("fl_x")
+        fy = get("fl_y") if get("fl_y") is not None else fx
     elif get("camera_angle_x") is not None:
-        fx = 0.5 * w / math.tan(0.5 * float(get("camera_angle_x")))
-        fy = 0.5 * h / math.tan(0.5 * float(get("camera_angle_y"))) if get("camera_angle_y") is not None else fx
+        ax, ay = get("camera_angle_x"), get("camera_angle_y")
+        for key, a in (("camera_angle_x", ax), ("camera_angle_y", ay)):
+            if a is not None and not 0 < a < math.pi:
+                raise InputError(path, f"{where}: {key} = {a!r} is not a field of view in (0, pi) radians", "fix it")
+        fx = 0.5 * w / math.tan(0.5 * ax)
+        fy = 0.5 * h / math.tan(0.5 * ay) if ay is not None else fx
     else:
         raise InputError(
             path, "no focal length: neither fl_x nor camera_angle_x is given", "add camera_angle_x or fl_x/fl_y/cx/cy"
         )
-    cx = float(get("cx")) if get("cx") is not None else w / 2.0
-    cy = float(get("cy")) if get("cy") is not None else h / 2.0
-    model = get("camera_model")
+    cx = get("cx") if get("cx") is not None else w / 2.0
+    cy = get("cy") if get("cy") is not None else h / 2.0
+    model = d.get("camera_model", top.get("camera_model"))
     if model not in (None, "OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
         raise InputError(
             path, f"camera model {model!r} is not supported", "use a pinhole or OPENCV (radial-tangential) camera"
         )
-    dist = Distortion(*(float(get(k) or 0.0) for k in ("k1", "k2", "p1", "p2", "k3")))
+    dist = Distortion(*(get(k) or 0.0 for k in ("k1", "k2", "p1", "p2", "k3")))
     return fx, fy, cx - 0.5, cy - 0.5, dist
 
 
-def _resolve_image(base: Path, file_path: str) -> Path | None:
-    p = base / file_path
+def _frame(fr, i: int, path: Path) -> tuple[str, np.ndarray]:
+    """A frame's ``file_path`` and its 4x4 camera-to-world matrix (as
+    stored: OpenGL axes), checked for shape and numbers; the transforms
+    file's one parser of a frame."""
+    if not isinstance(fr, dict):
+        raise InputError(path, f"frame {i} is {type(fr).__name__} {fr!r:.40}, not an object", "each frame is an object {file_path, transform_matrix, ...}")  # fmt: skip
+    fp = fr.get("file_path")
+    if fp is None or "transform_matrix" not in fr:
+        raise InputError(path, f"frame {i} lacks file_path or transform_matrix", "every frame needs both")
+    if not isinstance(fp, str) or not fp.strip():
+        raise InputError(path, f"frame {i}: file_path is {fp!r}, not a file name", "write file_path as a relative path")
+    try:
+        m = np.array(fr["transform_matrix"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(
+            path, f"frame {fp}: transform_matrix is not a matrix of numbers", "write 4x4 camera-to-world matrices"
+        ) from None
+    if m.shape == (3, 4):
+        m = np.vstack([m, [0, 0, 0, 1]])
+    if m.shape != (4, 4):
+        raise InputError(
+            path, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices"
+        )
+    return fp, m
+
+
+def _size(fr: dict, top: dict, path: Path, where: str) -> tuple[int, int] | None:
+    """The frame's (w, h) from the file, or None when it gives none."""
+    w, h = fr.get("w", top.get("w")), fr.get("h", top.get("h"))
+    if w is None or h is None:
+        return None
+    w, h = _number(w, "w", path, where), _number(h, "h", path, where)
+    if w != int(w) or h != int(h) or w < 1 or h < 1:
+        raise InputError(path, f"{where}: image size {w:g} x {h:g} is not positive whole pixels", "fix w and h")
+    return int(w), int(h)
+
+
+def inside(base: Path, relative: str, path: Path, what: str) -> Path:
+    """``base / relative`` for a path that stays inside ``base`` (written
+    relative, without ``..`` going above it); a path that leaves the capture
+    (absolute, or ``../``) is refused: a capture's files are its own."""
+    rel = Path(relative)
+    parts = [p for p in rel.parts if p not in ("", ".")]
+    depth = 0
+    for part in parts:
+        depth += -1 if part == ".." else 1
+        if depth < 0:
+            break
+    if rel.is_absolute() or depth < 0:
+        raise InputError(path, f"the {what} path {relative!r} leaves the capture folder", "give paths relative to the capture, inside it")  # fmt: skip
+    return base / rel
+
+
+def _resolve_image(base: Path, file_path: str, path: Path) -> Path | None:
+    p = inside(base, file_path, path, "image")
     for ext in IMAGE_EXTS:
         q = Path(str(p) + ext)
         if q.is_file():
@@ -127,42 +192,38 @@ def read(root: Path, split: str | None = None) -> Scene:
         )
     records, skipped, splits = [], [], []
     size_cache: dict = {}
+    seen: dict = {}
     for split_name, tf in files:
         top = _load_json(tf)
         base = tf.parent
         for i, fr in enumerate(top["frames"]):
-            fp = fr.get("file_path")
-            if fp is None or "transform_matrix" not in fr:
-                raise InputError(tf, f"frame {i} lacks file_path or transform_matrix", "every frame needs both")
+            fp, m = _frame(fr, i, tf)
             name = Path(fp).stem if split_name == "all" else f"{split_name}/{Path(fp).stem}"
-            img = _resolve_image(base, fp)
+            img = _resolve_image(base, fp, tf)
             if img is None:
                 skipped.append(SkippedFrame(name, f"image {fp} is missing", SKIP_MISSING))
                 continue
-            m = np.array(fr["transform_matrix"], dtype=np.float64)
-            if m.shape == (3, 4):
-                m = np.vstack([m, [0, 0, 0, 1]])
-            if m.shape != (4, 4):
-                raise InputError(
-                    tf, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices"
-                )
+            key = img.resolve()
+            if key in seen:  # the same photograph twice: it could land in both the training and the held-out set
+                skipped.append(SkippedFrame(name, f"image {fp} is listed again (first as {seen[key]})", SKIP_DUPLICATE_FRAME))  # fmt: skip
+                continue
+            seen[key] = name
             if not accept_pose(m, tf, name, skipped):
                 continue
-            w = fr.get("w", top.get("w"))
-            h = fr.get("h", top.get("h"))
-            if w is None or h is None:
-                key = img.parent
-                if key not in size_cache:
-                    size_cache[key] = _image_size(img)
-                w, h = size_cache[key]
-            fx, fy, cx, cy, dist = _intrinsics(fr, top, (int(w), int(h)), tf)
-            cam = Camera(int(w), int(h), fx, fy, cx, cy, opengl_to_opencv(m), dist)
+            where = f"frame {fp}"
+            size = _size(fr, top, tf, where)
+            if size is None:
+                if img.parent not in size_cache:
+                    size_cache[img.parent] = _image_size(img)
+                size = size_cache[img.parent]
+            fx, fy, cx, cy, dist = _intrinsics(fr, top, size, tf, where)
+            cam = checked_camera(size, fx, fy, cx, cy, opengl_to_opencv(m), dist, tf, where)
             depth = fr.get("depth_file_path")
             mask = fr.get("mask_path")
             ffiles = FrameFiles(
                 color=img,
-                depth=(base / depth) if depth else None,
-                mask=(base / mask) if mask else None,
+                depth=inside(base, depth, tf, "depth") if depth else None,
+                mask=inside(base, mask, tf, "mask") if mask else None,
                 pose=tf,
             )
             records.append(
@@ -193,22 +254,14 @@ def read_cameras(path: Path) -> list[tuple[str, Camera]]:
     top = _load_json(path)
     out = []
     for i, fr in enumerate(top["frames"]):
-        fp = fr.get("file_path")
-        if fp is None or "transform_matrix" not in fr:
-            raise InputError(path, f"frame {i} lacks file_path or transform_matrix", "every frame needs both")
-        w, h = fr.get("w", top.get("w")), fr.get("h", top.get("h"))
-        if w is None or h is None:
-            raise InputError(path, f"frame {fp} has no image size (w, h)", "give w and h at the top level or per frame")
-        m = np.array(fr["transform_matrix"], dtype=np.float64)
-        if m.shape == (3, 4):
-            m = np.vstack([m, [0, 0, 0, 1]])
-        if m.shape != (4, 4):
-            raise InputError(
-                path, f"frame {fp}: transform_matrix is {m.shape}, not 4x4", "write 4x4 camera-to-world matrices"
-            )
+        fp, m = _frame(fr, i, path)
+        where = f"frame {fp}"
+        size = _size(fr, top, path, where)
+        if size is None:
+            raise InputError(path, f"{where} has no image size (w, h)", "give w and h at the top level or per frame")
         require_valid_pose(m, path)
-        fx, fy, cx, cy, dist = _intrinsics(fr, top, (int(w), int(h)), path)
-        out.append((fp, Camera(int(w), int(h), fx, fy, cx, cy, opengl_to_opencv(m), dist)))
+        fx, fy, cx, cy, dist = _intrinsics(fr, top, size, path, where)
+        out.append((fp, checked_camera(size, fx, fy, cx, cy, opengl_to_opencv(m), dist, path, where)))
     return out
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ...errors import InputError
 from ..scene import FrameLoader, FrameRecord, Scene, SkippedFrame
+from .common import intrinsics_problem
 
 
 def numeric_stem_key(path: Path):
@@ -24,7 +25,12 @@ def finish_scene(
     skipped: list[SkippedFrame],
     metadata: dict,
 ) -> Scene:
-    """Build the scene, or fail clearly if no frame survived."""
+    """Build the scene, or fail clearly if no frame survived or a camera's
+    intrinsics are unusable (every reader's cameras pass this one check)."""
+    for r in records:
+        problem = intrinsics_problem(r.camera)
+        if problem is not None:
+            raise InputError(r.files.pose or root, f"frame {r.name}: {problem}", "fix the camera intrinsics")
     if not records:
         if skipped:
             why = Counter(s.reason for s in skipped).most_common(3)

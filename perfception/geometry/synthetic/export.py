@@ -12,10 +12,10 @@ from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from ...io import atomic_folder
+from ...io import to_uint8, write_image
+from ...run.folder import atomic_folder
 from ..camera import Camera
 from ..classes import nyu40_to_scannet20, palette_colors
 from ..ply import write_labelled_ply
@@ -27,11 +27,6 @@ from .objects import ObjectConfig, make_object_world, sphere_cameras
 from .raycast import Raycaster, View
 from .room import RoomConfig, make_room, room_trajectory
 from .world import World
-
-
-def _write_rgb(path: Path, rgb: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
 
 
 def _write_matrix(path: Path, m: np.ndarray) -> None:
@@ -71,7 +66,7 @@ def write_scannet_export(
     and ``scene_meta.json``. Depth is uint16 millimetres; 2D labels in
     ``label-filt/`` are NYU40 ids."""
     views = render_views(world, cameras, supersample)
-    with atomic_folder(out) as tmp:
+    with atomic_folder(out, "make-synthetic") as tmp:
         for d in ("color", "depth", "pose", "intrinsic", "label-filt"):
             (tmp / d).mkdir()
         K = np.eye(4)
@@ -81,9 +76,9 @@ def write_scannet_export(
         for name in ("extrinsic_color.txt", "extrinsic_depth.txt"):
             _write_matrix(tmp / "intrinsic" / name, np.eye(4))
         for i, (cam, v) in enumerate(zip(cameras, views)):
-            _write_rgb(tmp / "color" / f"{i}{color_ext}", v.color)
-            cv2.imwrite(str(tmp / "depth" / f"{i}.png"), DepthEncoding.MILLIMETRES.encode(v.depth))
-            cv2.imwrite(str(tmp / "label-filt" / f"{i}.png"), v.labels.astype(np.uint16))
+            write_image(tmp / "color" / f"{i}{color_ext}", v.color)
+            write_image(tmp / "depth" / f"{i}.png", DepthEncoding.MILLIMETRES.encode(v.depth))
+            write_image(tmp / "label-filt" / f"{i}.png", v.labels.astype(np.uint16))
             _write_matrix(tmp / "pose" / f"{i}.txt", cam.c2w)
         write_labelled_meshes(tmp, scene_name, world)
         info = {
@@ -132,18 +127,18 @@ def write_nerf_scene(
     ``transforms_train.json`` / ``transforms_test.json`` instead, every
     ``split_every``-th view in the test split."""
     views = render_views(world, cameras, supersample, exclude_from_coverage=exclude_from_alpha)
-    with atomic_folder(out) as tmp:
+    with atomic_folder(out, "make-synthetic") as tmp:
         (tmp / "images").mkdir()
         if with_depth:
             (tmp / "depth").mkdir()
         paths, extras = [], []
         for i, v in enumerate(views):
-            rgba = np.concatenate([v.color, np.round(v.coverage * 255).astype(np.uint8)[..., None]], axis=2)
-            cv2.imwrite(str(tmp / "images" / f"r_{i}.png"), cv2.cvtColor(rgba, cv2.COLOR_RGBA2BGRA))
+            rgba = np.concatenate([v.color, to_uint8(v.coverage)[..., None]], axis=2)
+            write_image(tmp / "images" / f"r_{i}.png", rgba)
             paths.append(f"./images/r_{i}")
             extra = {}
             if with_depth:
-                cv2.imwrite(str(tmp / "depth" / f"r_{i}.png"), DepthEncoding.MILLIMETRES.encode(v.depth))
+                write_image(tmp / "depth" / f"r_{i}.png", DepthEncoding.MILLIMETRES.encode(v.depth))
                 extra["depth_file_path"] = f"depth/r_{i}.png"
             extras.append(extra)
         if split_every > 0:
@@ -198,8 +193,8 @@ def write_co3d_sequence(
     anns = []
     for i, (cam, v) in enumerate(zip(cameras, views)):
         rel = f"{category}/{sequence}"
-        _write_rgb(seq / "images" / f"frame{i:06d}.jpg", v.color)
-        cv2.imwrite(str(seq / "masks" / f"frame{i:06d}.png"), np.round(v.coverage * 255).astype(np.uint8))
+        write_image(seq / "images" / f"frame{i:06d}.jpg", v.color)
+        write_image(seq / "masks" / f"frame{i:06d}.png", to_uint8(v.coverage))
         co3d_format.encode_depth_png(v.depth, seq / "depths" / f"frame{i:06d}.jpg.geometric.png", depth_scale)
         anns.append(
             co3d_format.annotation_for(

@@ -14,6 +14,7 @@ from functools import cached_property
 
 import numpy as np
 
+from ...io import to_uint8
 from .shapes import Mesh, concat
 
 PATTERNS = ("plain", "checker", "stripes", "waves")
@@ -105,4 +106,4 @@ class World:
         up = np.tile([0.0, 0.0, 1.0], (len(verts), 1))
         unshaded = World(self.objects, self.light, ambient=1.0)
         c = unshaded.surface_color(verts, up, self.vertex_object)
-        return np.round(c * 255).astype(np.uint8)
+        return to_uint8(c)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...io import atomic_path
+from ...io import png_figure
 
 
 def topk_correct(scores: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
@@ -45,29 +45,20 @@ def classification_metrics(scores: np.ndarray, labels: np.ndarray, class_names: 
 
 def confusion_png(path: Path, confusion, class_names: Sequence[str], title: str = "") -> None:
     """The confusion matrix as a PNG (rows normalised; counts written in)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     cm = np.asarray(confusion, dtype=np.float64)
     rows = cm / np.maximum(cm.sum(1, keepdims=True), 1)
     n = len(class_names)
     size = max(3.0, 0.45 * n + 1.5)
-    fig, ax = plt.subplots(figsize=(size + 1, size), dpi=100)
-    im = ax.imshow(rows, vmin=0, vmax=1, cmap="Blues")
-    ax.set_xticks(range(n), class_names, rotation=60, ha="right", fontsize=8)
-    ax.set_yticks(range(n), class_names, fontsize=8)
-    ax.set_xlabel("predicted")
-    ax.set_ylabel("true")
-    if n <= 25:
-        for i in range(n):
-            for j in range(n):
-                if cm[i, j]:
-                    ax.text(j, i, int(cm[i, j]), ha="center", va="center", fontsize=7, color="w" if rows[i, j] > 0.5 else "k")  # fmt: skip
-    fig.colorbar(im, ax=ax, fraction=0.046)
-    ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    with png_figure(path, (size + 1, size)) as (fig, ax):
+        im = ax.imshow(rows, vmin=0, vmax=1, cmap="Blues")
+        ax.set_xticks(range(n), class_names, rotation=60, ha="right", fontsize=8)
+        ax.set_yticks(range(n), class_names, fontsize=8)
+        ax.set_xlabel("predicted")
+        ax.set_ylabel("true")
+        if n <= 25:
+            for i in range(n):
+                for j in range(n):
+                    if cm[i, j]:
+                        ax.text(j, i, int(cm[i, j]), ha="center", va="center", fontsize=7, color="w" if rows[i, j] > 0.5 else "k")  # fmt: skip
+        fig.colorbar(im, ax=ax, fraction=0.046)
+        ax.set_title(title, fontsize=9)

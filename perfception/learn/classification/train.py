@@ -19,11 +19,9 @@ A run folder holds ``config.json``, ``checkpoint.pt`` (every
 
 from __future__ import annotations
 
-import json
 import math
-import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -32,14 +30,12 @@ import torch
 import torch.nn.functional as F
 
 from ...errors import InputError
-from ...io import atomic_path, write_json_atomic
-from ...options import ConfigError, check_fields
-from ...progress import Progress
+from ...options import ConfigError, JsonConfig, check_fields
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
-from ..runlog import keep_log_until
 from ..segmentation.data import VoxelScene
+from ..training import SgdTrainer, load_trained, train_in_folder
 from .metrics import classification_metrics, topk_correct
 from .samples import (
     FEATURES_3D,
@@ -60,7 +56,7 @@ MODEL_FORMAT = "perfception-classification-model"
 
 
 @dataclass(frozen=True)
-class ClassifyConfig:
+class ClassifyConfig(JsonConfig):
     """Every option of a classification run.
 
     Attributes:
@@ -129,18 +125,6 @@ class ClassifyConfig:
     def network(self) -> str:
         return self.model or DEFAULT_MODEL[self.task]
 
-    def to_json(self) -> dict:
-        return json.loads(json.dumps(asdict(self)))
-
-    @staticmethod
-    def from_json(d: dict) -> ClassifyConfig:
-        d = {k: v for k, v in d.items() if k in {f.name for f in fields(ClassifyConfig)}}
-        d["augment3d"] = Augment3dConfig(**{**d.get("augment3d", {}), "scale": tuple(d.get("augment3d", {}).get("scale", (0.9, 1.1)))})  # fmt: skip
-        a2 = d.get("augment2d", {})
-        d["augment2d"] = Augment2dConfig(**{**a2, **{k: tuple(a2[k]) for k in ("crop_scale", "crop_ratio") if k in a2}})
-        d["class_names"] = tuple(d.get("class_names", ()))
-        return ClassifyConfig(**d)
-
 
 @dataclass
 class Sample:
@@ -184,18 +168,16 @@ def lr_factor(it: int, cfg: ClassifyConfig) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
 
 
-class ClassifierTrainer:
-    """One training run on ``samples`` (the training split)."""
+class ClassifierTrainer(SgdTrainer):
+    """One training run on ``samples`` (the training split; see :mod:`..training`)."""
 
     def __init__(self, cfg: ClassifyConfig, samples: Sequence[Sample]):
         if not samples:
             raise InputError(None, "no training scene", "the dataset's train split is empty")
-        self.cfg, self.samples = cfg, list(samples)
-        self.model = build_model(cfg)
-        self.opt = torch.optim.SGD(_param_groups(self.model, cfg), lr=cfg.lr, momentum=cfg.momentum)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, lambda it: lr_factor(it, cfg))
-        self.rng = np.random.default_rng(cfg.seed)
-        self.iteration, self.seconds = 0, 0.0
+        self.samples = list(samples)
+        model = build_model(cfg)
+        opt = torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
+        super().__init__(cfg, model, opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda it: lr_factor(it, cfg)))
         if cfg.task == "2d":
             self._views = [(i, j) for i, s in enumerate(self.samples) for j in range(len(s.views))]
 
@@ -222,67 +204,13 @@ class ClassifierTrainer:
             return background_swap(view, other, self.rng)
         return view.rgb
 
-    def step(self) -> tuple[float, float]:
-        self.model.train()
-        t = time.perf_counter()
+    def train_step(self) -> dict:
         x, y = self.batch()
         logits = self.model(x)
         smoothing = self.cfg.label_smoothing if self.cfg.task == "2d" else 0.0
         loss = F.cross_entropy(logits, y, label_smoothing=smoothing)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-        self.sched.step()
-        self.iteration += 1
-        self.seconds += time.perf_counter() - t
-        acc = float((logits.argmax(1) == y).float().mean())
-        return float(loss.detach()), acc
-
-    def run(self, run_dir: Path | None = None, show_progress: bool = True, until: int | None = None) -> None:
-        c = self.cfg
-        until = c.iterations if until is None else min(until, c.iterations)
-        bar = Progress(c.iterations, f"train {c.task}", enabled=show_progress, initial=self.iteration, log_every=5.0)
-        running = None
-        while self.iteration < until:
-            loss, acc = self.step()
-            running = acc if running is None else 0.9 * running + 0.1 * acc
-            bar.update(postfix=f"loss {loss:.3f} acc {running * 100:.0f}%")
-            if run_dir is not None:
-                entry = {"iteration": self.iteration, "loss": loss, "acc": acc, "lr": self.sched.get_last_lr()[0]}
-                with open(Path(run_dir) / "train_log.jsonl", "a") as f:
-                    f.write(json.dumps(entry) + "\n")
-                if self.iteration % c.checkpoint_every == 0 or self.iteration == until:
-                    self.save(Path(run_dir) / "checkpoint.pt", CHECKPOINT_FORMAT)
-        bar.close()
-
-    def save(self, path: Path, fmt: str) -> None:
-        state = {"format": fmt, "config": self.cfg.to_json(), "iteration": self.iteration, "seconds": self.seconds, "model": self.model.state_dict()}  # fmt: skip
-        if fmt == CHECKPOINT_FORMAT:
-            state.update(optimizer=self.opt.state_dict(), scheduler=self.sched.state_dict(), rng=self.rng.bit_generator.state)  # fmt: skip
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
-
-    def load_checkpoint(self, path: Path) -> None:
-        state = _read(path, CHECKPOINT_FORMAT)
-        if ClassifyConfig.from_json(state["config"]).to_json() != self.cfg.to_json():
-            raise InputError(
-                path, "was written with other training options", "resume with the same options, or delete it"
-            )
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["optimizer"])
-        self.sched.load_state_dict(state["scheduler"])
-        self.rng.bit_generator.state = state["rng"]
-        self.iteration, self.seconds = int(state["iteration"]), float(state["seconds"])
-
-
-def _read(path: Path, fmt: str) -> dict:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise InputError(path, f"cannot be read ({type(e).__name__})", "delete it and train again") from None
-    if not isinstance(state, dict) or state.get("format") != fmt:
-        raise InputError(path, f"is not a {fmt.replace('-', ' ')}", "point at a run folder of apps/classify.py train")
-    return state
+        self.optimise(loss)
+        return {"loss": float(loss.detach()), "acc": float((logits.argmax(1) == y).float().mean())}
 
 
 def train_run(
@@ -293,37 +221,26 @@ def train_run(
     show_progress: bool = True,
     stop_after: int | None = None,
     extra: dict | None = None,
+    inputs=(),
 ) -> ClassifierTrainer:
-    """Train into ``run_dir`` (see the module docstring); ``stop_after``
+    """Train into ``run_dir`` (see :func:`..training.train_in_folder`); ``stop_after``
     ends early with a checkpoint, as a crash would."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt = run_dir / "checkpoint.pt"
-    if ckpt.exists() and not resume:
-        raise InputError(ckpt, "a previous run's checkpoint is in the run folder", "pass --resume to continue it, or choose another --out")  # fmt: skip
-    trainer = ClassifierTrainer(cfg, samples)
-    if resume and ckpt.exists():
-        trainer.load_checkpoint(ckpt)
-        keep_log_until(run_dir / "train_log.jsonl", trainer.iteration)
-    write_json_atomic(run_dir / "config.json", {**cfg.to_json(), **(extra or {})})
-    until = None if stop_after is None else trainer.iteration + stop_after
-    trainer.run(run_dir, show_progress, until)
-    if trainer.iteration >= cfg.iterations:
-        trainer.save(run_dir / "model.pt", MODEL_FORMAT)
-    return trainer
+    running = [None]
+
+    def postfix(e: dict) -> str:
+        running[0] = e["acc"] if running[0] is None else 0.9 * running[0] + 0.1 * e["acc"]
+        return f"loss {e['loss']:.3f} acc {running[0] * 100:.0f}%"
+
+    return train_in_folder(
+        run_dir, ClassifierTrainer(cfg, samples), program="classify train", checkpoint_format=CHECKPOINT_FORMAT,
+        model_format=MODEL_FORMAT, resume=resume, show_progress=show_progress, stop_after=stop_after, extra=extra,
+        inputs=inputs, desc=f"train {cfg.task}", postfix=postfix,
+    )  # fmt: skip
 
 
 def load_model(run_or_file: Path) -> tuple[torch.nn.Module, ClassifyConfig]:
     """(model in eval mode, config) of a finished run folder or ``model.pt``."""
-    p = Path(run_or_file)
-    p = p / "model.pt" if p.is_dir() else p
-    if not p.is_file():
-        raise InputError(p, "no trained model here", "train first (apps/classify.py train) and point at its run folder")
-    state = _read(p, MODEL_FORMAT)
-    cfg = ClassifyConfig.from_json(state["config"])
-    model = build_model(replace(cfg, device="cpu"))
-    model.load_state_dict(state["model"])
-    return model.eval(), cfg
+    return load_trained(run_or_file, MODEL_FORMAT, ClassifyConfig, build_model, "apps/classify.py")
 
 
 @torch.no_grad()

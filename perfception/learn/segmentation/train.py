@@ -11,10 +11,8 @@ and, at the end, ``model.pt``.
 
 from __future__ import annotations
 
-import json
-import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -24,20 +22,18 @@ import torch.nn.functional as F
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...io import atomic_path, write_json_atomic
-from ...options import ConfigError, check_fields
-from ...progress import Progress
+from ...options import ConfigError, JsonConfig, check_fields
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
-from ..runlog import keep_log_until
 from ..sparse import SparseTensor, voxelize
+from ..training import SgdTrainer, load_trained, train_in_folder
 from .augment import NO_AUGMENT, AugmentConfig, augment_points
 from .data import FEATURE_MODES, VoxelScene
 from .metrics import confusion, scores
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(JsonConfig):
     """Every option of a training run (paper defaults where it gives them).
 
     Attributes:
@@ -81,22 +77,6 @@ class TrainConfig:
         )  # fmt: skip
         if self.model not in UNET_CONFIGS:
             raise ConfigError("model", self.model, "is not a known network", f"use one of {', '.join(UNET_CONFIGS)}")
-
-    def to_json(self) -> dict:
-        return asdict(self)
-
-    @staticmethod
-    def from_json(d: dict) -> TrainConfig:
-        d = dict(d)
-        if isinstance(d.get("augment"), dict):
-            a = dict(d["augment"])
-            a["scale"] = tuple(a["scale"]) if a.get("scale") is not None else None
-            a["elastic"] = tuple(tuple(x) for x in a.get("elastic", ()))
-            d["augment"] = AugmentConfig(**a)
-        if isinstance(d.get("class_names"), list):
-            d["class_names"] = tuple(d["class_names"])
-        known = {f.name for f in fields(TrainConfig)}
-        return TrainConfig(**{k: v for k, v in d.items() if k in known})
 
 
 @dataclass
@@ -149,109 +129,34 @@ def build_model(cfg: TrainConfig) -> torch.nn.Module:
     )
 
 
-class Trainer:
+CHECKPOINT_FORMAT = "perfception-segmentation-checkpoint"
+MODEL_FORMAT = "perfception-segmentation-model"
+
+
+class Trainer(SgdTrainer):
+    """One segmentation training run on ``scenes`` (see :mod:`..training`)."""
+
     def __init__(self, cfg: TrainConfig, scenes: Sequence[VoxelScene]):
         if not scenes:
             raise InputError(None, "no training scene", "pass a dataset folder with labelled scenes")
-        self.cfg = cfg
         self.scenes = list(scenes)
         for s in self.scenes:
             s.features(cfg.features)  # fail early on a feature mode the data cannot give
-        self.model = build_model(cfg)
-        self.opt = torch.optim.SGD(
-            self.model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
-        )
-        self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, T_max=max(1, cfg.iterations))
-        self.rng = np.random.default_rng(cfg.seed)
-        self.iteration = 0
-        self.seconds = 0.0
+        model = build_model(cfg)
+        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+        super().__init__(cfg, model, opt, torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg.iterations)))
+        self.running = np.zeros((len(cfg.class_names),) * 2, np.int64)
 
-    def step(self) -> tuple[float, np.ndarray]:
-        self.model.train()
-        t = time.perf_counter()
-        pick = self.rng.integers(0, len(self.scenes), self.cfg.batch_size)
-        batch = make_batch(
-            [self.scenes[i] for i in pick], self.cfg.features, self.cfg.augment, self.rng, self.cfg.device
-        )
+    def train_step(self) -> dict:
+        c = self.cfg
+        pick = self.rng.integers(0, len(self.scenes), c.batch_size)
+        batch = make_batch([self.scenes[i] for i in pick], c.features, c.augment, self.rng, c.device)
         logits = self.model(batch.x).feats
         loss = F.cross_entropy(logits, batch.labels, ignore_index=IGNORE_LABEL)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-        self.sched.step()
-        self.iteration += 1
-        self.seconds += time.perf_counter() - t
-        cm = confusion(logits.argmax(1).cpu().numpy(), batch.labels.cpu().numpy(), len(self.cfg.class_names))
-        return float(loss.detach()), cm
-
-    def run(self, run_dir: Path | None = None, show_progress: bool = True, until: int | None = None) -> list:
-        c = self.cfg
-        until = c.iterations if until is None else min(until, c.iterations)
-        bar = Progress(c.iterations, "train", enabled=show_progress, initial=self.iteration, log_every=5.0)
-        history = []
-        running = np.zeros((len(c.class_names),) * 2, np.int64)
-        while self.iteration < until:
-            loss, cm = self.step()
-            running = (running * 0.9).astype(np.int64) + cm
-            miou = scores(running, c.class_names)["miou"] or 0.0
-            history.append(
-                {"iteration": self.iteration, "loss": loss, "running_miou": miou, "lr": self.sched.get_last_lr()[0]}
-            )
-            bar.update(postfix=f"loss {loss:.3f} mIoU {miou * 100:.1f}%")
-            if run_dir is not None:
-                with open(Path(run_dir) / "train_log.jsonl", "a") as f:
-                    f.write(json.dumps(history[-1]) + "\n")
-                if self.iteration % c.checkpoint_every == 0 or self.iteration == until:
-                    self.save_checkpoint(Path(run_dir) / "checkpoint.pt")
-        bar.close()
-        return history
-
-    def save_checkpoint(self, path: Path) -> None:
-        state = {
-            "format": "perfception-segmentation-checkpoint",
-            "config": self.cfg.to_json(),
-            "iteration": self.iteration,
-            "seconds": self.seconds,
-            "model": self.model.state_dict(),
-            "optimizer": self.opt.state_dict(),
-            "scheduler": self.sched.state_dict(),
-            "rng": self.rng.bit_generator.state,
-        }
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
-
-    def load_checkpoint(self, path: Path) -> None:
-        try:
-            state = torch.load(path, map_location=self.cfg.device, weights_only=False)
-        except Exception as e:
-            raise InputError(
-                path, f"the checkpoint cannot be read ({type(e).__name__})", "delete it to start over"
-            ) from None
-        if state.get("format") != "perfception-segmentation-checkpoint":
-            raise InputError(path, "is not a segmentation checkpoint", "delete it to start over")
-        if TrainConfig.from_json(state["config"]).to_json() != self.cfg.to_json():
-            raise InputError(
-                path,
-                "was written with other training options",
-                "resume with the same options, or delete the checkpoint",
-            )
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["optimizer"])
-        self.sched.load_state_dict(state["scheduler"])
-        self.rng.bit_generator.state = state["rng"]
-        self.iteration = int(state["iteration"])
-        self.seconds = float(state["seconds"])
-
-    def save_model(self, path: Path) -> None:
-        state = {
-            "format": "perfception-segmentation-model",
-            "config": self.cfg.to_json(),
-            "model": self.model.state_dict(),
-            "iterations": self.iteration,
-            "seconds": self.seconds,
-        }
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
+        self.optimise(loss)
+        cm = confusion(logits.argmax(1).cpu().numpy(), batch.labels.cpu().numpy(), len(c.class_names))
+        self.running = (self.running * 0.9).astype(np.int64) + cm
+        return {"loss": float(loss.detach()), "running_miou": scores(self.running, c.class_names)["miou"] or 0.0}
 
 
 def train_run(
@@ -262,48 +167,18 @@ def train_run(
     show_progress: bool = True,
     stop_after: int | None = None,
 ) -> Trainer:
-    """Train into ``run_dir`` (see the module docstring)."""
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt = run_dir / "checkpoint.pt"
-    if ckpt.exists() and not resume:
-        raise InputError(
-            ckpt,
-            "a previous training run's checkpoint is in the run folder",
-            "pass --resume to continue it, or choose another --out",
-        )
-    trainer = Trainer(cfg, scenes)
-    if resume and ckpt.exists():
-        trainer.load_checkpoint(ckpt)
-        keep_log_until(run_dir / "train_log.jsonl", trainer.iteration)
-    write_json_atomic(run_dir / "config.json", {**cfg.to_json(), "scenes": [str(s.source or s.name) for s in scenes]})
-    until = None if stop_after is None else trainer.iteration + stop_after
-    trainer.run(run_dir, show_progress, until)
-    if trainer.iteration >= cfg.iterations:
-        trainer.save_model(run_dir / "model.pt")
-    return trainer
+    """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
+    return train_in_folder(
+        run_dir, Trainer(cfg, scenes), program="segment train", checkpoint_format=CHECKPOINT_FORMAT,
+        model_format=MODEL_FORMAT, resume=resume, show_progress=show_progress, stop_after=stop_after,
+        extra={"scenes": [str(s.source or s.name) for s in scenes]}, inputs=[s.source for s in scenes],
+        postfix=lambda e: f"loss {e['loss']:.3f} mIoU {e['running_miou'] * 100:.1f}%",
+    )  # fmt: skip
 
 
 def load_model(run_or_file: Path):
     """(model, config) from a run folder (``model.pt``) or a model file."""
-    p = Path(run_or_file)
-    if p.is_dir():
-        p = p / "model.pt"
-    if not p.is_file():
-        raise InputError(p, "no trained model here", "train first (apps/segment.py train), and point at its run folder")
-    try:
-        state = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise InputError(p, f"cannot be read ({type(e).__name__})", "train again") from None
-    if state.get("format") != "perfception-segmentation-model":
-        raise InputError(
-            p, "is not a perfception segmentation model", "point at a run folder from apps/segment.py train"
-        )
-    cfg = TrainConfig.from_json(state["config"])
-    model = build_model(replace(cfg, device="cpu"))
-    model.load_state_dict(state["model"])
-    model.eval()
-    return model, cfg
+    return load_trained(run_or_file, MODEL_FORMAT, TrainConfig, build_model, "apps/segment.py")
 
 
 def predict(model, cfg: TrainConfig, scene: VoxelScene) -> tuple[np.ndarray, np.ndarray]:

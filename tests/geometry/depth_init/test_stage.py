@@ -10,11 +10,12 @@ from scipy import ndimage
 
 from perfception.errors import DefectiveSceneError
 from perfception.geometry.depth_init import InitConfig, run_init
-from perfception.geometry.depth_init.occupancy import OccupancyGrid
 from perfception.geometry.depth_init.voxels import connected_components
+from perfception.geometry.occupancy import OccupancyGrid
 from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.common import DepthEncoding
 from perfception.geometry.synthetic import Raycaster, RoomConfig, make_room
+from perfception.run.folder import write_marker
 from tests.conftest import KITCHEN, needs_kitchen, run_app
 
 SMALL = InitConfig(image_size=None, grid_resolution=96, points_per_frame=100_000)
@@ -62,7 +63,7 @@ def test_grid_file_round_trip(room_result, tmp_path):
 
 
 def test_dilation_grows_by_one_voxel_in_26_directions():
-    from perfception.geometry.depth_init.normalization import Normalization
+    from perfception.geometry.normalization import Normalization
 
     g = OccupancyGrid(9, np.array([[4, 4, 4]], np.int16), Normalization(np.zeros(3), 1.0))
     assert len(g.dilated(1)) == 27 and len(g.dilated(2)) == 125
@@ -71,7 +72,7 @@ def test_dilation_grows_by_one_voxel_in_26_directions():
 def test_dense_dilation_equals_repeated_26_neighbour_dilation():
     from scipy import ndimage
 
-    from perfception.geometry.depth_init.occupancy import dilate_dense
+    from perfception.geometry.occupancy import dilate_dense
 
     occ = np.random.default_rng(3).uniform(size=(17, 12, 9)) > 0.97  # voxels at the borders too
     box = np.ones((3, 3, 3), bool)
@@ -165,6 +166,7 @@ def test_kitchen_agrees_with_the_tsdf(tmp_path):
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["voxel_size"] == 0.05 and cfg["grid_resolution"] == 256 and cfg["max_frames"] == 1500
     assert sorted(p.name for p in out.iterdir()) == [
+        ".perfception.json",  # the marker that makes the folder ours
         "config.json",
         "grid.npz",
         "init.ply",
@@ -212,12 +214,13 @@ def bad_copy(room_scene, tmp_path, edit):
     edit(copy)
     out = tmp_path / "out"
     out.mkdir()
+    write_marker(out, "init-from-depth")  # a previous run's output folder
     (out / "previous.txt").write_text("keep me")
     return copy, out
 
 
 def assert_untouched(out):
-    assert sorted(p.name for p in out.iterdir()) == ["previous.txt"]
+    assert sorted(p.name for p in out.iterdir()) == [".perfception.json", "previous.txt"]
     assert not any(p.name.startswith(".") for p in out.parent.iterdir() if p.name.startswith(".out"))
 
 
@@ -284,6 +287,6 @@ def test_app_every_frame_blurred(room_scene, tmp_path):
     copy, out = bad_copy(room_scene, tmp_path, blur)
     proc = run_app("init_from_depth.py", copy, "--out", out, "--image-size", "native", "--quiet")
     assert proc.returncode == 3 and "defective" in proc.stderr and "blurry" in proc.stderr
-    assert sorted(p.name for p in out.iterdir()) == ["config.json", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == [".perfception.json", "config.json", "summary.json"]
     s = json.loads((out / "summary.json").read_text())
     assert s["frames_blurry"] == 24 and s["frames_used"] == 0 and "blurry" in s["defective"]

@@ -26,9 +26,11 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ...errors import InputError
-from ...io import savez_atomic
+from ..errors import InputError
+from ..io import read_npz, savez_atomic
+from ..resources import require_memory
 from .normalization import Normalization
+from .voxel_index import grid_coords, linear_index
 
 FORMAT = "perfception-occupancy"
 
@@ -79,8 +81,7 @@ class OccupancyGrid:
         idx = np.floor(g + 0.5).astype(np.int64)  # nearest voxel centre = containing voxel
         idx = idx[np.all((idx >= 0) & (idx < resolution), axis=1)]
         r = resolution
-        flat = np.unique((idx[:, 0] * r + idx[:, 1]) * r + idx[:, 2])
-        idx = np.stack([flat // (r * r), (flat // r) % r, flat % r], axis=1)
+        idx = grid_coords(np.unique(linear_index(idx, r)), r)
         return OccupancyGrid(resolution, idx.astype(np.int16), normalization, source_voxel_m, 0)
 
     def dense(self) -> np.ndarray:
@@ -118,24 +119,12 @@ class OccupancyGrid:
     @staticmethod
     def load(path) -> OccupancyGrid:
         path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise InputError(path, "the occupancy grid file is missing", "run apps/init_from_depth.py first") from None
-        except (OSError, ValueError, EOFError) as e:
-            raise InputError(path, f"cannot be read as an .npz file ({e})", "re-run apps/init_from_depth.py") from None
-        if str(data.get("format", "")) != FORMAT:
-            raise InputError(
-                path, "is not a perfception occupancy grid", "pass the grid.npz written by apps/init_from_depth.py"
-            )
-        if int(data["format_version"]) != FORMAT_VERSION:
-            raise InputError(
-                path,
-                f"has format version {int(data['format_version'])}, this perfception reads {FORMAT_VERSION}",
-                "re-run apps/init_from_depth.py",
-            )
+        data = read_npz(
+            path, "perfception occupancy grid", "pass the grid.npz written by apps/init_from_depth.py (run it again)",
+            FORMAT, (FORMAT_VERSION,), ("resolution", "indices", "world_to_unit", "source_voxel_m", "dilation"),
+        )  # fmt: skip
         res = int(data["resolution"])
+        require_memory(res**3, f"a {res}^3 occupancy grid", path, "run apps/init_from_depth.py with a smaller grid")
         idx = data["indices"].astype(np.int64)
         if idx.ndim != 2 or idx.shape[1] != 3 or (len(idx) and (idx.min() < 0 or idx.max() >= res)):
             raise InputError(

@@ -1,0 +1,151 @@
+"""What the segmentation and classification trainers share: the SGD state,
+one step's bookkeeping, the state a checkpoint holds, the run folder
+(:mod:`perfception.run.job`) and the trained-model file.
+
+A trainer subclasses :class:`SgdTrainer` and gives ``train_step()`` (one
+optimisation step on a fresh batch, returning its log entry without the step
+number); the run layer does the rest. A run folder holds ``checkpoint.pt``
+(removed when the run finishes), ``train_log.jsonl`` (one line per step),
+``model.pt`` and ``config.json`` (the options, written last).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..run.job import Checkpointer, RunFolder, run_steps
+from ..run.state import load_state, save_state
+
+MODEL_FILE = "model.pt"
+
+
+class SgdTrainer:
+    """The state every trainer shares: ``cfg`` (with ``iterations``,
+    ``checkpoint_every``, ``seed``), the model, its optimiser and schedule,
+    the random generator, the step count and the training seconds."""
+
+    def __init__(self, cfg, model: torch.nn.Module, opt: torch.optim.Optimizer, sched):
+        self.cfg, self.model, self.opt, self.sched = cfg, model, opt, sched
+        self.rng = np.random.default_rng(cfg.seed)
+        self.step = 0
+        self.seconds = 0.0
+
+    def train_step(self) -> dict:
+        raise NotImplementedError
+
+    def advance(self) -> dict:
+        """One step (``train_step``), timed and counted; its log entry."""
+        self.model.train()
+        start = time.perf_counter()
+        entry = self.train_step()
+        self.step += 1
+        self.seconds += time.perf_counter() - start
+        return {"step": self.step, **entry, "lr": self.sched.get_last_lr()[0]}
+
+    def optimise(self, loss: torch.Tensor) -> None:
+        """Back-propagate ``loss`` and take one optimiser and schedule step."""
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.sched.step()
+
+    def state_dict(self) -> dict:
+        return {
+            "step": self.step,
+            "seconds": self.seconds,
+            "model": self.model.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        try:
+            self.model.load_state_dict(state["model"])
+            self.opt.load_state_dict(state["optimizer"])
+            self.sched.load_state_dict(state["scheduler"])
+            self.rng.bit_generator.state = state["rng"]
+            self.step, self.seconds = int(state["step"]), float(state["seconds"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise InputError(
+                None,
+                f"the training checkpoint does not fit this network ({type(e).__name__})",
+                "delete it to start over",
+            ) from None
+
+    def model_state(self) -> dict:
+        return {
+            "config": self.cfg.to_json(),
+            "model": self.model.state_dict(),
+            "step": self.step,
+            "seconds": self.seconds,
+        }
+
+
+def train_in_folder(
+    out: Path,
+    trainer: SgdTrainer,
+    *,
+    program: str,
+    checkpoint_format: str,
+    model_format: str,
+    resume: bool = False,
+    show_progress: bool = True,
+    stop_after: int | None = None,
+    extra: dict | None = None,
+    inputs: Iterable = (),
+    desc: str = "train",
+    postfix: Callable[[dict], str] | None = None,
+) -> SgdTrainer:
+    """Train into the run folder ``out`` (see the module docstring):
+    continue its checkpoint with ``resume`` (a finished run of the same
+    options is left as it is), stop after ``stop_after`` more steps (with a
+    checkpoint, as a crash would), and at the end write ``model.pt`` and
+    ``config.json`` (the options and ``extra``)."""
+    cfg = trainer.cfg
+    folder = RunFolder.open(out, program, checkpoint_format, "training run", inputs, resume)
+    if folder.begin(cfg, (MODEL_FILE,), resume):
+        trainer.load_state_dict({**trainer.state_dict(), **_model_part(folder.path / MODEL_FILE, model_format)})
+        return trainer
+    if resume:
+        folder.resume(trainer, cfg)
+    until = cfg.iterations if stop_after is None else min(cfg.iterations, trainer.step + stop_after)
+    run_steps(
+        trainer, until, cfg.iterations, folder, cfg, Checkpointer(cfg.checkpoint_every),
+        desc=desc, show_progress=show_progress, postfix=postfix,
+    )  # fmt: skip
+    if trainer.step >= cfg.iterations:
+        save_state(folder.path / MODEL_FILE, trainer.model_state(), model_format)
+        folder.finish(cfg, extra)
+    return trainer
+
+
+def _model_part(path: Path, fmt: str) -> dict:
+    state = load_state(path, fmt, "trained model", "train again")
+    return {"model": state["model"], "step": state["step"], "seconds": state["seconds"]}
+
+
+def load_trained(run_or_file: Path, fmt: str, config_cls, build: Callable, program: str):
+    """(model in eval mode on the CPU, config) of a finished run folder or
+    its ``model.pt``; ``build(config)`` makes the untrained network."""
+    p = Path(run_or_file)
+    p = p / MODEL_FILE if p.is_dir() else p
+    if not p.is_file():
+        raise InputError(p, "no trained model here", f"train first ({program} train) and point at its run folder")
+    state = load_state(p, fmt, "trained model", f"point at a run folder of {program} train")
+    try:
+        cfg = config_cls.from_json(state["config"])
+        model = build(replace(cfg, device="cpu"))
+        model.load_state_dict(state["model"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(p, f"the model file does not fit its network ({type(e).__name__})", "train again") from None
+    return model.eval(), cfg
