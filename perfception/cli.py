@@ -22,7 +22,6 @@ from typing import Union, get_args, get_origin
 from .errors import InputError, PerfceptionError
 from .options import ConfigError, apply_overrides, config_types, field_docs, literal_choices
 
-
 #: each config field's flag in the running program (``ConfigOptions.add_to`` fills it),
 #: so that an error naming a field (``${resume}``, ``${align.steps}``) names its flag
 _FLAGS: dict[str, str] = {}

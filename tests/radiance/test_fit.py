@@ -99,7 +99,9 @@ def test_a_fit_reports_the_time_its_checkpoints_took(object_scene, tmp_path):
     cfg = preset("quick", **{**TINY, "steps": 4, "batch_size": 256, "checkpoint_every": 2, "checkpoint_seconds": 0.0})
     result = run_fit(open_scene(object_scene), tmp_path / "fit", cfg, show_progress=False, keep_checkpoint=True)
     assert (tmp_path / "fit" / "checkpoint.pt").is_file()  # kept, as asked
-    assert result.metrics["phase_seconds"]["checkpoint"] > 0.0  # two written (steps 2 and 4), timed apart from the steps
+    assert (
+        result.metrics["phase_seconds"]["checkpoint"] > 0.0
+    )  # two written (steps 2 and 4), timed apart from the steps
 
 
 def test_checkpoint_seconds_must_not_be_negative():
