@@ -64,11 +64,17 @@ def _finish(tmp: Path, path: Path, durable: bool) -> None:
 
 @contextmanager
 def _full_disk_named(path: Path) -> Iterator[None]:
+    """A write that failed because the disk is full (anywhere in the error's
+    chain: torch's writer raises its own error over the ``OSError``) becomes
+    one :class:`DiskFullError`."""
     try:
         yield
-    except OSError as e:
-        if e.errno in _FULL:
-            raise DiskFullError(path) from None
+    except Exception as e:
+        seen = e
+        while seen is not None:
+            if isinstance(seen, OSError) and seen.errno in _FULL:
+                raise DiskFullError(path) from None
+            seen = seen.__cause__ or seen.__context__
         raise
 
 

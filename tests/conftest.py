@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from perfception.shared_data import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
+from .data_paths import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
 
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason=f"the 7-Scenes kitchen sample is not at {KITCHEN}")
 needs_lego = pytest.mark.skipif(not LEGO.is_dir(), reason=f"the lego sample is not at {LEGO}")

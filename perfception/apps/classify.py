@@ -40,6 +40,7 @@ from perfception.learn.classification import (
 )
 from perfception.learn.classification.samples import read_rgb, render_views
 from perfception.learn.models import parameter_count
+from perfception.run.folder import claim_file, stamp
 
 CLASSIFY = ConfigOptions(ClassifyConfig, exclude=("class_names",), title="training options")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -57,7 +58,7 @@ def cmd_train(args) -> int:
         "train_on": args.train_on,
         "train_scenes": [s.id for s in train],
     }
-    trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra)
+    trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra, inputs=(args.dataset,))
     shutil.copy2(Path(args.dataset) / "splits.json", out / "splits.json")
     print(
         f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training scenes "
@@ -87,18 +88,19 @@ def _evaluate(model, cfg, cset, split: str, source: str, out: Path, png: Path, q
         raise InputError(cset.dataset.root / "splits.json", f"the {split} split is empty", "choose another --split")
     metrics = evaluate(model, cfg, samples)
     metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels")  # fmt: skip
-    write_json_atomic(out, metrics)
+    write_json_atomic(out, stamp(metrics, "classify eval"))
     confusion_png(png, metrics["confusion"], cfg.class_names, f"{cfg.task} {cfg.network}, {split}: Acc@1 {metrics['acc1'] * 100:.1f}%")  # fmt: skip
     return metrics
 
 
 def cmd_eval(args) -> int:
-    model, cfg = load_model(Path(args.run))
+    run = Path(args.run)
+    out = claim_file(args.out or run / f"metrics_{args.split}_{args.on}.json", (args.dataset,))
+    claim_file(out.with_suffix(".png"), (args.dataset,))
+    model, cfg = load_model(run)
     cset = open_classification(args.dataset, cfg.seed)
     if cset.class_names != cfg.class_names:
         raise InputError(Path(args.dataset), f"has classes {', '.join(cset.class_names)}, the model {', '.join(cfg.class_names)}", "evaluate on the dataset the model was trained on")  # fmt: skip
-    run = Path(args.run)
-    out = Path(args.out) if args.out else run / f"metrics_{args.split}_{args.on}.json"
     m = _evaluate(model, cfg, cset, args.split, args.on, out, out.with_suffix(".png"), args.quiet)
     worst = sorted((v, k) for k, v in m["per_class"].items() if v is not None)[:3]
     print(f"{args.split} ({args.on}): Acc@1 {m['acc1'] * 100:.1f}%, Acc@5 {m['acc5'] * 100:.1f}% over {m['count']}; weakest: {', '.join(f'{k} {v * 100:.0f}%' for v, k in worst)}; wrote {out}")  # fmt: skip
@@ -106,8 +108,9 @@ def cmd_eval(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    model, cfg = load_model(Path(args.run))
     src = Path(args.input)
+    out = claim_file(args.out, (args.run, src))
+    model, cfg = load_model(Path(args.run))
     results = []
     if cfg.task == "3d" or (src.is_dir() and (src / "scene.npz").is_file()) or src.suffix == ".npz":
         scene_file = src / "scene.npz" if src.is_dir() else src
@@ -125,7 +128,7 @@ def cmd_predict(args) -> int:
             raise InputError(src, "holds no image (png/jpg)", "pass an image, a folder of images or a scene")
         p = sample_scores(model, cfg, Sample(src.name, -1, views=[]), images=[read_rgb(f) for f in files])
         results += [{"input": str(f), "top5": top5(q, cfg.class_names)} for f, q in zip(files, p)]
-    write_json_atomic(Path(args.out), {"model": cfg.network, "task": cfg.task, "class_names": list(cfg.class_names), "predictions": results})  # fmt: skip
+    write_json_atomic(out, stamp({"model": cfg.network, "task": cfg.task, "class_names": list(cfg.class_names), "predictions": results}, "classify predict"))  # fmt: skip
     best = results[0]["top5"][0]
     print(f"{len(results)} prediction(s); first: {best['class']} ({best['score']:.2f}); wrote {args.out}")
     return 0

@@ -33,6 +33,7 @@ from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.train import TrainConfig, evaluate, predict, train_run
 from perfception.radiance.config import preset
 from perfception.radiance.fit_job import run_fit
+from perfception.run.folder import atomic_folder, claim, resolve
 
 #: the repository (this file is perfception/apps/demo.py in it)
 REPO = Path(__file__).resolve().parents[2]
@@ -73,7 +74,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     metrics = evaluate(trainer.model.eval(), train_cfg, [voxels])
     write_json_atomic(out / "run" / "metrics.json", metrics)
     pred, prob = predict(trainer.model, train_cfg, voxels)
-    (out / "prediction").mkdir(exist_ok=True)
+    claim(out / "prediction", "demo")
     write_ply(
         out / "prediction" / "prediction.ply",
         voxels.centers,
@@ -131,17 +132,19 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="outputs/demo", help="output folder")
     ap.add_argument("--quick", action="store_true", help="smaller and faster")
     args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     log = lambda msg: print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
-    report = {
-        "room": room_pipeline(out / "room", args.quick, log),
-        "labelfusion": labelfusion_pipeline(out / "labelfusion", args.quick, log),
-    }
-    report["seconds"] = time.perf_counter() - t0
-    write_json_atomic(out / "demo.json", report)
-    print(f"\ndone in {report['seconds']:.0f} s. Outputs in {out.resolve()}:")
+    # the whole demo folder is built beside its place and renamed in: a re-run replaces
+    # an earlier demo (ours) at once, and an interrupted one leaves the earlier as it was
+    with atomic_folder(args.out, "demo") as out:
+        report = {
+            "room": room_pipeline(out / "room", args.quick, log),
+            "labelfusion": labelfusion_pipeline(out / "labelfusion", args.quick, log),
+        }
+        report["seconds"] = time.perf_counter() - t0
+        write_json_atomic(out / "demo.json", report)
+    out = resolve(args.out)
+    print(f"\ndone in {report['seconds']:.0f} s. Outputs in {out}:")
     for line in (
         "room/scan/                        the generated scan (ScanNet layout, labelled mesh *_vh_clean_2.labels.ply)",
         "room/init/init.ply, removed.ply   depth points kept / removed as outliers",

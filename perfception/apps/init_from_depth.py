@@ -38,7 +38,7 @@ def main(argv=None) -> int:
     source = SOURCE.build(args, SourceConfig(Path(".")))
     config = INIT.build(args, InitConfig())
     inputs = (source.path,)
-    check_replaceable(args.out, inputs)  # a refused output is said before the work, not after
+    check_replaceable(args.out, "init-from-depth", inputs)  # a refused output is said before the work, not after
     scene = open_source(source)
     cfg_json = {**config_to_json(config, scene), "depth_encoding": source.depth_encoding}
     try:

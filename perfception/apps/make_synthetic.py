@@ -13,6 +13,7 @@ import argparse
 
 from perfception.cli import ConfigOptions, parse_size, run_app
 from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
+from perfception.run.folder import check_replaceable
 
 ROOM = ConfigOptions(RoomConfig, flags={"size": "--room-size"}, title="room")
 OBJECT = ConfigOptions(ObjectConfig, title="object")
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     w, h = parse_size(args.size, "--size", allow_native=False)
+    check_replaceable(args.out, "make-synthetic")  # said before the rendering, not after
     if args.kind == "room":
         path = generate_room(args.out, ROOM.build(args, RoomConfig()), frames=args.frames, width=w, height=h)
     else:

@@ -27,6 +27,7 @@ from perfception.learn.models import parameter_count
 from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
 from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.train import TrainConfig, evaluate, load_model, predict, train_run
+from perfception.run.folder import claim, claim_file, stamp
 
 TRAIN = ConfigOptions(
     TrainConfig,
@@ -58,13 +59,13 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
+    out = claim_file(args.out or Path(args.run) / "metrics.json", (args.dataset,))
     model, cfg = load_model(Path(args.run))
     scenes = load_dataset(
         Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
     )
     metrics = evaluate(model, cfg, scenes)
-    out = Path(args.out) if args.out else Path(args.run) / "metrics.json"
-    write_json_atomic(out, metrics)
+    write_json_atomic(out, stamp(metrics, "segment eval"))
     present = ", ".join(f"{n} {metrics['per_class'][n]['iou'] * 100:.0f}" for n in metrics["classes_present"])
     print(
         f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} classes present ({present}); wrote {out}"
@@ -73,8 +74,9 @@ def cmd_eval(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    model, cfg = load_model(Path(args.run))
     src = Path(args.scene)
+    out = claim(args.out, "segment predict", (args.run, src))
+    model, cfg = load_model(Path(args.run))
     if src.is_dir() or (src.suffix == ".npz" and "label" not in src.name):
         scene = scene_from_fit(src, min_density=cfg.min_density, load_labels=False)
     elif "label" in src.name:
@@ -84,8 +86,6 @@ def cmd_predict(args) -> int:
     if len(scene) == 0:
         raise InputError(src, "the scene has no voxels", "refit it or pass a non-empty cloud")
     pred, prob = predict(model, cfg, scene)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     conf = prob.max(1).astype(np.float32)
     write_ply(
         out / "prediction.ply",

@@ -195,6 +195,34 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
+def _start_ray(ray, engine: EngineConfig, threads: int) -> None:
+    """Connect to ``engine.address``, or start a local Ray of ``workers x
+    threads`` CPUs. ``RAY_ADDRESS`` alone is not taken as a wish to use a
+    cluster (Ray would refuse the local CPU count beside it): it is refused,
+    naming both ways on; a failed start is one line too."""
+    from ..errors import InputError
+
+    env = os.environ.get("RAY_ADDRESS")
+    if env and not engine.address:
+        raise InputError(
+            None,
+            f"RAY_ADDRESS is set ({env}) but no Ray address was given",
+            "give ${address} auto to build on that cluster, or unset RAY_ADDRESS to start a local Ray",
+        )
+    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        if engine.address:
+            ray.init(address=engine.address, **kwargs)
+        else:
+            ray.init(num_cpus=engine.workers * threads, **kwargs)
+    except (ConnectionError, ValueError, RuntimeError) as e:
+        raise InputError(
+            None,
+            f"Ray could not start{' at ' + engine.address if engine.address else ''} ({type(e).__name__}: {' '.join(str(e).split())[:200]})",
+            "check the cluster and ${address}",
+        ) from None
+
+
 def _ray_task(entry: SceneEntry, dataset: str, config: BuildConfig, threads: int) -> SceneOutcome:
     return run_logged(entry, dataset, config, threads)
 
@@ -208,16 +236,12 @@ def _run_ray(jobs, dataset: str, config: BuildConfig, engine: EngineConfig, on_r
         raise InputError(
             None,
             "--engine ray needs Ray, which is not installed",
-            "install the extra: PERFCEPTION_EXTRAS=test,ray scripts/setup.sh (or pip install 'ray>=2.9')",
+            "install the extra: PERFCEPTION_EXTRAS=test,ray scripts/setup.sh (or pip install 'ray>=2.61')",
         ) from None
     threads = engine.threads
     started = not ray.is_initialized()
     if started:
-        kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-        if engine.address:
-            ray.init(address=engine.address, **kwargs)
-        else:
-            ray.init(num_cpus=engine.workers * threads, **kwargs)
+        _start_ray(ray, engine, threads)
     task = ray.remote(_ray_task).options(
         num_cpus=engine.num_cpus or threads, num_gpus=engine.num_gpus, max_retries=engine.max_retries
     )

@@ -4,7 +4,9 @@ The rule every program follows:
 
 * An output folder is *ours* when it holds the marker file
   :data:`MARKER` (JSON: the program and version that made it), which is
-  written before anything else goes in.
+  written before anything else goes in. It is reused (resumed, replaced)
+  only by the program that made it: a capture that ``make_synthetic`` wrote
+  is ours too, but ``render --out`` may not write over its ``transforms.json``.
 * An output that does not exist, or an empty folder, is claimed (created,
   marker first). A folder that is ours is reused (resumed, replaced). Any
   other existing folder is refused, never emptied: ``X: holds files that
@@ -32,7 +34,7 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from ..errors import InputError, PathLike
+from ..errors import DiskFullError, InputError, PathLike
 from ..io import fsync_folder, write_json_atomic
 
 #: the file that makes a folder ours
@@ -49,6 +51,20 @@ def resolve(path: PathLike) -> Path:
 def is_ours(folder: PathLike) -> bool:
     """True when ``folder`` holds our marker."""
     return (Path(folder) / MARKER).is_file()
+
+
+def marker_program(folder: PathLike) -> str | None:
+    """The program whose marker ``folder`` holds (``"?"`` for an unreadable
+    marker), or None without one."""
+    import json
+
+    path = Path(folder) / MARKER
+    if not path.is_file():
+        return None
+    try:
+        return str(json.loads(path.read_text())["program"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "?"
 
 
 def write_marker(folder: Path, program: str) -> None:
@@ -78,14 +94,21 @@ def check_apart(out: PathLike, inputs: Iterable[PathLike | None]) -> None:
             )
 
 
-def _check_existing(out: PathLike, target: Path) -> bool:
-    """True when ``target`` exists (and is ours or empty); refuses anything else."""
+def _check_existing(out: PathLike, target: Path, program: str) -> bool:
+    """True when ``target`` exists (and is empty, or ``program``'s); refuses anything else."""
     if not os.path.lexists(target):
         return False
     if not target.is_dir():
         raise InputError(out, "is a file, not a folder", "give a folder for the output")
-    if not is_ours(target) and any(target.iterdir()):
+    maker = marker_program(target)
+    if maker is None and any(target.iterdir()):
         raise InputError(out, "holds files that perfception did not write", _NOT_OURS_FIX)
+    if maker is not None and maker != program:
+        raise InputError(
+            out,
+            f"holds the output of perfception {maker}, which {program} may not write over",
+            f"give {program} another output folder",
+        )
     return True
 
 
@@ -95,7 +118,7 @@ def claim(out: PathLike, program: str, inputs: Iterable[PathLike | None] = ()) -
     when ours, refused otherwise."""
     check_apart(out, inputs)
     target = resolve(out)
-    existed = _check_existing(out, target)
+    existed = _check_existing(out, target, program)
     try:
         target.mkdir(parents=True, exist_ok=True)
         if not is_ours(target):
@@ -107,13 +130,56 @@ def claim(out: PathLike, program: str, inputs: Iterable[PathLike | None] = ()) -
     return target
 
 
-def check_replaceable(out: PathLike, inputs: Iterable[PathLike | None] = ()) -> Path:
+def file_is_ours(path: PathLike) -> bool:
+    """True for a file perfception wrote: a JSON object with a
+    ``"perfception"`` key, or an ``.npz`` whose ``format`` names a perfception
+    format. (Other files cannot be told apart, so they are never ours.)"""
+    import json
+    import zipfile
+
+    path = Path(path)
+    try:
+        if path.suffix == ".json":
+            return "perfception" in json.loads(path.read_text())
+        if path.suffix == ".npz":
+            with zipfile.ZipFile(path) as z, z.open("format.npy") as f:
+                return b"perfception" in f.read(4096)
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile):
+        return False
+    return False
+
+
+def claim_file(out: PathLike, inputs: Iterable[PathLike | None] = ()) -> Path:
+    """An output file (a metrics JSON, a labels file), resolved: never an input,
+    and an existing file is replaced only when it is ours (:func:`file_is_ours`,
+    or it lies in a folder of ours); its folder is created if needed. Files of ours say so: JSON outputs carry a
+    ``"perfception"`` key (see :func:`stamp`), ``.npz`` outputs a format."""
+    check_apart(out, inputs)
+    target = resolve(out)
+    ours = file_is_ours(target) or is_ours(target.parent)
+    if os.path.lexists(target) and (not target.is_file() or not ours):
+        raise InputError(out, "is a file (or folder) that perfception did not write", _NOT_OURS_FIX.replace("empty it", "delete it"))  # fmt: skip
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except PermissionError as e:
+        raise InputError(out, f"cannot be written ({e.strerror})", "choose a folder you may write to") from None
+    return target
+
+
+def stamp(data: dict, program: str) -> dict:
+    """``data`` with the ``"perfception"`` key that marks a JSON output as ours."""
+    from .. import __version__
+
+    return {"perfception": {"version": __version__, "program": program}, **data}
+
+
+def check_replaceable(out: PathLike, program: str, inputs: Iterable[PathLike | None] = ()) -> Path:
     """The checks of :func:`atomic_folder`, without writing anything: call it
     before long work, so that a refused output is said at once. Returns
     ``out`` resolved."""
     check_apart(out, inputs)
     target = resolve(out)
-    existed = _check_existing(out, target)
+    existed = _check_existing(out, target, program)
     cwd = resolve(".")
     if existed and (cwd == target or target in cwd.parents):
         raise InputError(
@@ -131,7 +197,7 @@ def atomic_folder(out: PathLike, program: str, inputs: Iterable[PathLike | None]
     exactly as it was. ``out`` must be absent, empty or ours; it may not be
     the current folder (or hold it): replacing that would leave the shell in
     a deleted folder."""
-    target = check_replaceable(out, inputs)
+    target = check_replaceable(out, program, inputs)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
@@ -144,6 +210,9 @@ def atomic_folder(out: PathLike, program: str, inputs: Iterable[PathLike | None]
         write_marker(tmp, program)
         yield tmp
         replace_folder(tmp, target)
+    except DiskFullError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise DiskFullError(target / e.path.relative_to(tmp) if e.path.is_relative_to(tmp) else e.path) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -170,6 +239,7 @@ def stale_temporaries(target: PathLike) -> list[Path]:
     eight random characters), and marked ours; never another name's
     (``chair`` does not match ``.chair.2.…``). Remove them only while holding
     a lock on ``target``'s work (another process may be filling one)."""
+    # (an .old folder is the replaced folder, renamed aside: its marker is the program's)
     target = resolve(target)
     pattern = re.compile(rf"\.{re.escape(target.name)}\.[A-Za-z0-9_]{{8}}\.(tmp|old)")
     if not target.parent.is_dir():

@@ -89,3 +89,30 @@ def test_a_scene_another_builder_holds_is_left_alone(small_object, tmp_path):
             build_scene(SceneEntry("toy", "nerf", SourceConfig(small_object)), tmp_path, tiny_config())
     finally:
         os.close(fd)
+
+
+def test_a_pickled_payload_in_a_scenes_checkpoint_never_runs(small_object, tmp_path):
+    import torch
+
+    from perfception.run.folder import claim
+
+    fit = claim(tmp_path / "work" / "toy" / "fit", "fit")
+    ran = tmp_path / "PAYLOAD_RAN"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {ran}",))
+
+    torch.save({"format": "perfception-checkpoint", "x": Payload()}, fit / "checkpoint.pt")
+    out = build_scene(SceneEntry("toy", "nerf", SourceConfig(small_object)), tmp_path, tiny_config())
+    assert out.state == "defective" and "holds pickled objects other than tensors" in out.reason
+    assert not ran.exists()
+
+
+def test_a_scene_folder_that_is_not_ours_is_never_replaced(small_object, tmp_path):
+    theirs = tmp_path / "scenes" / "toy"
+    theirs.mkdir(parents=True)
+    (theirs / "notes.txt").write_text("someone's")
+    out = build_scene(SceneEntry("toy", "nerf", SourceConfig(small_object)), tmp_path, tiny_config(random_poses=0))
+    assert out.state == "defective" and "holds files that perfception did not write" in out.reason
+    assert sorted(p.name for p in theirs.iterdir()) == ["notes.txt"]

@@ -206,3 +206,33 @@ def test_without_the_offscreen_renderer_views_are_ray_cast_and_it_is_said_once(s
     assert 0.1 < ball.mean() < 0.9  # the ball, on white
     r, g, b = top[ball].mean(0)
     assert r > g + 40 and r > b + 40  # seen from above it is the red half
+
+
+def test_the_app_exports_everything_and_exits_0(scene_file, tmp_path):
+    # Filament once aborted the process at exit (code 134) after writing every file
+    proc = run_app("export.py", scene_file, "--out", tmp_path / "all", "--frames", "4", "--turntable-side", "32",
+                   "--view-size", "64x48", "--views-per-kind", "1", "--quiet")  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-1000:]
+    assert "Precondition" not in proc.stderr and (tmp_path / "all" / "turntable" / "turntable.mp4").is_file()
+    assert len(list((tmp_path / "all" / "views").rglob("*.png"))) >= 6
+
+
+def test_report_cells_are_text_not_markup(tmp_path):
+    from perfception.export.report import dataset_report, scene_report
+
+    rows = [{"id": "a<i>", "state": "done", "reason": "<script>x</script>", "psnr": "<b>x</b>", "ssim": None}]
+    page = dataset_report(tmp_path, "t", rows).read_text()
+    assert "<b>x</b>" not in page and "&lt;b&gt;x&lt;/b&gt;" in page and "<script>x</script>" not in page
+    data = {"xyz": [0.0] * 3, "center": [0.0] * 3, "radius": 1.0, "voxel": 0.1, "colors": {"</script><b>": [1, 2, 3]}}
+    page = scene_report(tmp_path, "t", {"psnr_mean": "<b>y</b>"}, data, [], {}).read_text()
+    assert "<b>y</b>" not in page and "</script><b>" not in page
+
+
+def test_plots_take_names_with_dollar_signs(tmp_path):
+    from perfception.export.report import psnr_plot
+    from perfception.learn.classification.metrics import confusion_png
+
+    # "a$^$b" is broken mathtext (matplotlib raised ValueError at savefig): names are plain text
+    psnr_plot(tmp_path / "p.png", [{"name": "a$^$b", "psnr": 20.0}, {"name": "$x", "psnr": 21.0}])
+    confusion_png(tmp_path / "c.png", [[1, 0], [0, 1]], ["$^$ bill", "cost$"], "price in $_$")
+    assert cv2.imread(str(tmp_path / "p.png")) is not None and cv2.imread(str(tmp_path / "c.png")) is not None

@@ -33,6 +33,7 @@ from ...errors import DefectiveSceneError, InputError
 from ...io import write_json_atomic
 from ...options import ConfigError, check_fields
 from ...progress import Progress
+from ...resources import require_memory
 from ...run.folder import atomic_folder
 from ..normalization import Normalization
 from ..occupancy import OccupancyGrid
@@ -136,6 +137,7 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), *, show_progress: 
     t0 = time.perf_counter()
     if not scene.has_depth:
         raise InputError(scene.root, "the scene has no depth maps", "init from depth needs an RGB-D capture")
+    check_init_memory(scene, config)
     chosen = np.asarray(evenly_spaced(len(scene), config.max_frames), dtype=np.int64)
     summary = _frame_counts(scene, chosen)
     tsdf = TsdfIntegrator(replace(config.tsdf, max_depth=config.max_depth)) if config.tsdf_check else None
@@ -153,6 +155,25 @@ def run_init(scene: Scene, config: InitConfig = InitConfig(), *, show_progress: 
         warnings += [warning] if warning else []
     summary["seconds"] = time.perf_counter() - t0
     return InitResult(outliers.kept, outliers.removed, grid, summary, warnings)
+
+
+#: bytes per pixel of a frame being unprojected (colour, depth, their float copies, the points)
+FRAME_BYTES_PER_PIXEL = 48
+
+
+def check_init_memory(scene: Scene, config: InitConfig) -> None:
+    """Refuse a stage whose dense occupancy grid (bytes per cell, twice over
+    for the dilation) or frames in flight (``io_workers`` read ahead, two at
+    work) cannot fit in memory, before anything is read."""
+    r = config.grid_resolution
+    w, h = config.image_size or scene.records[0].camera.size
+    frames = config.io_workers + 2
+    require_memory(
+        2 * r**3 + frames * w * h * FRAME_BYTES_PER_PIXEL,
+        f"a {r}^3 occupancy grid and {frames} frames of {w}x{h} pixels",
+        scene.root,
+        "give a smaller ${grid_resolution} or ${image_size}",
+    )
 
 
 def _frame_counts(scene: Scene, chosen: np.ndarray) -> dict:

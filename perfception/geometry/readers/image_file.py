@@ -72,6 +72,28 @@ def _png_problem(data: bytes) -> str | None:
     return _TRUNCATED
 
 
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's start-of-frame header,
+    read without decoding; None for other formats or a header not found."""
+    if data[:8] == _PNG_SIGNATURE and len(data) >= 24 and data[12:16] == b"IHDR":
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] == b"\xff\xd8":
+        i, n = 2, len(data)
+        while i + 9 < n:
+            if data[i] != 0xFF:
+                i += 1
+                continue
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+                i += 1 if marker == 0xFF else 2
+                continue
+            length = (data[i + 2] << 8) | data[i + 3]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+                return (data[i + 7] << 8) | data[i + 8], (data[i + 5] << 8) | data[i + 6]
+            i += 2 + length
+    return None
+
+
 def image_problem(data: bytes) -> str | None:
     """Why an encoded JPEG or PNG is incomplete, or None (also for other formats)."""
     if data[:2] == b"\xff\xd8":
@@ -91,6 +113,11 @@ def decode_image(data: bytes, flags: int, source: Path, what: str) -> np.ndarray
     problem = image_problem(data)
     if problem is not None:
         raise InputError(source, f"the {what} {problem}", "re-export or replace this file (or delete the frame)")
+    size = image_size(data)
+    if size is not None:
+        from ...resources import require_memory
+
+        require_memory(size[0] * size[1] * 8, f"the {what} ({size[0]}x{size[1]} pixels)", source, "use a smaller image")
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     except cv2.error:

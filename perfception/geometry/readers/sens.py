@@ -35,6 +35,9 @@ from .common import accept_pose, check_depth
 from .image_file import decode_image
 from .util import finish_scene
 
+#: the largest image side a .sens header may claim (pixels)
+MAX_SIDE = 16384
+
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
 DEPTH_COMPRESSION = {-1: "unknown", 0: "raw_ushort", 1: "zlib_ushort", 2: "occi_ushort"}
 
@@ -104,6 +107,14 @@ def read_header(f, path: Path) -> SensHeader:
     cw, ch, dw, dh = r.take("<4I")
     (shift,) = r.take("<f")
     (num,) = r.take("<Q")
+    size = Path(path).stat().st_size
+    for what, v in (("colour width", cw), ("colour height", ch), ("depth width", dw), ("depth height", dh)):
+        if not 0 < v <= MAX_SIDE:
+            raise InputError(path, f"the .sens header is corrupt ({what} {v})", "download or export it again")
+    if not (np.isfinite(shift) and shift > 0) or num > size // 96:  # each frame has a 96-byte header
+        raise InputError(
+            path, f"the .sens header is corrupt (depth shift {shift}, {num} frames)", "download or export it again"
+        )
     return SensHeader(
         4,
         name,
@@ -141,10 +152,13 @@ def read(path: Path) -> Scene:
             )
         K = h.intrinsic_depth
         r = _Reader(f, path)
+        size = path.stat().st_size
         for i in range(h.num_frames):
             pose = r.matrix()
             _, _, cb, db = r.take("<QQQQ")
             coff = f.tell()
+            if coff + cb + db > size:
+                raise InputError(path, f"frame {i} claims more bytes than the file holds (truncated or corrupt)", "download or export it again")  # fmt: skip
             doff = coff + cb
             f.seek(doff + db)
             name = f"{i:06d}"
@@ -182,17 +196,20 @@ def _load(path: Path, h: SensHeader, index: int, rec: FrameRecord) -> Frame:
     if len(cbytes) != src.color_bytes or len(dbytes) != src.depth_bytes:
         raise InputError(path, f"frame {rec.name} is truncated", "download or export the .sens file again")
     if h.color_compression == "raw":
+        if len(cbytes) != h.color_width * h.color_height * 3:
+            raise InputError(path, f"frame {rec.name}: raw colour holds {len(cbytes)} bytes for {h.color_width}x{h.color_height}", "the file is corrupt; export it again")  # fmt: skip
         color = np.frombuffer(cbytes, np.uint8).reshape(h.color_height, h.color_width, 3).copy()
     else:
         bgr = decode_image(cbytes, cv2.IMREAD_COLOR, path, f"colour image of frame {rec.name}")
         color = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    expect = h.depth_width * h.depth_height * 2
     try:
-        raw = zlib.decompress(dbytes) if h.depth_compression == "zlib_ushort" else dbytes
+        # at most one byte more than a frame holds is inflated: a corrupt stream cannot fill memory
+        raw = zlib.decompressobj().decompress(dbytes, expect + 1) if h.depth_compression == "zlib_ushort" else dbytes
     except zlib.error:
         raise InputError(
             path, f"frame {rec.name}: the depth data cannot be decompressed", "the file is corrupt; export it again"
         ) from None
-    expect = h.depth_width * h.depth_height * 2
     if len(raw) != expect:
         raise InputError(
             path,

@@ -17,6 +17,7 @@ from ...geometry.labels import (
     read_labelled_cloud,
     train_labels,
 )
+from ...run.folder import claim_file
 from .data import scene_from_fit, write_voxel_labels
 
 
@@ -44,7 +45,7 @@ def label_scene_file(scene_file, cloud_path, max_distance: float = 0.05, out: Pa
     check_overlap(scene.centers, cloud.points, cloud.path, scene_file)
     vl = nearest_labels(scene.centers, cloud.points, train_labels(cloud), max_distance)
     check_coverage(vl, cloud.path)
-    out = Path(out) if out is not None else scene_file.with_name("labels.npz")
+    out = claim_file(out if out is not None else scene_file.with_name("labels.npz"), (scene_file, cloud_path))
     write_voxel_labels(out, vl.labels, vl.distance, SCANNET20_NAMES, vl.share_labelled, str(cloud.path))
     counts = np.bincount(vl.labels[vl.labels != IGNORE_LABEL], minlength=len(SCANNET20_NAMES))
     return LabelResult(out, len(scene), vl, {SCANNET20_NAMES[i]: int(c) for i, c in enumerate(counts) if c})

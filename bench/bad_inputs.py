@@ -1,0 +1,67 @@
+#!/usr/bin/env python3
+"""Every bad and hostile input of the catalogue (``tests/apps/bad_inputs.py``)
+through the real programs, each in a process of its own as a user would run
+it, and how they ended.
+
+    python bench/bad_inputs.py [--json] [--keep DIR]
+
+A case is *clean* when it ends with the status the catalogue gives and one
+``error:`` line matching its pattern (or, for the cases that must work, the
+output expected), prints no traceback, runs no pickled payload and changes no
+file outside its ``--out``. Counted apart: ``tracebacks`` (a Python traceback,
+or a crash: exit 134/139), ``accepted`` (a case to refuse that exited 0),
+``payload_ran`` and ``user_files_lost`` (files outside ``--out``, or already
+inside it, changed or gone). The tests run the same catalogue in-process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import REPO, emit
+
+sys.path.insert(0, str(REPO))
+
+from tests.apps.bad_inputs import CASES, make_samples, run_case  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--keep", type=Path, help="work in this folder and keep it (default: a temporary one)")
+    args = ap.parse_args()
+    root = args.keep or Path(tempfile.mkdtemp(prefix="bad-inputs."))
+    start = time.perf_counter()
+    samples = make_samples(root / "samples")
+    counts = {"cases": 0, "clean": 0, "tracebacks": 0, "accepted": 0, "payload_ran": 0, "user_files_lost": 0}
+    rows, lines = [], []
+    for i, case in enumerate(CASES):
+        out = run_case(case, samples, root / f"case{i:02d}", in_process=False)
+        problems = out.problems(case)
+        counts["cases"] += 1
+        counts["clean"] += not problems
+        counts["tracebacks"] += out.traceback
+        counts["accepted"] += case.exit_code != 0 and out.exit_code == 0
+        counts["payload_ran"] += out.payload_ran
+        counts["user_files_lost"] += bool(out.changed)
+        last = next((ln for ln in reversed(out.stderr.splitlines()) if "error:" in ln), "")
+        rows.append({"case": case.name, "program": case.program, "exit": out.exit_code, "clean": not problems, "problems": problems, "error": last})  # fmt: skip
+        lines.append(f"{'ok ' if not problems else 'BAD'} {case.program:<16} exit {out.exit_code}  {case.name}" + (f"  <- {'; '.join(problems)}" if problems else ""))  # fmt: skip
+    counts["seconds"] = round(time.perf_counter() - start, 1)
+    lines.append(
+        f"\n{counts['clean']} of {counts['cases']} cases clean; tracebacks {counts['tracebacks']}, accepted {counts['accepted']}, "
+        f"payload ran {counts['payload_ran']}, user files lost {counts['user_files_lost']} ({counts['seconds']} s)"
+    )
+    emit({**counts, "rows": rows}, args.json, lines)
+    if args.keep is None:
+        shutil.rmtree(root, ignore_errors=True)
+    return 0 if counts["clean"] == counts["cases"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
