@@ -34,12 +34,12 @@ import numpy as np
 import torch
 from _common import emit
 
+from perfception.dataset.labels import label_scene_file
 from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
 from perfception.geometry.depth_init import InitConfig, config_to_json, run_init, write_outputs
 from perfception.geometry.readers import open_scene
 from perfception.geometry.synthetic import RoomConfig, generate_room
 from perfception.learn.segmentation.data import scene_from_fit
-from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.metrics import confusion, scores
 from perfception.learn.segmentation.train import TrainConfig, evaluate, train_run
 from perfception.radiance.config import preset

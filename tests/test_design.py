@@ -1,34 +1,36 @@
-"""Each subpackage imports only what its DESIGN.md's "May import" line allows."""
+"""The package's layering: one strict order of subpackages, each importing
+only those before it (and the core), and from outside only what its
+DESIGN.md's "May import" line names. No exceptions per package."""
 
 import ast
 import re
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "perfception"
-SUBPACKAGES = ("geometry", "radiance", "learn", "dataset", "export", "apps")
+#: the stages, in the order data flows; each may import the core and the stages before it
+ORDER = ("geometry", "radiance", "dataset", "learn", "export", "apps")
+#: the core: modules every stage may use (errors, options, files, the run layer, ...)
+CORE = ("errors", "options", "io", "resources", "progress", "shapes", "extension", "run")
 
 
-def allowed_imports(design: Path) -> list:
-    """The backticked module names of the "May import" paragraph's sentences,
-    leaving out those that start with Never, Not or No (the forbidden ones)."""
+def allowed_third_party(design: Path) -> list:
+    """The backticked names of the "May import" paragraph that are not perfception's."""
     text = design.read_text()
     start = text.index("**May import.**")
     end = text.find("\n\n", start)
     para = " ".join(text[start + len("**May import.**") : end if end > 0 else None].split())
-    names = []
-    for sentence in re.split(r"(?<=[.)])\s+(?=[A-Z(])", para):
-        if not re.match(r"(Never|Not|No)\b|\(`tests/", sentence):
-            names += [n for n in re.findall(r"`([A-Za-z_][\w.]*)`", sentence)]
-    return names
+    names = re.findall(r"`([A-Za-z_][\w.]*)`", para)
+    return [n for n in names if not n.startswith("perfception")]
 
 
-def imports_of(sub: str) -> dict:
-    """Every module a subpackage's files import (relative imports resolved): name -> first file."""
+def imports_of(files) -> dict:
+    """Every module the files import (relative imports resolved): name -> first file."""
     found = {}
-    for f in sorted((PACKAGE / sub).rglob("*.py")):
+    for f in files:
         pkg = ["perfception", *f.relative_to(PACKAGE).with_suffix("").parts[:-1]]
         for node in ast.walk(ast.parse(f.read_text())):
             if isinstance(node, ast.Import):
@@ -45,22 +47,74 @@ def imports_of(sub: str) -> dict:
     return found
 
 
+def core_files():
+    return sorted(p for p in PACKAGE.glob("*.py")) + sorted((PACKAGE / "run").rglob("*.py"))
+
+
+def _first_party_ok(name: str, allowed: tuple) -> bool:
+    parts = name.split(".")
+    if parts[0] != "perfception":
+        return True
+    return len(parts) == 1 or parts[1] in allowed
+
+
 def test_the_may_import_lines_parse():
-    assert allowed_imports(PACKAGE / "geometry" / "DESIGN.md")[:2] == ["numpy", "scipy"]
-    assert "torch" not in allowed_imports(PACKAGE / "geometry" / "DESIGN.md")
-    assert "perfception.radiance.scene_file" in allowed_imports(PACKAGE / "learn" / "DESIGN.md")
+    assert allowed_third_party(PACKAGE / "geometry" / "DESIGN.md")[:2] == ["numpy", "scipy"]
+    assert "torch" not in allowed_third_party(PACKAGE / "geometry" / "DESIGN.md")
+    assert "torch" in allowed_third_party(PACKAGE / "learn" / "DESIGN.md")
 
 
-@pytest.mark.parametrize("sub", SUBPACKAGES)
-def test_imports_follow_the_design_note(sub):
-    allowed = allowed_imports(PACKAGE / sub / "DESIGN.md")
-    own = f"perfception.{sub}"
+@pytest.mark.parametrize("sub", ORDER)
+def test_a_stage_imports_only_the_stages_before_it(sub):
+    own = ORDER.index(sub)
+    allowed = (*CORE, *ORDER[: own + 1], "cli" if sub == "apps" else "")
+    third = allowed_third_party(PACKAGE / sub / "DESIGN.md")
     bad = []
-    for name, where in imports_of(sub).items():
+    for name, where in imports_of(sorted((PACKAGE / sub).rglob("*.py"))).items():
         top = name.split(".")[0]
-        # the package root holds only its version
-        if top in sys.stdlib_module_names or name in (own, "perfception") or name.startswith(own + "."):
+        if top in sys.stdlib_module_names:
             continue
-        if not any(name == a or name.startswith(a + ".") for a in allowed):
-            bad.append(f"{name} (in {where})")
-    assert not bad, f"perfception/{sub}/DESIGN.md does not allow: {', '.join(bad)}"
+        if top == "perfception":
+            if not _first_party_ok(name, allowed):
+                bad.append(f"{name} (in {where}; {sub} comes before it)")
+        elif not any(name == a or name.startswith(a + ".") for a in third):
+            bad.append(f"{name} (in {where}; not in {sub}/DESIGN.md's May import line)")
+    assert not bad, f"perfception/{sub} imports: {', '.join(bad)}"
+
+
+def test_the_core_imports_no_stage():
+    bad = [
+        f"{n} (in {w})"
+        for n, w in imports_of(core_files()).items()
+        if n.startswith("perfception.") and n.split(".")[1] not in (*CORE, "cli", "apps", "__init__")
+    ]
+    # perfception/cli.py is the apps' helper; perfception/__main__.py runs the apps
+    assert not bad, f"core modules import stages: {', '.join(bad)}"
+
+
+def test_no_private_name_is_imported_across_modules():
+    bad = []
+    for f in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.level or (node.module or "").startswith("perfception")):
+                bad += [
+                    f"{a.name} (in {f.relative_to(PACKAGE.parent)})"
+                    for a in node.names
+                    if a.name.startswith("_") and not a.name.endswith("__")
+                ]
+    assert not bad, f"private names imported from other modules: {', '.join(bad)}"
+
+
+def test_importing_the_dataset_package_is_cheap():
+    code = "import sys, perfception.dataset; print(sorted(m for m in ('torch', 'open3d', 'ray', 'cv2') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_library_code_never_reads_sys_argv():
+    bad = [
+        str(f.relative_to(PACKAGE.parent))
+        for f in sorted(PACKAGE.rglob("*.py"))
+        if "sys.argv" in f.read_text() and f.parent.name != "apps" and f.name not in ("cli.py", "__main__.py")
+    ]
+    assert not bad, bad

@@ -16,20 +16,21 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from perfception.cli import run_app
+from perfception.dataset.labels import label_scene_file
 from perfception.geometry.classes import palette_colors
 from perfception.geometry.depth_init import InitConfig, config_to_json, run_init, write_outputs
 from perfception.geometry.ply import write_ply
 from perfception.geometry.readers import open_scene
 from perfception.geometry.synthetic import RoomConfig, generate_room
 from perfception.io import write_json_atomic
-from perfception.learn.segmentation.augment import AugmentConfig
+from perfception.learn.augment import SEGMENTATION_AUGMENT
 from perfception.learn.segmentation.data import scene_from_fit
-from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.train import TrainConfig, evaluate, predict, train_run
 from perfception.radiance.config import preset
 from perfception.radiance.fit_job import run_fit
@@ -67,7 +68,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
         iterations=40 if quick else 150,
         batch_size=1,
         lr=0.02,
-        augment=AugmentConfig(dropout=0.0, crop=1.0),
+        augment=replace(SEGMENTATION_AUGMENT, dropout=0.0, crop=1.0),
     )
     voxels = scene_from_fit(out / "fit")
     trainer = train_run(out / "run", train_cfg, [voxels], show_progress=False)

@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from perfception.cli import ConfigOptions, run_app
+from perfception.dataset.labels import label_scene_file
 from perfception.errors import InputError
 from perfception.geometry.classes import palette_colors
 from perfception.geometry.ply import write_ply
 from perfception.io import savez_atomic, write_json_atomic
 from perfception.learn.models import parameter_count
 from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
-from perfception.learn.segmentation.labeling import label_scene_file
 from perfception.learn.segmentation.train import TrainConfig, evaluate, load_model, predict, train_run
 from perfception.run.folder import claim, claim_file, stamp
 

@@ -1,33 +1,49 @@
 """Datasets of fitted scenes: the builder (captures in, a PeRFception
 dataset folder out, resumable, on a local process pool or Ray) and the one
-loader the apps read a dataset through (:func:`open_dataset`)."""
+loader the apps read a dataset through (:func:`open_dataset`).
 
-from .builder import BuildSummary, build_dataset, load_entries
-from .engine import EngineConfig
-from .index import Dataset, DatasetScene, open_dataset
-from .job import BuildConfig, SceneOutcome, build_scene
-from .layout import DatasetLayout
-from .manifest import KINDS, SceneEntry, discover_co3d, discover_folders, discover_scannet, read_manifest
-from .status import StatusLog, StatusRecord
+Importing the package is cheap (no torch, Open3D or Ray): each name below
+is imported from its module on first use.
+"""
 
-__all__ = [
-    "BuildConfig",
-    "BuildSummary",
-    "Dataset",
-    "DatasetLayout",
-    "DatasetScene",
-    "EngineConfig",
-    "KINDS",
-    "SceneEntry",
-    "SceneOutcome",
-    "StatusLog",
-    "StatusRecord",
-    "build_dataset",
-    "build_scene",
-    "discover_co3d",
-    "discover_folders",
-    "discover_scannet",
-    "load_entries",
-    "open_dataset",
-    "read_manifest",
-]
+from __future__ import annotations
+
+import importlib
+
+#: public name -> the module of this package that defines it
+_WHERE = {
+    "BuildConfig": "job",
+    "BuildSummary": "builder",
+    "Dataset": "index",
+    "DatasetLayout": "layout",
+    "DatasetScene": "index",
+    "EngineConfig": "engine",
+    "KINDS": "manifest",
+    "SceneEntry": "manifest",
+    "SceneOutcome": "job",
+    "StatusLog": "status",
+    "StatusRecord": "status",
+    "build_dataset": "builder",
+    "build_scene": "job",
+    "discover_co3d": "manifest",
+    "discover_folders": "manifest",
+    "discover_scannet": "manifest",
+    "label_scene_file": "labels",
+    "load_entries": "builder",
+    "open_dataset": "index",
+    "read_manifest": "manifest",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

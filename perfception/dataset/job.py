@@ -228,7 +228,7 @@ def _assemble(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, wor
             shutil.copy2(work / "init" / "summary.json", tmp / "init_summary.json")
         labelled = _labelled_mesh(entry)
         if labelled is not None:
-            from ..learn.segmentation.labeling import label_scene_file
+            from .labels import label_scene_file
 
             res = label_scene_file(tmp / "scene.npz", labelled, config.label_distance, tmp / "labels.npz")
             metrics["labelled_share"] = float(res.labels.share_labelled)

@@ -107,7 +107,7 @@ def export_scene(
     colors = {"rgb": points.rgb}
     lab = pred = None
     if labels is not None:
-        from ..learn.segmentation.data import read_voxel_labels
+        from ..geometry.labels import read_voxel_labels
 
         lab = read_voxel_labels(Path(labels), scene.grid.num_voxels)[keep]
         colors["label"] = label_colors(lab)

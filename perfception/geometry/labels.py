@@ -21,8 +21,12 @@ import numpy as np
 import open3d as o3d
 
 from ..errors import InputError
+from ..io import read_npz, savez_atomic
 from .classes import IGNORE_LABEL, SCANNET20_NAMES, nyu40_to_scannet20
 from .ply import read_ply
+
+#: the voxel-labels file (``labels.npz`` beside a scene file)
+LABELS_FORMAT = "perfception-voxel-labels"
 
 #: Label spaces a cloud can be in.
 NYU40 = "nyu40"
@@ -169,3 +173,51 @@ def check_coverage(labels: VoxelLabels, where: Path | None, min_share: float = 0
             f"only {share * 100:.1f}% of the scene's voxels lie within reach of a labelled point",
             "check that the cloud is in the scene's world frame (and metres), or raise --max-distance",
         )
+
+
+def write_voxel_labels(
+    path: Path, labels: np.ndarray, distance: np.ndarray, class_names: Sequence[str], share: float, source: str
+) -> None:
+    """The voxel-labels file: ``labels`` (one per voxel of a scene file, in
+    its row order; 255 ignored), ``distance`` to the nearest labelled point
+    (m), the class table, the share labelled and the cloud it came from."""
+    savez_atomic(
+        path,
+        format=np.array(LABELS_FORMAT),
+        labels=labels.astype(np.uint8 if labels.max(initial=0) <= 255 else np.int64),
+        distance=distance.astype(np.float32),
+        class_names=np.array(list(class_names)),
+        share_labelled=np.array(share),
+        source=np.array(source),
+    )
+
+
+def read_voxel_labels(path: Path, n: int) -> np.ndarray:
+    """The (n,) int64 labels of a voxel-labels file for a scene of ``n`` voxels."""
+    fix = "write it again with apps/segment.py label"
+    lab = read_npz(path, "perfception voxel-label file", fix, required=("format", "labels"))
+    if str(lab["format"]) != LABELS_FORMAT:
+        raise InputError(path, "is not a perfception voxel-label file", fix)
+    labels = lab["labels"].astype(np.int64)
+    if labels.shape != (n,):
+        raise InputError(
+            path,
+            f"holds {len(labels)} labels for a scene of {n} voxels",
+            "label this scene file again (it was refitted)",
+        )
+    return labels
+
+
+def transfer_labels(
+    centers: np.ndarray, cloud_path, max_distance: float = 0.05, scene: Path | None = None
+) -> tuple[VoxelLabels, Path]:
+    """Labels for voxel centres (N, 3) world metres from a labelled cloud:
+    its train labels (:func:`train_labels`), the nearest labelled point within
+    ``max_distance`` (:func:`nearest_labels`), after checking that the cloud
+    overlaps the voxels and reaches enough of them. Returns the labels and the
+    cloud's path."""
+    cloud = read_labelled_cloud(cloud_path)
+    check_overlap(centers, cloud.points, cloud.path, scene)
+    vl = nearest_labels(centers, cloud.points, train_labels(cloud), max_distance)
+    check_coverage(vl, cloud.path)
+    return vl, cloud.path

@@ -16,7 +16,7 @@ import torch
 from .grid import BLOCK, PlenoxelGrid
 from .kernel import load_kernel
 from .losses import beta_loss
-from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
+from .rays import MAX_OPTICAL_DEPTH, SIGMA_THRESH, STEP, STOP_THRESH, GridRays
 from .render_torch import RenderOutput, render_chunked, render_rays
 
 BACKENDS = ("auto", "kernel", "torch")
@@ -41,9 +41,7 @@ def background_transmittance(log_t: torch.Tensor) -> torch.Tensor:
     """What a ray's foreground leaves for the background: ``exp(log T)``, or 0
     for a ray that stopped early (T below the 1e-7 threshold), as every
     renderer composites it."""
-    from .render_torch import _MAX_OPTICAL_DEPTH
-
-    return torch.where(-log_t > _MAX_OPTICAL_DEPTH, torch.zeros_like(log_t), torch.exp(log_t))
+    return torch.where(-log_t > MAX_OPTICAL_DEPTH, torch.zeros_like(log_t), torch.exp(log_t))
 
 
 def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:

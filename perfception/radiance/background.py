@@ -40,8 +40,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from .rays import STEP, STOP_THRESH
-from .render_torch import _Gather
+from .rays import MAX_OPTICAL_DEPTH, STEP, STOP_THRESH
+from .render_torch import TrilinearGather
 from .sh import C0
 
 #: Scale of the background's optical depth per unit of 1/r: svox2's world
@@ -51,7 +51,6 @@ from .sh import C0
 #: reference's learning rates (3 -> 3e-3) keep their scale.
 BACKGROUND_DELTA = STEP * 2.0 / 256.0
 #: Transmittance below which the background's march stops (as the foreground's).
-_MAX_OPTICAL_DEPTH = -math.log(STOP_THRESH)
 
 
 @dataclass
@@ -273,12 +272,12 @@ def _render_background_torch(bg: Background, origins, dirs, color, density) -> B
     # every full-size array out of the step (the gathers touch only the
     # samples' corners; their backward scatters into those rows only).
     w = (w * bg.active.reshape(-1)[rows].view(b, n, 8)).to(density.dtype).reshape(b * n, 8)
-    sigma = torch.relu(_Gather.apply(density.reshape(-1, 1), rows, w)).view(b, n)
-    coeff = _Gather.apply(color.reshape(-1, 3), rows, w).view(b, n, 3)
+    sigma = torch.relu(TrilinearGather.apply(density.reshape(-1, 1), rows, w)).view(b, n)
+    coeff = TrilinearGather.apply(color.reshape(-1, 3), rows, w).view(b, n, 3)
     rgb_s = torch.clamp_min(C0 * coeff + 0.5, 0.0)
     a = sigma * s.dinv * BACKGROUND_DELTA
     excl = torch.cumsum(a, 1) - a
-    keep = (excl.detach() <= _MAX_OPTICAL_DEPTH) & s.valid
+    keep = (excl.detach() <= MAX_OPTICAL_DEPTH) & s.valid
     a = torch.where(keep, a, torch.zeros_like(a))
     excl = torch.cumsum(a, 1) - a
     weight = torch.exp(-excl) * (1 - torch.exp(-a))

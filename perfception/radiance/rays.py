@@ -11,6 +11,7 @@ are turned with it and renormalised) the ray is clipped to the box
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,6 +21,8 @@ from ..shapes import check_shape
 
 STEP = 0.5  #: sample spacing in voxels
 STOP_THRESH = 1e-7  #: transmittance below which a ray stops (svox2's stop_thresh)
+#: the optical depth at which a ray stops (transmittance :data:`STOP_THRESH`)
+MAX_OPTICAL_DEPTH = -math.log(STOP_THRESH)
 SIGMA_THRESH = 1e-10  #: samples at or below this density contribute nothing (svox2)
 
 

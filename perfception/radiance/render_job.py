@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-import cv2
 import numpy as np
 
 from ..errors import InputError
@@ -142,22 +141,3 @@ def _foreground_over_constant(img, background) -> np.ndarray:
     from .config import background_value
 
     return np.clip(img.rgb - (1 - img.alpha[..., None]) * background_value(background), 0, None)
-
-
-def background_augment(
-    foreground: np.ndarray, alpha: np.ndarray, background: np.ndarray, rng: np.random.Generator, scale_range=(0.5, 1.5)
-) -> np.ndarray:
-    """PeRFception's background augmentation: a foreground render (H, W, 3,
-    colour in [0, 1], not premultiplied) with its alpha (H, W) pasted over
-    another scene's background render (resized to H x W), the foreground
-    scaled by ``U(*scale_range)`` about the image centre. Returns (H, W, 3)
-    float32 in [0, 1]; ``rng`` (numpy) makes it reproducible."""
-    h, w = alpha.shape
-    if foreground.shape[:2] != (h, w):
-        raise ValueError(f"foreground {foreground.shape[:2]} and alpha {alpha.shape} differ")
-    bg = cv2.resize(background.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) if background.shape[:2] != (h, w) else background.astype(np.float32)  # fmt: skip
-    s = float(rng.uniform(*scale_range))
-    m = np.array([[s, 0, (1 - s) * (w - 1) / 2], [0, s, (1 - s) * (h - 1) / 2]], dtype=np.float64)
-    fg = cv2.warpAffine(foreground.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
-    a = cv2.warpAffine(alpha.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)[..., None]
-    return np.clip(fg * a + bg * (1 - a), 0, 1).astype(np.float32)

@@ -9,14 +9,13 @@ sums of optical depth (in float64, so long batches stay exact).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 
 from ..shapes import check_shape
 from .grid import PlenoxelGrid
-from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
+from .rays import MAX_OPTICAL_DEPTH, SIGMA_THRESH, STEP, GridRays
 from .sh import SH_DIM, sh_basis
 
 
@@ -36,7 +35,7 @@ class RenderOutput:
     sparsity: torch.Tensor | None = None
 
 
-class _Gather(torch.autograd.Function):
+class TrilinearGather(torch.autograd.Function):
     """Trilinear gather ``out[s] = sum_c w[s, c] * data[rows[s, c]]`` with a
     scatter backward; autograd on the plain expression would keep an
     (S, 8, C) copy of the data."""
@@ -140,7 +139,7 @@ def render_rays(
     present = rows >= 0
     w = w * present.to(w.dtype)
     rows = rows.clamp(min=0)
-    sig_raw = _Gather.apply(density[:, None], rows, w)[:, 0]
+    sig_raw = TrilinearGather.apply(density[:, None], rows, w)[:, 0]
     live = sig_raw > SIGMA_THRESH
     ray, t, rows, w, sig = ray[live], t[live], rows[live], w[live], sig_raw[live]
 
@@ -151,10 +150,10 @@ def render_rays(
     # counts while the transmittance before it is at least STOP_THRESH. Beyond
     # that the colour gradient is negligible, but the beta and sparsity
     # gradients are not (d log T / d sigma is -delta at any depth).
-    keep = excl.detach() <= _MAX_OPTICAL_DEPTH
+    keep = excl.detach() <= MAX_OPTICAL_DEPTH
     if not bool(keep.all()):
         ray, t, rows, w, sig, a, excl = ray[keep], t[keep], rows[keep], w[keep], sig[keep], a[keep], excl[keep]
-    shv = _Gather.apply(sh, rows, w)
+    shv = TrilinearGather.apply(sh, rows, w)
     basis = sh_basis(rays.dirs)[ray]
     color = torch.clamp_min((shv.view(-1, 3, SH_DIM) * basis[:, None, :]).sum(-1) + 0.5, 0.0)
 
@@ -165,14 +164,13 @@ def render_rays(
     total = torch.zeros(b, dtype=a.dtype, device=a.device).index_add(0, ray, a)
     t_final = torch.exp(-total)
     # A stopped ray leaves nothing for the background (svox2).
-    stopped = total.detach().to(torch.float64) > _MAX_OPTICAL_DEPTH
+    stopped = total.detach().to(torch.float64) > MAX_OPTICAL_DEPTH
     rgb = rgb + torch.where(stopped, torch.zeros_like(t_final), t_final)[:, None] * background
     sparsity = torch.log1p(2 * sig * sig).sum() if want_sparsity else None
     return RenderOutput(rgb, t_final, depth, -total, in_box, used, sparsity)
 
 
 #: The optical depth at which the transmittance falls below STOP_THRESH.
-_MAX_OPTICAL_DEPTH = -math.log(STOP_THRESH)
 
 
 def _exclusive_optical_depth(a: torch.Tensor, ray: torch.Tensor, b: int) -> torch.Tensor:

@@ -58,9 +58,9 @@ FIT = ["--steps", "10", "--resolution", "16", "--batch-size", "256", "--holdout"
 
 def make_samples(root: Path) -> Samples:
     from perfception.geometry.classes import SCANNET20_NAMES
+    from perfception.geometry.labels import write_voxel_labels
     from perfception.geometry.readers import open_scene
     from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
-    from perfception.learn.segmentation.data import write_voxel_labels
     from perfception.radiance.config import preset
     from perfception.radiance.fit_job import run_fit
 

@@ -67,7 +67,7 @@ def test_a_capture_the_reader_refuses_is_defective_with_the_readers_reason(tmp_p
 
 
 def test_a_failure_while_assembling_leaves_no_scene_folder(room_scene, tmp_path, monkeypatch):
-    import perfception.learn.segmentation.labeling as labeling
+    import perfception.dataset.labels as labeling
 
     def broken(*a, **k):
         raise RuntimeError("disk full")

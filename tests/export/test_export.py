@@ -11,9 +11,9 @@ import torch
 
 from perfception.export import ExportConfig, export_scene
 from perfception.export.geometry import extract_mesh
+from perfception.geometry.labels import write_voxel_labels
 from perfception.geometry.normalization import Normalization
 from perfception.geometry.synthetic import sphere_cameras
-from perfception.learn.segmentation.data import write_voxel_labels
 from perfception.radiance.background import Background
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.scene_file import SceneFile, load_scene, save_scene

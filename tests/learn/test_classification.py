@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from perfception.errors import InputError
+from perfception.learn.augment import NO_AUGMENT, Augment2dConfig
 from perfception.learn.classification import (
-    Augment3dConfig,
     ClassifierTrainer,
     ClassifyConfig,
     Sample,
@@ -20,7 +20,7 @@ from perfception.learn.classification import (
     topk_correct,
     voxel_batch,
 )
-from perfception.learn.classification.samples import Augment2dConfig, ImageView, augment_voxels
+from perfception.learn.classification.samples import ImageView
 from perfception.learn.classification.train import lr_factor
 from perfception.learn.models.resnet2d import CONFIGS_2D, resnet2d
 from perfception.learn.segmentation.data import VoxelScene
@@ -95,18 +95,6 @@ def test_the_trainer_pastes_over_another_scenes_background_only():
         np.testing.assert_allclose(t.image(0, 0), 0.9)  # alpha 0: all background, and b's
     t0 = ClassifierTrainer(ClassifyConfig(task="2d", bg_aug=0.0, iterations=2, class_names=("a", "b")), t.samples)
     np.testing.assert_allclose(t0.image(0, 0), 0.0)  # p = 0: the render itself
-
-
-def test_voxel_augmentation_keeps_the_cloud_and_drops_about_the_dropout_share():
-    rng = np.random.default_rng(0)
-    p = rng.uniform(0, 20, (2000, 3))
-    f = np.ones((2000, 28), np.float32)
-    q, g = augment_voxels(p, f, "SH+D", Augment3dConfig(), np.random.default_rng(1))
-    assert 0.75 < len(q) / len(p) < 0.85
-    assert np.linalg.norm(q.mean(0) - p.mean(0)) < 4  # rotated about the centre, shifted <= 2 per axis
-    assert np.abs(g[:, :27] - 1).max() > 0 and np.all(g[:, 27] == 1)  # SH jittered, density not
-    same, _ = augment_voxels(p, f, "SH+D", Augment3dConfig(enabled=False), rng)
-    assert same is p
 
 
 def test_the_schedule_warms_up_linearly_then_follows_a_cosine():
@@ -233,7 +221,7 @@ def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
 def test_a_voxel_batch_is_one_sparse_tensor_with_a_batch_index_per_scene():
     rng = np.random.default_rng(0)
     scenes = [_shape_scene(k, rng) for k in range(3)]
-    x = voxel_batch(scenes, "SH+D", Augment3dConfig(enabled=False), rng)
+    x = voxel_batch(scenes, "SH+D", NO_AUGMENT, rng)
     counts = torch.bincount(x.coords.coords[:, 0].long()).tolist()
     assert counts == [len(s) for s in scenes] and x.feats.shape[1] == 28
     assert json.dumps(ClassifyConfig().to_json())  # the config is plain JSON

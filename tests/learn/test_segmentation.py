@@ -1,7 +1,5 @@
 """Labels onto voxels, class mapping, metrics, augmentations and training steps."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -16,7 +14,7 @@ from perfception.geometry.labels import (
     train_labels,
 )
 from perfception.geometry.ply import write_labelled_ply
-from perfception.learn.segmentation.augment import NO_AUGMENT, AugmentConfig, augment_points, elastic_distortion
+from perfception.learn.augment import NO_AUGMENT
 from perfception.learn.segmentation.data import VoxelScene, voxelize_cloud
 from perfception.learn.segmentation.metrics import confusion, scores
 from perfception.learn.segmentation.train import TrainConfig, Trainer, make_batch, quantize
@@ -80,58 +78,6 @@ def test_overlap_checks_catch_a_cloud_in_another_frame():
     with pytest.raises(InputError, match="within reach"):
         check_coverage(VoxelLabels(np.zeros(100, np.int64), np.zeros(100), 0.01), None)
     check_coverage(VoxelLabels(np.zeros(100, np.int64), np.zeros(100), 0.5), None)
-
-
-def test_augmentations_are_seeded_and_switchable():
-    rng = np.random.default_rng(2)
-    pts = rng.uniform(0, 3, (2000, 3))
-    feats = rng.normal(size=(2000, 4)).astype(np.float32)
-    labels = rng.integers(0, 5, 2000)
-    a = augment_points(pts, feats, labels, AugmentConfig(), np.random.default_rng(7))
-    b = augment_points(pts, feats, labels, AugmentConfig(), np.random.default_rng(7))
-    for x, y in zip(a, b):
-        np.testing.assert_array_equal(x, y)
-    p, f, l = a
-    assert 0.5 * len(pts) < len(p) < len(pts)  # dropout removed some
-    only_crop = AugmentConfig(
-        rotate_z=False,
-        scale=None,
-        flip=False,
-        translate=0.0,
-        elastic=(),
-        dropout=0.0,
-        jitter=0.0,
-        crop=0.5,
-        crop_probability=1.0,
-    )
-    c, _, _ = augment_points(pts, feats, labels, only_crop, np.random.default_rng(7))
-    assert 0.15 * len(pts) < len(c) < 0.35 * len(pts)  # a quarter of the footprint
-    c, _, _ = augment_points(pts, feats, labels, replace(only_crop, crop_probability=0.0), np.random.default_rng(7))
-    assert len(c) == len(pts)
-    same = augment_points(pts, feats, labels, AugmentConfig(enabled=False), np.random.default_rng(7))
-    np.testing.assert_array_equal(same[0], pts)
-    # Rotation about z keeps heights (up to scaling and translation): z ordering is preserved.
-    only_rot = AugmentConfig(scale=None, flip=False, translate=0.0, elastic=(), dropout=0.0, crop=1.0, jitter=0.0)
-    q, _, _ = augment_points(pts, feats, labels, only_rot, np.random.default_rng(3))
-    np.testing.assert_allclose(q[:, 2], pts[:, 2] - pts[:, 2].mean(), atol=1e-9)
-    np.testing.assert_allclose(
-        np.linalg.norm(q[:, :2], axis=1), np.linalg.norm(pts[:, :2] - pts[:, :2].mean(0), axis=1), atol=1e-9
-    )
-
-
-def test_elastic_distortion_is_smooth_and_bounded():
-    # 1,000 points, each with a twin 1 cm away: twins must move almost alike,
-    # while random pairs (mostly tens of cm apart) move differently.
-    rng = np.random.default_rng(4)
-    base = rng.uniform(0, 2, (1000, 3))
-    offset = rng.normal(size=(1000, 3))
-    pts = np.concatenate([base, base + 0.01 * offset / np.linalg.norm(offset, axis=1, keepdims=True)])
-    moved = elastic_distortion(pts, 0.2, 0.1, rng)
-    disp = moved - pts
-    assert 0.01 < np.abs(disp).max() < 0.3
-    twins = np.abs(disp[:1000] - disp[1000:]).mean()
-    strangers = np.abs(disp[:1000] - disp[rng.permutation(1000)]).mean()
-    assert twins < 0.2 * strangers, (twins, strangers)
 
 
 def test_quantisation_maps_each_grid_voxel_to_its_own_cell():

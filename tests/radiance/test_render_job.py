@@ -10,7 +10,7 @@ from perfception.geometry.conventions import look_at
 from perfception.geometry.readers.nerf import read_cameras
 from perfception.options import ConfigError
 from perfception.radiance.background import Background
-from perfception.radiance.render_job import RenderConfig, background_augment, render_cameras
+from perfception.radiance.render_job import RenderConfig, render_cameras
 from perfception.radiance.scene_file import SceneFile
 from tests.radiance.helpers import random_grid
 
@@ -67,28 +67,6 @@ def test_scale_resizes_every_camera_and_bad_layers_are_refused(tmp_path):
     assert read(tmp_path / "x.png").shape == (16, 24, 3)
     with pytest.raises(ConfigError, match="layers"):
         RenderConfig(layers=("rgb", "normals"))
-
-
-def test_background_augmentation_pastes_the_scaled_foreground_over_another_background():
-    rng = np.random.default_rng(0)
-    h, w = 40, 60
-    fg = np.zeros((h, w, 3), np.float32)
-    fg[..., 0] = 1.0
-    alpha = np.zeros((h, w), np.float32)
-    alpha[10:30, 20:40] = 1.0
-    bg = rng.uniform(size=(80, 120, 3)).astype(np.float32)
-    same = background_augment(fg, alpha, bg, np.random.default_rng(1), scale_range=(1.0, 1.0))
-    bg_small = cv2.resize(bg, (w, h), interpolation=cv2.INTER_AREA)
-    np.testing.assert_allclose(same[10:30, 20:40], fg[10:30, 20:40], atol=1e-6)
-    np.testing.assert_allclose(same[:5], bg_small[:5], atol=1e-6)
-    a = background_augment(fg, alpha, bg, np.random.default_rng(7))
-    b = background_augment(fg, alpha, bg, np.random.default_rng(7))
-    np.testing.assert_array_equal(a, b)
-    half = background_augment(fg, alpha, bg, np.random.default_rng(1), scale_range=(0.5, 0.5))
-    red = (half[..., 0] > 0.99) & (half[..., 1] < 0.01)
-    assert red.sum() == pytest.approx(alpha.sum() / 4, rel=0.25)
-    ys, xs = np.nonzero(red)
-    assert abs(ys.mean() - (h - 1) / 2) < 1 and abs(xs.mean() - (w - 1) / 2) < 1  # about the centre
 
 
 def test_a_distorted_camera_renders_the_pinhole_render_remapped_by_opencv():

@@ -17,7 +17,7 @@ from ...options import check_fields
 from ..camera import Camera
 from ..classes import nyu40_id
 from ..conventions import look_at
-from .room import _material
+from .room import random_material
 from .shapes import box, concat, cylinder, sphere
 from .world import Material, World, WorldObject
 
@@ -63,7 +63,7 @@ def make_object_world(config: ObjectConfig = ObjectConfig()) -> World:
         parts = _family_parts(config.family, rng, sp)
     else:
         parts = _toy_parts(config.parts, rng, sp)
-    objects = [WorldObject("object", nyu40_id("otherprop"), concat(parts), _material(rng))]
+    objects = [WorldObject("object", nyu40_id("otherprop"), concat(parts), random_material(rng))]
     if config.ground:
         ground_mat = Material((0.6, 0.6, 0.55), "checker", 0.4, (1.0, 0.0, 0.0), 0.3)
         objects.append(WorldObject("ground", nyu40_id("floor"), box([0, 0, -0.55], [6.0, 6.0, 0.1], 0.25), ground_mat))
@@ -131,7 +131,7 @@ def _environment(rng: np.random.Generator) -> list:
     for k in range(4):
         a = rng.uniform(0, 2 * np.pi)
         r = rng.uniform(5.5, 7.5)
-        mat = _material(rng)
+        mat = random_material(rng)
         parts.append(
             WorldObject(
                 f"pillar{k}",

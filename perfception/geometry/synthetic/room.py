@@ -62,7 +62,7 @@ class RoomConfig:
         check_fields(self, positive=("spacing",), nonnegative=("furniture",))
 
 
-def _material(rng: np.random.Generator, sat=(0.35, 0.8), val=(0.45, 0.9), patterns=PATTERNS[1:]) -> Material:
+def random_material(rng: np.random.Generator, sat=(0.35, 0.8), val=(0.45, 0.9), patterns=PATTERNS[1:]) -> Material:
     h = rng.uniform()
     rgb = colorsys.hsv_to_rgb(h, rng.uniform(*sat), rng.uniform(*val))
     d = rng.normal(size=3)
@@ -191,7 +191,7 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
     lx, ly, hz = L
     T = WALL_THICKNESS
     objects: list[WorldObject] = []
-    wall_mat = _material(rng, sat=(0.05, 0.25), val=(0.7, 0.9), patterns=("waves", "stripes"))
+    wall_mat = random_material(rng, sat=(0.05, 0.25), val=(0.7, 0.9), patterns=("waves", "stripes"))
     floor_mat = Material(
         tuple(colorsys.hsv_to_rgb(rng.uniform(0.05, 0.12), 0.55, 0.55)), "stripes", 0.18, (1.0, 0.0, 0.0), 0.35
     )
@@ -221,7 +221,9 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
             openings.append((x0, x0 + 0.9, 0.0, 2.05))
             panel = box([x0 + 0.45, T / 2, 1.025], [0.9, 0.04, 2.05], sp)
             objects.append(
-                WorldObject("door", nyu40_id("door"), panel.transformed(R, origin), _material(rng, val=(0.35, 0.6)))
+                WorldObject(
+                    "door", nyu40_id("door"), panel.transformed(R, origin), random_material(rng, val=(0.35, 0.6))
+                )
             )
             reserved[wall].append((x0 - 0.2, x0 + 1.1))
         if wall == window_wall:
@@ -242,7 +244,7 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
                     "curtain",
                     nyu40_id("curtain"),
                     curtain.transformed(R, origin),
-                    _material(rng, patterns=("stripes",)),
+                    random_material(rng, patterns=("stripes",)),
                 )
             )
             reserved[wall].append((x0 - 0.35, x0 + 1.3))
@@ -256,7 +258,7 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
                     "picture",
                     nyu40_id("picture"),
                     pic.transformed(R, origin),
-                    _material(rng, patterns=("checker", "waves")),
+                    random_material(rng, patterns=("checker", "waves")),
                 )
             )
 
@@ -287,7 +289,7 @@ def make_room(config: RoomConfig = RoomConfig()) -> World:
                 continue
             placed.append(fp)
             mesh = concat(parts).transformed(rot, centre)
-            objects.append(WorldObject(f"{kind}_{i}", nyu40_id(kind), mesh, _material(rng)))
+            objects.append(WorldObject(f"{kind}_{i}", nyu40_id(kind), mesh, random_material(rng)))
             break
     light = (lx / 2 + rng.uniform(-0.5, 0.5), ly / 2 + rng.uniform(-0.5, 0.5), hz - 0.3)
     return World(objects, light=light)

@@ -4,18 +4,15 @@ background augmentation."""
 
 from .data import ClassificationSet, load_samples, open_classification, photo_views
 from .metrics import classification_metrics, confusion_png, topk_correct
-from .samples import Augment2dConfig, Augment3dConfig, augment_image, background_swap, object_voxels, voxel_batch
+from .samples import background_swap, object_voxels, voxel_batch
 from .splits import load_or_make_splits, make_splits
 from .train import ClassifierTrainer, ClassifyConfig, Sample, evaluate, load_model, sample_scores, top5, train_run
 
 __all__ = [
-    "Augment2dConfig",
-    "Augment3dConfig",
     "ClassificationSet",
     "ClassifierTrainer",
     "ClassifyConfig",
     "Sample",
-    "augment_image",
     "background_swap",
     "classification_metrics",
     "confusion_png",

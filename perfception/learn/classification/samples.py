@@ -7,18 +7,18 @@ axis (the reference keeps the even ones of its 256^3 grid: 128^3), features
 ``none`` (ones), ``D``, ``SH`` or ``SH+D`` (SH dequantised; the
 segmentation stage's scaling). Augmentation (the reference's list): rotation
 about the up axis and small tilts, scale, horizontal flip, translation,
-coordinate jitter, voxel dropout, SH jitter; a batch is one sparse tensor.
+coordinate jitter, voxel dropout, SH jitter (:data:`..augment.CLASSIFICATION_AUGMENT`);
+a batch is one sparse tensor.
 
 2D: the random-pose renders of the builder (``poses/random_XXXX.png`` with
 its ``_fg`` RGBA and ``_bg`` layers) or any image; PeRFception's background
 augmentation with probability ``p`` (this view's foreground over another
 training scene's background), then random resized crop, horizontal flip and
-colour jitter, normalised with the ImageNet mean and deviation.
+colour jitter (:mod:`..augment`), normalised with the ImageNet mean and deviation.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ...errors import InputError
-from ...options import check_fields
+from ..augment import AugmentConfig, augment_points, background_augment, shorter_side
 from ..models.resnet2d import IMAGENET_MEAN, IMAGENET_STD
 from ..segmentation.data import FEATURE_MODES, VoxelScene
 from ..sparse import SparseTensor, voxelize
@@ -62,76 +62,14 @@ def object_voxels(scene_file: Path, stride: int = 1, min_density: float = 0.0, n
     )
 
 
-@dataclass(frozen=True)
-class Augment3dConfig:
-    """The 3D training augmentations (units: voxels of the kept grid).
-
-    Attributes:
-        enabled: run them at all.
-        rotate_up: uniform rotation about the up axis (z).
-        tilt_deg: largest tilt about x and y (degrees).
-        scale: uniform scale range.
-        flip: mirror x with probability 0.5.
-        translate: uniform shift on each axis (voxels).
-        jitter: standard deviation of the coordinate noise (voxels).
-        dropout: share of voxels dropped.
-        sh_jitter: standard deviation of the noise on SH features.
-    """
-
-    enabled: bool = True
-    rotate_up: bool = True
-    tilt_deg: float = 5.0
-    scale: tuple[float, float] = (0.9, 1.1)
-    flip: bool = True
-    translate: float = 2.0
-    jitter: float = 0.3
-    dropout: float = 0.2
-    sh_jitter: float = 0.01
-
-    def __post_init__(self):
-        check_fields(self, nonnegative=("tilt_deg", "translate", "jitter", "sh_jitter"), fraction=("dropout",))
-
-
-def augment_voxels(p: np.ndarray, f: np.ndarray, features: str, cfg: Augment3dConfig, rng: np.random.Generator):
-    """Augmented (N, 3) coordinates and (N, C) features (new arrays)."""
-    if not cfg.enabled:
-        return p, f
-    if cfg.dropout > 0 and len(p) > 20:
-        keep = rng.uniform(size=len(p)) >= cfg.dropout
-        p, f = p[keep], f[keep]
-    c = p.mean(0)
-    p = p - c
-    r = np.eye(3)
-    if cfg.rotate_up:
-        a = rng.uniform(-math.pi, math.pi)
-        r = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]]) @ r
-    if cfg.tilt_deg > 0:
-        for axis in (0, 1):
-            t = math.radians(rng.uniform(-cfg.tilt_deg, cfg.tilt_deg))
-            m = np.eye(3)
-            i, j = [k for k in range(3) if k != axis]
-            m[i, i] = m[j, j] = math.cos(t)
-            m[i, j], m[j, i] = -math.sin(t), math.sin(t)
-            r = m @ r
-    p = p @ r.T * rng.uniform(*cfg.scale)
-    if cfg.flip and rng.uniform() < 0.5:
-        p[:, 0] = -p[:, 0]
-    p = p + c + rng.uniform(-cfg.translate, cfg.translate, 3)
-    if cfg.jitter > 0:
-        p = p + rng.normal(0, cfg.jitter, p.shape)
-    if cfg.sh_jitter > 0 and features in ("SH", "SH+D"):
-        f = f.copy()
-        f[:, :27] += rng.normal(0, cfg.sh_jitter, (len(f), 27)).astype(np.float32)
-    return p, f
-
-
 def voxel_batch(
-    scenes: Sequence[VoxelScene], features: str, augment: Augment3dConfig, rng: np.random.Generator, device="cpu"
+    scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng: np.random.Generator, device="cpu"
 ) -> SparseTensor:
-    """The scenes, augmented and quantised, as one sparse tensor (batch index = position)."""
+    """The scenes, augmented (:func:`..augment.augment_points`, in voxels) and
+    quantised, as one sparse tensor (batch index = position)."""
     pts, feats, batch = [], [], []
     for b, s in enumerate(scenes):
-        p, f = augment_voxels(s.centers, s.features(features), features, augment, rng)
+        p, f, _ = augment_points(s.centers, s.features(features), None, augment, rng)
         pts.append(p - p.min(0))  # non-negative voxel coordinates, as the segmentation batches have
         feats.append(f)
         batch.append(np.full(len(p), b, np.int64))
@@ -173,15 +111,7 @@ def read_rgb(path: Path, size: int | None = None) -> np.ndarray:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
     out = (img.astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0)).astype(np.float32)
-    return _shorter_side(out, size) if size else out
-
-
-def _shorter_side(img: np.ndarray, size: int) -> np.ndarray:
-    h, w = img.shape[:2]
-    s = size / min(h, w)
-    if abs(s - 1) < 1e-6:
-        return img
-    return cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return shorter_side(out, size) if size else out
 
 
 def render_views(poses: Path | None, scene_file: Path) -> list[ImageView]:
@@ -207,72 +137,12 @@ def render_views(poses: Path | None, scene_file: Path) -> list[ImageView]:
     return views
 
 
-@dataclass(frozen=True)
-class Augment2dConfig:
-    """The 2D training augmentations.
-
-    Attributes:
-        enabled: run them at all (background augmentation is separate).
-        crop_scale: area range of the random resized crop.
-        crop_ratio: aspect-ratio range of the crop.
-        flip: horizontal flip with probability 0.5.
-        color_jitter: brightness, contrast and saturation jitter strength.
-    """
-
-    enabled: bool = True
-    crop_scale: tuple[float, float] = (0.35, 1.0)
-    crop_ratio: tuple[float, float] = (0.75, 1.3333)
-    flip: bool = True
-    color_jitter: float = 0.4
-
-    def __post_init__(self):
-        check_fields(self, nonnegative=("color_jitter",))
-
-
 def background_swap(view: ImageView, other: ImageView, rng: np.random.Generator) -> np.ndarray:
     """This view's foreground over ``other``'s background (PeRFception's
     background augmentation); the render itself when a layer is missing."""
-    from ...radiance.render_job import background_augment
-
     if view.fg is None or other.bg is None:
         return view.rgb
     return background_augment(view.fg, view.alpha, other.bg, rng)
-
-
-def augment_image(img: np.ndarray, size: int, cfg: Augment2dConfig, rng: np.random.Generator) -> np.ndarray:
-    """Random resized crop to ``size`` x ``size``, flip, colour jitter (H, W, 3 in [0, 1])."""
-    h, w = img.shape[:2]
-    if not cfg.enabled:
-        return center_crop(img, size)
-    for _ in range(10):
-        area = h * w * rng.uniform(*cfg.crop_scale)
-        ratio = math.exp(rng.uniform(math.log(cfg.crop_ratio[0]), math.log(cfg.crop_ratio[1])))
-        cw, ch = int(round(math.sqrt(area * ratio))), int(round(math.sqrt(area / ratio)))
-        if 0 < cw <= w and 0 < ch <= h:
-            x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
-            break
-    else:
-        cw = ch = min(h, w)
-        x0, y0 = (w - cw) // 2, (h - ch) // 2
-    out = cv2.resize(img[y0 : y0 + ch, x0 : x0 + cw], (size, size), interpolation=cv2.INTER_LINEAR)
-    if cfg.flip and rng.uniform() < 0.5:
-        out = out[:, ::-1]
-    j = cfg.color_jitter
-    if j > 0:
-        out = out * rng.uniform(1 - j, 1 + j)  # brightness
-        mean = out.mean()
-        out = (out - mean) * rng.uniform(1 - j, 1 + j) + mean  # contrast
-        grey = out.mean(2, keepdims=True)
-        out = (out - grey) * rng.uniform(1 - j, 1 + j) + grey  # saturation
-    return np.clip(out, 0, 1).astype(np.float32)
-
-
-def center_crop(img: np.ndarray, size: int) -> np.ndarray:
-    """The evaluation view: shorter side to ``size``, then the centre square."""
-    img = _shorter_side(img, size)
-    h, w = img.shape[:2]
-    y0, x0 = (h - size) // 2, (w - size) // 2
-    return np.ascontiguousarray(img[y0 : y0 + size, x0 : x0 + size])
 
 
 def to_tensor(images: Sequence[np.ndarray], device="cpu") -> torch.Tensor:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -31,24 +31,14 @@ import torch.nn.functional as F
 
 from ...errors import InputError
 from ...options import ConfigError, JsonConfig, check_fields
+from ..augment import CLASSIFICATION_AUGMENT, NO_AUGMENT, Augment2dConfig, AugmentConfig, augment_image, center_crop
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
 from ..segmentation.data import VoxelScene
 from ..training import SgdTrainer, load_trained, train_in_folder
 from .metrics import classification_metrics, topk_correct
-from .samples import (
-    FEATURES_3D,
-    Augment2dConfig,
-    Augment3dConfig,
-    ImageView,
-    augment_image,
-    background_swap,
-    center_crop,
-    in_channels,
-    to_tensor,
-    voxel_batch,
-)
+from .samples import FEATURES_3D, ImageView, background_swap, in_channels, to_tensor, voxel_batch
 
 DEFAULT_MODEL = {"3d": "ResNet14", "2d": "resnet18"}
 CHECKPOINT_FORMAT = "perfception-classification-checkpoint"
@@ -101,8 +91,8 @@ class ClassifyConfig(JsonConfig):
     weight_decay: float = 1e-4
     warmup: float = 0.05
     label_smoothing: float = 0.005
-    augment3d: Augment3dConfig = field(default_factory=Augment3dConfig)
-    augment2d: Augment2dConfig = field(default_factory=Augment2dConfig)
+    augment3d: AugmentConfig = CLASSIFICATION_AUGMENT
+    augment2d: Augment2dConfig = Augment2dConfig()
     seed: int = 0
     checkpoint_every: int = 100
     device: str = "cpu"
@@ -249,7 +239,7 @@ def sample_scores(model, cfg: ClassifyConfig, sample: Sample, images: Sequence[n
     sample's views (or ``images``), centre-cropped, no augmentation."""
     model.eval()
     if cfg.task == "3d":
-        x = voxel_batch([sample.voxels], cfg.features, Augment3dConfig(enabled=False), np.random.default_rng(0))
+        x = voxel_batch([sample.voxels], cfg.features, NO_AUGMENT, np.random.default_rng(0))
         return torch.softmax(model(x), 1).numpy()
     imgs = [center_crop(v.rgb, cfg.image_size) for v in sample.views] if images is None else [center_crop(i, cfg.image_size) for i in images]  # fmt: skip
     out = [torch.softmax(model(to_tensor(imgs[k : k + 32])), 1).numpy() for k in range(0, len(imgs), 32)]

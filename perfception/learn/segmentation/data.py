@@ -32,11 +32,10 @@ import numpy as np
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...geometry.labels import read_labelled_cloud, train_labels
+from ...geometry.labels import read_labelled_cloud, read_voxel_labels, train_labels
 
 FEATURE_MODES = {"none": 1, "D": 1, "SH": 27, "SH+D": 28, "RGB": 3}
 SH_C0 = 0.28209479177387814
-LABELS_FORMAT = "perfception-voxel-labels"
 
 
 @dataclass
@@ -157,41 +156,6 @@ def voxelize_cloud(name, points, labels, colors, voxel_size, source=None) -> Vox
     if len(centers) == 0:
         raise InputError(source, "the scene has no points", "pass a non-empty cloud")
     return VoxelScene(name, centers, float(voxel_size), lab, None, None, rgb, source)
-
-
-def write_voxel_labels(
-    path: Path, labels: np.ndarray, distance: np.ndarray, class_names: Sequence[str], share: float, source: str
-) -> None:
-    from ...io import savez_atomic
-
-    savez_atomic(
-        path,
-        format=np.array(LABELS_FORMAT),
-        labels=labels.astype(np.uint8 if labels.max(initial=0) <= 255 else np.int64),
-        distance=distance.astype(np.float32),
-        class_names=np.array(list(class_names)),
-        share_labelled=np.array(share),
-        source=np.array(source),
-    )
-
-
-def read_voxel_labels(path: Path, n: int) -> np.ndarray:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if "format" not in z.files or str(z["format"]) != LABELS_FORMAT:
-                raise InputError(path, "is not a perfception voxel-label file", "write it with apps/segment.py label")
-            lab = z["labels"].astype(np.int64)
-    except InputError:
-        raise
-    except Exception as e:
-        raise InputError(
-            path, f"cannot be read ({type(e).__name__})", "write it again with apps/segment.py label"
-        ) from None
-    if lab.shape != (n,):
-        raise InputError(
-            path, f"holds {len(lab)} labels for a scene of {n} voxels", "label this scene file again (it was refitted)"
-        )
-    return lab
 
 
 def discover(dataset: Path) -> list:

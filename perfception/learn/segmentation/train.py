@@ -12,7 +12,7 @@ and, at the end, ``model.pt``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -23,11 +23,11 @@ import torch.nn.functional as F
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
 from ...options import ConfigError, JsonConfig, check_fields
+from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_points
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
 from ..sparse import SparseTensor, voxelize
 from ..training import SgdTrainer, load_trained, train_in_folder
-from .augment import NO_AUGMENT, AugmentConfig, augment_points
 from .data import FEATURE_MODES, VoxelScene
 from .metrics import confusion, scores
 
@@ -65,7 +65,7 @@ class TrainConfig(JsonConfig):
     min_density: float = 0.0
     seed: int = 0
     checkpoint_every: int = 100
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    augment: AugmentConfig = SEGMENTATION_AUGMENT
     class_names: tuple = SCANNET20_NAMES
     bn_momentum: float = 0.02
     device: str = "cpu"
