@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+#: How a fused op may run: ``auto`` (the kernel where it can), ``kernel``, ``torch``.
+BACKENDS = ("auto", "kernel", "torch")
 #: A build lock older than this (seconds) is a killed build's, not a live one.
 STALE_LOCK_S = 600.0
 
@@ -111,6 +113,30 @@ class CppKernel:
             return []
         digest = hashlib.sha1(b"".join(Path(h).read_bytes() for h in sorted(map(str, self.headers)))).hexdigest()[:16]
         return [f"-DPERFCEPTION_HEADERS_{digest}"]
+
+    def for_backend(self, backend: str, device="cpu", usable: bool = True):
+        """The one backend rule, for every fused op: the module to run under
+        ``backend`` for tensors on ``device``, or None for the PyTorch path.
+
+        ``"torch"``: None (the kernel is never built or called); ``"kernel"``:
+        the module, or an error saying why it cannot run (tensors not on the
+        CPU, or not ``usable``, say of a dtype it lacks; no build);
+        ``"auto"``: the module for usable CPU tensors when it builds, else None."""
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        if backend == "torch":
+            return None
+        import torch
+
+        on_cpu = torch.device(device).type == "cpu"
+        if backend == "auto":
+            return self.load() if on_cpu and usable else None
+        if not (on_cpu and usable):
+            raise ValueError(f"the {self.what} takes CPU tensors of its dtypes, not these on {device}")
+        mod = self.load()
+        if mod is None:
+            raise RuntimeError(f"the {self.what} is unavailable: {self.status()}")
+        return mod
 
     def status(self) -> str:
         """'ready', 'not built yet' or why it is unavailable."""

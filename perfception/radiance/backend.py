@@ -14,27 +14,16 @@ from dataclasses import dataclass
 import torch
 
 from .grid import BLOCK, PlenoxelGrid
-from .kernel import load_kernel
+from .kernel import kernel_for, load_kernel
 from .losses import beta_loss
 from .rays import MAX_OPTICAL_DEPTH, SIGMA_THRESH, STEP, STOP_THRESH, GridRays
 from .render_torch import RenderOutput, render_chunked, render_rays
 
-BACKENDS = ("auto", "kernel", "torch")
-
 
 def resolve_backend(backend: str, device: torch.device) -> str:
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    if backend == "torch" or torch.device(device).type != "cpu":
-        return "torch"
-    mod = load_kernel()
-    if mod is None:
-        if backend == "kernel":
-            from .kernel import kernel_status
-
-            raise RuntimeError(f"the fused kernel is unavailable: {kernel_status()}")
-        return "torch"
-    return "kernel"
+    """``"kernel"`` or ``"torch"``: which path ``backend`` takes on ``device``
+    (:func:`.kernel.kernel_for`'s rule)."""
+    return "torch" if kernel_for(backend, device) is None else "kernel"
 
 
 def background_transmittance(log_t: torch.Tensor) -> torch.Tensor:
@@ -124,10 +113,9 @@ def render(
     grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384
 ) -> RenderOutput:
     """Forward rendering of grid-space rays (no gradients)."""
-    which = resolve_backend(backend, grid.device)
-    if which == "torch":
+    mod = kernel_for(backend, grid.device)
+    if mod is None:
         return render_chunked(grid, rays, background, chunk)
-    mod = load_kernel()
     rgb, log_t, depth, counts = mod.render(
         *_ray_tensors(rays, background, grid.density.dtype),
         _grid_tensors(mod, grid),
@@ -190,10 +178,9 @@ class TrainStep:
         lambda_sparsity: float = 0.0,
         lambda_beta: float = 0.0,
     ) -> StepResult:
-        which = resolve_backend(self.backend, grid.device)
-        if which == "torch":
+        mod = kernel_for(self.backend, grid.device)
+        if mod is None:
             return _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta)
-        mod = load_kernel()
         op = _options(mod, grid, lambda_sparsity, lambda_beta, rays.near_clip)
         dtype = grid.density.dtype
         if self._buffers is None or not self._buffers.fits(grid.num_voxels, dtype, op.threads):

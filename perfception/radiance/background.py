@@ -209,9 +209,9 @@ def render_background(
     CUDA) or ``auto`` (the kernel for CPU tensors when it builds)."""
     color = bg.color if color is None else color
     density = bg.density if density is None else density
-    from .backend import resolve_backend
+    from .kernel import kernel_for
 
-    if resolve_backend(backend, density.device) == "kernel":
+    if kernel_for(backend, density.device) is not None:
         rgb, log_t = _KernelBackground.apply(color, density, bg, origins, dirs)
         return BackgroundOutput(rgb, log_t)
     return _render_background_torch(bg, origins, dirs, color, density)
@@ -364,15 +364,11 @@ def background_rmsprop_step(
     """One RMSProp step of both background groups on the texels the step
     touched (active, with a non-zero gradient), as svox2 updates. The fused
     kernel scans the texels once on CPU; ``torch`` (or CUDA) builds the mask."""
-    from .backend import resolve_backend
-    from .kernel import load_kernel
+    from .kernel import kernel_for
 
-    if (
-        resolve_backend(backend, bg.density.device) == "kernel"
-        and bg.density.is_contiguous()
-        and bg.color.is_contiguous()
-    ):
-        load_kernel().background_rmsprop(
+    mod = kernel_for(backend, bg.density.device)
+    if mod is not None and bg.density.is_contiguous() and bg.color.is_contiguous():
+        mod.background_rmsprop(
             bg.density, grad_density.contiguous(), opt_density.avg_sq, bg.color, grad_color.contiguous(),
             opt_color.avg_sq, bg.active.to(torch.uint8).contiguous(), lr_density, lr_color, opt_density.beta,
             opt_density.eps, torch.get_num_threads(),

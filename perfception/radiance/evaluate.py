@@ -43,13 +43,13 @@ class RenderedImage:
     background: np.ndarray | None = None
 
 
-def background_colors(bg: Background, rays, resolution: int, chunk: int = 16384) -> torch.Tensor:
+def background_colors(bg: Background, rays, resolution: int, backend: str = "auto", chunk: int = 16384) -> torch.Tensor:
     """The background model's colour (B, 3) of grid-space rays, in chunks (no gradients)."""
     out = []
     with torch.no_grad():
         for s in range(0, len(rays.origins), chunk):
             o, d = rays.origins[s : s + chunk], rays.dirs[s : s + chunk]
-            out.append(render_background(bg, grid_rays_to_unit(o, resolution), d).rgb)
+            out.append(render_background(bg, grid_rays_to_unit(o, resolution), d, backend=backend).rgb)
     return torch.cat(out) if out else torch.zeros(0, 3)
 
 
@@ -69,7 +69,7 @@ def render_camera(
     fg_img = bg_img = None
     if isinstance(background, Background):
         out = render(grid, g, torch.zeros(len(rays), 3, device=grid.device), backend)
-        bg_rgb = background_colors(background, g, grid.resolution).to(out.rgb.dtype)
+        bg_rgb = background_colors(background, g, grid.resolution, backend).to(out.rgb.dtype)
         left = background_transmittance(out.log_transmittance)
         composite = out.rgb + left[:, None] * bg_rgb
         fg_img = out.rgb.clamp(0, 1).cpu().numpy().reshape(h, w, 3).astype(np.float32)

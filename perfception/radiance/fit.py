@@ -134,7 +134,7 @@ class Fitter:
         if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
             base = sample_tv_rows(grid, c.tv_fraction, self.generator)
             norm = tv_norm(grid, c.tv_fraction)
-            tv_rows = add_tv_grads_(grid, gd, gs, c.lambda_tv_density, c.lambda_tv_sh, base, norm)
+            tv_rows = add_tv_grads_(grid, gd, gs, c.lambda_tv_density, c.lambda_tv_sh, base, norm, self.backend)
             clock.lap("tv")
             rows = union_rows(grid.num_voxels, rows, tv_rows)
             self.train_step.dirty(tv_rows)
@@ -149,6 +149,7 @@ class Fitter:
             self.opt_sh,
             c.lr_density(self.step),
             c.lr_sh(self.step),
+            self.backend,
         )
         clock.lap("rmsprop")
         self.train_seconds += clock.total

@@ -25,6 +25,13 @@ def load_kernel(verbose: bool = False):
     return _KERNEL.load(verbose)
 
 
+def kernel_for(backend: str, device="cpu"):
+    """The module under ``backend`` for tensors on ``device``, or None for the
+    PyTorch path (:meth:`perfception.extension.CppKernel.for_backend`: the
+    one rule every fused op of the fitter and renderers follows)."""
+    return _KERNEL.for_backend(backend, device)
+
+
 def kernel_status() -> str:
     """'ready', 'not built yet' or why it is unavailable."""
     return _KERNEL.status()

@@ -81,15 +81,16 @@ def add_tv_grads_(
     weight_sh: float,
     base_rows: torch.Tensor,
     norm: float = 1.0,
+    backend: str = "auto",
 ) -> torch.Tensor:
     """The TV gradients of both groups (:func:`add_tv_grad_` on density and on
     SH, the same ``base_rows``) added into ``grad_density`` (N,) and
     ``grad_sh`` (N, 27); returns the rows written (with repeats). On CPU the
     fused kernel does both in one loop: the PyTorch path's many small
     (M, 3, 27) broadcasts cost more than the arithmetic."""
-    from .kernel import load_kernel
+    from .kernel import kernel_for
 
-    mod = load_kernel() if grad_density.device.type == "cpu" else None
+    mod = kernel_for(backend, grad_density.device)
     if mod is None:
         t1 = add_tv_grad_(grid, grid.density[:, None], grad_density[:, None], weight_density, base_rows, norm)
         t2 = add_tv_grad_(grid, grid.sh, grad_sh, weight_sh, base_rows, norm)

@@ -97,9 +97,9 @@ def rmsprop_step_rows(
     voxels the step touched, as svox2 updates. ``backend`` ``auto`` fuses
     both groups in one pass of the C++ kernel on CPU; ``torch`` (or no
     kernel, or CUDA) runs :meth:`RMSProp.step` on each group."""
-    from .kernel import load_kernel
+    from .kernel import kernel_for
 
-    mod = load_kernel() if density.device.type == "cpu" and backend != "torch" else None
+    mod = kernel_for(backend, density.device)
     if mod is not None and density.is_contiguous() and sh.is_contiguous():
         mod.rmsprop_rows(
             rows.contiguous(),

@@ -39,7 +39,6 @@ _KERNEL = CppKernel(
     Path(__file__).with_name("csrc") / "sparse_conv_cpu.cpp",
     "fused CPU sparse-convolution kernel",
 )
-BACKENDS = ("auto", "torch", "kernel")
 
 
 def load_kernel(verbose: bool = False):
@@ -48,20 +47,9 @@ def load_kernel(verbose: bool = False):
 
 
 def _kernel_for(t: torch.Tensor, backend: str):
-    """The C++ module to use for tensor ``t`` under ``backend``, or None for the PyTorch path."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; use one of {BACKENDS}")
-    if backend == "torch":
-        return None
-    usable = t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
-    if backend == "kernel":
-        if not usable:
-            raise ValueError(f"the C++ sparse-conv kernel takes CPU float32/float64 tensors, not {t.device} {t.dtype}")
-        mod = load_kernel()
-        if mod is None:
-            raise RuntimeError(f"the C++ sparse-conv kernel is unavailable: {_KERNEL.status()}")
-        return mod
-    return load_kernel() if usable else None
+    """The C++ module to use for tensor ``t`` under ``backend``, or None for
+    the PyTorch path (:meth:`perfception.extension.CppKernel.for_backend`)."""
+    return _KERNEL.for_backend(backend, t.device, usable=t.dtype in (torch.float32, torch.float64))
 
 
 def _start(x: torch.Tensor, w_centre: torch.Tensor | None, n_rows: int, width: int) -> torch.Tensor:
