@@ -33,7 +33,7 @@ on 2 cores:
 * kitchen at 640x480, all 100 frames, every 10th held out, depth init at
   128^3, 128^3 Plenoxel upsampled to 256^3 at 40 % of 9,000 steps, the
   training cameras aligned to the grid at 5, 10, 20, 40 and 60 % of the
-  steps (``--align-steps``); goal >= 23.4 dB (the paper's PeRFception-ScanNet
+  steps (``--align.steps``); goal >= 23.4 dB (the paper's PeRFception-ScanNet
   mean). 7-Scenes' poses are depth-tracked and the colour camera is not
   registered to the depth camera, so the recorded test poses are off by
   centimetres, which no fit can undo. Reported three ways: at the recorded
@@ -78,8 +78,7 @@ def fit_kitchen(work: Path, name: str, size: tuple, steps: int, **fit) -> dict:
     init = run_init(scene, InitConfig(image_size=size, grid_resolution=128), show_progress=False)
     init.grid.save(work / f"{name}_grid.npz")
     cfg = preset(
-        "quick", resolution=128, steps=steps, image_size=size, holdout="every:10", background="black",
-        eval_background="black", **fit, **DEVICE,
+        "quick", resolution=128, steps=steps, image_size=size, holdout="every:10", background={"color": "black", "eval_color": "black"}, **fit, **DEVICE,
     )  # fmt: skip
     res = run_fit(scene, work / name, cfg, init_grid=work / f"{name}_grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
@@ -91,8 +90,7 @@ def fit_lego(work: Path, name: str, size: tuple, resolution: int, steps: int, up
     t = time.perf_counter()
     scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
     cfg = preset(
-        "quick", resolution=resolution, steps=steps, image_size=size, holdout="every:10", background="white",
-        eval_background="white", init="dense", upsample_steps=(upsample_at,), upsample_threshold=5.0, **DEVICE,
+        "quick", resolution=resolution, steps=steps, image_size=size, holdout="every:10", background={"color": "white", "eval_color": "white"}, init="dense", upsample_steps=(upsample_at,), upsample_threshold=5.0, **DEVICE,
     )  # fmt: skip
     res = run_fit(scene, work / name, cfg, show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
@@ -118,8 +116,7 @@ def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     # the interpolated training corrections.
     return fit_kitchen(
         work, "kitchen_full", (640, 480), steps, upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0,
-        align_steps=tuple(int(steps * f) for f in (0.05, 0.1, 0.2, 0.4, 0.6)), align_max_side=240,
-        eval_align=True, eval_interpolate=True,
+        align={"steps": tuple(int(steps * f) for f in (0.05, 0.1, 0.2, 0.4, 0.6)), "max_side": 240, "eval": True, "interpolate": True},
     )  # fmt: skip
 
 
@@ -136,7 +133,7 @@ def fit_with_and_without_background(work: Path, name: str, scene_dir: Path, hold
     out = {}
     for kind, layers in (("background", 16), ("constant", 0)):
         t = time.perf_counter()
-        cfg = preset("object-quick", steps=OBJECT_STEPS, holdout=holdout, background_layers=layers, **DEVICE)
+        cfg = preset("object-quick", steps=OBJECT_STEPS, holdout=holdout, background={"layers": layers}, **DEVICE)
         res = run_fit(open_scene(scene_dir), work / f"{name}_{kind}", cfg, show_progress=False)
         out[f"psnr_{kind}"] = res.metrics["psnr_mean"]
         out["seconds" if kind == "background" else "seconds_constant"] = time.perf_counter() - t

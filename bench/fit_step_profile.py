@@ -51,7 +51,7 @@ def main() -> None:
     train, _ = split_indices(len(scene), "every:10")
     views = ViewSet.from_scene(scene, train, (640, 480))
     cfg = preset(
-        "quick", resolution=256, steps=6000, image_size=(640, 480), background="black", eval_background="black"
+        "quick", resolution=256, steps=6000, image_size=(640, 480), background={"color": "black", "eval_color": "black"}
     )
     fitter = Fitter(cfg, views, initial_grid(views.cameras, 256, "grid", init.grid, cfg.init_density))
     for _ in range(5):
@@ -74,7 +74,17 @@ def main() -> None:
         add_tv_grad_(grid, grid.sh, gs, cfg.lambda_tv_sh, base, norm)
 
     tv = {
-        "fused_ms": median_ms(lambda: add_tv_grads_(grid, gd, gs, cfg.lambda_tv_density, cfg.lambda_tv_sh, base, norm)),
+        "fused_ms": median_ms(
+            lambda: add_tv_grads_(
+                grid,
+                gd,
+                gs,
+                weight_density=cfg.lambda_tv_density,
+                weight_sh=cfg.lambda_tv_sh,
+                base_rows=base,
+                norm=norm,
+            )
+        ),
         "torch_ms": median_ms(tv_torch),
     }
     touched = torch.randint(0, grid.num_voxels, (150_000,), generator=gen)

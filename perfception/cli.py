@@ -27,6 +27,12 @@ from .options import ConfigError, apply_overrides, config_types, field_docs, lit
 _FLAGS: dict[str, str] = {}
 
 
+def name_flags(flags: dict[str, str]) -> None:
+    """Say which flag a program gives a library parameter whose flag is not
+    ``--`` and its name (the fit's ``init_grid`` is ``--init``)."""
+    _FLAGS.update(flags)
+
+
 def flag_for(field: str) -> str:
     """The flag of a field in this program: the one a :class:`ConfigOptions`
     gave it, else ``--`` and the field with dashes (``resume`` -> ``--resume``)."""
@@ -68,6 +74,50 @@ def parse_size(text: str | None, option: str = "--image-size", allow_native: boo
     if w <= 0 or h <= 0:
         raise InputError(None, f"{option} {text!r} must be positive", "write it like 320x240")
     return (w, h)
+
+
+# --- Programs with subcommands (train / eval / predict) ------------------------------
+
+
+def train_eval_predict(
+    description: str,
+    commands: dict,
+    argv: Sequence[str] | None,
+    *,
+    options: ConfigOptions,
+    base,
+    extra: Callable[[str, argparse.ArgumentParser], None] | None = None,
+) -> int:
+    """The shape every training program shares (``segment``, ``classify``):
+
+    ``train DATASET --out RUN [--resume] [--quiet] [training options]``,
+    ``eval RUN DATASET [--out FILE] [--quiet]``,
+    ``predict RUN INPUT --out OUT`` and any other subcommand in ``commands``
+    (name -> (help, run(args) -> int)). ``extra(name, parser)`` adds a
+    subcommand's own arguments; ``options`` (over ``base``) are train's."""
+    ap = argparse.ArgumentParser(description=description)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name, (help_text, _) in commands.items():
+        p = sub.add_parser(name, help=help_text)
+        if name == "train":
+            p.add_argument("dataset")
+            p.add_argument("--out", required=True, help="run folder")
+            p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+        elif name == "eval":
+            p.add_argument("run")
+            p.add_argument("dataset")
+        elif name == "predict":
+            p.add_argument("run")
+            p.add_argument("input", help="what to predict on")
+            p.add_argument("--out", required=True, help="where the predictions go")
+        if name in ("train", "eval"):
+            p.add_argument("--quiet", action="store_true", help="no progress bar")
+        if extra is not None:
+            extra(name, p)
+        if name == "train":
+            options.add_to(p, base)
+    args = ap.parse_args(argv)
+    return commands[args.cmd][1](args)
 
 
 # --- Options generated from config dataclasses -------------------------------

@@ -27,12 +27,15 @@ def test_every_field_becomes_an_option_with_its_docstring_as_help():
     text = ap.format_help()
     docs = field_docs(FitConfig)
     for f in dataclasses.fields(FitConfig):
-        if f.name in ("preset", "lr_density", "lr_sh"):
+        assert docs[f.name], f"FitConfig.{f.name} has no docstring entry"
+        if f.name in ("preset", "lr_density", "lr_sh", "background", "align"):
             continue
         flag = "--" + f.name.replace("_", "-")
         assert flag in text, flag
-        assert docs[f.name], f"FitConfig.{f.name} has no docstring entry"
     assert "--lr-density.lr-init" in text and "--lr-sh.decay-steps" in text
+    # nested configs: their fields under the parent's name
+    assert "--background.layers" in text and "--background.lr-color.lr-init" in text
+    assert "--align.steps" in text and "--align.max-side" in text and "--align.interpolate" in text
     assert "rays per step" in text and "(default: 4096)" in text
 
 
@@ -43,7 +46,8 @@ def test_only_given_options_override_the_preset_and_steps_rescale_it():
     cfg = opts.build(args, base, apply=with_overrides)
     assert cfg == preset("co3d", steps=7680, batch_size=100, lr_sh={"lr_final": 1e-6})
     assert cfg.upsample_steps == (2560,) and cfg.lr_sh.lr_final == 1e-6 and cfg.lr_sh.lr_init == base.lr_sh.lr_init
-    assert cfg.resolution == base.resolution and cfg.background == base.background
+    assert cfg.resolution == base.resolution and cfg.background.color == base.background.color
+    assert cfg.background.lr_density.decay_steps == base.background.lr_density.decay_steps // 10  # rescaled too
     _, args = parse(opts, base, [])
     assert opts.build(args, base, apply=with_overrides) == base
 
@@ -51,14 +55,17 @@ def test_only_given_options_override_the_preset_and_steps_rescale_it():
 def test_types_from_annotations():
     opts = ConfigOptions(FitConfig, exclude=("preset",))
     base = PRESETS["quick"]
-    _, args = parse(opts, base, ["--image-size", "native", "--upsample-steps", "100,200", "--background", "white"])
+    _, args = parse(
+        opts, base, ["--image-size", "native", "--upsample-steps", "100,200", "--background.color", "white"]
+    )
     cfg = opts.build(args, base)
-    assert cfg.image_size is None and cfg.upsample_steps == (100, 200) and cfg.background == "white"
+    assert cfg.image_size is None and cfg.upsample_steps == (100, 200) and cfg.background.color == "white"
+    assert cfg.background.layers == base.background.layers  # the rest of the nested config is the preset's
     _, args = parse(opts, base, ["--image-size", "320x240", "--upsample-steps", ""])
     cfg = opts.build(args, base)
     assert cfg.image_size == (320, 240) and cfg.upsample_steps == ()
     with pytest.raises(argparse.ArgumentError):
-        parse(opts, base, ["--background", "purple"])
+        parse(opts, base, ["--background.color", "purple"])
     init = ConfigOptions(InitConfig)
     _, args = parse(init, InitConfig(), ["--tsdf-check", "--tsdf.voxel-size", "0.01"])
     cfg = init.build(args, InitConfig())
@@ -97,7 +104,9 @@ def test_the_source_config_is_shared_and_positional():
         parse(src, SourceConfig(Path(".")), ["x", "--color-intrinsics", "1,2,3"])
 
 
-@pytest.mark.parametrize("app", ["fit", "init_from_depth", "make_synthetic", "scene_info", "segment", "render"])
+@pytest.mark.parametrize(
+    "app", ["fit", "init_from_depth", "make_synthetic", "scene_info", "segment", "render", "classify", "export", "build_dataset", "demo"]
+)
 def test_every_app_builds_its_parser(app):
     proc = run_app(f"{app}.py", "--help", check=True)
     assert "usage:" in proc.stdout

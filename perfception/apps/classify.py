@@ -22,7 +22,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
-from perfception.cli import ConfigOptions, run_app
+from perfception.cli import ConfigOptions, run_app, train_eval_predict
 from perfception.errors import InputError
 from perfception.io import write_json_atomic
 from perfception.learn.classification import (
@@ -42,7 +42,7 @@ from perfception.learn.classification.samples import read_rgb, render_views
 from perfception.learn.models import parameter_count
 from perfception.run.folder import claim_file, stamp
 
-CLASSIFY = ConfigOptions(ClassifyConfig, exclude=("class_names",), title="training options")
+CLASSIFY = ConfigOptions(ClassifyConfig, exclude=("class_names", "augment3d.elastic"), title="training options")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
@@ -139,29 +139,31 @@ def _is_layer(f: Path) -> bool:
     return f.stem.rsplit("_", 1)[-1] in ("fg", "bg", "mask", "depth")
 
 
+def _arguments(name: str, p: argparse.ArgumentParser) -> None:
+    if name == "train":
+        p.add_argument("--train-on", choices=("renders", "photos"), default="renders", help="2d: train images (default renders)")  # fmt: skip
+    elif name == "eval":
+        p.add_argument("--split", choices=("train", "val", "test"), default="test")
+        p.add_argument(
+            "--on", choices=("renders", "photos"), default="renders", help="2d: test images (default renders)"
+        )
+        p.add_argument(
+            "--out", default=None, help="metrics file (default RUN/metrics_SPLIT_ON.json, and a .png beside it)"
+        )
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("train", help="train a 3D or 2D classifier on a dataset folder")
-    p.add_argument("dataset")
-    p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--train-on", choices=("renders", "photos"), default="renders", help="2d: train images (default renders)")  # fmt: skip
-    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    CLASSIFY.add_to(p, ClassifyConfig())
-    p = sub.add_parser("eval", help="Acc@1/5, per-class accuracy and the confusion matrix on a split")
-    p.add_argument("run")
-    p.add_argument("dataset")
-    p.add_argument("--split", choices=("train", "val", "test"), default="test")
-    p.add_argument("--on", choices=("renders", "photos"), default="renders", help="2d: test images (default renders)")
-    p.add_argument("--out", default=None, help="metrics file (default RUN/metrics_SPLIT_ON.json, and a .png beside it)")
-    p.add_argument("--quiet", action="store_true")
-    p = sub.add_parser("predict", help="top-5 classes of scenes or images")
-    p.add_argument("run")
-    p.add_argument("input", help="a scene file or folder, an image, or a folder of images")
-    p.add_argument("--out", required=True, help="predictions JSON file")
-    args = ap.parse_args(argv)
-    return {"train": cmd_train, "eval": cmd_eval, "predict": cmd_predict}[args.cmd](args)
+    commands = {
+        "train": ("train a 3D or 2D classifier on a dataset folder", cmd_train),
+        "eval": ("Acc@1/5, per-class accuracy and the confusion matrix on a split", cmd_eval),
+        "predict": (
+            "top-5 classes of scenes or images (INPUT: a scene file or folder, an image or a folder of them)",
+            cmd_predict,
+        ),  # fmt: skip
+    }
+    return train_eval_predict(
+        __doc__.splitlines()[0], commands, argv, options=CLASSIFY, base=ClassifyConfig(), extra=_arguments
+    )
 
 
 if __name__ == "__main__":

@@ -109,8 +109,7 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
         steps=400 if quick else 1500,
         image_size=(320, 240),
         holdout="every:5",
-        background_layers=16,
-        background_resolution=64,
+        background={"layers": 16, "resolution": 64},
     )
     fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=False)
     # The sensor gives depth on ~28 % of the pixels: the shelf frame (nearer

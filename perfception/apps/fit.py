@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from perfception.cli import ConfigOptions, run_app
+from perfception.cli import ConfigOptions, name_flags, run_app
 from perfception.geometry.readers import SourceConfig, open_source
 from perfception.radiance.config import PRESETS, FitConfig, with_overrides
 from perfception.radiance.fit_job import run_fit
@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    name_flags({"init_grid": "--init", "init": "--init-mode"})
     args = build_parser().parse_args(argv)
     source = SOURCE.build(args, SourceConfig(Path(".")))
     config = FIT.build(args, PRESETS[args.preset], apply=with_overrides)

@@ -112,7 +112,7 @@ def main(argv=None) -> int:
 
 def _refined_test_cameras(path, scene, kind: str) -> list:
     if kind not in scene.refined_test_cameras:
-        flag = {"aligned": "--eval-align", "interpolated": "--eval-interpolate --align-steps ..."}[kind]
+        flag = {"aligned": "--align.eval", "interpolated": "--align.interpolate --align.steps ..."}[kind]
         raise InputError(
             path, f"holds no {kind} test cameras", f"fit the scene with {flag}, or render --test-poses recorded"
         )

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perfception.cli import ConfigOptions, run_app
+from perfception.cli import ConfigOptions, run_app, train_eval_predict
 from perfception.dataset.labels import label_scene_file
 from perfception.errors import InputError
 from perfception.geometry.classes import palette_colors
@@ -74,7 +74,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_predict(args) -> int:
-    src = Path(args.scene)
+    src = Path(args.input)
     out = claim(args.out, "segment predict", (args.run, src))
     model, cfg = load_model(Path(args.run))
     if src.is_dir() or (src.suffix == ".npz" and "label" not in src.name):
@@ -121,30 +121,26 @@ def _plain_cloud(path: Path, cfg):
     return voxelize_cloud(path.stem, pts, None, cols, cfg.voxel_size, path)
 
 
+def _arguments(name: str, p: argparse.ArgumentParser) -> None:
+    if name == "label":
+        p.add_argument("scene_file")
+        p.add_argument("labelled_ply")
+        p.add_argument("--out", default=None, help="labels file (default: labels.npz beside the scene file)")
+        p.add_argument("--max-distance", type=float, default=0.05, help="metres to the nearest labelled point")
+    elif name == "eval":
+        p.add_argument("--out", default=None, help="metrics file (default RUN/metrics.json)")
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("label", help="voxel labels for one fitted scene from a labelled cloud")
-    p.add_argument("scene_file")
-    p.add_argument("labelled_ply")
-    p.add_argument("--out", default=None, help="labels file (default: labels.npz beside the scene file)")
-    p.add_argument("--max-distance", type=float, default=0.05, help="metres to the nearest labelled point")
-    p = sub.add_parser("train", help="train a Res16UNet on a dataset folder")
-    p.add_argument("dataset")
-    p.add_argument("--out", required=True, help="run folder")
-    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    TRAIN.add_to(p, TrainConfig())
-    p = sub.add_parser("eval", help="mIoU / mAcc of a trained run on a dataset")
-    p.add_argument("run")
-    p.add_argument("dataset")
-    p.add_argument("--out", default=None, help="metrics file (default RUN/metrics.json)")
-    p = sub.add_parser("predict", help="per-voxel classes of a fitted scene or a point cloud")
-    p.add_argument("run")
-    p.add_argument("scene")
-    p.add_argument("--out", required=True)
-    args = ap.parse_args(argv)
-    return {"label": cmd_label, "train": cmd_train, "eval": cmd_eval, "predict": cmd_predict}[args.cmd](args)
+    commands = {
+        "label": ("voxel labels for one fitted scene from a labelled cloud", cmd_label),
+        "train": ("train a Res16UNet on a dataset folder", cmd_train),
+        "eval": ("mIoU / mAcc of a trained run on a dataset", cmd_eval),
+        "predict": ("per-voxel classes of a fitted scene or a point cloud (INPUT)", cmd_predict),
+    }
+    return train_eval_predict(
+        __doc__.splitlines()[0], commands, argv, options=TRAIN, base=TrainConfig(), extra=_arguments
+    )
 
 
 if __name__ == "__main__":

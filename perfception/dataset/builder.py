@@ -145,7 +145,7 @@ def _check_same_entries(layout: DatasetLayout, entries: Sequence[SceneEntry]) ->
             raise InputError(
                 layout.manifest,
                 f"scene {e.id} was built from {old.path}, now given as {e.path}",
-                "build into another --out, or give the scene another id",
+                "build into another ${out}, or give the scene another id",
             )
 
 
@@ -157,9 +157,9 @@ def load_entries(
 
     given = [x for x in (manifest, scannet, co3d, folders) if x is not None]
     if len(given) != 1:
-        raise InputError(None, "give exactly one of --manifest, --scannet, --co3d, --folders", "pick one input")
+        raise InputError(None, "give exactly one of ${manifest}, ${scannet}, ${co3d}, ${folders}", "pick one input")
     if categories and co3d is None:
-        raise InputError(None, "--categories applies to --co3d only", "drop it or use --co3d ROOT")
+        raise InputError(None, "${categories} applies to ${co3d} only", "drop it or give ${co3d} ROOT")
     if manifest is not None:
         return read_manifest(Path(manifest))
     if scannet is not None:

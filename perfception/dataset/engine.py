@@ -235,7 +235,7 @@ def _run_ray(jobs, dataset: str, config: BuildConfig, engine: EngineConfig, on_r
 
         raise InputError(
             None,
-            "--engine ray needs Ray, which is not installed",
+            "the Ray engine (${engine} ray) needs Ray, which is not installed",
             "install the extra: PERFCEPTION_EXTRAS=test,ray scripts/setup.sh (or pip install 'ray>=2.61')",
         ) from None
     threads = engine.threads

@@ -356,5 +356,5 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
         return None
     m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
     if not m or int(m.group(2)) < 1 or int(m.group(1)) >= int(m.group(2)):
-        raise InputError(None, f"--shard {text}: not I/N with 0 <= I < N", "give for example --shard 0/4 ... 3/4")
+        raise InputError(None, f"${{shard}} {text}: not I/N with 0 <= I < N", "give for example ${shard} 0/4 ... 3/4")
     return int(m.group(1)), int(m.group(2))

@@ -103,7 +103,7 @@ def extract_mesh(grid: PlenoxelGrid, level: float = 10.0):
         raise InputError(
             None,
             f"no voxel is denser than the mesh level {level:g} (the densest is {vol.max():.3g})",
-            "lower --mesh-level",
+            "lower ${mesh_level}",
         )
     verts, faces, _, _ = marching_cubes(vol, level=level)
     verts = verts - 1.0  # undo the padding: grid coordinates, voxel centres at integers

@@ -143,7 +143,7 @@ def export_scene(
 def _points(scene: SceneFile, min_density: float) -> tuple[VoxelPoints, np.ndarray]:
     keep = scene.grid.density.numpy() >= min_density
     if not keep.any():
-        raise InputError(None, f"no voxel has density {min_density:g} or more", "lower --min-density")
+        raise InputError(None, f"no voxel has density {min_density:g} or more", "lower ${min_density}")
     return voxel_points(scene.grid, min_density), keep
 
 
@@ -273,7 +273,7 @@ def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_pro
     layout = DatasetLayout(dataset)
     if not layout.index.is_file():
         raise InputError(
-            layout.index, "no dataset index here", "point --dataset at a folder built by apps/build_dataset.py"
+            layout.index, "no dataset index here", "point ${dataset} at a folder built by apps/build_dataset.py"
         )
     data = open_dataset(layout.root)
     excluded = data.info.get("excluded", {})

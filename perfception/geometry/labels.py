@@ -171,7 +171,7 @@ def check_coverage(labels: VoxelLabels, where: Path | None, min_share: float = 0
         raise InputError(
             where,
             f"only {share * 100:.1f}% of the scene's voxels lie within reach of a labelled point",
-            "check that the cloud is in the scene's world frame (and metres), or raise --max-distance",
+            "check that the cloud is in the scene's world frame (and metres), or raise ${max_distance}",
         )
 
 

@@ -86,7 +86,7 @@ def random_poses(cameras: Sequence[Camera], config: RandomPoseConfig = RandomPos
             None,
             f"no two training cameras are within {config.max_rotation_deg:g} degrees and "
             f"{config.max_translation:g} x the camera distance of each other",
-            "raise --max-rotation-deg or --max-translation",
+            "raise ${max_rotation_deg} or ${max_translation}",
         )
     rng = np.random.default_rng(config.seed)
     out = []

@@ -357,6 +357,7 @@ def background_rmsprop_step(
     grad_density: torch.Tensor,
     opt_color,
     opt_density,
+    *,
     lr_color: float,
     lr_density: float,
     backend: str = "auto",

@@ -43,46 +43,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..geometry.camera import Camera
-from ..options import check_fields
+from .config import AlignConfig
 from .evaluate import mse, render_camera
 from .grid import PlenoxelGrid
-
-
-@dataclass(frozen=True)
-class AlignConfig:
-    """Options of the photometric alignment.
-
-    Attributes:
-        max_side: renders and photographs are resized so their longest side
-            is at most this many pixels (the odometry adds its own pyramid).
-        rounds: render-then-align rounds per camera.
-        iterations: Gauss-Newton iterations per pyramid level, coarse to fine
-            (levels whose short side would fall under 48 pixels are left out:
-            so few pixels make the warp diverge).
-        max_rotation_deg: a correction rotating the camera more than this is refused.
-        max_translation: a correction moving the camera more than this share
-            of the render's median depth is refused.
-        depth_diff: share of the median depth within which a warped pixel's
-            depth must agree with the render's depth there to be used
-            (occlusion test).
-        min_alpha: pixels the grid covers less than this are not used (holes
-            and background).
-    """
-
-    max_side: int = 320
-    rounds: int = 2
-    iterations: tuple[int, ...] = (20, 10, 5)
-    max_rotation_deg: float = 5.0
-    max_translation: float = 0.1
-    depth_diff: float = 0.035
-    min_alpha: float = 0.5
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            positive=("max_side", "rounds", "max_rotation_deg", "max_translation", "depth_diff"),
-            fraction=("min_alpha",),
-        )
 
 
 @dataclass(frozen=True)
@@ -119,6 +82,7 @@ def align_camera(
     grid: PlenoxelGrid,
     camera: Camera,
     image: np.ndarray,
+    *,
     background="black",
     config: AlignConfig | None = None,
     backend: str = "auto",
@@ -171,6 +135,7 @@ def align_cameras(
     grid: PlenoxelGrid,
     cameras: Sequence[Camera],
     images: Sequence[np.ndarray],
+    *,
     background="black",
     config: AlignConfig | None = None,
     backend: str = "auto",
@@ -181,7 +146,9 @@ def align_cameras(
     is called after each, for progress)."""
     out = []
     for cam, img in zip(cameras, images):
-        out.append(align_camera(grid, cam, img, background, config, backend, near_clip))
+        out.append(
+            align_camera(grid, cam, img, background=background, config=config, backend=backend, near_clip=near_clip)
+        )
         if on_camera is not None:
             on_camera()
     return out

@@ -13,7 +13,7 @@ sample 64 rows gave 19.1 dB held-out against 18.4 dB for 128 at 3,000 steps).
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Literal
 
 from ..errors import InputError
@@ -21,6 +21,128 @@ from ..options import ConfigError, JsonConfig, apply_overrides, check_fields
 from .optim import LRSchedule
 
 Background = Literal["white", "black", "gray", "random"]
+
+
+@dataclass(frozen=True)
+class BackgroundConfig(JsonConfig):
+    """What lies behind the grid: a constant colour, or the background model
+    (svox2's multi-sphere image, as PeRFception fits CO3D) with its training.
+
+    Attributes:
+        color: the constant background: ``white``, ``black``, ``gray`` or
+            ``random`` (a new colour per ray and step); with the model it is
+            only what transparent training images are composited over.
+        eval_color: the background of test renders and metrics.
+        layers: shells of the model (0: no model, the constant ``color``).
+        resolution: rows H of each shell's equirectangular image (2H columns).
+        brightness: the colour behind the last shell.
+        init_density: starting density of every texel.
+        threshold: texels below this density are dropped at the first upsample.
+        lr_density: the model's density learning-rate schedule (RMSProp).
+        lr_color: the model's colour learning-rate schedule (RMSProp).
+        lambda_tv_density: TV weight on the model's density.
+        lambda_tv_color: TV weight on the model's colour.
+        tv_fraction: share of the texels whose TV enters each step.
+    """
+
+    color: Background = "black"
+    eval_color: Background = "black"
+    layers: int = 0
+    resolution: int = 64
+    brightness: float = 0.5
+    init_density: float = 0.1
+    threshold: float = 1.0
+    lr_density: LRSchedule = LRSchedule(3.0, 3e-3, 250000)
+    lr_color: LRSchedule = LRSchedule(0.1, 5e-6, 250000)
+    lambda_tv_density: float = 1e-3
+    lambda_tv_color: float = 1e-3
+    tv_fraction: float = 0.01
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            nonnegative=("layers", "brightness", "init_density", "threshold", "lambda_tv_density", "lambda_tv_color"),
+            fraction=("tv_fraction",),
+        )
+        if self.layers == 1 or (self.layers and self.resolution < 2):
+            raise ConfigError(
+                "layers",
+                self.layers,
+                "a background model needs 2 or more layers of 2 or more rows",
+                "give 0 (no model) or 2 or more layers",
+            )
+
+
+@dataclass(frozen=True)
+class AlignConfig(JsonConfig):
+    """Options of the photometric alignment.
+
+    Attributes:
+        max_side: renders and photographs are resized so their longest side
+            is at most this many pixels (the odometry adds its own pyramid).
+        rounds: render-then-align rounds per camera.
+        iterations: Gauss-Newton iterations per pyramid level, coarse to fine
+            (levels whose short side would fall under 48 pixels are left out:
+            so few pixels make the warp diverge).
+        max_rotation_deg: a correction rotating the camera more than this is refused.
+        max_translation: a correction moving the camera more than this share
+            of the render's median depth is refused.
+        depth_diff: share of the median depth within which a warped pixel's
+            depth must agree with the render's depth there to be used
+            (occlusion test).
+        min_alpha: pixels the grid covers less than this are not used (holes
+            and background).
+    """
+
+    max_side: int = 320
+    rounds: int = 2
+    iterations: tuple[int, ...] = (20, 10, 5)
+    max_rotation_deg: float = 5.0
+    max_translation: float = 0.1
+    depth_diff: float = 0.035
+    min_alpha: float = 0.5
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            positive=("max_side", "rounds", "max_rotation_deg", "max_translation", "depth_diff"),
+            fraction=("min_alpha",),
+        )
+
+
+@dataclass(frozen=True)
+class FitAlignConfig(AlignConfig):
+    """When the training cameras are aligned to the grid (photometric pose
+    refinement, :mod:`.camera_alignment`, whose options these extend), and
+    whether the held-out views are scored at refined poses too.
+
+    Attributes:
+        steps: steps at which every training camera is aligned to the grid so
+            far; for scans whose poses come from depth tracking.
+        eval: also score every held-out view after aligning its camera to the
+            fitted scene (the pose-refined protocol of BARF and nerfstudio's
+            camera optimiser), reported beside the recorded poses' figures as
+            ``aligned_psnr_mean``; ``psnr_mean`` stays that of the recorded poses.
+        interpolate: also score every held-out view at its recorded pose moved
+            by the training cameras' alignment corrections, interpolated in
+            capture order between the aligned frames before and after it (no
+            held-out photograph is used; for sequences, whose pose errors
+            drift), reported as ``interpolated_psnr_mean``; needs ``steps``.
+    """
+
+    steps: tuple[int, ...] = ()
+    eval: bool = False
+    interpolate: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.interpolate and not self.steps:
+            raise ConfigError(
+                "interpolate",
+                self.interpolate,
+                "has no corrections to interpolate without alignment steps",
+                "give ${align.steps} too (e.g. 450,900,1800,3600,5400 for 9,000 steps)",
+            )
 
 
 @dataclass(frozen=True)
@@ -51,10 +173,10 @@ class FitConfig(JsonConfig):
         tv_fraction: share of the voxels whose TV enters each step.
         lambda_sparsity: Cauchy sparsity weight on samples.
         lambda_beta: beta loss weight on foreground transmittance (object scenes).
-        background: the constant background: ``white``, ``black``, ``gray`` or
-            ``random`` (a new colour per ray and step); with the background
-            model it is only what transparent training images are composited over.
-        eval_background: background for test renders and metrics.
+        background: what lies behind the grid (a constant colour or the model).
+        foreground_delay_steps: steps at the start that render and fit the
+            background model alone (the foreground is skipped so the background settles first).
+        align: camera alignment during the fit and at evaluation.
         image_size: (width, height) frames are resized to, or None.
         near_clip: rays start at this share of the camera's distance to the cube
             centre (the reference's CO3D near clip of 0.35, whose unit is the median
@@ -72,41 +194,12 @@ class FitConfig(JsonConfig):
             checkpoints: the next is written at the first multiple of
             ``checkpoint_every`` this long after the last (a run's first one,
             and the one where it stops, always); 0: at every multiple.
-        eval_every: steps between held-out PSNR reports on one view (0: never).
+        eval_every: steps between held-out PSNR probes on the first test view
+            (``test_psnr`` in the run's log and progress line; 0: never).
         seed: seeds ray sampling and TV voxel choice.
         backend: ``auto``, ``kernel`` or ``torch``.
         device: ``cpu`` or ``cuda``.
         density_dtype: ``float32`` or ``float16`` density in the scene file.
-        background_layers: shells of the background model (svox2's multi-sphere
-            image; 0: no model, the constant ``background`` instead).
-        background_resolution: rows H of each shell's equirectangular image (2H columns).
-        background_brightness: the colour behind the last shell.
-        background_init_density: starting density of every texel.
-        background_threshold: texels below this density are dropped at the first upsample.
-        lr_background_density: the background density's learning-rate schedule (RMSProp).
-        lr_background_color: the background colour's learning-rate schedule (RMSProp).
-        lambda_tv_background_density: TV weight on the background's density.
-        lambda_tv_background_color: TV weight on the background's colour.
-        tv_background_fraction: share of the texels whose TV enters each step.
-        foreground_delay_steps: steps at the start that render and fit the
-            background alone (the foreground is skipped so the background settles first).
-        align_steps: steps at which every training camera is aligned to the
-            grid so far (photometric pose refinement, see ``radiance/camera_alignment.py``);
-            for scans whose poses come from depth tracking.
-        align_max_side: longest image side, in pixels, the alignment renders at.
-        align_rounds: render-then-align rounds per training camera and pass.
-            One round takes about two thirds of the time of two (a render
-            fewer); on the kitchen sample (five passes) it cost 0.14 dB at the
-            interpolated held-out poses for 17 s less aligning.
-        eval_align: also score every held-out view after aligning its camera to
-            the fitted scene (the pose-refined protocol of BARF and nerfstudio's
-            camera optimiser), reported beside the recorded poses' figures as
-            ``aligned_psnr_mean``; ``psnr_mean`` stays that of the recorded poses.
-        eval_interpolate: also score every held-out view at its recorded pose
-            moved by the training cameras' alignment corrections, interpolated
-            in capture order between the aligned frames before and after it
-            (no held-out photograph is used; for sequences, whose pose errors
-            drift), reported as ``interpolated_psnr_mean``; needs ``align_steps``.
     """
 
     preset: str = "quick"
@@ -121,16 +214,17 @@ class FitConfig(JsonConfig):
     init: Literal["auto", "grid", "dense"] = "auto"
     init_density: float = 0.1
     object_margin: float = 1.05
-    lr_density: LRSchedule = field(default_factory=lambda: LRSchedule(30.0, 0.05, 250000, 15000, 0.01))
-    lr_sh: LRSchedule = field(default_factory=lambda: LRSchedule(1e-2, 5e-6, 250000, 0, 0.01))
+    lr_density: LRSchedule = LRSchedule(30.0, 0.05, 250000, 15000, 0.01)
+    lr_sh: LRSchedule = LRSchedule(1e-2, 5e-6, 250000, 0, 0.01)
     rms_beta: float = 0.95
     lambda_tv_density: float = 5e-5
     lambda_tv_sh: float = 5e-3
     tv_fraction: float = 0.01
     lambda_sparsity: float = 1e-10
     lambda_beta: float = 0.0
-    background: Background = "black"
-    eval_background: Background = "black"
+    background: BackgroundConfig = BackgroundConfig()
+    foreground_delay_steps: int = 0
+    align: FitAlignConfig = FitAlignConfig()
     image_size: tuple[int, int] | None = None
     max_image_side: int | None = None
     near_clip: float = 0.0
@@ -144,61 +238,26 @@ class FitConfig(JsonConfig):
     backend: Literal["auto", "kernel", "torch"] = "auto"
     device: str = "cpu"
     density_dtype: Literal["float32", "float16"] = "float32"
-    background_layers: int = 0
-    background_resolution: int = 64
-    background_brightness: float = 0.5
-    background_init_density: float = 0.1
-    background_threshold: float = 1.0
-    lr_background_density: LRSchedule = field(default_factory=lambda: LRSchedule(3.0, 3e-3, 250000))
-    lr_background_color: LRSchedule = field(default_factory=lambda: LRSchedule(0.1, 5e-6, 250000))
-    lambda_tv_background_density: float = 1e-3
-    lambda_tv_background_color: float = 1e-3
-    tv_background_fraction: float = 0.01
-    foreground_delay_steps: int = 0
-    align_steps: tuple[int, ...] = ()
-    align_max_side: int = 320
-    align_rounds: int = 2
-    eval_align: bool = False
-    eval_interpolate: bool = False
 
     def __post_init__(self):
         check_fields(
             self,
-            positive=(
-                "steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side", "align_max_side",
-                "align_rounds",
-            ),
+            positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side"),
             nonnegative=(
                 "upsample_threshold", "prune_threshold", "prune_dilate", "init_density", "lambda_tv_density",
-                "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "background_layers",
-                "background_brightness", "background_init_density", "background_threshold",
-                "lambda_tv_background_density", "lambda_tv_background_color", "foreground_delay_steps",
+                "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "foreground_delay_steps",
                 "checkpoint_seconds",
             ),
-            fraction=("rms_beta", "tv_fraction", "tv_background_fraction", "near_clip"),
+            fraction=("rms_beta", "tv_fraction", "near_clip"),
             at_least={"resolution": 2, "object_margin": 0.1},
         )  # fmt: skip
         if not _HOLDOUT.fullmatch(self.holdout):
             raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
-        if self.background_layers == 1 or (self.background_layers and self.background_resolution < 2):
-            raise ConfigError(
-                "background_layers",
-                self.background_layers,
-                "a background model needs 2 or more layers of 2 or more rows",
-                "give 0 (no model) or 2 or more layers",
-            )
         if self.image_size is not None and min(self.image_size) <= 0:
             raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
-        if self.eval_interpolate and not self.align_steps:
-            raise ConfigError(
-                "eval_interpolate",
-                self.eval_interpolate,
-                "has no corrections to interpolate without align_steps",
-                "give align_steps too (e.g. --align-steps 450,900,1800,3600,5400 for 9,000 steps)",
-            )
-        for name in ("upsample_steps", "prune_steps", "align_steps"):
-            if any(s < 0 or s > self.steps for s in getattr(self, name)):
-                raise ConfigError(name, getattr(self, name), f"must lie in [0, steps={self.steps}]", "move the steps")
+        for name, steps in (("upsample_steps", self.upsample_steps), ("prune_steps", self.prune_steps), ("align.steps", self.align.steps)):  # fmt: skip
+            if any(s < 0 or s > self.steps for s in steps):
+                raise ConfigError(name, steps, f"must lie in [0, steps={self.steps}]", "move the steps")
 
 
 _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
@@ -212,17 +271,20 @@ def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
     def sched(lr: LRSchedule) -> LRSchedule:
         return replace(lr, decay_steps=max(1, int(lr.decay_steps * s)), delay_steps=int(lr.delay_steps * s))
 
+    def at(events: tuple) -> tuple:
+        return tuple(int(round(x * s)) for x in events)
+
+    bg = cfg.background
     return replace(
         cfg,
         steps=steps,
-        upsample_steps=tuple(int(round(x * s)) for x in cfg.upsample_steps),
-        prune_steps=tuple(int(round(x * s)) for x in cfg.prune_steps),
-        align_steps=tuple(int(round(x * s)) for x in cfg.align_steps),
+        upsample_steps=at(cfg.upsample_steps),
+        prune_steps=at(cfg.prune_steps),
+        align=replace(cfg.align, steps=at(cfg.align.steps)),
         foreground_delay_steps=int(round(cfg.foreground_delay_steps * s)),
         lr_density=sched(cfg.lr_density),
         lr_sh=sched(cfg.lr_sh),
-        lr_background_density=sched(cfg.lr_background_density),
-        lr_background_color=sched(cfg.lr_background_color),
+        background=replace(bg, lr_density=sched(bg.lr_density), lr_color=sched(bg.lr_color)),
     )
 
 
@@ -236,8 +298,7 @@ PRESETS = {
         prune_steps=(25600,),
         prune_threshold=5.0,
         init="grid",
-        background="black",
-        eval_background="black",
+        background=BackgroundConfig(color="black", eval_color="black"),
         image_size=(640, 480),
         holdout="evenly:20",
     ),
@@ -251,14 +312,11 @@ PRESETS = {
         upsample_threshold=20.0,
         init="dense",
         lambda_beta=1e-5,
-        background="random",
-        eval_background="white",
+        background=BackgroundConfig(color="random", eval_color="white", layers=16, resolution=512),
         holdout="every:10",
         max_image_side=800,
         near_clip=0.35,
         object_frames=True,
-        background_layers=16,
-        background_resolution=512,
         foreground_delay_steps=1000,
     ),
     # Object captures in minutes on 2 CPU cores (at most 10 at about 480 px):
@@ -281,8 +339,6 @@ PRESETS = {
         object_margin=1.5,
         lambda_beta=1e-5,
         lambda_sparsity=1e-10,
-        background="random",
-        eval_background="white",
         max_image_side=480,
         near_clip=0.35,
         object_frames=True,
@@ -292,10 +348,14 @@ PRESETS = {
         # 10x the reference's background density rate: at 5,000 steps the
         # reference's 3 leaves the shells nearly transparent for most of the
         # fit (fox: 22.3 dB held-out at 3, 23.5 dB at 30).
-        lr_background_density=LRSchedule(30.0, 3e-2, 25000),
-        lr_background_color=LRSchedule(0.1, 5e-6, 25000),
-        background_layers=16,
-        background_resolution=64,
+        background=BackgroundConfig(
+            color="random",
+            eval_color="white",
+            layers=16,
+            resolution=64,
+            lr_density=LRSchedule(30.0, 3e-2, 25000),
+            lr_color=LRSchedule(0.1, 5e-6, 25000),
+        ),  # fmt: skip
         foreground_delay_steps=167,
         checkpoint_every=500,
     ),

@@ -122,6 +122,7 @@ def evaluate_views(
     cameras: Sequence[Camera],
     targets: Sequence[np.ndarray],
     names: Sequence[str],
+    *,
     background: str | Background = "black",
     backend: str = "auto",
     strips_dir: Path | None = None,

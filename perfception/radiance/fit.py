@@ -27,7 +27,7 @@ from ..progress import Progress
 from ..resources import require_memory
 from .backend import TrainStep, background_transmittance, resolve_backend, union_rows
 from .background import Background, add_background_tv_, background_rmsprop_step, grid_rays_to_unit, render_background
-from .camera_alignment import AlignConfig, align_cameras, summarize
+from .camera_alignment import align_cameras, summarize
 from .config import FitConfig, background_color, background_value
 from .grid import PlenoxelGrid
 from .losses import add_tv_grads_, sample_tv_rows, tv_norm
@@ -39,6 +39,21 @@ from .views import RaySampler, ViewSet
 CHECKPOINT = "checkpoint.pt"
 
 
+#: what may happen at a scheduled step, in the order it happens
+EVENTS = ("upsample", "prune", "align")
+
+
+def event_schedule(config: FitConfig) -> dict[int, tuple[str, ...]]:
+    """Step -> the events (:data:`EVENTS`) that run before that step: the
+    configured upsample, prune and camera-alignment steps."""
+    at = {"upsample": config.upsample_steps, "prune": config.prune_steps, "align": config.align.steps}
+    out: dict[int, list] = {}
+    for event in EVENTS:
+        for step in at[event]:
+            out.setdefault(step, []).append(event)
+    return {step: tuple(events) for step, events in sorted(out.items())}
+
+
 class Fitter:
     """The optimisation state of one fit and the loop that advances it."""
 
@@ -48,14 +63,10 @@ class Fitter:
         self.views = train
         self.sampler = RaySampler(train, self.device)
         self.grid = grid.to(self.device)
-        if background is None and config.background_layers > 0:
-            background = Background.empty(
-                config.background_layers,
-                config.background_resolution,
-                config.background_init_density,
-                config.background_brightness,
-            )
-        #: the background model (None: the constant ``config.background``)
+        b = config.background
+        if background is None and b.layers > 0:
+            background = Background.empty(b.layers, b.resolution, b.init_density, b.brightness)
+        #: the background model (None: the constant ``config.background.color``)
         self.background = None if background is None else background.to(self.device)
         self._background_dropped = False
         self.step = 0
@@ -68,7 +79,6 @@ class Fitter:
         self.train_step = TrainStep(config.backend)
         self.backend = resolve_backend(config.backend, self.device)
         self._new_optimizers()
-        self.history: list = []
         #: the steps this run was resumed from (one entry per resume of a killed run)
         self.resumed_from: list = []
         #: seconds spent in each phase of a step, summed over this process's steps, and
@@ -76,6 +86,10 @@ class Fitter:
         self.phase_seconds: dict = {}
         #: one summary per camera-alignment pass (:func:`.camera_alignment.summarize` and its step)
         self.alignments: list = []
+        #: step -> the events run before it (:func:`event_schedule`)
+        self.schedule = event_schedule(config)
+        #: (camera, target image) a held-out PSNR is probed on every ``eval_every`` steps, or None
+        self.probe = None
         self._show_progress = False
 
     def _new_optimizers(self) -> None:
@@ -85,39 +99,50 @@ class Fitter:
             self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.rms_beta)
             self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.rms_beta)
 
-    # -- structure changes --------------------------------------------------
-    def _events(self) -> None:
+    # -- step-scheduled events ---------------------------------------------------
+    def upsample(self) -> None:
+        """The grid resampled at twice its resolution (voxels under the
+        upsample threshold dropped); the background model drops its faint
+        texels at the first one."""
         c = self.config
-        if self.step in c.upsample_steps:
-            self.grid = self.grid.resample(self.grid.resolution * 2, c.upsample_threshold, c.prune_dilate)
-            if self.background is not None and not self._background_dropped:
-                self.background = self.background.drop_below(c.background_threshold)
-                self._background_dropped = True
-            self._new_optimizers()
-        if self.step in c.prune_steps:
-            self.grid = self.grid.prune(c.prune_threshold, c.prune_dilate)
-            self._new_optimizers()
-        if self.grid.num_voxels == 0:
-            raise InputError(
-                None,
-                f"every voxel was pruned at step {self.step}",
-                "lower the prune/upsample threshold or check that the training views see the scene",
-            )
+        self.grid = self.grid.resample(self.grid.resolution * 2, c.upsample_threshold, c.prune_dilate)
+        if self.background is not None and not self._background_dropped:
+            self.background = self.background.drop_below(c.background.threshold)
+            self._background_dropped = True
+        self._new_optimizers()
+
+    def prune(self) -> None:
+        """The voxels under the prune threshold dropped (the kept set dilated)."""
+        c = self.config
+        self.grid = self.grid.prune(c.prune_threshold, c.prune_dilate)
+        self._new_optimizers()
+
+    def _run_events(self, clock) -> None:
+        for event in self.schedule.get(self.step, ()):
+            if event == "align":
+                start = time.perf_counter()
+                self.align_cameras()
+                self.align_seconds += time.perf_counter() - start
+            else:
+                getattr(self, event)()
+            if self.grid.num_voxels == 0:
+                raise InputError(
+                    None,
+                    f"every voxel was pruned at step {self.step}",
+                    "lower the prune/upsample threshold or check that the training views see the scene",
+                )
+            clock.lap("align" if event == "align" else "events")
 
     # -- one step --------------------------------------------------------------
     def advance(self) -> dict:
-        """One step; returns its log entry (the step number after it, the
-        batch's MSE, the voxel count, the lattice samples in the box and used)."""
+        """One step (after the events scheduled at it); returns its log entry:
+        the step number after it, the batch's MSE, the voxel count, the
+        lattice samples in the box and used, and every ``eval_every`` steps
+        ``test_psnr`` on the probe view."""
         c = self.config
         clock = _PhaseClock(self.phase_seconds)
-        self._events()
-        clock.lap("events")
-        if self.step in c.align_steps:
-            start = time.perf_counter()
-            self.align_cameras()
-            self.align_seconds += time.perf_counter() - start
-            clock.lap("align")
-        bg = background_color(c.background, c.batch_size, self.generator, self.device)
+        self._run_events(clock)
+        bg = background_color(c.background.color, c.batch_size, self.generator, self.device)
         rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
         grid = self.grid
         g = to_grid_space(rays, grid.world_to_grid, grid.resolution, c.near_clip)
@@ -134,7 +159,10 @@ class Fitter:
         if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
             base = sample_tv_rows(grid, c.tv_fraction, self.generator)
             norm = tv_norm(grid, c.tv_fraction)
-            tv_rows = add_tv_grads_(grid, gd, gs, c.lambda_tv_density, c.lambda_tv_sh, base, norm, self.backend)
+            tv_rows = add_tv_grads_(
+                grid, gd, gs, weight_density=c.lambda_tv_density, weight_sh=c.lambda_tv_sh, base_rows=base, norm=norm,
+                backend=self.backend,
+            )  # fmt: skip
             clock.lap("tv")
             rows = union_rows(grid.num_voxels, rows, tv_rows)
             self.train_step.dirty(tv_rows)
@@ -147,9 +175,9 @@ class Fitter:
             grid.sh,
             gs,
             self.opt_sh,
-            c.lr_density(self.step),
-            c.lr_sh(self.step),
-            self.backend,
+            lr_density=c.lr_density(self.step),
+            lr_sh=c.lr_sh(self.step),
+            backend=self.backend,
         )
         clock.lap("rmsprop")
         self.train_seconds += clock.total
@@ -162,13 +190,19 @@ class Fitter:
         :mod:`.camera_alignment`); rays are drawn from the aligned poses from
         then on. Returns the pass's figures (also kept in ``alignments``)."""
         c = self.config
-        background = c.eval_background if self.background is None else self.background
-        behind = np.full(3, background_value(c.eval_background, random_as=0.5), np.float32)
+        background = c.background.eval_color if self.background is None else self.background
+        behind = np.full(3, background_value(c.background.eval_color, random_as=0.5), np.float32)
         images = (self.views.target(i, behind) for i in range(len(self.views)))
         bar = Progress(len(self.views), "aligning cameras", enabled=self._show_progress)
-        align = AlignConfig(max_side=c.align_max_side, rounds=c.align_rounds)
         found = align_cameras(
-            self.grid, self.views.cameras, images, background, align, self.backend, c.near_clip, on_camera=bar.update
+            self.grid,
+            self.views.cameras,
+            images,
+            background=background,
+            config=c.align,
+            backend=self.backend,
+            near_clip=c.near_clip,
+            on_camera=bar.update,
         )
         bar.close()
         self._set_cameras([a.camera for a in found])
@@ -183,7 +217,19 @@ class Fitter:
     def _log(self, mse: float, in_box: int, used: int) -> dict:
         entry = {"step": self.step + 1, "mse": mse, "voxels": self.grid.num_voxels, "samples": in_box, "used": used}
         self.step += 1
+        every = self.config.eval_every
+        if self.probe is not None and every and self.step % every == 0:
+            entry["test_psnr"] = self.probe_psnr()
         return entry
+
+    def probe_psnr(self) -> float:
+        """The held-out PSNR (dB) of the probe view at the grid as it is."""
+        from .evaluate import psnr, render_camera
+
+        camera, target = self.probe
+        background = self.config.background.eval_color if self.background is None else self.background
+        img = render_camera(self.grid, camera, background, self.backend, self.config.near_clip)
+        return psnr(img.rgb, target)
 
     def _background_step(self, g, target: torch.Tensor, clock):
         """The background model's part of a step (:func:`composite_step`),
@@ -191,21 +237,31 @@ class Fitter:
         :class:`~.backend.StepResult`, or None while the foreground is delayed."""
         c, bg = self.config, self.background
         step = composite_step(
-            self.train_step, self.grid, bg, g, target, c.lambda_sparsity, c.lambda_beta,
+            self.train_step,
+            self.grid,
+            bg,
+            g,
+            target,
+            lambda_sparsity=c.lambda_sparsity,
+            lambda_beta=c.lambda_beta,
             foreground=self.step >= c.foreground_delay_steps,
-        )  # fmt: skip
+        )
         self._last_mse = step.mse
         clock.lap("background")
         gc, gsig = step.grad_color, step.grad_density
-        if c.lambda_tv_background_color > 0 or c.lambda_tv_background_density > 0:
-            add_background_tv_(
-                bg, gc, gsig, c.lambda_tv_background_color, c.lambda_tv_background_density,
-                c.tv_background_fraction, self.generator,
-            )  # fmt: skip
+        b = c.background
+        if b.lambda_tv_color > 0 or b.lambda_tv_density > 0:
+            add_background_tv_(bg, gc, gsig, b.lambda_tv_color, b.lambda_tv_density, b.tv_fraction, self.generator)
         background_rmsprop_step(
-            bg, gc, gsig, self.opt_bg_color, self.opt_bg_density, c.lr_background_color(self.step),
-            c.lr_background_density(self.step), self.backend,
-        )  # fmt: skip
+            bg,
+            gc,
+            gsig,
+            self.opt_bg_color,
+            self.opt_bg_density,
+            lr_color=b.lr_color(self.step),
+            lr_density=b.lr_density(self.step),
+            backend=self.backend,
+        )
         clock.lap("background_optim")
         return step.foreground
 
@@ -227,9 +283,13 @@ class Fitter:
         self._show_progress = show_progress
         ema = [None]
 
+        probed = [None]
+
         def postfix(entry: dict) -> str:
             ema[0] = entry["mse"] if ema[0] is None else 0.95 * ema[0] + 0.05 * entry["mse"]
-            return f"loss {entry['mse']:.5f} psnr {_psnr(ema[0]):.2f} dB, {entry['voxels']} voxels"
+            probed[0] = entry.get("test_psnr", probed[0])
+            test = f", held-out {probed[0]:.2f} dB" if probed[0] is not None else ""
+            return f"loss {entry['mse']:.5f} psnr {_psnr(ema[0]):.2f} dB{test}, {entry['voxels']} voxels"
 
         def timed(seconds: float) -> None:
             self.phase_seconds["checkpoint"] = self.phase_seconds.get("checkpoint", 0.0) + seconds
@@ -347,6 +407,7 @@ def composite_step(
     background: Background,
     rays,
     target: torch.Tensor,
+    *,
     lambda_sparsity: float = 0.0,
     lambda_beta: float = 0.0,
     foreground: bool = True,

@@ -10,9 +10,9 @@ Outputs in ``out``:
   voxels, file size, throughput (of the steps); with camera alignment its
   passes (``camera_alignment``), their time (``align_seconds``, part of
   ``train_seconds``), how smoothly the training cameras' corrections drift
-  along the capture (``correction_drift``) and, with ``eval_align``, the held-out figures
+  along the capture (``correction_drift``) and, with ``align.eval``, the held-out figures
   after aligning each test camera (``aligned_psnr_mean``, ``aligned_ssim_mean``,
-  ``aligned_per_view``, ``test_alignment``) and, with ``eval_interpolate``,
+  ``aligned_per_view``, ``test_alignment``) and, with ``align.interpolate``,
   those at poses interpolated from the training cameras' corrections
   (``interpolated_psnr_mean``, ``interpolated_ssim_mean``,
   ``interpolated_per_view``, ``test_interpolation``);
@@ -37,7 +37,6 @@ from ..geometry.scene import Scene, evenly_spaced
 from ..io import write_json_atomic
 from ..run.job import Checkpointer, RunFolder
 from .camera_alignment import (
-    AlignConfig,
     align_cameras,
     corrections_between,
     drift_correlation,
@@ -123,6 +122,8 @@ def run_fit(
         return completed_fit(folder.path, config)
     train, test = _views(scene, config, show_progress)
     fitter = _fitter(config, train, init_grid)
+    if test is not None and config.eval_every:
+        fitter.probe = (test.cameras[0], test.target(0, _bg_value(config.background.eval_color)))
     if resume:
         folder.resume(fitter, config)
     until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
@@ -153,7 +154,7 @@ def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSe
     train_pos, test_pos = split_indices(len(frames), config.holdout, [splits[i] for i in frames] if splits else None)
     if not train_pos:
         raise InputError(
-            scene.root, "no training frame left after holding out test views", "use fewer held-out views (--holdout)"
+            scene.root, "no training frame left after holding out test views", "use fewer held-out views (${holdout})"
         )
     size = config.image_size or _longest_side(scene, config.max_image_side)
     check_image_memory(len(frames), size or scene.records[frames[0]].camera.size)
@@ -199,32 +200,45 @@ def _evaluate(
     metrics: dict = {}
     refined: dict = {}
     if test is not None:
-        targets = [test.target(i, _bg_value(config.eval_background)) for i in range(len(test))]
+        targets = [test.target(i, _bg_value(config.background.eval_color)) for i in range(len(test))]
         renders.mkdir(exist_ok=True)
         model = fitter.background
-        bg = config.eval_background if model is None else model
+        bg = config.background.eval_color if model is None else model
         float_metrics = evaluate_views(
-            final, test.cameras, targets, test.names, bg, config.backend, near_clip=config.near_clip
+            final, test.cameras, targets, test.names, background=bg, backend=config.backend, near_clip=config.near_clip
         )
         stored = quantized_grid(final, config.density_dtype)
         stored_bg = bg if model is None else quantized_background(model)
         metrics = evaluate_views(
-            stored, test.cameras, targets, test.names, stored_bg, config.backend, renders, lpips_fn, test.masks,
-            config.near_clip,
-        )  # fmt: skip
+            stored,
+            test.cameras,
+            targets,
+            test.names,
+            background=stored_bg,
+            backend=config.backend,
+            strips_dir=renders,
+            lpips_fn=lpips_fn,
+            masks=test.masks,
+            near_clip=config.near_clip,
+        )
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
-        if config.eval_align:
+        if config.align.eval:
             # the grid is frozen; each camera's 6 pose parameters are fitted to its own photograph
             found = align_cameras(
-                stored, test.cameras, targets, stored_bg, AlignConfig(max_side=config.align_max_side), config.backend,
-                config.near_clip,
-            )  # fmt: skip
+                stored,
+                test.cameras,
+                targets,
+                background=stored_bg,
+                config=config.align,
+                backend=config.backend,
+                near_clip=config.near_clip,
+            )
             refined["aligned"] = [a.camera for a in found]
             shifts = [a.correction for a in found]
             metrics.update(_scored_at(stored, stored_bg, config, test, targets, refined["aligned"], shifts, "aligned"))
             metrics["test_alignment"] = summarize(found)
-        if config.eval_interpolate:
+        if config.align.interpolate:
             moved = interpolated_cameras(train.cameras, fitter.views.cameras, train.frames, test.cameras, test.frames)
             refined["interpolated"] = moved
             shifts = corrections_between(test.cameras, moved)
@@ -250,7 +264,7 @@ def _evaluate(
         samples_per_second=fitter.samples_in_box / seconds,
         occupied_samples_per_second=fitter.samples_used / seconds,
     )
-    if config.align_steps:
+    if config.align.steps:
         metrics["camera_alignment"] = fitter.alignments
         metrics["align_seconds"] = fitter.align_seconds
         metrics["correction_drift"] = drift_correlation(corrections_between(train.cameras, fitter.views.cameras))
@@ -264,7 +278,9 @@ def _scored_at(
     camera moved by its (4, 4) camera-frame motion in ``shifts``): the
     ``<prefix>_psnr_mean``, ``<prefix>_ssim_mean`` and ``<prefix>_per_view``
     (each view's figures with its shift's translation and rotation)."""
-    got = evaluate_views(grid, cameras, targets, test.names, background, config.backend, near_clip=config.near_clip)
+    got = evaluate_views(
+        grid, cameras, targets, test.names, background=background, backend=config.backend, near_clip=config.near_clip
+    )
     per_view = [
         {**row, "translation": float(np.linalg.norm(m[:3, 3])), "rotation_deg": motion_angle_deg(m)}
         for row, m in zip(got["per_view"], shifts)
@@ -277,11 +293,11 @@ def _scored_at(
 
 
 def _scene_file(fitter: Fitter, config: FitConfig, test: ViewSet | None, done: _Evaluation) -> SceneFile:
-    # the training cameras as fitted (aligned when align_steps), the test cameras as recorded and
+    # the training cameras as fitted (aligned at align.steps), the test cameras as recorded and
     # at the other evaluation poses
     return SceneFile(
         grid=fitter.grid,
-        background={"type": "constant", "color": [_bg_value(config.eval_background)] * 3},
+        background={"type": "constant", "color": [_bg_value(config.background.eval_color)] * 3},
         train_cameras=fitter.views.cameras,
         test_cameras=[] if test is None else test.cameras,
         train_names=fitter.views.names,

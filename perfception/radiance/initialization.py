@@ -54,7 +54,7 @@ def object_normalization(cameras: Sequence[Camera], margin: float = 1.05) -> Nor
         raise InputError(
             None,
             f"only {front * 100:.0f}% of the cameras look towards a common point, so no object cube can be placed",
-            "for room-scale RGB-D scans run apps/init_from_depth.py and pass its grid.npz with --init",
+            "for room-scale RGB-D scans run apps/init_from_depth.py and pass its grid.npz as ${init_grid}",
         )
     dist = np.median([np.linalg.norm(c.center - centre) for c in cameras])
     half_fov = min(min(math.atan(0.5 * c.width / c.fx), math.atan(0.5 * c.height / c.fy)) for c in cameras)
@@ -76,7 +76,9 @@ def initial_grid(
     if mode == "grid":
         if occupancy is None:
             raise InputError(
-                None, "init 'grid' needs an occupancy grid", "pass --init DIR/grid.npz from apps/init_from_depth.py"
+                None,
+                "init 'grid' needs an occupancy grid",
+                "give ${init_grid} DIR/grid.npz from apps/init_from_depth.py",
             )
         return PlenoxelGrid.from_occupancy(occupancy, density, resolution)
     if mode == "dense":

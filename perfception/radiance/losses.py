@@ -77,6 +77,7 @@ def add_tv_grads_(
     grid: PlenoxelGrid,
     grad_density: torch.Tensor,
     grad_sh: torch.Tensor,
+    *,
     weight_density: float,
     weight_sh: float,
     base_rows: torch.Tensor,

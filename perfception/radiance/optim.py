@@ -89,6 +89,7 @@ def rmsprop_step_rows(
     sh: torch.Tensor,
     grad_sh: torch.Tensor,
     opt_sh: RMSProp,
+    *,
     lr_density: float,
     lr_sh: float,
     backend: str = "auto",

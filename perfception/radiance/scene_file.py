@@ -27,8 +27,8 @@ train_c2w, test_c2w   f8 (F, 4, 4)     cameras, camera-to-world, OpenCV axes, wo
 train_intrinsics ...  f8 (F, 4)        fx fy cx cy (pixels, centre of pixel (0, 0) at 0); also
                                        ``*_size`` int64 (F, 2) width height, ``*_distortion`` f8 (F, 5)
 test_aligned_*,       (as test_*)      optional: the held-out cameras at the fit's other evaluation poses,
-test_interpolated_*                    each aligned to its photograph (``eval_align``), or moved by the
-                                       training cameras' interpolated corrections (``eval_interpolate``)
+test_interpolated_*                    each aligned to its photograph (``align.eval``), or moved by the
+                                       training cameras' interpolated corrections (``align.interpolate``)
 train_names, ...      str (JSON)       source frame names
 config, metrics       str (JSON)       the fit's resolved config and its metrics
 ===================== ================ =======================================================

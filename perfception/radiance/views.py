@@ -69,7 +69,7 @@ class ViewSet:
                 raise InputError(
                     frame.files.color,
                     f"frame size {frame.size} differs from the first frame's",
-                    "pass --image-size so all frames are resized to one size",
+                    "set ${image_size} so all frames are resized to one size",
                 )
             cams.append(frame.camera)
             imgs.append(frame.color)

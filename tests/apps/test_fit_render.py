@@ -23,7 +23,7 @@ FIT_ARGS = [
     "2048",
     "--background",
     "white",
-    "--eval-background",
+    "--background.eval-color",
     "white",
     "--holdout",
     "every:5",
@@ -156,10 +156,10 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
         *FIT_ARGS,
         "--steps",
         "60",
-        "--align-steps",
+        "--align.steps",
         "30",
-        "--eval-align",
-        "--eval-interpolate",
+        "--align.eval",
+        "--align.interpolate",
         check=True,
     )
     m = json.loads((out / "metrics.json").read_text())
@@ -209,5 +209,5 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
 
 def test_render_refuses_test_poses_the_fit_did_not_score(fitted, tmp_path):
     proc = run_app("render.py", fitted / "scene.npz", "--out", tmp_path, "--test-poses", "interpolated")
-    assert proc.returncode == 2 and "scene.npz" in proc.stderr and "--eval-interpolate" in proc.stderr
+    assert proc.returncode == 2 and "scene.npz" in proc.stderr and "--align.interpolate" in proc.stderr
     assert not list(tmp_path.iterdir())

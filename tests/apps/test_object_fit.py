@@ -51,7 +51,7 @@ def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit):
     assert scene.background["type"] == "msi" and float(bg.density.abs().max()) > 0
     assert scene.grid.normalization.rotation is not None  # turned so the cameras' up is +z
     cfg = json.loads((object_fit / "config.json").read_text())
-    assert cfg["background_layers"] == 16 and cfg["object_frames"] is True
+    assert cfg["background"]["layers"] == 16 and cfg["object_frames"] is True
 
 
 def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):
@@ -85,7 +85,7 @@ def test_a_background_fit_resumes_exactly(co3d_object, tmp_path):
     from perfception.radiance.fit_job import run_fit
 
     cfg = preset(
-        "object-quick", steps=40, resolution=16, upsample_steps=(20,), background_resolution=8, batch_size=512,
+        "object-quick", steps=40, resolution=16, upsample_steps=(20,), background={"resolution": 8}, batch_size=512,
         holdout="every:6", max_image_side=48, checkpoint_every=10, foreground_delay_steps=5,
     )  # fmt: skip
     scene = open_scene(co3d_object)

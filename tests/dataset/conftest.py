@@ -17,9 +17,7 @@ FIT = {
     "max_image_side": None,
     "holdout": "every:4",
     "checkpoint_every": 20,
-    "background_layers": 0,
-    "background": "white",
-    "eval_background": "white",
+    "background": {"layers": 0, "color": "white", "eval_color": "white"},
 }
 
 
@@ -51,6 +49,6 @@ def tiny_flags() -> list:
         "--init.grid-resolution", "32", "--init.min-frames", "5", "--random-poses", "3",
         "--poses.longest-side", "32", "--poses.max-translation", "1", "--fit.steps", "60", "--fit.resolution", "24",
         "--fit.upsample-steps", "", "--fit.image-size", "native", "--fit.max-image-side", "none",
-        "--fit.holdout", "every:4", "--fit.checkpoint-every", "20", "--fit.background-layers", "0",
-        "--fit.background", "white", "--fit.eval-background", "white",
+        "--fit.holdout", "every:4", "--fit.checkpoint-every", "20", "--fit.background.layers", "0",
+        "--fit.background.color", "white", "--fit.background.eval-color", "white",
     ]  # fmt: skip

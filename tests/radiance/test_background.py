@@ -161,7 +161,9 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
     assert 0.2 < float((ref.transmittance > 0.05).double().mean()) < 0.95  # the background shows on part of the rays
     reference_loss(ref, target, sparsity, beta).backward()
 
-    step = composite_step(TrainStep(backend), as_double(grid), bg, rays, target, sparsity, beta)
+    step = composite_step(
+        TrainStep(backend), as_double(grid), bg, rays, target, lambda_sparsity=sparsity, lambda_beta=beta
+    )
     assert step.mse == pytest.approx(float(torch.mean((ref.rgb.detach() - target) ** 2)), rel=1e-9)
     for got, want in (
         (step.foreground.grad_density, d.grad),
@@ -205,7 +207,7 @@ def test_the_fused_background_rmsprop_is_the_pytorch_one():
         for _ in range(3):
             gc = torch.randn(bg.color.shape, generator=g) * (torch.rand(bg.density.shape, generator=g) < 0.5)[..., None]
             gd = torch.randn(bg.density.shape, generator=g) * (torch.rand(bg.density.shape, generator=g) < 0.5)
-            background_rmsprop_step(bg, gc, gd, opt_c, opt_d, 0.1, 3.0, backend)
+            background_rmsprop_step(bg, gc, gd, opt_c, opt_d, lr_color=0.1, lr_density=3.0, backend=backend)
         results.append((bg.color.clone(), bg.density.clone(), opt_c.avg_sq.clone(), opt_d.avg_sq.clone()))
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)

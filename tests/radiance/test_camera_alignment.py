@@ -23,7 +23,7 @@ from perfception.radiance.camera_alignment import (
     interpolated_cameras,
     motion_angle_deg,
 )
-from perfception.radiance.config import FitConfig, preset
+from perfception.radiance.config import BackgroundConfig, FitAlignConfig, FitConfig, preset
 from perfception.radiance.evaluate import render_camera
 from perfception.radiance.fit import Fitter, split_indices
 from perfception.radiance.fit_job import run_fit
@@ -117,7 +117,7 @@ def test_alignment_never_returns_a_worse_pose_and_keeps_to_its_bounds(textured_r
 
 def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jittered_object, tmp_path):
     scene = open_scene(jittered_object)
-    cfg = preset("quick", **TINY, align_steps=(30,), eval_align=True)
+    cfg = preset("quick", **TINY, align={"steps": (30,), "eval": True})
     full = run_fit(scene, tmp_path / "full", cfg, show_progress=False)
     (entry,) = full.metrics["camera_alignment"]
     assert entry["step"] == 30 and entry["cameras"] == len(full.fitter.views) and entry["moved"] > 0
@@ -156,10 +156,12 @@ def test_a_fitters_pass_aligns_each_camera_with_the_configured_rounds(textured_r
     views = ViewSet(
         starts, torch.from_numpy(np.stack([np.round(p * 255) for p in photos]).astype(np.uint8)), None, "abc"
     )
-    cfg = FitConfig(background="black", eval_background="black", align_rounds=rounds)
+    cfg = FitConfig(background=BackgroundConfig("black", "black"), align=FitAlignConfig(rounds=rounds))
     fitter = Fitter(cfg, views, textured_room)
     expected = [
-        align_camera(textured_room, cam, views.target(i, np.zeros(3)), "black", AlignConfig(rounds=rounds))
+        align_camera(
+            textured_room, cam, views.target(i, np.zeros(3)), background="black", config=AlignConfig(rounds=rounds)
+        )
         for i, cam in enumerate(starts)
     ]
     fitter.align_cameras()
@@ -172,8 +174,8 @@ def test_a_fitters_pass_aligns_each_camera_with_the_configured_rounds(textured_r
 
 
 def test_alignment_rounds_must_be_positive():
-    with pytest.raises(ConfigError, match="align_rounds"):
-        FitConfig(align_rounds=0)
+    with pytest.raises(ConfigError, match="rounds"):
+        FitAlignConfig(rounds=0)
 
 
 def test_corrections_interpolate_along_the_geodesic_and_hold_beyond_the_ends():
@@ -238,8 +240,8 @@ def test_drift_correlation_tells_a_drift_from_independent_errors():
 
 
 def test_interpolated_scores_need_aligned_training_cameras():
-    with pytest.raises(ConfigError, match="eval_interpolate.*align_steps"):
-        FitConfig(eval_interpolate=True)
+    with pytest.raises(ConfigError, match="interpolate.*alignment steps"):
+        FitAlignConfig(interpolate=True)
 
 
 def test_held_out_cameras_borrowing_aligned_neighbours_corrections_come_closer(textured_room):

@@ -19,8 +19,7 @@ TINY = dict(
     resolution=32,
     steps=60,
     batch_size=2048,
-    background="white",
-    eval_background="white",
+    background={"color": "white", "eval_color": "white"},
     holdout="every:5",
     checkpoint_every=20,
 )
@@ -130,3 +129,19 @@ def test_a_finished_fit_is_recognised_and_an_option_newer_than_it_takes_its_defa
     (out / "config.json").write_text(json.dumps({**saved, "steps": -3}))
     with pytest.raises(InputError, match="cannot be read"):
         completed_fit(out, cfg)
+
+
+def test_events_are_scheduled_by_step_and_eval_every_probes_a_held_out_view(object_scene, tmp_path):
+    import json
+
+    from perfception.radiance.fit import event_schedule
+
+    cfg = preset("quick", **{**TINY, "steps": 20, "upsample_steps": (10,), "prune_steps": (10, 15), "eval_every": 5})
+    assert event_schedule(cfg) == {10: ("upsample", "prune"), 15: ("prune",)}
+    result = run_fit(open_scene(object_scene), tmp_path / "fit", cfg, show_progress=False)
+    log = [json.loads(line) for line in (tmp_path / "fit" / "train_log.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in log] == list(range(1, 21))
+    probed = [e for e in log if "test_psnr" in e]
+    assert [e["step"] for e in probed] == [5, 10, 15, 20] and all(8 < e["test_psnr"] < 60 for e in probed)
+    assert log[9]["voxels"] == cfg.resolution**3 != log[10]["voxels"]  # the dense cube, then upsampled and pruned
+    assert result.metrics["resolution"] == 2 * cfg.resolution

@@ -35,14 +35,16 @@ def test_fused_tv_matches_the_pytorch_path(dtype):
     want_d, want_s = gd.clone(), gs.clone()
     t1 = add_tv_grad_(grid, grid.density[:, None], want_d[:, None], 0.3, rows, 7.0)
     t2 = add_tv_grad_(grid, grid.sh, want_s, 0.02, rows, 7.0)
-    got = add_tv_grads_(grid, gd, gs, 0.3, 0.02, rows, 7.0)
+    got = add_tv_grads_(grid, gd, gs, weight_density=0.3, weight_sh=0.02, base_rows=rows, norm=7.0)
     tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(gd, want_d, **tol)
     torch.testing.assert_close(gs, want_s, **tol)
     assert sorted(got.tolist()) == sorted(t1.tolist()) and torch.equal(t1, t2)  # base rows and their neighbours
     assert (gd - before).abs().max() > 1e-3  # the TV gradient was added
     with pytest.raises(RuntimeError, match="base rows"):
-        add_tv_grads_(grid, gd, gs, 0.3, 0.02, torch.tensor([grid.num_voxels]), 7.0)
+        add_tv_grads_(
+            grid, gd, gs, weight_density=0.3, weight_sh=0.02, base_rows=torch.tensor([grid.num_voxels]), norm=7.0
+        )
 
 
 def test_tv_of_a_constant_field_is_flat_inside():
@@ -76,7 +78,7 @@ def test_rmsprop_updates_only_the_given_rows_and_matches_the_formula():
     od.avg_sq += 0.5
     osh.avg_sq += 0.25
     d0, s0 = dens.clone(), sh.clone()
-    rmsprop_step_rows(torch.arange(10, n), dens, gd, od, sh, gs, osh, 0.3, 0.01)
+    rmsprop_step_rows(torch.arange(10, n), dens, gd, od, sh, gs, osh, lr_density=0.3, lr_sh=0.01)
     torch.testing.assert_close(dens[:10], d0[:10])
     a = 0.95 * 0.5 + 0.05 * gd[10:] ** 2
     torch.testing.assert_close(dens[10:], d0[10:] - 0.3 * gd[10:] / (a.sqrt() + 1e-8))
@@ -103,11 +105,11 @@ def test_fused_rmsprop_matches_the_pytorch_path_on_the_same_rows(dtype):
         od.avg_sq += 0.5
         osh.avg_sq += 0.25
         for _ in range(3):  # the running averages carry over
-            rmsprop_step_rows(rows, d, gd, od, s, gs, osh, 0.3, 0.01, backend=backend)
+            rmsprop_step_rows(rows, d, gd, od, s, gs, osh, lr_density=0.3, lr_sh=0.01, backend=backend)
         states.append((d, s, od.avg_sq, osh.avg_sq))
     tol = dict(rtol=1e-12, atol=1e-12) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-6)
     for fused, plain in zip(*states):
         torch.testing.assert_close(fused, plain, **tol)
     assert not torch.equal(states[0][0], dens)
     with pytest.raises(RuntimeError, match=r"rows must lie in \[0, N\)"):
-        rmsprop_step_rows(torch.tensor([n]), dens, gd, RMSProp(dens), sh, gs, RMSProp(sh), 0.3, 0.01)
+        rmsprop_step_rows(torch.tensor([n]), dens, gd, RMSProp(dens), sh, gs, RMSProp(sh), lr_density=0.3, lr_sh=0.01)

@@ -227,7 +227,7 @@ def _unproject_frames(
         raise InputError(
             scene.root,
             f"no depth within {config.min_depth}-{config.max_depth} m in any used frame",
-            "check --max-depth/--min-depth and the depth unit",
+            "check ${max_depth}/${min_depth} and the depth unit",
         )
     return raw
 

@@ -160,9 +160,7 @@ def check_depth(depth: np.ndarray, path: Path, encoding: DepthEncoding | None = 
         how = f" decoded as {encoding.description}" if encoding is not None else ""
         hint = "choose the depth encoding that matches the sensor (mm, sun3d or tum)"
         if encoding is DepthEncoding.MILLIMETRES and med > hi:
-            hint = (
-                "this looks like the SUN3D bit-shifted encoding: pass depth_encoding='sun3d' (--depth-encoding sun3d)"
-            )
+            hint = "this looks like the SUN3D bit-shifted encoding: set ${depth_encoding} to sun3d"
         raise InputError(
             path,
             f"median depth is {med:.3g} m{how}, outside the plausible {lo}-{hi} m: the depth unit looks wrong",

@@ -48,7 +48,7 @@ def object_voxels(scene_file: Path, stride: int = 1, min_density: float = 0.0, n
         keep &= g.density.numpy() >= min_density
     if not keep.any():
         raise InputError(
-            scene_file, "the scene has no voxels to classify", "refit it, or lower --min-density / --stride"
+            scene_file, "the scene has no voxels to classify", "refit it, or lower ${min_density} / ${stride}"
         )
     return VoxelScene(
         name or Path(scene_file).parent.name,
@@ -120,7 +120,7 @@ def render_views(poses: Path | None, scene_file: Path) -> list[ImageView]:
         raise InputError(
             scene_file.parent,
             "the scene has no random-pose renders (poses/random_*.png)",
-            "build the dataset with --random-poses N (object kinds), or render them with apps/render.py --random-poses",
+            "build the dataset with ${random_poses} N (object kinds), or render them with apps/render.py (random poses)",
         )
     views = []
     for rgb in sorted(poses.glob("random_[0-9][0-9][0-9][0-9].png")):

@@ -77,12 +77,12 @@ class VoxelScene:
                 return (self.rgb.astype(np.float32) / 255.0 - 0.5).reshape(n, 3)
             if self.sh is not None:
                 return np.clip(self.sh[:, 0::9] * SH_C0, -0.5, 0.5).astype(np.float32)
-            raise InputError(self.source, "has no colour for the RGB feature mode", "use --features none")
+            raise InputError(self.source, "has no colour for the RGB feature mode", "use ${features} none")
         if self.density is None or self.sh is None:
             raise InputError(
                 self.source,
                 f"feature mode {mode!r} needs Plenoxel voxels (density and SH); this is a point cloud",
-                "fit the scene first, or use --features none / RGB",
+                "fit the scene first, or use ${features} none / RGB",
             )
         d = (np.log1p(np.maximum(self.density, 0.0)) / 4.0).astype(np.float32)[:, None]
         sh = (self.sh / 2.0).astype(np.float32)
