@@ -105,7 +105,19 @@ def test_the_source_config_is_shared_and_positional():
 
 
 @pytest.mark.parametrize(
-    "app", ["fit", "init_from_depth", "make_synthetic", "scene_info", "segment", "render", "classify", "export", "build_dataset", "demo"]
+    "app",
+    [
+        "fit",
+        "init_from_depth",
+        "make_synthetic",
+        "scene_info",
+        "segment",
+        "render",
+        "classify",
+        "export",
+        "build_dataset",
+        "demo",
+    ],
 )
 def test_every_app_builds_its_parser(app):
     proc = run_app(f"{app}.py", "--help", check=True)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .background import Background, grid_rays_to_unit, render_background
 from .grid import BLOCK, PlenoxelGrid
 from .kernel import kernel_for, load_kernel
 from .losses import beta_loss
@@ -255,3 +256,47 @@ class KernelRender(torch.autograd.Function):
             op,
         )
         return b.grad_density, b.grad_sh, None, None, None
+
+
+@dataclass
+class CompositeStep:
+    """A training step over the background model: the foreground's result
+    (None when it was not rendered), the MSE, and the gradients of the loss
+    w.r.t. the background's colour (L, H, W, 3) and density (L, H, W)."""
+
+    foreground: object
+    mse: float
+    grad_color: torch.Tensor
+    grad_density: torch.Tensor
+
+
+def composite_step(
+    train_step: TrainStep,
+    grid: PlenoxelGrid,
+    background: Background,
+    rays,
+    target: torch.Tensor,
+    *,
+    lambda_sparsity: float = 0.0,
+    lambda_beta: float = 0.0,
+    foreground: bool = True,
+) -> CompositeStep:
+    """One step's gradients with the background model: the pixel is
+    ``C = C_fg + T_fg B`` (see :mod:`.background`). The background ``B`` is
+    rendered by PyTorch; the foreground step (either backend) takes it as its
+    per-ray background, which gives the foreground's gradients; the
+    background's are ``dL/dB = dMSE/dC * T_fg`` pushed back through ``B``.
+    Without ``foreground`` the pixel is ``B`` alone (the start of a fit)."""
+    color = background.color.detach().requires_grad_(True)
+    density = background.density.detach().requires_grad_(True)
+    unit = grid_rays_to_unit(rays.origins, grid.resolution)
+    out = render_background(background, unit, rays.dirs, color, density, backend=train_step.backend)
+    if not foreground:
+        mse = torch.mean((out.rgb - target) ** 2)
+        mse.backward()
+        return CompositeStep(None, float(mse.detach()), color.grad, density.grad)
+    res = train_step(grid, rays, target, out.rgb.detach(), lambda_sparsity, lambda_beta)
+    left = background_transmittance(res.log_transmittance.to(out.rgb.dtype))
+    n = len(target)
+    out.rgb.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
+    return CompositeStep(res, res.mse, color.grad, density.grad)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -25,8 +25,8 @@ from ..geometry.normalization import Normalization
 from ..geometry.voxel_index import grid_coords, linear_index
 from ..progress import Progress
 from ..resources import require_memory
-from .backend import TrainStep, background_transmittance, resolve_backend, union_rows
-from .background import Background, add_background_tv_, background_rmsprop_step, grid_rays_to_unit, render_background
+from .backend import TrainStep, composite_step, resolve_backend, union_rows
+from .background import Background, add_background_tv_, background_rmsprop_step
 from .camera_alignment import align_cameras, summarize
 from .config import FitConfig, background_color, background_value
 from .grid import PlenoxelGrid
@@ -389,50 +389,6 @@ def _psnr(mse: float) -> float:
     return -10 * math.log10(max(mse, 1e-12))
 
 
-@dataclass
-class CompositeStep:
-    """A training step over the background model: the foreground's result
-    (None when it was not rendered), the MSE, and the gradients of the loss
-    w.r.t. the background's colour (L, H, W, 3) and density (L, H, W)."""
-
-    foreground: object
-    mse: float
-    grad_color: torch.Tensor
-    grad_density: torch.Tensor
-
-
-def composite_step(
-    train_step: TrainStep,
-    grid: PlenoxelGrid,
-    background: Background,
-    rays,
-    target: torch.Tensor,
-    *,
-    lambda_sparsity: float = 0.0,
-    lambda_beta: float = 0.0,
-    foreground: bool = True,
-) -> CompositeStep:
-    """One step's gradients with the background model: the pixel is
-    ``C = C_fg + T_fg B`` (see :mod:`.background`). The background ``B`` is
-    rendered by PyTorch; the foreground step (either backend) takes it as its
-    per-ray background, which gives the foreground's gradients; the
-    background's are ``dL/dB = dMSE/dC * T_fg`` pushed back through ``B``.
-    Without ``foreground`` the pixel is ``B`` alone (the start of a fit)."""
-    color = background.color.detach().requires_grad_(True)
-    density = background.density.detach().requires_grad_(True)
-    unit = grid_rays_to_unit(rays.origins, grid.resolution)
-    out = render_background(background, unit, rays.dirs, color, density, backend=train_step.backend)
-    if not foreground:
-        mse = torch.mean((out.rgb - target) ** 2)
-        mse.backward()
-        return CompositeStep(None, float(mse.detach()), color.grad, density.grad)
-    res = train_step(grid, rays, target, out.rgb.detach(), lambda_sparsity, lambda_beta)
-    left = background_transmittance(res.log_transmittance.to(out.rgb.dtype))
-    n = len(target)
-    out.rgb.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
-    return CompositeStep(res, res.mse, color.grad, density.grad)
-
-
 class _PhaseClock:
     """Adds the time since the last lap to ``into[name]`` at each lap."""
 
@@ -448,30 +404,3 @@ class _PhaseClock:
     @property
     def total(self) -> float:
         return self.last - self.start
-
-
-def split_indices(n: int, holdout: str, splits: list | None = None) -> tuple[list, list]:
-    """Train and test frame indices for ``every:N``, ``evenly:N`` or ``split``."""
-    kind, _, arg = holdout.partition(":")
-    if kind == "split":
-        if not splits:
-            raise InputError(
-                None, "holdout 'split' needs a data set with its own test split", "use every:N or evenly:N"
-            )
-        test = [i for i, s in enumerate(splits) if s in ("test", "val")]
-        train = [i for i, s in enumerate(splits) if s not in ("test", "val")]
-        return train, test
-    try:
-        k = int(arg)
-    except ValueError:
-        raise InputError(
-            None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10"
-        ) from None
-    if kind == "every":
-        test = [i for i in range(n) if k > 0 and i % k == 0]
-    elif kind == "evenly":
-        test = sorted(set(np.round(np.linspace(0, n - 1, min(k, n))).astype(int).tolist())) if k > 0 else []
-    else:
-        raise InputError(None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10")
-    test_set = set(test)
-    return [i for i in range(n) if i not in test_set], test

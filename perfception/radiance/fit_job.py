@@ -47,11 +47,11 @@ from .camera_alignment import (
 )
 from .config import FitConfig, background_value
 from .evaluate import evaluate_views
-from .fit import Fitter, split_indices
+from .fit import Fitter
 from .initialization import initial_grid
 from .memory import check_fit_memory, check_image_memory
 from .scene_file import SceneFile, quantized_background, quantized_grid, save_scene
-from .views import ViewSet
+from .views import ViewSet, split_indices
 
 
 @dataclass

@@ -181,3 +181,30 @@ def cameras_from_tensors(c2w, intrinsics, size, distortion) -> list:
         )
         for i in range(len(c2w))
     ]
+
+
+def split_indices(n: int, holdout: str, splits: list | None = None) -> tuple[list, list]:
+    """Train and test frame indices for ``every:N``, ``evenly:N`` or ``split``."""
+    kind, _, arg = holdout.partition(":")
+    if kind == "split":
+        if not splits:
+            raise InputError(
+                None, "holdout 'split' needs a data set with its own test split", "use every:N or evenly:N"
+            )
+        test = [i for i, s in enumerate(splits) if s in ("test", "val")]
+        train = [i for i, s in enumerate(splits) if s not in ("test", "val")]
+        return train, test
+    try:
+        k = int(arg)
+    except ValueError:
+        raise InputError(
+            None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10"
+        ) from None
+    if kind == "every":
+        test = [i for i in range(n) if k > 0 and i % k == 0]
+    elif kind == "evenly":
+        test = sorted(set(np.round(np.linspace(0, n - 1, min(k, n))).astype(int).tolist())) if k > 0 else []
+    else:
+        raise InputError(None, f"holdout {holdout!r} is not every:N, evenly:N or split", "write it like every:10")
+    test_set = set(test)
+    return [i for i in range(n) if i not in test_set], test

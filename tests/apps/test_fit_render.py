@@ -144,8 +144,8 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
         interpolated_cameras,
         motion_angle_deg,
     )
-    from perfception.radiance.fit import split_indices
     from perfception.radiance.scene_file import load_scene
+    from perfception.radiance.views import split_indices
 
     out = tmp_path / "aligned"
     proc = run_app(

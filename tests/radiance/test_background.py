@@ -140,9 +140,8 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
     """Both fast paths (foreground kernel or PyTorch, background PyTorch)
     against autograd through the float64 references of both renderers: the
     gradients of the whole loss w.r.t. every foreground and background value."""
-    from perfception.radiance.backend import TrainStep
+    from perfception.radiance.backend import TrainStep, composite_step
     from perfception.radiance.background import grid_rays_to_unit
-    from perfception.radiance.fit import composite_step
     from perfception.radiance.render_reference import reference_loss, render_rays_reference
     from tests.radiance.helpers import as_double, random_grid
     from tests.radiance.helpers import random_rays as grid_rays

@@ -25,11 +25,11 @@ from perfception.radiance.camera_alignment import (
 )
 from perfception.radiance.config import BackgroundConfig, FitAlignConfig, FitConfig, preset
 from perfception.radiance.evaluate import render_camera
-from perfception.radiance.fit import Fitter, split_indices
+from perfception.radiance.fit import Fitter
 from perfception.radiance.fit_job import run_fit
 from perfception.radiance.grid import PlenoxelGrid
 from perfception.radiance.sh import rgb_to_sh_dc
-from perfception.radiance.views import ViewSet
+from perfception.radiance.views import ViewSet, split_indices
 from tests.radiance.test_fit import TINY
 
 R = 64

@@ -9,11 +9,11 @@ import torch
 from perfception.geometry.readers import open_scene
 from perfception.radiance.config import preset
 from perfception.radiance.evaluate import psnr, render_camera
-from perfception.radiance.fit import Fitter, split_indices
+from perfception.radiance.fit import Fitter
 from perfception.radiance.fit_job import run_fit
 from perfception.radiance.initialization import initial_grid, object_normalization
 from perfception.radiance.kernel import load_kernel
-from perfception.radiance.views import ViewSet
+from perfception.radiance.views import ViewSet, split_indices
 
 TINY = dict(
     resolution=32,
