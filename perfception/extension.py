@@ -114,7 +114,7 @@ class CppKernel:
         digest = hashlib.sha1(b"".join(Path(h).read_bytes() for h in sorted(map(str, self.headers)))).hexdigest()[:16]
         return [f"-DPERFCEPTION_HEADERS_{digest}"]
 
-    def for_backend(self, backend: str, device="cpu", usable: bool = True):
+    def for_backend(self, backend: str, device="cpu", usable: bool = True, needs: str = "CPU tensors"):
         """The one backend rule, for every fused op: the module to run under
         ``backend`` for tensors on ``device``, or None for the PyTorch path.
 
@@ -132,7 +132,7 @@ class CppKernel:
         if backend == "auto":
             return self.load() if on_cpu and usable else None
         if not (on_cpu and usable):
-            raise ValueError(f"the {self.what} takes CPU tensors of its dtypes, not these on {device}")
+            raise ValueError(f"the {self.what} takes {needs}, not these (on {device})")
         mod = self.load()
         if mod is None:
             raise RuntimeError(f"the {self.what} is unavailable: {self.status()}")

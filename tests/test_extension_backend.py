@@ -49,6 +49,6 @@ def test_an_unknown_backend_and_a_kernel_on_the_wrong_tensors_are_errors():
     k = CppKernel("x", __file__, "test kernel")
     with pytest.raises(ValueError, match="unknown backend 'gpu'"):
         k.for_backend("gpu")
-    with pytest.raises(ValueError, match="CPU tensors"):
+    with pytest.raises(ValueError, match="takes CPU tensors"):
         k.for_backend("kernel", "cpu", usable=False)
     assert k.for_backend("torch") is None and k.for_backend("auto", "cpu", usable=False) is None

@@ -50,6 +50,33 @@ def save_state(path, state: dict, fmt: str) -> None:
         torch.save(state, f)
 
 
+#: the classes a PyTorch Lightning checkpoint may pickle that are dicts underneath
+#: (``hyper_parameters``); they are read as plain dicts, never imported
+LIGHTNING_DICTS = (
+    "pytorch_lightning.utilities.parsing.AttributeDict",
+    "lightning_fabric.utilities.data.AttributeDict",
+    "lightning.fabric.utilities.data.AttributeDict",
+)
+
+
+def load_foreign_state(path, what: str, fix: str, dict_aliases: tuple[str, ...] = LIGHTNING_DICTS) -> dict:
+    """A torch file another program wrote (a Lightning checkpoint), loaded
+    with ``weights_only=True``; the classes named in ``dict_aliases`` are
+    read as plain dicts (their code is never imported or run). Any other
+    object is refused as :func:`load_state` refuses it."""
+    path = Path(path)
+    aliases = [(dict, name) for name in dict_aliases]
+    with torch.serialization.safe_globals(aliases):
+        return _load(path, what, fix, "cpu")
+
+
+def save_foreign_state(path, state: dict) -> None:
+    """Write ``state`` (tensors and plain values, no format tag) for another
+    program to read with ``torch.load``, through a fresh fsynced temporary file."""
+    with atomic_file(Path(path)) as f:
+        torch.save(plain_state(state), f)
+
+
 def load_state(path, fmt: str | tuple[str, ...], what: str, fix: str, device="cpu") -> dict:
     """The state in ``path`` whose ``format`` is ``fmt`` (or one of them).
 
@@ -59,9 +86,16 @@ def load_state(path, fmt: str | tuple[str, ...], what: str, fix: str, device="cp
     file kind (``"fit checkpoint"``), ``fix`` says what to do."""
     path = Path(path)
     formats = (fmt,) if isinstance(fmt, str) else tuple(fmt)
+    state = _load(path, what, fix, device)
+    if not isinstance(state, dict) or state.get("format") not in formats:
+        raise InputError(path, f"is not a perfception {what}", fix)
+    return state
+
+
+def _load(path: Path, what: str, fix: str, device) -> object:
     try:
         with open(path, "rb") as f:
-            state = torch.load(f, map_location=device, weights_only=True)
+            return torch.load(f, map_location=device, weights_only=True)
     except FileNotFoundError:
         raise InputError(path, f"the {what} is missing", fix) from None
     except pickle.UnpicklingError as e:
@@ -75,6 +109,3 @@ def load_state(path, fmt: str | tuple[str, ...], what: str, fix: str, device="cp
         raise InputError(path, f"cannot be read as a {what} (UnpicklingError)", fix) from None
     except Exception as e:  # zip/pickle errors of a truncated or foreign file
         raise InputError(path, f"cannot be read as a {what} ({type(e).__name__})", fix) from None
-    if not isinstance(state, dict) or state.get("format") not in formats:
-        raise InputError(path, f"is not a perfception {what}", fix)
-    return state

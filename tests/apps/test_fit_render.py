@@ -21,7 +21,7 @@ FIT_ARGS = [
     "32",
     "--batch-size",
     "2048",
-    "--background",
+    "--background.color",
     "white",
     "--background.eval-color",
     "white",

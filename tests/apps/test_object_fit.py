@@ -18,7 +18,7 @@ from tests.conftest import run_app
 
 OBJECT_ARGS = [
     "--preset", "object-quick", "--steps", "80", "--resolution", "16", "--upsample-steps", "40",
-    "--background-resolution", "8", "--batch-size", "1024", "--holdout", "every:6", "--max-image-side", "64",
+    "--background.resolution", "8", "--batch-size", "1024", "--holdout", "every:6", "--max-image-side", "64",
     "--checkpoint-every", "20", "--quiet",
 ]  # fmt: skip
 

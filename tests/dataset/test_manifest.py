@@ -146,5 +146,5 @@ def test_shards_split_the_entries_without_overlap(captures):
     assert sorted(e.id for p in parts for e in p) == sorted(e.id for e in entries)
     assert parse_shard("2/3") == (2, 3)
     for bad in ("3/3", "1", "a/b", "0/0"):
-        with pytest.raises(InputError, match=r"\$\{shard\}"):
+        with pytest.raises(InputError, match=r"^shard .*: not I/N"):  # the field; the app names it --shard
             parse_shard(bad)

@@ -125,7 +125,7 @@ def test_the_turntable_video_has_every_frame(exported):
 def test_the_mesh_level_above_every_density_is_a_clear_error(scene_file):
     from perfception.errors import InputError
 
-    with pytest.raises(InputError, match=r"lower \$\{mesh_level\}"):  # a field, named as its flag by the apps
+    with pytest.raises(InputError, match="lower mesh_level"):  # the field; the apps name its flag
         extract_mesh(load_scene(scene_file).grid, 1e4)
 
 

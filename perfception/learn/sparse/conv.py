@@ -49,7 +49,8 @@ def load_kernel(verbose: bool = False):
 def _kernel_for(t: torch.Tensor, backend: str):
     """The C++ module to use for tensor ``t`` under ``backend``, or None for
     the PyTorch path (:meth:`perfception.extension.CppKernel.for_backend`)."""
-    return _KERNEL.for_backend(backend, t.device, usable=t.dtype in (torch.float32, torch.float64))
+    usable = t.dtype in (torch.float32, torch.float64)
+    return _KERNEL.for_backend(backend, t.device, usable, needs=f"CPU float32/float64 tensors ({t.dtype} given)")
 
 
 def _start(x: torch.Tensor, w_centre: torch.Tensor | None, n_rows: int, width: int) -> torch.Tensor:
