@@ -90,8 +90,8 @@ def train_eval_predict(
 ) -> int:
     """The shape every training program shares (``segment``, ``classify``):
 
-    ``train DATASET --out RUN [--resume] [--quiet] [training options]``,
-    ``eval RUN DATASET [--out FILE] [--quiet]``,
+    ``train DATASET --out RUN [--resume] [--quiet] [--scannet ROOT] [--cache DIR] [training options]``,
+    ``eval RUN DATASET [--out FILE] [--quiet] [--scannet ROOT] [--cache DIR]``,
     ``predict RUN INPUT --out OUT`` and any other subcommand in ``commands``
     (name -> (help, run(args) -> int)). ``extra(name, parser)`` adds a
     subcommand's own arguments; ``options`` (over ``base``) are train's."""
@@ -112,6 +112,8 @@ def train_eval_predict(
             p.add_argument("--out", required=True, help="where the predictions go")
         if name in ("train", "eval"):
             p.add_argument("--quiet", action="store_true", help="no progress bar")
+            p.add_argument("--scannet", default=None, metavar="ROOT", help="a released PeRFception-ScanNet dataset: the ScanNet folder whose label meshes (scans/<scene>/<scene>_vh_clean_2.labels.ply) label its scenes")  # fmt: skip
+            p.add_argument("--cache", default=None, metavar="DIR", help="where a released dataset's scenes are converted (default: $PERFCEPTION_CACHE or ~/.cache/perfception)")  # fmt: skip
         if extra is not None:
             extra(name, p)
         if name == "train":

@@ -17,3 +17,5 @@ KITCHEN = SHARED_DATA / "7scenes-kitchen-tsdfpy" / "data"
 LEGO = SHARED_DATA / "nerf-synthetic-lego" / "lego"
 FOX = SHARED_DATA / "ingp-fox-50"
 LABELFUSION = REPO / "samples" / "labelfusion"
+#: svox2's Python package (BSD-2), the oracle of the svox2 conversion tests: never copied, only imported
+SVOX2_REFERENCE = Path(os.environ.get("PERFCEPTION_SVOX2", SHARED_DATA.parent / "reference" / "svox2-ee80e2c"))

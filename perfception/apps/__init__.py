@@ -17,6 +17,7 @@ import sys
 PROGRAMS = {
     "build-dataset": "build_dataset",
     "classify": "classify",
+    "convert": "convert",
     "demo": "demo",
     "export": "export",
     "fit": "fit",
@@ -67,6 +68,7 @@ def _entry(name: str):
 # Named *_main so they never shadow the program modules of the same name.
 build_dataset_main = _entry("build-dataset")
 classify_main = _entry("classify")
+convert_main = _entry("convert")
 demo_main = _entry("demo")
 export_main = _entry("export")
 fit_main = _entry("fit")

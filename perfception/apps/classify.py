@@ -48,7 +48,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 def cmd_train(args) -> int:
     cfg = CLASSIFY.build(args, ClassifyConfig())
-    cset = open_classification(args.dataset, cfg.seed)
+    cset = open_classification(args.dataset, cfg.seed, cache=args.cache)
     cfg = replace(cfg, class_names=cset.class_names)
     _check_split_classes(cset)
     train = load_samples(cset, "train", cfg, args.train_on, show_progress=not args.quiet)
@@ -59,7 +59,7 @@ def cmd_train(args) -> int:
         "train_scenes": [s.id for s in train],
     }
     trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra, inputs=(args.dataset,))
-    shutil.copy2(Path(args.dataset) / "splits.json", out / "splits.json")
+    shutil.copy2(cset.splits_file, out / "splits.json")
     print(
         f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training scenes "
         f"of {len(cfg.class_names)} classes, {trainer.step} iterations in {trainer.seconds:.0f} s"
@@ -98,7 +98,7 @@ def cmd_eval(args) -> int:
     out = claim_file(args.out or run / f"metrics_{args.split}_{args.on}.json", (args.dataset,))
     claim_file(out.with_suffix(".png"), (args.dataset,))
     model, cfg = load_model(run)
-    cset = open_classification(args.dataset, cfg.seed)
+    cset = open_classification(args.dataset, cfg.seed, cache=args.cache)
     if cset.class_names != cfg.class_names:
         raise InputError(Path(args.dataset), f"has classes {', '.join(cset.class_names)}, the model {', '.join(cfg.class_names)}", "evaluate on the dataset the model was trained on")  # fmt: skip
     m = _evaluate(model, cfg, cset, args.split, args.on, out, out.with_suffix(".png"), args.quiet)

@@ -25,7 +25,9 @@ EXPORT = ConfigOptions(ExportConfig, title="export options")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene_file", nargs="?", help="scene.npz (or a scene folder holding one)")
-    ap.add_argument("--dataset", help="a dataset folder of apps/build_dataset.py, instead of one scene")
+    ap.add_argument("--dataset", help="a dataset folder of apps/build_dataset.py or a released PeRFception dataset, instead of one scene")  # fmt: skip
+    ap.add_argument("--scannet", default=None, metavar="ROOT", help="--dataset of PeRFception-ScanNet: the ScanNet folder whose label meshes label its scenes")  # fmt: skip
+    ap.add_argument("--cache", default=None, metavar="DIR", help="where a released dataset's scenes are converted (default: $PERFCEPTION_CACHE or ~/.cache/perfception)")  # fmt: skip
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--labels", help="labels.npz of apps/segment.py label (default: the one beside the scene file)")
     ap.add_argument("--predictions", help="prediction.npz of apps/segment.py predict")
@@ -37,7 +39,7 @@ def main(argv=None) -> int:
     if (args.dataset is None) == (args.scene_file is None):
         raise InputError(None, "give a scene file or --dataset, not both or neither", "see apps/export.py --help")
     if args.dataset:
-        page = export_dataset(Path(args.dataset), Path(args.out), config, show_progress=not args.quiet)
+        page = export_dataset(Path(args.dataset), Path(args.out), config, not args.quiet, args.scannet, args.cache)
         print(f"wrote {page} and a report per scene under {Path(args.out) / 'scenes'}/")
         return 0
     scene = Path(args.scene_file)

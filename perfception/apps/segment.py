@@ -49,7 +49,13 @@ def cmd_label(args) -> int:
 def cmd_train(args) -> int:
     cfg = TRAIN.build(args, TrainConfig())
     scenes = load_dataset(
-        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
+        Path(args.dataset),
+        cfg.voxel_size,
+        cfg.class_names,
+        need_labels=True,
+        min_density=cfg.min_density,
+        scannet=args.scannet,
+        cache=args.cache,
     )
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
     print(
@@ -62,7 +68,13 @@ def cmd_eval(args) -> int:
     out = claim_file(args.out or Path(args.run) / "metrics.json", (args.dataset,))
     model, cfg = load_model(Path(args.run))
     scenes = load_dataset(
-        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density
+        Path(args.dataset),
+        cfg.voxel_size,
+        cfg.class_names,
+        need_labels=True,
+        min_density=cfg.min_density,
+        scannet=args.scannet,
+        cache=args.cache,
     )
     metrics = evaluate(model, cfg, scenes)
     write_json_atomic(out, stamp(metrics, "segment eval"))

@@ -1,10 +1,12 @@
 """The dataset index (``dataset.json``) and the one loader every app reads a
 dataset through: :func:`open_dataset`.
 
-A dataset is either a builder's folder (``dataset.json``, scenes under
-``scenes/<id>/``) or a plain folder of fitted scenes: sub-folders holding a
-``scene.npz`` (or loose ``*.npz`` scene files), with the classes, where
-there are any, in a ``labels.csv`` of ``scene,label`` rows.
+A dataset is a builder's folder (``dataset.json``, scenes under
+``scenes/<id>/``), a released PeRFception dataset (``plenoxel_co3d_*`` /
+``plenoxel_scannet_*`` scene folders, see :mod:`.release`), or a plain folder
+of fitted scenes: sub-folders holding a ``scene.npz`` (or loose ``*.npz``
+scene files), with the classes, where there are any, in a ``labels.csv`` of
+``scene,label`` rows.
 """
 
 from __future__ import annotations
@@ -13,8 +15,9 @@ import csv
 import json
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from ..errors import InputError
@@ -32,21 +35,31 @@ class DatasetScene:
 
     Attributes:
         id: its name.
-        scene_file: the ``scene.npz``.
+        path: the ``scene.npz`` (read it as :attr:`scene_file`).
         label: its class, or None.
         split: train, val or test, or None.
         kind: scannet, rgbd, co3d, nerf (builder datasets), or None.
         metrics: the build's figures (PSNR, SSIM, frames, ...).
-        source: the capture it was fitted from (builder datasets), or None.
+        source: the capture it was fitted from (builder datasets), or the
+            released scene folder it is converted from, or None.
     """
 
     id: str
-    scene_file: Path
+    path: Path
     label: str | None = None
     split: str | None = None
     kind: str | None = None
     metrics: dict = field(default_factory=dict)
     source: Path | None = None
+    #: makes ``path`` when it is missing (a released scene's conversion into the cache)
+    prepare: Callable[[], object] | None = field(default=None, compare=False, repr=False)
+
+    @property
+    def scene_file(self) -> Path:
+        """The ``scene.npz`` (a released scene is converted the first time this is read)."""
+        if self.prepare is not None and not self.path.is_file():
+            self.prepare()
+        return self.path
 
     @property
     def folder(self) -> Path:
@@ -87,17 +100,59 @@ class Dataset:
         return self.class_names.index(scene.label)
 
 
-def open_dataset(path, labels_csv=None) -> Dataset:
+def open_dataset(path, labels_csv=None, scannet=None, cache=None) -> Dataset:
     """The :class:`Dataset` in ``path`` (see the module docstring);
     ``labels_csv`` names the ``scene,label`` file of a plain folder when it
-    is not ``labels.csv`` inside it."""
+    is not ``labels.csv`` inside it. A released PeRFception dataset
+    (:mod:`.release`) is opened too: its scenes converted into ``cache``
+    when first read, ScanNet's labelled from the meshes under ``scannet``."""
     root = Path(path)
     if not root.is_dir():
         raise InputError(root, "the dataset folder does not exist", "pass a folder built by apps/build_dataset.py")
     layout = DatasetLayout(root)
     if layout.index.is_file():
         return _builder_dataset(layout)
+    from .release import release_folders
+
+    folders = release_folders(root)
+    if folders:
+        return _release_dataset(root, folders, Path(scannet) if scannet else None, cache)
     return _plain_dataset(root, Path(labels_csv) if labels_csv else root / "labels.csv")
+
+
+def _release_dataset(root: Path, folders: list, scannet: Path | None, cache) -> Dataset:
+    from .release import (
+        PREFIXES,
+        cache_folder,
+        co3d_categories,
+        convert_release_scene,
+        folder_kind,
+        folder_scene_id,
+        scannet_mesh,
+    )
+
+    if scannet is not None and not scannet.is_dir():
+        raise InputError(scannet, "the ScanNet folder does not exist", "pass the folder holding scans/<scene>/<scene>_vh_clean_2.labels.ply")  # fmt: skip
+    base = cache_folder(root, Path(cache) if cache else None)
+    ids = [folder_scene_id(f.name) for f in folders]
+    seen: dict = {}
+    for f, i in zip(folders, ids, strict=True):
+        if (problem := id_problem(i)) is not None:
+            raise InputError(f, problem, f"rename the folder to {' / '.join(PREFIXES)}<id> with a plain id")
+        if i in seen:
+            raise InputError(f, f"holds scene {i!r}, as {seen[i]} does", "keep one copy of each scene in the release")
+        seen[i] = f
+    labels_csv = root / "labels.csv"
+    classes = _read_labels_csv(labels_csv, set(ids)) if labels_csv.is_file() else co3d_categories(root, set(ids))
+    scenes = []
+    for f, i in zip(folders, ids, strict=True):
+        kind = folder_kind(f.name)
+        mesh = scannet_mesh(scannet, i) if kind == "scannet" and scannet is not None else None
+        out = base / i
+        prepare = partial(convert_release_scene, f, out, mesh)
+        scenes.append(DatasetScene(i, out / "scene.npz", classes.get(i), None, kind, {}, f, prepare))
+    names = tuple(sorted({s.label for s in scenes if s.label is not None}))
+    return Dataset(root, tuple(scenes), names, {"source": "release", "cache": str(base)})
 
 
 def _builder_dataset(layout: DatasetLayout) -> Dataset:

@@ -258,30 +258,38 @@ def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path,
     return scene_report(out, f"{folder.name}: {scene_file.name}", metrics, viewer_data(points, colors), strips, views, extra, psnr_png, tt)  # fmt: skip
 
 
-def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_progress: bool = True) -> Path:
-    """A page of a builder's dataset (every scene with its gate state) and a
-    report per done scene under ``out/scenes/<id>/``. Returns the page. The
-    dataset is read through :func:`perfception.dataset.index.open_dataset`
-    (every id checked, every path under the dataset); ``out`` is claimed
+def export_dataset(
+    dataset, out, config: ExportConfig = ExportConfig(), show_progress: bool = True, scannet=None, cache=None
+) -> Path:
+    """A page of a builder's dataset (every scene with its gate state) or of
+    a released PeRFception dataset (its scenes converted into ``cache``,
+    ScanNet's labelled from the meshes under ``scannet``), and a report per
+    done scene under ``out/scenes/<id>/``. Returns the page. The dataset is
+    read through :func:`perfception.dataset.index.open_dataset` (every id
+    checked, every path under the dataset); ``out`` is claimed
     (:func:`perfception.run.folder.claim`) and never the dataset."""
     from ..dataset.index import open_dataset
     from ..dataset.layout import DatasetLayout
     from ..dataset.manifest import id_problem
+    from ..dataset.release import release_folders
     from ..dataset.status import StatusLog
     from .report import dataset_report
 
     layout = DatasetLayout(dataset)
-    if not layout.index.is_file():
+    built = layout.index.is_file()
+    if not built and not release_folders(layout.root):
         raise InputError(
-            layout.index, "no dataset index here", "point ${dataset} at a folder built by apps/build_dataset.py"
+            layout.index,
+            "no dataset index here (and no released scenes)",
+            "point ${dataset} at a folder built by apps/build_dataset.py or a released PeRFception dataset",
         )
-    data = open_dataset(layout.root)
+    data = open_dataset(layout.root, scannet=scannet, cache=cache)
     excluded = data.info.get("excluded", {})
     bad = [i for i in excluded if id_problem(i) is not None] if isinstance(excluded, dict) else ["(not a table)"]
     if bad:
         raise InputError(layout.index, f"names an excluded scene {bad[0]!r} that is not a scene id", "re-run the builder to rewrite the index")  # fmt: skip
     out = claim(out, "export", (layout.root,))
-    latest = StatusLog(layout.status).latest()
+    latest = StatusLog(layout.status).latest() if built else {}
     rows = []
     done = {s.id: s for s in data.scenes}
     ids = list(done) + [i for i in excluded if i not in done]
@@ -289,7 +297,8 @@ def export_dataset(dataset, out, config: ExportConfig = ExportConfig(), show_pro
     per_scene = ExportConfig(**{**config.__dict__, "what": tuple(w for w in config.what if w in ("views", "report")) or ("report",), "views_per_kind": 1})  # fmt: skip
     for sid in ids:
         rec = latest.get(sid)
-        row = {"id": sid, "state": rec.state if rec else "to do", "reason": rec.reason if rec else ""}
+        state = rec.state if rec else ("done" if sid in done else "to do")
+        row = {"id": sid, "state": state, "reason": rec.reason if rec else ""}
         if sid in done:
             scene_dir = out / "scenes" / sid
             labels = done[sid].labels_file

@@ -126,7 +126,7 @@ def quantized_grid(grid: PlenoxelGrid, density_dtype: str = "float32") -> Plenox
     )
 
 
-def _background_arrays(bg: Background) -> dict:
+def background_arrays(bg: Background) -> dict:
     active = bg.active.reshape(-1).cpu().numpy()
     index = np.flatnonzero(active).astype(np.int32)
     q, lo, sc = quantize_sh(bg.color.reshape(-1, 3).cpu().numpy()[index])
@@ -139,7 +139,7 @@ def _background_arrays(bg: Background) -> dict:
     )
 
 
-def _background_from_arrays(path: Path, desc: dict, data: dict) -> Background:
+def background_from_arrays(path: Path, desc: dict, data: dict) -> Background:
     layers, rows = int(desc.get("layers", 0)), int(desc.get("rows", 0))
     keys = ("bg_texel_index", "bg_color_quantized", "bg_color_min", "bg_color_scale", "bg_density")
     missing = [k for k in keys if k not in data]
@@ -169,11 +169,25 @@ def _background_from_arrays(path: Path, desc: dict, data: dict) -> Background:
     )
 
 
+def camera_arrays(cameras, prefix: str) -> dict:
+    """``<prefix>_c2w``, ``_intrinsics``, ``_size``, ``_distortion`` arrays of cameras (see the module docstring)."""
+    return {f"{prefix}_{k}": v for k, v in camera_to_tensors(cameras).items()}
+
+
+def cameras_from_arrays(data: dict, prefix: str) -> list:
+    """The cameras :func:`camera_arrays` wrote under ``prefix`` (none when absent)."""
+    if f"{prefix}_c2w" not in data:
+        return []
+    return cameras_from_tensors(
+        data[f"{prefix}_c2w"], data[f"{prefix}_intrinsics"], data[f"{prefix}_size"], data[f"{prefix}_distortion"]
+    )
+
+
 def quantized_background(bg: Background) -> Background:
     """The background model as it will be after saving and loading."""
-    a = _background_arrays(bg)
+    a = background_arrays(bg)
     desc = {"layers": bg.nlayers, "rows": bg.height, "brightness": bg.brightness}
-    return _background_from_arrays(Path("."), desc, a).to(bg.density.device)
+    return background_from_arrays(Path("."), desc, a).to(bg.density.device)
 
 
 def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
@@ -207,13 +221,12 @@ def save_scene(path, scene: SceneFile, density_dtype: str = "float32") -> int:
     sets = {"train": scene.train_cameras, "test": scene.test_cameras}
     sets.update({f"test_{k}": v for k, v in scene.refined_test_cameras.items()})
     for prefix, cams in sets.items():
-        for k, v in camera_to_tensors(cams).items():
-            arrays[f"{prefix}_{k}"] = v
+        arrays.update(camera_arrays(cams, prefix))
     if scene.background_model is not None:
         bg = scene.background_model
         desc = {"type": "msi", "layers": bg.nlayers, "rows": bg.height, "brightness": bg.brightness}
         arrays["background"] = np.array(json.dumps(desc))
-        arrays.update(_background_arrays(bg))
+        arrays.update(background_arrays(bg))
     savez_atomic(path, **arrays)
     return Path(path).stat().st_size
 
@@ -285,17 +298,13 @@ def _scene_from_arrays(path: Path, data: dict, r: int, idx, dens, q, lo, sc, dev
     ).to(device)
 
     def cams(prefix):
-        if f"{prefix}_c2w" not in data:
-            return []
-        return cameras_from_tensors(
-            data[f"{prefix}_c2w"], data[f"{prefix}_intrinsics"], data[f"{prefix}_size"], data[f"{prefix}_distortion"]
-        )
+        return cameras_from_arrays(data, prefix)
 
     def js(key, default):
         return json.loads(str(data[key])) if key in data else default
 
     background = js("background", {"type": "constant", "color": [0, 0, 0]})
-    model = _background_from_arrays(path, background, data).to(device) if background.get("type") == "msi" else None
+    model = background_from_arrays(path, background, data).to(device) if background.get("type") == "msi" else None
     return SceneFile(
         grid,
         background,

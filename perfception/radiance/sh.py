@@ -46,3 +46,24 @@ def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:
     out = torch.zeros(rgb.shape[0], SH_CHANNELS, dtype=rgb.dtype, device=rgb.device)
     out[:, 0::SH_DIM] = (rgb - 0.5) / C0
     return out
+
+
+def sh_rotation(rotation) -> torch.Tensor:
+    """The (9, 9) matrix ``M`` that re-expresses degree-2 SH coefficients of
+    directions ``d`` as coefficients of the turned directions ``rotation @ d``:
+    ``(M c) . Y(rotation @ d) = c . Y(d)`` for every unit ``d``. Degree-2
+    SH span a space every rotation maps onto itself, so the least-squares fit
+    over a few hundred directions is exact to rounding."""
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(512, 3, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=1, keepdim=True)
+    r = torch.as_tensor(rotation, dtype=torch.float64)
+    # Y(r d) m_col = Y(d) per coefficient: solve for the basis change
+    return torch.linalg.lstsq(sh_basis(d @ r.T), sh_basis(d)).solution
+
+
+def rotate_sh(sh: torch.Tensor, rotation) -> torch.Tensor:
+    """(N, 27) channel-major coefficients for directions ``d`` -> those for
+    ``rotation @ d`` (:func:`sh_rotation` applied to each colour channel)."""
+    m = sh_rotation(rotation).to(sh.dtype)
+    return (sh.view(-1, 3, SH_DIM) @ m.T).reshape(-1, SH_CHANNELS)

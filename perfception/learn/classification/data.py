@@ -32,16 +32,25 @@ class ClassificationSet:
     dataset: Dataset
     class_names: tuple[str, ...]
     splits: dict
+    #: where the splits are kept (the dataset's splits.json; a release's in its cache)
+    splits_file: Path | None = None
 
     def scenes(self, split: str) -> list[DatasetScene]:
         ids = set(self.splits[split])
         return [s for s in self.dataset.scenes if s.id in ids]
 
 
-def open_classification(path, seed: int = 0, labels_csv=None, splits_file: Path | None = None) -> ClassificationSet:
+def open_classification(
+    path, seed: int = 0, labels_csv=None, splits_file: Path | None = None, cache=None
+) -> ClassificationSet:
     """The dataset in ``path`` with its ``splits.json`` (made on first use:
-    the manifest's splits when every scene has one, else 80/10/10 per class)."""
-    ds = open_dataset(path, labels_csv)
+    the manifest's splits when every scene has one, else 80/10/10 per class;
+    a released dataset's goes in its cache, never into the release)."""
+    ds = open_dataset(path, labels_csv, cache=cache)
+    release = ds.info.get("source") == "release"
+    if release:
+        Path(ds.info["cache"]).mkdir(parents=True, exist_ok=True)
+    splits_file = splits_file or (Path(ds.info["cache"]) if release else ds.root) / "splits.json"
     unlabelled = [s.id for s in ds.scenes if s.label is None]
     if unlabelled:
         raise InputError(
@@ -50,13 +59,13 @@ def open_classification(path, seed: int = 0, labels_csv=None, splits_file: Path 
             "give every scene a label: the manifest's label column, or a labels.csv of scene,label rows",
         )
     splits = load_or_make_splits(
-        splits_file or ds.root / "splits.json",
+        splits_file,
         [s.id for s in ds.scenes],
         [s.label for s in ds.scenes],
         seed,
         [s.split for s in ds.scenes],
     )
-    return ClassificationSet(ds, tuple(sorted({s.label for s in ds.scenes})), splits)
+    return ClassificationSet(ds, tuple(sorted({s.label for s in ds.scenes})), splits, splits_file)
 
 
 def load_samples(

@@ -158,19 +158,22 @@ def voxelize_cloud(name, points, labels, colors, voxel_size, source=None) -> Vox
     return VoxelScene(name, centers, float(voxel_size), lab, None, None, rgb, source)
 
 
-def discover(dataset: Path) -> list:
+def discover(dataset: Path, scannet=None, cache=None) -> list:
     """The scene entries of a dataset folder: ('fit', folder) or ('cloud', file).
-    A builder's dataset (``dataset.json``) is read through
-    :func:`perfception.dataset.index.open_dataset`: its done scenes with
-    voxel labels (all of them when none has labels, so that a missing
-    label is reported by name)."""
+    A builder's dataset (``dataset.json``) and a released PeRFception dataset
+    are read through :func:`perfception.dataset.index.open_dataset` (a
+    release's scenes converted into ``cache``, labelled from the ScanNet
+    meshes under ``scannet``): its scenes with voxel labels (all of them
+    when none has labels, so that a missing label is reported by name)."""
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise InputError(dataset, "the dataset folder is missing", "pass a folder of fitted scenes or labelled clouds")
-    if (dataset / "dataset.json").is_file():
+    from ...dataset.release import release_folders
+
+    if (dataset / "dataset.json").is_file() or release_folders(dataset):
         from ...dataset.index import open_dataset
 
-        scenes = open_dataset(dataset).scenes
+        scenes = open_dataset(dataset, scannet=scannet, cache=cache).scenes
         labelled = [s for s in scenes if s.labels_file is not None]
         return [("fit", s.folder) for s in (labelled or scenes)]
     entries = []
@@ -200,10 +203,13 @@ def load_dataset(
     class_names: Sequence[str] = SCANNET20_NAMES,
     need_labels: bool = True,
     min_density: float = 0.0,
+    scannet=None,
+    cache=None,
 ) -> list:
-    """All scenes of a dataset folder as :class:`VoxelScene` (see the module docstring)."""
+    """All scenes of a dataset folder as :class:`VoxelScene` (see the module
+    docstring; ``scannet`` and ``cache`` as :func:`discover` takes them)."""
     scenes = []
-    for kind, p in discover(dataset):
+    for kind, p in discover(dataset, scannet, cache):
         s = (
             scene_from_fit(p, min_density=min_density)
             if kind == "fit"

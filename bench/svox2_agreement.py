@@ -1,0 +1,92 @@
+#!/usr/bin/env python3
+"""How closely our renderers and svox2's agree on converted scenes, both
+ways, as PSNR (dB) of one against the other at the same cameras.
+
+    python bench/svox2_agreement.py [--json]
+
+svox2 (``../shared/reference/svox2-ee80e2c``, its pure-PyTorch CPU renderer)
+renders a grid it made and saved, and ours render that grid converted by
+``radiance/svox2_grid.py`` (the torch path and the fused kernel); then ours
+render a scene of ours and svox2 renders it written with ``--to svox2``.
+Foreground-only grids convert exactly (the samplers are the same); the
+background (MSI) figures measure where the two background samplers differ
+(``radiance/DESIGN.md``). The scenes are the tests' (tests/radiance/test_svox2_grid.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import REPO, emit
+
+sys.path.insert(0, str(REPO))
+
+from perfception.radiance.evaluate import psnr, render_camera  # noqa: E402
+from perfception.radiance.svox2_grid import read_svox2, write_svox2  # noqa: E402
+from tests.radiance import test_svox2_grid as t  # noqa: E402
+from tests.radiance.svox2_oracle import import_svox2, svox2_render  # noqa: E402
+
+EYES = ([0.3, -3.5, 1.0], [2.8, 1.5, -1.2], [-2.0, 2.0, 2.0])
+
+
+def _svox2_background_grid(svox2, density: float):
+    g = svox2.SparseGrid(reso=16, radius=1.0, center=[0.0] * 3, basis_dim=9, background_nlayers=8, background_reso=8, device="cpu")  # fmt: skip
+    c, d = t._blob(16, np.zeros(3))
+    links = g.links[c[:, 0], c[:, 1], c[:, 2]].long()
+    torch.manual_seed(2)
+    g.density_data.data[links] = torch.tensor(d, dtype=torch.float32)[:, None]
+    g.sh_data.data[:] = torch.randn_like(g.sh_data) * 0.3
+    smooth = torch.linspace(-0.6, 0.6, g.background_data.shape[0])[:, None, None]
+    g.background_data.data[..., :3] = smooth + 0.1 * torch.randn_like(g.background_data[..., :3])
+    g.background_data.data[..., 3] = density
+    return g
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    svox2 = import_svox2()
+    tmp = Path(tempfile.mkdtemp())
+    rows = {}
+    for basis in (9, 4, 1):
+        g = t._svox2_grid(svox2, basis)
+        g.save(str(tmp / "g.npz"))
+        scene = read_svox2(tmp / "g.npz")
+        for backend in ("torch", "kernel"):
+            vals = []
+            for eye in EYES:
+                cam, c2w = t._camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
+                vals.append(psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(g, c2w, t.F, t.W, t.H, 1.0)))  # fmt: skip
+            rows[f"svox2 -> ours, SH basis {basis}, {backend}"] = min(vals)
+    for density in (0.3, 1.0, 3.0):
+        g = _svox2_background_grid(svox2, density)
+        g.save(str(tmp / "g.npz"))
+        scene = read_svox2(tmp / "g.npz")
+        vals = []
+        for eye in EYES:
+            cam, c2w = t._camera(eye, [0.0, 0.0, 0.0])
+            vals.append(psnr(render_camera(scene.grid, cam, scene.background_model, "kernel").rgb, svox2_render(g, c2w, t.F, t.W, t.H, 0.5)))  # fmt: skip
+        rows[f"svox2 -> ours, with MSI background (layer density {density})"] = min(vals)
+    for with_bg in (False, True):
+        scene = t._our_scene(with_bg)
+        a = write_svox2(scene, tmp / "o.npz")
+        g = svox2.SparseGrid.load(str(tmp / "o.npz"))
+        vals = []
+        for eye in EYES:
+            cam, c2w = t._camera(eye, scene.grid.normalization.center)
+            ours = render_camera(scene.grid, cam, scene.background_model or "white", "kernel").rgb
+            vals.append(psnr(ours, svox2_render(g, a @ c2w, t.F, t.W, t.H, 0.5 if with_bg else 1.0)))
+        rows[f"ours -> svox2{', with MSI background' if with_bg else ''}"] = min(vals)
+    table = {k: round(v, 1) for k, v in rows.items()}
+    lines = ["PSNR (dB) of one renderer against the other, worst of 3 views:"] + [f"  {k:<58} {v:6.1f}" for k, v in table.items()]  # fmt: skip
+    emit({"psnr_db_worst_of_3_views": table}, args.json, lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,341 @@
+"""The PeRFception releases' Plenoxel checkpoints (PeRFception-CO3D and
+-ScanNet), read into our scenes and written from them.
+
+A release scene folder (``plenoxel_co3d_<sequence>``, ``plenoxel_scannet_<scene>``
+or ``plenoxel_torch_<scene>``) holds a PyTorch Lightning checkpoint,
+``last.ckpt`` (CO3D) or ``data.ckpt`` (ScanNet), in the layout of the
+authors' ``LitPlenoxel.on_save_checkpoint``:
+
+========================================= ============================================================
+key                                       meaning
+========================================= ============================================================
+``reso_idx``                              which of the config's resolutions the grid is at
+``state_dict["model.links_idx"]``         (N,) voxels as ``x R1 R2 + y R2 + z`` at that resolution;
+                                          data row ``k`` is voxel ``links_idx[k]``
+``state_dict["model.density_data"]``      (N, 1) density per unit of the normalised cube (or uint8,
+                                          with ``model.density_data_min`` / ``_scale`` at the top level)
+``state_dict["model.sh_data"]``           (N, 27) SH, R/G/B blocks; uint8 with top-level
+                                          ``model.sh_data_min`` / ``model.sh_data_scale`` (1, 27)
+                                          when quantised (``q = round((x - min) / scale)``)
+``state_dict["model.background_data"]``   (M, L, 4) the MSI (colour coefficient, density), quantised
+                                          like the SH (top-level ``model.background_data_min`` /
+                                          ``_scale``); ``model.background_links`` (2 H, H)
+========================================= ============================================================
+
+Beside it: ``config.gin`` (``LitPlenoxel.reso``, ``background_brightness``)
+or ``args.txt`` (``reso = [[...]]``); for ScanNet ``trans_info.npz`` or
+``trans.npz`` (``T``, ``pcd_mean``, ``scene_scale``: the scan is normalised
+into the cube as ``unit = scene_scale T[:3, :3] (x - pcd_mean)``, so our scene
+keeps the scan's own world frame and its ScanNet label mesh transfers onto
+the voxels); ``init.npy`` / ``thick.npy`` (the point-cloud voxels the
+ScanNet fit started from, kept as our ``init_grid.npz``). The releases train
+in a normalised frame whose cube has center 0 and radius 1; without a
+``trans_info`` that frame is the scene's world. The grid renders as svox2
+renders it, so it converts through :mod:`.svox2_grid`.
+
+The authors' code is the specification (POSTECH-CVLab/PeRFception,
+``model/plenoxel_torch/model.py``); nothing of it is run or imported: the
+checkpoint is read with ``weights_only=True`` (Lightning's ``AttributeDict``
+read as a dict). A checkpoint this module writes also holds top-level
+``perfception_*`` keys (the world-to-cube map, our background model and the
+cameras as we hold them), which the authors' code ignores and which make
+our scene -> checkpoint -> our scene exact up to the SH quantisation.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..geometry.normalization import Normalization
+from ..geometry.occupancy import OccupancyGrid
+from ..geometry.voxel_index import grid_coords, linear_index
+from ..io import read_npz, savez_atomic, write_text_atomic
+from ..run.state import load_foreign_state, save_foreign_state
+from .scene_file import (
+    SceneFile,
+    background_arrays,
+    background_from_arrays,
+    camera_arrays,
+    cameras_from_arrays,
+)
+from .svox2_grid import Svox2Arrays, scene_from_svox2, svox2_from_scene
+
+#: checkpoint file names, in the order they are looked for
+CHECKPOINTS = ("last.ckpt", "data.ckpt")
+TRANS_FILES = ("trans_info.npz", "trans.npz")
+FIX = "pass a PeRFception release scene folder (last.ckpt or data.ckpt with its config.gin or args.txt)"
+#: the Lightning version the releases were written with (Lightning's migrations leave this layout alone)
+LIGHTNING_VERSION = "1.5.5"
+
+
+def find_checkpoint(src: Path) -> Path:
+    """The checkpoint of a release scene folder (or the file itself)."""
+    src = Path(src)
+    if src.is_file():
+        return src
+    for name in CHECKPOINTS:
+        if (src / name).is_file():
+            return src / name
+    raise InputError(src, f"holds no PeRFception checkpoint ({' or '.join(CHECKPOINTS)})", FIX)
+
+
+def read_config(folder: Path) -> dict:
+    """``LitPlenoxel.*`` of ``config.gin`` or the ``key = value`` lines of
+    ``args.txt`` (values as Python literals where they parse)."""
+    for name, pattern in (("config.gin", r"^\s*LitPlenoxel\.(\w+)\s*=\s*(.+?)\s*$"), ("args.txt", r"^\s*(\w+)\s*=\s*(.+?)\s*$")):  # fmt: skip
+        p = folder / name
+        if p.is_file():
+            out = {}
+            for line in p.read_text(errors="replace").splitlines():
+                m = re.match(pattern, line)
+                if m:
+                    try:
+                        out[m.group(1)] = ast.literal_eval(m.group(2))
+                    except (ValueError, SyntaxError):
+                        out[m.group(1)] = m.group(2).strip("'\"")
+            return out
+    return {}
+
+
+def _resolution(reso, path: Path) -> int:
+    r = [reso] * 3 if isinstance(reso, int) else list(reso)
+    if len(r) != 3 or len(set(r)) != 1 or not all(isinstance(v, int) and v > 1 for v in r):
+        raise InputError(path, f"its grid is {reso}; perfception's grids are cubes", FIX)
+    return int(r[0])
+
+
+def _dequantized(ckpt: dict, key: str, value: torch.Tensor) -> np.ndarray:
+    """A tensor, dequantised when the checkpoint holds its min and scale."""
+    lo, scale = ckpt.get(f"{key}_min"), ckpt.get(f"{key}_scale")
+    if lo is None or scale is None:
+        return value.float().numpy()
+    return (value.float() * torch.as_tensor(scale).float() + torch.as_tensor(lo).float()).numpy()
+
+
+def _frame(ckpt: dict, folder: Path, scan_center=None) -> Normalization:
+    """world -> the checkpoint's cube: ours when we wrote it, else ScanNet's
+    ``trans_info`` (``unit = scene_scale (T x - pcd_mean)``, ``T`` rigid),
+    else the normalised frame itself.
+
+    A ``trans_info`` without ``pcd_mean`` is read as the authors' label
+    transfer reads it (``unit = scene_scale R (x - c)``, ``c`` the centroid
+    of the scan's label mesh): ``scan_center`` is that centroid when known."""
+    if "perfception_world_to_cube" in ckpt:
+        return Normalization.from_matrix(np.asarray(ckpt["perfception_world_to_cube"], np.float64))
+    for name in TRANS_FILES:
+        if (folder / name).is_file():
+            t = read_npz(folder / name, "ScanNet transform", FIX, required=("T", "scene_scale"))
+            T = np.asarray(t["T"], np.float64)
+            if T.shape not in ((3, 3), (4, 4)):
+                raise InputError(folder / name, f"its T is {T.shape}, not a 4x4 or 3x3 transform", FIX)
+            rot = T[:3, :3]
+            if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4):
+                raise InputError(folder / name, "its T is not a rotation (it has a scale or a shear)", FIX)
+            scale = float(np.asarray(t["scene_scale"]).reshape(-1)[0])
+            if not scale > 0:
+                raise InputError(folder / name, f"its scene_scale is {scale}", FIX)
+            u, _, vt = np.linalg.svd(rot)
+            rot = u @ vt
+            if "pcd_mean" in t:  # unit = s (R x + t - m) = s R (x - R^T (m - t))
+                shift = T[:3, 3] if T.shape == (4, 4) else np.zeros(3)
+                center = rot.T @ (np.asarray(t["pcd_mean"], np.float64).reshape(3) - shift)
+            else:
+                center = np.zeros(3) if scan_center is None else np.asarray(scan_center, np.float64).reshape(3)
+            return Normalization(center, 1.0 / scale, rot)
+    return Normalization(np.zeros(3), 1.0)
+
+
+def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
+    """A release scene folder (or its checkpoint) as a :class:`SceneFile`
+    (``scan_center``: see :func:`_frame`)."""
+    path = find_checkpoint(Path(src))
+    folder = path.parent
+    ckpt = load_foreign_state(path, "PeRFception checkpoint", FIX)
+    sd = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    if not isinstance(sd, dict) or "model.density_data" not in sd or "model.sh_data" not in sd:
+        raise InputError(path, "is not a PeRFception Plenoxel checkpoint (no model.density_data / model.sh_data)", FIX)
+    config = read_config(folder)
+    reso_list = ckpt.get("perfception_reso_list") or config.get("reso")
+    idx = ckpt.get("reso_idx", 0)
+    if "model.links" in sd:  # a checkpoint saved without the authors' links compression
+        links = sd["model.links"].numpy()
+        r = _resolution(list(links.shape), path)
+        flat = np.flatnonzero(links.reshape(-1) >= 0)
+        voxel_index = np.empty(len(flat), np.int64)
+        rows = links.reshape(-1)[flat].astype(np.int64)
+        if len(rows) and (rows.max() >= len(flat) or rows.min() < 0):
+            raise InputError(path, "its links point past its data rows", FIX)
+        voxel_index[rows] = flat
+    else:
+        if "model.links_idx" not in sd:
+            raise InputError(path, "holds neither model.links_idx nor model.links", FIX)
+        if not isinstance(reso_list, (list, tuple)) or not reso_list:
+            raise InputError(folder, "cannot tell the grid's resolution: no reso list in config.gin or args.txt", "keep the scene folder's config.gin (or args.txt) beside its checkpoint")  # fmt: skip
+        if not isinstance(idx, int) or not 0 <= idx < len(reso_list):
+            raise InputError(path, f"its reso_idx {idx!r} is not one of the config's {len(reso_list)} resolutions", FIX)
+        r = _resolution(reso_list[idx], path)
+        voxel_index = sd["model.links_idx"].long().numpy().reshape(-1)
+    has_bg = "model.background_data" in sd and sd["model.background_data"].numel() > 0
+    brightness = float(config.get("background_brightness", 1.0))
+    frame = _frame(ckpt, folder, scan_center)
+    n = len(voxel_index)
+    density = _dequantized(ckpt, "model.density_data", sd["model.density_data"]).reshape(n, -1)
+    if density.shape != (n, 1):
+        raise InputError(path, f"holds {density.shape} densities for {n} voxel links", FIX)
+    arrays = Svox2Arrays(
+        resolution=r,
+        voxel_index=voxel_index,
+        # the releases' density is per unit of their normalised cube; svox2's arrays count per world unit
+        density=(density[:, 0] / frame.radius).astype(np.float32),
+        sh=_dequantized(ckpt, "model.sh_data", sd["model.sh_data"]).reshape(n, -1),
+        frame=frame,
+        background_links=sd["model.background_links"].numpy() if has_bg and "model.background_links" in sd else None,
+        background_data=_dequantized(ckpt, "model.background_data", sd["model.background_data"]) if has_bg else None,
+        brightness=float(ckpt.get("perfception_brightness", brightness)),
+    )
+    if has_bg and arrays.background_links is None:
+        raise InputError(path, "holds background data but no model.background_links", FIX)
+    scene = scene_from_svox2(arrays, path, FIX, {"source": "perfception", "checkpoint": str(path), **_plain(config)})
+    _take_our_extras(scene, ckpt, path)
+    return scene
+
+
+def _plain(config: dict) -> dict:
+    return {f"release.{k}": v for k, v in config.items() if isinstance(v, (int, float, str, bool, list))}
+
+
+def _take_our_extras(scene: SceneFile, ckpt: dict, path: Path) -> None:
+    """What a checkpoint of ours holds beside the authors' layout: the
+    background model as we hold it (no resampling) and the cameras."""
+    extra = ckpt.get("perfception_background")
+    if isinstance(extra, dict):
+        arrays = {k: np.asarray(v.numpy() if torch.is_tensor(v) else v) for k, v in extra.items() if k != "desc"}
+        scene.background = json.loads(extra["desc"])
+        scene.background_model = background_from_arrays(path, scene.background, arrays)
+    cams = ckpt.get("perfception_cameras")
+    if isinstance(cams, dict):
+        arrays = {k: v.numpy() for k, v in cams.items() if torch.is_tensor(v)}
+        scene.train_cameras = cameras_from_arrays(arrays, "train")
+        scene.test_cameras = cameras_from_arrays(arrays, "test")
+        scene.train_names = json.loads(cams.get("train_names", "[]"))
+        scene.test_names = json.loads(cams.get("test_names", "[]"))
+    if isinstance(ckpt.get("perfception_config"), str):
+        scene.config = json.loads(ckpt["perfception_config"])
+        scene.metrics = json.loads(ckpt.get("perfception_metrics", "{}"))
+
+
+def write_perfception_checkpoint(scene: SceneFile, out: Path, layout: str = "co3d", quantize: bool = True) -> Path:
+    """Write ``scene`` into the folder ``out`` in the releases' layout
+    (``layout`` ``co3d``: ``last.ckpt`` + ``config.gin``; ``scannet``:
+    ``data.ckpt`` + ``args.txt`` + ``trans_info.npz``), in the normalised
+    frame the authors' code renders in (center 0, radius 1). Returns the
+    checkpoint's path."""
+    if layout not in ("co3d", "scannet"):
+        raise ValueError(f"layout is 'co3d' or 'scannet', not {layout!r}")
+    a, world_to_svox2 = svox2_from_scene(scene)
+    # the authors' cube has radius 1: our density per unit of the cube, and the
+    # world -> cube map is the scene's turned frame scaled by 1 / radius
+    radius = a.frame.radius
+    world_to_cube = np.diag([1 / radius, 1 / radius, 1 / radius, 1.0]) @ world_to_svox2
+    r = a.resolution
+    sh = torch.from_numpy(a.sh)
+    state_dict = {
+        "model.links_idx": torch.from_numpy(a.voxel_index.astype(np.int64)),
+        "model.density_data": torch.from_numpy((a.density * radius).astype(np.float32)[:, None]),
+        "model.basis_data": torch.empty(0, 0, 0, 0),
+        "model.background_data": torch.empty(0, 0, 0),
+    }
+    ckpt: dict = {
+        "epoch": 0,
+        "global_step": int(scene.metrics.get("steps", 0) or 0),
+        "pytorch-lightning_version": LIGHTNING_VERSION,
+        "reso_idx": 0,
+        "perfception_reso_list": [[r, r, r]],
+        "perfception_world_to_cube": torch.from_numpy(world_to_cube),
+        "perfception_brightness": float(a.brightness),
+        "perfception_config": json.dumps(scene.config),
+        "perfception_metrics": json.dumps(scene.metrics),
+        "perfception_cameras": {
+            **{k: torch.from_numpy(v) for k, v in camera_arrays(scene.train_cameras, "train").items()},
+            **{k: torch.from_numpy(v) for k, v in camera_arrays(scene.test_cameras, "test").items()},
+            "train_names": json.dumps(scene.train_names),
+            "test_names": json.dumps(scene.test_names),
+        },
+    }
+    if quantize:
+        q, lo, scale = _quantize(sh)
+        state_dict["model.sh_data"] = q
+        ckpt["model.sh_data_min"], ckpt["model.sh_data_scale"] = lo, scale
+    else:
+        state_dict["model.sh_data"] = sh
+    bg = scene.background_model
+    if bg is not None:
+        data = torch.from_numpy(a.background_data)
+        state_dict["model.background_links"] = torch.from_numpy(a.background_links)
+        if quantize:
+            q, lo, scale = _quantize(data)
+            state_dict["model.background_data"] = q
+            ckpt["model.background_data_min"], ckpt["model.background_data_scale"] = lo, scale
+        else:
+            state_dict["model.background_data"] = data
+        desc = {"type": "msi", "layers": bg.nlayers, "rows": bg.height, "brightness": bg.brightness}
+        ours = {k: torch.from_numpy(np.asarray(v)) for k, v in background_arrays(bg).items()}
+        ckpt["perfception_background"] = {**ours, "desc": json.dumps(desc)}
+    ckpt["state_dict"] = state_dict
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = "last.ckpt" if layout == "co3d" else "data.ckpt"
+    save_foreign_state(out / name, ckpt)
+    nl = 0 if bg is None else bg.nlayers
+    rows = 0 if bg is None else bg.height
+    if layout == "co3d":
+        write_text_atomic(
+            out / "config.gin",
+            "# Parameters for LitPlenoxel (written by perfception: the grid's resolution and background)\n"
+            f"LitPlenoxel.reso = [[{r}, {r}, {r}]]\nLitPlenoxel.background_brightness = {a.brightness}\n"
+            f"LitPlenoxel.background_nlayers = {nl}\nLitPlenoxel.background_reso = {rows}\nLitPlenoxel.quantize = {quantize}\n",
+        )
+    else:
+        write_text_atomic(out / "args.txt", f"reso = [[{r}, {r}, {r}]]\nbackground_nlayers = {nl}\n")
+        # unit = scene_scale (T x - pcd_mean) with T the rotation: pcd_mean = R c
+        t = np.eye(4)
+        t[:3, :3] = world_to_svox2[:3, :3]
+        savez_atomic(out / "trans_info.npz", T=t, pcd_mean=-world_to_svox2[:3, 3], scene_scale=np.array(1.0 / radius))
+    return out / name
+
+
+def _quantize(x: torch.Tensor, eps: float = 1e-12):
+    """The authors' 8-bit quantisation: per column over the rows, ``scale =
+    (max - min) / 255``, ``q = round((x - min) / (scale + eps))``."""
+    lo = x.min(dim=0, keepdim=True)[0] if len(x) else torch.zeros((1, *x.shape[1:]))
+    hi = x.max(dim=0, keepdim=True)[0] if len(x) else torch.zeros((1, *x.shape[1:]))
+    scale = (hi - lo) / 255.0
+    q = torch.round((x - lo) / (scale + eps)).clamp(0, 255).to(torch.uint8)
+    return q, lo, scale
+
+
+def init_grid_from_release(folder: Path, scene: SceneFile) -> OccupancyGrid | None:
+    """ScanNet's ``thick.npy`` (or ``init.npy``): the voxels its fit started
+    from, at its first resolution, as our occupancy grid; None without one."""
+    for name in ("thick.npy", "init.npy"):
+        p = folder / name
+        if p.is_file():
+            idx = np.load(p, allow_pickle=False)
+            config = read_config(folder)
+            reso = config.get("reso") or [[scene.grid.resolution] * 3]
+            r = _resolution(reso[0], p)
+            if idx.ndim != 2 or idx.shape[1] != 3 or (len(idx) and (idx.min() < 0 or idx.max() >= r)):
+                raise InputError(p, f"is not a list of voxel coordinates in a {r}^3 grid", FIX)
+            idx = idx.astype(np.int64)
+            if scene.background_model is not None:  # the scene's axes are turned (see .svox2_grid)
+                idx = idx[:, [2, 0, 1]]
+            unique = np.unique(linear_index(idx, r))
+            return OccupancyGrid(r, grid_coords(unique, r).astype(np.int16), scene.grid.normalization)
+    return None
