@@ -21,7 +21,7 @@ from pathlib import Path
 
 from perfception.cli import ConfigOptions
 from perfception.errors import InputError
-from perfception.geometry.poses import RandomPoseConfig, orbit_cameras, pose_unit, random_poses
+from perfception.geometry.poses import RandomPoseConfig, cube_ring_cameras, orbit_cameras, pose_unit, random_poses
 from perfception.geometry.readers.nerf import read_cameras
 from perfception.radiance.render_job import RenderConfig, render_cameras
 from perfception.radiance.scene_file import REFINED_POSES, load_scene
@@ -78,18 +78,16 @@ def main(argv=None) -> int:
         pairs = read_cameras(Path(args.cameras))
         names, cams = [output_name(fp) for fp, _ in pairs], [c for _, c in pairs]
     elif args.random_poses or args.orbit:
-        if not scene.train_cameras:
-            raise InputError(args.scene_file, "holds no training cameras to draw poses from", "pass --cameras")
+        # a converted scene may come without cameras: a ring about its cube stands in
+        around = scene.train_cameras or cube_ring_cameras(scene.grid.normalization)
         poses = POSES.build(args, RandomPoseConfig())
         if args.random_poses:
-            unit = pose_unit(scene.train_cameras, scene.grid.normalization.center)
-            cams = random_poses(
-                scene.train_cameras, RandomPoseConfig(**{**vars(poses), "count": args.random_poses}), unit
-            )
+            unit = pose_unit(around, scene.grid.normalization.center)
+            cams = random_poses(around, RandomPoseConfig(**{**vars(poses), "count": args.random_poses}), unit)
             names = [f"random_{i:04d}" for i in range(len(cams))]
         else:
             center = scene.grid.normalization.center
-            cams = orbit_cameras(scene.train_cameras, center, args.orbit, poses.longest_side)
+            cams = orbit_cameras(around, center, args.orbit, poses.longest_side)
             names = [f"orbit_{i:04d}" for i in range(len(cams))]
     else:
         cams, frame_names = (

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..geometry.poses import orbit_cameras
+from ..geometry.poses import cube_ring_cameras, orbit_cameras
 from ..io import atomic_path, to_uint8, write_image
 from ..progress import Progress
 from ..radiance.evaluate import render_camera
@@ -20,13 +20,11 @@ def turntable(scene: SceneFile, out: Path, frames: int = 36, longest_side: int =
     """``frames`` renders on a circle about the scene's up axis through its
     centre (:func:`~perfception.geometry.poses.orbit_cameras`) as
     ``out/frame_XXXX.png`` and ``out/turntable.mp4``. Returns the files."""
-    if not scene.train_cameras:
-        from ..errors import InputError
-
-        raise InputError(None, "the scene file holds no training cameras to place an orbit by", "refit the scene")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    cams = orbit_cameras(scene.train_cameras, scene.grid.normalization.center, frames, longest_side)
+    # a converted scene may come without cameras: a ring about its cube stands in
+    around = scene.train_cameras or cube_ring_cameras(scene.grid.normalization)
+    cams = orbit_cameras(around, scene.grid.normalization.center, frames, longest_side)
     bg = scene_background(scene)
     near = float(scene.config.get("near_clip", 0.0))
     written, images = [], []

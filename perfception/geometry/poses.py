@@ -152,6 +152,25 @@ def orbit_cameras(cameras: Sequence[Camera], center, count: int, longest_side: i
     return out
 
 
+def cube_ring_cameras(normalization, count: int = 12, size: int = 256) -> list:
+    """For a scene that came without cameras (a converted svox2 grid or a
+    released checkpoint): ``count`` cameras (OpenCV camera-to-world, square
+    ``size`` images, 50 degree field of view) on a ring about the cube's up
+    axis (unit +z), 2.5 radii out and 1 radius up, looking at its centre.
+    They stand in for training cameras to place random poses and orbits by."""
+    rot = np.eye(3) if normalization.rotation is None else np.asarray(normalization.rotation, np.float64)
+    e1, e2, up = rot.T  # the cube's x, y and z axes in the world
+    c = np.asarray(normalization.center, np.float64)
+    r = float(normalization.radius)
+    f = 0.5 * size / math.tan(math.radians(25))
+    out = []
+    for k in range(count):
+        a = 2 * math.pi * k / count
+        eye = c + r * (2.5 * (math.cos(a) * e1 + math.sin(a) * e2) + up)
+        out.append(Camera(size, size, f, f, (size - 1) / 2, (size - 1) / 2, look_at(eye, c, up)))
+    return out
+
+
 def object_frames(scene: Scene, size_tolerance: float = 0.1, distance_factor: float = 5.0) -> Scene:
     """The frames of an object capture the reference fits (PeRFception's CO3D
     reading): frames whose image width or height is more than

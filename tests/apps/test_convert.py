@@ -94,6 +94,9 @@ def test_convert_reads_svox2_and_release_scenes_that_segment_then_labels_and_tra
         assert src["voxels"] == scene.grid.num_voxels
         run_app("segment.py", "label", scenes / name / "scene.npz", ply, check=True)
     run_app("segment.py", "train", scenes, "--out", tmp_path / "run", "--iterations", "2", "--batch-size", "2", "--quiet", check=True)  # fmt: skip
+    # a scene that came without cameras renders on a ring about its cube
+    run_app("render.py", scenes / "from_svox2" / "scene.npz", "--out", tmp_path / "orbit", "--orbit", "2", "--quiet", check=True)  # fmt: skip
+    assert len(list((tmp_path / "orbit").glob("orbit_*.png"))) == 2
     # and the converted scene renders with our renderer, unchanged by the trip through svox2
     a, b = load_scene(scenes / "from_svox2" / "scene.npz").grid, load_scene(tmp_path / "scene.npz").grid
     assert torch.equal(a.coords, b.coords) and torch.allclose(a.density, b.density, atol=1e-4)
