@@ -1,0 +1,324 @@
+#!/usr/bin/env python3
+"""The results page: runs the benchmarks (or reads what they last wrote)
+and writes ``docs/results.md`` and the README's results table.
+
+    python bench/report.py [--run NAME ...] [--run-all] [--list]
+
+``--run`` runs the named benchmarks (``--run-all``: every one; ``--list``
+names them) with ``--json`` in a child process each and keeps each result,
+with the commit (and whether the tree had uncommitted changes), the date,
+the CPU model, the thread count and the seconds it took, in
+``docs/results/NAME.json``. Then, always, ``docs/results.md`` is written
+from every result kept there (each table says which commit and machine its
+figures come from), and the table between the README's
+``<!-- results:begin -->`` and ``<!-- results:end -->`` markers is
+rewritten from the same figures. No figure is typed by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "docs" / "results"
+PAGE = REPO / "docs" / "results.md"
+README = REPO / "README.md"
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+@dataclass(frozen=True)
+class Figure:
+    """One figure of a result: a label, the key path into its JSON, a unit,
+    a format, and whether it goes in the README's table too."""
+
+    label: str
+    path: str
+    unit: str = ""
+    fmt: str = "{:.2f}"
+    readme: bool = False
+
+
+@dataclass(frozen=True)
+class Bench:
+    script: str
+    what: str
+    args: tuple = ()
+    figures: tuple = field(default_factory=tuple)
+
+
+BENCHES = {
+    "fit_quality": Bench(
+        "fit_quality.py",
+        "held-out PSNR of fits of the real samples (kitchen RGB-D, lego) and of generated objects in an environment, with and without the background model",
+        figures=(
+            Figure("kitchen (320x240, 128^3, 6,000 steps) PSNR", "kitchen.psnr_mean", "dB", readme=True),
+            Figure("kitchen SSIM", "kitchen.ssim_mean", "", "{:.3f}"),
+            Figure("kitchen seconds", "kitchen.seconds", "s", "{:.0f}", readme=True),
+            Figure("lego (200x200, 128^3, 2,000 steps) PSNR", "lego.psnr_mean", "dB", readme=True),
+            Figure("lego seconds", "lego.seconds", "s", "{:.0f}", readme=True),
+            Figure("object with the background model PSNR", "object.psnr_mean", "dB", readme=True),
+            Figure("object with a constant background PSNR", "object.psnr_constant", "dB", readme=True),
+            Figure("lego in an environment, background model PSNR", "lego_env.psnr_mean", "dB"),
+            Figure("lego in an environment, constant background PSNR", "lego_env.psnr_constant", "dB"),
+        ),
+    ),
+    "fit_throughput": Bench(
+        "fit_throughput.py",
+        "training-step throughput of the fused kernel against a naive dense PyTorch Plenoxel (same rays, same threads)",
+        figures=(
+            Figure("kernel step", "step_ms.kernel", "ms", "{:.1f}"),
+            Figure("naive dense step", "step_ms.naive", "ms", "{:.1f}"),
+            Figure("naive / kernel", "ratio", "x", "{:.1f}", readme=True),
+            Figure("naive / our PyTorch path", "torch_path_ratio", "x", "{:.1f}"),
+        ),
+    ),
+    "init_from_depth": Bench(
+        "init_from_depth.py",
+        "the depth-init stage against Open3D's VoxelBlockGrid TSDF on the kitchen's 100 frames at 640x480",
+        figures=(
+            Figure("TSDF time / init time, end to end", "ratio", "x", readme=True),
+            Figure("like for like (every pixel)", "like_for_like.ratio", "x"),
+            Figure("like for like at the stage's budget", "like_for_like_strided.ratio", "x"),
+        ),
+    ),
+    "sparse_conv": Bench(
+        "sparse_conv.py",
+        "our sparse convolution against spconv 2.3.8 and Open3D-ML (needs the bench extra)",
+        figures=(
+            Figure("spconv / ours, conv forward", "ratios.spconv_over_ours_conv_fwd", "x", readme=True),
+            Figure(
+                "spconv / ours, Res16UNet34C forward + backward",
+                "ratios.spconv_over_ours_unet34c_fwd_bwd",
+                "x",
+                readme=True,
+            ),
+        ),
+    ),
+    "svox2_agreement": Bench(
+        "svox2_agreement.py",
+        "our renderers against svox2's on converted scenes, both ways (worst of 3 views)",
+        figures=(
+            Figure(
+                "svox2 grid -> ours (SH degree 2, kernel)",
+                "psnr_db_worst_of_3_views.svox2 -> ours, SH basis 9, kernel",
+                "dB",
+                "{:.1f}",
+                readme=True,
+            ),  # fmt: skip
+            Figure("ours -> svox2", "psnr_db_worst_of_3_views.ours -> svox2", "dB", "{:.1f}", readme=True),
+            Figure(
+                "ours -> svox2, with MSI background",
+                "psnr_db_worst_of_3_views.ours -> svox2, with MSI background",
+                "dB",
+                "{:.1f}",
+            ),  # fmt: skip
+            Figure(
+                "svox2 -> ours, with MSI background (density 1)",
+                "psnr_db_worst_of_3_views.svox2 -> ours, with MSI background (layer density 1.0)",
+                "dB",
+                "{:.1f}",
+            ),  # fmt: skip
+        ),
+    ),
+    "bad_inputs": Bench(
+        "bad_inputs.py",
+        "every case of the bad-input catalogue through the real programs, one process each",
+        figures=(
+            Figure("cases ending clean", "clean", "", "{:d}", readme=True),
+            Figure("cases", "cases", "", "{:d}", readme=True),
+            Figure("tracebacks", "tracebacks", "", "{:d}"),
+            Figure("user files lost", "user_files_lost", "", "{:d}"),
+        ),
+    ),
+    "fit_memory": Bench(
+        "fit_memory.py",
+        "peak memory of a 256^3 object fit end to end",
+        figures=(
+            Figure("peak resident memory", "peak_rss_gb", "GB", readme=True),
+            Figure("bytes per voxel above the imports", "bytes_per_voxel", "B", "{:.0f}"),
+        ),
+    ),  # fmt: skip
+    "fit_step_profile": Bench("fit_step_profile.py", "where a 256^3 training step's time goes"),
+    "classify_synthetic": Bench(
+        "classify_synthetic.py", "classification on generated objects with a background bias (the paper's claims)"
+    ),  # fmt: skip
+    "segment_synthetic": Bench("segment_synthetic.py", "3D segmentation end to end on generated rooms, held-out mIoU"),
+    "build_dataset": Bench("build_dataset.py", "the dataset builder under a kill, local pool and Ray"),
+}
+
+
+def _git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+
+def machine() -> dict:
+    """The commit, date, CPU model and threads a result is measured on."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import torch
+
+        threads = torch.get_num_threads()
+    except ImportError:
+        threads = os.cpu_count()
+    return {
+        "commit": _git("rev-parse", "--short=12", "HEAD"),
+        "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "threads": threads,
+    }
+
+
+def run(name: str) -> dict:
+    bench = BENCHES[name]
+    print(f"running bench/{bench.script} ...", file=sys.stderr, flush=True)
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / bench.script), "--json", *bench.args], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    seconds = time.perf_counter() - t
+    if proc.returncode != 0:
+        sys.exit(f"error: bench/{bench.script} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    start = proc.stdout.find("{")
+    result = json.loads(proc.stdout[start:])
+    record = {"bench": name, "machine": machine(), "seconds": round(seconds, 1), "result": result}
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS / f".{name}.json.tmp"
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(RESULTS / f"{name}.json")
+    return record
+
+
+def lookup(data, path: str):
+    """``a.b.c`` into nested dicts; keys may hold dots: the longest key that matches wins."""
+    if not isinstance(data, dict):
+        return None
+    if path in data:
+        return data[path]
+    for key in sorted(data, key=len, reverse=True):
+        if path.startswith(key + "."):
+            return lookup(data[key], path[len(key) + 1 :])
+    return None
+
+
+def formatted(fig: Figure, value) -> str | None:
+    if value is None or isinstance(value, (dict, list)):
+        return None
+    try:
+        text = fig.fmt.format(value)
+    except (ValueError, TypeError):
+        text = str(value)
+    return f"{text} {fig.unit}".strip() if fig.unit not in ("x",) else f"{text}x"
+
+
+def flat(data, prefix: str = "") -> list:
+    out = []
+    if isinstance(data, dict):
+        for k, v in data.items():
+            out += flat(v, f"{prefix}{k}.")
+    elif isinstance(data, (int, float)) and not isinstance(data, bool):
+        out.append((prefix[:-1], data))
+    return out
+
+
+def _stamp(m: dict) -> str:
+    dirty = " + uncommitted changes" if m.get("dirty") else ""
+    return f"commit `{m['commit']}`{dirty}, {m['date']}, {m['cpu']}, {m['threads']} threads of {m['cores']} cores"
+
+
+def page(records: dict) -> str:
+    lines = [
+        "# Results",
+        "",
+        "Written by `python bench/report.py` from the benchmarks' own `--json` output",
+        "(`docs/results/*.json`); each section names the commit, date, CPU and threads",
+        "its figures were measured on. Rerun one with `python bench/report.py --run NAME`.",
+        "",
+    ]
+    for name, bench in BENCHES.items():
+        lines += [f"## {name}", "", f"`bench/{bench.script}`: {bench.what}.", ""]
+        rec = records.get(name)
+        if rec is None:
+            lines += ["Not run yet on this tree (`python bench/report.py --run " + name + "`).", ""]
+            continue
+        lines += [f"Measured at {_stamp(rec['machine'])}; the bench took {rec['seconds']:.0f} s.", ""]
+        rows = [(f.label, formatted(f, lookup(rec["result"], f.path))) for f in bench.figures]
+        rows = [r for r in rows if r[1] is not None]
+        if rows:
+            lines += ["| figure | value |", "| --- | --- |"] + [f"| {a} | {b} |" for a, b in rows] + [""]
+        every = flat(rec["result"])
+        if every:
+            lines += ["<details><summary>every number of the result</summary>", "", "| key | value |", "| --- | --- |"]
+            lines += [f"| `{k}` | {v:.6g} |" for k, v in every] + ["", "</details>", ""]
+    return "\n".join(lines)
+
+
+def readme_table(records: dict) -> str:
+    rows = []
+    for name, bench in BENCHES.items():
+        rec = records.get(name)
+        if rec is None:
+            continue
+        for f in bench.figures:
+            v = formatted(f, lookup(rec["result"], f.path)) if f.readme else None
+            if v is not None:
+                rows.append(f"| {f.label} | {v} | `bench/{bench.script}` | `{rec['machine']['commit']}` |")
+    head = ["| result | value | measured by | commit |", "| --- | --- | --- | --- |"]
+    return "\n".join(head + rows)
+
+
+def write_readme(table: str) -> None:
+    text = README.read_text()
+    if BEGIN not in text or END not in text:
+        sys.exit(f"error: {README} has no {BEGIN} ... {END} markers for the results table")
+    new = re.sub(re.escape(BEGIN) + r".*?" + re.escape(END), lambda _: f"{BEGIN}\n{table}\n{END}", text, flags=re.S)
+    if new != text:
+        tmp = README.with_name(".README.md.tmp")
+        tmp.write_text(new)
+        tmp.replace(README)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", nargs="*", default=[], metavar="NAME", help="run these benchmarks first")
+    ap.add_argument("--run-all", action="store_true", help="run every benchmark first")
+    ap.add_argument("--list", action="store_true", help="name the benchmarks and exit")
+    args = ap.parse_args()
+    if args.list:
+        print("\n".join(f"{n:<20} {b.what}" for n, b in BENCHES.items()))
+        return
+    unknown = [n for n in args.run if n not in BENCHES]
+    if unknown:
+        sys.exit(f"error: no benchmark {unknown[0]!r}; --list names them")
+    for name in BENCHES if args.run_all else args.run:
+        run(name)
+    records = {}
+    for p in sorted(RESULTS.glob("*.json")) if RESULTS.is_dir() else []:
+        rec = json.loads(p.read_text())
+        if rec.get("bench") in BENCHES:
+            records[rec["bench"]] = rec
+    PAGE.parent.mkdir(parents=True, exist_ok=True)
+    PAGE.write_text(page(records))
+    write_readme(readme_table(records))
+    print(
+        f"wrote {PAGE.relative_to(REPO)} ({len(records)} of {len(BENCHES)} benchmarks) and the README's results table"
+    )
+
+
+if __name__ == "__main__":
+    main()
