@@ -64,3 +64,9 @@ def require_memory(nbytes: float, what: str, path: PathLike | None = None, fix: 
     avail = available_memory()
     if nbytes > avail:
         raise InputError(path, f"{what} needs about {gib(nbytes)} of memory; {gib(avail)} is available here", fix)
+
+
+def cache_dir() -> Path:
+    """perfception's cache folder: ``$PERFCEPTION_CACHE``, else
+    ``~/.cache/perfception`` (converted releases, LPIPS weights)."""
+    return Path(os.environ.get("PERFCEPTION_CACHE", Path.home() / ".cache" / "perfception"))

@@ -6,7 +6,7 @@
 
 Each scene: read -> depth init (RGB-D kinds) -> fit (its kind's preset; --fit.*
 options override every preset) -> held-out evaluation -> quality gate
-(--min-psnr) -> voxel labels (ScanNet scans with a labelled mesh) ->
+(--min-psnr, --max-lpips) -> voxel labels (ScanNet scans with a labelled mesh) ->
 random-pose renders with fg/bg/mask layers (object kinds) ->
 DATASET/scenes/<id>/. DATASET/status.jsonl gets one line per finished
 attempt; dataset.json, stats.json, stats.md and the PNG plots are rewritten

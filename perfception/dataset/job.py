@@ -45,6 +45,8 @@ class BuildConfig:
     Attributes:
         min_psnr: held-out PSNR (dB) below which a fitted scene is rejected
             (15 dB is the paper's lowest bar).
+        max_lpips: held-out LPIPS-VGG above which a fitted scene is rejected
+            (None: no LPIPS gate; a scene without an LPIPS figure passes it).
         min_frames: usable frames (after the reader's and the object filter's
             skips) below which a scene is defective.
         scannet_preset: fit preset of ScanNet scans.
@@ -63,6 +65,7 @@ class BuildConfig:
     """
 
     min_psnr: float = 15.0
+    max_lpips: float | None = None
     min_frames: int = 10
     scannet_preset: str = "scannet"
     rgbd_preset: str = "scannet"
@@ -170,6 +173,8 @@ def _convert(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, show
         **frames,
         "psnr": m.get("psnr_mean"),
         "ssim": m.get("ssim_mean"),
+        "lpips": m.get("lpips_mean"),
+        "lpips_alex": m.get("lpips_alex_mean"),
         "steps": m.get("steps"),
         "resumed_from": m.get("resumed_from"),
         "train_seconds": m.get("train_seconds"),
@@ -185,6 +190,9 @@ def _convert(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, show
         return "defective", "no held-out view to judge the fit by (too few frames for a test split)", metrics
     if m["psnr_mean"] < config.min_psnr:
         return "rejected", f"held-out PSNR {m['psnr_mean']:.2f} dB is below the gate's {config.min_psnr:g} dB", metrics
+    lp = m.get("lpips_mean")
+    if config.max_lpips is not None and lp is not None and lp > config.max_lpips:
+        return "rejected", f"held-out LPIPS {lp:.3f} is above the gate's {config.max_lpips:g}", metrics
     folder = _assemble(entry, layout, config, work, metrics)
     metrics["folder_bytes"] = folder_bytes(folder)
     return "done", "", metrics

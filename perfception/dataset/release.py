@@ -26,11 +26,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 from ..errors import InputError
 from ..io import write_json_atomic
+from ..resources import cache_dir
 from ..run.folder import atomic_folder, resolve
 
 #: folder-name prefix -> kind
@@ -66,14 +66,10 @@ def release_folders(root: Path) -> list[Path]:
     return sorted(found, key=lambda p: p.name)
 
 
-def default_cache() -> Path:
-    return Path(os.environ.get("PERFCEPTION_CACHE", Path.home() / ".cache" / "perfception"))
-
-
 def cache_folder(root: Path, cache: Path | None) -> Path:
     """Where a release's converted scenes go (refused inside the release)."""
     root = resolve(root)
-    base = resolve(cache if cache is not None else default_cache())
+    base = resolve(cache if cache is not None else cache_dir())
     if base == root or root in base.parents:
         raise InputError(base, "is inside the release it would cache", "give a cache folder outside the release (PERFCEPTION_CACHE or cache=)")  # fmt: skip
     digest = hashlib.sha1(str(root).encode()).hexdigest()[:10]

@@ -36,6 +36,7 @@ def _summary(scenes: list) -> dict:
     ms = [s["metrics"] for s in scenes]
     psnr = [m["psnr"] for m in ms if m.get("psnr") is not None]
     ssim = [m["ssim"] for m in ms if m.get("ssim") is not None]
+    lpips = [m["lpips"] for m in ms if m.get("lpips") is not None]
     secs = [m["seconds"] for m in ms if m.get("seconds") is not None]
     src = sum(m.get("source_bytes") or 0 for m in ms)
     files = sum(m.get("scene_bytes") or 0 for m in ms)
@@ -52,6 +53,8 @@ def _summary(scenes: list) -> dict:
         "psnr_median": statistics.median(psnr) if psnr else None,
         "ssim_mean": statistics.fmean(ssim) if ssim else None,
         "ssim_median": statistics.median(ssim) if ssim else None,
+        "lpips_mean": statistics.fmean(lpips) if lpips else None,
+        "lpips_median": statistics.median(lpips) if lpips else None,
         **{f"share_above_{t}db": (sum(p >= t for p in psnr) / len(psnr) if psnr else None) for t in THRESHOLDS_DB},
         "seconds_mean": statistics.fmean(secs) if secs else None,
         "seconds_median": statistics.median(secs) if secs else None,
@@ -78,6 +81,8 @@ def _fmt(v, kind: str = "") -> str:
         return f"{v} B"
     if kind == "%":
         return f"{100 * v:.1f} %"
+    if kind == "lpips":
+        return f"{v:.3f}"
     if isinstance(v, float):
         return f"{v:.2f}"
     return str(v)
@@ -86,14 +91,14 @@ def _fmt(v, kind: str = "") -> str:
 def stats_markdown(stats: dict) -> str:
     """The dataset table (the paper's Table 1/2 columns) and the outcomes."""
     rows = [("all", stats["all"])] + list(stats["per_kind"].items())
-    head = "| scenes | kind | frames | source | scene files | compression | folders | PSNR mean / median | SSIM mean | >= 15 / 20 / 25 dB | s per scene |"
-    lines = ["# Dataset statistics", "", head, "|" + "---|" * 11]
+    head = "| scenes | kind | frames | source | scene files | compression | folders | PSNR mean / median | SSIM mean | LPIPS-VGG mean / median | >= 15 / 20 / 25 dB | s per scene |"
+    lines = ["# Dataset statistics", "", head, "|" + "---|" * 12]
     for name, s in rows:
         shares = " / ".join(_fmt(s[f"share_above_{t}db"], "%") for t in THRESHOLDS_DB)
         lines.append(
             f"| {s['scenes']} | {name} | {s['frames']} | {_fmt(s['source_bytes'], 'bytes')} | {_fmt(s['scene_file_bytes'], 'bytes')} "
             f"| {_fmt(s['compression'], '%')} | {_fmt(s['folder_bytes'], 'bytes')} | {_fmt(s['psnr_mean'])} / {_fmt(s['psnr_median'])} "
-            f"| {_fmt(s['ssim_mean'])} | {shares} | {_fmt(s['seconds_mean'])} |"
+            f"| {_fmt(s['ssim_mean'])} | {_fmt(s.get('lpips_mean'), 'lpips')} / {_fmt(s.get('lpips_median'), 'lpips')} | {shares} | {_fmt(s['seconds_mean'])} |"
         )
     states = ", ".join(f"{k} {v}" for k, v in sorted(stats["states"].items())) or "none"
     lines += ["", f"Outcomes: {states}; not yet built: {stats['pending']}.", ""]

@@ -307,10 +307,10 @@ def export_dataset(
             thumb = next((p for p in res.files.get("views", []) if p.parent.name == "rgb"), None)
             strips = sorted((scene_dir / "strips").glob("*.png")) if (scene_dir / "strips").is_dir() else []
             thumb = thumb or (strips[0] if strips else None)
-            row.update(psnr=m.get("psnr"), ssim=m.get("ssim"), voxels=m.get("voxels"), link=f"scenes/{sid}/index.html", thumbnail=str(thumb.relative_to(out)) if thumb else None)  # fmt: skip
+            row.update(psnr=m.get("psnr"), ssim=m.get("ssim"), lpips=m.get("lpips"), voxels=m.get("voxels"), link=f"scenes/{sid}/index.html", thumbnail=str(thumb.relative_to(out)) if thumb else None)  # fmt: skip
             bar.update()
         elif rec is not None:
-            row.update(psnr=rec.metrics.get("psnr"), ssim=rec.metrics.get("ssim"))
+            row.update(psnr=rec.metrics.get("psnr"), ssim=rec.metrics.get("ssim"), lpips=rec.metrics.get("lpips"))
         rows.append(row)
     bar.close()
     return dataset_report(out, f"dataset {layout.root.name}", rows)

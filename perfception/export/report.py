@@ -138,7 +138,7 @@ def _cell(v) -> str:
 
 def scene_report(out: Path, title: str, metrics: dict, points_data: dict, strips: Sequence[str], views: dict, extra: Sequence[tuple[str, str]] = (), psnr_png: str | None = None, turntable: str | None = None) -> Path:  # fmt: skip
     """Write ``out/index.html`` (paths are relative to ``out``)."""
-    keys = ("psnr_mean", "ssim_mean", "lpips_mean", "psnr_float_mean", "quantization_loss_db", "num_voxels", "resolution", "steps", "train_seconds", "train_views", "test_views", "file_bytes")  # fmt: skip
+    keys = ("psnr_mean", "ssim_mean", "lpips_mean", "lpips_alex_mean", "psnr_float_mean", "quantization_loss_db", "num_voxels", "resolution", "steps", "train_seconds", "train_views", "test_views", "file_bytes")  # fmt: skip
     rows = [(k, _fmt(metrics.get(k))) for k in keys if k in metrics] + list(extra)
     parts = [f"<h1>{html.escape(title)}</h1>", "<h2>Figures</h2>", _table(rows)]
     if psnr_png:
@@ -167,8 +167,8 @@ def scene_report(out: Path, title: str, metrics: dict, points_data: dict, strips
 
 def dataset_report(out: Path, title: str, rows: Sequence[dict]) -> Path:
     """``out/index.html``: one row per scene (``id``, ``state``, ``reason``,
-    ``psnr``, ``ssim``, ``thumbnail``, ``link``; paths relative to ``out``)."""
-    head = "<tr><th class='l'>scene</th><th class='l'>state</th><th>PSNR</th><th>SSIM</th><th>voxels</th><th class='l'>preview</th><th class='l'>why</th></tr>"  # fmt: skip
+    ``psnr``, ``ssim``, ``lpips``, ``thumbnail``, ``link``; paths relative to ``out``)."""
+    head = "<tr><th class='l'>scene</th><th class='l'>state</th><th>PSNR</th><th>SSIM</th><th>LPIPS-VGG</th><th>voxels</th><th class='l'>preview</th><th class='l'>why</th></tr>"  # fmt: skip
     body = []
     for r in rows:
         state = f'<span class="{"ok" if r["state"] == "done" else "bad"}">{html.escape(r["state"])}</span>'
@@ -178,7 +178,7 @@ def dataset_report(out: Path, title: str, rows: Sequence[dict]) -> Path:
         thumb = f'<img src="{html.escape(r["thumbnail"])}" width="160">' if r.get("thumbnail") else ""
         body.append(
             f"<tr><td class='l'>{link}</td><td class='l'>{state}</td><td>{_cell(r.get('psnr'))}</td><td>{_cell(r.get('ssim'))}</td>"
-            f"<td>{_cell(r.get('voxels'))}</td><td class='l'>{thumb}</td><td class='l'>{html.escape(r.get('reason') or '')}</td></tr>"
+            f"<td>{_cell(r.get('lpips'))}</td><td>{_cell(r.get('voxels'))}</td><td class='l'>{thumb}</td><td class='l'>{html.escape(r.get('reason') or '')}</td></tr>"
         )
     done = sum(r["state"] == "done" for r in rows)
     content = (

@@ -117,6 +117,10 @@ def error_strip(pred: np.ndarray, gt: np.ndarray, max_error: float = 0.25) -> np
     return np.concatenate([to_uint8(pred), to_uint8(gt), heat], axis=1)
 
 
+#: the LPIPS figures a view can carry (VGG, the paper's; AlexNet)
+LPIPS_KEYS = ("lpips", "lpips_alex")
+
+
 def evaluate_views(
     grid: PlenoxelGrid,
     cameras: Sequence[Camera],
@@ -132,8 +136,11 @@ def evaluate_views(
 ) -> dict:
     """Render each camera, compare with its target (H, W, 3) float in [0, 1].
 
-    Returns ``psnr_mean``, ``ssim_mean``, ``lpips_mean`` (or None),
-    ``per_view`` (name, psnr, ssim[, lpips]) and ``share_above_{15,20,25}_db``.
+    Returns ``psnr_mean``, ``ssim_mean``, ``lpips_mean`` (LPIPS-VGG) and
+    ``lpips_alex_mean`` (or None: no ``lpips_fn``, see
+    :class:`~perfception.radiance.lpips.LpipsMetrics`, or views too small),
+    ``per_view`` (name, psnr, ssim[, lpips, lpips_alex]) and
+    ``share_above_{15,20,25}_db``.
     With foreground ``masks`` (H, W) bool also, per view and averaged, the
     PSNR inside the mask (``psnr_fg``) and the IoU of the mask with the
     rendered foreground (grid alpha above 0.1, ``mask_iou``).
@@ -149,7 +156,7 @@ def evaluate_views(
             union = np.logical_or(pred, m).sum()
             row["mask_iou"] = float(np.logical_and(pred, m).sum() / union) if union else None
         if lpips_fn is not None:
-            row["lpips"] = float(lpips_fn(img.rgb, gt))
+            row.update(lpips_fn(img.rgb, gt))
         per_view.append(row)
         if strips_dir is not None:
             safe = str(name).replace("/", "_")
@@ -158,9 +165,11 @@ def evaluate_views(
     out = {
         "psnr_mean": float(p.mean()) if len(p) else None,
         "ssim_mean": float(np.mean([v["ssim"] for v in per_view])) if per_view else None,
-        "lpips_mean": float(np.mean([v["lpips"] for v in per_view])) if lpips_fn is not None and per_view else None,
         "per_view": per_view,
     }
+    for key in LPIPS_KEYS:
+        vals = [v[key] for v in per_view if key in v]
+        out[f"{key}_mean"] = float(np.mean(vals)) if vals else None
     for db in (15, 20, 25):
         out[f"share_above_{db}_db"] = float((p > db).mean()) if len(p) else None
     if masks is not None:

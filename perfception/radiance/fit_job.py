@@ -49,6 +49,7 @@ from .config import FitConfig, background_value
 from .evaluate import evaluate_views
 from .fit import Fitter
 from .initialization import initial_grid
+from .lpips import MIN_SIDE, default_lpips
 from .memory import check_fit_memory, check_image_memory
 from .scene_file import SceneFile, quantized_background, quantized_grid, save_scene
 from .views import ViewSet, split_indices
@@ -105,12 +106,14 @@ def run_fit(
     resume: bool = False,
     show_progress: bool = True,
     keep_checkpoint: bool = False,
-    lpips_fn=None,
+    lpips_fn="default",
     stop_after: int | None = None,
 ) -> FitResult | None:
     """Fit ``scene`` with ``config`` into ``out`` (see the module docstring).
 
-    ``init_grid`` is a ``grid.npz`` from the depth-init stage. ``stop_after``
+    ``init_grid`` is a ``grid.npz`` from the depth-init stage. ``lpips_fn``
+    scores the held-out views' LPIPS: ``"default"`` is LPIPS-VGG and -Alex
+    (:func:`~perfception.radiance.lpips.default_lpips`), None none. ``stop_after``
     ends the run (with a checkpoint) after that many steps, as a crash would;
     a later call with ``resume=True`` continues it. Returns None when stopped
     early. With ``resume`` a fit that already finished in ``out`` is not run
@@ -199,6 +202,9 @@ def _evaluate(
     final = fitter.grid
     metrics: dict = {}
     refined: dict = {}
+    lpips_note = None
+    if test is not None and isinstance(lpips_fn, str):
+        lpips_fn, lpips_note = default_lpips()
     if test is not None:
         targets = [test.target(i, _bg_value(config.background.eval_color)) for i in range(len(test))]
         renders.mkdir(exist_ok=True)
@@ -246,9 +252,9 @@ def _evaluate(
             metrics["test_interpolation"] = {"cameras": len(moved), **motion_rms(shifts)}
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
-    if metrics.get("lpips_mean") is None:
-        metrics["lpips_note"] = (
-            "LPIPS not computed: pass --lpips-weights with local AlexNet + LPIPS weights (none can be downloaded here)"
+    if test is not None and (metrics.get("lpips_mean") is None or metrics.get("lpips_alex_mean") is None):
+        metrics["lpips_note"] = lpips_note or (
+            f"LPIPS not computed for views under {MIN_SIDE} px" if lpips_fn is not None else "LPIPS not asked for"
         )
     seconds = max(fitter.train_seconds - fitter.align_seconds, 1e-9)  # throughput of the steps alone
     metrics.update(

@@ -56,6 +56,9 @@ def test_fit_writes_the_documented_files(fitted):
         assert key in m
     assert m["steps"] == 40 and len(m["per_view"]) == 4 and m["file_bytes"] == (fitted / "scene.npz").stat().st_size
     assert abs(m["quantization_loss_db"]) < 0.1
+    # LPIPS by default, both networks, per view and averaged (64 px views: large enough)
+    assert 0 < m["lpips_mean"] < 1 and 0 < m["lpips_alex_mean"] < 1 and "lpips_note" not in m
+    assert m["lpips_mean"] == pytest.approx(np.mean([v["lpips"] for v in m["per_view"]]))
     cfg = json.loads((fitted / "config.json").read_text())
     assert cfg["steps"] == 40 and cfg["resolution"] == 32 and cfg["scene"]
     assert len(list((fitted / "renders").glob("test_*.png"))) == 4
