@@ -165,4 +165,10 @@ def test_the_demo_finds_its_bundled_samples():
 
     demo = importlib.import_module("perfception.apps.demo")
 
-    assert (demo.LABELFUSION / "SOURCE.md").is_file() or any(demo.LABELFUSION.iterdir())
+    # the demo's real frames are bundled (MIT): the licence note and every frame's colour, depth and pose
+    assert (demo.LABELFUSION / "SOURCE.md").is_file()
+    frames = sorted(demo.LABELFUSION.glob("frame-*.color.png"))
+    assert len(frames) >= 10
+    for f in frames:
+        stem = f.name[: -len(".color.png")]
+        assert (f.parent / f"{stem}.depth.png").is_file() and (f.parent / f"{stem}.pose.txt").is_file()

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import io
 import re
 import shlex
-import subprocess
-import sys
+
+import pytest
 
 from tests.conftest import REPO
 
@@ -29,13 +32,21 @@ def _commands() -> dict:
     return out
 
 
+def _help(program: str, sub: str | None) -> str:
+    """``apps/PROGRAM.py [SUB] --help``, in this process (the programs' own parsers)."""
+    module = importlib.import_module(f"perfception.apps.{program}")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit):
+        module.main([*([sub] if sub else []), "--help"])
+    return out.getvalue()
+
+
 def test_every_option_the_readme_gives_a_program_is_one_it_has():
     commands = _commands()
     assert ("fit", None) in commands and ("segment", "train") in commands and ("convert", None) in commands
     missing = []
     for (program, sub), flags in sorted(commands.items(), key=str):
-        args = [sys.executable, str(REPO / "apps" / f"{program}.py"), *([sub] if sub else []), "--help"]
-        helptext = subprocess.run(args, capture_output=True, text=True, cwd=REPO, timeout=120).stdout
+        helptext = _help(program, sub)
         have = set(re.findall(r"--[a-z0-9][a-z0-9.-]*", helptext))
         missing += [f"{program} {sub or ''} {f}".replace("  ", " ") for f in sorted(flags - have)]
     assert not missing, f"README options the programs do not have: {missing}"

@@ -40,12 +40,24 @@ def object_fit(co3d_object, tmp_path_factory):
     return out
 
 
-def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit):
+def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3d_object):
     m = json.loads((object_fit / "metrics.json").read_text())
     assert m["test_views"] == 3 and m["psnr_mean"] > 10
-    assert m["psnr_fg_mean"] is not None and 0 < m["mask_iou_mean"] <= 1
     assert all("psnr_fg" in v and "mask_iou" in v for v in m["per_view"])
+    assert m["mask_iou_mean"] == pytest.approx(np.mean([v["mask_iou"] for v in m["per_view"]]))
     scene = load_scene(object_fit / "scene.npz")
+    # each view's mask IoU again, from the scene file and the capture's own masks
+    from perfception.radiance.evaluate import render_camera
+
+    capture = open_scene(co3d_object)
+    index = {r.name: i for i, r in enumerate(capture.records)}
+    for view, cam in zip(m["per_view"], scene.test_cameras, strict=True):
+        frame = capture[index[view["name"]]]
+        size = (cam.width, cam.height)
+        mask = cv2.resize(frame.mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
+        alpha = render_camera(scene.grid, cam, scene.background_model).alpha > 0.1
+        iou = np.logical_and(alpha, mask).sum() / np.logical_or(alpha, mask).sum()
+        assert view["mask_iou"] == pytest.approx(iou, abs=0.02), view["name"]
     bg = scene.background_model
     assert bg is not None and (bg.nlayers, bg.height, bg.width) == (16, 8, 16)
     assert scene.background["type"] == "msi" and float(bg.density.abs().max()) > 0

@@ -150,7 +150,10 @@ def test_a_cloud_in_another_frame_is_refused(fitted_room, tmp_path):
     far = tmp_path / "far.labels.ply"
     write_labelled_ply(far, d.points * 1000.0, d.colors, d.labels, d.faces)  # millimetres, not metres
     proc = run_app("segment.py", "label", scene_dir / "scene.npz", far)
-    assert proc.returncode == 2 and ("within reach" in proc.stderr or "does not overlap" in proc.stderr)
+    # the boxes overlap (the scaled cloud's holds the scene's) but no surface is within 5 cm
+    assert (
+        proc.returncode == 2 and "within reach of a labelled point" in proc.stderr and "far.labels.ply" in proc.stderr
+    )
 
 
 def test_class_table_mismatch_and_empty_scenes_are_refused(tmp_path):
@@ -173,11 +176,7 @@ def test_class_table_mismatch_and_empty_scenes_are_refused(tmp_path):
     proc = run_app(
         "segment.py", "train", empty, "--out", tmp_path / "r2", "--features", "none", "--iterations", "1", "--quiet"
     )
-    assert (
-        proc.returncode == 2
-        and "e.labels.ply" in proc.stderr
-        and ("no points" in proc.stderr or "empty" in proc.stderr)
-    )
+    assert proc.returncode == 2 and "e.labels.ply" in proc.stderr and "no points" in proc.stderr
     proc = run_app("segment.py", "train", tmp_path / "nothing", "--out", tmp_path / "r3", "--quiet")
     assert proc.returncode == 2 and "missing" in proc.stderr
 
