@@ -80,3 +80,33 @@ def test_res16unet_trains_on_cuda():
         opt.step()
         losses.append(float(loss))
     assert np.isfinite(losses).all() and losses[-1] < losses[0]
+
+
+def test_segmentation_and_classification_eval_are_device_clean():
+    """predict / evaluate / sample_scores build their inputs where the model
+    is and bring the outputs back: a CUDA model gives the CPU model's answer."""
+    import copy
+
+    from perfception.learn.classification.train import ClassifyConfig, Sample, sample_scores
+    from perfception.learn.classification.train import build_model as build_classifier
+    from perfception.learn.segmentation.data import voxelize_cloud
+    from perfception.learn.segmentation.train import TrainConfig, evaluate, predict
+    from perfception.learn.segmentation.train import build_model as build_segmenter
+
+    rng = np.random.default_rng(38)
+    pts = rng.uniform(0, 2, (3000, 3))
+    scene = voxelize_cloud("s", pts, (pts[:, 2] > 1).astype(np.int64), None, 0.1)
+    cfg = TrainConfig(features="none", iterations=1, voxel_size=0.1)
+    cpu = build_segmenter(cfg).eval()
+    gpu = copy.deepcopy(cpu).to(CUDA)
+    pred_cpu, prob_cpu = predict(cpu, cfg, scene)
+    pred_gpu, prob_gpu = predict(gpu, cfg, scene)
+    np.testing.assert_allclose(prob_gpu, prob_cpu, rtol=1e-4, atol=1e-5)
+    assert evaluate(gpu, cfg, [scene])["confusion"] == evaluate(cpu, cfg, [scene])["confusion"]
+    ccfg = ClassifyConfig(task="3d", features="none", class_names=("a", "b"))
+    c_cpu = build_classifier(ccfg).eval()
+    c_gpu = copy.deepcopy(c_cpu).to(CUDA)
+    sample = Sample("s", 0, voxels=scene)
+    np.testing.assert_allclose(
+        sample_scores(c_gpu, ccfg, sample), sample_scores(c_cpu, ccfg, sample), rtol=1e-4, atol=1e-5
+    )

@@ -132,6 +132,12 @@ def _model_part(path: Path, fmt: str) -> dict:
     return {"model": state["model"], "step": state["step"], "seconds": state["seconds"]}
 
 
+def model_device(model: torch.nn.Module) -> torch.device:
+    """Where ``model``'s parameters live: inputs are built there, outputs
+    brought back to the CPU (eval and predict are device-clean)."""
+    return next(model.parameters()).device
+
+
 def load_trained(run_or_file: Path, fmt: str, config_cls, build: Callable, program: str):
     """(model in eval mode on the CPU, config) of a finished run folder or
     its ``model.pt``; ``build(config)`` makes the untrained network."""

@@ -36,7 +36,7 @@ from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
 from ..segmentation.data import VoxelScene
-from ..training import SgdTrainer, load_trained, train_in_folder
+from ..training import SgdTrainer, load_trained, model_device, train_in_folder
 from .metrics import classification_metrics, topk_correct
 from .samples import FEATURES_3D, ImageView, background_swap, in_channels, to_tensor, voxel_batch
 
@@ -238,11 +238,13 @@ def sample_scores(model, cfg: ClassifyConfig, sample: Sample, images: Sequence[n
     """Class probabilities: (1, C) for a 3d sample; (V, C) for the 2d
     sample's views (or ``images``), centre-cropped, no augmentation."""
     model.eval()
-    if cfg.task == "3d":
-        x = voxel_batch([sample.voxels], cfg.features, NO_AUGMENT, np.random.default_rng(0))
-        return torch.softmax(model(x), 1).numpy()
-    imgs = [center_crop(v.rgb, cfg.image_size) for v in sample.views] if images is None else [center_crop(i, cfg.image_size) for i in images]  # fmt: skip
-    out = [torch.softmax(model(to_tensor(imgs[k : k + 32])), 1).numpy() for k in range(0, len(imgs), 32)]
+    device = model_device(model)
+    with torch.no_grad():
+        if cfg.task == "3d":
+            x = voxel_batch([sample.voxels], cfg.features, NO_AUGMENT, np.random.default_rng(0), device)
+            return torch.softmax(model(x), 1).cpu().numpy()
+        imgs = [center_crop(v.rgb, cfg.image_size) for v in sample.views] if images is None else [center_crop(i, cfg.image_size) for i in images]  # fmt: skip
+        out = [torch.softmax(model(to_tensor(imgs[k : k + 32], device)), 1).cpu().numpy() for k in range(0, len(imgs), 32)]  # fmt: skip
     return np.concatenate(out)
 
 

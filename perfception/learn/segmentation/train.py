@@ -27,7 +27,7 @@ from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_p
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
 from ..sparse import SparseTensor, voxelize
-from ..training import SgdTrainer, load_trained, train_in_folder
+from ..training import SgdTrainer, load_trained, model_device, train_in_folder
 from .data import FEATURE_MODES, VoxelScene
 from .metrics import confusion, scores
 
@@ -183,10 +183,10 @@ def load_model(run_or_file: Path):
 
 def predict(model, cfg: TrainConfig, scene: VoxelScene) -> tuple[np.ndarray, np.ndarray]:
     """Per-voxel classes (N,) and class probabilities (N, C) of one scene (no augmentation)."""
-    batch = make_batch([scene], cfg.features, NO_AUGMENT, np.random.default_rng(0))
+    batch = make_batch([scene], cfg.features, NO_AUGMENT, np.random.default_rng(0), model_device(model))
     with torch.no_grad():
         logits = model(batch.x).feats
-    prob = torch.softmax(logits, 1)[batch.inverse[0]]
+    prob = torch.softmax(logits, 1)[batch.inverse[0].to(logits.device)].cpu()
     return prob.argmax(1).numpy(), prob.numpy()
 
 
