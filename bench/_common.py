@@ -12,13 +12,24 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.data_paths import KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
+from tests.data_paths import FOX, KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
 
 #: The 7-Scenes Kinect colour camera (fx, fy, cx, cy): the sample ships only
 #: the depth camera's 585 px; colour is resampled onto it (--color-intrinsics).
 KITCHEN_COLOR_K = (525.0, 525.0, 320.0, 240.0)
 
-__all__ = ["KITCHEN", "KITCHEN_COLOR_K", "LEGO", "REPO", "SHARED_DATA", "emit", "median_time", "peak_rss_mb", "require"]
+__all__ = [
+    "FOX",
+    "KITCHEN",
+    "KITCHEN_COLOR_K",
+    "LEGO",
+    "REPO",
+    "SHARED_DATA",
+    "emit",
+    "median_time",
+    "peak_rss_mb",
+    "require",
+]
 
 
 def require(path: Path, what: str) -> Path:

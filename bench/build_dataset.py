@@ -165,14 +165,27 @@ def main() -> None:
         ref = {r["id"]: r for r in records(root / "ds_ref")}
         ray = {r["id"]: r for r in records(root / "ds_ray")}
         same = set(ref) == set(ray) and all(ref[i]["state"] == ray[i]["state"] for i in ref)
+        # a scene with no PSNR on either side (defective, failed) is compared by state only, never as 0 dB
+        both = [i for i in ref if i in ray]
+        missing = [
+            i for i in both if (ref[i]["metrics"].get("psnr") is None) != (ray[i]["metrics"].get("psnr") is None)
+        ]
         diffs = [
-            abs((ref[i]["metrics"].get("psnr") or 0) - (ray[i]["metrics"].get("psnr") or 0)) for i in ref if i in ray
+            abs(ref[i]["metrics"]["psnr"] - ray[i]["metrics"]["psnr"])
+            for i in both
+            if ref[i]["metrics"].get("psnr") is not None and ray[i]["metrics"].get("psnr") is not None
         ]
         result.update(
-            ray_matches_local=same, ray_max_psnr_diff_db=max(diffs) if diffs else None, seconds_ray=seconds_ray
+            ray_matches_local=same and not missing,
+            ray_max_psnr_diff_db=max(diffs) if diffs else None,
+            ray_psnr_missing_on_one_side=missing,
+            seconds_ray=seconds_ray,
         )
+        worst = "none compared" if not diffs else f"{result['ray_max_psnr_diff_db']:.3f} dB"
         lines.append(
-            f"ray engine: same states {same}, largest PSNR difference {result['ray_max_psnr_diff_db']:.3f} dB, {seconds_ray:.1f} s"
+            f"ray engine: same states {same}, largest PSNR difference {worst}"
+            + (f", PSNR on one side only for {', '.join(missing)}" if missing else "")
+            + f", {seconds_ray:.1f} s"
         )
     emit(result, args.json, lines)
     if not args.keep:

@@ -12,8 +12,8 @@ only imports what the fit imports (the interpreter, torch, Open3D), and the
 state a fit cannot do without: per voxel the density and 27 SH (112 bytes),
 their gradients (112) and RMSProp's running squares (112).
 
-JSON keys: ``peak_rss_gb``, ``import_rss_gb``, ``voxels``, ``resolution``,
-``bytes_per_voxel`` ((peak - import) / voxels), ``state_bytes_per_voxel``
+JSON keys: ``peak_rss_gib``, ``import_rss_gib`` (GiB), ``voxels`` (at the end), ``voxels_at_peak``, ``resolution``,
+``bytes_per_voxel`` ((peak - import) / voxels_at_peak), ``state_bytes_per_voxel``
 (336), ``max_image_side``, ``psnr_mean``, ``seconds``.
 """
 
@@ -59,13 +59,17 @@ def main() -> None:
         fit += ["--steps", str(args.steps), "--max-image-side", str(args.max_image_side), "--quiet"]
         peak_kb, seconds = child_peak_kb(fit)
         metrics = json.loads((out / "metrics.json").read_text())
+        log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines() if line.strip()]
     voxels = int(metrics["num_voxels"])
+    # the peak comes when the grid is largest (after the upsample, before pruning): count the voxels there
+    at_peak = max([int(e.get("voxels", 0)) for e in log] + [voxels])
     result = {
-        "peak_rss_gb": peak_kb / 1024**2,
-        "import_rss_gb": import_kb / 1024**2,
+        "peak_rss_gib": peak_kb / 1024**2,
+        "import_rss_gib": import_kb / 1024**2,
         "voxels": voxels,
+        "voxels_at_peak": at_peak,
         "resolution": int(metrics["resolution"]),
-        "bytes_per_voxel": (peak_kb - import_kb) * 1024 / max(voxels, 1),
+        "bytes_per_voxel": (peak_kb - import_kb) * 1024 / max(at_peak, 1),
         "state_bytes_per_voxel": STATE_BYTES,
         "max_image_side": args.max_image_side,
         "psnr_mean": metrics["psnr_mean"],
@@ -76,9 +80,9 @@ def main() -> None:
         args.json,
         [
             f"co3d preset, {args.steps} steps, {capture.name} at {args.max_image_side} px: "
-            f"{voxels} voxels at {result['resolution']}^3",
-            f"peak RSS {result['peak_rss_gb']:.2f} GB (imports alone {result['import_rss_gb']:.2f} GB)",
-            f"{result['bytes_per_voxel']:.0f} bytes per voxel above the imports; "
+            f"{voxels} voxels at {result['resolution']}^3 at the end, {at_peak} at the largest",
+            f"peak RSS {result['peak_rss_gib']:.2f} GiB (imports alone {result['import_rss_gib']:.2f} GiB)",
+            f"{result['bytes_per_voxel']:.0f} bytes per voxel of the largest grid above the imports; "
             f"the state a fit must hold is {STATE_BYTES} (values, gradients, RMSProp)",
             f"{seconds:.0f} s end to end; held-out {result['psnr_mean']:.2f} dB",
         ],

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fit quality on the real samples: the 7-Scenes kitchen and the lego.
 
-    python bench/fit_quality.py [--json] [--only kitchen|lego|object|lego_env] [--full]
+    python bench/fit_quality.py [--json] [--only kitchen|lego|object|lego_env|fox] [--full]
 
 Kitchen: 100 frames at 320x240, every 10th held out, initialised from depth
 (apps/init_from_depth.py's stage at a 128^3 grid), 128^3 Plenoxel, 6,000
@@ -43,8 +43,19 @@ on 2 cores:
   held-out camera aligned to the fitted scene (``aligned_psnr_mean``, BARF's
   protocol);
 * lego at 400x400, every 10th held out, dense 128^3 start upsampled to
-  256^3 at 30 % of 5,000 steps; goal >= 31 dB (Plenoxels: 31.7 dB at 800x800, about 11 minutes on
-  a GPU).
+  256^3 at 30 % of 5,000 steps; goal >= 31 dB. The score is on held-out
+  *training* views at 400x400 (only the train split is in ``../shared``);
+  Plenoxels' own lego figure is 34.1 dB at 800x800 on the official test
+  split (its 31.7 dB is the mean over the eight scenes): a reference, not
+  the same measurement.
+
+``fox`` (in the default run): the shared instant-ngp fox capture (50
+photos at 1080x1920 with lens distortion, every 10th held out) with the
+``object-quick`` preset as ``apps/fit.py CAPTURE --preset object-quick``
+runs it, end to end, with its peak memory.
+
+Every case reports LPIPS-VGG (``lpips_mean``, the paper's) and LPIPS-Alex
+(``lpips_alex_mean``) beside PSNR and SSIM.
 """
 
 from __future__ import annotations
@@ -54,7 +65,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import KITCHEN, KITCHEN_COLOR_K, LEGO, emit, require
+from _common import FOX, KITCHEN, KITCHEN_COLOR_K, LEGO, emit, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
@@ -124,6 +135,18 @@ def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
     return fit_lego(work, "lego_full", (400, 400), 128, steps, int(steps * 0.3))
 
 
+def fox(work: Path) -> dict:
+    """The fox photos with the object-quick preset (lens distortion, background model)."""
+    import resource
+
+    t = time.perf_counter()
+    scene = open_scene(require(FOX, "the instant-ngp fox sample"))
+    res = run_fit(scene, work / "fox", preset("object-quick", **DEVICE), show_progress=False)
+    out = summary(res.metrics, time.perf_counter() - t)
+    out["peak_rss_gib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2  # this process so far
+    return out
+
+
 OBJECT_STEPS = 1500
 
 
@@ -186,6 +209,8 @@ def summary(m: dict, seconds: float) -> dict:
     return {
         "psnr_mean": m["psnr_mean"],
         "ssim_mean": m["ssim_mean"],
+        "lpips_mean": m.get("lpips_mean"),
+        "lpips_alex_mean": m.get("lpips_alex_mean"),
         "seconds": seconds,
         "train_seconds": m["train_seconds"],
         "num_voxels": m["num_voxels"],
@@ -199,10 +224,14 @@ def summary(m: dict, seconds: float) -> dict:
     }
 
 
+def _f(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--only", choices=["kitchen", "lego", "object", "lego_env"])
+    ap.add_argument("--only", choices=["kitchen", "lego", "object", "lego_env", "fox"])
     ap.add_argument("--full", action="store_true", help="640x480 kitchen and 400x400 lego instead of the quick sizes")
     ap.add_argument("--device", default="cpu", help="cpu (the fused kernel) or cuda (the PyTorch path)")
     args = ap.parse_args()
@@ -210,7 +239,7 @@ def main() -> None:
     cases = (
         (("kitchen_full", kitchen_full), ("lego_full", lego_full))
         if args.full
-        else (("kitchen", kitchen), ("lego", lego), ("object", object_env), ("lego_env", lego_env))
+        else (("kitchen", kitchen), ("lego", lego), ("object", object_env), ("lego_env", lego_env), ("fox", fox))
     )
     result = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -226,7 +255,7 @@ def main() -> None:
             )
             continue
         lines.append(
-            f"{name:8} PSNR {r['psnr_mean']:.2f} dB  SSIM {r['ssim_mean']:.3f}  {r['seconds']:.0f} s total ({r['train_seconds']:.0f} s training, {r['steps']} steps)  "
+            f"{name:8} PSNR {r['psnr_mean']:.2f} dB  SSIM {r['ssim_mean']:.3f}  LPIPS-VGG {_f(r['lpips_mean'])} (Alex {_f(r['lpips_alex_mean'])})  {r['seconds']:.0f} s total ({r['train_seconds']:.0f} s training, {r['steps']} steps)  "
             f"{r['num_voxels']} voxels  {r['file_bytes'] / 1e6:.2f} MB  quantisation {r['quantization_loss_db']:+.3f} dB"
         )
         if "aligned_psnr_mean" in r:

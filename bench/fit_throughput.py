@@ -9,20 +9,23 @@ training rays of the kitchen at 320x240 per step (the same rays for every
 implementation). Every figure is per step of forward + backward (the RMSProp update is in
 none of them), on all the process's threads:
 
-* ``samples_per_s``: lattice samples (points every 0.5 voxel along a ray
+* ``box_samples_per_s``: lattice samples (points every 0.5 voxel along a ray
   inside the grid box) per second: the naive baseline evaluates all of them;
   the kernel skips the empty and early-stopped ones, so this is the
   throughput a user sees against a dense implementation;
 * ``occupied_samples_per_s``: samples in cells with a voxel at some corner,
   the ones the kernel actually interpolates;
 * ``rays_per_s``: training rays per second;
-* ``bandwidth_fraction``: the kernel's memory traffic, modelled as the bytes
+* ``modelled_traffic_over_copy_bandwidth``: the kernel's memory traffic, modelled as the bytes
   each visited cell must move (8 corner links, densities and SH rows read,
   8 gradient rows read and written) times cells/s, against the copy
   bandwidth (read + write) of ``Tensor.copy_`` on 512 MB measured in the
-  same run. The rows are shared by neighbouring rays, so much of it hits
-  cache: a fraction near or above 1 means the kernel is cache-bound, far
-  below means it is compute- or latency-bound.
+  same run. It is a model, not a measurement: the rows are shared by
+  neighbouring rays, so much of it hits cache and the figure can exceed 1.
+* ``torch_path_ratio``: PyTorch-path step time over the kernel's: the fair
+  baseline (the same sparse grid, empty-space skipping and early stop, in
+  plain PyTorch, on the same threads); ``ratio`` the same against the naive
+  dense baseline.
 
 * ours (kernel): the fused C++/OpenMP step (empty-space skipping, early
   termination, per-thread gradient buffers);
@@ -179,19 +182,22 @@ def main() -> None:
         "threads": threads,
         "rays_per_step": len(target),
         "occupancy": occupancy,
-        "samples_per_step": samples,
+        "box_samples_per_step": samples,
         "occupied_samples_per_step": occupied,
         "cells_per_step": cells,
-        "ratio": t_naive / t_kernel,
-        "samples_per_s": samples / t_kernel,
-        "occupied_samples_per_s": occupied / t_kernel,
+        # the headline: what the kernel does per second of the work it cannot skip
         "rays_per_s": len(target) / t_kernel,
-        "bandwidth_fraction": traffic / bandwidth,
-        "traffic_bytes_per_s": traffic,
+        "occupied_samples_per_s": occupied / t_kernel,
+        # the fair baseline: the same sparse grid, empty-space skipping and early stop in plain PyTorch
+        "torch_path_ratio": t_torch / t_kernel,
+        # the dense baseline: grid_sample at every lattice sample (no skipping)
+        "ratio": t_naive / t_kernel,
+        "box_samples_per_s": samples / t_kernel,
+        "torch_path_box_samples_per_s": samples / t_torch,
+        "naive_box_samples_per_s": samples / t_naive,
+        "modelled_traffic_over_copy_bandwidth": traffic / bandwidth,
+        "modelled_traffic_bytes_per_s": traffic,
         "copy_bandwidth_bytes_per_s": bandwidth,
-        "torch_path_ratio": t_naive / t_torch,
-        "torch_path_samples_per_s": samples / t_torch,
-        "baseline_samples_per_s": samples / t_naive,
         "one_batch_baseline_ratio": t_naive_1 / t_kernel,
         "step_ms": {
             "kernel": t_kernel * 1e3,
@@ -206,11 +212,11 @@ def main() -> None:
         [
             f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every implementation",
             f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells ({occupied / samples * 100:.0f}%), {cells} cell visits",
-            f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['samples_per_s'] / 1e6:6.2f} M box samples/s  {out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s  {out['rays_per_s'] / 1e3:6.1f} k rays/s",
-            f"  ours (PyTorch path): {t_torch * 1e3:7.1f} ms/step  {out['torch_path_samples_per_s'] / 1e6:6.2f} M box samples/s",
-            f"  naive dense grid_sample + autograd, {threads} batches: {t_naive * 1e3:7.1f} ms/step  {out['baseline_samples_per_s'] / 1e6:6.2f} M box samples/s (one batch: {t_naive_1 * 1e3:.1f} ms)",
-            f"  ratio naive / kernel: {out['ratio']:.1f}x   naive / PyTorch path: {out['torch_path_ratio']:.1f}x   (against the one-batch naive: {out['one_batch_baseline_ratio']:.1f}x)",
-            f"  kernel memory traffic {traffic / 1e9:.1f} GB/s modelled ({CELL_BYTES} B per cell visit) against {bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['bandwidth_fraction']:.2f} of it",
+            f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['rays_per_s'] / 1e3:6.1f} k rays/s  {out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s",
+            f"  ours (PyTorch path, the fair baseline: same sparse grid, skipping and early stop): {t_torch * 1e3:7.1f} ms/step  -> kernel {out['torch_path_ratio']:.1f}x faster",
+            f"  naive dense grid_sample + autograd, {threads} batches (no skipping): {t_naive * 1e3:7.1f} ms/step  -> kernel {out['ratio']:.1f}x faster (one batch: {t_naive_1 * 1e3:.1f} ms)",
+            f"  box samples/s (counting the ones the kernel skips): kernel {out['box_samples_per_s'] / 1e6:.2f} M, PyTorch path {out['torch_path_box_samples_per_s'] / 1e6:.2f} M, naive {out['naive_box_samples_per_s'] / 1e6:.2f} M",
+            f"  modelled traffic {traffic / 1e9:.1f} GB/s ({CELL_BYTES} B per cell visit, much of it from cache) over {bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['modelled_traffic_over_copy_bandwidth']:.2f} (not a measured fraction; above 1 means the rows are served from cache)",
         ],
     )
 

@@ -65,10 +65,16 @@ BENCHES = {
             Figure("kitchen seconds", "kitchen.seconds", "s", "{:.0f}", readme=True),
             Figure("lego (200x200, 128^3, 2,000 steps) PSNR", "lego.psnr_mean", "dB", readme=True),
             Figure("lego seconds", "lego.seconds", "s", "{:.0f}", readme=True),
-            Figure("object with the background model PSNR", "object.psnr_mean", "dB", readme=True),
+            Figure("object with the background model PSNR", "object.psnr_background", "dB", readme=True),
             Figure("object with a constant background PSNR", "object.psnr_constant", "dB", readme=True),
-            Figure("lego in an environment, background model PSNR", "lego_env.psnr_mean", "dB"),
+            Figure("lego in an environment, background model PSNR", "lego_env.psnr_background", "dB"),
             Figure("lego in an environment, constant background PSNR", "lego_env.psnr_constant", "dB"),
+            Figure("kitchen LPIPS-VGG", "kitchen.lpips_mean", "", "{:.3f}", readme=True),
+            Figure("lego LPIPS-VGG", "lego.lpips_mean", "", "{:.3f}", readme=True),
+            Figure("fox (1080x1920 photos, object-quick) PSNR", "fox.psnr_mean", "dB", readme=True),
+            Figure("fox LPIPS-VGG", "fox.lpips_mean", "", "{:.3f}"),
+            Figure("fox seconds end to end", "fox.seconds", "s", "{:.0f}", readme=True),
+            Figure("fox peak memory", "fox.peak_rss_gib", "GiB"),
         ),
     ),
     "fit_throughput": Bench(
@@ -77,8 +83,15 @@ BENCHES = {
         figures=(
             Figure("kernel step", "step_ms.kernel", "ms", "{:.1f}"),
             Figure("naive dense step", "step_ms.naive", "ms", "{:.1f}"),
-            Figure("naive / kernel", "ratio", "x", "{:.1f}", readme=True),
-            Figure("naive / our PyTorch path", "torch_path_ratio", "x", "{:.1f}"),
+            Figure("rays per second (kernel)", "rays_per_s", "", "{:,.0f}"),
+            Figure(
+                "kernel speed-up over the PyTorch path (same sparse grid and skipping)",
+                "torch_path_ratio",
+                "x",
+                "{:.1f}",
+                readme=True,
+            ),  # fmt: skip
+            Figure("kernel speed-up over a naive dense grid_sample step", "ratio", "x", "{:.1f}", readme=True),
         ),
     ),
     "init_from_depth": Bench(
@@ -143,8 +156,8 @@ BENCHES = {
         "fit_memory.py",
         "peak memory of a 256^3 object fit end to end",
         figures=(
-            Figure("peak resident memory", "peak_rss_gb", "GB", readme=True),
-            Figure("bytes per voxel above the imports", "bytes_per_voxel", "B", "{:.0f}"),
+            Figure("peak resident memory", "peak_rss_gib", "GiB", readme=True),
+            Figure("bytes per voxel of the largest grid above the imports", "bytes_per_voxel", "B", "{:.0f}"),
         ),
     ),  # fmt: skip
     "fit_step_profile": Bench("fit_step_profile.py", "where a 256^3 training step's time goes"),
