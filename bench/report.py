@@ -55,6 +55,17 @@ class Bench:
     figures: tuple = field(default_factory=tuple)
 
 
+def _recipe_figures(case: str, what: str) -> tuple:
+    """The figures of one case of ``bench/paper_recipe.py``."""
+    return (
+        Figure(f"{what} in full: PSNR", f"{case}.psnr_mean", "dB", readme=True),
+        Figure(f"{what}: LPIPS-VGG", f"{case}.lpips_mean", "", "{:.3f}", readme=True),
+        Figure(f"{what}: training seconds", f"{case}.train_seconds", "s", "{:.0f}", readme=True),
+        Figure(f"{what}: peak memory", f"{case}.peak_rss_gb", "GiB"),
+        Figure(f"{what}: step the probe view converged (within 0.1 dB)", f"{case}.converged_step", "", "{:d}"),
+    )
+
+
 BENCHES = {
     "fit_quality": Bench(
         "fit_quality.py",
@@ -151,6 +162,15 @@ BENCHES = {
             Figure("tracebacks", "tracebacks", "", "{:d}"),
             Figure("user files lost", "user_files_lost", "", "{:d}"),
         ),
+    ),
+    "paper_recipe": Bench(
+        "paper_recipe.py",
+        "the paper's co3d preset in full on the fox and its scannet preset in full on the kitchen (hours on 2 cores; resumable)",
+        figures=tuple(
+            f
+            for case, what in (("fox_co3d", "fox, co3d preset"), ("kitchen_scannet", "kitchen, scannet preset"))
+            for f in _recipe_figures(case, what)
+        ),  # fmt: skip
     ),
     "fit_memory": Bench(
         "fit_memory.py",

@@ -21,7 +21,6 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import torch
 from _common import REPO, emit
 
 sys.path.insert(0, str(REPO))
@@ -32,19 +31,6 @@ from tests.radiance import test_svox2_grid as t  # noqa: E402
 from tests.radiance.svox2_oracle import import_svox2, svox2_render  # noqa: E402
 
 EYES = ([0.3, -3.5, 1.0], [2.8, 1.5, -1.2], [-2.0, 2.0, 2.0])
-
-
-def _svox2_background_grid(svox2, density: float):
-    g = svox2.SparseGrid(reso=16, radius=1.0, center=[0.0] * 3, basis_dim=9, background_nlayers=8, background_reso=8, device="cpu")  # fmt: skip
-    c, d = t._blob(16, np.zeros(3))
-    links = g.links[c[:, 0], c[:, 1], c[:, 2]].long()
-    torch.manual_seed(2)
-    g.density_data.data[links] = torch.tensor(d, dtype=torch.float32)[:, None]
-    g.sh_data.data[:] = torch.randn_like(g.sh_data) * 0.3
-    smooth = torch.linspace(-0.6, 0.6, g.background_data.shape[0])[:, None, None]
-    g.background_data.data[..., :3] = smooth + 0.1 * torch.randn_like(g.background_data[..., :3])
-    g.background_data.data[..., 3] = density
-    return g
 
 
 def main() -> None:
@@ -65,7 +51,7 @@ def main() -> None:
                 vals.append(psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(g, c2w, t.F, t.W, t.H, 1.0)))  # fmt: skip
             rows[f"svox2 -> ours, SH basis {basis}, {backend}"] = min(vals)
     for density in (0.3, 1.0, 3.0):
-        g = _svox2_background_grid(svox2, density)
+        g = t.svox2_background_grid(svox2, density)
         g.save(str(tmp / "g.npz"))
         scene = read_svox2(tmp / "g.npz")
         vals = []

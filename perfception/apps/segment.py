@@ -46,17 +46,17 @@ def cmd_label(args) -> int:
     return 0
 
 
+def _labelled_scenes(args, cfg: TrainConfig) -> list:
+    """The dataset's labelled scenes as ``cfg`` voxelises them (a release through --scannet / --cache)."""
+    return load_dataset(
+        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density,
+        scannet=args.scannet, cache=args.cache,
+    )  # fmt: skip
+
+
 def cmd_train(args) -> int:
     cfg = TRAIN.build(args, TrainConfig())
-    scenes = load_dataset(
-        Path(args.dataset),
-        cfg.voxel_size,
-        cfg.class_names,
-        need_labels=True,
-        min_density=cfg.min_density,
-        scannet=args.scannet,
-        cache=args.cache,
-    )
+    scenes = _labelled_scenes(args, cfg)
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
     print(
         f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.step} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
@@ -67,15 +67,7 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     out = claim_file(args.out or Path(args.run) / "metrics.json", (args.dataset,))
     model, cfg = load_model(Path(args.run))
-    scenes = load_dataset(
-        Path(args.dataset),
-        cfg.voxel_size,
-        cfg.class_names,
-        need_labels=True,
-        min_density=cfg.min_density,
-        scannet=args.scannet,
-        cache=args.cache,
-    )
+    scenes = _labelled_scenes(args, cfg)
     metrics = evaluate(model, cfg, scenes)
     write_json_atomic(out, stamp(metrics, "segment eval"))
     present = ", ".join(f"{n} {metrics['per_class'][n]['iou'] * 100:.0f}" for n in metrics["classes_present"])

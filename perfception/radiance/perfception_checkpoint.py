@@ -269,22 +269,11 @@ def write_perfception_checkpoint(scene: SceneFile, out: Path, layout: str = "co3
             "test_names": json.dumps(scene.test_names),
         },
     }
-    if quantize:
-        q, lo, scale = _quantize(sh)
-        state_dict["model.sh_data"] = q
-        ckpt["model.sh_data_min"], ckpt["model.sh_data_scale"] = lo, scale
-    else:
-        state_dict["model.sh_data"] = sh
+    _store(ckpt, state_dict, "model.sh_data", sh, quantize)
     bg = scene.background_model
     if bg is not None:
-        data = torch.from_numpy(a.background_data)
         state_dict["model.background_links"] = torch.from_numpy(a.background_links)
-        if quantize:
-            q, lo, scale = _quantize(data)
-            state_dict["model.background_data"] = q
-            ckpt["model.background_data_min"], ckpt["model.background_data_scale"] = lo, scale
-        else:
-            state_dict["model.background_data"] = data
+        _store(ckpt, state_dict, "model.background_data", torch.from_numpy(a.background_data), quantize)
         desc = {"type": "msi", "layers": bg.nlayers, "rows": bg.height, "brightness": bg.brightness}
         ours = {k: torch.from_numpy(np.asarray(v)) for k, v in background_arrays(bg).items()}
         ckpt["perfception_background"] = {**ours, "desc": json.dumps(desc)}
@@ -309,6 +298,15 @@ def write_perfception_checkpoint(scene: SceneFile, out: Path, layout: str = "co3
         t[:3, :3] = world_to_svox2[:3, :3]
         savez_atomic(out / "trans_info.npz", T=t, pcd_mean=-world_to_svox2[:3, 3], scene_scale=np.array(1.0 / radius))
     return out / name
+
+
+def _store(ckpt: dict, state_dict: dict, key: str, x: torch.Tensor, quantize: bool) -> None:
+    """``x`` under ``key`` in the state dict: uint8 with its top-level
+    ``key_min`` / ``key_scale`` when quantised (the authors' layout)."""
+    if quantize:
+        state_dict[key], ckpt[f"{key}_min"], ckpt[f"{key}_scale"] = _quantize(x)
+    else:
+        state_dict[key] = x
 
 
 def _quantize(x: torch.Tensor, eps: float = 1e-12):

@@ -44,13 +44,28 @@ def svox2():
     return import_svox2()
 
 
-def _svox2_grid(svox2, basis_dim: int, r: int = 16):
-    g = svox2.SparseGrid(reso=r, radius=1.3, center=[0.2, -0.1, 0.05], basis_dim=basis_dim, device="cpu")
+def _fill(g, r: int, seed: int):
+    """A svox2 grid holding the soft ball and random SH."""
     c, d = _blob(r, np.zeros(3))
     links = g.links[c[:, 0], c[:, 1], c[:, 2]].long()
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     g.density_data.data[links] = torch.tensor(d, dtype=torch.float32)[:, None]
     g.sh_data.data[:] = torch.randn_like(g.sh_data) * 0.3
+    return g
+
+
+def _svox2_grid(svox2, basis_dim: int, r: int = 16):
+    g = svox2.SparseGrid(reso=r, radius=1.3, center=[0.2, -0.1, 0.05], basis_dim=basis_dim, device="cpu")
+    return _fill(g, r, 0)
+
+
+def svox2_background_grid(svox2, density: float = 1.0):
+    """A svox2 grid with an 8-layer MSI of a smooth colour ramp plus noise at ``density``."""
+    g = svox2.SparseGrid(reso=16, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=8, background_reso=8, device="cpu")  # fmt: skip
+    _fill(g, 16, 2)
+    smooth = torch.linspace(-0.6, 0.6, g.background_data.shape[0])[:, None, None]
+    g.background_data.data[..., :3] = smooth + 0.1 * torch.randn_like(g.background_data[..., :3])
+    g.background_data.data[..., 3] = density
     return g
 
 
@@ -116,15 +131,7 @@ def test_svox2_background_converts_within_the_samplers_difference(svox2, tmp_pat
     """svox2's MSI reads texels half a texel away from ours and scales the
     optical depth by the ray's length between shells: the conversion keeps
     the picture (figures in radiance/DESIGN.md), not every bit."""
-    g = svox2.SparseGrid(reso=16, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=8, background_reso=8, device="cpu")  # fmt: skip
-    c, d = _blob(16, np.zeros(3))
-    links = g.links[c[:, 0], c[:, 1], c[:, 2]].long()
-    torch.manual_seed(2)
-    g.density_data.data[links] = torch.tensor(d, dtype=torch.float32)[:, None]
-    g.sh_data.data[:] = torch.randn_like(g.sh_data) * 0.3
-    smooth = torch.linspace(-0.6, 0.6, g.background_data.shape[0])[:, None, None]
-    g.background_data.data[..., :3] = smooth + 0.1 * torch.randn_like(g.background_data[..., :3])
-    g.background_data.data[..., 3] = 1.0
+    g = svox2_background_grid(svox2)
     g.save(str(tmp_path / "grid.npz"))
     scene = read_svox2(tmp_path / "grid.npz")
     assert scene.background_model is not None and scene.background_model.nlayers == 8
