@@ -7,6 +7,7 @@ import pytest
 
 from perfception.errors import InputError
 from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_IDS
+from perfception.geometry.voxel_index import linear_index
 from perfception.radiance.foreign import detect_kind, read_downstream_npz, read_foreign
 from perfception.radiance.perfception_checkpoint import write_perfception_checkpoint
 from perfception.radiance.scene_file import save_scene
@@ -67,3 +68,19 @@ def test_every_kind_is_told_apart_and_the_rest_refused(tmp_path):
     np.savez(tmp_path / "d.npz", links=np.arange(3), density=np.ones((2, 1)), sh=np.zeros((3, 27), np.float32), reso=[4, 4, 4])  # fmt: skip
     with pytest.raises(InputError, match=r"d.npz.*densities and .* SH for 3 links"):
         read_foreign(tmp_path / "d.npz")
+
+
+def test_a_scannet_release_keeps_the_voxels_its_fit_started_from(tmp_path):
+    scene = _our_scene(False)
+    folder = tmp_path / "plenoxel_scannet_scene0001_00"
+    write_perfception_checkpoint(scene, folder, "scannet")
+    rng = np.random.default_rng(2)
+    start = np.unique(rng.integers(0, 16, (40, 3)), axis=0)
+    np.save(folder / "thick.npy", start)
+    f = read_foreign(folder)
+    assert f.init_grid is not None and f.init_grid.resolution == 16
+    got = np.sort(linear_index(f.init_grid.indices.astype(np.int64), 16))
+    assert np.array_equal(got, np.sort(linear_index(start, 16)))
+    np.save(folder / "thick.npy", np.array([[0, 0, 99]]))
+    with pytest.raises(InputError, match=r"thick.npy.*not a list of voxel coordinates in a 16\^3 grid"):
+        read_foreign(folder)
