@@ -38,6 +38,12 @@ def kernel_offsets(kernel_size: int) -> torch.Tensor:
 class KernelMap:
     """Row pairs per offset: output ``out_idx[k][j]`` gets input ``in_idx[k][j]`` through ``W[k]``.
 
+    A map is held in one of two equivalent forms and the other is derived
+    on first use (and cached): per-offset pair lists (what the PyTorch path
+    walks) or the (n_out, K) neighbour table (what the fused kernel reads).
+    Maps found by key lookup start as the table, so on the kernel path no
+    pair list is ever built.
+
     Attributes:
         n_in, n_out: row counts of the input and output sets.
         identity: an offset whose pairs are (i, i) for every row (the centre
@@ -45,31 +51,71 @@ class KernelMap:
         outputs_disjoint: every output row has at most one pair over all
             offsets (a transposed stride-2 convolution), so results are
             copied, not summed.
+        inputs_disjoint: every input row has at most one pair (a kernel-2
+            stride-2 convolution).
+        mirrored: offset k and offset K - 1 - k are opposite (a kernel-3
+            map), so the transposed map of a map from a set to itself is
+            this one with its table's columns reversed.
     """
 
-    in_idx: list
-    out_idx: list
     n_in: int
     n_out: int
     identity: int = -1
     outputs_disjoint: bool = False
     inputs_disjoint: bool = False
+    mirrored: bool = False
+    _pairs: tuple = field(default=None, repr=False)
+    _found: torch.Tensor = field(default=None, repr=False)
     _transposed: KernelMap = field(default=None, repr=False)
     _table: torch.Tensor = field(default=None, repr=False)
 
+    @staticmethod
+    def from_pairs(in_idx: list, out_idx: list, n_in: int, n_out: int, **flags) -> KernelMap:
+        """From per-offset lists of input rows and the output rows they feed."""
+        return KernelMap(n_in, n_out, _pairs=(list(in_idx), list(out_idx)), **flags)
+
+    @staticmethod
+    def from_found(found: torch.Tensor, n_in: int, n_out: int, **flags) -> KernelMap:
+        """From ``found`` (K, n_out): the input row per offset and output, -1
+        where none (the identity offset's row included)."""
+        return KernelMap(n_in, n_out, _found=found, **flags)
+
+    def _ensure_pairs(self) -> tuple:
+        if self._pairs is None:
+            found, ins, outs = self._found, [], []
+            for k in range(found.shape[0]):
+                if k == self.identity:  # the plain matmul: no pairs
+                    o = torch.empty(0, dtype=torch.int64, device=found.device)
+                else:
+                    o = torch.nonzero(found[k] >= 0).squeeze(1)
+                ins.append(found[k, o].to(torch.int64))
+                outs.append(o)
+            self._pairs = (ins, outs)
+        return self._pairs
+
+    @property
+    def in_idx(self) -> list:
+        return self._ensure_pairs()[0]
+
+    @property
+    def out_idx(self) -> list:
+        return self._ensure_pairs()[1]
+
     @property
     def volume(self) -> int:
-        return len(self.in_idx)
+        return len(self._pairs[0]) if self._pairs is not None else self._found.shape[0]
 
     @property
     def num_pairs(self) -> int:
+        if self._pairs is None:
+            return int((self._found >= 0).sum())
         n = sum(len(i) for k, i in enumerate(self.in_idx) if k != self.identity)
         return n + (self.n_in if self.identity >= 0 else 0)
 
     def flat(self) -> tuple[torch.Tensor, torch.Tensor, list]:
         """All pairs as two contiguous int64 arrays (offset by offset) and the
-        K + 1 boundaries of each offset's run (what :meth:`table`, which is
-        cached, is built from)."""
+        K + 1 boundaries of each offset's run (what :meth:`table` is built
+        from when the map is held as pairs)."""
         bounds = list(accumulate((len(i) for i in self.in_idx), initial=0))
         return (
             torch.cat(self.in_idx).to(torch.int64).contiguous(),
@@ -79,51 +125,54 @@ class KernelMap:
 
     def table(self, module) -> torch.Tensor:
         """(n_out, K) int32: the input row feeding each output row through each
-        offset, -1 where none, the identity offset included; built by the C++
-        ``module`` (see :mod:`.conv`) and cached."""
+        offset, -1 where none, the identity offset included; cached. From
+        the lookup's table directly, else built by the C++ ``module`` (see
+        :mod:`.conv`) from the pairs."""
         if self._table is None:
-            i, o, bounds = self.flat()
-            self._table = module.neighbour_table(i, o, bounds, self.n_out, self.identity)
+            if self._found is not None:
+                self._table = self._found.t().to(torch.int32).contiguous()
+            else:
+                i, o, bounds = self.flat()
+                self._table = module.neighbour_table(i, o, bounds, self.n_out, self.identity)
         return self._table
 
     def transposed(self) -> KernelMap:
         """The map of the transposed operation (outputs become inputs); cached."""
         if self._transposed is None:
-            t = KernelMap(
-                self.out_idx,
-                self.in_idx,
-                self.n_out,
-                self.n_in,
-                self.identity,
-                self.inputs_disjoint,
-                self.outputs_disjoint,
+            flags = dict(
+                identity=self.identity,
+                outputs_disjoint=self.inputs_disjoint,
+                inputs_disjoint=self.outputs_disjoint,
+                mirrored=self.mirrored,
             )
+            if self.mirrored and self.n_in == self.n_out and self._found is not None and self._pairs is None:
+                # Through offset -d, row j reaches the row that reaches j through d.
+                t = KernelMap.from_found(self._found.flip(0), self.n_out, self.n_in, **flags)
+            else:
+                t = KernelMap.from_pairs(self.out_idx, self.in_idx, self.n_out, self.n_in, **flags)
             t._transposed = self
             self._transposed = t
         return self._transposed
-
-
-def _pairs_from_table(found: torch.Tensor, n_in: int, n_out: int, identity: int = -1) -> KernelMap:
-    """``found`` (K, n_out): input row per offset and output, -1 where none."""
-    ins, outs = [], []
-    for k in range(found.shape[0]):
-        if k == identity:
-            ins.append(torch.empty(0, dtype=torch.int64, device=found.device))
-            outs.append(torch.empty(0, dtype=torch.int64, device=found.device))
-            continue
-        o = torch.nonzero(found[k] >= 0).squeeze(1)
-        ins.append(found[k, o])
-        outs.append(o)
-    return KernelMap(ins, outs, n_in, n_out, identity)
 
 
 def submanifold_map(cs: CoordinateSet, kernel_size: int = 3) -> KernelMap:
     """Kernel map of a submanifold convolution: outputs are the inputs' own sites."""
     offs = kernel_offsets(kernel_size).to(cs.device) * cs.stride
     okeys = torch.tensor([offset_key(o) for o in offs.tolist()], dtype=torch.int64, device=cs.device)
-    found = cs.lookup_keys(cs.keys[None, :] + okeys[:, None])  # (K, N): one search for all offsets
-    centre = int(torch.nonzero((offs == 0).all(1)).item()) if kernel_size % 2 == 1 else -1
-    return _pairs_from_table(found, len(cs), len(cs), identity=centre)
+    odd = kernel_size % 2 == 1
+    if odd:
+        # Offsets k and K - 1 - k are opposite: row r reaches j through d
+        # exactly when j reaches r through -d, so the first half (and the
+        # centre) are searched and the second half is scattered from them.
+        K, half = len(okeys), len(okeys) // 2
+        found = torch.full((K, len(cs)), -1, dtype=torch.int64, device=cs.device)
+        found[: half + 1] = cs.lookup_keys(cs.keys[None, :] + okeys[: half + 1, None])
+        k, r = torch.nonzero(found[:half] >= 0, as_tuple=True)
+        found[K - 1 - k, found[k, r]] = r
+    else:
+        found = cs.lookup_keys(cs.keys[None, :] + okeys[:, None])  # (K, N): one search for all offsets
+    centre = int(torch.nonzero((offs == 0).all(1)).item()) if odd else -1
+    return KernelMap.from_found(found, len(cs), len(cs), identity=centre, mirrored=odd)
 
 
 def downsample_coordinates(cs: CoordinateSet, factor: int = 2) -> tuple[torch.Tensor, torch.Tensor]:
@@ -162,12 +211,12 @@ def strided_map(fine: CoordinateSet, coarse: CoordinateSet, kernel_size: int) ->
             i = torch.nonzero(k == kk).squeeze(1)
             ins.append(i)
             outs.append(out_row[i])
-        return KernelMap(ins, outs, len(fine), len(coarse), inputs_disjoint=True)
+        return KernelMap.from_pairs(ins, outs, len(fine), len(coarse), inputs_disjoint=True)
     if kernel_size == 3:
         offs = kernel_offsets(3).to(fine.device) * s
         okeys = torch.tensor([offset_key(o) for o in offs.tolist()], dtype=torch.int64, device=fine.device)
         found = fine.lookup_keys(coarse.keys[None, :] + okeys[:, None])
-        return _pairs_from_table(found, len(fine), len(coarse))
+        return KernelMap.from_found(found, len(fine), len(coarse))
     raise ValueError(f"stride-2 convolutions take kernel size 2 or 3, not {kernel_size}")
 
 

@@ -26,6 +26,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <climits>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -126,14 +127,30 @@ inline void weight_rows(const T* x, const T* g, T* gw, const int64_t* in, const 
 // Rows per micro-tile: R x 2 vector accumulators, plus 2 weight vectors and a
 // broadcast, must stay in registers (32 with AVX-512, 16 with AVX2). Measured
 // on AVX-512 at 32-256 channels: R = 8 gives 160-180 GF/s on 2 cores,
-// R = 4 140-165, R = 2 85-135.
+// R = 4 140-165, R = 2 85-135.  On AVX2 (Zen 3, one thread, 110k voxels,
+// 96 -> 96 channels) R = 6 (the 6 x 16 tile of BLIS's AVX2 kernels, 12 of
+// the 16 registers) gives 67 GF/s forward against 47 for R = 4.
 #if defined(__AVX512F__)
 constexpr int RF = 8;  // pairs per forward micro-tile
 constexpr int RW = 8;  // weight-gradient rows (input channels) per micro-tile
 #else
-constexpr int RF = 4;
-constexpr int RW = 4;
+constexpr int RF = 6;
+constexpr int RW = 6;
 #endif
+
+// Calls f(std::integral_constant<int, m>) for the remainder m in [1, M] (nothing
+// for 0): a micro-tile's leftover rows run as one shorter tile, not one by one
+// (a single row is latency-bound: 2 accumulator chains for 2 FMA pipes).
+template <int M, typename F>
+inline void tail(int64_t m, F&& f) {
+    if constexpr (M > 0) {
+        if (m == M) {
+            f(std::integral_constant<int, M>{});
+            return;
+        }
+        tail<M - 1>(m, f);
+    }
+}
 // Two loop orders, chosen by which operand is larger:
 //
 // * rows outer (activations larger than the weights: the fine levels of a
@@ -175,7 +192,7 @@ inline void conv_block(const T* x, T* y, const T* Wk, const int32_t* table, int6
     const int64_t n = block_pairs(table, K, k, r0, r1, in, out);
     int64_t p = 0;
     for (; p + RF <= n; p += RF) pairs_rows<T, RF>(x, y, Wk, in + p, out + p, cin, cout);
-    for (; p < n; ++p) pairs_rows<T, 1>(x, y, Wk, in + p, out + p, cin, cout);
+    tail<RF - 1>(n - p, [&](auto r) { pairs_rows<T, decltype(r)::value>(x, y, Wk, in + p, out + p, cin, cout); });
 }
 
 // gk += the pairs of offset k in rows [r0:r1]: x[in]^T g[out].
@@ -187,7 +204,7 @@ inline void weight_block(const T* x, const T* g, T* gk, const int32_t* table, in
     if (n == 0) return;
     int64_t ci0 = 0;
     for (; ci0 + RW <= cin; ci0 += RW) weight_rows<T, RW>(x, g, gk, in, out, n, cin, cout, ci0);
-    for (; ci0 < cin; ++ci0) weight_rows<T, 1>(x, g, gk, in, out, n, cin, cout, ci0);
+    tail<RW - 1>(cin - ci0, [&](auto r) { weight_rows<T, decltype(r)::value>(x, g, gk, in, out, n, cin, cout, ci0); });
 }
 
 template <typename T>
