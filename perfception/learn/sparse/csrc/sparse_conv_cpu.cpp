@@ -109,21 +109,6 @@ inline void tile_weight(const T* x, const T* g, T* gw, const int64_t* in, const 
         for (int v = 0; v < NV; ++v) *reinterpret_cast<V*>(gw + (ci0 + r) * cout + c0 + v * L) = acc[r][v];
 }
 
-template <typename T, int R>
-inline void weight_rows(const T* x, const T* g, T* gw, const int64_t* in, const int64_t* out, int64_t n, int64_t cin,
-                        int64_t cout, int64_t ci0) {
-    constexpr int L = Vec<T>::lanes;
-    int64_t c0 = 0;
-    for (; c0 + 2 * L <= cout; c0 += 2 * L) tile_weight<T, R, 2>(x, g, gw, in, out, n, cin, cout, ci0, c0);
-    for (; c0 + L <= cout; c0 += L) tile_weight<T, R, 1>(x, g, gw, in, out, n, cin, cout, ci0, c0);
-    for (; c0 < cout; ++c0)
-        for (int r = 0; r < R; ++r) {
-            T s = 0;
-            for (int64_t p = 0; p < n; ++p) s += x[in[p] * cin + ci0 + r] * g[out[p] * cout + c0];
-            gw[(ci0 + r) * cout + c0] += s;
-        }
-}
-
 // Rows per micro-tile: R x 2 vector accumulators, plus 2 weight vectors and a
 // broadcast, must stay in registers (32 with AVX-512, 16 with AVX2). Measured
 // on AVX-512 at 32-256 channels: R = 8 gives 160-180 GF/s on 2 cores,
@@ -195,16 +180,35 @@ inline void conv_block(const T* x, T* y, const T* Wk, const int32_t* table, int6
     tail<RF - 1>(n - p, [&](auto r) { pairs_rows<T, decltype(r)::value>(x, y, Wk, in + p, out + p, cin, cout); });
 }
 
-// gk += the pairs of offset k in rows [r0:r1]: x[in]^T g[out].
+// gk += the pairs of offset k in rows [r0:r1]: x[in]^T g[out].  Output
+// channels outer, input channels inner: the pairs' g segments of one column
+// tile (n x 2 vectors) stay in L1 while their x rows stream from L2 once per
+// column tile (the other order streamed the g rows once per 6 input channels:
+// 2.7x the L2 traffic at 96 -> 96).
+template <typename T, int NV>
+inline void weight_cols(const T* x, const T* g, T* gk, const int64_t* in, const int64_t* out, int64_t n, int64_t cin,
+                        int64_t cout, int64_t c0) {
+    int64_t ci0 = 0;
+    for (; ci0 + RW <= cin; ci0 += RW) tile_weight<T, RW, NV>(x, g, gk, in, out, n, cin, cout, ci0, c0);
+    tail<RW - 1>(cin - ci0, [&](auto r) { tile_weight<T, decltype(r)::value, NV>(x, g, gk, in, out, n, cin, cout, ci0, c0); });
+}
+
 template <typename T>
 inline void weight_block(const T* x, const T* g, T* gk, const int32_t* table, int64_t K, int64_t k, int64_t r0, int64_t r1,
                          int64_t cin, int64_t cout) {
+    constexpr int L = Vec<T>::lanes;
     int64_t in[BLOCK], out[BLOCK];
     const int64_t n = block_pairs(table, K, k, r0, r1, in, out);
     if (n == 0) return;
-    int64_t ci0 = 0;
-    for (; ci0 + RW <= cin; ci0 += RW) weight_rows<T, RW>(x, g, gk, in, out, n, cin, cout, ci0);
-    tail<RW - 1>(cin - ci0, [&](auto r) { weight_rows<T, decltype(r)::value>(x, g, gk, in, out, n, cin, cout, ci0); });
+    int64_t c0 = 0;
+    for (; c0 + 2 * L <= cout; c0 += 2 * L) weight_cols<T, 2>(x, g, gk, in, out, n, cin, cout, c0);
+    for (; c0 + L <= cout; c0 += L) weight_cols<T, 1>(x, g, gk, in, out, n, cin, cout, c0);
+    for (; c0 < cout; ++c0)
+        for (int64_t ci = 0; ci < cin; ++ci) {
+            T s = 0;
+            for (int64_t p = 0; p < n; ++p) s += x[in[p] * cin + ci] * g[out[p] * cout + c0];
+            gk[ci * cout + c0] += s;
+        }
 }
 
 template <typename T>
