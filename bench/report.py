@@ -116,15 +116,43 @@ BENCHES = {
     ),
     "sparse_conv": Bench(
         "sparse_conv.py",
-        "our sparse convolution against spconv 2.3.8 and Open3D-ML (needs the bench extra)",
+        "our sparse convolution against spconv 2.3.8 and Open3D-ML, every engine on one thread (spconv's CPU build is only correct there; needs the bench extra)",
+        args=("--threads", "1"),
         figures=(
-            Figure("spconv / ours, conv forward", "ratios.spconv_over_ours_conv_fwd", "x", readme=True),
+            Figure("spconv / ours, conv forward (1 thread each)", "ratios.spconv_over_ours_conv_fwd", "x", readme=True),
+            Figure("spconv / ours, conv forward + backward", "ratios.spconv_over_ours_conv_fwd_bwd", "x"),
             Figure(
-                "spconv / ours, Res16UNet34C forward + backward",
+                "spconv / ours, Res16UNet34C forward + backward (1 thread each)",
                 "ratios.spconv_over_ours_unet34c_fwd_bwd",
                 "x",
                 readme=True,
             ),
+            Figure("ours, Res16UNet34C forward + backward", "ours.unet34c_fwd_bwd_ms", "ms", "{:.0f}"),
+            Figure("spconv, Res16UNet34C forward + backward", "spconv.unet34c_fwd_bwd_ms", "ms", "{:.0f}"),
+            Figure("our kernel / our PyTorch path, Res16UNet34C", "ratios.ours_torch_over_ours_unet34c_fwd_bwd", "x"),
+            Figure(
+                "spconv's largest error at 2 threads (dense float64 reference)",
+                "spconv.max_error_2_threads",
+                "",
+                "{:.2f}",
+            ),
+        ),
+    ),
+    "sparse_net_profile": Bench(
+        "sparse_net_profile.py",
+        "where a Res16UNet34C forward + backward goes, on 1 and 2 threads",
+        figures=(
+            Figure("Res16UNet34C forward + backward, 1 thread", "threads_1.total_ms", "ms", "{:.0f}"),
+            Figure("Res16UNet34C forward + backward, 2 threads", "threads_2.total_ms", "ms", "{:.0f}", readme=True),
+            Figure("convolution share, 1 thread", "threads_1.phases_share.conv", "", "{:.2f}"),
+        ),
+    ),
+    "segment_step": Bench(
+        "segment_step.py",
+        "seconds per segmentation training iteration (Res16UNet34C) on a ScanNet-sized room of 110k voxels",
+        figures=(
+            Figure("training iteration, 1 thread", "threads_1.s_per_iteration", "s", readme=True),
+            Figure("training iteration, 2 threads", "threads_2.s_per_iteration", "s", readme=True),
         ),
     ),
     "svox2_agreement": Bench(
