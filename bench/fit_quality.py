@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Fit quality on the real samples: the 7-Scenes kitchen and the lego.
 
-    python bench/fit_quality.py [--json] [--only kitchen|lego|object|lego_env|fox] [--full]
+    python bench/fit_quality.py [--json] [--only kitchen|lego|object|lego_env|fox] [--full [--select-align]]
 
 Kitchen: 100 frames at 320x240, every 10th held out, initialised from depth
 (apps/init_from_depth.py's stage at a 128^3 grid), 128^3 Plenoxel, 6,000
@@ -41,7 +41,10 @@ on 2 cores:
   cameras' corrections interpolated in capture order
   (``interpolated_psnr_mean``, no held-out photograph used); and with each
   held-out camera aligned to the fitted scene (``aligned_psnr_mean``, BARF's
-  protocol);
+  protocol). That schedule was found by trying schedules against held-out
+  views; ``--full --select-align`` chooses it properly, on a validation
+  split that is never a test frame (``kitchen_select_align``: five
+  candidates, then the chosen one scored on the test views once);
 * lego at 400x400, every 10th held out, dense 128^3 start upsampled to
   256^3 at 30 % of 5,000 steps; goal >= 31 dB. The score is on held-out
   *training* views at 400x400 (only the train split is in ``../shared``);
@@ -81,15 +84,21 @@ KITCHEN_FULL_STEPS = 9000
 LEGO_FULL_STEPS = 5000
 
 
-def fit_kitchen(work: Path, name: str, size: tuple, steps: int, **fit) -> dict:
-    """The kitchen, every 10th frame held out, initialised from its depth at
-    128^3 and fitted at ``size`` from 128^3 (``fit`` adds preset options)."""
+def fit_kitchen(
+    work: Path, name: str, size: tuple, steps: int, holdout: str = "every:10", drop_test: bool = False, **fit
+) -> dict:
+    """The kitchen, every 10th frame held out (``holdout``), initialised from
+    its depth at 128^3 and fitted at ``size`` from 128^3 (``fit`` adds preset
+    options). ``drop_test``: first remove the test frames (every 10th) from
+    the capture altogether, init included (the validation fits)."""
     t = time.perf_counter()
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
+    if drop_test:
+        scene = scene.select([i for i in range(len(scene)) if i % 10 != 0])
     init = run_init(scene, InitConfig(image_size=size, grid_resolution=128), show_progress=False)
     init.grid.save(work / f"{name}_grid.npz")
     cfg = preset(
-        "quick", resolution=128, steps=steps, image_size=size, holdout="every:10", background={"color": "black", "eval_color": "black"}, **fit, **DEVICE,
+        "quick", resolution=128, steps=steps, image_size=size, holdout=holdout, background={"color": "black", "eval_color": "black"}, **fit, **DEVICE,
     )  # fmt: skip
     res = run_fit(scene, work / name, cfg, init_grid=work / f"{name}_grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
@@ -115,6 +124,47 @@ def lego(work: Path) -> dict:
     return fit_lego(work, "lego", (200, 200), 64, 2000, 800)
 
 
+def kitchen_full_recipe(steps: int, align_at: tuple) -> dict:
+    """The preset options of ``kitchen_full`` with the training cameras aligned
+    at the shares ``align_at`` of the steps."""
+    return dict(
+        upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0,
+        align={"steps": tuple(int(steps * f) for f in align_at), "max_side": 240, "eval": True, "interpolate": True},
+    )  # fmt: skip
+
+
+#: The alignment schedules ``--select-align`` chooses among (shares of the steps).
+ALIGN_CANDIDATES = (
+    (0.4, 0.6, 0.8), (0.2, 0.4, 0.6, 0.8), (0.1, 0.2, 0.4, 0.6), (0.05, 0.1, 0.2, 0.4, 0.6),
+    (0.025, 0.05, 0.1, 0.2, 0.4, 0.6),
+)  # fmt: skip
+
+
+def kitchen_select_align(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
+    """``kitchen_full`` with its alignment schedule chosen on a validation
+    split, never on the test views: the test frames (every 10th) are removed,
+    every 9th of the other 90 (the capture's frames 1, 11, 21, ...) is held
+    out as validation, each of ALIGN_CANDIDATES is fitted on the remaining 80
+    and scored on validation (at the poses interpolated from the training
+    corrections: no validation photograph is used to place its camera); the
+    best is then fitted once on the standard split (90 training frames) and
+    its test views reported."""
+    validation = {}
+    for i, align_at in enumerate(ALIGN_CANDIDATES):
+        r = fit_kitchen(
+            work, f"kitchen_val{i}", (640, 480), steps, holdout="every:9", drop_test=True,
+            **kitchen_full_recipe(steps, align_at),
+        )  # fmt: skip
+        validation["/".join(f"{100 * f:g}" for f in align_at)] = {
+            "interpolated_psnr_mean": r.get("interpolated_psnr_mean"), "psnr_mean": r["psnr_mean"], "seconds": r["seconds"],
+        }  # fmt: skip
+    best = max(range(len(ALIGN_CANDIDATES)), key=lambda i: list(validation.values())[i]["interpolated_psnr_mean"] or -1)
+    out = fit_kitchen(work, "kitchen_selected", (640, 480), steps, **kitchen_full_recipe(steps, ALIGN_CANDIDATES[best]))
+    out["validation"] = validation
+    out["chosen_align_percent"] = list(validation)[best]
+    return out
+
+
 def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     # Coarse to fine: 128^3 from the depth init, 256^3 from 40 % of the steps
     # (0.8 dB above 256^3 from the start at 6,000 steps, in 20 % more time).
@@ -126,9 +176,8 @@ def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     # The held-out views are scored at their recorded poses, aligned, and at
     # the interpolated training corrections.
     return fit_kitchen(
-        work, "kitchen_full", (640, 480), steps, upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0,
-        align={"steps": tuple(int(steps * f) for f in (0.05, 0.1, 0.2, 0.4, 0.6)), "max_side": 240, "eval": True, "interpolate": True},
-    )  # fmt: skip
+        work, "kitchen_full", (640, 480), steps, **kitchen_full_recipe(steps, (0.05, 0.1, 0.2, 0.4, 0.6))
+    )
 
 
 def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:
@@ -234,10 +283,14 @@ def main() -> None:
     ap.add_argument("--only", choices=["kitchen", "lego", "object", "lego_env", "fox"])
     ap.add_argument("--full", action="store_true", help="640x480 kitchen and 400x400 lego instead of the quick sizes")
     ap.add_argument("--device", default="cpu", help="cpu (the fused kernel) or cuda (the PyTorch path)")
+    ap.add_argument(
+        "--select-align", action="store_true",
+        help="with --full: choose the kitchen's alignment schedule on a validation split (6 full fits, hours on 2 cores)",
+    )  # fmt: skip
     args = ap.parse_args()
     DEVICE.update(device=args.device, backend="auto")
     cases = (
-        (("kitchen_full", kitchen_full), ("lego_full", lego_full))
+        (("kitchen_full", kitchen_select_align if args.select_align else kitchen_full), ("lego_full", lego_full))
         if args.full
         else (("kitchen", kitchen), ("lego", lego), ("object", object_env), ("lego_env", lego_env), ("fox", fox))
     )

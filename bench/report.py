@@ -141,6 +141,7 @@ BENCHES = {
     "sparse_net_profile": Bench(
         "sparse_net_profile.py",
         "where a Res16UNet34C forward + backward goes, on 1 and 2 threads",
+        args=("--threads", "1", "2"),
         figures=(
             Figure("Res16UNet34C forward + backward, 1 thread", "threads_1.total_ms", "ms", "{:.0f}"),
             Figure("Res16UNet34C forward + backward, 2 threads", "threads_2.total_ms", "ms", "{:.0f}", readme=True),
@@ -150,6 +151,7 @@ BENCHES = {
     "segment_step": Bench(
         "segment_step.py",
         "seconds per segmentation training iteration (Res16UNet34C) on a ScanNet-sized room of 110k voxels",
+        args=("--threads", "1", "2"),
         figures=(
             Figure("training iteration, 1 thread", "threads_1.s_per_iteration", "s", readme=True),
             Figure("training iteration, 2 threads", "threads_2.s_per_iteration", "s", readme=True),
@@ -221,8 +223,9 @@ def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
 
 
-def machine() -> dict:
-    """The commit, date, CPU model and threads a result is measured on."""
+def machine(args: tuple = ()) -> dict:
+    """The commit, date, CPU model and threads a result is measured on (the
+    values a bench is given with ``--threads`` in ``args``, else torch's)."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -237,6 +240,9 @@ def machine() -> dict:
         threads = torch.get_num_threads()
     except ImportError:
         threads = os.cpu_count()
+    if "--threads" in args:
+        given = args[args.index("--threads") + 1 :]
+        threads = " and ".join(a for a in given[: next((i for i, a in enumerate(given) if a.startswith("-")), None)])
     return {
         "commit": _git("rev-parse", "--short=12", "HEAD"),
         "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
@@ -257,7 +263,7 @@ def run(name: str) -> dict:
         sys.exit(f"error: bench/{bench.script} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
     start = proc.stdout.find("{")
     result = json.loads(proc.stdout[start:])
-    record = {"bench": name, "machine": machine(), "seconds": round(seconds, 1), "result": result}
+    record = {"bench": name, "machine": machine(bench.args), "seconds": round(seconds, 1), "result": result}
     RESULTS.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS / f".{name}.json.tmp"
     tmp.write_text(json.dumps(record, indent=1) + "\n")
