@@ -2,7 +2,7 @@
 """The paper's classification claims on a generated object dataset with a
 background bias built in.
 
-    python bench/classify_synthetic.py [--json] [--keep DIR] [--per-class N]
+    python bench/classify_synthetic.py [--json] [--keep DIR] [--per-class N] [--seeds 0 1 2]
 
 Five classes (the shape families table, snowman, tower, mug, lamp of
 ``perfception.geometry.synthetic``), each object inside one of five textured
@@ -26,8 +26,16 @@ Then, in one run: 3D classification (ResNet14 on the voxels, every 2nd
 coordinate) with features ``none`` and ``SH+D``; 2D classification
 (resnet18 at 64x64) on the renders with background augmentation p = 0,
 0.5 and 1, tested on the held-out scenes' renders (and, for each p, on
-their original photos). Chance is 1/5. JSON keys: ``chance``, ``seconds``,
-``seconds_parts``, ``3d.none.acc1`` ... ``2d.p1.acc1``, ``2d.pP.photos.acc1``.
+their original photos). Chance is 1/5. Every training runs once per seed
+(``--seeds``, three by default) and each figure is the mean with its standard
+deviation over them (``..._std``), as the paper's tables give them; 34 scenes
+per class hold out 10 each, so one of the 50 test scenes moves a figure by
+2 %. The two questions get a yes, a no or "within noise" from the numbers
+(``verdicts``: the difference of the means against twice its standard error):
+does SH+D beat none in 3D, does background augmentation help 2D. About
+170 fits (20-25 min on 2 cores) and 15 trainings. JSON keys: ``chance``,
+``seconds``, ``seconds_parts``, ``3d.none.acc1`` ... ``2d.p1.acc1``,
+``2d.pP.photos.acc1`` (each with ``_std``), ``runs``, ``verdicts``.
 """
 
 from __future__ import annotations
@@ -86,13 +94,28 @@ def app(*args) -> float:
     return time.perf_counter() - t
 
 
+def verdict(result: dict, a: str, b: str, n: int) -> str:
+    """Does score ``b`` beat ``a``: "yes", "no" or "within noise" (the
+    difference of the means over ``n`` seeds against twice its standard error)."""
+    if n < 2:
+        return "within noise (one seed: no spread to judge by)"
+    se = float(np.sqrt((result[a + "_std"] ** 2 + result[b + "_std"] ** 2) / n))
+    diff = result[b] - result[a]
+    word = "yes" if diff > 2 * se else "no" if diff < -2 * se else "within noise"
+    return f"{word} ({100 * diff:+.1f} points, twice the standard error {200 * se:.1f})"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, help="keep the captures, dataset and runs in this folder")
-    ap.add_argument("--per-class", type=int, default=10, help="scenes per class (default 10: 6 train, 1 val, 3 test)")
+    ap.add_argument(
+        "--per-class", type=int, default=34,
+        help="scenes per class (default 34: 10 test each, so one of the 50 test scenes is 2 %%; 10 gives 3 test each)",
+    )  # fmt: skip
     ap.add_argument("--iterations-3d", type=int, default=300)
     ap.add_argument("--iterations-2d", type=int, default=300)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds: mean and std over them")
     args = ap.parse_args()
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="perfception_classify_"))
     start = time.perf_counter()
@@ -106,33 +129,52 @@ def main() -> None:
     result: dict = {"chance": 1 / len(CLASSES), "scenes": len(index["scenes"]), "excluded": index["excluded"]}
     stats = json.loads((ds / "stats.json").read_text())["all"]
     result["psnr_mean"] = stats["psnr_mean"]
+    runs: dict = {}
     classify = REPO / "apps" / "classify.py"
-    for feats in ("none", "SH+D"):
-        run = root / f"run3d_{feats}"
-        shutil.rmtree(run, ignore_errors=True)
-        parts[f"3d.{feats}"] = app(classify, "train", ds, "--out", run, "--task", "3d", "--features", feats, "--stride", "2", "--iterations", args.iterations_3d, "--batch-size", "8", "--quiet")  # fmt: skip
-        m = json.loads((run / "metrics.json").read_text())
-        result[f"3d.{feats}.acc1"], result[f"3d.{feats}.acc5"] = m["acc1"], m["acc5"]
-    for p in ("0", "0.5", "1"):
-        run = root / f"run2d_p{p}"
-        shutil.rmtree(run, ignore_errors=True)
-        parts[f"2d.p{p}"] = app(classify, "train", ds, "--out", run, "--task", "2d", "--bg-aug", p, "--iterations", args.iterations_2d, "--batch-size", "32", "--lr", "0.05", "--quiet")  # fmt: skip
-        m = json.loads((run / "metrics.json").read_text())
-        result[f"2d.p{p}.acc1"], result[f"2d.p{p}.acc5"] = m["acc1"], m["acc5"]
-        t = time.perf_counter()
-        app(classify, "eval", run, ds, "--on", "photos", "--quiet")
-        parts[f"2d.p{p}"] += time.perf_counter() - t
-        result[f"2d.p{p}.photos.acc1"] = json.loads((run / "metrics_test_photos.json").read_text())["acc1"]
+    for seed in args.seeds:
+        for feats in ("none", "SH+D"):
+            run = root / f"run3d_{feats}_seed{seed}"
+            shutil.rmtree(run, ignore_errors=True)
+            parts[f"3d.{feats}"] = parts.get(f"3d.{feats}", 0.0) + app(classify, "train", ds, "--out", run, "--task", "3d", "--features", feats, "--stride", "2", "--iterations", args.iterations_3d, "--batch-size", "8", "--seed", seed, "--quiet")  # fmt: skip
+            m = json.loads((run / "metrics.json").read_text())
+            runs.setdefault(f"3d.{feats}", []).append({"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"]})
+        for p in ("0", "0.5", "1"):
+            run = root / f"run2d_p{p}_seed{seed}"
+            shutil.rmtree(run, ignore_errors=True)
+            t = time.perf_counter()
+            app(classify, "train", ds, "--out", run, "--task", "2d", "--bg-aug", p, "--iterations", args.iterations_2d, "--batch-size", "32", "--lr", "0.05", "--seed", seed, "--quiet")  # fmt: skip
+            m = json.loads((run / "metrics.json").read_text())
+            app(classify, "eval", run, ds, "--on", "photos", "--quiet")
+            parts[f"2d.p{p}"] = parts.get(f"2d.p{p}", 0.0) + time.perf_counter() - t
+            photos = json.loads((run / "metrics_test_photos.json").read_text())["acc1"]
+            runs.setdefault(f"2d.p{p}", []).append({"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"], "photos.acc1": photos})  # fmt: skip
+    for name, rs in runs.items():
+        for key in rs[0]:
+            if key != "seed":
+                v = np.array([r[key] for r in rs], np.float64)
+                result[f"{name}.{key}"] = float(v.mean())
+                result[f"{name}.{key}_std"] = float(v.std(ddof=1)) if len(v) > 1 else None
+    result["runs"] = runs
+    result["test_scenes"] = sum(1 for s in index["scenes"] if s.get("split") == "test")
+    result["verdicts"] = {
+        "3D: does SH+D beat none": verdict(result, "3d.none.acc1", "3d.SH+D.acc1", len(args.seeds)),
+        "2D: does background augmentation p=0.5 beat p=0": verdict(
+            result, "2d.p0.acc1", "2d.p0.5.acc1", len(args.seeds)
+        ),
+        "2D: does p=1 beat p=0": verdict(result, "2d.p0.acc1", "2d.p1.acc1", len(args.seeds)),
+    }
     result["seconds"] = time.perf_counter() - start
     result["seconds_parts"] = parts
+    pm = lambda k: (
+        f"{result[k] * 100:.1f}" + (f" +- {result[k + '_std'] * 100:.1f}" if result[k + "_std"] is not None else "")
+    )
     lines = [
-        f"{result['scenes']} scenes of {len(CLASSES)} classes (chance {result['chance'] * 100:.0f} %), held-out PSNR {result['psnr_mean']:.2f} dB; built in {parts['build']:.0f} s",
-        f"3D Acc@1/Acc@5: none {result['3d.none.acc1'] * 100:.1f} / {result['3d.none.acc5'] * 100:.1f} %, SH+D {result['3d.SH+D.acc1'] * 100:.1f} / {result['3d.SH+D.acc5'] * 100:.1f} %",
+        f"{result['scenes']} scenes of {len(CLASSES)} classes, {result['test_scenes']} held out (chance {result['chance'] * 100:.0f} %), held-out PSNR {result['psnr_mean']:.2f} dB; built in {parts['build']:.0f} s",
+        f"mean +- std over {len(args.seeds)} training seeds",
+        f"3D Acc@1/Acc@5: none {pm('3d.none.acc1')} / {pm('3d.none.acc5')} %, SH+D {pm('3d.SH+D.acc1')} / {pm('3d.SH+D.acc5')} %",
         "2D Acc@1 on the shuffled test renders (photos): "
-        + ", ".join(
-            f"p={p} {result[f'2d.p{p}.acc1'] * 100:.1f} % ({result[f'2d.p{p}.photos.acc1'] * 100:.1f} %)"
-            for p in ("0", "0.5", "1")
-        ),
+        + ", ".join(f"p={p} {pm(f'2d.p{p}.acc1')} % ({pm(f'2d.p{p}.photos.acc1')} %)" for p in ("0", "0.5", "1")),
+        *(f"{q}? {a}" for q, a in result["verdicts"].items()),
         f"total {result['seconds']:.0f} s: " + ", ".join(f"{k} {v:.0f} s" for k, v in parts.items()),
     ]
     emit(result, args.json, lines)

@@ -219,6 +219,10 @@ BENCHES = {
 }
 
 
+#: pathspecs of this script's own outputs, left out of the "uncommitted changes" check
+OWN_OUTPUTS = (":!docs/results", ":!docs/results.md", ":!README.md")
+
+
 def _git(*args: str) -> str:
     return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
 
@@ -245,7 +249,9 @@ def machine(args: tuple = ()) -> dict:
         threads = " and ".join(a for a in given[: next((i for i, a in enumerate(given) if a.startswith("-")), None)])
     return {
         "commit": _git("rev-parse", "--short=12", "HEAD"),
-        "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        # What this script writes itself (the results, the page, the README's
+        # table) is not a change to what the benches run.
+        "dirty": bool(_git("status", "--porcelain", "--untracked-files=no", "--", ".", *OWN_OUTPUTS)),
         "date": time.strftime("%Y-%m-%d %H:%M %Z"),
         "cpu": cpu,
         "cores": os.cpu_count(),

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """3D semantic segmentation end to end on generated rooms, held-out mIoU.
 
-    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 2] [--iterations 600] [--batch-size 1]
-                                      [--work DIR] [--features none SH+D] [--json]
+    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 5] [--iterations 600] [--batch-size 1]
+                                      [--work DIR] [--features none SH+D] [--seeds 0 1 2] [--json]
 
 Each room (seeded generator, ScanNet layout, NYU40-labelled mesh) goes through
 the whole pipeline: init from depth (96^3 grid) -> Plenoxel fit (quick preset,
@@ -17,9 +17,14 @@ with 0.1).
 
 Two baselines put the scores in scale, computed on the same held-out voxels:
 a uniform random classifier over the 20 classes, and the majority class of
-the training labels for every voxel. Goal: both feature modes far above them,
-the whole run within 30 minutes on 2 CPU cores. ``--work`` keeps the fitted
-rooms so a second run only trains (delete the folder to start over).
+the training labels for every voxel. Each feature mode is trained once per
+training seed (``--seeds``, three by default) and reported as mean and
+standard deviation over them, as the paper's tables are; with two modes the
+bench answers "does the second beat the first" with yes, no or "within
+noise" (the difference of the means against twice its standard error).
+Goal: both feature modes far above the baselines; about 25 s a room and
+10 min a seed and mode on 2 CPU cores. ``--work`` keeps the fitted rooms
+and finished runs, so a second run only does what is missing.
 """
 
 from __future__ import annotations
@@ -82,10 +87,33 @@ def baselines(train, test) -> dict:
     }
 
 
+def mean_std(runs: list) -> dict:
+    """Mean and sample standard deviation over the seeds of each score."""
+    out = {}
+    for key in ("heldout_miou", "heldout_macc", "heldout_overall_acc", "train_seconds"):
+        v = np.array([r[key] for r in runs], np.float64)
+        out[key] = float(v.mean())
+        out[key + "_std"] = float(v.std(ddof=1)) if len(v) > 1 else None
+    return out
+
+
+def verdict(modes: dict, a: str, b: str) -> str:
+    """Does ``b`` beat ``a`` in held-out mIoU: "yes", "no" or "within noise"
+    (the difference of the means against twice its standard error over the seeds)."""
+    ma, mb = modes[a], modes[b]
+    n = len(ma["runs"])
+    if n < 2:
+        return "within noise (one seed: no spread to judge by)"
+    se = float(np.sqrt((ma["heldout_miou_std"] ** 2 + mb["heldout_miou_std"] ** 2) / n))
+    diff = mb["heldout_miou"] - ma["heldout_miou"]
+    word = "yes" if diff > 2 * se else "no" if diff < -2 * se else "within noise"
+    return f"{word}: {b} - {a} = {100 * diff:+.1f} points of mIoU, twice the standard error {200 * se:.1f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-rooms", type=int, default=10)
-    ap.add_argument("--test-rooms", type=int, default=2)
+    ap.add_argument("--test-rooms", type=int, default=5)
     ap.add_argument(
         "--iterations",
         type=int,
@@ -95,6 +123,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=0.02, help="0.1 x batch / 8: the paper's 0.1 is for batch 8")
     ap.add_argument("--features", nargs="+", default=["none", "SH+D"])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds: mean and std over them")
     ap.add_argument("--work", default=None, help="keep rooms and runs here (default: a temporary folder)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -125,29 +154,39 @@ def main() -> None:
             "modes": {},
         }
         for mode in args.features:
-            t = time.perf_counter()
-            cfg = TrainConfig(
-                model="Res16UNet14A",
-                features=mode,
-                iterations=args.iterations,
-                batch_size=args.batch_size,
-                lr=args.lr,
-                checkpoint_every=10**9,
-            )
-            run = work / "runs" / mode
-            trainer = train_run(run, cfg, train, resume=(run / "checkpoint.pt").exists(), show_progress=False)
-            held_out = evaluate(trainer.model.eval(), cfg, test)
-            result["modes"][mode] = {
-                "heldout_miou": held_out["miou"],
-                "heldout_macc": held_out["macc"],
-                "heldout_overall_acc": held_out["overall_acc"],
-                "per_class_iou": {n: held_out["per_class"][n]["iou"] for n in held_out["classes_present"]},
-                "train_seconds": trainer.seconds,
-                "seconds": time.perf_counter() - t,
-            }
-            print(
-                f"[{time.perf_counter() - t0:6.0f} s] {mode}: held-out mIoU {held_out['miou'] * 100:.1f}%", flush=True
-            )
+            runs = []
+            for seed in args.seeds:
+                t = time.perf_counter()
+                cfg = TrainConfig(
+                    model="Res16UNet14A",
+                    features=mode,
+                    iterations=args.iterations,
+                    batch_size=args.batch_size,
+                    lr=args.lr,
+                    seed=seed,
+                    checkpoint_every=10**9,
+                )
+                run = work / "runs" / f"{mode}_seed{seed}"
+                trainer = train_run(run, cfg, train, resume=(run / "checkpoint.pt").exists(), show_progress=False)
+                held_out = evaluate(trainer.model.eval(), cfg, test)
+                runs.append(
+                    {
+                        "seed": seed,
+                        "heldout_miou": held_out["miou"],
+                        "heldout_macc": held_out["macc"],
+                        "heldout_overall_acc": held_out["overall_acc"],
+                        "per_class_iou": {n: held_out["per_class"][n]["iou"] for n in held_out["classes_present"]},
+                        "train_seconds": trainer.seconds,
+                        "seconds": time.perf_counter() - t,
+                    }
+                )
+                print(
+                    f"[{time.perf_counter() - t0:6.0f} s] {mode}, seed {seed}: held-out mIoU {held_out['miou'] * 100:.1f}%",
+                    flush=True,
+                )
+            result["modes"][mode] = {**mean_std(runs), "runs": runs}
+        if len(args.features) == 2:
+            result["verdict"] = verdict(result["modes"], *args.features)
         result["seconds"] = time.perf_counter() - t0
     lines = [
         f"segmentation on generated rooms: {result['train_rooms']} train / {result['test_rooms']} held-out rooms, "
@@ -156,12 +195,15 @@ def main() -> None:
         f"  baselines on the held-out voxels: random {result['random_miou'] * 100:.1f}% mIoU, "
         f"majority class ({result['majority_class']}) {result['majority_miou'] * 100:.1f}% mIoU",
     ]
+    pm = lambda m, k: f"{m[k] * 100:.1f}" + (f" +- {m[k + '_std'] * 100:.1f}" if m[k + "_std"] is not None else "")
     for mode, m in result["modes"].items():
         ratio = m["heldout_miou"] / max(result["majority_miou"], result["random_miou"])
         lines.append(
-            f"  features {mode:5s}: held-out mIoU {m['heldout_miou'] * 100:.1f}%, mAcc {m['heldout_macc'] * 100:.1f}%, "
-            f"overall acc {m['heldout_overall_acc'] * 100:.1f}% ({ratio:.1f}x the best baseline), trained in {m['train_seconds']:.0f} s"
+            f"  features {mode:5s} ({len(m['runs'])} seeds): held-out mIoU {pm(m, 'heldout_miou')}%, mAcc {pm(m, 'heldout_macc')}%, "
+            f"overall acc {pm(m, 'heldout_overall_acc')}% ({ratio:.1f}x the best baseline), trained in {m['train_seconds']:.0f} s a seed"
         )
+    if "verdict" in result:
+        lines.append(f"  does {args.features[1]} beat {args.features[0]}? {result['verdict']}")
     lines.append(f"  total {result['seconds'] / 60:.1f} min (goal: within 30 min on 2 CPU cores)")
     emit(result, args.json, lines)
 
