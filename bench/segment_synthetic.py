@@ -204,7 +204,7 @@ def main() -> None:
         )
     if "verdict" in result:
         lines.append(f"  does {args.features[1]} beat {args.features[0]}? {result['verdict']}")
-    lines.append(f"  total {result['seconds'] / 60:.1f} min (goal: within 30 min on 2 CPU cores)")
+    lines.append(f"  total {result['seconds'] / 60:.1f} min")
     emit(result, args.json, lines)
 
 
