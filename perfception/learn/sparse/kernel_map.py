@@ -145,7 +145,7 @@ class KernelMap:
                 inputs_disjoint=self.outputs_disjoint,
                 mirrored=self.mirrored,
             )
-            if self.mirrored and self.n_in == self.n_out and self._found is not None and self._pairs is None:
+            if self.mirrored and self.n_in == self.n_out and self._found is not None:
                 # Through offset -d, row j reaches the row that reaches j through d.
                 t = KernelMap.from_found(self._found.flip(0), self.n_out, self.n_in, **flags)
             else:
