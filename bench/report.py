@@ -22,6 +22,7 @@ import json
 import os
 import platform
 import re
+import shlex
 import subprocess
 import sys
 import time
@@ -259,17 +260,25 @@ def machine(args: tuple = ()) -> dict:
     }
 
 
-def run(name: str) -> dict:
+def run(name: str, extra: tuple = ()) -> dict:
+    """Run one bench with its own arguments and ``extra`` after them; write its record."""
     bench = BENCHES[name]
-    print(f"running bench/{bench.script} ...", file=sys.stderr, flush=True)
+    args = (*bench.args, *extra)
+    print(f"running bench/{bench.script} {' '.join(args)} ...", file=sys.stderr, flush=True)
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(REPO / "bench" / bench.script), "--json", *bench.args], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / bench.script), "--json", *args], cwd=REPO, capture_output=True, text=True)  # fmt: skip
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"error: bench/{bench.script} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
     start = proc.stdout.find("{")
     result = json.loads(proc.stdout[start:])
-    record = {"bench": name, "machine": machine(bench.args), "seconds": round(seconds, 1), "result": result}
+    record = {
+        "bench": name,
+        "args": list(args),
+        "machine": machine(args),
+        "seconds": round(seconds, 1),
+        "result": result,
+    }
     RESULTS.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS / f".{name}.json.tmp"
     tmp.write_text(json.dumps(record, indent=1) + "\n")
@@ -329,7 +338,8 @@ def page(records: dict) -> str:
         if rec is None:
             lines += ["Not run yet on this tree (`python bench/report.py --run " + name + "`).", ""]
             continue
-        lines += [f"Measured at {_stamp(rec['machine'])}; the bench took {rec['seconds']:.0f} s.", ""]
+        given = f" with `{' '.join(rec['args'])}`" if rec.get("args") else ""
+        lines += [f"Measured at {_stamp(rec['machine'])}{given}; the bench took {rec['seconds']:.0f} s.", ""]
         rows = [(f.label, formatted(f, lookup(rec["result"], f.path))) for f in bench.figures]
         rows = [r for r in rows if r[1] is not None]
         if rows:
@@ -371,6 +381,12 @@ def main() -> None:
     ap.add_argument("--run", nargs="*", default=[], metavar="NAME", help="run these benchmarks first")
     ap.add_argument("--run-all", action="store_true", help="run every benchmark first")
     ap.add_argument("--list", action="store_true", help="name the benchmarks and exit")
+    ap.add_argument(
+        "--args",
+        default="",
+        metavar="ARGS",
+        help="more arguments for the one benchmark of --run, e.g. --args='--only kitchen_scannet' (kept in its record)",
+    )
     args = ap.parse_args()
     if args.list:
         print("\n".join(f"{n:<20} {b.what}" for n, b in BENCHES.items()))
@@ -378,8 +394,11 @@ def main() -> None:
     unknown = [n for n in args.run if n not in BENCHES]
     if unknown:
         sys.exit(f"error: no benchmark {unknown[0]!r}; --list names them")
+    extra = tuple(shlex.split(args.args))
+    if extra and (args.run_all or len(args.run) != 1):
+        sys.exit("error: --args goes with exactly one --run NAME")
     for name in BENCHES if args.run_all else args.run:
-        run(name)
+        run(name, extra)
     records = {}
     for p in sorted(RESULTS.glob("*.json")) if RESULTS.is_dir() else []:
         rec = json.loads(p.read_text())
