@@ -13,14 +13,17 @@
   kitchen (colour intrinsics 525 px; 20 frames held out evenly).
 
 Each runs the programs in child processes (so the peak resident memory is
-the fit's own, ``ru_maxrss`` of the children) with ``--resume``: stop it at
-any time and run the same command again to continue (``--work`` keeps the
-runs; the default is ``outputs/paper_recipe``). Hours on 2 cores.
+the fit's own: each child's ``ru_maxrss``, from ``wait4``) with ``--resume``:
+stop it at any time and run the same command again to continue (``--work``
+keeps the runs; the default is ``outputs/paper_recipe``). Hours on 2 cores.
+Every invocation appends its wall seconds and its children's peak to
+``WORK/NAME.runs.jsonl``, so the figures cover all the invocations a case took.
 
 Reported per case: held-out ``psnr_mean``, ``ssim_mean``, ``lpips_mean``
-(LPIPS-VGG) and ``lpips_alex_mean``, ``seconds`` (this invocation's wall
-time; ``train_seconds`` the fit's own, summed over resumes), ``peak_rss_gb``
-(GiB, this invocation's largest child), ``scene_bytes``, and what each
+(LPIPS-VGG) and ``lpips_alex_mean``, ``seconds`` (wall time summed over the
+invocations, ``invocations`` of them; ``train_seconds`` the fit's own, summed
+over resumes), ``peak_rss_gb`` (GiB, the largest child of any invocation),
+``scene_bytes``, and what each
 stage of the schedule buys: the first held-out view's PSNR (``--eval-every``
 probe) just before each upsample or prune and at the end, and the step at
 which that probe first came within 0.1 dB of its final value
@@ -32,7 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
+import os
 import subprocess
 import sys
 import time
@@ -44,29 +47,44 @@ PROBE_EVERY = 1280  # divides every event step of both presets
 K = ",".join(f"{v:g}" for v in KITCHEN_COLOR_K)
 
 
-def _run(cmd: list) -> None:
-    proc = subprocess.run([sys.executable, *map(str, cmd)], cwd=REPO)
+def _run(cmd: list) -> int:
+    """Run one program to its end; its peak resident memory in KiB (Linux ``ru_maxrss``)."""
+    proc = subprocess.Popen([sys.executable, *map(str, cmd)], cwd=REPO)
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         sys.exit(f"error: {' '.join(map(str, cmd[:2]))} failed ({proc.returncode})")
+    return usage.ru_maxrss
 
 
 def _steps(steps: int | None) -> list:
     return ["--steps", str(steps)] if steps else []
 
 
-def fox_co3d(work: Path, steps: int | None) -> Path:
+def fox_co3d(work: Path, steps: int | None) -> tuple:
+    """The fit's folder and the largest child's peak (KiB)."""
     out = work / "fox_co3d"
-    _run(["apps/fit.py", require(FOX, "the fox sample"), "--out", out, "--preset", "co3d", "--resume", "--eval-every", PROBE_EVERY, "--quiet", *_steps(steps)])  # fmt: skip
-    return out
+    peak = _run(["apps/fit.py", require(FOX, "the fox sample"), "--out", out, "--preset", "co3d", "--resume", "--eval-every", PROBE_EVERY, "--quiet", *_steps(steps)])  # fmt: skip
+    return out, peak
 
 
-def kitchen_scannet(work: Path, steps: int | None) -> Path:
+def kitchen_scannet(work: Path, steps: int | None) -> tuple:
+    """The fit's folder and the largest child's peak (KiB)."""
     src = require(KITCHEN, "the kitchen sample")
     init, out = work / "kitchen_init", work / "kitchen_scannet"
+    peak = 0
     if not (init / "grid.npz").is_file():
-        _run(["apps/init_from_depth.py", src, "--color-intrinsics", K, "--out", init, "--image-size", "640x480", "--grid-resolution", "256", "--quiet"])  # fmt: skip
-    _run(["apps/fit.py", src, "--color-intrinsics", K, "--init", init / "grid.npz", "--out", out, "--preset", "scannet", "--resume", "--eval-every", PROBE_EVERY, "--quiet", *_steps(steps)])  # fmt: skip
-    return out
+        peak = _run(["apps/init_from_depth.py", src, "--color-intrinsics", K, "--out", init, "--image-size", "640x480", "--grid-resolution", "256", "--quiet"])  # fmt: skip
+    peak = max(peak, _run(["apps/fit.py", src, "--color-intrinsics", K, "--init", init / "grid.npz", "--out", out, "--preset", "scannet", "--resume", "--eval-every", PROBE_EVERY, "--quiet", *_steps(steps)]))  # fmt: skip
+    return out, peak
+
+
+def invocations(log: Path, seconds: float, peak_kb: int) -> list:
+    """Append this invocation to the case's log; every invocation so far."""
+    entry = {"date": time.strftime("%Y-%m-%d %H:%M %Z"), "seconds": round(seconds, 1), "peak_rss_gb": peak_kb / 1024**2}
+    with log.open("a") as f:
+        f.write(json.dumps(entry) + "\n")
+    return [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
 
 
 def stages(folder: Path) -> dict:
@@ -85,7 +103,7 @@ def stages(folder: Path) -> dict:
     return {"stages": out, "converged_step": converged, "steps": config["steps"]}
 
 
-def summary(folder: Path, seconds: float, peak_kb: int) -> dict:
+def summary(folder: Path, runs: list) -> dict:
     m = json.loads((folder / "metrics.json").read_text())
     return {
         **{
@@ -101,8 +119,9 @@ def summary(folder: Path, seconds: float, peak_kb: int) -> dict:
                 "test_views",
             )
         },  # fmt: skip
-        "seconds": seconds,
-        "peak_rss_gb": peak_kb / 1024**2,
+        "seconds": sum(r["seconds"] for r in runs),
+        "invocations": len(runs),
+        "peak_rss_gb": max(r["peak_rss_gb"] for r in runs),
         "scene_bytes": m.get("file_bytes"),
         **stages(folder),
     }
@@ -123,11 +142,11 @@ def main() -> None:
         if args.only not in (None, name):
             continue
         t = time.perf_counter()
-        folder = fn(args.work, args.steps)
-        r = summary(folder, time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+        folder, peak = fn(args.work, args.steps)
+        r = summary(folder, invocations(args.work / f"{name}.runs.jsonl", time.perf_counter() - t, peak))
         result[name] = r
         lp = "-" if r["lpips_mean"] is None else f"{r['lpips_mean']:.3f}"
-        lines.append(f"{name}: PSNR {r['psnr_mean']:.2f} dB, SSIM {r['ssim_mean']:.3f}, LPIPS-VGG {lp}; {r['seconds']:.0f} s ({r['train_seconds']:.0f} s training), peak {r['peak_rss_gb']:.2f} GiB, scene {r['scene_bytes'] / 1e6:.1f} MB")  # fmt: skip
+        lines.append(f"{name}: PSNR {r['psnr_mean']:.2f} dB, SSIM {r['ssim_mean']:.3f}, LPIPS-VGG {lp}; {r['seconds']:.0f} s in {r['invocations']} run(s) ({r['train_seconds']:.0f} s training), peak {r['peak_rss_gb']:.2f} GiB, scene {r['scene_bytes'] / 1e6:.1f} MB")  # fmt: skip
         for s in r["stages"]:
             p = "-" if s["probe_psnr"] is None else f"{s['probe_psnr']:.2f} dB"
             lines.append(f"    probe PSNR before {s['before']} (step {s['step']}): {p}")
