@@ -17,20 +17,26 @@ from pathlib import Path
 import pytest
 
 from .data_paths import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
+from .in_process import run_in_process
 
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason=f"the 7-Scenes kitchen sample is not at {KITCHEN}")
 needs_lego = pytest.mark.skipif(not LEGO.is_dir(), reason=f"the lego sample is not at {LEGO}")
 
 
-def run_app(script: str, *args, check: bool = False, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run ``apps/<script>`` in a fresh interpreter, as a user would."""
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "apps" / script), *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=REPO,
-    )
+def run_app(
+    script: str, *args, check: bool = False, timeout: float = 600, in_process: bool = True
+) -> subprocess.CompletedProcess:
+    """Run ``apps/<script>`` from the repository root: in this process (see
+    :mod:`tests.in_process`; ``timeout`` does not apply), or with
+    ``in_process=False`` in a fresh interpreter, as a user would."""
+    argv = [str(a) for a in args]
+    if in_process:
+        run = run_in_process(script.removesuffix(".py"), argv, REPO)
+        proc = subprocess.CompletedProcess([script, *argv], run.returncode, run.stdout, run.stderr)
+    else:
+        proc = subprocess.run(
+            [sys.executable, str(REPO / "apps" / script), *argv], capture_output=True, text=True, timeout=timeout, cwd=REPO
+        )  # fmt: skip
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc

@@ -120,7 +120,7 @@ def test_the_source_config_is_shared_and_positional():
     ],
 )
 def test_every_app_builds_its_parser(app):
-    proc = run_app(f"{app}.py", "--help", check=True)
+    proc = run_app(f"{app}.py", "--help", check=True, in_process=False)  # the scripts themselves
     assert "usage:" in proc.stdout
 
 

@@ -14,7 +14,6 @@ user would, and counts the outcomes.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import io
 import json
@@ -23,7 +22,6 @@ import re
 import shutil
 import subprocess
 import sys
-import traceback
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -768,31 +766,10 @@ def run_case(case: Case, samples: Samples, work: Path, in_process: bool = True) 
 
 
 def _in_process(case: Case, argv: list, cwd: Path):
-    import importlib
+    from tests.in_process import run_in_process
 
-    from perfception.cli import run_app
-
-    module = importlib.import_module(f"perfception.apps.{case.program}")
-    stdout, stderr = io.StringIO(), io.StringIO()
-    old_cwd, old_env = os.getcwd(), {k: os.environ.get(k) for k in case.env}
-    os.environ.update(case.env)
-    os.chdir(cwd)
-    tb = False
-    try:
-        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-            try:
-                run_app(module.main, argv)
-                code = 0
-            except SystemExit as e:
-                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-            except BaseException:  # anything run_app let through is a traceback for a user
-                traceback.print_exc()
-                tb, code = True, 1
-    finally:
-        os.chdir(old_cwd)
-        for k, v in old_env.items():
-            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
-    return code, stdout.getvalue(), stderr.getvalue(), tb
+    run = run_in_process(case.program, argv, cwd, case.env)
+    return run.returncode, run.stdout, run.stderr, run.traceback
 
 
 def _subprocess(case: Case, argv: list, cwd: Path):
