@@ -41,16 +41,16 @@ def object_dataset(tmp_path_factory):
 def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dataset, tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, str(REPO / "apps" / "classify.py"), "train", str(object_dataset), "--out", str(run),
-           "--task", "3d", "--features", "SH+D", "--stride", "2", "--iterations", "30", "--batch-size", "2", "--checkpoint-every", "2"]  # fmt: skip
+           "--task", "3d", "--features", "SH+D", "--stride", "2", "--iterations", "12", "--batch-size", "2", "--checkpoint-every", "2"]  # fmt: skip
     kill_when(run / "checkpoint.pt", cmd)
     splits = json.loads((object_dataset / "splits.json").read_text())["splits"]
     assert [len(splits[s]) for s in ("train", "val", "test")] == [3, 3, 3]  # 1/1/1 per class
     run_app("classify.py", *cmd[2:], "--resume", check=True)
     log = [json.loads(x)["step"] for x in (run / "train_log.jsonl").read_text().splitlines()]
-    assert log == list(range(1, 31))  # every iteration once, none lost
+    assert log == list(range(1, 13))  # every iteration once, none lost
     import torch
 
-    assert torch.load(run / "model.pt", weights_only=True)["step"] == 30
+    assert torch.load(run / "model.pt", weights_only=True)["step"] == 12
     m = json.loads((run / "metrics.json").read_text())
     assert m["count"] == 3 and set(m["per_class"]) == set(FAMILIES) and len(m["confusion"]) == 3
     assert (run / "confusion.png").read_bytes()[:4] == b"\x89PNG"

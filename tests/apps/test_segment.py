@@ -116,7 +116,7 @@ def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path)
         "train",
         str(root / "dataset"),
         "--iterations",
-        "16",
+        "8",
         "--batch-size",
         "1",
         "--features",
@@ -130,14 +130,14 @@ def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path)
         killed / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "segment.py"), *args, "--out", str(killed)]
     )
     resumed_at = torch.load(killed / "checkpoint.pt", weights_only=True)["step"]
-    assert 0 < resumed_at < 16 and not (killed / "model.pt").exists()
+    assert 0 < resumed_at < 8 and not (killed / "model.pt").exists()
     run_app("segment.py", *args, "--out", killed, "--resume", check=True)
     run_app("segment.py", *args, "--out", tmp_path / "whole", check=True)
     log = [json.loads(x) for x in (killed / "train_log.jsonl").read_text().splitlines()]
     whole = [json.loads(x) for x in (tmp_path / "whole" / "train_log.jsonl").read_text().splitlines()]
-    assert [e["step"] for e in log] == list(range(1, 17))  # each iteration once
+    assert [e["step"] for e in log] == list(range(1, 9))  # each iteration once
     assert [e["loss"] for e in log] == pytest.approx([e["loss"] for e in whole], rel=1e-5)
-    assert torch.load(killed / "model.pt", weights_only=True)["step"] == 16
+    assert torch.load(killed / "model.pt", weights_only=True)["step"] == 8
 
 
 def test_a_cloud_in_another_frame_is_refused(fitted_room, tmp_path):

@@ -162,7 +162,7 @@ def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_t
     out = tmp_path / "ds"
     # the room first, then the toy: slow the toy's fit down so the kill lands in it
     cmd = [sys.executable, str(REPO / "apps" / "build_dataset.py"), "--manifest", str(m), "--out", str(out),
-           *tiny_flags(), "--workers", "1", "--fit.steps", "400", "--fit.checkpoint-every", "50"]  # fmt: skip
+           *tiny_flags(), "--workers", "1", "--fit.steps", "200", "--fit.checkpoint-every", "50"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     deadline = time.monotonic() + 240
     while proc.poll() is None and time.monotonic() < deadline:

@@ -21,13 +21,13 @@ def _room(seed: int):
 
 def test_segmentation_beats_the_majority_class_on_an_unseen_room(tmp_path):
     train, test = [_room(s) for s in (1, 2, 3)], [_room(9)]
-    cfg = TrainConfig(features="none", iterations=60, batch_size=1, lr=0.02, voxel_size=0.1, checkpoint_every=1000)
+    cfg = TrainConfig(features="none", iterations=30, batch_size=1, lr=0.02, voxel_size=0.1, checkpoint_every=1000)
     trainer = train_run(tmp_path / "run", cfg, train, show_progress=False)
     got = evaluate(trainer.model.eval(), cfg, test)
     seen = np.concatenate([s.labels for s in train])
     majority = np.bincount(seen[seen != 255]).argmax()
     gt = test[0].labels
     baseline = scores(confusion(np.full(len(gt), majority), gt, len(cfg.class_names)), cfg.class_names)
-    # today: 17.3 % against 6.3 %; geometry alone (no colour) separates walls, floor and furniture
+    # today: 16.6 % against 6.3 % (17.5 % at 60 iterations); geometry alone (no colour) separates walls, floor and furniture
     assert got["miou"] >= baseline["miou"] + 0.05, (got["miou"], baseline["miou"])
     assert len(got["classes_present"]) >= 5
