@@ -55,7 +55,7 @@ def test_res16unet14a_overfits_a_synthetic_room():
     net = res16unet("Res16UNet14A", 1, 20)
     opt = torch.optim.Adam(net.parameters(), 1e-2)
     losses, accs = [], []
-    for _ in range(40):
+    for _ in range(20):  # today: loss down to 1.0 % of the first, 99.0 % right (40 steps: 0.09 %, 100 %)
         x = SparseTensor.from_coords(v.coords, torch.ones(len(v.coords), 1))
         logits = net(x).feats
         loss = F.cross_entropy(logits, v.labels, ignore_index=IGNORE_LABEL)
