@@ -36,7 +36,7 @@ from _common import REPO, emit
 PHASES = (
     ("kernel_maps", r"unique|searchsorted|sort|neighbour_table|lookup|nonzero|bucketize|argsort|isin|pack"),
     ("conv", r"sparse_conv|conv_forward|conv_backward|SparseConvFunction|\bmm\b|addmm|matmul|bmm|linear"),
-    ("norm_act", r"batch_norm|relu|threshold|native_batch_norm"),
+    ("norm_act", r"batch_norm|relu|threshold|native_batch_norm|NormAct"),
     ("gather_scatter", r"index|scatter|gather|cat|copy_|clone|contiguous|narrow|select|slice|stack"),
     ("alloc", r"empty|zeros|fill_|ones|full|resize_"),
 )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from ..sparse import SparseBatchNorm, SparseConv3d, SparseReLU, SparseTensor, add
+from ..sparse import SparseBatchNorm, SparseConv3d, SparseTensor
 
 
 def conv_bn_relu(
@@ -12,8 +12,7 @@ def conv_bn_relu(
 ) -> nn.Sequential:
     return nn.Sequential(
         SparseConv3d(c_in, c_out, kernel_size, stride, transposed=transposed),
-        SparseBatchNorm(c_out, momentum=bn_momentum),
-        SparseReLU(),
+        SparseBatchNorm(c_out, momentum=bn_momentum, relu=True),
     )
 
 
@@ -35,17 +34,15 @@ class BasicBlock(nn.Module):
         super().__init__()
         c_out = planes * self.expansion
         self.conv1 = SparseConv3d(c_in, planes, 3)
-        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum, relu=True)
         self.conv2 = SparseConv3d(planes, c_out, 3)
-        self.norm2 = SparseBatchNorm(c_out, momentum=bn_momentum)
-        self.relu = SparseReLU()
+        self.norm2 = SparseBatchNorm(c_out, momentum=bn_momentum, relu=True)
         self.downsample = shortcut(c_in, c_out, bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.relu(self.norm1(self.conv1(x)))
-        out = self.norm2(self.conv2(out))
+        out = self.norm1(self.conv1(x))
         res = x if self.downsample is None else self.downsample(x)
-        return self.relu(add(out, res))
+        return self.norm2(self.conv2(out), residual=res)  # relu(bn(conv2) + res)
 
 
 class Bottleneck(nn.Module):
@@ -57,20 +54,17 @@ class Bottleneck(nn.Module):
         super().__init__()
         c_out = planes * self.expansion
         self.conv1 = SparseConv3d(c_in, planes, 1)
-        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum, relu=True)
         self.conv2 = SparseConv3d(planes, planes, 3)
-        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum, relu=True)
         self.conv3 = SparseConv3d(planes, c_out, 1)
-        self.norm3 = SparseBatchNorm(c_out, momentum=bn_momentum)
-        self.relu = SparseReLU()
+        self.norm3 = SparseBatchNorm(c_out, momentum=bn_momentum, relu=True)
         self.downsample = shortcut(c_in, c_out, bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.relu(self.norm1(self.conv1(x)))
-        out = self.relu(self.norm2(self.conv2(out)))
-        out = self.norm3(self.conv3(out))
+        out = self.norm2(self.conv2(self.norm1(self.conv1(x))))
         res = x if self.downsample is None else self.downsample(x)
-        return self.relu(add(out, res))
+        return self.norm3(self.conv3(out), residual=res)  # relu(bn(conv3) + res)
 
 
 def make_layer(block, c_in: int, planes: int, blocks: int, bn_momentum: float = 0.1) -> tuple[nn.Sequential, int]:

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from .conv import sparse_conv
+from .norm import batch_norm_act
 from .tensor import SparseTensor
 
 
@@ -79,10 +80,44 @@ class SparseConv3d(nn.Module):
 
 
 class SparseBatchNorm(nn.BatchNorm1d):
-    """Batch norm over all voxels of the batch, per channel."""
+    """Batch norm over all voxels of the batch, per channel; with
+    ``relu=True`` a ReLU follows, after the ``residual`` given to
+    :meth:`forward` is added: ``relu(bn(x) + residual)`` in one op (see
+    :mod:`.norm`; ``backend`` as there). The parameters and running
+    statistics are ``nn.BatchNorm1d``'s, so state dicts are unchanged."""
 
-    def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
-        return x.replace(super().forward(x.feats))
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float | None = 0.1, relu: bool = False, backend: str = "auto", **kw):  # fmt: skip
+        super().__init__(num_features, eps, momentum, **kw)
+        self.relu, self.backend = relu, backend
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + (", relu=True" if self.relu else "")
+
+    def forward(self, x: SparseTensor, residual: SparseTensor | None = None) -> SparseTensor:  # type: ignore[override]
+        if residual is not None and residual.coords is not x.coords:
+            raise ValueError("the residual must be on the same coordinate set")
+        # nn.BatchNorm1d.forward's bookkeeping of the update weight
+        factor = 0.0 if self.momentum is None else self.momentum
+        if self.training and self.track_running_stats and self.num_batches_tracked is not None:
+            self.num_batches_tracked.add_(1)
+            if self.momentum is None:
+                factor = 1.0 / float(self.num_batches_tracked)
+        batch_stats = self.training or self.running_mean is None
+        keep = not self.training or self.track_running_stats
+        feats = batch_norm_act(
+            x.feats,
+            self.weight,
+            self.bias,
+            self.running_mean if keep else None,
+            self.running_var if keep else None,
+            batch_stats,
+            factor,
+            self.eps,
+            None if residual is None else residual.feats,
+            self.relu,
+            self.backend,
+        )
+        return x.replace(feats)
 
 
 class SparseReLU(nn.Module):
