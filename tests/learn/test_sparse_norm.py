@@ -82,8 +82,10 @@ def test_the_kernels_gradients_pass_gradcheck():
     b = torch.randn(4, generator=g, dtype=torch.float64, requires_grad=True)
     r = torch.randn(13, 4, generator=g, dtype=torch.float64, requires_grad=True)
     for relu in (True, False):
-        assert torch.autograd.gradcheck(lambda *a: NormActFunction.apply(*a, relu, 1e-5, mod)[0], (x, w, b, r))
-        assert torch.autograd.gradcheck(lambda *a: NormActFunction.apply(*a, None, relu, 1e-5, mod)[0], (x, w, b))
+        with_r = lambda *a, relu=relu: NormActFunction.apply(*a, relu, 1e-5, mod)[0]  # noqa: E731
+        without_r = lambda *a, relu=relu: NormActFunction.apply(*a, None, relu, 1e-5, mod)[0]  # noqa: E731
+        assert torch.autograd.gradcheck(with_r, (x, w, b, r))
+        assert torch.autograd.gradcheck(without_r, (x, w, b))
 
 
 def test_a_residual_on_other_sites_is_refused():
