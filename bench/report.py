@@ -213,7 +213,34 @@ BENCHES = {
     ),  # fmt: skip
     "fit_step_profile": Bench("fit_step_profile.py", "where a 256^3 training step's time goes"),
     "classify_synthetic": Bench(
-        "classify_synthetic.py", "classification on generated objects with a background bias (the paper's claims)"
+        "classify_synthetic.py",
+        "classification on generated objects with a background bias (the paper's claims), mean and std over 3 training seeds",
+        figures=(
+            Figure("test scenes (classes of 5; chance 20 %)", "test_scenes", "", "{:d}"),
+            *(
+                f
+                for key, what in (
+                    ("3d.none", "3D, no features"),
+                    ("3d.SH+D", "3D, SH+D"),
+                    ("2d.p0", "2D, no background augmentation"),
+                    ("2d.p0.5", "2D, background augmentation p=0.5"),
+                    ("2d.p1", "2D, p=1"),
+                )
+                for f in (
+                    Figure(f"{what}: top-1 on the held-out scenes", f"{key}.acc1", "", "{:.1%}", readme=True),
+                    Figure(f"{what}: its std over the seeds", f"{key}.acc1_std", "", "{:.1%}"),
+                )
+            ),
+            Figure("does SH+D beat no features in 3D", "verdicts.3D: does SH+D beat none", "", "{}", readme=True),
+            Figure(
+                "does background augmentation p=0.5 beat none in 2D",
+                "verdicts.2D: does background augmentation p=0.5 beat p=0",
+                "",
+                "{}",
+                readme=True,
+            ),
+            Figure("does p=1 beat none in 2D", "verdicts.2D: does p=1 beat p=0", "", "{}"),
+        ),
     ),  # fmt: skip
     "segment_synthetic": Bench("segment_synthetic.py", "3D segmentation end to end on generated rooms, held-out mIoU"),
     "build_dataset": Bench("build_dataset.py", "the dataset builder under a kill, local pool and Ray"),
