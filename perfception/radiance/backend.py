@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .background import Background, grid_rays_to_unit, render_background
+from .background import Background, grid_rays_to_unit
+from .background_step import BackgroundStep
 from .grid import BLOCK, PlenoxelGrid
 from .kernel import kernel_for, load_kernel
 from .losses import beta_loss
@@ -272,6 +273,7 @@ class CompositeStep:
 
 def composite_step(
     train_step: TrainStep,
+    background_step: BackgroundStep,
     grid: PlenoxelGrid,
     background: Background,
     rays,
@@ -283,20 +285,20 @@ def composite_step(
 ) -> CompositeStep:
     """One step's gradients with the background model: the pixel is
     ``C = C_fg + T_fg B`` (see :mod:`.background`). The background ``B`` is
-    rendered by PyTorch; the foreground step (either backend) takes it as its
-    per-ray background, which gives the foreground's gradients; the
-    background's are ``dL/dB = dMSE/dC * T_fg`` pushed back through ``B``.
+    rendered by ``background_step``; the foreground step (either backend)
+    takes it as its per-ray background, which gives the foreground's
+    gradients; the background's are ``dL/dB = dMSE/dC * T_fg`` pushed back
+    through ``B`` (left in ``background_step`` for its TV and update).
     Without ``foreground`` the pixel is ``B`` alone (the start of a fit)."""
-    color = background.color.detach().requires_grad_(True)
-    density = background.density.detach().requires_grad_(True)
     unit = grid_rays_to_unit(rays.origins, grid.resolution)
-    out = render_background(background, unit, rays.dirs, color, density, backend=train_step.backend)
-    if not foreground:
-        mse = torch.mean((out.rgb - target) ** 2)
-        mse.backward()
-        return CompositeStep(None, float(mse.detach()), color.grad, density.grad)
-    res = train_step(grid, rays, target, out.rgb.detach(), lambda_sparsity, lambda_beta)
-    left = background_transmittance(res.log_transmittance.to(out.rgb.dtype))
+    out = background_step.render(background, unit, rays.dirs)
     n = len(target)
-    out.rgb.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
-    return CompositeStep(res, res.mse, color.grad, density.grad)
+    if not foreground:
+        diff = out.rgb - target.to(out.rgb.dtype)
+        background_step.backward((2.0 / (3 * n)) * diff)
+        mse = float(torch.mean(diff * diff))
+        return CompositeStep(None, mse, background_step.grad_color, background_step.grad_density)
+    res = train_step(grid, rays, target, out.rgb, lambda_sparsity, lambda_beta)
+    left = background_transmittance(res.log_transmittance.to(out.rgb.dtype))
+    background_step.backward((2.0 / (3 * n)) * (res.rgb.to(out.rgb.dtype) - target) * left[:, None])
+    return CompositeStep(res, res.mse, background_step.grad_color, background_step.grad_density)

@@ -217,15 +217,17 @@ def render_background(
     return _render_background_torch(bg, origins, dirs, color, density)
 
 
-def _kernel_tensors(mod, bg: Background, color: torch.Tensor, density: torch.Tensor):
+def background_kernel_tensors(mod, bg: Background, color: torch.Tensor, density: torch.Tensor):
+    """The kernel's view of ``bg`` (``BackgroundTensors``) with these values."""
     t = mod.BackgroundTensors()
     t.color, t.density = color.detach().contiguous(), density.detach().contiguous()
-    t.active = bg.active.to(torch.uint8).contiguous()
+    t.active = bg.active.contiguous().view(torch.uint8)
     t.brightness, t.delta = float(bg.brightness), float(BACKGROUND_DELTA)
     return t
 
 
-def _kernel_options(mod):
+def background_kernel_options(mod):
+    """The kernel's ``Options`` for a background call (step, early stop, threads)."""
     op = mod.Options()
     op.step, op.stop_thresh, op.threads = STEP, STOP_THRESH, torch.get_num_threads()
     return op
@@ -241,8 +243,8 @@ class _KernelBackground(torch.autograd.Function):
 
         mod = load_kernel()
         o, d = origins.to(density.dtype).contiguous(), dirs.to(density.dtype).contiguous()
-        t = _kernel_tensors(mod, bg, color, density)
-        rgb, log_t = mod.background_forward(o, d, t, _kernel_options(mod))
+        t = background_kernel_tensors(mod, bg, color, density)
+        rgb, log_t = mod.background_forward(o, d, t, background_kernel_options(mod))
         ctx.save_for_backward(color, density)
         ctx.bg, ctx.rays = bg, (o, d)
         return rgb, log_t
@@ -257,8 +259,17 @@ class _KernelBackground(torch.autograd.Function):
         gc, gd = torch.zeros_like(color), torch.zeros_like(density)
         grad_rgb = torch.zeros_like(o) if grad_rgb is None else grad_rgb.contiguous()
         grad_log_t = torch.zeros(len(o), dtype=o.dtype) if grad_log_t is None else grad_log_t.contiguous()
+        no_marks = torch.empty(0, dtype=torch.uint8)
         mod.background_backward(
-            o, d, _kernel_tensors(mod, ctx.bg, color, density), grad_rgb, grad_log_t, gc, gd, _kernel_options(mod)
+            o,
+            d,
+            background_kernel_tensors(mod, ctx.bg, color, density),
+            grad_rgb,
+            grad_log_t,
+            gc,
+            gd,
+            no_marks,
+            background_kernel_options(mod),
         )
         return gc, gd, None, None, None
 
@@ -289,92 +300,3 @@ def _render_background_torch(bg: Background, origins, dirs, color, density) -> B
 def grid_rays_to_unit(origins: torch.Tensor, resolution: int) -> torch.Tensor:
     """Grid-space origins (voxel centres at integers) -> the unit-cube frame."""
     return (origins + 0.5) * (2.0 / resolution) - 1.0
-
-
-def add_background_tv_(
-    bg: Background,
-    grad_color: torch.Tensor,
-    grad_density: torch.Tensor,
-    lambda_color: float,
-    lambda_density: float,
-    fraction: float,
-    generator: torch.Generator,
-) -> None:
-    """Add the gradient of svox2's total variation on a random ``fraction`` of
-    the texels to ``grad_color`` (L, H, W, 3) and ``grad_density`` (L, H, W):
-    per channel ``sqrt(dx^2 + dy^2 + dz^2)`` with forward differences to the
-    next column (wrapping in longitude), the next row (none after the last)
-    and the next layer (none after the last), averaged over the drawn
-    texels and weighted by ``lambda_color`` / ``lambda_density``."""
-    n_layers, h, w = bg.nlayers, bg.height, bg.width
-    m = max(1, int(round(fraction * bg.num_texels)))
-    idx = torch.randint(0, bg.num_texels, (m,), generator=generator).to(bg.density.device)
-    z, rem = idx // (h * w), idx % (h * w)
-    y, x = rem // w, rem % w
-    nx = (z * h + y) * w + (x + 1) % w
-    ny = (z * h + torch.clamp(y + 1, max=h - 1)) * w + x
-    nz = (torch.clamp(z + 1, max=n_layers - 1) * h + y) * w + x
-    for data, grad, lam in (
-        (bg.color.reshape(-1, 3), grad_color.reshape(-1, 3), lambda_color),
-        (bg.density.reshape(-1, 1), grad_density.reshape(-1, 1), lambda_density),
-    ):
-        if lam <= 0:
-            continue
-        v = data[idx]
-        dx, dy, dz = data[nx] - v, data[ny] - v, data[nz] - v
-        norm = torch.sqrt(dx * dx + dy * dy + dz * dz + 1e-9)
-        scale = lam / m
-        grad.index_add_(0, idx, -(dx + dy + dz) / norm * scale)
-        grad.index_add_(0, nx, dx / norm * scale)
-        grad.index_add_(0, ny, dy / norm * scale)
-        grad.index_add_(0, nz, dz / norm * scale)
-
-
-def background_tv(
-    bg: Background, idx: torch.Tensor, lambda_color: float, lambda_density: float, color=None, density=None
-):
-    """The TV loss of :func:`add_background_tv_` on given texel indices, by
-    plain tensor ops (differentiable; for tests)."""
-    color = bg.color if color is None else color
-    density = bg.density if density is None else density
-    n_layers, h, w = bg.nlayers, bg.height, bg.width
-    z, rem = idx // (h * w), idx % (h * w)
-    y, x = rem // w, rem % w
-    nx = (z * h + y) * w + (x + 1) % w
-    ny = (z * h + torch.clamp(y + 1, max=h - 1)) * w + x
-    nz = (torch.clamp(z + 1, max=n_layers - 1) * h + y) * w + x
-    loss = 0.0
-    for data, lam in ((color.reshape(-1, 3), lambda_color), (density.reshape(-1, 1), lambda_density)):
-        v = data[idx]
-        dx, dy, dz = data[nx] - v, data[ny] - v, data[nz] - v
-        loss = loss + lam * torch.sqrt(dx * dx + dy * dy + dz * dz + 1e-9).sum() / len(idx)
-    return loss
-
-
-def background_rmsprop_step(
-    bg: Background,
-    grad_color: torch.Tensor,
-    grad_density: torch.Tensor,
-    opt_color,
-    opt_density,
-    *,
-    lr_color: float,
-    lr_density: float,
-    backend: str = "auto",
-) -> None:
-    """One RMSProp step of both background groups on the texels the step
-    touched (active, with a non-zero gradient), as svox2 updates. The fused
-    kernel scans the texels once on CPU; ``torch`` (or CUDA) builds the mask."""
-    from .kernel import kernel_for
-
-    mod = kernel_for(backend, bg.density.device)
-    if mod is not None and bg.density.is_contiguous() and bg.color.is_contiguous():
-        mod.background_rmsprop(
-            bg.density, grad_density.contiguous(), opt_density.avg_sq, bg.color, grad_color.contiguous(),
-            opt_color.avg_sq, bg.active.to(torch.uint8).contiguous(), lr_density, lr_color, opt_density.beta,
-            opt_density.eps, torch.get_num_threads(),
-        )  # fmt: skip
-        return
-    touched = bg.active.reshape(-1) & ((grad_color.reshape(-1, 3) != 0).any(1) | (grad_density.reshape(-1) != 0))
-    opt_density.step(bg.density.reshape(-1), grad_density.reshape(-1), lr_density, touched)
-    opt_color.step(bg.color.reshape(-1, 3), grad_color.reshape(-1, 3), lr_color, touched)

@@ -26,7 +26,8 @@ from ..geometry.voxel_index import grid_coords, linear_index
 from ..progress import Progress
 from ..resources import require_memory
 from .backend import TrainStep, composite_step, resolve_backend, union_rows
-from .background import Background, add_background_tv_, background_rmsprop_step
+from .background import Background
+from .background_step import BackgroundStep
 from .camera_alignment import align_cameras, summarize
 from .config import FitConfig, background_color, background_value
 from .grid import PlenoxelGrid
@@ -77,6 +78,7 @@ class Fitter:
         self.samples_used = 0
         self.generator = torch.Generator().manual_seed(config.seed)
         self.train_step = TrainStep(config.backend)
+        self.background_step = BackgroundStep(config.backend)
         self.backend = resolve_backend(config.backend, self.device)
         self._new_optimizers()
         #: the steps this run was resumed from (one entry per resume of a killed run)
@@ -238,6 +240,7 @@ class Fitter:
         c, bg = self.config, self.background
         step = composite_step(
             self.train_step,
+            self.background_step,
             self.grid,
             bg,
             g,
@@ -248,19 +251,14 @@ class Fitter:
         )
         self._last_mse = step.mse
         clock.lap("background")
-        gc, gsig = step.grad_color, step.grad_density
         b = c.background
-        if b.lambda_tv_color > 0 or b.lambda_tv_density > 0:
-            add_background_tv_(bg, gc, gsig, b.lambda_tv_color, b.lambda_tv_density, b.tv_fraction, self.generator)
-        background_rmsprop_step(
+        self.background_step.add_tv(bg, b.lambda_tv_color, b.lambda_tv_density, b.tv_fraction, self.generator)
+        self.background_step.update(
             bg,
-            gc,
-            gsig,
             self.opt_bg_color,
             self.opt_bg_density,
             lr_color=b.lr_color(self.step),
             lr_density=b.lr_density(self.step),
-            backend=self.backend,
         )
         clock.lap("background_optim")
         return step.foreground

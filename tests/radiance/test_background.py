@@ -142,6 +142,7 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
     gradients of the whole loss w.r.t. every foreground and background value."""
     from perfception.radiance.backend import TrainStep, composite_step
     from perfception.radiance.background import grid_rays_to_unit
+    from perfception.radiance.background_step import BackgroundStep
     from perfception.radiance.render_reference import reference_loss, render_rays_reference
     from tests.radiance.helpers import as_double, random_grid
     from tests.radiance.helpers import random_rays as grid_rays
@@ -161,7 +162,14 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
     reference_loss(ref, target, sparsity, beta).backward()
 
     step = composite_step(
-        TrainStep(backend), as_double(grid), bg, rays, target, lambda_sparsity=sparsity, lambda_beta=beta
+        TrainStep(backend),
+        BackgroundStep(backend),
+        as_double(grid),
+        bg,
+        rays,
+        target,
+        lambda_sparsity=sparsity,
+        lambda_beta=beta,
     )
     assert step.mse == pytest.approx(float(torch.mean((ref.rgb.detach() - target) ** 2)), rel=1e-9)
     for got, want in (
@@ -175,7 +183,7 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
 
 
 def test_background_tv_gradient_is_the_gradient_of_its_loss():
-    from perfception.radiance.background import add_background_tv_, background_tv
+    from perfception.radiance.background_step import add_background_tv_, background_tv
 
     bg = random_background(seed=8, layers=3, height=4)
     gen = torch.Generator().manual_seed(3)
@@ -194,23 +202,46 @@ def test_background_tv_gradient_is_the_gradient_of_its_loss():
 
 
 @needs_kernel
-def test_the_fused_background_rmsprop_is_the_pytorch_one():
-    from perfception.radiance.background import background_rmsprop_step
+def test_the_kernels_background_step_is_the_pytorch_one():
+    """Three whole steps (render, backward, TV, RMSProp) of the kernel's
+    sparse background step against the dense PyTorch one, on an MSI with
+    dropped texels: same parameters and RMSProp state; on 1 and 2 threads
+    the kernel gives the same bits; its gradients and marks are left
+    zeroed, and dropped texels never move."""
+    from perfception.radiance.background_step import BackgroundStep
     from perfception.radiance.optim import RMSProp
 
-    results = []
-    for backend in ("torch", "kernel"):
-        bg = random_background(seed=12, layers=3, height=4, dtype=torch.float32).drop_below(50.0)
-        g = torch.Generator().manual_seed(13)
-        opt_c, opt_d = RMSProp(bg.color.reshape(-1, 3)), RMSProp(bg.density.reshape(-1))
-        for _ in range(3):
-            gc = torch.randn(bg.color.shape, generator=g) * (torch.rand(bg.density.shape, generator=g) < 0.5)[..., None]
-            gd = torch.randn(bg.density.shape, generator=g) * (torch.rand(bg.density.shape, generator=g) < 0.5)
-            background_rmsprop_step(bg, gc, gd, opt_c, opt_d, lr_color=0.1, lr_density=3.0, backend=backend)
-        results.append((bg.color.clone(), bg.density.clone(), opt_c.avg_sq.clone(), opt_d.avg_sq.clone()))
-    for a, b in zip(*results):
-        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
-    untouched = (
-        results[0][1] == random_background(seed=12, layers=3, height=4, dtype=torch.float32).drop_below(50.0).density
-    )
-    assert bool(untouched.any()) and not bool(untouched.all())  # inactive texels stayed
+    def dropped():
+        return random_background(seed=12, layers=3, height=6).drop_below(50.0)
+
+    def three_steps(backend, threads):
+        old_threads = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            bg = dropped()
+            g = torch.Generator().manual_seed(13)
+            tv_gen = torch.Generator().manual_seed(14)
+            opt_c, opt_d = RMSProp(bg.color.reshape(-1, 3)), RMSProp(bg.density.reshape(-1))
+            step = BackgroundStep(backend)
+            for _ in range(3):
+                o, d = random_rays(64, seed=int(torch.randint(0, 1000, (1,), generator=g)))
+                out = step.render(bg, o, d)
+                step.backward(torch.randn(out.rgb.shape, generator=g, dtype=out.rgb.dtype) * (out.rgb - 0.3))
+                step.add_tv(bg, 1e-3, 2e-3, 0.2, tv_gen)
+                step.update(bg, opt_c, opt_d, lr_color=0.1, lr_density=3.0)
+        finally:
+            torch.set_num_threads(old_threads)
+        return (bg.color, bg.density, opt_c.avg_sq, opt_d.avg_sq), step
+
+    want, _ = three_steps("torch", 1)
+    one, _ = three_steps("kernel", 1)
+    two, step = three_steps("kernel", 2)
+    for a, b, c in zip(want, one, two):
+        torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-12)
+        assert torch.equal(b, c)
+    buffers = step._buffers
+    assert not bool(buffers.grad_color.any() or buffers.grad_density.any() or buffers.marks.any())
+    start = dropped()
+    moved = two[1] != start.density
+    assert bool(moved[start.active].any()) and not bool(moved[~start.active].any())
+    assert bool((two[3] != 0).any())

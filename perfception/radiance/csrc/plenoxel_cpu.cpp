@@ -53,9 +53,16 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         .def_readwrite("active", &BackgroundTensors::active)
         .def_readwrite("brightness", &BackgroundTensors::brightness)
         .def_readwrite("delta", &BackgroundTensors::delta);
+    py::class_<BackgroundCache>(m, "BackgroundCache", "A background training step's marched samples, kept for its backward")
+        .def(py::init<>())
+        .def_readonly("rays", &BackgroundCache::rays)
+        .def_readonly("slots", &BackgroundCache::slots);
     m.def("background_forward", &background_forward, "Background model rendering (CPU)");
+    m.def("background_forward_train", &background_forward_train, "Background model rendering, keeping the samples for the backward (CPU)");
+    m.def("background_backward_cached", &background_backward_cached, "Background model gradients from a training forward's samples (CPU)");
     m.def("background_backward", &background_backward, "Background model gradients (CPU)");
-    m.def("background_rmsprop", &background_rmsprop, "RMSProp on the touched texels of the background model (CPU)");
+    m.def("background_tv", &background_tv, "svox2's background TV gradients on drawn texels (CPU)");
+    m.def("background_rmsprop_marked", &background_rmsprop_marked, "RMSProp on the marked touched texels of the background model, then clear them (CPU)");
     m.def("render", &render, "Plenoxel forward rendering (CPU)");
     m.def("forward_backward", &forward_backward, "Plenoxel fused forward + backward (CPU)");
     m.def("rmsprop_rows", &rmsprop_rows, "RMSProp on given voxel rows (CPU)");
