@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """3D semantic segmentation end to end on generated rooms, held-out mIoU.
 
-    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 5] [--iterations 600] [--batch-size 1]
+    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 25] [--iterations 600] [--batch-size 1]
                                       [--work DIR] [--features none SH+D] [--seeds 0 1 2] [--json]
 
 Each room (seeded generator, ScanNet layout, NYU40-labelled mesh) goes through
@@ -22,6 +22,10 @@ training seed (``--seeds``, three by default) and reported as mean and
 standard deviation over them, as the paper's tables are; with two modes the
 bench answers "does the second beat the first" with yes, no or "within
 noise" (the difference of the means against twice its standard error).
+The held-out rooms are many enough that one room moves the figure little:
+``one_room_shift`` is the largest change of a run's held-out mIoU when one
+room is left out (its voxels pooled out of the confusion matrix), the mean
+over the seeds; with 5 rooms it was several points.
 Goal: both feature modes far above the baselines; about 25 s a room and
 10 min a seed and mode on 2 CPU cores. ``--work`` keeps the fitted rooms
 and finished runs, so a second run only does what is missing.
@@ -87,10 +91,21 @@ def baselines(train, test) -> dict:
     }
 
 
+def one_room_shift(held_out: dict) -> float:
+    """The largest change of the held-out mIoU when one room's voxels are left out."""
+    names = held_out["class_names"]
+    total = np.asarray(held_out["confusion"])
+    base = scores(total, names)["miou"]
+    return max(abs(scores(total - np.asarray(r["confusion"]), names)["miou"] - base) for r in held_out["per_scene"])
+
+
 def mean_std(runs: list) -> dict:
     """Mean and sample standard deviation over the seeds of each score."""
     out = {}
-    for key in ("heldout_miou", "heldout_macc", "heldout_overall_acc", "train_seconds"):
+    for key in ("heldout_miou", "heldout_macc", "heldout_overall_acc", "one_room_shift", "train_seconds"):
+        if any(r[key] is None for r in runs):
+            out[key] = out[key + "_std"] = None
+            continue
         v = np.array([r[key] for r in runs], np.float64)
         out[key] = float(v.mean())
         out[key + "_std"] = float(v.std(ddof=1)) if len(v) > 1 else None
@@ -113,7 +128,7 @@ def verdict(modes: dict, a: str, b: str) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-rooms", type=int, default=10)
-    ap.add_argument("--test-rooms", type=int, default=5)
+    ap.add_argument("--test-rooms", type=int, default=25)
     ap.add_argument(
         "--iterations",
         type=int,
@@ -175,6 +190,7 @@ def main() -> None:
                         "heldout_miou": held_out["miou"],
                         "heldout_macc": held_out["macc"],
                         "heldout_overall_acc": held_out["overall_acc"],
+                        "one_room_shift": one_room_shift(held_out) if len(test) > 1 else None,
                         "per_class_iou": {n: held_out["per_class"][n]["iou"] for n in held_out["classes_present"]},
                         "train_seconds": trainer.seconds,
                         "seconds": time.perf_counter() - t,
@@ -202,6 +218,8 @@ def main() -> None:
             f"  features {mode:5s} ({len(m['runs'])} seeds): held-out mIoU {pm(m, 'heldout_miou')}%, mAcc {pm(m, 'heldout_macc')}%, "
             f"overall acc {pm(m, 'heldout_overall_acc')}% ({ratio:.1f}x the best baseline), trained in {m['train_seconds']:.0f} s a seed"
         )
+        if m["one_room_shift"] is not None:
+            lines.append(f"    one held-out room left out moves a run's mIoU by at most {m['one_room_shift'] * 100:.1f} points (mean over seeds)")  # fmt: skip
     if "verdict" in result:
         lines.append(f"  does {args.features[1]} beat {args.features[0]}? {result['verdict']}")
     lines.append(f"  total {result['seconds'] / 60:.1f} min")

@@ -31,3 +31,8 @@ def test_segmentation_beats_the_majority_class_on_an_unseen_room(tmp_path):
     # today: 16.6 % against 6.3 % (17.5 % at 60 iterations); geometry alone (no colour) separates walls, floor and furniture
     assert got["miou"] >= baseline["miou"] + 0.05, (got["miou"], baseline["miou"])
     assert len(got["classes_present"]) >= 5
+    # each room's confusion matrix is kept, and the rooms' sum to the total (the bench's leave-one-room-out figure)
+    both = evaluate(trainer.model.eval(), cfg, [test[0], train[0]])
+    assert both["per_scene"][0]["confusion"] == got["confusion"]
+    np.testing.assert_array_equal(sum(np.asarray(r["confusion"]) for r in both["per_scene"]), both["confusion"])
+    assert both["confusion"] != got["confusion"]

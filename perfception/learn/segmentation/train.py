@@ -191,7 +191,8 @@ def predict(model, cfg: TrainConfig, scene: VoxelScene) -> tuple[np.ndarray, np.
 
 
 def evaluate(model, cfg: TrainConfig, scenes: Sequence[VoxelScene]) -> dict:
-    """mIoU, mAcc, per-class IoU and accuracy and the confusion matrix over scenes."""
+    """mIoU, mAcc, per-class IoU and accuracy and the confusion matrix over
+    scenes, and each scene's scores and confusion matrix (``per_scene``)."""
     cm = np.zeros((len(cfg.class_names),) * 2, np.int64)
     per_scene = []
     for s in scenes:
@@ -199,7 +200,9 @@ def evaluate(model, cfg: TrainConfig, scenes: Sequence[VoxelScene]) -> dict:
         c = confusion(pred, s.labels, len(cfg.class_names))
         cm += c
         sc = scores(c, cfg.class_names)
-        per_scene.append({"scene": s.name, "miou": sc["miou"], "macc": sc["macc"], "voxels": len(s)})
+        per_scene.append(
+            {"scene": s.name, "miou": sc["miou"], "macc": sc["macc"], "voxels": len(s), "confusion": c.tolist()}
+        )
     out = scores(cm, cfg.class_names)
     out["confusion"] = cm.tolist()
     out["class_names"] = list(cfg.class_names)
