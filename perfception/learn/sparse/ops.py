@@ -94,8 +94,8 @@ class SparseBatchNorm(nn.BatchNorm1d):
         return super().extra_repr() + (", relu=True" if self.relu else "")
 
     def forward(self, x: SparseTensor, residual: SparseTensor | None = None) -> SparseTensor:  # type: ignore[override]
-        if residual is not None and residual.coords is not x.coords:
-            raise ValueError("the residual must be on the same coordinate set")
+        if residual is not None:
+            same_coordinates("a batch norm's residual", x, residual)
         # nn.BatchNorm1d.forward's bookkeeping of the update weight
         factor = 0.0 if self.momentum is None else self.momentum
         if self.training and self.track_running_stats and self.num_batches_tracked is not None:
@@ -141,19 +141,22 @@ class SparseLinear(nn.Linear):
         return x.replace(super().forward(x.feats))
 
 
+def same_coordinates(what: str, first: SparseTensor, *others: SparseTensor) -> None:
+    """Raise ValueError unless every tensor is on ``first``'s coordinate set
+    (the same object: features row for row on the same voxels)."""
+    if any(t.coords is not first.coords for t in others):
+        raise ValueError(f"{what} needs tensors on the same coordinate set (row i of each on the same voxel)")
+
+
 def cat(*tensors: SparseTensor) -> SparseTensor:
     """Concatenate features of tensors on the same voxels (skip connections)."""
-    first = tensors[0]
-    for t in tensors[1:]:
-        if t.coords is not first.coords:
-            raise ValueError("cat needs tensors on the same coordinate set")
-    return first.replace(torch.cat([t.feats for t in tensors], 1))
+    same_coordinates("cat", *tensors)
+    return tensors[0].replace(torch.cat([t.feats for t in tensors], 1))
 
 
 def add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
     """Sum features of tensors on the same voxels (residual connections)."""
-    if a.coords is not b.coords:
-        raise ValueError("add needs tensors on the same coordinate set")
+    same_coordinates("add", a, b)
     return a.replace(a.feats + b.feats)
 
 
