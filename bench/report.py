@@ -242,7 +242,41 @@ BENCHES = {
             Figure("does p=1 beat none in 2D", "verdicts.2D: does p=1 beat p=0", "", "{}"),
         ),
     ),  # fmt: skip
-    "segment_synthetic": Bench("segment_synthetic.py", "3D segmentation end to end on generated rooms, held-out mIoU"),
+    "segment_synthetic": Bench(
+        "segment_synthetic.py",
+        "3D segmentation end to end on generated rooms, held-out mIoU, mean and std over 3 training seeds",
+        figures=(
+            Figure("held-out rooms", "test_rooms", "", "{:d}"),
+            Figure("majority-class baseline: held-out mIoU", "majority_miou", "", "{:.1%}"),
+            *(
+                f
+                for mode in ("none", "SH+D")
+                for f in (
+                    Figure(f"features {mode}: held-out mIoU", f"modes.{mode}.heldout_miou", "", "{:.1%}", readme=True),
+                    Figure(f"features {mode}: its std over the seeds", f"modes.{mode}.heldout_miou_std", "", "{:.1%}"),
+                    Figure(
+                        f"features {mode}: most one held-out room moves it",
+                        f"modes.{mode}.one_room_shift",
+                        "",
+                        "{:.1%}",
+                    ),  # fmt: skip
+                )
+            ),
+            Figure("does SH+D beat no features", "verdict", "", "{}", readme=True),
+            Figure("seconds end to end", "seconds", "s", "{:.0f}"),
+        ),
+    ),
+    "background_step": Bench(
+        "background_step.py",
+        "the background model's training step at the co3d preset's size (16 x 512 x 1024 MSI, 5,000 rays), kernel against the PyTorch path",
+        figures=(
+            Figure("kernel, 2 threads", "threads.2.kernel.total", "ms", "{:.1f}"),
+            Figure("PyTorch path, 2 threads", "threads.2.torch.total", "ms", "{:.1f}"),
+            Figure("kernel speed-up, 2 threads", "threads.2.speedup", "x", "{:.1f}", readme=True),
+            Figure("kernel, 1 thread", "threads.1.kernel.total", "ms", "{:.1f}"),
+            Figure("kernel speed-up, 1 thread", "threads.1.speedup", "x", "{:.1f}"),
+        ),
+    ),
     "build_dataset": Bench("build_dataset.py", "the dataset builder under a kill, local pool and Ray"),
 }
 
