@@ -269,6 +269,7 @@ BENCHES = {
     "background_step": Bench(
         "background_step.py",
         "the background model's training step at the co3d preset's size (16 x 512 x 1024 MSI, 5,000 rays), kernel against the PyTorch path",
+        args=("--threads", "1", "2"),
         figures=(
             Figure("kernel, 2 threads", "threads.2.kernel.total", "ms", "{:.1f}"),
             Figure("PyTorch path, 2 threads", "threads.2.torch.total", "ms", "{:.1f}"),
