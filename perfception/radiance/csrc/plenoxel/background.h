@@ -114,17 +114,36 @@ inline BgEval<T> bg_eval(const BgView<T>& bg, const BgSample<T>& s) {
     return e;
 }
 
-// Forward of one ray: rgb (3) and log T; returns the samples marched.
+// What a training forward leaves of one sample for its backward.
 template <typename T>
-inline void bg_forward_ray(const BgView<T>& bg, const T* o, const T* d, double step, double stop, T* rgb, T* log_t) {
+struct BgCached {
+    BgSample<T> s;
+    BgEval<T> e;
+    T before;            // log T in front of the sample
+    T grad_sigma;        // dL/d(raw density) of the sample (the backward's first pass)
+    T grad_coef[3];      // dL/d(colour coefficient)
+};
+
+// Forward of one ray: rgb (3) and log T; with `kept` (the ray's slots of a
+// BackgroundCache), every sample marched is kept for the backward. Returns
+// the samples marched (those before the early stop).
+template <typename T>
+inline int bg_forward_ray(const BgView<T>& bg, const T* o, const T* d, double step, double stop, T* rgb, T* log_t,
+                          BgCached<T>* kept = nullptr) {
     BgSample<T> samples[512];
     const int k = bg_samples(bg, o, d, step, samples);
     T lt = 0;
     rgb[0] = rgb[1] = rgb[2] = 0;
     const T max_depth = -std::log(T(stop));
-    for (int i = 0; i < k; ++i) {
+    int n = 0;
+    for (; n < k; ++n) {
         if (-lt > max_depth) break;
-        const BgEval<T> e = bg_eval(bg, samples[i]);
+        const BgEval<T> e = bg_eval(bg, samples[n]);
+        if (kept != nullptr) {
+            kept[n].s = samples[n];
+            kept[n].e = e;
+            kept[n].before = lt;
+        }
         const T weight = std::exp(lt) * (T(1) - std::exp(-e.a));
         for (int ch = 0; ch < 3; ++ch) rgb[ch] += weight * e.color[ch];
         lt -= e.a;
@@ -132,6 +151,7 @@ inline void bg_forward_ray(const BgView<T>& bg, const T* o, const T* d, double s
     const T left = std::exp(lt) * bg.brightness;
     for (int ch = 0; ch < 3; ++ch) rgb[ch] += left;
     *log_t = lt;
+    return n;
 }
 
 template <typename T>
@@ -157,9 +177,14 @@ inline void check_background(const BackgroundTensors& bg, const torch::Tensor& o
 }
 
 template <typename T>
-void bg_forward_impl(const BgView<T> v, const T* o, const T* d, int64_t B, const Options& op, T* out, T* lt) {
+void bg_forward_impl(const BgView<T> v, const T* o, const T* d, int64_t B, const Options& op, T* out, T* lt, BgCached<T>* cache = nullptr,
+                     int64_t slots = 0, int32_t* used = nullptr) {
 #pragma omp parallel for schedule(static, 64) num_threads(op.threads)
-    for (int64_t i = 0; i < B; ++i) bg_forward_ray(v, o + 3 * i, d + 3 * i, op.step, op.stop_thresh, out + 3 * i, lt + i);
+    for (int64_t i = 0; i < B; ++i) {
+        const int n = bg_forward_ray(v, o + 3 * i, d + 3 * i, op.step, op.stop_thresh, out + 3 * i, lt + i,
+                                     cache != nullptr ? cache + i * slots : nullptr);
+        if (used != nullptr) used[i] = n;
+    }
 }
 
 // Returns rgb (B, 3) and log T (B,) of unit-cube rays through the background.
@@ -175,16 +200,6 @@ inline std::vector<torch::Tensor> background_forward(torch::Tensor origins, torc
     return {rgb, log_t};
 }
 
-// What a training forward leaves of one sample for its backward.
-template <typename T>
-struct BgCached {
-    BgSample<T> s;
-    BgEval<T> e;
-    T before;            // log T in front of the sample
-    T grad_sigma;        // dL/d(raw density) of the sample (the backward's first pass)
-    T grad_coef[3];      // dL/d(colour coefficient)
-};
-
 // A training step's marched samples (pybind class `BackgroundCache`):
 // `samples` holds B x `slots` BgCached records (uint8 storage, grown as
 // needed), `used` (B,) int32 each ray's samples before its early stop,
@@ -193,34 +208,6 @@ struct BackgroundCache {
     torch::Tensor samples, used, log_t;
     int64_t rays = 0, slots = 0, dtype_bytes = 0;
 };
-
-template <typename T>
-void bg_march_impl(const BgView<T> v, const T* o, const T* d, int64_t B, const Options& op, BgCached<T>* cache, int64_t slots, int32_t* used,
-                   T* rgb_out, T* lt_out) {
-    const T max_depth = -std::log(T(op.stop_thresh));
-#pragma omp parallel for schedule(static, 64) num_threads(op.threads)
-    for (int64_t i = 0; i < B; ++i) {
-        BgSample<T> samples[512];
-        const int k = bg_samples(v, o + 3 * i, d + 3 * i, op.step, samples);
-        BgCached<T>* out = cache + i * slots;
-        T lt = 0, rgb[3] = {0, 0, 0};
-        int n = 0;
-        for (; n < k; ++n) {
-            if (-lt > max_depth) break;
-            BgCached<T>& c = out[n];
-            c.s = samples[n];
-            c.e = bg_eval(v, samples[n]);
-            c.before = lt;
-            const T weight = std::exp(lt) * (T(1) - std::exp(-c.e.a));
-            for (int ch = 0; ch < 3; ++ch) rgb[ch] += weight * c.e.color[ch];
-            lt -= c.e.a;
-        }
-        const T left = std::exp(lt) * v.brightness;
-        for (int ch = 0; ch < 3; ++ch) rgb_out[3 * i + ch] = rgb[ch] + left;
-        lt_out[i] = lt;
-        used[i] = n;
-    }
-}
 
 // The backward from a cache, in two passes. First, per ray (in parallel),
 // each sample's gradients w.r.t. its raw density and colour coefficients.
@@ -399,8 +386,8 @@ inline std::vector<torch::Tensor> background_forward_train(torch::Tensor origins
     AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "plenoxel_background_forward_train", [&] {
         const BgView<scalar_t> v = make_bg<scalar_t>(bg);
         BgCached<scalar_t>* c = prepare_cache<scalar_t>(cache, v, B, op);
-        bg_march_impl<scalar_t>(v, origins.data_ptr<scalar_t>(), dirs.data_ptr<scalar_t>(), B, op, c, cache.slots, cache.used.data_ptr<int32_t>(),
-                                rgb.data_ptr<scalar_t>(), log_t.data_ptr<scalar_t>());
+        bg_forward_impl<scalar_t>(v, origins.data_ptr<scalar_t>(), dirs.data_ptr<scalar_t>(), B, op, rgb.data_ptr<scalar_t>(),
+                                  log_t.data_ptr<scalar_t>(), c, cache.slots, cache.used.data_ptr<int32_t>());
     });
     cache.log_t = log_t;
     return {rgb, log_t};
