@@ -89,6 +89,37 @@ BENCHES = {
             Figure("fox peak memory", "fox.peak_rss_gib", "GiB"),
         ),
     ),
+    "fit_quality_full": Bench(
+        "fit_quality.py",
+        "held-out PSNR at the sizes users fit: the kitchen at 640x480 (its camera-alignment schedule chosen on a validation split, then the test views scored once) and the lego at 400x400",
+        args=("--full", "--select-align"),
+        figures=(
+            Figure("kitchen 640x480, recorded test poses: PSNR", "kitchen_full.psnr_mean", "dB", readme=True),
+            Figure(
+                "kitchen, test poses moved by the interpolated training corrections: PSNR",
+                "kitchen_full.interpolated_psnr_mean",
+                "dB",
+                readme=True,
+            ),
+            Figure("kitchen, test cameras aligned (BARF's protocol): PSNR", "kitchen_full.aligned_psnr_mean", "dB"),
+            Figure("kitchen LPIPS-VGG", "kitchen_full.lpips_mean", "", "{:.3f}"),
+            Figure(
+                "kitchen alignment schedule chosen on validation (% of the steps)",
+                "kitchen_full.chosen_align_percent",
+                "",
+                "{}",
+            ),
+            Figure("kitchen seconds end to end (the chosen fit)", "kitchen_full.seconds", "s", "{:.0f}", readme=True),
+            Figure(
+                "lego 400x400 PSNR (held-out training views; Plenoxels' 34.1 dB is 800x800 on the test split)",
+                "lego_full.psnr_mean",
+                "dB",
+                readme=True,
+            ),
+            Figure("lego LPIPS-VGG", "lego_full.lpips_mean", "", "{:.3f}"),
+            Figure("lego seconds end to end", "lego_full.seconds", "s", "{:.0f}", readme=True),
+        ),
+    ),  # fmt: skip
     "fit_throughput": Bench(
         "fit_throughput.py",
         "training-step throughput of the fused kernel against a naive dense PyTorch Plenoxel (same rays, same threads)",
