@@ -458,6 +458,22 @@ def readme_table(records: dict) -> str:
     return "\n".join(head + rows)
 
 
+def load_records() -> dict:
+    """Every kept result, by bench name (``docs/results/NAME.json``)."""
+    records = {}
+    for p in sorted(RESULTS.glob("*.json")) if RESULTS.is_dir() else []:
+        rec = json.loads(p.read_text())
+        if rec.get("bench") in BENCHES:
+            records[rec["bench"]] = rec
+    return records
+
+
+def readme_block(text: str) -> str | None:
+    """The table between the README's markers, or None without them."""
+    m = re.search(re.escape(BEGIN) + r"\n(.*?)\n" + re.escape(END), text, flags=re.S)
+    return m.group(1) if m else None
+
+
 def write_readme(table: str) -> None:
     text = README.read_text()
     if BEGIN not in text or END not in text:
@@ -492,11 +508,7 @@ def main() -> None:
         sys.exit("error: --args goes with exactly one --run NAME")
     for name in BENCHES if args.run_all else args.run:
         run(name, extra)
-    records = {}
-    for p in sorted(RESULTS.glob("*.json")) if RESULTS.is_dir() else []:
-        rec = json.loads(p.read_text())
-        if rec.get("bench") in BENCHES:
-            records[rec["bench"]] = rec
+    records = load_records()
     PAGE.parent.mkdir(parents=True, exist_ok=True)
     PAGE.write_text(page(records))
     write_readme(readme_table(records))

@@ -20,6 +20,13 @@ submanifold convolution on the voxels of a 96^3 corner of the scene against
 a dense float64 ``conv3d`` of the same weights, spconv at 1 and at 2
 threads, ours at ``--threads``; the largest error is printed
 (``*_max_error``). ``--threads 1`` gives the both-on-one-thread comparison.
+
+``ours.unet34c_roofline`` puts the network against the machine
+(:func:`conv_roofline`): its convolutions' arithmetic, their GFLOP/s, a
+large float32 matrix product's GFLOP/s on the same threads, and
+``floor_ms``, the network with every convolution at that rate;
+``ratios.spconv_over_floor_unet34c_fwd_bwd`` is spconv's time over that
+floor: the largest lead over spconv that float32 arithmetic allows here.
 spconv's CPU backward needs spconv.pytorch.ops.get_current_stream replaced
 by a function returning 0 (done here). spconv is in the optional ``bench``
 extra: ``PERFCEPTION_EXTRAS=test,bench scripts/setup.sh``.
@@ -69,6 +76,66 @@ def median_ms(fn, repeats: int) -> float:
         fn()
         times.append((time.perf_counter() - t) * 1000)
     return statistics.median(times)
+
+
+def sgemm_gflop_per_s(n: int = 2048, repeats: int = 5) -> float:
+    """The machine's practical float32 peak on torch's threads: a square
+    n x n matrix product (BLAS), GFLOP/s of the median run."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n**3 / median_ms(lambda: a @ b, repeats) / 1e6
+
+
+def conv_roofline(step) -> dict:
+    """What the convolutions of one ``step()`` cost against the machine's peak.
+
+    Runs ``step`` once with our convolution's forward and backward counted
+    and timed: ``conv_gflop`` (2 C_in C_out per pair of the kernel map, for
+    the forward product and for each gradient the backward computes),
+    ``conv_ms`` and ``conv_gflop_per_s``; ``sgemm_gflop_per_s`` (see
+    :func:`sgemm_gflop_per_s`); ``step_ms`` (that step), and ``floor_ms``:
+    that step with every convolution at the sgemm rate and everything else
+    as it is, the fastest this network can be without doing less
+    arithmetic or leaving float32.
+    """
+    from perfception.learn.sparse import conv as conv_mod
+
+    fwd, bwd = conv_mod.conv_forward, conv_mod.conv_backward
+    flop, ms = [0], [0.0]
+
+    def timed(fn, n, *a):
+        t = time.perf_counter()
+        out = fn(*a)
+        ms[0] += (time.perf_counter() - t) * 1000
+        flop[0] += n
+        return out
+
+    def counted_fwd(feats, weight, kmap, backend="auto"):
+        n = 2 * kmap.num_pairs * weight.shape[1] * weight.shape[2]
+        return timed(fwd, n, feats, weight, kmap, backend)
+
+    def counted_bwd(feats, weight, kmap, grad_out, need_input, need_weight, backend="auto"):
+        n = 2 * kmap.num_pairs * weight.shape[1] * weight.shape[2] * (int(need_input) + int(need_weight))
+        return timed(bwd, n, feats, weight, kmap, grad_out, need_input, need_weight, backend)
+
+    conv_mod.conv_forward, conv_mod.conv_backward = counted_fwd, counted_bwd
+    try:
+        t = time.perf_counter()
+        step()
+        step_ms = (time.perf_counter() - t) * 1000
+    finally:
+        conv_mod.conv_forward, conv_mod.conv_backward = fwd, bwd
+    peak = sgemm_gflop_per_s()
+    gflop = flop[0] / 1e9
+    return {
+        "conv_gflop": gflop,
+        "conv_ms": ms[0],
+        "conv_gflop_per_s": gflop / ms[0] * 1e3,
+        "sgemm_gflop_per_s": peak,
+        "step_ms": step_ms,
+        "floor_ms": step_ms - ms[0] + gflop / peak * 1e3,
+    }
 
 
 CHECK_SIZE = 96
@@ -142,6 +209,7 @@ def run_ours(P, repeats, unet_repeats):
 
     res = timings(fwd, fwd_bwd, unet, repeats, unet_repeats)
     res["peak_mb"] = peak_rss_mb() - base  # before the check's dense conv3d
+    res["unet34c_roofline"] = conv_roofline(unet)
     C = check_corner(P)
     cc = torch.cat([torch.zeros(len(C), 1, dtype=torch.int32), torch.from_numpy(C).int()], 1)
     cf = torch.randn(len(C), 32, generator=torch.Generator().manual_seed(1))
@@ -294,6 +362,10 @@ def main() -> None:
         for k in ("conv_fwd_ms", "conv_fwd_bwd_ms", "unet34c_fwd_bwd_ms"):
             if ours.get(k) and results[e].get(k):
                 ratios[f"{e}_over_ours_{k[:-3]}"] = results[e][k] / ours[k]
+    floor = (ours.get("unet34c_roofline") or {}).get("floor_ms")
+    if floor and results["spconv"].get("unet34c_fwd_bwd_ms"):
+        # The most our network could gain on spconv's at these threads.
+        ratios["spconv_over_floor_unet34c_fwd_bwd"] = results["spconv"]["unet34c_fwd_bwd_ms"] / floor
     results["ratios"] = ratios
     if args.json:
         print(json.dumps(results, indent=1))
@@ -313,6 +385,13 @@ def main() -> None:
         )
     for k, v in ratios.items():
         print(f"  {k}: {v:.2f}x")
+    roof = ours.get("unet34c_roofline")
+    if roof:
+        print(
+            f"  ours, Res16UNet34C: {roof['conv_gflop']:.0f} GFLOP of convolution in {roof['conv_ms']:.0f} ms "
+            f"({roof['conv_gflop_per_s']:.0f} GFLOP/s; sgemm {roof['sgemm_gflop_per_s']:.0f} GFLOP/s): "
+            f"{roof['floor_ms']:.0f} ms with every convolution at the sgemm rate ({roof['step_ms']:.0f} ms measured)"
+        )
     for e in ENGINES:
         errs = {k: v for k, v in results[e].items() if k.startswith("max_error")}
         if errs:

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import importlib.util
 import io
 import re
 import shlex
+import sys
 
 import pytest
 
@@ -50,3 +52,16 @@ def test_every_option_the_readme_gives_a_program_is_one_it_has():
         have = set(re.findall(r"--[a-z0-9][a-z0-9.-]*", helptext))
         missing += [f"{program} {sub or ''} {f}".replace("  ", " ") for f in sorted(flags - have)]
     assert not missing, f"README options the programs do not have: {missing}"
+
+
+def test_the_results_table_is_the_one_bench_report_writes():
+    """No figure in the README's table is typed or edited by hand: it is what
+    ``bench/report.py`` writes from ``docs/results/*.json`` (rerun
+    ``python bench/report.py`` after changing either)."""
+    spec = importlib.util.spec_from_file_location("bench_report", REPO / "bench" / "report.py")
+    report = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = report  # its dataclasses look their module up there
+    spec.loader.exec_module(report)
+    block = report.readme_block((REPO / "README.md").read_text())
+    assert block is not None, "the README has lost its results markers"
+    assert block == report.readme_table(report.load_records())
