@@ -163,6 +163,24 @@ BENCHES = {
             Figure("spconv, Res16UNet34C forward + backward", "spconv.unet34c_fwd_bwd_ms", "ms", "{:.0f}"),
             Figure("our kernel / our PyTorch path, Res16UNet34C", "ratios.ours_torch_over_ours_unet34c_fwd_bwd", "x"),
             Figure(
+                "Res16UNet34C's convolutions, forward + backward", "ours.unet34c_roofline.conv_gflop", "GFLOP", "{:.0f}"
+            ),
+            Figure("our convolutions' rate", "ours.unet34c_roofline.conv_gflop_per_s", "GFLOP/s", "{:.0f}"),
+            Figure(
+                "a float32 sgemm's rate (2048^2, same thread)",
+                "ours.unet34c_roofline.sgemm_gflop_per_s",
+                "GFLOP/s",
+                "{:.0f}",
+            ),
+            Figure("ours with every convolution at the sgemm rate", "ours.unet34c_roofline.floor_ms", "ms", "{:.0f}"),
+            Figure("spconv / that floor (1 thread each)", "ratios.spconv_over_floor_unet34c_fwd_bwd", "x", readme=True),
+            Figure(
+                "spconv / the convolutions' arithmetic alone at the sgemm rate (no float32 engine passes it)",
+                "ratios.spconv_over_arithmetic_unet34c_fwd_bwd",
+                "x",
+                readme=True,
+            ),
+            Figure(
                 "spconv's largest error at 2 threads (dense float64 reference)",
                 "spconv.max_error_2_threads",
                 "",

@@ -26,7 +26,10 @@ threads, ours at ``--threads``; the largest error is printed
 large float32 matrix product's GFLOP/s on the same threads, and
 ``floor_ms``, the network with every convolution at that rate;
 ``ratios.spconv_over_floor_unet34c_fwd_bwd`` is spconv's time over that
-floor: the largest lead over spconv that float32 arithmetic allows here.
+floor (the lead faster convolutions alone could give), and
+``ratios.spconv_over_arithmetic_unet34c_fwd_bwd`` spconv's time over the
+convolutions' arithmetic alone at that rate (the lead no float32 engine
+computing these products can pass on this machine).
 spconv's CPU backward needs spconv.pytorch.ops.get_current_stream replaced
 by a function returning 0 (done here). spconv is in the optional ``bench``
 extra: ``PERFCEPTION_EXTRAS=test,bench scripts/setup.sh``.
@@ -94,30 +97,36 @@ def conv_roofline(step) -> dict:
     and timed: ``conv_gflop`` (2 C_in C_out per pair of the kernel map, for
     the forward product and for each gradient the backward computes),
     ``conv_ms`` and ``conv_gflop_per_s``; ``sgemm_gflop_per_s`` (see
-    :func:`sgemm_gflop_per_s`); ``step_ms`` (that step), and ``floor_ms``:
-    that step with every convolution at the sgemm rate and everything else
-    as it is, the fastest this network can be without doing less
-    arithmetic or leaving float32.
+    :func:`sgemm_gflop_per_s`); ``step_ms`` (that step); ``floor_ms``, that
+    step with every convolution at the sgemm rate and everything else as it
+    is; and ``arithmetic_ms``, the convolutions' arithmetic alone at that
+    rate: no float32 engine doing this network's products runs it faster.
+    ``by_shape``: the same per pass, kernel volume and channel counts.
     """
     from perfception.learn.sparse import conv as conv_mod
 
     fwd, bwd = conv_mod.conv_forward, conv_mod.conv_backward
-    flop, ms = [0], [0.0]
+    shapes: dict = {}  # "pass K C_in->C_out" -> [GFLOP, ms, calls]
 
-    def timed(fn, n, *a):
+    def timed(fn, key, n, *a):
         t = time.perf_counter()
         out = fn(*a)
-        ms[0] += (time.perf_counter() - t) * 1000
-        flop[0] += n
+        row = shapes.setdefault(key, [0.0, 0.0, 0])
+        row[0] += n / 1e9
+        row[1] += (time.perf_counter() - t) * 1000
+        row[2] += 1
         return out
+
+    def key(kind, weight):
+        return f"{kind} K={weight.shape[0]} {weight.shape[1]}->{weight.shape[2]}"
 
     def counted_fwd(feats, weight, kmap, backend="auto"):
         n = 2 * kmap.num_pairs * weight.shape[1] * weight.shape[2]
-        return timed(fwd, n, feats, weight, kmap, backend)
+        return timed(fwd, key("forward", weight), n, feats, weight, kmap, backend)
 
     def counted_bwd(feats, weight, kmap, grad_out, need_input, need_weight, backend="auto"):
         n = 2 * kmap.num_pairs * weight.shape[1] * weight.shape[2] * (int(need_input) + int(need_weight))
-        return timed(bwd, n, feats, weight, kmap, grad_out, need_input, need_weight, backend)
+        return timed(bwd, key("backward", weight), n, feats, weight, kmap, grad_out, need_input, need_weight, backend)
 
     conv_mod.conv_forward, conv_mod.conv_backward = counted_fwd, counted_bwd
     try:
@@ -127,14 +136,19 @@ def conv_roofline(step) -> dict:
     finally:
         conv_mod.conv_forward, conv_mod.conv_backward = fwd, bwd
     peak = sgemm_gflop_per_s()
-    gflop = flop[0] / 1e9
+    gflop, ms = sum(r[0] for r in shapes.values()), sum(r[1] for r in shapes.values())
     return {
         "conv_gflop": gflop,
-        "conv_ms": ms[0],
-        "conv_gflop_per_s": gflop / ms[0] * 1e3,
+        "conv_ms": ms,
+        "conv_gflop_per_s": gflop / ms * 1e3,
         "sgemm_gflop_per_s": peak,
         "step_ms": step_ms,
-        "floor_ms": step_ms - ms[0] + gflop / peak * 1e3,
+        "arithmetic_ms": gflop / peak * 1e3,
+        "floor_ms": step_ms - ms + gflop / peak * 1e3,
+        "by_shape": {
+            k: {"gflop": g, "ms": t, "calls": c, "gflop_per_s": g / t * 1e3}
+            for k, (g, t, c) in sorted(shapes.items(), key=lambda kv: -kv[1][1])
+        },
     }
 
 
@@ -366,6 +380,9 @@ def main() -> None:
     if floor and results["spconv"].get("unet34c_fwd_bwd_ms"):
         # The most our network could gain on spconv's at these threads.
         ratios["spconv_over_floor_unet34c_fwd_bwd"] = results["spconv"]["unet34c_fwd_bwd_ms"] / floor
+        ratios["spconv_over_arithmetic_unet34c_fwd_bwd"] = (
+            results["spconv"]["unet34c_fwd_bwd_ms"] / ours["unet34c_roofline"]["arithmetic_ms"]
+        )
     results["ratios"] = ratios
     if args.json:
         print(json.dumps(results, indent=1))
@@ -392,6 +409,10 @@ def main() -> None:
             f"({roof['conv_gflop_per_s']:.0f} GFLOP/s; sgemm {roof['sgemm_gflop_per_s']:.0f} GFLOP/s): "
             f"{roof['floor_ms']:.0f} ms with every convolution at the sgemm rate ({roof['step_ms']:.0f} ms measured)"
         )
+        for k, r in roof["by_shape"].items():
+            print(
+                f"    {k:28} {r['ms']:7.0f} ms  {r['gflop']:6.1f} GFLOP  {r['gflop_per_s']:5.0f} GFLOP/s  ({r['calls']} calls)"
+            )
     for e in ENGINES:
         errs = {k: v for k, v in results[e].items() if k.startswith("max_error")}
         if errs:
