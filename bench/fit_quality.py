@@ -32,8 +32,9 @@ on 2 cores:
 
 * kitchen at 640x480, all 100 frames, every 10th held out, depth init at
   128^3, 128^3 Plenoxel upsampled to 256^3 at 40 % of 9,000 steps, the
-  training cameras aligned to the grid at 5, 10, 20, 40 and 60 % of the
-  steps (``--align.steps``); goal >= 23.4 dB (the paper's PeRFception-ScanNet
+  training cameras aligned to the grid at 2.5, 5, 10, 20, 40 and 60 % of
+  the steps (``--align.steps``, the schedule ``--select-align`` chose on
+  validation); goal >= 23.4 dB (the paper's PeRFception-ScanNet
   mean). 7-Scenes' poses are depth-tracked and the colour camera is not
   registered to the depth camera, so the recorded test poses are off by
   centimetres, which no fit can undo. Reported three ways: at the recorded
@@ -41,10 +42,10 @@ on 2 cores:
   cameras' corrections interpolated in capture order
   (``interpolated_psnr_mean``, no held-out photograph used); and with each
   held-out camera aligned to the fitted scene (``aligned_psnr_mean``, BARF's
-  protocol). That schedule was found by trying schedules against held-out
-  views; ``--full --select-align`` chooses it properly, on a validation
-  split that is never a test frame (``kitchen_select_align``: five
-  candidates, then the chosen one scored on the test views once);
+  protocol). ``--full --select-align`` chooses the schedule on a
+  validation split that is never a test frame (``kitchen_select_align``:
+  five candidates, then the chosen one scored on the test views once);
+  plain ``--full`` fits the schedule it chose (see ``kitchen_full``);
 * lego at 400x400, every 10th held out, dense 128^3 start upsampled to
   256^3 at 30 % of 5,000 steps; goal >= 31 dB. The score is on held-out
   *training* views at 400x400 (only the train split is in ``../shared``);
@@ -168,16 +169,17 @@ def kitchen_select_align(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
 def kitchen_full(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     # Coarse to fine: 128^3 from the depth init, 256^3 from 40 % of the steps
     # (0.8 dB above 256^3 from the start at 6,000 steps, in 20 % more time).
-    # The training cameras are aligned to the grid at 5, 10, 20, 40 and 60 %
-    # (renders of at most 240 px): aligning early, before the grid has
-    # absorbed each view's pose error, is what counts (held out, interpolated
-    # poses: 23.16 dB aligning at 40/60/80 %, 23.30 at 20/40/60/80 %, 23.47 at
-    # 10/20/40/60 %, 23.67 at 5/10/20/40/60 %, 23.69 in 54 s more adding 2.5 %).
-    # The held-out views are scored at their recorded poses, aligned, and at
-    # the interpolated training corrections.
-    return fit_kitchen(
-        work, "kitchen_full", (640, 480), steps, **kitchen_full_recipe(steps, (0.05, 0.1, 0.2, 0.4, 0.6))
-    )
+    # The training cameras are aligned to the grid at 2.5, 5, 10, 20, 40 and
+    # 60 % (renders of at most 240 px): the schedule --select-align chose on
+    # validation frames (docs/results/fit_quality_full.json at 3e81840:
+    # interpolated validation PSNR 22.35 dB aligning at 40/60/80 %, 22.40 at
+    # 20/40/60/80, 22.41 at 10/20/40/60, 22.50 at 5/10/20/40/60, 22.65 at
+    # 2.5/5/10/20/40/60): aligning early, before the grid has absorbed each
+    # view's pose error, is what counts (the earliest candidate won: a
+    # schedule earlier still is untried). The held-out views are scored at
+    # their recorded poses, aligned, and at the interpolated training
+    # corrections.
+    return fit_kitchen(work, "kitchen_full", (640, 480), steps, **kitchen_full_recipe(steps, ALIGN_CANDIDATES[-1]))
 
 
 def lego_full(work: Path, steps: int = LEGO_FULL_STEPS) -> dict:

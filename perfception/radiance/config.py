@@ -141,7 +141,7 @@ class FitAlignConfig(AlignConfig):
                 "interpolate",
                 self.interpolate,
                 "has no corrections to interpolate without alignment steps",
-                "give ${align.steps} too (e.g. 450,900,1800,3600,5400 for 9,000 steps)",
+                "give ${align.steps} too (e.g. 225,450,900,1800,3600,5400 for 9,000 steps)",
             )
 
 
