@@ -22,16 +22,20 @@ import torch
 from ..errors import InputError
 from ..run.job import Checkpointer, RunFolder, run_steps
 from ..run.state import load_state, save_state
+from .allocator import keep_freed_memory
 
 MODEL_FILE = "model.pt"
 
 
 class SgdTrainer:
     """The state every trainer shares: ``cfg`` (with ``iterations``,
-    ``checkpoint_every``, ``seed``), the model, its optimiser and schedule,
+    ``checkpoint_every``, ``seed``, ``keep_freed_memory``: see
+    :mod:`.allocator`), the model, its optimiser and schedule,
     the random generator, the step count and the training seconds."""
 
     def __init__(self, cfg, model: torch.nn.Module, opt: torch.optim.Optimizer, sched):
+        if cfg.keep_freed_memory:
+            keep_freed_memory()
         self.cfg, self.model, self.opt, self.sched = cfg, model, opt, sched
         self.rng = np.random.default_rng(cfg.seed)
         self.step = 0

@@ -52,6 +52,9 @@ class TrainConfig(JsonConfig):
         class_names: the label set (ScanNet-20).
         bn_momentum: batch-norm running-statistics momentum.
         device: cpu or cuda.
+        keep_freed_memory: keep the memory each step frees for the next
+            (glibc; see :mod:`perfception.learn.allocator`): about 15 % faster
+            steps on the CPU, at a peak that stays reserved.
     """
 
     model: str = "Res16UNet14A"
@@ -69,6 +72,7 @@ class TrainConfig(JsonConfig):
     class_names: tuple = SCANNET20_NAMES
     bn_momentum: float = 0.02
     device: str = "cpu"
+    keep_freed_memory: bool = True
 
     def __post_init__(self):
         check_fields(
