@@ -205,6 +205,18 @@ BENCHES = {
         figures=(
             Figure("training iteration, 1 thread", "threads_1.s_per_iteration", "s", readme=True),
             Figure("training iteration, 2 threads", "threads_2.s_per_iteration", "s", readme=True),
+            Figure(
+                "freed memory returned to the system / kept, 1 thread (total time of the same steps)",
+                "threads_1.freed_memory_returned_over_kept",
+                "x",
+            ),
+            Figure("page faults per iteration, kept, 1 thread", "threads_1.minor_faults_per_iteration", "", "{:,.0f}"),
+            Figure(
+                "page faults per iteration, returned, 1 thread",
+                "threads_1.freed_memory_returned.minor_faults_per_iteration",
+                "",
+                "{:,.0f}",
+            ),
         ),
     ),
     "svox2_agreement": Bench(

@@ -10,8 +10,11 @@ and backward, cross-entropy, SGD), on one room of about 110k voxels at 2 cm
 shells in a 5 m cube, the size of a ScanNet scan at that voxel size), batch
 1, colour features, labels from the room's parts. Each thread count runs in
 its own child process: the median of ``--iterations`` steps after two
-warm-up steps. The same script run from another checkout times that tree's
-code (``_common`` puts its own repository first), which is how a change is
+warm-up steps, with the trainer's default ``keep_freed_memory``
+(:mod:`perfception.learn.allocator`) and again without it (the same steps:
+``freed_memory_returned``, and the ratio of the two runs' total seconds,
+page faults per step in each). The same script run from another checkout
+times that tree's code (``_common`` puts its own repository first), which is how a change is
 reported before and after.
 """
 
@@ -45,22 +48,30 @@ def room():
     return VoxelScene("room", (P + 0.5) * VOXEL, VOXEL, labels=labels.astype(np.int64), rgb=rgb)
 
 
-def child(threads: int, iterations: int, model: str) -> dict:
+def child(threads: int, iterations: int, model: str, keep: bool) -> dict:
+    import resource
+
     import torch
 
     torch.set_num_threads(threads)
     from perfception.learn.segmentation.train import TrainConfig, Trainer
 
     scene = room()
-    trainer = Trainer(TrainConfig(model=model, features="RGB", batch_size=1, iterations=1000, lr=0.02), [scene])
+    cfg = TrainConfig(model=model, features="RGB", batch_size=1, iterations=1000, lr=0.02, keep_freed_memory=keep)
+    trainer = Trainer(cfg, [scene])
     for _ in range(2):
         trainer.train_step()
     times = []
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(iterations):
         t = time.perf_counter()
         trainer.train_step()
         times.append(time.perf_counter() - t)
-    return {"threads": threads, "voxels": len(scene), "s_per_iteration": statistics.median(times), "all_s": times}
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+    return {
+        "threads": threads, "voxels": len(scene), "s_per_iteration": statistics.median(times), "all_s": times,
+        "total_s": sum(times), "minor_faults_per_iteration": faults / iterations,
+    }  # fmt: skip
 
 
 def main() -> None:
@@ -70,20 +81,30 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=3)
     ap.add_argument("--model", default="Res16UNet34C")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--return-freed-memory", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(child(args.child, args.iterations, args.model)))
+        print(json.dumps(child(args.child, args.iterations, args.model, not args.return_freed_memory)))
         return
     result, lines = {"model": args.model}, []
     for t in args.threads:
         env = {**os.environ, "OMP_NUM_THREADS": str(t)}
         cmd = [sys.executable, __file__, "--child", str(t), "--iterations", str(args.iterations), "--model", args.model]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-        if proc.returncode != 0:
-            sys.exit(f"error: the {t}-thread child failed:\n{proc.stderr[-2000:]}")
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        runs = {}
+        for mode, extra in (("kept", []), ("returned", ["--return-freed-memory"])):
+            proc = subprocess.run(cmd + extra, capture_output=True, text=True, env=env)
+            if proc.returncode != 0:
+                sys.exit(f"error: the {t}-thread child failed:\n{proc.stderr[-2000:]}")
+            runs[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
+        r = runs["kept"]
+        r["freed_memory_returned"] = runs["returned"]
+        r["freed_memory_returned_over_kept"] = runs["returned"]["total_s"] / r["total_s"]
         result[f"threads_{t}"] = r
-        lines.append(f"{args.model}, {r['voxels']} voxels, {t} thread(s): {r['s_per_iteration']:.2f} s per iteration")
+        lines.append(
+            f"{args.model}, {r['voxels']} voxels, {t} thread(s): {r['s_per_iteration']:.2f} s per iteration "
+            f"({r['minor_faults_per_iteration']:.0f} page faults each; {runs['returned']['s_per_iteration']:.2f} s and "
+            f"{runs['returned']['minor_faults_per_iteration']:.0f} faults with freed memory returned to the system)"
+        )
     emit(result, args.json, lines)
 
 

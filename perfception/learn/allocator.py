@@ -4,10 +4,8 @@ A sparse network's training step allocates and frees the same large
 feature matrices every iteration (tens of MB each at ScanNet sizes: 110k
 voxels x 96 channels x 4 bytes is 42 MB). glibc serves blocks that large
 with ``mmap`` and unmaps them on ``free``, so every step faults its pages
-in, zeroed by the kernel, again: five Res16UNet34C forward + backward steps
-on 110k voxels took 1.9 million minor page faults on one thread, and 0.5
-million with freed memory kept (``bench/segment_step.py`` reports the step
-time both ways). PyTorch's CPU allocator keeps no cache of its own (its
+in, zeroed by the kernel, again (``bench/segment_step.py`` reports a
+Res16UNet34C training step's time and page faults both ways). PyTorch's CPU allocator keeps no cache of its own (its
 performance guide suggests jemalloc or tcmalloc for this); setting glibc's
 own options needs no preloaded library.
 

@@ -75,8 +75,8 @@ class ClassifyConfig(JsonConfig):
         checkpoint_every: iterations between checkpoints.
         device: cpu or cuda.
         keep_freed_memory: keep the memory each step frees for the next
-            (glibc; see :mod:`perfception.learn.allocator`): about 15 % faster
-            steps on the CPU, at a peak that stays reserved.
+            (glibc; see :mod:`perfception.learn.allocator`): fewer page
+            faults per step on the CPU, the peak staying reserved.
         class_names: the classes (set from the dataset when training).
     """
 

@@ -53,8 +53,8 @@ class TrainConfig(JsonConfig):
         bn_momentum: batch-norm running-statistics momentum.
         device: cpu or cuda.
         keep_freed_memory: keep the memory each step frees for the next
-            (glibc; see :mod:`perfception.learn.allocator`): about 15 % faster
-            steps on the CPU, at a peak that stays reserved.
+            (glibc; see :mod:`perfception.learn.allocator`): fewer page
+            faults per step on the CPU, the peak staying reserved.
     """
 
     model: str = "Res16UNet14A"
