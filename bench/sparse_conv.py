@@ -7,7 +7,8 @@ One scene of about 100k surface voxels on a 256^3 grid (planes and
 spheres). For each engine, in its own child process (so peak memory is its
 own): a 3x3x3 submanifold convolution 32 -> 32, forward with the kernel map
 already built, forward + backward, and a Res16UNet34C forward + backward.
-Times are medians of N runs after a warm-up. Peak memory is the child's
+Times are medians of ``--repeats`` runs (``--unet-repeats``, default 5,
+for the network: this VM's run-to-run spread is about 10 %) after a warm-up. Peak memory is the child's
 peak resident set minus its resident set after setup (MB).
 
 ``ours`` is our engine with its fused C++ kernel (the CPU default),
@@ -343,7 +344,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--unet-repeats", type=int, default=2)
+    ap.add_argument("--unet-repeats", type=int, default=5)
     ap.add_argument(
         "--threads", type=int, default=os.cpu_count(), help="threads for ours and Open3D-ML (spconv is timed on 1)"
     )
