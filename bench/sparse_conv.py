@@ -8,8 +8,9 @@ spheres). For each engine, in its own child process (so peak memory is its
 own): a 3x3x3 submanifold convolution 32 -> 32, forward with the kernel map
 already built, forward + backward, and a Res16UNet34C forward + backward.
 Times are medians of ``--repeats`` runs (``--unet-repeats``, default 5,
-for the network: this VM's run-to-run spread is about 10 %) after a warm-up. Peak memory is the child's
-peak resident set minus its resident set after setup (MB).
+for the network: this VM's run-to-run spread is about 10 %) after a
+warm-up. Peak memory is the child's peak resident set minus its resident
+set after setup (MB).
 
 ``ours`` is our engine with its fused C++ kernel (the CPU default),
 ``ours_torch`` the same engine on its PyTorch path (PERFCEPTION_NO_KERNEL=1).
