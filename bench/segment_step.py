@@ -14,8 +14,8 @@ warm-up steps, with the trainer's default ``keep_freed_memory``
 (:mod:`perfception.learn.allocator`) and again without it (the same steps:
 ``freed_memory_returned``, and the ratio of the two runs' total seconds,
 page faults per step in each). The same script run from another checkout
-times that tree's code (``_common`` puts its own repository first), which is how a change is
-reported before and after.
+times that tree's code (``_common`` puts its own repository first), which
+is how a change is reported before and after.
 """
 
 from __future__ import annotations

@@ -139,14 +139,15 @@ def conv_roofline(step) -> dict:
         conv_mod.conv_forward, conv_mod.conv_backward = fwd, bwd
     peak = sgemm_gflop_per_s()
     gflop, ms = sum(r[0] for r in shapes.values()), sum(r[1] for r in shapes.values())
+    arithmetic_ms = gflop / peak * 1e3
     return {
         "conv_gflop": gflop,
         "conv_ms": ms,
         "conv_gflop_per_s": gflop / ms * 1e3,
         "sgemm_gflop_per_s": peak,
         "step_ms": step_ms,
-        "arithmetic_ms": gflop / peak * 1e3,
-        "floor_ms": step_ms - ms + gflop / peak * 1e3,
+        "arithmetic_ms": arithmetic_ms,
+        "floor_ms": step_ms - ms + arithmetic_ms,
         "by_shape": {
             k: {"gflop": g, "ms": t, "calls": c, "gflop_per_s": g / t * 1e3}
             for k, (g, t, c) in sorted(shapes.items(), key=lambda kv: -kv[1][1])
@@ -378,13 +379,11 @@ def main() -> None:
         for k in ("conv_fwd_ms", "conv_fwd_bwd_ms", "unet34c_fwd_bwd_ms"):
             if ours.get(k) and results[e].get(k):
                 ratios[f"{e}_over_ours_{k[:-3]}"] = results[e][k] / ours[k]
-    floor = (ours.get("unet34c_roofline") or {}).get("floor_ms")
-    if floor and results["spconv"].get("unet34c_fwd_bwd_ms"):
+    roof, theirs = ours.get("unet34c_roofline"), results["spconv"].get("unet34c_fwd_bwd_ms")
+    if roof and theirs:
         # The most our network could gain on spconv's at these threads.
-        ratios["spconv_over_floor_unet34c_fwd_bwd"] = results["spconv"]["unet34c_fwd_bwd_ms"] / floor
-        ratios["spconv_over_arithmetic_unet34c_fwd_bwd"] = (
-            results["spconv"]["unet34c_fwd_bwd_ms"] / ours["unet34c_roofline"]["arithmetic_ms"]
-        )
+        ratios["spconv_over_floor_unet34c_fwd_bwd"] = theirs / roof["floor_ms"]
+        ratios["spconv_over_arithmetic_unet34c_fwd_bwd"] = theirs / roof["arithmetic_ms"]
     results["ratios"] = ratios
     if args.json:
         print(json.dumps(results, indent=1))
@@ -404,7 +403,6 @@ def main() -> None:
         )
     for k, v in ratios.items():
         print(f"  {k}: {v:.2f}x")
-    roof = ours.get("unet34c_roofline")
     if roof:
         print(
             f"  ours, Res16UNet34C: {roof['conv_gflop']:.0f} GFLOP of convolution in {roof['conv_ms']:.0f} ms "

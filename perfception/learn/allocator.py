@@ -5,9 +5,10 @@ feature matrices every iteration (tens of MB each at ScanNet sizes: 110k
 voxels x 96 channels x 4 bytes is 42 MB). glibc serves blocks that large
 with ``mmap`` and unmaps them on ``free``, so every step faults its pages
 in, zeroed by the kernel, again (``bench/segment_step.py`` reports a
-Res16UNet34C training step's time and page faults both ways). PyTorch's CPU allocator keeps no cache of its own (its
-performance guide suggests jemalloc or tcmalloc for this); setting glibc's
-own options needs no preloaded library.
+Res16UNet34C training step's time and page faults both ways). PyTorch's
+CPU allocator keeps no cache of its own (its performance guide suggests
+jemalloc or tcmalloc for this); setting glibc's own options needs no
+preloaded library.
 
 :func:`keep_freed_memory` is process-wide and lasts until the process ends:
 the training loops call it (``keep_freed_memory`` in their configs, on by
