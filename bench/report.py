@@ -119,7 +119,7 @@ BENCHES = {
             Figure("lego LPIPS-VGG", "lego_full.lpips_mean", "", "{:.3f}"),
             Figure("lego seconds end to end", "lego_full.seconds", "s", "{:.0f}", readme=True),
         ),
-    ),  # fmt: skip
+    ),
     "fit_throughput": Bench(
         "fit_throughput.py",
         "training-step throughput of the fused kernel against a naive dense PyTorch Plenoxel (same rays, same threads)",
@@ -498,17 +498,21 @@ def load_records() -> dict:
     return records
 
 
+#: The README's results table with its markers (the table is group 1).
+BLOCK = re.compile(re.escape(BEGIN) + r"(.*?)" + re.escape(END), flags=re.S)
+
+
 def readme_block(text: str) -> str | None:
     """The table between the README's markers, or None without them."""
-    m = re.search(re.escape(BEGIN) + r"\n(.*?)\n" + re.escape(END), text, flags=re.S)
-    return m.group(1) if m else None
+    m = BLOCK.search(text)
+    return m.group(1).strip("\n") if m else None
 
 
 def write_readme(table: str) -> None:
     text = README.read_text()
-    if BEGIN not in text or END not in text:
+    if not BLOCK.search(text):
         sys.exit(f"error: {README} has no {BEGIN} ... {END} markers for the results table")
-    new = re.sub(re.escape(BEGIN) + r".*?" + re.escape(END), lambda _: f"{BEGIN}\n{table}\n{END}", text, flags=re.S)
+    new = BLOCK.sub(lambda _: f"{BEGIN}\n{table}\n{END}", text)
     if new != text:
         tmp = README.with_name(".README.md.tmp")
         tmp.write_text(new)
