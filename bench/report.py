@@ -251,8 +251,11 @@ BENCHES = {
         figures=(
             Figure("cases ending clean", "clean", "", "{:d}", readme=True),
             Figure("cases", "cases", "", "{:d}", readme=True),
-            Figure("tracebacks", "tracebacks", "", "{:d}"),
-            Figure("user files lost", "user_files_lost", "", "{:d}"),
+            Figure("tracebacks", "tracebacks", "", "{:d}", readme=True),
+            Figure("accepted (should have been refused)", "accepted", "", "{:d}", readme=True),
+            Figure("user files lost", "user_files_lost", "", "{:d}", readme=True),
+            Figure("cases over the memory bound", "over_memory_bound", "", "{:d}", readme=True),
+            Figure("largest peak memory of a case", "peak_mib_max", "MiB", "{:d}"),
         ),
     ),
     "paper_recipe": Bench(

@@ -48,15 +48,64 @@ def error_line(e: PerfceptionError) -> str:
 def run_app(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> None:
     """Run ``main(argv)`` and exit with its status; a :class:`PerfceptionError`
     becomes a one-line ``error: ...`` on stderr and its own exit code."""
+    from .run.output import release_all
+
+    done = False
     try:
         rc = main(argv)
+        done = not rc
     except PerfceptionError as e:
         print(error_line(e), file=sys.stderr)
         sys.exit(e.exit_code)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         sys.exit(130)
+    finally:
+        # the program's outputs: complete when it ended well, and free for the next writer
+        release_all(complete=done)
     sys.exit(int(rc or 0))
+
+
+#: the most cameras, frames or views one program makes (a million cameras would
+#: take minutes to build and more files than any folder should hold)
+MAX_COUNT = 100_000
+
+
+def count_type(option: str, lo: int = 1, hi: int = MAX_COUNT) -> Callable[[str], int]:
+    """An argparse ``type`` for a count option: an integer in ``[lo, hi]``, or
+    the one-line error (``--orbit -3: must be at least 1``, exit 2)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"{value} must be at least {lo}")
+        if value > hi:
+            raise argparse.ArgumentTypeError(
+                f"{value:,} is more than the {hi:,} one run may make; give {hi:,} or fewer"
+            )  # noqa: E501
+        return value
+
+    parse.__name__ = option.lstrip("-")
+    return parse
+
+
+def scale_type(option: str, lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse ``type`` for a finite number in ``(lo, hi]``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (lo < value <= hi):
+            raise argparse.ArgumentTypeError(f"{text} must lie in ({lo:g}, {hi:g}]")
+        return value
+
+    parse.__name__ = option.lstrip("-")
+    return parse
 
 
 def parse_size(text: str | None, option: str = "--image-size", allow_native: bool = True):

@@ -78,12 +78,23 @@ class DefectiveSceneError(PerfceptionError):
 
 
 class DiskFullError(PerfceptionError):
-    """A write that ran out of space (or quota). The file it was to replace
-    is left as it was: every write goes to a temporary file first."""
+    """A write that ran out of space (or quota), or past the process's
+    file-size limit (``ulimit -f``, a scheduler's ``EFBIG``: ``limit`` in
+    bytes). The file it was to replace is left as it was: every write goes to
+    a temporary file first."""
 
-    def __init__(self, path: PathLike):
+    def __init__(self, path: PathLike, limit: int | None = None):
         self.path = Path(path)
-        super().__init__(f"no space left on {file_system_of(self.path)} writing {self.path}; nothing was replaced")
+        self.limit = limit
+        if limit is not None:
+            text = (
+                f"{self.path}: the file is larger than this process may write (a file-size limit of {limit:,} bytes, "
+                "ulimit -f); nothing was replaced. Fix: raise the limit (ulimit -f, or the scheduler's file-size "
+                "option), or write a smaller output"
+            )
+        else:
+            text = f"no space left on {file_system_of(self.path)} writing {self.path}; nothing was replaced"
+        super().__init__(text)
 
 
 def file_system_of(path: PathLike) -> str:

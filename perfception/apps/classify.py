@@ -18,13 +18,12 @@ and writes the top-5 classes with scores of each.
 from __future__ import annotations
 
 import argparse
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
 from perfception.cli import ConfigOptions, run_app, train_eval_predict
 from perfception.errors import InputError
-from perfception.io import write_json_atomic
+from perfception.io import copy_file, write_json_atomic
 from perfception.learn.classification import (
     ClassifyConfig,
     Sample,
@@ -40,7 +39,7 @@ from perfception.learn.classification import (
 )
 from perfception.learn.classification.samples import read_rgb, render_views
 from perfception.learn.models import parameter_count
-from perfception.run.folder import claim_file, stamp
+from perfception.run.folder import claim, claim_file, stamp
 
 CLASSIFY = ConfigOptions(ClassifyConfig, exclude=("class_names", "augment3d.elastic"), title="training options")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -48,6 +47,9 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 def cmd_train(args) -> int:
     cfg = CLASSIFY.build(args, ClassifyConfig())
+    claim(
+        args.out, "classify train", (args.dataset,)
+    )  # before the dataset's splits are written: a refusal changes nothing
     cset = open_classification(args.dataset, cfg.seed, cache=args.cache)
     cfg = replace(cfg, class_names=cset.class_names)
     _check_split_classes(cset)
@@ -59,7 +61,7 @@ def cmd_train(args) -> int:
         "train_scenes": [s.id for s in train],
     }
     trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra, inputs=(args.dataset,))
-    shutil.copy2(cset.splits_file, out / "splits.json")
+    copy_file(cset.splits_file, out / "splits.json", durable=True)
     print(
         f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training scenes "
         f"of {len(cfg.class_names)} classes, {trainer.step} iterations in {trainer.seconds:.0f} s"

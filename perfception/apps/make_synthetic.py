@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from perfception.cli import ConfigOptions, parse_size, run_app
+from perfception.cli import ConfigOptions, count_type, parse_size, run_app
 from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
 from perfception.run.folder import check_replaceable
 
@@ -24,12 +24,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="kind", required=True)
     room = sub.add_parser("room", help="an indoor room, ScanNet export layout")
     room.add_argument("--out", required=True, help="output folder")
-    room.add_argument("--frames", type=int, default=40, help="camera frames along the walk (default: 40)")
+    room.add_argument(
+        "--frames", type=count_type("--frames"), default=40, help="camera frames along the walk (default: 40)"
+    )
     room.add_argument("--size", default="160x120", help="image WIDTHxHEIGHT (default: 160x120)")
     ROOM.add_to(room, RoomConfig())
     obj = sub.add_parser("object", help="one object seen from a sphere of cameras, NeRF layout")
     obj.add_argument("--out", required=True, help="output folder")
-    obj.add_argument("--views", type=int, default=40, help="cameras on the sphere (default: 40)")
+    obj.add_argument("--views", type=count_type("--views"), default=40, help="cameras on the sphere (default: 40)")
     obj.add_argument("--size", default="100x100", help="image WIDTHxHEIGHT (default: 100x100)")
     OBJECT.add_to(obj, ObjectConfig())
     return ap

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from perfception.cli import ConfigOptions
+from perfception.cli import ConfigOptions, count_type
 from perfception.errors import InputError
 from perfception.geometry.poses import RandomPoseConfig, cube_ring_cameras, orbit_cameras, pose_unit, random_poses
 from perfception.geometry.readers.nerf import read_cameras
@@ -52,8 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--cameras", help="transforms.json with the cameras to render")
     src.add_argument("--test-views", action="store_true", help="the scene file's held-out cameras (default)")
     src.add_argument("--train-views", action="store_true", help="the scene file's training cameras")
-    src.add_argument("--random-poses", type=int, metavar="N", help="N random poses between training cameras")
-    src.add_argument("--orbit", type=int, metavar="N", help="N cameras on a circle around the scene's up axis")
+    src.add_argument(
+        "--random-poses", type=count_type("--random-poses"), metavar="N", help="N random poses between training cameras"
+    )
+    src.add_argument(
+        "--orbit", type=count_type("--orbit"), metavar="N", help="N cameras on a circle around the scene's up axis"
+    )
     ap.add_argument(
         "--test-poses",
         choices=("recorded", *REFINED_POSES),
@@ -70,18 +74,20 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.test_poses != "recorded" and (args.cameras or args.train_views or args.random_poses or args.orbit):
+    if args.test_poses != "recorded" and (
+        args.cameras or args.train_views or args.random_poses is not None or args.orbit is not None
+    ):
         parser.error("--test-poses picks the held-out cameras' poses: give it with --test-views (or alone)")
     config = RENDER.build(args, RenderConfig())
     scene = load_scene(args.scene_file)
     if args.cameras:
         pairs = read_cameras(Path(args.cameras))
         names, cams = [output_name(fp) for fp, _ in pairs], [c for _, c in pairs]
-    elif args.random_poses or args.orbit:
+    elif args.random_poses is not None or args.orbit is not None:
         # a converted scene may come without cameras: a ring about its cube stands in
         around = scene.train_cameras or cube_ring_cameras(scene.grid.normalization)
         poses = POSES.build(args, RandomPoseConfig())
-        if args.random_poses:
+        if args.random_poses is not None:
             unit = pose_unit(around, scene.grid.normalization.center)
             cams = random_poses(around, RandomPoseConfig(**{**vars(poses), "count": args.random_poses}), unit)
             names = [f"random_{i:04d}" for i in range(len(cams))]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perfception.cli import ConfigOptions, run_app, train_eval_predict
+from perfception.cli import ConfigOptions, run_app, scale_type, train_eval_predict
 from perfception.dataset.labels import label_scene_file
 from perfception.errors import InputError
 from perfception.geometry.classes import palette_colors
@@ -130,7 +130,12 @@ def _arguments(name: str, p: argparse.ArgumentParser) -> None:
         p.add_argument("scene_file")
         p.add_argument("labelled_ply")
         p.add_argument("--out", default=None, help="labels file (default: labels.npz beside the scene file)")
-        p.add_argument("--max-distance", type=float, default=0.05, help="metres to the nearest labelled point")
+        p.add_argument(
+            "--max-distance",
+            type=scale_type("--max-distance", 0.0, 100.0),
+            default=0.05,
+            help="metres to the nearest labelled point",
+        )
     elif name == "eval":
         p.add_argument("--out", default=None, help="metrics file (default RUN/metrics.json)")
 

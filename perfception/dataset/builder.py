@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..progress import Progress
-from ..run.folder import claim
+from ..run.folder import claim, finish
 from .engine import BUSY, EngineConfig, run_jobs
 from .index import write_index
 from .job import BuildConfig, SceneOutcome
@@ -84,7 +84,7 @@ def build_dataset(
     line; then ``dataset.json`` and the stats are rewritten. ``echo`` gets
     one line per finished scene (stderr by default)."""
     echo = echo or (lambda s: print(s, file=sys.stderr, flush=True))
-    layout = DatasetLayout(claim(dataset, "build-dataset"))
+    layout = DatasetLayout(claim(dataset, "build-dataset", shared=True))  # shards build one dataset at once
     _check_same_entries(layout, entries)
     write_manifest(layout.manifest, entries)
     status = StatusLog(layout.status)
@@ -121,6 +121,7 @@ def build_dataset(
         summary.stats = write_stats(layout, index)
         summary.states = {sid: r.state for sid, r in status.latest().items()}
         summary.seconds = time.perf_counter() - start
+    finish(layout.root)
     return summary
 
 

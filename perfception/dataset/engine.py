@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from multiprocessing.connection import wait
 from typing import Literal
 
+from ..io import check_write, make_folder, record_write
 from ..options import check_fields
 from .job import BuildConfig, SceneOutcome
 from .layout import DatasetLayout
@@ -86,12 +87,14 @@ def run_logged(entry: SceneEntry, dataset: str, config: BuildConfig, threads: in
 
     torch.set_num_threads(threads)
     log = DatasetLayout(dataset).log(entry.id)
-    log.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(log.parent)
+    check_write(log, append=True)
     sys.stdout.flush()
     sys.stderr.flush()
     # Both the file descriptors (C++ and library output) and Python's streams.
     saved_fds, saved_streams = (os.dup(1), os.dup(2)), (sys.stdout, sys.stderr)
-    fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    record_write(log, append=True)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
     stream = open(os.dup(fd), "a", buffering=1)

@@ -12,7 +12,6 @@ scene files), with the classes, where there are any, in a ``labels.csv`` of
 from __future__ import annotations
 
 import csv
-import json
 import platform
 import time
 from collections.abc import Callable, Sequence
@@ -21,7 +20,8 @@ from functools import partial
 from pathlib import Path
 
 from ..errors import InputError
-from ..io import write_json_atomic
+from ..io import read_json, read_text, write_json_atomic
+from ..run.output import require_complete
 from .layout import DatasetLayout
 from .manifest import SceneEntry, id_problem
 from .status import StatusLog
@@ -111,6 +111,7 @@ def open_dataset(path, labels_csv=None, scannet=None, cache=None) -> Dataset:
         raise InputError(root, "the dataset folder does not exist", "pass a folder built by apps/build_dataset.py")
     layout = DatasetLayout(root)
     if layout.index.is_file():
+        require_complete(root, "dataset")
         return _builder_dataset(layout)
     from .release import release_folders
 
@@ -156,13 +157,10 @@ def _release_dataset(root: Path, folders: list, scannet: Path | None, cache) -> 
 
 
 def _builder_dataset(layout: DatasetLayout) -> Dataset:
-    try:
-        info = json.loads(layout.index.read_text())
-        rows = info["scenes"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
-        raise InputError(
-            layout.index, f"the dataset index cannot be read ({type(e).__name__})", "re-run the builder to rewrite it"
-        ) from None
+    info = read_json(layout.index, "dataset index", "re-run the builder to rewrite it")
+    rows = info.get("scenes")
+    if not isinstance(rows, list):
+        raise InputError(layout.index, "the dataset index has no 'scenes' list", "re-run the builder to rewrite it")
     scenes = []
     for n, r in enumerate(rows if isinstance(rows, list) else [None]):
         if not isinstance(r, dict) or "id" not in r:
@@ -176,6 +174,7 @@ def _builder_dataset(layout: DatasetLayout) -> Dataset:
         f = layout.scene(r["id"]) / "scene.npz"
         if not f.is_file():
             raise InputError(f, "a scene of the index is missing", "re-run the builder on this dataset folder")
+        require_complete(f, "scene file")
         src = Path(r["source"]) if r.get("source") else None
         label, split = r.get("label"), r.get("split")
         if not (label is None or isinstance(label, str)) or split not in (None, "train", "val", "test"):
@@ -199,6 +198,8 @@ def _plain_dataset(root: Path, labels_csv: Path) -> Dataset:
             "holds no fitted scene (no dataset.json, no */scene.npz, no *.npz)",
             "build one with apps/build_dataset.py, or put scene folders there",
         )
+    for _, f in found:  # a folder of fits: one a killed run left half-written is said now, not mid-training
+        require_complete(f, "scene file")
     labels = _read_labels_csv(labels_csv, {n for n, _ in found}) if labels_csv.is_file() else {}
     scenes = tuple(DatasetScene(n, f, labels.get(n)) for n, f in found)
     names = tuple(sorted({s.label for s in scenes if s.label is not None}))
@@ -206,10 +207,13 @@ def _plain_dataset(root: Path, labels_csv: Path) -> Dataset:
 
 
 def _read_labels_csv(path: Path, names: set) -> dict:
+    import io as _io
+
     out = {}
-    with open(path, newline="") as f:
+    text = read_text(path, "scene,label table", "write scene,label then one row per scene")
+    with _io.StringIO(text, newline="") as f:
         for n, row in enumerate(csv.DictReader(f), start=2):
-            if "scene" not in row or "label" not in row:
+            if "scene" not in row or "label" not in row or row["scene"] is None or row["label"] is None:
                 raise InputError(path, "needs a header row scene,label", "write scene,label then one row per scene")
             if row["scene"] not in names:
                 raise InputError(path, f"line {n}: no scene {row['scene']!r} in the folder", "fix the name or the row")

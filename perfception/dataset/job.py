@@ -28,9 +28,9 @@ from pathlib import Path
 from ..errors import DefectiveSceneError, InputError
 from ..geometry.depth_init import InitConfig
 from ..geometry.poses import RandomPoseConfig
-from ..io import write_json_atomic
+from ..io import make_folder, write_json_atomic
 from ..options import ConfigError, check_fields
-from ..run.folder import atomic_folder, stale_temporaries
+from ..run.folder import atomic_folder, claim, is_ours, remove_ours, stale_temporaries
 from .layout import DatasetLayout
 from .manifest import SceneEntry
 
@@ -129,9 +129,9 @@ def build_scene(entry: SceneEntry, dataset, config: BuildConfig, show_progress: 
     below the gate as ``rejected``; other errors propagate (the engine
     records them as ``failed``). Raises :class:`SceneBusy` when another
     builder is working on the scene."""
-    layout = DatasetLayout(dataset)
-    work = layout.work(entry.id)
-    work.mkdir(parents=True, exist_ok=True)
+    # a worker is another process: it takes its own (shared) hold of the dataset, when the folder is one
+    layout = DatasetLayout(claim(dataset, "build-dataset", shared=True) if is_ours(dataset) else Path(dataset))
+    work = make_folder(layout.work(entry.id))
     start = time.perf_counter()
     with _scene_lock(work / ".lock", entry.id):
         _log(f"scene {entry.id}: {entry.kind} capture {entry.path}")
@@ -141,9 +141,9 @@ def build_scene(entry: SceneEntry, dataset, config: BuildConfig, show_progress: 
             state, reason, metrics = "defective", _one_line(e), {}
         seconds = time.perf_counter() - start
         if state != "done" or not config.keep_work:
-            shutil.rmtree(work / "renders", ignore_errors=True)
+            remove_ours(work / "renders", leave_others=True)
         if state == "done" and not config.keep_work:
-            shutil.rmtree(work, ignore_errors=True)
+            remove_ours(work, leave_others=True)
         _log(f"scene {entry.id}: {state}{': ' + reason if reason else ''} ({seconds:.1f} s)")
         return SceneOutcome(entry.id, state, reason, seconds, metrics)
 

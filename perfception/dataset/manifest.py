@@ -22,6 +22,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..geometry.readers import SourceConfig, detect_format
 from ..geometry.readers.co3d import ANNOTATIONS as CO3D_ANNOTATIONS
+from ..io import read_text
 
 
 @dataclass(frozen=True)
@@ -206,7 +207,7 @@ def read_manifest(path, check_paths: bool = True) -> list[SceneEntry]:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "the manifest does not exist", "pass a CSV or JSON-lines file")
-    lines = path.read_text().splitlines()
+    lines = read_text(path, "manifest", "save it as UTF-8 text: a CSV or JSON-lines file").splitlines()
     numbered = [(i + 1, ln) for i, ln in enumerate(lines) if ln.strip() and not ln.lstrip().startswith("#")]
     rows: list[tuple[int, dict]] = []
     if path.suffix.lower() in (".jsonl", ".json", ".ndjson"):

@@ -25,11 +25,10 @@ builder does.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 from ..errors import InputError
-from ..io import write_json_atomic
+from ..io import read_json, write_json_atomic
 from ..resources import cache_dir
 from ..run.folder import atomic_folder, resolve
 
@@ -90,12 +89,7 @@ def co3d_categories(root: Path, ids: set) -> dict:
     p = root / "co3d_list.json"
     if not p.is_file():
         return {}
-    try:
-        table = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(p, f"cannot be read as JSON ({type(e).__name__})", "restore the authors' co3d_list.json") from None  # fmt: skip
-    if not isinstance(table, dict):
-        raise InputError(p, "is not a table of sequence -> category", "restore the authors' co3d_list.json")
+    table = read_json(p, "table of sequence -> category", "restore the authors' co3d_list.json")
     return {str(k): str(v) for k, v in table.items() if str(k) in ids}
 
 
@@ -115,9 +109,9 @@ def convert_release_scene(src: Path, out: Path, mesh: Path | None) -> Path:
     stamp = {"source": str(resolve(src)), "files": _stamp(src), "mesh": str(mesh) if mesh else None}
     done = out / "convert.json"
     try:
-        if (out / "scene.npz").is_file() and json.loads(done.read_text()) == stamp:
+        if (out / "scene.npz").is_file() and read_json(done, "conversion stamp", "", dict) == stamp:
             return out / "scene.npz"
-    except (OSError, json.JSONDecodeError):
+    except InputError:  # no stamp, or a damaged one: convert again
         pass
     center = None
     if mesh is not None:  # a trans_info without pcd_mean is centred on the mesh (see .radiance.perfception_checkpoint)

@@ -17,6 +17,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from ..io import check_write, make_folder, record_write
+
 #: what an attempt can end as
 STATES = ("done", "rejected", "defective", "failed")
 
@@ -61,8 +63,10 @@ class StatusLog:
         """Append ``record`` (stamped with the time and host) as one line."""
         rec = StatusRecord(**{**asdict(record), "time": record.time or time.time(), "host": record.host or socket.gethostname()})  # fmt: skip
         data = (json.dumps(asdict(rec), default=_plain) + "\n").encode()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+        make_folder(self.path.parent)
+        check_write(self.path, append=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        record_write(self.path, append=True)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX)
             size = os.fstat(fd).st_size

@@ -17,8 +17,6 @@ Outputs in ``out`` (each file written to a temporary name and renamed):
 
 from __future__ import annotations
 
-import json
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,11 +24,11 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.ply import write_ply
-from ..io import read_npz, write_image
+from ..io import copy_file, make_folder, read_json, read_npz, write_image
 from ..options import ConfigError, check_fields
 from ..progress import Progress
 from ..radiance.scene_file import SceneFile, load_scene
-from ..run.folder import claim
+from ..run.folder import claim, finish, remove_ours
 from .geometry import VoxelPoints, align_predictions, error_colors, extract_mesh, label_colors, voxel_points, write_mesh
 
 WHAT = ("points", "mesh", "background", "views", "turntable", "report")
@@ -103,6 +101,7 @@ def export_scene(
     scene_file = Path(scene_file)
     scene = load_scene(scene_file)
     out = claim(out, "export", (scene_file, labels, predictions, classification))
+    remove_ours(out / "index.html")  # written last: a killed re-export never shows the last run's page
     points, keep = _points(scene, config.min_density)
     colors = {"rgb": points.rgb}
     lab = pred = None
@@ -137,6 +136,7 @@ def export_scene(
             result.files["report"] = [_write_report(scene_file, scene, shown, cols, out, result, classification)]
         bar.update()
     bar.close()
+    finish(out)
     return result
 
 
@@ -209,7 +209,7 @@ def _write_background(scene: SceneFile, out: Path, result: ExportResult) -> list
             (f"layer_{i:02d}_density.png", density[i] / scale),
         ):
             path = out / "background" / name
-            path.parent.mkdir(parents=True, exist_ok=True)
+            make_folder(path.parent)
             files.append(write_image(path, img))
     return files
 
@@ -222,7 +222,7 @@ def _write_views(scene: SceneFile, points: VoxelPoints, colors: dict, out: Path,
     for mode, col in colors.items():
         for v, img in zip(views, render_views(points, col, views, scene.train_cameras)):
             path = out / "views" / mode / f"{v.name}.png"
-            path.parent.mkdir(parents=True, exist_ok=True)
+            make_folder(path.parent)
             files.append(write_image(path, img))
     return files
 
@@ -234,13 +234,14 @@ def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path,
     folder = scene_file.parent
     full = folder / "metrics.json"
     if full.is_file():  # the fit's metrics.json has the per-view figures the scene file leaves out
-        metrics = {**metrics, **json.loads(full.read_text())}
+        fit_metrics = read_json(full, "fit's metrics", "fit the scene again (the file is damaged), or move it away")
+        metrics = {**metrics, **fit_metrics}
     strips = []
     if (folder / "renders").is_dir():
         dest = out / "strips"
-        dest.mkdir(exist_ok=True)
+        make_folder(dest)
         for f in sorted((folder / "renders").glob("*.png")):
-            shutil.copy2(f, dest / f.name)
+            copy_file(f, dest / f.name)
             strips.append(f"strips/{f.name}")
     psnr_png = None
     if metrics.get("per_view"):
@@ -251,11 +252,22 @@ def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path,
         views.setdefault(p.parent.name, []).append(str(p.relative_to(out)))
     extra = [("voxels shown", str(len(points))), ("background", "model" if scene.background_model is not None else "constant")]  # fmt: skip
     if classification is not None:
-        preds = json.loads(Path(classification).read_text())["predictions"]
-        extra.append(("classified as", ", ".join(f"{t['class']} {t['score']:.2f}" for t in preds[0]["top5"][:3])))
+        extra.append(("classified as", _classified_as(Path(classification))))
     extra += [("note", n) for n in result.notes]
     tt = "turntable/turntable.mp4" if result.files.get("turntable") else None
     return scene_report(out, f"{folder.name}: {scene_file.name}", metrics, viewer_data(points, colors), strips, views, extra, psnr_png, tt)  # fmt: skip
+
+
+def _classified_as(path: Path) -> str:
+    """The top three classes of ``classify.py predict``'s JSON, as one line."""
+    fix = "pass the JSON that apps/classify.py predict wrote"
+    data = read_json(path, "classification", fix)
+    preds = data.get("predictions")
+    try:
+        top = preds[0]["top5"][:3]
+        return ", ".join(f"{t['class']} {float(t['score']):.2f}" for t in top)
+    except (TypeError, KeyError, IndexError, ValueError):
+        raise InputError(path, "the classification has no predictions[0].top5 list of {class, score}", fix) from None
 
 
 def export_dataset(
@@ -289,6 +301,7 @@ def export_dataset(
     if bad:
         raise InputError(layout.index, f"names an excluded scene {bad[0]!r} that is not a scene id", "re-run the builder to rewrite the index")  # fmt: skip
     out = claim(out, "export", (layout.root,))
+    remove_ours(out / "index.html")
     latest = StatusLog(layout.status).latest() if built else {}
     rows = []
     done = {s.id: s for s in data.scenes}
@@ -313,7 +326,9 @@ def export_dataset(
             row.update(psnr=rec.metrics.get("psnr"), ssim=rec.metrics.get("ssim"), lpips=rec.metrics.get("lpips"))
         rows.append(row)
     bar.close()
-    return dataset_report(out, f"dataset {layout.root.name}", rows)
+    report = dataset_report(out, f"dataset {layout.root.name}", rows)
+    finish(out)
+    return report
 
 
 __all__ = ["WHAT", "ExportConfig", "ExportResult", "export_dataset", "export_scene"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..geometry.poses import cube_ring_cameras, orbit_cameras
-from ..io import atomic_path, to_uint8, write_image
+from ..io import atomic_path, make_folder, to_uint8, write_image
 from ..progress import Progress
 from ..radiance.evaluate import render_camera
 from ..radiance.render_job import scene_background
@@ -21,7 +21,7 @@ def turntable(scene: SceneFile, out: Path, frames: int = 36, longest_side: int =
     centre (:func:`~perfception.geometry.poses.orbit_cameras`) as
     ``out/frame_XXXX.png`` and ``out/turntable.mp4``. Returns the files."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out)
     # a converted scene may come without cameras: a ring about its cube stands in
     around = scene.train_cameras or cube_ring_cameras(scene.grid.normalization)
     cams = orbit_cameras(around, scene.grid.normalization.center, frames, longest_side)

@@ -99,7 +99,8 @@ def nyu40_id(name: str) -> int:
 
 def nyu40_to_scannet20(ids: np.ndarray) -> np.ndarray:
     """Map NYU40 ids to ScanNet-20 train labels 0-19, others to :data:`IGNORE_LABEL`."""
-    lut = np.full(max(256, int(np.max(ids, initial=0)) + 1), IGNORE_LABEL, dtype=np.int64)
+    # NYU40 ids are below 256; larger ones (any id a file may hold) are ignored, never a table index
+    lut = np.full(256, IGNORE_LABEL, dtype=np.int64)
     for k, i in enumerate(SCANNET20_IDS):
         lut[i] = k
     ids = np.asarray(ids, dtype=np.int64)

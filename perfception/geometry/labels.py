@@ -205,6 +205,14 @@ def read_voxel_labels(path: Path, n: int) -> np.ndarray:
             f"holds {len(labels)} labels for a scene of {n} voxels",
             "label this scene file again (it was refitted)",
         )
+    classes = len(lab["class_names"]) if "class_names" in lab and lab["class_names"].ndim == 1 else 256
+    bad = (labels != IGNORE_LABEL) & ((labels < 0) | (labels >= classes))
+    if bad.any():
+        raise InputError(
+            path,
+            f"holds label {int(labels[bad][0])}, outside its {classes} classes (0-{classes - 1}, or {IGNORE_LABEL} for none)",
+            fix,
+        )  # noqa: E501
     return labels
 
 

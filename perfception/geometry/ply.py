@@ -23,6 +23,7 @@ import plyfile
 
 from ..errors import InputError
 from ..io import atomic_path
+from ..resources import gib
 
 
 @dataclass(frozen=True)
@@ -48,6 +49,10 @@ def _parse(path: Path) -> plyfile.PlyData:
     """The file's elements; triangles are read as a fixed-length list first
     (fast), any other face list on a second pass."""
     try:
+        _check_counts(path)
+    except OSError as e:
+        raise InputError(path, f"the PLY file cannot be read ({e.strerror})", "check the path") from None
+    try:
         with open(path, "rb") as f:
             if f.read(4) != b"ply\n" and not (f.seek(0) or f.read(5) == b"ply\r\n"):
                 raise InputError(path, "is not a PLY file (no 'ply' magic line)", "point it at a .ply file")
@@ -65,6 +70,53 @@ def _parse(path: Path) -> plyfile.PlyData:
             path, f"the PLY file's data does not match its header, or is truncated ({e})", "download or export it again"
         ) from None
     raise AssertionError("unreachable")
+
+
+_SCALAR_BYTES = {
+    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("int", "uint", "float", "int32", "uint32", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+
+
+def _check_counts(path: Path) -> None:
+    """Refuse a header whose element counts the file cannot hold, before
+    plyfile allocates for them: each row of a binary element takes at least
+    its fixed-size properties (a list at least its count), each ASCII row at
+    least two bytes (a value and a line end)."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    end = head.find(b"end_header")
+    if end < 0:
+        return  # plyfile names what is wrong with the header
+    binary, rows, row_bytes = False, 0.0, {}
+    name = None
+    for line in head[:end].decode("ascii", errors="replace").splitlines():
+        words = line.split()
+        if len(words) >= 2 and words[0] == "format":
+            binary = words[1].startswith("binary")
+        elif len(words) >= 3 and words[0] == "element":
+            name = words[1]
+            try:
+                count = int(words[2])
+            except ValueError:
+                return  # plyfile refuses it
+            rows += count
+            row_bytes[name] = [count, 0]
+        elif len(words) >= 3 and words[0] == "property" and name in row_bytes:
+            kind = words[2] if words[1] == "list" else words[1]
+            row_bytes[name][1] += _SCALAR_BYTES.get(kind, 1)
+    need = sum(c * max(b, 1) for c, b in row_bytes.values()) if binary else 2 * rows
+    if need > size:
+        counts = ", ".join(f"{c:,} {n}" for n, (c, _) in row_bytes.items())
+        raise InputError(
+            path,
+            f"its header claims {counts} rows, which need at least {need:,.0f} bytes, but the file holds {size:,} "
+            f"(loading them would need about {gib(need)} of memory)",
+            "the header is corrupt or the file truncated: export it again",
+        )
 
 
 def _triangles(face_lists) -> np.ndarray:

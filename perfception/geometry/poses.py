@@ -29,10 +29,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import InputError
-from ..options import check_fields
+from ..options import ConfigError, check_fields
 from .camera import Camera
 from .conventions import look_at
 from .scene import SKIP_DUPLICATE_POSE, SKIP_FAR_CAMERA, SKIP_IMAGE_SIZE, Scene, SkippedFrame
+
+#: the most cameras one orbit or set of random poses holds
+MAX_CAMERAS = 100_000
 
 
 @dataclass(frozen=True)
@@ -57,6 +60,13 @@ class RandomPoseConfig:
         check_fields(
             self, positive=("count", "max_rotation_deg", "max_translation", "longest_side"), nonnegative=("seed",)
         )
+        if self.count > MAX_CAMERAS:
+            raise ConfigError(
+                "count",
+                self.count,
+                f"is more than the {MAX_CAMERAS:,} cameras one run makes",
+                f"give {MAX_CAMERAS:,} or fewer",
+            )
 
 
 def scaled_camera(cam: Camera, scale: float | None = None, longest_side: int | None = None) -> Camera:
@@ -133,6 +143,8 @@ def orbit_cameras(cameras: Sequence[Camera], center, count: int, longest_side: i
     """``count`` cameras on a circle around the axis through ``center`` along
     the cameras' mean up: at their median distance from that axis and median
     height along it, looking at ``center``, with the first camera's intrinsics."""
+    if not 1 <= count <= MAX_CAMERAS:
+        raise InputError(None, f"an orbit of {count} cameras", f"give between 1 and {MAX_CAMERAS:,} cameras")
     center = np.asarray(center, dtype=np.float64)
     up = mean_up(cameras)
     rel = np.stack([c.center for c in cameras]) - center

@@ -24,7 +24,6 @@ Outputs in ``out``:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +33,7 @@ from ..errors import InputError
 from ..geometry.occupancy import OccupancyGrid
 from ..geometry.poses import object_frames
 from ..geometry.scene import Scene, evenly_spaced
-from ..io import write_json_atomic
+from ..io import make_folder, read_json, write_json_atomic
 from ..run.job import Checkpointer, RunFolder
 from .camera_alignment import (
     align_cameras,
@@ -87,7 +86,9 @@ def completed_fit(out: Path, config: FitConfig) -> FitResult | None:
     if not folder.finished(config, RESULTS):
         return None
     try:
-        metrics = json.loads((folder.path / "metrics.json").read_text())
+        metrics = read_json(
+            folder.path / "metrics.json", "finished fit's metrics", "delete the output folder to fit again"
+        )
     except (OSError, ValueError) as e:
         raise InputError(
             folder.path / "metrics.json",
@@ -207,7 +208,7 @@ def _evaluate(
         lpips_fn, lpips_note = default_lpips()
     if test is not None:
         targets = [test.target(i, _bg_value(config.background.eval_color)) for i in range(len(test))]
-        renders.mkdir(exist_ok=True)
+        make_folder(renders)
         model = fitter.background
         bg = config.background.eval_color if model is None else model
         float_metrics = evaluate_views(

@@ -27,10 +27,10 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.camera import Camera
 from ..geometry.readers.nerf import write_transforms
-from ..io import to_uint8, write_image
+from ..io import check_writes, make_folder, to_uint8, write_image
 from ..options import ConfigError, check_fields
 from ..progress import Progress
-from ..run.folder import claim
+from ..run.folder import claim, finish, remove_ours
 from .evaluate import render_camera
 from .scene_file import SceneFile
 
@@ -93,17 +93,19 @@ def render_cameras(
         raise ValueError("one name per camera")
     if len(set(names)) != len(names):
         raise InputError(None, "two cameras would write the same file", "give the cameras distinct names")
+    _check_render_size(cameras, config.scale)
     out = claim(out, "render", inputs)
+    check_writes([out / "transforms.json", *(out / _file_name(n, layer) for n in names for layer in config.layers)])
+    remove_ours(out / "transforms.json")  # written last: a killed re-render never lists the last run's cameras
     background = scene_background(scene, config.background)
     cams = [c if config.scale == 1.0 else c.scaled(max(1, round(c.width * config.scale)), max(1, round(c.height * config.scale))) for c in cameras]  # fmt: skip
     written: list[Path] = []
     bar = Progress(len(cams), "render", enabled=show_progress)
     for cam, name in zip(cams, names):
         img = render_camera(scene.grid, cam, background, config.backend, float(scene.config.get("near_clip", 0.0)))
-        base = out / name
         for layer in config.layers:
-            path = base.with_name(base.name + ("" if layer == "rgb" else f"_{layer}") + ".png")
-            path.parent.mkdir(parents=True, exist_ok=True)
+            path = out / _file_name(name, layer)
+            make_folder(path.parent)
             write_image(path, _layer(img, layer, background))
             written.append(path)
         bar.update()
@@ -112,7 +114,43 @@ def render_cameras(
     files = [f"{n}.png" if rgb_name == "rgb" else f"{n}_{rgb_name}.png" for n in names]
     write_transforms(out / "transforms.json", cams, files)
     written.append(out / "transforms.json")
+    finish(out)
     return written
+
+
+#: bytes a render holds per pixel at once: its rays (origins, directions), the
+#: marched samples' running sums and the float32 layers (rgb, alpha, depth, background)
+RENDER_BYTES_PER_PIXEL = 256
+#: the longest image side a render makes (PNG and OpenCV allow more; no screen needs it)
+MAX_SIDE = 32768
+
+
+def _check_render_size(cameras: Sequence[Camera], scale: float) -> None:
+    """Refuse a render whose image size (the cameras' sizes times ``scale``)
+    exceeds :data:`MAX_SIDE` or the memory here, before anything is made."""
+    from ..resources import require_memory
+
+    if not cameras:
+        return
+    big = max(cameras, key=lambda c: c.width * c.height)
+    w, h = round(big.width * scale), round(big.height * scale)
+    if max(w, h) > MAX_SIDE:
+        raise InputError(
+            None,
+            f"--scale {scale:g} makes {w:,}x{h:,}-pixel images (at most {MAX_SIDE:,} pixels a side are rendered)",
+            f"give a --scale of at most {MAX_SIDE / max(big.width, big.height):.3g}",
+        )
+    require_memory(
+        float(w) * h * RENDER_BYTES_PER_PIXEL,
+        f"rendering {w:,}x{h:,}-pixel images (--scale {scale:g})",
+        None,
+        "give a smaller --scale",
+    )  # noqa: E501
+
+
+def _file_name(name: str, layer: str) -> str:
+    """The file a camera's layer is written to (``name.png`` for rgb, ``name_fg.png``, ...)."""
+    return name + ("" if layer == "rgb" else f"_{layer}") + ".png"
 
 
 def _layer(img, layer: str, background) -> np.ndarray:

@@ -50,7 +50,7 @@ import torch
 from ..errors import InputError
 from ..geometry.normalization import Normalization
 from ..geometry.voxel_index import grid_coords, linear_index
-from ..io import read_npz, savez_atomic
+from ..io import npz_scalar, read_npz, savez_atomic
 from ..resources import require_memory
 from .background import Background
 from .grid import PlenoxelGrid
@@ -150,6 +150,9 @@ def background_from_arrays(path: Path, desc: dict, data: dict) -> Background:
             "fit it again",
         )
     n = layers * rows * 2 * rows
+    require_memory(
+        n * 21.0, f"the background model of {layers} layers of {rows}x{2 * rows} texels", path, "fit it again"
+    )  # noqa: E501
     idx = data["bg_texel_index"].astype(np.int64)
     q, dens = data["bg_color_quantized"], data["bg_density"].astype(np.float32)
     if q.shape != (len(idx), 3) or dens.shape != (len(idx),) or (len(idx) and (idx.min() < 0 or idx.max() >= n)):
@@ -248,18 +251,50 @@ REQUIRED = (
 )
 
 
+#: each member's dtype kinds and dimensions (checked from the headers, before reading)
+FIELDS = {
+    "format": ("US", 0),
+    "format_version": ("iu", 0),
+    "resolution": ("iu", 0),
+    "world_to_unit": ("f", 2),
+    "world_to_grid": ("f", 2),
+    "voxel_index": ("iu", 1),
+    "density": ("f", 1),
+    "sh_quantized": ("u", 2),
+    "sh_min": ("f", 1),
+    "sh_scale": ("f", 1),
+    "background": ("US", 0),
+    "train_names": ("US", 0),
+    "test_names": ("US", 0),
+    "config": ("US", 0),
+    "metrics": ("US", 0),
+    "*_c2w": ("f", 3),
+    "*_intrinsics": ("f", 2),
+    "*_size": ("iu", 2),
+    "*_distortion": ("f", 2),
+    "bg_texel_index": ("iu", 1),
+    "bg_color_quantized": ("u", 2),
+    "bg_color_min": ("f", 1),
+    "bg_color_scale": ("f", 1),
+    "bg_density": ("f", 1),
+}
+
+
 def load_scene(path, device="cpu") -> SceneFile:
     """Read and validate a scene file: format and version, shapes, ranges,
     every float array finite, and the grid's size against the memory it
     needs (a file claiming a huge resolution is refused before anything is
     allocated)."""
+    from ..run.output import require_complete
+
     path = Path(path)
     fix = "pass a scene.npz written by apps/fit.py (the file may be damaged: fit the scene again)"
-    data = read_npz(path, "perfception Plenoxel scene file", fix, FORMAT, READABLE_VERSIONS, REQUIRED)
+    require_complete(path, "scene file")
+    data = read_npz(path, "perfception Plenoxel scene file", fix, FORMAT, READABLE_VERSIONS, REQUIRED, FIELDS)
     bad = [k for k, v in data.items() if v.dtype.kind in "fc" and not np.all(np.isfinite(v))]
     if bad:
         raise InputError(path, f"holds non-finite numbers (NaN or infinity) in {', '.join(bad)}", fix)
-    r = int(data["resolution"])
+    r = npz_scalar(data, "resolution", "int", path, "scene file", fix)
     idx = data["voxel_index"].astype(np.int64)
     n = len(idx)
     if r < 2:
@@ -286,7 +321,13 @@ def load_scene(path, device="cpu") -> SceneFile:
         return _scene_from_arrays(path, data, r, idx, dens, q, lo, sc, device)
     except InputError:
         raise
-    except (ValueError, KeyError, TypeError, IndexError) as e:  # shapes or JSON that do not fit together
+    except (
+        ValueError,
+        KeyError,
+        TypeError,
+        IndexError,
+        AttributeError,
+    ) as e:  # shapes or JSON that do not fit together
         raise InputError(path, f"its arrays do not fit together ({type(e).__name__}: {e})", fix) from None
 
 
@@ -301,7 +342,14 @@ def _scene_from_arrays(path: Path, data: dict, r: int, idx, dens, q, lo, sc, dev
         return cameras_from_arrays(data, prefix)
 
     def js(key, default):
-        return json.loads(str(data[key])) if key in data else default
+        value = json.loads(str(data[key])) if key in data else default
+        if not isinstance(value, type(default)):
+            raise InputError(
+                path,
+                f"its {key!r} is {type(value).__name__}, not {type(default).__name__}",
+                "the file is damaged; fit the scene again",
+            )  # noqa: E501
+        return value
 
     background = js("background", {"type": "constant", "color": [0, 0, 0]})
     model = background_from_arrays(path, background, data).to(device) if background.get("type") == "msi" else None

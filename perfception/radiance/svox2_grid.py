@@ -57,7 +57,7 @@ import torch
 from ..errors import InputError
 from ..geometry.normalization import Normalization
 from ..geometry.voxel_index import grid_coords, linear_index
-from ..io import atomic_file, read_npz
+from ..io import atomic_file, npz_scalar, read_npz
 from ..resources import require_memory
 from .background import BACKGROUND_DELTA, Background, sample_radii
 from .grid import PlenoxelGrid
@@ -179,12 +179,31 @@ def svox2_from_scene(scene: SceneFile) -> tuple[Svox2Arrays, np.ndarray]:
 # --- the svox2 file -----------------------------------------------------------------------
 
 
+#: the members this reader uses: dtype kinds and dimensions (``SparseGrid.save``'s)
+SVOX2_FIELDS = {
+    "links": ("iu", 3),
+    "density_data": ("f", 2),
+    "sh_data": ("f", 2),
+    "basis_type": ("iu", 0),
+    "radius": ("f", 1),
+    "center": ("f", 1),
+    "background_links": ("iu", 2),
+    "background_data": ("f", 3),
+    "background_brightness": ("f", 0),
+    WORLD_KEY: ("f", 2),
+}
+
+
 def read_svox2(path) -> SceneFile:
     """A svox2 grid file as a :class:`SceneFile` in svox2's world frame (no
     cameras: svox2 keeps none), with its background model when it has one."""
     path = Path(path)
-    data = read_npz(path, "svox2 grid file", SVOX2_FIX, required=("links", "density_data", "sh_data"))
-    basis = int(data["basis_type"]) if "basis_type" in data else BASIS_SH
+    data = read_npz(
+        path, "svox2 grid file", SVOX2_FIX, required=("links", "density_data", "sh_data"), fields=SVOX2_FIELDS
+    )  # noqa: E501
+    basis = (
+        npz_scalar(data, "basis_type", "int", path, "svox2 grid file", SVOX2_FIX) if "basis_type" in data else BASIS_SH
+    )
     if basis != BASIS_SH:
         kind = {4: "a learned 3D texture", 255: "an MLP"}.get(basis, f"basis type {basis}")
         raise InputError(path, f"holds {kind} basis, not spherical harmonics", "convert a grid fitted with SH (basis_type 1)")  # fmt: skip

@@ -15,7 +15,12 @@ The rule every program follows:
   replaced output would take the input with it.
 * Paths are taken as the user means them: ``~`` expanded, relative to the
   current folder, and a symbolic link followed (the output goes where the
-  link points; the link stays).
+  link points; the link stays). Below the output folder no link is ever
+  followed (:mod:`.output`).
+* The marker records every file perfception wrote in the folder, with its
+  size; only those are replaced or removed (a user's file added to one of
+  our folders stays, and a run that would replace it is refused naming it),
+  and one program at a time writes a folder (:mod:`.output`'s lock).
 
 :func:`claim` is for programs that write into their folder as they go (a fit,
 a training run, a dataset); :func:`atomic_folder` for those that write a
@@ -29,16 +34,16 @@ import os
 import re
 import shutil
 import tempfile
-import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from ..errors import DiskFullError, InputError, PathLike
-from ..io import fsync_folder, write_json_atomic
+from ..io import fsync_folder, set_write_guard
+from . import output
+from .output import MARKER, acquire, read_marker, release
 
-#: the file that makes a folder ours
-MARKER = ".perfception.json"
+set_write_guard(output.GUARD)
 
 _NOT_OURS_FIX = "choose another folder, or empty it (perfception never deletes files it did not write)"
 
@@ -56,25 +61,15 @@ def is_ours(folder: PathLike) -> bool:
 def marker_program(folder: PathLike) -> str | None:
     """The program whose marker ``folder`` holds (``"?"`` for an unreadable
     marker), or None without one."""
-    import json
-
-    path = Path(folder) / MARKER
-    if not path.is_file():
+    data = read_marker(Path(folder))
+    if data is None:
         return None
-    try:
-        return str(json.loads(path.read_text())["program"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return "?"
+    return str(data.get("program", "?"))
 
 
-def write_marker(folder: Path, program: str) -> None:
-    """Mark ``folder`` as ours (the first file written into it)."""
-    from .. import __version__
-
-    write_json_atomic(
-        folder / MARKER,
-        {"perfception": __version__, "program": program, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")},
-    )
+def write_marker(folder: Path, program: str, files: dict | None = None) -> None:
+    """Mark ``folder`` as ours (the first file written into it), recording ``files``."""
+    output.write_marker_data(Path(folder), output.new_marker(program, files))
 
 
 def check_apart(out: PathLike, inputs: Iterable[PathLike | None]) -> None:
@@ -112,10 +107,13 @@ def _check_existing(out: PathLike, target: Path, program: str) -> bool:
     return True
 
 
-def claim(out: PathLike, program: str, inputs: Iterable[PathLike | None] = ()) -> Path:
+def claim(out: PathLike, program: str, inputs: Iterable[PathLike | None] = (), shared: bool = False) -> Path:
     """Make ``out`` an output folder of ours and return it resolved (see the
     module docstring): created with the marker when absent or empty, reused
-    when ours, refused otherwise."""
+    when ours, refused otherwise. The folder is this process's to write until
+    :func:`finish` (or the program's end): another live program writing it
+    is refused, and so is this one while another writes it (``shared``: a
+    folder several shards write at once, a dataset)."""
     check_apart(out, inputs)
     target = resolve(out)
     existed = _check_existing(out, target, program)
@@ -127,7 +125,87 @@ def claim(out: PathLike, program: str, inputs: Iterable[PathLike | None] = ()) -
         raise InputError(out, f"cannot be written ({e.strerror})", "choose a folder you may write to") from None
     if not existed:
         fsync_folder(target.parent)
+    acquire(target, program, shared=shared)
     return target
+
+
+def finish(folder: PathLike) -> None:
+    """A program has written all of ``folder`` (claimed): it is complete, and
+    free for the next program to write."""
+    release(resolve(folder), complete=True)
+
+
+def remove_ours(path: PathLike, leave_others: bool = False) -> list[Path]:
+    """Remove ``path`` (a file or a folder) of an output folder, but only what
+    perfception wrote and recorded. Anything else in it is refused in one
+    line naming it, before anything is removed, or with ``leave_others``
+    left where it is (with the folders that hold it); returns what was left."""
+    import stat as st
+
+    from ..io import remove_file
+
+    path = Path(path)
+    if not os.path.lexists(path):
+        return []
+    if not path.is_dir() or path.is_symlink():
+        if leave_others:
+            try:
+                remove_file(path)
+            except InputError:
+                return [path]
+            return []
+        remove_file(path)
+        return []
+    owner = output.owner_of(path)
+    nested = is_ours(path)
+    left = output.unrecorded(path) if nested else unrecorded_in(owner, path)
+    if left and not leave_others:
+        output.refuse_unrecorded(path, path) if nested else _refuse_left(left)
+    keep = set(left)
+    for sub, dirs, files in os.walk(path, topdown=False):
+        for name in sorted(files, key=lambda n: n in output.MACHINERY):  # a folder's record goes last
+            p = Path(sub) / name
+            if p in keep:
+                continue
+            if nested or owner is None or owner.fresh:
+                p.unlink()
+            else:
+                remove_file(p)
+        for name in dirs:
+            d = Path(sub) / name
+            if st.S_ISLNK(os.lstat(d).st_mode):
+                continue
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+    try:
+        path.rmdir()
+    except OSError:
+        pass
+    return sorted(keep)
+
+
+def unrecorded_in(owner, path: Path) -> list[Path]:
+    """Files below ``path`` (in an output folder, not marked itself) that the folder's record does not list."""
+    if owner is None or owner.fresh:
+        return []
+    found = []
+    for sub, dirs, files in os.walk(path):
+        for name in [*files, *(d for d in dirs if os.path.islink(os.path.join(sub, d)))]:
+            p = Path(sub) / name
+            folder = output.record_folder(owner, p)
+            if output.recorded(folder, p) is not None:
+                found.append(p)
+    return found
+
+
+def _refuse_left(left: list[Path]) -> None:
+    owner = output.owner_of(left[0])
+    folder = output.record_folder(owner, left[0]) if owner is not None else left[0].parent
+    why = output.recorded(folder, left[0]) or "is not a file perfception wrote"
+    more = f" (and {len(left) - 1} more)" if len(left) > 1 else ""
+    raise InputError(left[0], f"{why}{more}", output._MOVE_OUT)
 
 
 def file_is_ours(path: PathLike) -> bool:
@@ -163,6 +241,8 @@ def claim_file(out: PathLike, inputs: Iterable[PathLike | None] = ()) -> Path:
         target.parent.mkdir(parents=True, exist_ok=True)
     except PermissionError as e:
         raise InputError(out, f"cannot be written ({e.strerror})", "choose a folder you may write to") from None
+    if is_ours(target.parent):  # a file into one of our folders (an evaluation into its run): recorded, one writer
+        acquire(target.parent, marker_program(target.parent) or "perfception")
     return target
 
 
@@ -180,6 +260,8 @@ def check_replaceable(out: PathLike, program: str, inputs: Iterable[PathLike | N
     check_apart(out, inputs)
     target = resolve(out)
     existed = _check_existing(out, target, program)
+    if existed and is_ours(target):
+        output.refuse_unrecorded(out, target)
     cwd = resolve(".")
     if existed and (cwd == target or target in cwd.parents):
         raise InputError(
@@ -198,24 +280,59 @@ def atomic_folder(out: PathLike, program: str, inputs: Iterable[PathLike | None]
     the current folder (or hold it): replacing that would leave the shell in
     a deleted folder."""
     target = check_replaceable(out, program, inputs)
+    created = not os.path.lexists(target)
     try:
-        target.parent.mkdir(parents=True, exist_ok=True)
+        target.mkdir(parents=True, exist_ok=True)
+        if created:
+            write_marker(target, program)
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     except PermissionError as e:
         raise InputError(out, f"cannot be written ({e.strerror})", "choose a folder you may write to") from None
+    try:
+        acquire(target, program)  # the one writer: held until the new folder is in place
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; results should not be
     try:
         write_marker(tmp, program)
+        acquire(tmp, program, fresh=True)
         yield tmp
+        release(tmp)
+        _record_all(tmp, program)
+        output.refuse_unrecorded(out, target)  # a file someone added while this ran
         replace_folder(tmp, target)
+        release(target, complete=False)
     except DiskFullError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise DiskFullError(target / e.path.relative_to(tmp) if e.path.is_relative_to(tmp) else e.path) from None
+        _abandon(tmp, target, created)
+        where = target / e.path.relative_to(tmp) if e.path.is_relative_to(tmp) else e.path
+        raise DiskFullError(where, limit=e.limit) from None
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _abandon(tmp, target, created)
         raise
+
+
+def _record_all(tmp: Path, program: str) -> None:
+    """Record every file of a finished temporary folder in its marker (sizes)."""
+    files = {}
+    for sub, _, names in os.walk(tmp):
+        for name in names:
+            p = Path(sub) / name
+            if name in output.MACHINERY or os.path.islink(p):
+                continue
+            files[p.relative_to(tmp).as_posix()] = os.lstat(p).st_size
+    write_marker(tmp, program, files)
+
+
+def _abandon(tmp: Path, target: Path, created: bool) -> None:
+    """Remove a failed run's temporary folder (and the target it created, still empty)."""
+    release(tmp)
+    shutil.rmtree(tmp, ignore_errors=True)
+    if created and {p.name for p in target.iterdir()} <= output.MACHINERY:
+        shutil.rmtree(target, ignore_errors=True)
+    release(target, complete=False)
 
 
 def replace_folder(new: Path, target: Path) -> None:

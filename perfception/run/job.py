@@ -27,9 +27,9 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from ..errors import InputError, PathLike
-from ..io import write_json_atomic, write_text_atomic
+from ..io import append_file, read_json, remove_file, write_json_atomic, write_text_atomic
 from ..progress import Progress
-from .folder import claim
+from .folder import claim, finish, remove_ours
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -147,8 +147,10 @@ class RunFolder:
             return False
         if not all((self.path / r).exists() for r in results):
             return False
+        fix = "delete the output folder to run again"
+        data = read_json(self.config_file, f"finished {self.what}'s options", fix)
         try:
-            saved = type(config).from_json(json.loads(self.config_file.read_text()))
+            saved = type(config).from_json(data)
         except (OSError, ValueError, TypeError) as e:  # JSONDecodeError and ConfigError are ValueErrors
             raise InputError(
                 self.config_file,
@@ -168,7 +170,8 @@ class RunFolder:
         then the checkpoint removed (unless kept)."""
         write_json_atomic(self.config_file, {**config.to_json(), **(extra or {})})
         if not keep_checkpoint:
-            self.checkpoint.unlink(missing_ok=True)
+            remove_file(self.checkpoint)
+        finish(self.path)
 
     def begin(self, config: Any, results: Sequence[str], resume: bool, leftovers: Sequence[str] = ()) -> bool:
         """Start (or continue) a run of ``config`` here. True when the folder
@@ -191,15 +194,15 @@ class RunFolder:
 
     def forget_results(self, results: Sequence[str]) -> None:
         """Remove a previous finished run's results and options before a new
-        run starts in their place (so the folder never mixes the two)."""
-        import shutil
-
-        for name in (CONFIG, LOG, *results):
-            p = self.path / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            else:
-                p.unlink(missing_ok=True)
+        run starts in their place (so the folder never mixes the two). Only
+        what perfception wrote is removed: a file of someone else's among them
+        is refused in one line naming it, before anything is removed."""
+        names = (CONFIG, LOG, *results)
+        left = [p for name in names for p in _not_ours(self.path / name)]  # every refusal before a removal
+        if left:
+            remove_ours(left[0])  # refused, naming it
+        for name in names:
+            remove_ours(self.path / name)
 
 
 def run_steps(
@@ -219,7 +222,8 @@ def run_steps(
     to the folder's log, a checkpoint is written when ``checkpointer`` says
     (``on_checkpoint`` gets the seconds it took)."""
     bar = Progress(total, desc, enabled=show_progress, initial=job.step, log_every=5.0)
-    log = None if folder is None else open(folder.log_file, "a")  # closed below
+    log_ctx = append_file(folder.log_file) if folder is not None else None
+    log = log_ctx.__enter__() if log_ctx is not None else None
     try:
         while job.step < until:
             entry = job.advance()
@@ -235,8 +239,26 @@ def run_steps(
                     on_checkpoint(time.perf_counter() - start)
     finally:
         bar.close()
-        if log is not None:
-            log.close()
+        if log_ctx is not None:
+            log_ctx.__exit__(None, None, None)
+
+
+def _not_ours(path: Path) -> list[Path]:
+    """What under ``path`` perfception did not write (so may not remove)."""
+    from .output import owner_of
+
+    if not path.exists() and not path.is_symlink():
+        return []
+    owner = owner_of(path)
+    if owner is None:
+        return []
+    from .folder import unrecorded_in
+
+    if path.is_dir() and not path.is_symlink():
+        return unrecorded_in(owner, path)
+    from .output import record_folder, recorded
+
+    return [path] if recorded(record_folder(owner, path), path) is not None else []
 
 
 def keep_log_until(path: Path, step: int) -> None:

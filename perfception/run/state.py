@@ -84,8 +84,11 @@ def load_state(path, fmt: str | tuple[str, ...], what: str, fix: str, device="cp
     truncated or not a torch file, holding objects other than tensors and
     plain values (refused unrun), or of another format. ``what`` names the
     file kind (``"fit checkpoint"``), ``fix`` says what to do."""
+    from .output import require_complete
+
     path = Path(path)
     formats = (fmt,) if isinstance(fmt, str) else tuple(fmt)
+    require_complete(path, what)
     state = _load(path, what, fix, device)
     if not isinstance(state, dict) or state.get("format") not in formats:
         raise InputError(path, f"is not a perfception {what}", fix)

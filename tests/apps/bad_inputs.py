@@ -22,6 +22,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -93,6 +94,7 @@ class Case:
         message: a pattern the ``error:`` line must match (exit 0: the output).
         cwd: run inside this folder of ``work`` (``--out .`` cases).
         env: environment variables set for the run.
+        file_size_limit: the run's ``ulimit -f`` in bytes (a scheduler's file-size limit).
     """
 
     name: str
@@ -102,6 +104,7 @@ class Case:
     message: str
     cwd: str = ""
     env: dict = field(default_factory=dict)
+    file_size_limit: int | None = None
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -680,6 +683,578 @@ CASES: list[Case] = [
 ]
 
 
+# --- second round: shared folders, links, two writers, half-written outputs, sizes -----
+
+
+def _released() -> None:
+    """Outputs the case's own set-up claimed in this process are done with (so
+    an in-process run sees them as a fresh process would)."""
+    from perfception.run.output import release_all
+
+    release_all(complete=True)
+
+
+def _user_file(path: Path, text: str = "years of work") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def _ours(folder: Path, program: str, files: dict | None = None, state: str = "complete") -> Path:
+    """A folder marked as ``program``'s, recording ``files`` (name -> size of the file written there)."""
+    from perfception.run import output
+
+    folder.mkdir(parents=True, exist_ok=True)
+    data = output.new_marker(program, files)
+    data["state"] = state
+    output.write_marker_data(folder, data)
+    return folder
+
+
+def _converted(w: Path, s: Samples) -> tuple[Path, Path]:
+    """An svox2 grid of the sample scene, and a finished conversion of it into ``w/conv``."""
+    from perfception.radiance.foreign import read_foreign, write_scene_folder
+    from perfception.radiance.scene_file import load_scene
+    from perfception.radiance.svox2_grid import write_svox2
+
+    grid = w / "grid.npz"
+    write_svox2(load_scene(s.scene_file), grid)
+    write_scene_folder(read_foreign(grid), w / "conv", "convert")
+    _released()
+    return grid, w / "conv"
+
+
+def _convert_over_user_file(w: Path, s: Samples) -> list:
+    grid, conv = _converted(w, s)
+    _user_file(conv / "notes.txt")
+    return [grid, "--out", conv]
+
+
+def _first_test_name(s: Samples) -> str:
+    from perfception.radiance.scene_file import load_scene
+
+    return "test_" + str(load_scene(s.scene_file).test_names[0]).replace("/", "_") + ".png"
+
+
+def _rendered(w: Path, s: Samples) -> Path:
+    from tests.in_process import run_in_process
+
+    run = run_in_process("render", [s.scene_file, "--out", w / "renders", "--test-views", "--quiet"], w)
+    assert run.returncode == 0, run.stderr
+    return w / "renders"
+
+
+def _render_over_changed_file(w: Path, s: Samples) -> list:
+    out = _rendered(w, s)
+    _user_file(out / _first_test_name(s), "my own picture now")
+    return [s.scene_file, "--out", out, "--test-views"]
+
+
+def _render_into_linked_file(w: Path, s: Samples) -> list:
+    out = _rendered(w, s)
+    victim = _user_file(w / "thesis" / "figure.png")
+    (out / _first_test_name(s)).unlink()
+    (out / _first_test_name(s)).symlink_to(victim)
+    return [s.scene_file, "--out", out, "--test-views"]
+
+
+def _export_through_linked_strips(w: Path, s: Samples) -> list:
+    fit = _copy(s.finished_fit, w / "fit")
+    strips = sorted((fit / "renders").glob("*.png"))
+    assert strips, "the sample fit writes render strips"
+    mine = w / "thesis" / "figures"
+    _user_file(mine / strips[0].name)
+    out = _ours(w / "report", "export")
+    (out / "strips").symlink_to(mine)
+    return [fit / "scene.npz", "--out", out, "--what", "report"]
+
+
+def _fit_into_linked_renders(w: Path, s: Samples) -> list:
+    mine = w / "thesis" / "figures"
+    _user_file(mine / "plot.png")
+    out = _ours(w / "fit", "fit")
+    (out / "renders").symlink_to(mine)
+    return [_capture(w, s), "--out", out, *FIT]
+
+
+def _fit_over_user_file_in_renders(w: Path, s: Samples) -> list:
+    out = _ours(w / "fit", "fit")  # an earlier fit's folder, killed before it finished
+    _user_file(out / "renders" / "my_notes.txt")
+    return [_capture(w, s), "--out", out, *FIT]
+
+
+def _synthetic_over_linked_images(w: Path, s: Samples) -> list:
+    out = _ours(w / "object", "make-synthetic")
+    mine = w / "thesis" / "figures"
+    _user_file(mine / "r_0.png")
+    (out / "images").symlink_to(mine)
+    return ["object", "--out", out, "--views", "4", "--size", "16x16"]
+
+
+def _six_scene_dataset(w: Path, s: Samples) -> Path:
+    """The sample dataset with its scene six times, as two classes of three (the
+    fewest a classifier's 80/10/10 split per class takes)."""
+    ds = _dataset(w, s)
+    index = json.loads((ds / "dataset.json").read_text())
+    for k, sid in enumerate(("toy2", "toy3", "toy4", "toy5", "toy6")):
+        shutil.copytree(ds / "scenes" / "toy", ds / "scenes" / sid)
+        label = "thing" if k < 2 else "other"
+        index["scenes"].append({**index["scenes"][0], "id": sid, "path": f"scenes/{sid}", "label": label})
+    (ds / "dataset.json").write_text(json.dumps(index))
+    return ds
+
+
+def _ckpt_over_link(w: Path, s: Samples) -> list:
+    out = _ours(w / "ckpt", "convert")
+    victim = _user_file(w / "thesis" / "last.ckpt")
+    (out / "last.ckpt").symlink_to(victim)
+    return [s.scene_file, "--to", "perfception-ckpt", "--out", out]
+
+
+_HOLDER = """
+import sys, time
+from pathlib import Path
+from perfception.run.folder import claim
+claim(sys.argv[1], sys.argv[2])
+Path(sys.argv[3]).write_text("held")
+time.sleep(float(sys.argv[4]))
+"""
+
+
+def _held(folder: Path, program: str, seconds: float = 120.0) -> Path:
+    """``folder`` claimed by a live process of ``program`` (it exits by itself
+    after ``seconds``; the case's ``after`` ends it sooner)."""
+    ready = folder.parent / f".{folder.name}.held"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HOLDER, str(folder), program, str(ready), str(seconds)],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    for _ in range(600):
+        if ready.exists() or proc.poll() is not None:
+            break
+        import time
+
+        time.sleep(0.05)
+    if not ready.exists():
+        raise RuntimeError(f"the holder did not start: {proc.stderr.read().decode() if proc.stderr else ''}")
+    ready.unlink()
+    _HOLDERS.append(proc)
+    return folder
+
+
+#: holder processes still running (ended after each case)
+_HOLDERS: list = []
+
+
+def end_holders() -> None:
+    while _HOLDERS:
+        proc = _HOLDERS.pop()
+        proc.kill()
+        proc.wait()
+
+
+def _half_written(w: Path, s: Samples) -> Path:
+    """A copy of the finished fit whose run was killed while it rewrote the folder."""
+    fit = _copy(s.finished_fit, w / "fit")
+    from perfception.run import output
+
+    data = output.read_marker(fit)
+    data["state"] = "writing"
+    output.write_marker_data(fit, data)
+    return fit
+
+
+def _dataset_of_half_written_fit(w: Path, s: Samples) -> Path:
+    """A folder of fits (a plain dataset), one of them killed while it was being rewritten."""
+    ds = w / "fits"
+    ds.mkdir()
+    _half_written(ds, s)
+    return ds
+
+
+def _inflating_scene(w: Path, s: Samples) -> Path:
+    """A scene file whose arrays are honest about their size but inflate a
+    few hundred kilobytes into 400 MB (zeros deflate 1000:1)."""
+    out = w / "scene.npz"
+    with zipfile.ZipFile(s.scene_file) as src, zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            if info.filename == "density.npy":
+                with dst.open("density.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array_header_1_0(
+                        f, {"descr": "<f4", "fortran_order": False, "shape": (100_000_000,)}
+                    )
+                    zeros = bytes(4_000_000)
+                    for _ in range(100):
+                        f.write(zeros)
+            else:
+                dst.writestr(info, src.read(info))
+    return out
+
+
+def _ply_claiming(w: Path, count: int) -> Path:
+    p = w / "labels.ply"
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\nproperty float x\nproperty float y\nproperty float z\nproperty ushort label\nend_header\n"  # noqa: E501
+    p.write_bytes(header.encode() + bytes(14 * 4))
+    return p
+
+
+def _fit_with_truncated_metrics(w: Path, s: Samples) -> Path:
+    fit = _copy(s.finished_fit, w / "fit")
+    _truncated(fit / "metrics.json", s.finished_fit / "metrics.json")
+    return fit / "scene.npz"
+
+
+def _resolution_as_array(arrays):
+    arrays["resolution"] = np.array([16, 16])
+
+
+def _manifest(w: Path, s: Samples, encoding: str, bom: bool = False) -> Path:
+    cap = _copy(s.object_capture, w / "caps" / "toy")
+    text = f"id,path,kind,label\ntoy,{cap},nerf,chaise longue – café\n"
+    m = w / "manifest.csv"
+    m.write_bytes((b"\xef\xbb\xbf" if bom else b"") + text.encode(encoding, errors="replace"))
+    return m
+
+
+def _transforms_encoded(encoding: str, bom: bool = False):
+    def edit(meta, cap):
+        meta["description"] = "prise de vue à la main"
+
+    def build(w, s):
+        cap = _capture(w, s, edit)
+        text = (cap / "transforms.json").read_text()
+        (cap / "transforms.json").write_bytes(
+            (b"\xef\xbb\xbf" if bom else b"") + text.replace("\\u00e0", "à").encode(encoding)
+        )  # noqa: E501
+        return [cap]
+
+    return build
+
+
+ROUND_TWO: list[Case] = [
+    # -- 1. a marker is not a licence to delete
+    Case(
+        "convert --out an earlier conversion holding a file of the user's",
+        "convert",
+        _convert_over_user_file,
+        2,
+        r"notes\.txt: was not written by perfception.*would delete it",
+    ),  # noqa: E501
+    Case(
+        "init_from_depth --out an earlier init holding a file of the user's",
+        "init_from_depth",
+        lambda w, s: [
+            s.room_capture,
+            "--out",
+            _ours(w / "init", "init-from-depth") if _user_file(w / "init" / "notes.txt") else None,
+            "--image-size",
+            "native",
+            "--quiet",
+        ],  # noqa: E501
+        2,
+        r"notes\.txt: was not written by perfception",
+    ),
+    Case(
+        "make_synthetic --out an earlier output holding a file of the user's",
+        "make_synthetic",
+        lambda w, s: [
+            "object",
+            "--out",
+            _ours(w / "obj", "make-synthetic") if _user_file(w / "obj" / "keep.md") else None,
+            "--views",
+            "4",
+            "--size",
+            "16x16",
+        ],  # noqa: E501
+        2,
+        r"keep\.md: was not written by perfception",
+    ),
+    Case(
+        "fit into an unfinished fit folder whose renders/ holds a file of the user's",
+        "fit",
+        _fit_over_user_file_in_renders,
+        2,
+        r"my_notes\.txt: was not written by perfception",
+    ),  # noqa: E501
+    Case(
+        "render over an output file the user has replaced",
+        "render",
+        _render_over_changed_file,
+        2,
+        r"has changed since perfception wrote it",
+    ),  # noqa: E501
+    # -- 2. never write through a link
+    Case(
+        "export whose strips/ links to a folder of the user's",
+        "export",
+        _export_through_linked_strips,
+        2,
+        r"strips: is a symbolic link to .* outside the output folder",
+    ),  # noqa: E501
+    Case(
+        "render whose output file is a link to a file of the user's",
+        "render",
+        _render_into_linked_file,
+        2,
+        r"is a symbolic link \(to .*figure\.png\)",
+    ),  # noqa: E501
+    Case(
+        "fit whose renders/ links to a folder of the user's",
+        "fit",
+        _fit_into_linked_renders,
+        2,
+        r"renders: is a symbolic link",
+    ),  # noqa: E501
+    Case(
+        "make_synthetic over an output whose images/ links to the user's",
+        "make_synthetic",
+        _synthetic_over_linked_images,
+        2,
+        r"images: is a symbolic link",
+    ),  # noqa: E501
+    # -- 3. one writer per output folder
+    Case(
+        "fit --out a folder another fit is writing",
+        "fit",
+        lambda w, s: [_capture(w, s), "--out", _held(w / "fit", "fit"), *FIT, "--resume"],
+        2,
+        r"fit: is being written by perfception fit \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "render --out a folder another render is writing",
+        "render",
+        lambda w, s: [s.scene_file, "--out", _held(w / "r", "render"), "--test-views"],
+        2,
+        r"is being written by perfception render \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "export --out a folder another export is writing",
+        "export",
+        lambda w, s: [s.scene_file, "--out", _held(w / "e", "export"), "--what", "points"],
+        2,
+        r"is being written by perfception export \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "convert --out a folder another convert is writing",
+        "convert",
+        lambda w, s: [_converted(w, s)[0], "--out", _held(w / "c2", "convert")],
+        2,
+        r"is being written by perfception convert \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "init_from_depth --out a folder another init is writing",
+        "init_from_depth",
+        lambda w, s: [s.room_capture, "--out", _held(w / "i", "init-from-depth"), "--image-size", "native"],
+        2,
+        r"is being written by perfception init-from-depth \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "segment train --out a run another training is writing",
+        "segment",
+        lambda w, s: [
+            "train",
+            _dataset(w, s),
+            "--out",
+            _held(w / "run", "segment train"),
+            "--iterations",
+            "2",
+            "--quiet",
+        ],
+        2,
+        r"is being written by perfception segment train \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "classify train --out a run another training is writing",
+        "classify",
+        lambda w, s: [
+            "train",
+            _six_scene_dataset(w, s),
+            "--out",
+            _held(w / "run", "classify train"),
+            "--iterations",
+            "2",
+            "--quiet",
+        ],
+        2,
+        r"is being written by perfception classify train \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "make_synthetic --out a folder another make_synthetic is writing",
+        "make_synthetic",
+        lambda w, s: ["object", "--out", _held(w / "o", "make-synthetic"), "--views", "4", "--size", "16x16"],
+        2,
+        r"is being written by perfception make-synthetic \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "segment predict --out a folder another predict is writing",
+        "segment",
+        lambda w, s: [
+            "predict",
+            _text(w / "run" / "model.pt", "x").parent,
+            s.scene_file,
+            "--out",
+            _held(w / "p", "segment predict"),
+        ],
+        2,
+        r"is being written by perfception segment predict \(process \d+\)",
+    ),  # noqa: E501
+    Case(
+        "convert --to perfception-ckpt over an output holding a link",
+        "convert",
+        _ckpt_over_link,
+        2,
+        r"is a symbolic link",
+    ),  # noqa: E501
+    # -- 4. a killed rewrite must not look finished
+    Case(
+        "export of a scene whose fit was killed mid-rewrite",
+        "export",
+        lambda w, s: [_half_written(w, s) / "scene.npz", "--out", w / "out", "--what", "points"],
+        2,
+        r"scene\.npz: is in a folder that perfception fit left half-written",
+    ),  # noqa: E501
+    Case(
+        "render of a scene whose fit was killed mid-rewrite",
+        "render",
+        lambda w, s: [_half_written(w, s) / "scene.npz", "--out", w / "out", "--test-views"],
+        2,
+        r"left half-written.*run fit again",
+    ),  # noqa: E501
+    Case(
+        "segment train on a folder of fits, one killed mid-rewrite",
+        "segment",
+        lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--iterations", "2", "--quiet"],
+        2,
+        r"fit/scene\.npz: is in a folder that perfception fit left half-written",
+    ),  # noqa: E501
+    Case(
+        "classify train on a folder of fits, one killed mid-rewrite",
+        "classify",
+        lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--iterations", "2", "--quiet"],
+        2,
+        r"left half-written",
+    ),  # noqa: E501
+    # -- 5. sizes from input, checked before allocating
+    Case(
+        "a scene file whose honest arrays inflate 400 MB from a few hundred KB",
+        "render",
+        lambda w, s: [_inflating_scene(w, s), "--out", w / "out", "--test-views"],
+        2,
+        r"inflate .* a decompression bomb.*needs about",
+    ),  # noqa: E501
+    Case(
+        "render --scale 10000",
+        "render",
+        lambda w, s: [s.scene_file, "--out", w / "out", "--test-views", "--scale", "10000"],
+        2,
+        r"--scale 10000 makes .*-pixel images",
+    ),  # noqa: E501
+    Case(
+        "render --orbit 1000000000",
+        "render",
+        lambda w, s: [s.scene_file, "--out", w / "out", "--orbit", "1000000000"],
+        2,
+        r"--orbit: 1,000,000,000 is more than the 100,000",
+    ),  # noqa: E501
+    Case(
+        "a PLY header claiming 10^12 vertices",
+        "segment",
+        lambda w, s: ["label", s.scene_file, _ply_claiming(w, 10**12), "--out", w / "labels.npz"],
+        2,
+        r"labels\.ply: its header claims 1,000,000,000,000 vertex rows.*needs? .*memory",
+    ),  # noqa: E501
+    # -- 6. one reader for every structured file
+    Case(
+        "a scene file whose resolution is an array",
+        "render",
+        lambda w, s: [_scene_with(w, s, _resolution_as_array), "--out", w / "out", "--test-views"],
+        2,
+        r"'resolution' is a int64 array of shape \(2,\), not one int",
+    ),  # noqa: E501
+    Case(
+        "a truncated metrics.json beside the scene",
+        "export",
+        lambda w, s: [_fit_with_truncated_metrics(w, s), "--out", w / "out", "--what", "report"],
+        2,
+        r"metrics\.json: the fit's metrics is not valid JSON \(.* line \d+, column \d+\)",
+    ),  # noqa: E501
+    Case(
+        "a manifest saved as cp1252",
+        "build_dataset",
+        lambda w, s: ["--manifest", _manifest(w, s, "cp1252"), "--out", w / "ds", "--list"],
+        2,
+        r"manifest\.csv: the manifest is not UTF-8 text \(byte 0x96 on line 2",
+    ),  # noqa: E501
+    Case(
+        "a manifest in UTF-8 with a byte-order mark",
+        "build_dataset",
+        lambda w, s: ["--manifest", _manifest(w, s, "utf-8", bom=True), "--out", w / "ds", "--list"],
+        0,
+        r"toy",
+    ),  # noqa: E501
+    Case(
+        "a transforms.json in UTF-8 with a byte-order mark",
+        "scene_info",
+        _transforms_encoded("utf-8", bom=True),
+        0,
+        r"frames",
+    ),  # noqa: E501
+    Case(
+        "a transforms.json saved as Latin-1",
+        "scene_info",
+        _transforms_encoded("latin-1"),
+        2,
+        r"transforms\.json: the transforms file is not UTF-8 text",
+    ),  # noqa: E501
+    Case(
+        "a fit under a 64 KB file-size limit (ulimit -f)",
+        "fit",
+        lambda w, s: [_capture(w, s), "--out", w / "out", *FIT],
+        1,
+        r"larger than this process may write \(a file-size limit of 65,536 bytes",
+        file_size_limit=65536,
+    ),  # noqa: E501
+    # -- 7. every count and scale option is bounded
+    Case(
+        "render --orbit -3",
+        "render",
+        lambda w, s: [s.scene_file, "--out", w / "out", "--orbit", "-3"],
+        2,
+        r"--orbit: -3 must be at least 1",
+    ),  # noqa: E501
+    Case(
+        "render --orbit 0",
+        "render",
+        lambda w, s: [s.scene_file, "--out", w / "out", "--orbit", "0"],
+        2,
+        r"--orbit: 0 must be at least 1",
+    ),  # noqa: E501
+    Case(
+        "render --random-poses 0",
+        "render",
+        lambda w, s: [s.scene_file, "--out", w / "out", "--random-poses", "0"],
+        2,
+        r"--random-poses: 0 must be at least 1",
+    ),  # noqa: E501
+    Case(
+        "make_synthetic object --views 0",
+        "make_synthetic",
+        lambda w, s: ["object", "--out", w / "o", "--views", "0"],
+        2,
+        r"--views: 0 must be at least 1",
+    ),  # noqa: E501
+    Case(
+        "segment label --max-distance -1",
+        "segment",
+        lambda w, s: ["label", s.scene_file, _ply_claiming(w, 1), "--max-distance", "-1"],
+        2,
+        r"--max-distance: -1 must lie in",
+    ),  # noqa: E501
+]
+
+CASES += ROUND_TWO
+
+
 def _text(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -704,6 +1279,8 @@ class Outcome:
     traceback: bool
     payload_ran: bool
     changed: list
+    #: the run's peak resident memory in bytes (a separate process's; None in-process)
+    peak_bytes: int | None = None
 
     def problems(self, case: Case) -> list[str]:
         """Why the run was not clean (empty when it was)."""
@@ -760,24 +1337,55 @@ def run_case(case: Case, samples: Samples, work: Path, in_process: bool = True) 
     out = _out_of(argv, work, cwd)
     before = snapshot(work)
     run = _in_process if in_process else _subprocess
-    code, stdout, stderr, tb = run(case, argv, cwd)
+    try:
+        code, stdout, stderr, tb, peak = run(case, argv, cwd)
+    finally:
+        end_holders()
     after = snapshot(work)
-    return Outcome(code, stdout, stderr, tb, (work / PAYLOAD).exists(), changed_files(before, after, out))
+    return Outcome(code, stdout, stderr, tb, (work / PAYLOAD).exists(), changed_files(before, after, out), peak)
 
 
 def _in_process(case: Case, argv: list, cwd: Path):
+    import resource
+
     from tests.in_process import run_in_process
 
-    run = run_in_process(case.program, argv, cwd, case.env)
-    return run.returncode, run.stdout, run.stderr, run.traceback
+    old = resource.getrlimit(resource.RLIMIT_FSIZE)
+    if case.file_size_limit is not None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (case.file_size_limit, old[1]))
+    try:
+        run = run_in_process(case.program, argv, cwd, case.env)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, old)
+    return run.returncode, run.stdout, run.stderr, run.traceback, None
 
 
 def _subprocess(case: Case, argv: list, cwd: Path):
+    import resource
+
     env = {**os.environ, **case.env}
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "apps" / f"{case.program}.py"), *argv],
-        capture_output=True, text=True, cwd=cwd, env=env, timeout=600,
-    )  # fmt: skip
+
+    def limit():
+        if case.file_size_limit is not None:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (case.file_size_limit, resource.RLIM_INFINITY))
+
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(
+            [sys.executable, str(REPO / "apps" / f"{case.program}.py"), *argv],
+            stdout=out, stderr=err, text=True, cwd=cwd, env=env, preexec_fn=limit,
+        )  # fmt: skip
+        import threading
+
+        timer = threading.Timer(600, proc.kill)  # a hung case ends as a crash, not a hung bench
+        timer.start()
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)  # the child's own peak memory, not the largest child's so far
+        finally:
+            timer.cancel()
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
     code = proc.returncode if proc.returncode >= 0 else 128 - proc.returncode
-    tb = "Traceback (most recent call last)" in proc.stderr or code in (134, 139)
-    return code, proc.stdout, proc.stderr, tb
+    tb = "Traceback (most recent call last)" in stderr or code in (134, 139)
+    return code, stdout, stderr, tb, usage.ru_maxrss * 1024

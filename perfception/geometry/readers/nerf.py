@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
-from ...io import write_text_atomic
+from ...io import read_json, write_text_atomic
+from ...run.output import require_complete
 from ..camera import Camera, Distortion
 from ..conventions import opencv_to_opengl, opengl_to_opencv
 from ..frame import FrameFiles
@@ -60,14 +61,9 @@ def looks_like(root: Path) -> bool:
 
 
 def _load_json(path: Path) -> dict:
-    try:
-        with open(path) as f:
-            data = json.load(f)
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not valid JSON ({e.msg} at line {e.lineno})", "fix or regenerate the file") from None
-    except UnicodeDecodeError:
-        raise InputError(path, "is not a text (UTF-8 JSON) file", "point the reader at the transforms.json") from None
-    if not isinstance(data, dict) or not isinstance(data.get("frames"), list):
+    require_complete(path, "cameras")
+    data = read_json(path, "transforms file", "fix or regenerate the file, or point the reader at the transforms.json")
+    if not isinstance(data.get("frames"), list):
         raise InputError(
             path, "has no 'frames' list", "a transforms file needs a 'frames' list of {file_path, transform_matrix}"
         )

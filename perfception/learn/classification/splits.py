@@ -9,7 +9,6 @@ a fixed seed (at least one scene in each part, so a class needs 3).
 
 from __future__ import annotations
 
-import json
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import InputError
-from ...io import write_json_atomic
+from ...io import read_json, write_json_atomic
 
 SPLITS = ("train", "val", "test")
 FRACTIONS = (0.8, 0.1, 0.1)
@@ -67,10 +66,10 @@ def load_or_make_splits(path: Path, ids, labels, seed: int = 0, given=None) -> d
     else new ones written there."""
     path = Path(path)
     if path.is_file():
-        try:
-            splits = json.loads(path.read_text())["splits"]
-        except (OSError, json.JSONDecodeError, KeyError):
-            raise InputError(path, "cannot be read as splits", "delete it to split again") from None
+        data = read_json(path, "splits file", "delete it to split again")
+        splits = data.get("splits")
+        if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+            raise InputError(path, "the splits file has no 'splits' object of lists", "delete it to split again")
         have = {i for s in SPLITS for i in splits.get(s, [])}
         if have != set(ids):
             raise InputError(

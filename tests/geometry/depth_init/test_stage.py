@@ -176,34 +176,20 @@ def test_kitchen_agrees_with_the_tsdf(tmp_path):
     assert "TSDF check" in proc.stdout
 
 
-def test_app_rerun_replaces_the_folder(room_scene, tmp_path):
+def test_app_rerun_replaces_the_folder_but_never_a_file_of_the_users(room_scene, tmp_path):
     out = tmp_path / "init"
-    run_app(
-        "init_from_depth.py",
-        room_scene,
-        "--out",
-        out,
-        "--image-size",
-        "native",
-        "--grid-resolution",
-        "64",
-        "--quiet",
-        check=True,
-    )
-    (out / "stale.txt").write_text("old")
-    run_app(
-        "init_from_depth.py",
-        room_scene,
-        "--out",
-        out,
-        "--image-size",
-        "native",
-        "--grid-resolution",
-        "48",
-        "--quiet",
-        check=True,
-    )
-    assert not (out / "stale.txt").exists()
+    args = [room_scene, "--out", out, "--image-size", "native", "--quiet"]
+    run_app("init_from_depth.py", *args, "--grid-resolution", "64", check=True)
+    first = sorted(p.name for p in out.iterdir())
+    (out / "notes.txt").write_text("mine")
+    refused = run_app("init_from_depth.py", *args, "--grid-resolution", "48")
+    assert refused.returncode == 2 and "notes.txt: was not written by perfception" in refused.stderr
+    assert (out / "notes.txt").read_text() == "mine" and json.loads((out / "config.json").read_text())[
+        "grid_resolution"
+    ] == 64  # noqa: E501
+    (out / "notes.txt").unlink()
+    run_app("init_from_depth.py", *args, "--grid-resolution", "48", check=True)
+    assert sorted(p.name for p in out.iterdir()) == first  # every file of the first run replaced, none left over
     assert json.loads((out / "config.json").read_text())["grid_resolution"] == 48
     assert OccupancyGrid.load(out / "grid.npz").resolution == 48
 
@@ -214,13 +200,16 @@ def bad_copy(room_scene, tmp_path, edit):
     edit(copy)
     out = tmp_path / "out"
     out.mkdir()
-    write_marker(out, "init-from-depth")  # a previous run's output folder
     (out / "previous.txt").write_text("keep me")
+    write_marker(out, "init-from-depth", {"previous.txt": 7})  # a previous run's output folder
     return copy, out
 
 
 def assert_untouched(out):
-    assert sorted(p.name for p in out.iterdir()) == [".perfception.json", "previous.txt"]
+    assert sorted(p.name for p in out.iterdir() if p.name != ".perfception.lock") == [
+        ".perfception.json",
+        "previous.txt",
+    ]  # noqa: E501
     assert not any(p.name.startswith(".") for p in out.parent.iterdir() if p.name.startswith(".out"))
 
 

@@ -1,0 +1,70 @@
+"""Property-based tests of the radiance stage's readers: a scene file, a
+svox2 grid and a state file, mutated arbitrarily (members replaced by
+arrays of any dtype and shape, removed, bytes flipped, truncated), are read
+or refused in one line, within the memory bound (:mod:`tests.mutations`)."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from perfception.geometry.camera import Camera
+from perfception.radiance.scene_file import SceneFile, load_scene, save_scene
+from tests.mutations import FUZZ, mutated_bytes, mutated_npz, reads_or_refuses, scratch
+from tests.radiance.helpers import random_grid
+
+
+@pytest.fixture(scope="module")
+def scene_path(tmp_path_factory):
+    grid = random_grid(r=8, fill=0.3, seed=3, density_range=(0.0, 30.0))
+    cam = Camera(16, 12, 14.0, 14.0, 7.5, 5.5, np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -3.0], [0, 0, 0, 1]]))
+    sf = SceneFile(grid, {"type": "constant", "color": [1.0, 1.0, 1.0]}, [cam], [cam], ["a"], ["b"], {"steps": 3}, {})
+    path = tmp_path_factory.mktemp("scene") / "scene.npz"
+    save_scene(path, sf)
+    return path
+
+
+@pytest.fixture(scope="module")
+def svox2_path(scene_path, tmp_path_factory):
+    from perfception.radiance.svox2_grid import write_svox2
+
+    path = tmp_path_factory.mktemp("svox2") / "grid.npz"
+    write_svox2(load_scene(scene_path), path)
+    return path
+
+
+def _check_npz(data: bytes, read) -> None:
+    with scratch() as d:
+        p = d / "scene.npz"
+        p.write_bytes(data)
+        reads_or_refuses(lambda: read(p))
+
+
+@FUZZ
+@given(data=st.data())
+def test_a_mutated_scene_file_is_read_or_refused_in_one_line(scene_path, data):
+    _check_npz(data.draw(mutated_npz(scene_path)), load_scene)
+
+
+@FUZZ
+@given(data=st.data())
+def test_a_mutated_svox2_grid_is_read_or_refused_in_one_line(svox2_path, data):
+    from perfception.radiance.foreign import read_foreign
+
+    _check_npz(data.draw(mutated_npz(svox2_path)), read_foreign)
+
+
+@FUZZ
+@given(data=st.data())
+def test_a_mutated_state_file_is_read_or_refused_in_one_line(tmp_path_factory, data):
+    import torch
+
+    from perfception.run.state import load_state, save_state
+
+    with scratch() as d:
+        src = d / "checkpoint.pt"
+        save_state(
+            src, {"step": 3, "grid": torch.arange(12.0).view(3, 4), "config": {"a": 1}}, "perfception-checkpoint"
+        )  # noqa: E501
+        src.write_bytes(data.draw(mutated_bytes(src.read_bytes())))
+        reads_or_refuses(lambda: load_state(src, "perfception-checkpoint", "fit checkpoint", "delete it"))
