@@ -209,7 +209,7 @@ def _depth_init(scene, out: Path, config: InitConfig) -> Path:
         try:
             if json.loads((out / "config.json").read_text()) == json.loads(json.dumps(cfg_json)):
                 return grid
-        except (OSError, json.JSONDecodeError):
+        except (OSError, ValueError):  # unreadable, not JSON, not UTF-8: made again
             pass
     result = run_init(scene, config, show_progress=False)
     write_outputs(out, result, cfg_json)

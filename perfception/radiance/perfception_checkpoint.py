@@ -203,7 +203,10 @@ def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
     if has_bg and arrays.background_links is None:
         raise InputError(path, "holds background data but no model.background_links", FIX)
     scene = scene_from_svox2(arrays, path, FIX, {"source": "perfception", "checkpoint": str(path), **_plain(config)})
-    _take_our_extras(scene, ckpt, path)
+    try:
+        _take_our_extras(scene, ckpt, path)
+    except (ValueError, TypeError, KeyError, AttributeError, IndexError) as e:  # JSON or arrays that do not fit
+        raise InputError(path, f"its perfception extras (background, cameras, options) cannot be read ({type(e).__name__}: {e})", FIX) from None  # noqa: E501
     return scene
 
 

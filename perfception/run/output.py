@@ -360,18 +360,9 @@ class Guard:
     """What :mod:`perfception.io` calls around each write (see the module docstring)."""
 
     def before_write(self, path, append: bool = False) -> None:
-        path = _lexical(path)
-        out = owner_of(path)
-        if out is None:
-            return
-        _check_real(out, path)
-        if out.fresh or path.name in MACHINERY:
-            return
-        folder = record_folder(out, path)
-        why = recorded(folder, path)
-        if why is not None and not (append and why.startswith("has changed")):
-            raise InputError(path, why, _MOVE_OUT)
-        _mark_writing(out, folder)
+        found = _checked(path, append)
+        if found is not None:
+            _mark_writing(*found)
 
     def replacing(self, path, new_size: int) -> None:
         """Just before a temporary file of ``new_size`` bytes is renamed onto
@@ -393,16 +384,7 @@ class Guard:
         """Refuse now, before anything is written, what :meth:`before_write`
         would refuse for any of ``paths`` (a run's whole list of outputs)."""
         for path in paths:
-            path = _lexical(path)
-            out = owner_of(path)
-            if out is None:
-                continue
-            _check_real(out, path)
-            if out.fresh or path.name in MACHINERY:
-                continue
-            why = recorded(record_folder(out, path), path)
-            if why is not None:
-                raise InputError(path, why, _MOVE_OUT)
+            _checked(path)
 
     def written(self, path, append: bool = False) -> None:
         path = _lexical(path)
@@ -428,16 +410,9 @@ class Guard:
             )  # noqa: E501
 
     def before_remove(self, path) -> None:
-        path = _lexical(path)
-        out = owner_of(path)
-        if out is None or out.fresh:
-            return
-        _check_real(out, path)
-        folder = record_folder(out, path)
-        why = recorded(folder, path)
-        if why is not None:
-            raise InputError(path, why, _MOVE_OUT)
-        _mark_writing(out, folder)
+        found = _checked(path)
+        if found is not None:
+            _mark_writing(*found)
 
     def removed(self, path) -> None:
         path = _lexical(path)
@@ -447,6 +422,25 @@ class Guard:
         folder = record_folder(out, path)
         rel = _rel(folder, path)
         _update(folder, out, lambda d: d["files"].pop(rel, None) is not None or False)
+
+
+def _checked(path, append: bool = False) -> tuple[Output, Path] | None:
+    """Refuse a write to (or the removal of) ``path`` that leaves its output
+    folder through a link, or replaces a file the record does not list (a
+    log opened to append may have grown); returns the output and the folder
+    whose record holds ``path``, or None when no record of ours is involved."""
+    path = _lexical(path)
+    out = owner_of(path)
+    if out is None:
+        return None
+    _check_real(out, path)
+    if out.fresh or path.name in MACHINERY:
+        return None
+    folder = record_folder(out, path)
+    why = recorded(folder, path)
+    if why is not None and not (append and why.startswith("has changed")):
+        raise InputError(path, why, _MOVE_OUT)
+    return out, folder
 
 
 def _mark_writing(out: Output, folder: Path) -> None:

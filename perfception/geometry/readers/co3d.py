@@ -59,7 +59,7 @@ def load_annotations(path: Path) -> list[dict]:
     try:
         with gzip.open(path, "rt") as f:
             data = json.load(f)
-    except (OSError, EOFError, json.JSONDecodeError) as e:
+    except (OSError, EOFError, ValueError) as e:  # gzip, JSON and UTF-8 errors alike
         raise InputError(path, f"cannot be read as gzipped JSON ({e})", "download the annotations again") from None
     if not isinstance(data, list):
         raise InputError(path, "is not a list of frame annotations", "point the reader at CO3D's frame_annotations.jgz")
