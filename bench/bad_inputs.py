@@ -82,6 +82,10 @@ def main() -> int:
         f"{counts['over_memory_bound']} (largest peak {counts['peak_mib_max']} MiB) ({counts['seconds']} s)"
     )
     emit({**counts, "rows": rows}, args.json, lines)
+    if args.json:  # a case that is not clean is said on stderr too (bench/report.py shows it when the bench fails)
+        for line in lines:
+            if line.startswith("BAD"):
+                print(line, file=sys.stderr)
     if args.keep is None:
         shutil.rmtree(root, ignore_errors=True)
     return 0 if counts["clean"] == counts["cases"] else 1

@@ -243,6 +243,26 @@ BENCHES = {
                 "dB",
                 "{:.1f}",
             ),  # fmt: skip
+            Figure(
+                "PeRFception release 128^3 (its own hooks, no config) -> ours, kernel",
+                "psnr_db_worst_of_3_views.release 128^3 (PeRFception's hooks, no config) -> ours, kernel",
+                "dB",
+                "{:.1f}",
+                readme=True,
+            ),
+            Figure(
+                "PeRFception release 256^3 (its own hooks, no config) -> ours, kernel",
+                "psnr_db_worst_of_3_views.release 256^3 (PeRFception's hooks, no config) -> ours, kernel",
+                "dB",
+                "{:.1f}",
+            ),
+            Figure(
+                "ours -> release checkpoint -> PeRFception's on_load_checkpoint",
+                "psnr_db_worst_of_3_views.ours -> release checkpoint -> PeRFception's on_load_checkpoint",
+                "dB",
+                "{:.1f}",
+                readme=True,
+            ),
         ),
     ),
     "bad_inputs": Bench(

@@ -11,6 +11,9 @@ render a scene of ours and svox2 renders it written with ``--to svox2``.
 Foreground-only grids convert exactly (the samplers are the same); the
 background (MSI) figures measure where the two background samplers differ
 (``radiance/DESIGN.md``). The scenes are the tests' (tests/radiance/test_svox2_grid.py).
+The release rows put folders written by PeRFception's own checkpoint hooks
+(tests/radiance/test_release_oracle.py) through the converter, at the
+capture's held-out cameras (worst of those, not of the 3 views).
 """
 
 from __future__ import annotations
@@ -69,9 +72,36 @@ def main() -> None:
             ours = render_camera(scene.grid, cam, scene.background_model or "white", "kernel").rgb
             vals.append(psnr(ours, svox2_render(g, a @ c2w, t.F, t.W, t.H, 0.5 if with_bg else 1.0)))
         rows[f"ours -> svox2{', with MSI background' if with_bg else ''}"] = min(vals)
+    rows.update(release_rows(svox2, tmp))
     table = {k: round(v, 1) for k, v in rows.items()}
     lines = ["PSNR (dB) of one renderer against the other, worst of 3 views:"] + [f"  {k:<58} {v:6.1f}" for k, v in table.items()]  # fmt: skip
     emit({"psnr_db_worst_of_3_views": table}, args.json, lines)
+
+
+def release_rows(svox2, tmp: Path) -> dict:
+    """Release folders as PeRFception's own hooks write them (no config file,
+    storages tagged cuda:0, a sparsified 16-layer background, the capture's
+    cameras in label_info.npz) against svox2's render of the grid the
+    authors' on_load_checkpoint restores, at the capture's held-out cameras
+    (white background); and our checkpoint read back by on_load_checkpoint."""
+    from perfception.radiance.perfception_checkpoint import read_perfception_checkpoint, write_perfception_checkpoint
+    from tests.radiance import test_release_oracle as ro
+
+    rows = {}
+    for r, idx in ((128, 0), (256, 1)):
+        folder, ckpt, _, extr = ro._release_folder(tmp / f"release{r}", svox2, r, idx)
+        scene = read_perfception_checkpoint(folder)
+        restored = ro._restored(svox2, ckpt, r)
+        pairs = list(zip(scene.test_cameras, extr[::10]))
+        for backend in ("torch", "kernel"):
+            vals = [psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(restored, c2w, ro.F, ro.W, ro.H, 1.0)) for cam, c2w in pairs]  # noqa: E501
+            rows[f"release {r}^3 (PeRFception's hooks, no config) -> ours, {backend}"] = min(vals)
+        if r == 128:
+            (tmp / "ours").mkdir(exist_ok=True)
+            back = ro._restored(svox2, write_perfception_checkpoint(scene, tmp / "ours", "co3d"), r)
+            vals = [psnr(render_camera(scene.grid, cam, "white", "kernel").rgb, svox2_render(back, c2w, ro.F, ro.W, ro.H, 1.0)) for cam, c2w in pairs]  # noqa: E501
+            rows["ours -> release checkpoint -> PeRFception's on_load_checkpoint"] = min(vals)
+    return rows
 
 
 if __name__ == "__main__":

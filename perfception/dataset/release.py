@@ -28,7 +28,7 @@ import hashlib
 from pathlib import Path
 
 from ..errors import InputError
-from ..io import read_json, write_json_atomic
+from ..io import read_json, read_text, write_json_atomic
 from ..resources import cache_dir
 from ..run.folder import atomic_folder, resolve
 
@@ -82,6 +82,21 @@ def scannet_mesh(scannet_root: Path, scene: str) -> Path | None:
         if p.is_file():
             return p
     return None
+
+
+def release_class(folder: Path) -> str | None:
+    """A CO3D release scene's own class: its ``class_info.txt`` (what the
+    authors' ``on_train_start`` wrote beside ``label_info.npz``), else
+    ``label_info.npz``'s ``class_label``; None without either."""
+    info = folder / "class_info.txt"
+    if info.is_file():
+        name = read_text(info, "class name", "restore the release's class_info.txt").strip()
+        if name:
+            return name
+    from ..radiance.perfception_checkpoint import read_label_info
+
+    label = read_label_info(folder)
+    return None if label is None else label["class_label"]
 
 
 def co3d_categories(root: Path, ids: set) -> dict:

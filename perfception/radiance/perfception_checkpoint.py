@@ -53,6 +53,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
+from ..geometry.camera import Camera
 from ..geometry.normalization import Normalization
 from ..geometry.occupancy import OccupancyGrid
 from ..geometry.voxel_index import grid_coords, linear_index
@@ -111,6 +112,70 @@ def _resolution(reso, path: Path) -> int:
     return int(r[0])
 
 
+#: the resolutions (``LitPlenoxel.reso``) of the releases' own configs, by layout:
+#: CO3D's ``co3d_v1.gin`` / ``co3d_v2.gin`` and ScanNet's ``scannet.gin``
+RELEASE_RESOLUTIONS = {"co3d": (128, 256), "scannet": (256, 256)}
+#: ``LitPlenoxel.background_brightness`` in all three release configs
+RELEASE_BRIGHTNESS = 0.5
+
+
+def release_layout(folder: Path, path: Path, has_background: bool) -> str | None:
+    """Which release a scene folder is from, by what ships beside its
+    checkpoint: CO3D's ``last.ckpt`` with ``label_info.npz`` / ``class_info.txt``,
+    ScanNet's ``data.ckpt`` with ``trans_info.npz``; a bare checkpoint by its
+    name, and one with a background model is CO3D's (ScanNet's fits have none)."""
+    if any((folder / n).is_file() for n in ("label_info.npz", "class_info.txt")):
+        return "co3d"
+    if any((folder / n).is_file() for n in TRANS_FILES):
+        return "scannet"
+    if path.name == "last.ckpt" or has_background:
+        return "co3d"
+    if path.name == "data.ckpt":
+        return "scannet"
+    return None
+
+
+def release_resolution(path: Path, reso_list, reso_idx, voxel_index: np.ndarray, has_background: bool) -> int:
+    """The grid's resolution: the config's ``reso`` list when the folder has
+    one, else the release's own (:data:`RELEASE_RESOLUTIONS`), at
+    ``reso_idx``; either way checked against the largest voxel index the
+    checkpoint links (``links_idx < R^3``). Without a list or an index, the
+    one candidate that the indices fit; refused in one line only when no
+    candidate, or more than one, does."""
+    top = int(voxel_index.max()) if len(voxel_index) else -1
+    if voxel_index.size and voxel_index.min() < 0:
+        raise InputError(path, "its model.links_idx holds negative voxel indices", FIX)
+    folder = path.parent
+    if isinstance(reso_list, (list, tuple)) and reso_list:
+        lists, source = [[_resolution(v, path) for v in reso_list]], "its config's reso list"
+    else:
+        layout = release_layout(folder, path, has_background)
+        names = [layout] if layout is not None else sorted(RELEASE_RESOLUTIONS)
+        lists = [list(RELEASE_RESOLUTIONS[n]) for n in names]
+        source = f"the {layout} release's resolutions" if layout is not None else "the releases' resolutions"
+    indexed = isinstance(reso_idx, int) and not isinstance(reso_idx, bool) and reso_idx >= 0
+    if indexed:
+        if all(reso_idx >= len(rs) for rs in lists):
+            shown = lists[0] if len(lists) == 1 else lists
+            raise InputError(path, f"its reso_idx {reso_idx} is not one of {source} ({shown})", FIX)
+        candidates = sorted({rs[reso_idx] for rs in lists if reso_idx < len(rs)})
+        if len(candidates) == 1:
+            r = candidates[0]
+            if top >= r**3:
+                raise InputError(path, f"it links voxel {top:,}, past the {r}^3 grid that reso_idx {reso_idx} of {source} gives", "keep the scene folder's own config.gin (or args.txt) beside its checkpoint")  # noqa: E501
+            return r
+    else:
+        candidates = sorted({r for rs in lists for r in rs})
+    fitting = [r for r in candidates if top < r**3]
+    if len(fitting) == 1:
+        return fitting[0]
+    raise InputError(
+        folder,
+        f"cannot tell the grid's resolution: no reso_idx in the checkpoint, no config.gin or args.txt, and its voxel indices fit {', '.join(f'{r}^3' for r in fitting) or 'none'} of {source}",  # noqa: E501
+        "keep the scene folder's config.gin (or args.txt) beside its checkpoint",
+    )
+
+
 def _dequantized(ckpt: dict, key: str, value: torch.Tensor) -> np.ndarray:
     """A tensor, dequantised when the checkpoint holds its min and scale."""
     lo, scale = ckpt.get(f"{key}_min"), ckpt.get(f"{key}_scale")
@@ -152,6 +217,61 @@ def _frame(ckpt: dict, folder: Path, scan_center=None) -> Normalization:
     return Normalization(np.zeros(3), 1.0)
 
 
+LABEL_INFO = "label_info.npz"
+#: the CO3D loader holds out every tenth frame (``i_test = i_all[::10]``)
+RELEASE_TEST_EVERY = 10
+
+
+def read_label_info(folder: Path) -> dict | None:
+    """A CO3D release's ``label_info.npz`` (the authors' ``load_co3d_data``):
+    the similarity that normalised the capture (``T`` 4x4 rigid, ``sscale``:
+    ``unit = sscale (T[:3, :3] x + T[:3, 3])``), the cameras in that frame
+    (``extrinsics`` (N, 4, 4) OpenCV camera-to-world, ``intrinsics`` (N, 4, 4)
+    in pixels, ``image_sizes`` (N, 2) as height, width) and ``class_label``.
+    None without one; a damaged one is refused in one line."""
+    path = folder / LABEL_INFO
+    if not path.is_file():
+        return None
+    fix = "restore the release's label_info.npz (or move it away to read the scene in its normalised frame)"
+    d = read_npz(path, "CO3D release's label_info", fix, required=("T", "sscale"))
+    T = np.asarray(d["T"], np.float64)
+    scale = float(np.asarray(d["sscale"], np.float64).reshape(-1)[0]) if d["sscale"].size else float("nan")
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+        raise InputError(path, "its T is not a 4x4 rigid transform", fix)
+    if not (np.isfinite(scale) and scale > 0):
+        raise InputError(path, f"its sscale is {scale}, not a positive number", fix)
+    info = {"T": T, "sscale": scale, "cameras": [], "class_label": None}
+    if "class_label" in d and d["class_label"].dtype.kind in "US" and d["class_label"].size == 1:
+        info["class_label"] = str(d["class_label"].reshape(()).item())
+    if all(k in d for k in ("extrinsics", "intrinsics", "image_sizes")):
+        e, k, hw = (np.asarray(d[n], np.float64) for n in ("extrinsics", "intrinsics", "image_sizes"))
+        n = len(e)
+        if e.shape != (n, 4, 4) or k.shape[0] != n or k.shape[1:] not in ((4, 4), (3, 3)) or hw.shape != (n, 2):
+            raise InputError(path, f"its cameras do not fit together (extrinsics {e.shape}, intrinsics {k.shape}, image_sizes {hw.shape})", fix)  # noqa: E501
+        if not (np.all(np.isfinite(e)) and np.all(np.isfinite(k)) and np.all(hw >= 1)):
+            raise InputError(path, "its cameras hold non-finite numbers or empty images", fix)
+        info["cameras"] = [_world_camera(e[i], k[i], hw[i], T, scale) for i in range(n)]
+    return info
+
+
+def _world_camera(c2w_unit: np.ndarray, K: np.ndarray, hw: np.ndarray, T: np.ndarray, scale: float) -> Camera:
+    """A release camera (normalised frame, pixel centres at +0.5) in the capture's world, our pixel convention."""
+    rot, shift = T[:3, :3], T[:3, 3]
+    c2w = np.eye(4)
+    c2w[:3, :3] = rot.T @ c2w_unit[:3, :3]
+    c2w[:3, 3] = rot.T @ (c2w_unit[:3, 3] / scale - shift)
+    h, w = int(round(hw[0])), int(round(hw[1]))
+    return Camera(w, h, K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5, c2w)
+
+
+def _label_info_frame(info: dict) -> Normalization:
+    """world -> the release's cube for ``unit = s (R x + t)``: ``R (x - c) / r`` with ``c = -R^T t``, ``r = 1 / s``."""
+    rot, shift = info["T"][:3, :3], info["T"][:3, 3]
+    u, _, vt = np.linalg.svd(rot)
+    rot = u @ vt
+    return Normalization(-rot.T @ shift, 1.0 / info["sscale"], rot)
+
+
 def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
     """A release scene folder (or its checkpoint) as a :class:`SceneFile`
     (``scan_center``: see :func:`_frame`)."""
@@ -163,7 +283,6 @@ def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
         raise InputError(path, "is not a PeRFception Plenoxel checkpoint (no model.density_data / model.sh_data)", FIX)
     config = read_config(folder)
     reso_list = ckpt.get("perfception_reso_list") or config.get("reso")
-    idx = ckpt.get("reso_idx", 0)
     if "model.links" in sd:  # a checkpoint saved without the authors' links compression
         links = sd["model.links"].numpy()
         r = _resolution(list(links.shape), path)
@@ -176,15 +295,15 @@ def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
     else:
         if "model.links_idx" not in sd:
             raise InputError(path, "holds neither model.links_idx nor model.links", FIX)
-        if not isinstance(reso_list, (list, tuple)) or not reso_list:
-            raise InputError(folder, "cannot tell the grid's resolution: no reso list in config.gin or args.txt", "keep the scene folder's config.gin (or args.txt) beside its checkpoint")  # fmt: skip
-        if not isinstance(idx, int) or not 0 <= idx < len(reso_list):
-            raise InputError(path, f"its reso_idx {idx!r} is not one of the config's {len(reso_list)} resolutions", FIX)
-        r = _resolution(reso_list[idx], path)
         voxel_index = sd["model.links_idx"].long().numpy().reshape(-1)
+        has_bg_data = "model.background_data" in sd and sd["model.background_data"].numel() > 0
+        r = release_resolution(path, reso_list, ckpt.get("reso_idx"), voxel_index, has_bg_data)
     has_bg = "model.background_data" in sd and sd["model.background_data"].numel() > 0
-    brightness = float(config.get("background_brightness", 1.0))
-    frame = _frame(ckpt, folder, scan_center)
+    # LitPlenoxel's default is 1.0; every release config sets 0.5 (a folder without its config is a release's)
+    default = 1.0 if config or release_layout(folder, path, has_bg) is None else RELEASE_BRIGHTNESS
+    brightness = float(config.get("background_brightness", default))
+    label_info = read_label_info(folder) if "perfception_world_to_cube" not in ckpt else None
+    frame = _label_info_frame(label_info) if label_info is not None else _frame(ckpt, folder, scan_center)
     n = len(voxel_index)
     density = _dequantized(ckpt, "model.density_data", sd["model.density_data"]).reshape(n, -1)
     if density.shape != (n, 1):
@@ -203,11 +322,26 @@ def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
     if has_bg and arrays.background_links is None:
         raise InputError(path, "holds background data but no model.background_links", FIX)
     scene = scene_from_svox2(arrays, path, FIX, {"source": "perfception", "checkpoint": str(path), **_plain(config)})
+    if label_info is not None:
+        _take_label_info(scene, label_info)
     try:
         _take_our_extras(scene, ckpt, path)
     except (ValueError, TypeError, KeyError, AttributeError, IndexError) as e:  # JSON or arrays that do not fit
         raise InputError(path, f"its perfception extras (background, cameras, options) cannot be read ({type(e).__name__}: {e})", FIX) from None  # noqa: E501
     return scene
+
+
+def _take_label_info(scene: SceneFile, info: dict) -> None:
+    """The capture's own cameras (every tenth held out, as the authors'
+    loader holds them out) and class, in the scene's world frame."""
+    cams = info["cameras"]
+    test = set(range(0, len(cams), RELEASE_TEST_EVERY))
+    scene.train_cameras = [c for i, c in enumerate(cams) if i not in test]
+    scene.test_cameras = [c for i, c in enumerate(cams) if i in test]
+    scene.train_names = [f"{i:04d}" for i in range(len(cams)) if i not in test]
+    scene.test_names = [f"{i:04d}" for i in sorted(test)]
+    if info["class_label"] is not None:
+        scene.config = {**scene.config, "class_label": info["class_label"]}
 
 
 def _plain(config: dict) -> dict:

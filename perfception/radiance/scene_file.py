@@ -127,15 +127,23 @@ def quantized_grid(grid: PlenoxelGrid, density_dtype: str = "float32") -> Plenox
 
 
 def background_arrays(bg: Background) -> dict:
+    """The background model's arrays in a scene file: its active texels, their
+    colours quantised like the SH, their densities as float16 when every one
+    is finite and within 1e-3 relative there (fitted models), else float32
+    (a converted release's layer densities reach far past float16's 65504)."""
     active = bg.active.reshape(-1).cpu().numpy()
     index = np.flatnonzero(active).astype(np.int32)
     q, lo, sc = quantize_sh(bg.color.reshape(-1, 3).cpu().numpy()[index])
+    density = bg.density.reshape(-1).cpu().numpy()[index].astype(np.float32)
+    with np.errstate(over="ignore"):
+        half = density.astype(np.float16)
+    fits = np.all(np.isfinite(half)) and np.allclose(half.astype(np.float32), density, rtol=1e-3, atol=1e-4)
     return dict(
         bg_texel_index=index,
         bg_color_quantized=q,
         bg_color_min=lo,
         bg_color_scale=sc,
-        bg_density=bg.density.reshape(-1).cpu().numpy()[index].astype(np.float16),
+        bg_density=half if fits else density,
     )
 
 

@@ -1326,7 +1326,10 @@ def changed_files(before: dict, after: dict, out: Path | None) -> list[str]:
     files that were there before (a refused run may leave its claim behind)."""
     gone_or_changed = [k for k, v in before.items() if after.get(k) != v]
     new_outside = [k for k in after if k not in before and (out is None or not Path(k).resolve().is_relative_to(out))]
-    return [k for k in gone_or_changed + new_outside if Path(k).name != PAYLOAD]
+    from perfception.run.output import LOCK
+
+    # the lock file names whichever program holds the folder now: ours, and rewritten by design
+    return [k for k in gone_or_changed + new_outside if Path(k).name not in (PAYLOAD, LOCK)]
 
 
 def run_case(case: Case, samples: Samples, work: Path, in_process: bool = True) -> Outcome:

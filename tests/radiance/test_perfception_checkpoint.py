@@ -97,14 +97,14 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
     with pytest.raises(InputError, match=r"other/last.ckpt.*not a PeRFception Plenoxel checkpoint"):
         read_perfception_checkpoint(other)
     reso = _bad(tmp_path, "reso", lambda c: c.update(reso_idx=5))
-    with pytest.raises(InputError, match=r"reso/last.ckpt.*reso_idx 5 is not one of the config's 2 resolutions"):
+    with pytest.raises(InputError, match=r"reso/last.ckpt.*reso_idx 5 is not one of its config's reso list \(\[8, 16\]\)"):
         read_perfception_checkpoint(reso)
 
     def past(c):
         c["state_dict"]["model.links_idx"][0] = 16**3 + 7
 
     links = _bad(tmp_path, "links", past)
-    with pytest.raises(InputError, match=r"links/last.ckpt.*voxel links are out of the 16\^3 grid"):
+    with pytest.raises(InputError, match=r"links/last.ckpt.*links voxel 4,103, past the 16\^3 grid that reso_idx 1 of its config's reso list gives"):  # noqa: E501
         read_perfception_checkpoint(links)
     cut = tmp_path / "cut"
     write_release(cut)
@@ -112,7 +112,17 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
     (cut / "last.ckpt").write_bytes(data[: len(data) // 2])
     with pytest.raises(InputError, match=r"cut/last.ckpt.*cannot be read as a PeRFception checkpoint"):
         read_perfception_checkpoint(cut)
+    # without a config, a CO3D folder (last.ckpt) is at the CO3D release's resolution for its reso_idx
     (tmp_path / "noconf").mkdir()
     write_release(tmp_path / "noconf", config=None)
-    with pytest.raises(InputError, match=r"noconf.*no reso list in config.gin or args.txt"):
-        read_perfception_checkpoint(tmp_path / "noconf")
+    assert read_perfception_checkpoint(tmp_path / "noconf").grid.resolution == 256  # reso_idx 1: 128^3 -> 256^3
+
+    def bare(c):
+        del c["reso_idx"]
+
+    (tmp_path / "noconf" / "last.ckpt").rename(tmp_path / "noconf" / "grid.ckpt")
+    raw = torch.load(tmp_path / "noconf" / "grid.ckpt", weights_only=False)
+    bare(raw)
+    torch.save(raw, tmp_path / "noconf" / "grid.ckpt")
+    with pytest.raises(InputError, match=r"noconf: cannot tell the grid's resolution: no reso_idx .* fit 128\^3, 256\^3"):  # noqa: E501
+        read_perfception_checkpoint(tmp_path / "noconf" / "grid.ckpt")
