@@ -20,4 +20,6 @@ LABELFUSION = REPO / "samples" / "labelfusion"
 #: svox2's Python package (BSD-2), the oracle of the svox2 conversion tests: never copied, only imported
 SVOX2_REFERENCE = Path(os.environ.get("PERFCEPTION_SVOX2", SHARED_DATA.parent / "reference" / "svox2-ee80e2c"))
 #: PeRFception's own code at the commit that wrote the releases (Apache-2.0): its hooks are read and run, never copied
-PERFCEPTION_REFERENCE = Path(os.environ.get("PERFCEPTION_REFERENCE", SHARED_DATA.parent / "reference" / "perfception-a3c34d4"))
+PERFCEPTION_REFERENCE = Path(
+    os.environ.get("PERFCEPTION_REFERENCE", SHARED_DATA.parent / "reference" / "perfception-a3c34d4")
+)

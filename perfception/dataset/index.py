@@ -152,7 +152,9 @@ def _release_dataset(root: Path, folders: list, scannet: Path | None, cache) -> 
         mesh = scannet_mesh(scannet, i) if kind == "scannet" and scannet is not None else None
         out = base / i
         prepare = partial(convert_release_scene, f, out, mesh)
-        label = classes.get(i) or (release_class(f) if kind == "co3d" else None)  # the table first, then the scene's own
+        label = classes.get(i) or (
+            release_class(f) if kind == "co3d" else None
+        )  # the table first, then the scene's own
         scenes.append(DatasetScene(i, out / "scene.npz", label, None, kind, {}, f, prepare))
     names = tuple(sorted({s.label for s in scenes if s.label is not None}))
     return Dataset(root, tuple(scenes), names, {"source": "release", "cache": str(base)})

@@ -266,6 +266,8 @@ _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
 def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
     """A preset compressed to ``steps``: event steps, the foreground delay and
     every schedule scale along."""
+    if not steps > 0:  # said as the option given, not as a schedule it would have scaled
+        raise ConfigError("steps", steps, "must be positive", "give a value above 0")
     s = steps / cfg.steps
 
     def sched(lr: LRSchedule) -> LRSchedule:

@@ -162,7 +162,11 @@ def release_resolution(path: Path, reso_list, reso_idx, voxel_index: np.ndarray,
         if len(candidates) == 1:
             r = candidates[0]
             if top >= r**3:
-                raise InputError(path, f"it links voxel {top:,}, past the {r}^3 grid that reso_idx {reso_idx} of {source} gives", "keep the scene folder's own config.gin (or args.txt) beside its checkpoint")  # noqa: E501
+                raise InputError(
+                    path,
+                    f"it links voxel {top:,}, past the {r}^3 grid that reso_idx {reso_idx} of {source} gives",
+                    "keep the scene folder's own config.gin (or args.txt) beside its checkpoint",
+                )  # noqa: E501
             return r
     else:
         candidates = sorted({r for rs in lists for r in rs})
@@ -236,7 +240,11 @@ def read_label_info(folder: Path) -> dict | None:
     d = read_npz(path, "CO3D release's label_info", fix, required=("T", "sscale"))
     T = np.asarray(d["T"], np.float64)
     scale = float(np.asarray(d["sscale"], np.float64).reshape(-1)[0]) if d["sscale"].size else float("nan")
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+    if (
+        T.shape != (4, 4)
+        or not np.all(np.isfinite(T))
+        or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4)
+    ):
         raise InputError(path, "its T is not a 4x4 rigid transform", fix)
     if not (np.isfinite(scale) and scale > 0):
         raise InputError(path, f"its sscale is {scale}, not a positive number", fix)
@@ -247,7 +255,11 @@ def read_label_info(folder: Path) -> dict | None:
         e, k, hw = (np.asarray(d[n], np.float64) for n in ("extrinsics", "intrinsics", "image_sizes"))
         n = len(e)
         if e.shape != (n, 4, 4) or k.shape[0] != n or k.shape[1:] not in ((4, 4), (3, 3)) or hw.shape != (n, 2):
-            raise InputError(path, f"its cameras do not fit together (extrinsics {e.shape}, intrinsics {k.shape}, image_sizes {hw.shape})", fix)  # noqa: E501
+            raise InputError(
+                path,
+                f"its cameras do not fit together (extrinsics {e.shape}, intrinsics {k.shape}, image_sizes {hw.shape})",
+                fix,
+            )  # noqa: E501
         if not (np.all(np.isfinite(e)) and np.all(np.isfinite(k)) and np.all(hw >= 1)):
             raise InputError(path, "its cameras hold non-finite numbers or empty images", fix)
         info["cameras"] = [_world_camera(e[i], k[i], hw[i], T, scale) for i in range(n)]
@@ -327,7 +339,9 @@ def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
     try:
         _take_our_extras(scene, ckpt, path)
     except (ValueError, TypeError, KeyError, AttributeError, IndexError) as e:  # JSON or arrays that do not fit
-        raise InputError(path, f"its perfception extras (background, cameras, options) cannot be read ({type(e).__name__}: {e})", FIX) from None  # noqa: E501
+        raise InputError(
+            path, f"its perfception extras (background, cameras, options) cannot be read ({type(e).__name__}: {e})", FIX
+        ) from None  # noqa: E501
     return scene
 
 

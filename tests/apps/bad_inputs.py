@@ -1237,6 +1237,13 @@ ROUND_TWO: list[Case] = [
         r"--random-poses: 0 must be at least 1",
     ),  # noqa: E501
     Case(
+        "fit --steps -5 (a preset's schedules are scaled by it)",
+        "fit",
+        lambda w, s: [_capture(w, s), "--out", w / "out", *FIT, "--steps", "-5"],
+        2,
+        r"--steps -5: must be positive",
+    ),
+    Case(
         "make_synthetic object --views 0",
         "make_synthetic",
         lambda w, s: ["object", "--out", w / "o", "--views", "0"],

@@ -40,7 +40,21 @@ class Grid(torch.nn.Module):
             self.background_data = torch.nn.Parameter(torch.empty(0, 0, 0), requires_grad=False)
 
 
-class LitPlenoxel(pl.LightningModule):
+class OneStep:
+    """What a Lightning module needs to be fitted for one step that changes
+    nothing (so that ``Trainer.save_checkpoint`` has a trained module to save)."""
+
+    def training_step(self, batch, batch_idx):
+        return None
+
+    def train_dataloader(self):
+        return torch.utils.data.DataLoader(torch.zeros(1, 1))
+
+    def configure_optimizers(self):
+        return None
+
+
+class LitPlenoxel(OneStep, pl.LightningModule):
     """The releases' module, as far as its checkpoint shows it."""
 
     def __init__(self, reso: str = "[[8, 8, 8], [16, 16, 16]]", reso_idx: int = 1, n: int = 300, quantize: bool = True, background_nlayers: int = 0, background_reso: int = 4):  # fmt: skip
@@ -51,15 +65,6 @@ class LitPlenoxel(pl.LightningModule):
         self.reso_idx = reso_idx
         self.quantize = quantize
         self.model = Grid(self.reso_list[reso_idx][0], n, background_nlayers, background_reso)
-
-    def training_step(self, batch, batch_idx):
-        return None
-
-    def train_dataloader(self):
-        return torch.utils.data.DataLoader(torch.zeros(1, 1))
-
-    def configure_optimizers(self):
-        return None
 
     def on_save_checkpoint(self, checkpoint) -> None:
         sd = checkpoint["state_dict"]

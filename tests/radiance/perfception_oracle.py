@@ -71,7 +71,9 @@ def _compiled(path: Path, cls_name: str, methods: tuple, base: str, namespace: d
     src = _source_class(path, cls_name)
     body = [n for n in src.body if isinstance(n, ast.FunctionDef) and n.name in methods]
     assert {f.name for f in body} == set(methods), f"the reference {cls_name} lacks some of {methods}"
-    cls = ast.ClassDef(name=f"Reference{cls_name}", bases=[ast.Name(base, ast.Load())], keywords=[], body=body, decorator_list=[])  # noqa: E501
+    cls = ast.ClassDef(
+        name=f"Reference{cls_name}", bases=[ast.Name(base, ast.Load())], keywords=[], body=body, decorator_list=[]
+    )  # noqa: E501
     module = ast.fix_missing_locations(ast.Module(body=[cls], type_ignores=[]))
     exec(compile(module, str(path), "exec"), namespace)
     return namespace[f"Reference{cls_name}"]
@@ -79,7 +81,9 @@ def _compiled(path: Path, cls_name: str, methods: tuple, base: str, namespace: d
 
 def init_defaults() -> dict:
     """``LitPlenoxel.__init__``'s keyword defaults (literals), read from its source."""
-    init = next(n for n in _source_class(MODEL, "LitPlenoxel").body if isinstance(n, ast.FunctionDef) and n.name == "__init__")  # noqa: E501
+    init = next(
+        n for n in _source_class(MODEL, "LitPlenoxel").body if isinstance(n, ast.FunctionDef) and n.name == "__init__"
+    )  # noqa: E501
     args = init.args.args[-len(init.args.defaults) :]
     out = {}
     for a, d in zip(args, init.args.defaults):
@@ -96,7 +100,9 @@ def release_module_class():
     hooks = _compiled(MODEL, "LitPlenoxel", HOOKS, "LightningModule", namespace)
     defaults = init_defaults()
 
-    class ReleaseModule(hooks):
+    from tests.radiance.lightning_release import OneStep
+
+    class ReleaseModule(OneStep, hooks):
         def __init__(self, grid, reso_list, reso_idx: int, quantize: bool = True):
             super().__init__()
             for k, v in defaults.items():  # as LitPlenoxel.__init__ keeps them (the hooks read a few)
@@ -107,15 +113,6 @@ def release_module_class():
             self.reso_list = reso_list
             self.reso_idx = reso_idx
             self.automatic_optimization = False
-
-        def training_step(self, batch, batch_idx):
-            return None
-
-        def train_dataloader(self):
-            return torch.utils.data.DataLoader(torch.zeros(1, 1))
-
-        def configure_optimizers(self):
-            return None
 
     return ReleaseModule
 

@@ -97,14 +97,19 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
     with pytest.raises(InputError, match=r"other/last.ckpt.*not a PeRFception Plenoxel checkpoint"):
         read_perfception_checkpoint(other)
     reso = _bad(tmp_path, "reso", lambda c: c.update(reso_idx=5))
-    with pytest.raises(InputError, match=r"reso/last.ckpt.*reso_idx 5 is not one of its config's reso list \(\[8, 16\]\)"):
+    with pytest.raises(
+        InputError, match=r"reso/last.ckpt.*reso_idx 5 is not one of its config's reso list \(\[8, 16\]\)"
+    ):
         read_perfception_checkpoint(reso)
 
     def past(c):
         c["state_dict"]["model.links_idx"][0] = 16**3 + 7
 
     links = _bad(tmp_path, "links", past)
-    with pytest.raises(InputError, match=r"links/last.ckpt.*links voxel 4,103, past the 16\^3 grid that reso_idx 1 of its config's reso list gives"):  # noqa: E501
+    with pytest.raises(
+        InputError,
+        match=r"links/last.ckpt.*links voxel 4,103, past the 16\^3 grid that reso_idx 1 of its config's reso list gives",
+    ):  # noqa: E501
         read_perfception_checkpoint(links)
     cut = tmp_path / "cut"
     write_release(cut)
@@ -124,5 +129,7 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
     raw = torch.load(tmp_path / "noconf" / "grid.ckpt", weights_only=False)
     bare(raw)
     torch.save(raw, tmp_path / "noconf" / "grid.ckpt")
-    with pytest.raises(InputError, match=r"noconf: cannot tell the grid's resolution: no reso_idx .* fit 128\^3, 256\^3"):  # noqa: E501
+    with pytest.raises(
+        InputError, match=r"noconf: cannot tell the grid's resolution: no reso_idx .* fit 128\^3, 256\^3"
+    ):  # noqa: E501
         read_perfception_checkpoint(tmp_path / "noconf" / "grid.ckpt")

@@ -46,7 +46,9 @@ def similarity_from_cameras(c2w: np.ndarray):
 def _sparse_grid(svox2, r: int, seed: int = 0):
     """A svox2 grid of ``r``^3 holding a soft ball of random SH (only its voxels
     allocated) and a 16-layer background whose dim cells the authors' sparsify drops."""
-    g = svox2.SparseGrid(reso=8, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=16, background_reso=8, device="cpu")  # noqa: E501
+    g = svox2.SparseGrid(
+        reso=8, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=16, background_reso=8, device="cpu"
+    )  # noqa: E501
     gen = torch.Generator().manual_seed(seed)
     ax = (torch.arange(r) + 0.5) / r * 2 - 1
     x, y, z = torch.meshgrid(ax, ax, ax, indexing="ij")
@@ -90,7 +92,15 @@ def _release_folder(tmp_path, svox2, r: int, reso_idx: int):
     extr = T @ world
     extr[:, :3, 3] *= sscale
     K = np.tile(np.array([[F, 0, W / 2, 0], [0, F, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), (len(world), 1, 1))
-    np.savez(folder / "label_info.npz", T=T, sscale=sscale, class_label="teddybear", extrinsics=extr, intrinsics=K, image_sizes=np.tile([H, W], (len(world), 1)))  # noqa: E501
+    np.savez(
+        folder / "label_info.npz",
+        T=T,
+        sscale=sscale,
+        class_label="teddybear",
+        extrinsics=extr,
+        intrinsics=K,
+        image_sizes=np.tile([H, W], (len(world), 1)),
+    )  # noqa: E501
     (folder / "class_info.txt").write_text("teddybear")
     return folder, ckpt, world, extr
 
@@ -111,7 +121,9 @@ def svox2():
 
 
 @pytest.mark.parametrize(("r", "reso_idx"), [(128, 0), (256, 1)])
-def test_a_release_folder_as_perfceptions_code_writes_it_converts_and_renders_at_its_cameras(svox2, tmp_path, r, reso_idx):  # noqa: E501
+def test_a_release_folder_as_perfceptions_code_writes_it_converts_and_renders_at_its_cameras(
+    svox2, tmp_path, r, reso_idx
+):  # noqa: E501
     folder, ckpt, world, extr = _release_folder(tmp_path, svox2, r, reso_idx)
     raw = torch.load(ckpt, map_location="cpu", weights_only=False)
     assert "config.gin" not in {p.name for p in folder.iterdir()} and raw["reso_idx"] == reso_idx
@@ -138,9 +150,13 @@ def test_a_release_folder_as_perfceptions_code_writes_it_converts_and_renders_at
     run_app("render.py", out / "scene.npz", "--out", tmp_path / "p", "--random-poses", "3", check=True)
     import json
 
-    poses = np.array([f["transform_matrix"] for f in json.loads((tmp_path / "p" / "transforms.json").read_text())["frames"]])  # noqa: E501
+    poses = np.array(
+        [f["transform_matrix"] for f in json.loads((tmp_path / "p" / "transforms.json").read_text())["frames"]]
+    )  # noqa: E501
     dist = np.linalg.norm(poses[:, :3, 3] - np.array([3.0, -2.0, 1.5]), axis=1)
-    assert np.all((dist > 3.0) & (dist < 5.0))  # between the capture's cameras (4 from the object), not a ring of the cube's
+    assert np.all(
+        (dist > 3.0) & (dist < 5.0)
+    )  # between the capture's cameras (4 from the object), not a ring of the cube's
 
 
 def test_a_release_dataset_takes_each_scenes_class_from_its_own_folder(svox2, tmp_path):
