@@ -94,12 +94,24 @@ def release_rows(svox2, tmp: Path) -> dict:
         restored = ro._restored(svox2, ckpt, r)
         pairs = list(zip(scene.test_cameras, extr[::10]))
         for backend in ("torch", "kernel"):
-            vals = [psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(restored, c2w, ro.F, ro.W, ro.H, 1.0)) for cam, c2w in pairs]  # noqa: E501
+            vals = [
+                psnr(
+                    render_camera(scene.grid, cam, "white", backend).rgb,
+                    svox2_render(restored, c2w, ro.F, ro.W, ro.H, 1.0),
+                )
+                for cam, c2w in pairs
+            ]  # noqa: E501
             rows[f"release {r}^3 (PeRFception's hooks, no config) -> ours, {backend}"] = min(vals)
         if r == 128:
             (tmp / "ours").mkdir(exist_ok=True)
             back = ro._restored(svox2, write_perfception_checkpoint(scene, tmp / "ours", "co3d"), r)
-            vals = [psnr(render_camera(scene.grid, cam, "white", "kernel").rgb, svox2_render(back, c2w, ro.F, ro.W, ro.H, 1.0)) for cam, c2w in pairs]  # noqa: E501
+            vals = [
+                psnr(
+                    render_camera(scene.grid, cam, "white", "kernel").rgb,
+                    svox2_render(back, c2w, ro.F, ro.W, ro.H, 1.0),
+                )
+                for cam, c2w in pairs
+            ]  # noqa: E501
             rows["ours -> release checkpoint -> PeRFception's on_load_checkpoint"] = min(vals)
     return rows
 
