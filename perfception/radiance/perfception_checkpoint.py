@@ -226,6 +226,17 @@ LABEL_INFO = "label_info.npz"
 RELEASE_TEST_EVERY = 10
 
 
+#: what the authors' loader saves there (``np.savez`` of its ``label_info`` dict): dtype kinds and dimensions
+LABEL_INFO_FIELDS = {
+    "T": ("iuf", 2),
+    "sscale": ("iuf", 0),
+    "class_label": ("US", 0),
+    "extrinsics": ("iuf", 3),
+    "intrinsics": ("iuf", 3),
+    "image_sizes": ("iuf", 2),
+}
+
+
 def read_label_info(folder: Path) -> dict | None:
     """A CO3D release's ``label_info.npz`` (the authors' ``load_co3d_data``):
     the similarity that normalised the capture (``T`` 4x4 rigid, ``sscale``:
@@ -237,9 +248,9 @@ def read_label_info(folder: Path) -> dict | None:
     if not path.is_file():
         return None
     fix = "restore the release's label_info.npz (or move it away to read the scene in its normalised frame)"
-    d = read_npz(path, "CO3D release's label_info", fix, required=("T", "sscale"))
+    d = read_npz(path, "CO3D release's label_info", fix, required=("T", "sscale"), fields=LABEL_INFO_FIELDS)
     T = np.asarray(d["T"], np.float64)
-    scale = float(np.asarray(d["sscale"], np.float64).reshape(-1)[0]) if d["sscale"].size else float("nan")
+    scale = float(d["sscale"])
     if (
         T.shape != (4, 4)
         or not np.all(np.isfinite(T))
@@ -249,8 +260,8 @@ def read_label_info(folder: Path) -> dict | None:
     if not (np.isfinite(scale) and scale > 0):
         raise InputError(path, f"its sscale is {scale}, not a positive number", fix)
     info = {"T": T, "sscale": scale, "cameras": [], "class_label": None}
-    if "class_label" in d and d["class_label"].dtype.kind in "US" and d["class_label"].size == 1:
-        info["class_label"] = str(d["class_label"].reshape(()).item())
+    if "class_label" in d:
+        info["class_label"] = str(d["class_label"])
     if all(k in d for k in ("extrinsics", "intrinsics", "image_sizes")):
         e, k, hw = (np.asarray(d[n], np.float64) for n in ("extrinsics", "intrinsics", "image_sizes"))
         n = len(e)

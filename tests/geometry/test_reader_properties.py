@@ -84,3 +84,33 @@ def test_a_mutated_ply_is_read_or_refused_in_one_line(ply_bytes, data):
     with scratch() as d:
         (d / "labels.ply").write_bytes(raw)
         reads_or_refuses(lambda: read_ply(d / "labels.ply"))
+
+
+@pytest.fixture(scope="module")
+def sens_bytes(tmp_path_factory):
+    from perfception.geometry.readers import sens
+
+    p = tmp_path_factory.mktemp("sens") / "scan.sens"
+    rng = np.random.default_rng(1)
+    k = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
+    sens.write(
+        p, [rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)] * 2, [np.full((12, 16), 1.5)] * 2, [np.eye(4)] * 2, k, k
+    )  # noqa: E501
+    return p.read_bytes()
+
+
+@FUZZ
+@given(data=st.data())
+def test_a_mutated_sens_file_is_read_or_refused_in_one_line(sens_bytes, data):
+    from perfception.geometry.readers import sens
+
+    raw = data.draw(mutated_bytes(sens_bytes))
+    with scratch() as d:
+        (d / "scan.sens").write_bytes(raw)
+
+        def read():
+            scene = sens.read(d / "scan.sens")
+            for i in range(len(scene)):
+                scene[i]
+
+        reads_or_refuses(read)

@@ -68,3 +68,40 @@ def test_a_mutated_state_file_is_read_or_refused_in_one_line(tmp_path_factory, d
         )  # noqa: E501
         src.write_bytes(data.draw(mutated_bytes(src.read_bytes())))
         reads_or_refuses(lambda: load_state(src, "perfception-checkpoint", "fit checkpoint", "delete it"))
+
+
+@pytest.fixture(scope="module")
+def release_folder(tmp_path_factory):
+    from tests.radiance.lightning_release import write_release
+
+    folder = tmp_path_factory.mktemp("release") / "plenoxel_co3d_1_2_3"
+    write_release(folder, config=None, background_nlayers=2)
+    c2w = np.tile(np.eye(4), (3, 1, 1))
+    c2w[:, 2, 3] = -3.0
+    k = np.tile(np.array([[20.0, 0, 8, 0], [0, 20.0, 6, 0], [0, 0, 1, 0], [0, 0, 0, 1]]), (3, 1, 1))
+    np.savez(
+        folder / "label_info.npz",
+        T=np.eye(4),
+        sscale=0.5,
+        class_label="chair",
+        extrinsics=c2w,
+        intrinsics=k,
+        image_sizes=np.tile([12, 16], (3, 1)),
+    )  # noqa: E501
+    return folder
+
+
+@FUZZ
+@given(data=st.data())
+def test_a_release_folder_with_a_mutated_label_info_or_checkpoint_is_read_or_refused_in_one_line(release_folder, data):
+    import shutil
+
+    from perfception.radiance.perfception_checkpoint import read_perfception_checkpoint
+
+    with scratch() as d:
+        folder = shutil.copytree(release_folder, d / release_folder.name)
+        if data.draw(st.booleans()):
+            (folder / "label_info.npz").write_bytes(data.draw(mutated_npz(folder / "label_info.npz")))
+        else:
+            (folder / "last.ckpt").write_bytes(data.draw(mutated_bytes((folder / "last.ckpt").read_bytes())))
+        reads_or_refuses(lambda: read_perfception_checkpoint(folder))
