@@ -27,7 +27,9 @@ from perfception.errors import InputError
 MEMORY_BOUND = 256 << 20
 
 #: few examples (the suite's time is bounded), no deadline (the first read compiles nothing but warms caches)
-FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+FUZZ = settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True, database=None
+)
 
 json_values = st.recursive(
     st.none()
