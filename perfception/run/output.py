@@ -251,12 +251,14 @@ def _lexical(path) -> Path:
 
 def owner_of(path) -> Output | None:
     """The innermost output this process writes that holds ``path`` (lexically)."""
+    if not _OUTPUTS:
+        return None
     p = _lexical(path)
-    best = None
-    for root, out in _OUTPUTS.items():
-        if (p == root or root in p.parents) and (best is None or len(root.parts) > len(best.root.parts)):
-            best = out
-    return best
+    for folder in (p, *p.parents):  # innermost first: one look-up per level, not one per output
+        out = _OUTPUTS.get(folder)
+        if out is not None:
+            return out
+    return None
 
 
 def record_folder(out: Output, path: Path) -> Path:
