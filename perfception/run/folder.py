@@ -158,9 +158,9 @@ def remove_ours(path: PathLike, leave_others: bool = False) -> list[Path]:
         return []
     owner = output.owner_of(path)
     nested = is_ours(path)
-    left = output.unrecorded(path) if nested else unrecorded_in(owner, path)
+    left = not_ours(path)
     if left and not leave_others:
-        output.refuse_unrecorded(path, path) if nested else _refuse_left(left)
+        output.refuse(left)
     keep = set(left)
     for sub, dirs, files in os.walk(path, topdown=False):
         for name in sorted(files, key=lambda n: n in output.MACHINERY):  # a folder's record goes last
@@ -186,6 +186,21 @@ def remove_ours(path: PathLike, leave_others: bool = False) -> list[Path]:
     return sorted(keep)
 
 
+def not_ours(path: PathLike) -> list[Path]:
+    """What of ``path`` (a file or a folder in an output folder) perfception
+    did not write and record, so may not remove: a folder of its own (marked)
+    by its own record, else by the output folder's."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return []
+    if path.is_dir() and not path.is_symlink():
+        return output.unrecorded(path) if is_ours(path) else unrecorded_in(output.owner_of(path), path)
+    owner = output.owner_of(path)
+    if owner is None or owner.fresh:
+        return []
+    return [path] if output.recorded(output.record_folder(owner, path), path) is not None else []
+
+
 def unrecorded_in(owner, path: Path) -> list[Path]:
     """Files below ``path`` (in an output folder, not marked itself) that the folder's record does not list."""
     if owner is None or owner.fresh:
@@ -198,14 +213,6 @@ def unrecorded_in(owner, path: Path) -> list[Path]:
             if output.recorded(folder, p) is not None:
                 found.append(p)
     return found
-
-
-def _refuse_left(left: list[Path]) -> None:
-    owner = output.owner_of(left[0])
-    folder = output.record_folder(owner, left[0]) if owner is not None else left[0].parent
-    why = output.recorded(folder, left[0]) or "is not a file perfception wrote"
-    more = f" (and {len(left) - 1} more)" if len(left) > 1 else ""
-    raise InputError(left[0], f"{why}{more}", output._MOVE_OUT)
 
 
 def file_is_ours(path: PathLike) -> bool:

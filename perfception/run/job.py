@@ -29,7 +29,8 @@ from typing import Any, Protocol
 from ..errors import InputError, PathLike
 from ..io import append_file, read_json, remove_file, write_json_atomic, write_text_atomic
 from ..progress import Progress
-from .folder import claim, finish, remove_ours
+from .folder import claim, finish, not_ours, remove_ours
+from .output import refuse
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.json"
@@ -198,9 +199,9 @@ class RunFolder:
         what perfception wrote is removed: a file of someone else's among them
         is refused in one line naming it, before anything is removed."""
         names = (CONFIG, LOG, *results)
-        left = [p for name in names for p in _not_ours(self.path / name)]  # every refusal before a removal
+        left = [p for name in names for p in not_ours(self.path / name)]  # every refusal before a removal
         if left:
-            remove_ours(left[0])  # refused, naming it
+            refuse(left)
         for name in names:
             remove_ours(self.path / name)
 
@@ -241,24 +242,6 @@ def run_steps(
         bar.close()
         if log_ctx is not None:
             log_ctx.__exit__(None, None, None)
-
-
-def _not_ours(path: Path) -> list[Path]:
-    """What under ``path`` perfception did not write (so may not remove)."""
-    from .output import owner_of
-
-    if not path.exists() and not path.is_symlink():
-        return []
-    owner = owner_of(path)
-    if owner is None:
-        return []
-    from .folder import unrecorded_in
-
-    if path.is_dir() and not path.is_symlink():
-        return unrecorded_in(owner, path)
-    from .output import record_folder, recorded
-
-    return [path] if recorded(record_folder(owner, path), path) is not None else []
 
 
 def keep_log_until(path: Path, step: int) -> None:

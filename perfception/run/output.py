@@ -343,16 +343,18 @@ def refuse_unrecorded(out_arg, folder: Path) -> None:
     """Refuse to replace ``folder`` whole while it holds a file that is not ours."""
     left = unrecorded(folder)
     if left:
-        why = recorded(_nearest_marked(folder, left[0]), left[0]) or "is not a file perfception wrote"
-        more = f" (and {len(left) - 1} more)" if len(left) > 1 else ""
-        raise InputError(left[0], f"{why}{more}; replacing the output folder {out_arg} would delete it", _MOVE_OUT)
+        refuse(left, f"; replacing the output folder {out_arg} would delete it", root=folder)
 
 
-def _nearest_marked(root: Path, path: Path) -> Path:
-    for folder in path.parents:
-        if os.path.isfile(folder / MARKER) or folder == root:
-            return folder
-    return root
+def refuse(left: list[Path], suffix: str = "", root: Path | None = None) -> None:
+    """Refuse in one line, naming the first of ``left`` (files perfception did
+    not write, or that changed) and why, and how many more there are; the
+    record consulted is the nearest marked folder above it (up to ``root``)."""
+    first = left[0]
+    folder = next((f for f in first.parents if f == root or os.path.isfile(f / MARKER)), first.parent)
+    why = recorded(folder, first) or "is not a file perfception wrote"
+    more = f" (and {len(left) - 1} more)" if len(left) > 1 else ""
+    raise InputError(first, f"{why}{more}{suffix}", _MOVE_OUT)
 
 
 # --- the guard perfception.io calls -------------------------------------------------
