@@ -118,3 +118,14 @@ def test_library_code_never_reads_sys_argv():
         if "sys.argv" in f.read_text() and f.parent.name != "apps" and f.name not in ("cli.py", "__main__.py")
     ]
     assert not bad, bad
+
+
+#: the longest a C++ source may be: past it a file holds two concerns, to be split
+MAX_CPP_LINES = 400
+
+
+def test_every_cpp_source_fits_the_page():
+    sources = sorted(PACKAGE.rglob("*.cpp")) + sorted(PACKAGE.rglob("*.h"))
+    assert sources, "no C++ sources found"
+    long = {str(p.relative_to(PACKAGE)): n for p in sources if (n := len(p.read_text().splitlines())) > MAX_CPP_LINES}
+    assert not long, f"C++ files over {MAX_CPP_LINES} lines (split them by concern): {long}"

@@ -38,6 +38,7 @@ _KERNEL = CppKernel(
     "perfception_sparse_conv_cpu",
     Path(__file__).with_name("csrc") / "sparse_conv_cpu.cpp",
     "fused CPU sparse-convolution kernel",
+    headers=tuple(sorted((Path(__file__).with_name("csrc") / "sparse").glob("*.h"))),
 )
 
 

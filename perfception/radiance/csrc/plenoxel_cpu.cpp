@@ -5,10 +5,12 @@
 //   plenoxel/train.h   the fused training step (forward + backward)
 //   plenoxel/optim.h   RMSProp on touched rows, sparse TV gradients
 //   plenoxel/background.h  the background model (multi-sphere image), forward and backward
+//   plenoxel/background_step.h  its training step: cached backward with marks, TV, RMSProp
 // Every entry point checks shapes, dtypes and index ranges and raises a
 // Python error (RuntimeError) instead of reading out of bounds.
 
 #include "plenoxel/background.h"
+#include "plenoxel/background_step.h"
 #include "plenoxel/march.h"
 #include "plenoxel/optim.h"
 #include "plenoxel/render.h"
