@@ -77,7 +77,10 @@ def main() -> None:
     origins = (torch.rand(n, 3, generator=g) - 0.5) * 1.0
     dirs = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
     result = {"layers": conf.background.layers, "rows": conf.background.resolution, "rays": n, "threads": {}}
-    lines = [f"background step, {conf.background.layers} x {conf.background.resolution} x {2 * conf.background.resolution} MSI, {n} rays:"]  # fmt: skip
+    lines = [
+        f"background step, {conf.background.layers} x {conf.background.resolution} x {2 * conf.background.resolution} "
+        f"MSI, {n} rays:"
+    ]
     for threads in args.threads:
         torch.set_num_threads(threads)
         r = {}

@@ -52,7 +52,7 @@ def main() -> int:
         "payload_ran": 0,
         "user_files_lost": 0,
         "over_memory_bound": 0,
-    }  # noqa: E501
+    }
     peaks = []
     rows, lines = [], []
     for i, case in enumerate(CASES):
@@ -61,7 +61,7 @@ def main() -> int:
         if out.peak_bytes is not None and out.peak_bytes > MEMORY_BOUND:
             problems.append(
                 f"peak memory {out.peak_bytes / 2**30:.1f} GiB, over the {MEMORY_BOUND / 2**30:.0f} GiB bound"
-            )  # noqa: E501
+            )
             counts["over_memory_bound"] += 1
         peaks.append(out.peak_bytes or 0)
         counts["cases"] += 1
@@ -71,13 +71,27 @@ def main() -> int:
         counts["payload_ran"] += out.payload_ran
         counts["user_files_lost"] += bool(out.changed)
         last = next((ln for ln in reversed(out.stderr.splitlines()) if "error:" in ln), "")
-        rows.append({"case": case.name, "program": case.program, "exit": out.exit_code, "clean": not problems, "problems": problems, "error": last, "peak_mib": round((out.peak_bytes or 0) / 2**20)})  # fmt: skip
-        lines.append(f"{'ok ' if not problems else 'BAD'} {case.program:<16} exit {out.exit_code}  {case.name}" + (f"  <- {'; '.join(problems)}" if problems else ""))  # fmt: skip
+        rows.append(
+            {
+                "case": case.name,
+                "program": case.program,
+                "exit": out.exit_code,
+                "clean": not problems,
+                "problems": problems,
+                "error": last,
+                "peak_mib": round((out.peak_bytes or 0) / 2**20),
+            }
+        )
+        lines.append(
+            f"{'ok ' if not problems else 'BAD'} {case.program:<16} exit {out.exit_code}  {case.name}"
+            + (f"  <- {'; '.join(problems)}" if problems else "")
+        )
     counts["seconds"] = round(time.perf_counter() - start, 1)
     counts["peak_mib_max"] = round(max(peaks, default=0) / 2**20)
     counts["memory_bound_mib"] = MEMORY_BOUND >> 20
     lines.append(
-        f"\n{counts['clean']} of {counts['cases']} cases clean; tracebacks {counts['tracebacks']}, accepted {counts['accepted']}, "
+        f"\n{counts['clean']} of {counts['cases']} cases clean; tracebacks {counts['tracebacks']}, accepted "
+        f"{counts['accepted']}, "
         f"payload ran {counts['payload_ran']}, user files lost {counts['user_files_lost']}, over the memory bound "
         f"{counts['over_memory_bound']} (largest peak {counts['peak_mib_max']} MiB) ({counts['seconds']} s)"
     )

@@ -42,13 +42,40 @@ from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_ob
 
 ROOMS, OBJECTS = 4, 4
 OPTIONS = [
-    "--workers", "2", "--quiet",
-    "--fit.steps", "300", "--fit.resolution", "32", "--fit.upsample-steps", "150",
-    "--fit.image-size", "native", "--fit.holdout", "every:8", "--fit.checkpoint-every", "100",
-    "--fit.background.layers", "0", "--fit.background.color", "white", "--fit.background.eval-color", "white",
-    "--init.image-size", "native", "--init.grid-resolution", "64",
-    "--random-poses", "10", "--poses.longest-side", "64", "--poses.max-translation", "1", "--min-frames", "8",
-]  # fmt: skip
+    "--workers",
+    "2",
+    "--quiet",
+    "--fit.steps",
+    "300",
+    "--fit.resolution",
+    "32",
+    "--fit.upsample-steps",
+    "150",
+    "--fit.image-size",
+    "native",
+    "--fit.holdout",
+    "every:8",
+    "--fit.checkpoint-every",
+    "100",
+    "--fit.background.layers",
+    "0",
+    "--fit.background.color",
+    "white",
+    "--fit.background.eval-color",
+    "white",
+    "--init.image-size",
+    "native",
+    "--init.grid-resolution",
+    "64",
+    "--random-poses",
+    "10",
+    "--poses.longest-side",
+    "64",
+    "--poses.max-translation",
+    "1",
+    "--min-frames",
+    "8",
+]
 
 
 def make_captures(root: Path) -> Path:
@@ -64,7 +91,16 @@ def make_captures(root: Path) -> Path:
 
 
 def command(manifest: Path, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, str(REPO / "apps" / "build_dataset.py"), "--manifest", str(manifest), "--out", str(out), *OPTIONS, *extra]  # fmt: skip
+    return [
+        sys.executable,
+        str(REPO / "apps" / "build_dataset.py"),
+        "--manifest",
+        str(manifest),
+        "--out",
+        str(out),
+        *OPTIONS,
+        *extra,
+    ]
 
 
 def run(cmd: list[str]) -> float:
@@ -158,7 +194,8 @@ def main() -> None:
         f"{result['done']}/{len(ids)} scenes done exactly once after a SIGKILL while {', '.join(victims)} fitted;"
         f" fitted twice {fitted_twice}, resumed from a checkpoint {resumed}, restarted from step 0 {restarted}",
         f"build with the kill {seconds_kill:.1f} s vs {seconds_ref:.1f} s without ({result['kill_overhead']:.2f}x)",
-        f"compression {stats['compression'] * 100:.1f} % (scene files), {stats['compression_folders'] * 100:.1f} % (whole folders); PSNR mean {stats['psnr_mean']:.2f} dB",
+        f"compression {stats['compression'] * 100:.1f} % (scene files), {stats['compression_folders'] * 100:.1f} % "
+        f"(whole folders); PSNR mean {stats['psnr_mean']:.2f} dB",
     ]
     if not args.no_ray:
         seconds_ray = run(command(manifest, root / "ds_ray", "--engine", "ray"))

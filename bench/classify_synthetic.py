@@ -56,12 +56,38 @@ from perfception.geometry.synthetic import ObjectConfig, generate_object
 
 CLASSES = ("table", "snowman", "tower", "mug", "lamp")
 BUILD = [
-    "--workers", "2", "--quiet", "--min-psnr", "10", "--min-frames", "8",
-    "--nerf-preset", "object-quick", "--fit.steps", "400", "--fit.resolution", "32", "--fit.upsample-steps", "200",
-    "--fit.image-size", "native", "--fit.holdout", "every:8", "--fit.checkpoint-every", "200",
-    "--fit.object-margin", "0.6", "--fit.foreground-delay-steps", "150",
-    "--random-poses", "20", "--poses.longest-side", "64", "--poses.max-translation", "1",
-]  # fmt: skip
+    "--workers",
+    "2",
+    "--quiet",
+    "--min-psnr",
+    "10",
+    "--min-frames",
+    "8",
+    "--nerf-preset",
+    "object-quick",
+    "--fit.steps",
+    "400",
+    "--fit.resolution",
+    "32",
+    "--fit.upsample-steps",
+    "200",
+    "--fit.image-size",
+    "native",
+    "--fit.holdout",
+    "every:8",
+    "--fit.checkpoint-every",
+    "200",
+    "--fit.object-margin",
+    "0.6",
+    "--fit.foreground-delay-steps",
+    "150",
+    "--random-poses",
+    "20",
+    "--poses.longest-side",
+    "64",
+    "--poses.max-translation",
+    "1",
+]
 
 
 def make_dataset(root: Path, per_class: int, seed: int = 0) -> Path:
@@ -90,7 +116,9 @@ def make_dataset(root: Path, per_class: int, seed: int = 0) -> Path:
 
 def app(*args) -> float:
     t = time.perf_counter()
-    subprocess.run([sys.executable, *map(str, args)], check=True, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    subprocess.run(
+        [sys.executable, *map(str, args)], check=True, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     return time.perf_counter() - t
 
 
@@ -110,9 +138,11 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", default=None, help="keep the captures, dataset and runs in this folder")
     ap.add_argument(
-        "--per-class", type=int, default=34,
+        "--per-class",
+        type=int,
+        default=34,
         help="scenes per class (default 34: 10 test each, so one of the 50 test scenes is 2 %%; 10 gives 3 test each)",
-    )  # fmt: skip
+    )
     ap.add_argument("--iterations-3d", type=int, default=300)
     ap.add_argument("--iterations-2d", type=int, default=300)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds: mean and std over them")
@@ -135,19 +165,59 @@ def main() -> None:
         for feats in ("none", "SH+D"):
             run = root / f"run3d_{feats}_seed{seed}"
             shutil.rmtree(run, ignore_errors=True)
-            parts[f"3d.{feats}"] = parts.get(f"3d.{feats}", 0.0) + app(classify, "train", ds, "--out", run, "--task", "3d", "--features", feats, "--stride", "2", "--iterations", args.iterations_3d, "--batch-size", "8", "--seed", seed, "--quiet")  # fmt: skip
+            parts[f"3d.{feats}"] = parts.get(f"3d.{feats}", 0.0) + app(
+                classify,
+                "train",
+                ds,
+                "--out",
+                run,
+                "--task",
+                "3d",
+                "--features",
+                feats,
+                "--stride",
+                "2",
+                "--iterations",
+                args.iterations_3d,
+                "--batch-size",
+                "8",
+                "--seed",
+                seed,
+                "--quiet",
+            )
             m = json.loads((run / "metrics.json").read_text())
             runs.setdefault(f"3d.{feats}", []).append({"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"]})
         for p in ("0", "0.5", "1"):
             run = root / f"run2d_p{p}_seed{seed}"
             shutil.rmtree(run, ignore_errors=True)
             t = time.perf_counter()
-            app(classify, "train", ds, "--out", run, "--task", "2d", "--bg-aug", p, "--iterations", args.iterations_2d, "--batch-size", "32", "--lr", "0.05", "--seed", seed, "--quiet")  # fmt: skip
+            app(
+                classify,
+                "train",
+                ds,
+                "--out",
+                run,
+                "--task",
+                "2d",
+                "--bg-aug",
+                p,
+                "--iterations",
+                args.iterations_2d,
+                "--batch-size",
+                "32",
+                "--lr",
+                "0.05",
+                "--seed",
+                seed,
+                "--quiet",
+            )
             m = json.loads((run / "metrics.json").read_text())
             app(classify, "eval", run, ds, "--on", "photos", "--quiet")
             parts[f"2d.p{p}"] = parts.get(f"2d.p{p}", 0.0) + time.perf_counter() - t
             photos = json.loads((run / "metrics_test_photos.json").read_text())["acc1"]
-            runs.setdefault(f"2d.p{p}", []).append({"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"], "photos.acc1": photos})  # fmt: skip
+            runs.setdefault(f"2d.p{p}", []).append(
+                {"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"], "photos.acc1": photos}
+            )
     for name, rs in runs.items():
         for key in rs[0]:
             if key != "seed":
@@ -169,9 +239,11 @@ def main() -> None:
         f"{result[k] * 100:.1f}" + (f" +- {result[k + '_std'] * 100:.1f}" if result[k + "_std"] is not None else "")
     )
     lines = [
-        f"{result['scenes']} scenes of {len(CLASSES)} classes, {result['test_scenes']} held out (chance {result['chance'] * 100:.0f} %), held-out PSNR {result['psnr_mean']:.2f} dB; built in {parts['build']:.0f} s",
+        f"{result['scenes']} scenes of {len(CLASSES)} classes, {result['test_scenes']} held out (chance "
+        f"{result['chance'] * 100:.0f} %), held-out PSNR {result['psnr_mean']:.2f} dB; built in {parts['build']:.0f} s",
         f"mean +- std over {len(args.seeds)} training seeds",
-        f"3D Acc@1/Acc@5: none {pm('3d.none.acc1')} / {pm('3d.none.acc5')} %, SH+D {pm('3d.SH+D.acc1')} / {pm('3d.SH+D.acc5')} %",
+        f"3D Acc@1/Acc@5: none {pm('3d.none.acc1')} / {pm('3d.none.acc5')} %, SH+D {pm('3d.SH+D.acc1')} / "
+        f"{pm('3d.SH+D.acc5')} %",
         "2D Acc@1 on the shuffled test renders (photos): "
         + ", ".join(f"p={p} {pm(f'2d.p{p}.acc1')} % ({pm(f'2d.p{p}.photos.acc1')} %)" for p in ("0", "0.5", "1")),
         *(f"{q}? {a}" for q, a in result["verdicts"].items()),

@@ -99,8 +99,15 @@ def fit_kitchen(
     init = run_init(scene, InitConfig(image_size=size, grid_resolution=128), show_progress=False)
     init.grid.save(work / f"{name}_grid.npz")
     cfg = preset(
-        "quick", resolution=128, steps=steps, image_size=size, holdout=holdout, background={"color": "black", "eval_color": "black"}, **fit, **DEVICE,
-    )  # fmt: skip
+        "quick",
+        resolution=128,
+        steps=steps,
+        image_size=size,
+        holdout=holdout,
+        background={"color": "black", "eval_color": "black"},
+        **fit,
+        **DEVICE,
+    )
     res = run_fit(scene, work / name, cfg, init_grid=work / f"{name}_grid.npz", show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
@@ -111,8 +118,17 @@ def fit_lego(work: Path, name: str, size: tuple, resolution: int, steps: int, up
     t = time.perf_counter()
     scene = open_scene(require(LEGO, "the NeRF-synthetic lego sample"))
     cfg = preset(
-        "quick", resolution=resolution, steps=steps, image_size=size, holdout="every:10", background={"color": "white", "eval_color": "white"}, init="dense", upsample_steps=(upsample_at,), upsample_threshold=5.0, **DEVICE,
-    )  # fmt: skip
+        "quick",
+        resolution=resolution,
+        steps=steps,
+        image_size=size,
+        holdout="every:10",
+        background={"color": "white", "eval_color": "white"},
+        init="dense",
+        upsample_steps=(upsample_at,),
+        upsample_threshold=5.0,
+        **DEVICE,
+    )
     res = run_fit(scene, work / name, cfg, show_progress=False)
     return summary(res.metrics, time.perf_counter() - t)
 
@@ -129,16 +145,20 @@ def kitchen_full_recipe(steps: int, align_at: tuple) -> dict:
     """The preset options of ``kitchen_full`` with the training cameras aligned
     at the shares ``align_at`` of the steps."""
     return dict(
-        upsample_steps=(int(steps * 0.4),), upsample_threshold=5.0,
+        upsample_steps=(int(steps * 0.4),),
+        upsample_threshold=5.0,
         align={"steps": tuple(int(steps * f) for f in align_at), "max_side": 240, "eval": True, "interpolate": True},
-    )  # fmt: skip
+    )
 
 
 #: The alignment schedules ``--select-align`` chooses among (shares of the steps).
 ALIGN_CANDIDATES = (
-    (0.4, 0.6, 0.8), (0.2, 0.4, 0.6, 0.8), (0.1, 0.2, 0.4, 0.6), (0.05, 0.1, 0.2, 0.4, 0.6),
+    (0.4, 0.6, 0.8),
+    (0.2, 0.4, 0.6, 0.8),
+    (0.1, 0.2, 0.4, 0.6),
+    (0.05, 0.1, 0.2, 0.4, 0.6),
     (0.025, 0.05, 0.1, 0.2, 0.4, 0.6),
-)  # fmt: skip
+)
 
 
 def kitchen_select_align(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
@@ -153,12 +173,19 @@ def kitchen_select_align(work: Path, steps: int = KITCHEN_FULL_STEPS) -> dict:
     validation = {}
     for i, align_at in enumerate(ALIGN_CANDIDATES):
         r = fit_kitchen(
-            work, f"kitchen_val{i}", (640, 480), steps, holdout="every:9", drop_test=True,
+            work,
+            f"kitchen_val{i}",
+            (640, 480),
+            steps,
+            holdout="every:9",
+            drop_test=True,
             **kitchen_full_recipe(steps, align_at),
-        )  # fmt: skip
+        )
         validation["/".join(f"{100 * f:g}" for f in align_at)] = {
-            "interpolated_psnr_mean": r.get("interpolated_psnr_mean"), "psnr_mean": r["psnr_mean"], "seconds": r["seconds"],
-        }  # fmt: skip
+            "interpolated_psnr_mean": r.get("interpolated_psnr_mean"),
+            "psnr_mean": r["psnr_mean"],
+            "seconds": r["seconds"],
+        }
     best = max(range(len(ALIGN_CANDIDATES)), key=lambda i: list(validation.values())[i]["interpolated_psnr_mean"] or -1)
     out = fit_kitchen(work, "kitchen_selected", (640, 480), steps, **kitchen_full_recipe(steps, ALIGN_CANDIDATES[best]))
     out["validation"] = validation
@@ -251,9 +278,16 @@ def lego_env(work: Path, size: int = 200) -> dict:
 
 #: metrics.json keys of the pose-refined fits carried into the summary
 POSE_FIGURES = (
-    "aligned_psnr_mean", "aligned_ssim_mean", "test_alignment", "interpolated_psnr_mean", "interpolated_ssim_mean",
-    "test_interpolation", "camera_alignment", "align_seconds", "correction_drift",
-)  # fmt: skip
+    "aligned_psnr_mean",
+    "aligned_ssim_mean",
+    "test_alignment",
+    "interpolated_psnr_mean",
+    "interpolated_ssim_mean",
+    "test_interpolation",
+    "camera_alignment",
+    "align_seconds",
+    "correction_drift",
+)
 
 
 def summary(m: dict, seconds: float) -> dict:
@@ -286,9 +320,11 @@ def main() -> None:
     ap.add_argument("--full", action="store_true", help="640x480 kitchen and 400x400 lego instead of the quick sizes")
     ap.add_argument("--device", default="cpu", help="cpu (the fused kernel) or cuda (the PyTorch path)")
     ap.add_argument(
-        "--select-align", action="store_true",
-        help="with --full: choose the kitchen's alignment schedule on a validation split (6 full fits, hours on 2 cores)",
-    )  # fmt: skip
+        "--select-align",
+        action="store_true",
+        help="with --full: choose the kitchen's alignment schedule on a validation split "
+        "(6 full fits, hours on 2 cores)",
+    )
     args = ap.parse_args()
     DEVICE.update(device=args.device, backend="auto")
     cases = (
@@ -305,25 +341,32 @@ def main() -> None:
     for name, r in result.items():
         if "psnr_background" in r:
             lines.append(
-                f"{name:8} held-out PSNR with the background model {r['psnr_background']:.2f} dB ({r['seconds']:.0f} s), "
+                f"{name:8} held-out PSNR with the background model {r['psnr_background']:.2f} dB ({r['seconds']:.0f} "
+                "s), "
                 f"with a constant background {r['psnr_constant']:.2f} dB ({r['seconds_constant']:.0f} s)"
             )
             continue
         lines.append(
-            f"{name:8} PSNR {r['psnr_mean']:.2f} dB  SSIM {r['ssim_mean']:.3f}  LPIPS-VGG {_f(r['lpips_mean'])} (Alex {_f(r['lpips_alex_mean'])})  {r['seconds']:.0f} s total ({r['train_seconds']:.0f} s training, {r['steps']} steps)  "
-            f"{r['num_voxels']} voxels  {r['file_bytes'] / 1e6:.2f} MB  quantisation {r['quantization_loss_db']:+.3f} dB"
+            f"{name:8} PSNR {r['psnr_mean']:.2f} dB  SSIM {r['ssim_mean']:.3f}  LPIPS-VGG {_f(r['lpips_mean'])} (Alex "
+            f"{_f(r['lpips_alex_mean'])})  {r['seconds']:.0f} s total ({r['train_seconds']:.0f} s training, "
+            f"{r['steps']} steps)  "
+            f"{r['num_voxels']} voxels  {r['file_bytes'] / 1e6:.2f} MB  quantisation {r['quantization_loss_db']:+.3f} "
+            "dB"
         )
         if "aligned_psnr_mean" in r:
             a = r["test_alignment"]
             lines.append(
-                f"         held-out cameras aligned: PSNR {r['aligned_psnr_mean']:.2f} dB  SSIM {r['aligned_ssim_mean']:.3f}  "
+                f"         held-out cameras aligned: PSNR {r['aligned_psnr_mean']:.2f} dB  SSIM "
+                f"{r['aligned_ssim_mean']:.3f}  "
                 f"(moved {a['translation_rms']:.3f} world units, {a['rotation_rms_deg']:.2f} deg RMS)"
             )
         if "interpolated_psnr_mean" in r:
             a = r["test_interpolation"]
             lines.append(
-                f"         held-out cameras moved by the interpolated training corrections: PSNR {r['interpolated_psnr_mean']:.2f} dB  "
-                f"SSIM {r['interpolated_ssim_mean']:.3f}  (moved {a['translation_rms']:.3f} world units, {a['rotation_rms_deg']:.2f} deg RMS)"
+                "         held-out cameras moved by the interpolated training corrections: PSNR "
+                f"{r['interpolated_psnr_mean']:.2f} dB  "
+                f"SSIM {r['interpolated_ssim_mean']:.3f}  (moved {a['translation_rms']:.3f} world units, "
+                f"{a['rotation_rms_deg']:.2f} deg RMS)"
             )
         for a in r.get("camera_alignment", []):
             lines.append(

@@ -105,10 +105,13 @@ def main() -> None:
         out,
         args.json,
         [
-            f"kitchen 640x480, 256^3 ({grid.num_voxels} voxels), {cfg.batch_size} rays/step, {out['threads']} threads: {step_ms:.1f} ms/step over {args.steps} steps",
+            f"kitchen 640x480, 256^3 ({grid.num_voxels} voxels), {cfg.batch_size} rays/step, {out['threads']} "
+            f"threads: {step_ms:.1f} ms/step over {args.steps} steps",
             "  " + ", ".join(f"{k} {v:.2f} ms" for k, v in phases.items()),
-            f"  TV: fused {tv['fused_ms']:.2f} ms against the PyTorch path {tv['torch_ms']:.2f} ms ({out['tv']['speedup']:.1f}x)",
-            f"  touched-row union: mask {union['mask_ms']:.2f} ms against torch.unique {union['unique_ms']:.2f} ms ({out['row_union']['speedup']:.1f}x)",
+            f"  TV: fused {tv['fused_ms']:.2f} ms against the PyTorch path {tv['torch_ms']:.2f} ms "
+            f"({out['tv']['speedup']:.1f}x)",
+            f"  touched-row union: mask {union['mask_ms']:.2f} ms against torch.unique {union['unique_ms']:.2f} ms "
+            f"({out['row_union']['speedup']:.1f}x)",
         ],
     )
 

@@ -210,13 +210,22 @@ def main() -> None:
         out,
         args.json,
         [
-            f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every implementation",
-            f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells ({occupied / samples * 100:.0f}%), {cells} cell visits",
-            f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['rays_per_s'] / 1e3:6.1f} k rays/s  {out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s",
-            f"  ours (PyTorch path, the fair baseline: same sparse grid, skipping and early stop): {t_torch * 1e3:7.1f} ms/step  -> kernel {out['torch_path_ratio']:.1f}x faster",
-            f"  naive dense grid_sample + autograd, {threads} batches (no skipping): {t_naive * 1e3:7.1f} ms/step  -> kernel {out['ratio']:.1f}x faster (one batch: {t_naive_1 * 1e3:.1f} ms)",
-            f"  box samples/s (counting the ones the kernel skips): kernel {out['box_samples_per_s'] / 1e6:.2f} M, PyTorch path {out['torch_path_box_samples_per_s'] / 1e6:.2f} M, naive {out['naive_box_samples_per_s'] / 1e6:.2f} M",
-            f"  modelled traffic {traffic / 1e9:.1f} GB/s ({CELL_BYTES} B per cell visit, much of it from cache) over {bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['modelled_traffic_over_copy_bandwidth']:.2f} (not a measured fraction; above 1 means the rows are served from cache)",
+            f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every "
+            "implementation",
+            f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells "
+            f"({occupied / samples * 100:.0f}%), {cells} cell visits",
+            f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['rays_per_s'] / 1e3:6.1f} k rays/s  "
+            f"{out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s",
+            "  ours (PyTorch path, the fair baseline: same sparse grid, skipping and early stop): "
+            f"{t_torch * 1e3:7.1f} ms/step  -> kernel {out['torch_path_ratio']:.1f}x faster",
+            f"  naive dense grid_sample + autograd, {threads} batches (no skipping): {t_naive * 1e3:7.1f} ms/step  -> "
+            f"kernel {out['ratio']:.1f}x faster (one batch: {t_naive_1 * 1e3:.1f} ms)",
+            f"  box samples/s (counting the ones the kernel skips): kernel {out['box_samples_per_s'] / 1e6:.2f} M, "
+            f"PyTorch path {out['torch_path_box_samples_per_s'] / 1e6:.2f} M, naive "
+            f"{out['naive_box_samples_per_s'] / 1e6:.2f} M",
+            f"  modelled traffic {traffic / 1e9:.1f} GB/s ({CELL_BYTES} B per cell visit, much of it from cache) over "
+            f"{bandwidth / 1e9:.1f} GB/s copy bandwidth: {out['modelled_traffic_over_copy_bandwidth']:.2f} (not a "
+            "measured fraction; above 1 means the rows are served from cache)",
         ],
     )
 

@@ -160,17 +160,26 @@ def main() -> None:
         result,
         args.json,
         [
-            f"kitchen, {n} frames at 640x480 ({pixels / n:.0f} valid depth pixels per frame), best of {args.repeats}, seconds:",
-            f"  end to end (as users run them; not like for like: {cfg.points_per_frame} points/frame against every pixel):",
-            f"    init stage {init_s:6.2f} s ({n / init_s:6.1f} frames/s)   read + TSDF + extract {tsdf_s:6.2f} s ({n / tsdf_s:6.1f} frames/s)   ratio {result['ratio']:.2f}x",
+            f"kitchen, {n} frames at 640x480 ({pixels / n:.0f} valid depth pixels per frame), best of {args.repeats}, "
+            "seconds:",
+            f"  end to end (as users run them; not like for like: {cfg.points_per_frame} points/frame against every "
+            "pixel):",
+            f"    init stage {init_s:6.2f} s ({n / init_s:6.1f} frames/s)   read + TSDF + extract {tsdf_s:6.2f} s "
+            f"({n / tsdf_s:6.1f} frames/s)   ratio {result['ratio']:.2f}x",
             "  like for like (same frames in memory, every valid pixel):",
-            f"    init (blur + unproject + voxels + components + grid) {init_full_s:6.2f} s   TSDF (integrate + extract) {tsdf_compute_s:6.2f} s   ratio {result['like_for_like']['ratio']:.2f}x",
-            f"  like for like at the stage's budget (frames in memory; {strided[0]['points'] / n:.0f} points/frame against depth maps at stride {stride}, {small_pixels / n:.0f} valid pixels/frame):",
-            f"    init {init_strided_s:6.2f} s   TSDF (integrate + extract) {tsdf_small_s:6.2f} s   ratio {result['like_for_like_strided']['ratio']:.2f}x",
+            f"    init (blur + unproject + voxels + components + grid) {init_full_s:6.2f} s   TSDF (integrate + "
+            f"extract) {tsdf_compute_s:6.2f} s   ratio {result['like_for_like']['ratio']:.2f}x",
+            f"  like for like at the stage's budget (frames in memory; {strided[0]['points'] / n:.0f} points/frame "
+            f"against depth maps at stride {stride}, {small_pixels / n:.0f} valid pixels/frame):",
+            f"    init {init_strided_s:6.2f} s   TSDF (integrate + extract) {tsdf_small_s:6.2f} s   ratio "
+            f"{result['like_for_like_strided']['ratio']:.2f}x",
             "  split:",
             f"    reading: {sp['read_2_threads']:.2f} s on 2 threads, {sp['read_1_thread']:.2f} s on 1",
-            f"    init, strided / full: blur {sp['blur']:.2f}, unproject {sp['unproject_strided']:.2f} / {sp['unproject_full']:.2f}, voxels + components {sp['voxels_components_strided']:.2f} / {sp['voxels_components_full']:.2f}, grid {sp['grid_strided']:.2f} / {sp['grid_full']:.2f}",
-            f"    TSDF, every pixel / strided: integrate {sp['tsdf_integrate']:.2f} / {sp['tsdf_integrate_strided']:.2f}, extract {sp['tsdf_extract']:.2f} / {sp['tsdf_extract_strided']:.2f}",
+            f"    init, strided / full: blur {sp['blur']:.2f}, unproject {sp['unproject_strided']:.2f} / "
+            f"{sp['unproject_full']:.2f}, voxels + components {sp['voxels_components_strided']:.2f} / "
+            f"{sp['voxels_components_full']:.2f}, grid {sp['grid_strided']:.2f} / {sp['grid_full']:.2f}",
+            f"    TSDF, every pixel / strided: integrate {sp['tsdf_integrate']:.2f} / "
+            f"{sp['tsdf_integrate_strided']:.2f}, extract {sp['tsdf_extract']:.2f} / {sp['tsdf_extract_strided']:.2f}",
         ],
     )
 

@@ -64,7 +64,21 @@ def _steps(steps: int | None) -> list:
 def fox_co3d(work: Path, steps: int | None) -> tuple:
     """The fit's folder and the largest child's peak (KiB)."""
     out = work / "fox_co3d"
-    peak = _run(["apps/fit.py", require(FOX, "the fox sample"), "--out", out, "--preset", "co3d", "--resume", "--eval-every", PROBE_EVERY, "--quiet", *_steps(steps)])  # fmt: skip
+    peak = _run(
+        [
+            "apps/fit.py",
+            require(FOX, "the fox sample"),
+            "--out",
+            out,
+            "--preset",
+            "co3d",
+            "--resume",
+            "--eval-every",
+            PROBE_EVERY,
+            "--quiet",
+            *_steps(steps),
+        ]
+    )
     return out, peak
 
 
@@ -74,8 +88,43 @@ def kitchen_scannet(work: Path, steps: int | None) -> tuple:
     init, out = work / "kitchen_init", work / "kitchen_scannet"
     peak = 0
     if not (init / "grid.npz").is_file():
-        peak = _run(["apps/init_from_depth.py", src, "--color-intrinsics", K, "--out", init, "--image-size", "640x480", "--grid-resolution", "256", "--quiet"])  # fmt: skip
-    peak = max(peak, _run(["apps/fit.py", src, "--color-intrinsics", K, "--init", init / "grid.npz", "--out", out, "--preset", "scannet", "--resume", "--eval-every", PROBE_EVERY, "--quiet", *_steps(steps)]))  # fmt: skip
+        peak = _run(
+            [
+                "apps/init_from_depth.py",
+                src,
+                "--color-intrinsics",
+                K,
+                "--out",
+                init,
+                "--image-size",
+                "640x480",
+                "--grid-resolution",
+                "256",
+                "--quiet",
+            ]
+        )
+    peak = max(
+        peak,
+        _run(
+            [
+                "apps/fit.py",
+                src,
+                "--color-intrinsics",
+                K,
+                "--init",
+                init / "grid.npz",
+                "--out",
+                out,
+                "--preset",
+                "scannet",
+                "--resume",
+                "--eval-every",
+                PROBE_EVERY,
+                "--quiet",
+                *_steps(steps),
+            ]
+        ),
+    )
     return out, peak
 
 
@@ -92,7 +141,11 @@ def stages(folder: Path) -> dict:
     config = json.loads((folder / "config.json").read_text())
     log = [json.loads(x) for x in (folder / "train_log.jsonl").read_text().splitlines() if x.strip()]
     probes = [(e["step"], e["test_psnr"]) for e in log if "test_psnr" in e]
-    events = sorted({("upsample", s) for s in config.get("upsample_steps", [])} | {("prune", s) for s in config.get("prune_steps", [])}, key=lambda e: e[1])  # fmt: skip
+    events = sorted(
+        {("upsample", s) for s in config.get("upsample_steps", [])}
+        | {("prune", s) for s in config.get("prune_steps", [])},
+        key=lambda e: e[1],
+    )
     out = []
     for name, step in events:
         before = [p for s, p in probes if s <= step]
@@ -118,7 +171,7 @@ def summary(folder: Path, runs: list) -> dict:
                 "resolution",
                 "test_views",
             )
-        },  # fmt: skip
+        },
         "seconds": sum(r["seconds"] for r in runs),
         "invocations": len(runs),
         "peak_rss_gb": max(r["peak_rss_gb"] for r in runs),
@@ -146,12 +199,19 @@ def main() -> None:
         r = summary(folder, invocations(args.work / f"{name}.runs.jsonl", time.perf_counter() - t, peak))
         result[name] = r
         lp = "-" if r["lpips_mean"] is None else f"{r['lpips_mean']:.3f}"
-        lines.append(f"{name}: PSNR {r['psnr_mean']:.2f} dB, SSIM {r['ssim_mean']:.3f}, LPIPS-VGG {lp}; {r['seconds']:.0f} s in {r['invocations']} run(s) ({r['train_seconds']:.0f} s training), peak {r['peak_rss_gb']:.2f} GiB, scene {r['scene_bytes'] / 1e6:.1f} MB")  # fmt: skip
+        lines.append(
+            f"{name}: PSNR {r['psnr_mean']:.2f} dB, SSIM {r['ssim_mean']:.3f}, LPIPS-VGG {lp}; {r['seconds']:.0f} s "
+            f"in {r['invocations']} run(s) ({r['train_seconds']:.0f} s training), peak {r['peak_rss_gb']:.2f} GiB, "
+            f"scene {r['scene_bytes'] / 1e6:.1f} MB"
+        )
         for s in r["stages"]:
             p = "-" if s["probe_psnr"] is None else f"{s['probe_psnr']:.2f} dB"
             lines.append(f"    probe PSNR before {s['before']} (step {s['step']}): {p}")
         if r["converged_step"] is not None:
-            lines.append(f"    within 0.1 dB of the final probe from step {r['converged_step']} of {r['steps']} ({100 * r['converged_step'] / r['steps']:.0f} %)")  # fmt: skip
+            lines.append(
+                f"    within 0.1 dB of the final probe from step {r['converged_step']} of {r['steps']} "
+                f"({100 * r['converged_step'] / r['steps']:.0f} %)"
+            )
     emit(result, args.json, lines)
 
 

@@ -70,7 +70,8 @@ def _recipe_figures(case: str, what: str) -> tuple:
 BENCHES = {
     "fit_quality": Bench(
         "fit_quality.py",
-        "held-out PSNR of fits of the real samples (kitchen RGB-D, lego) and of generated objects in an environment, with and without the background model",
+        "held-out PSNR of fits of the real samples (kitchen RGB-D, lego) and of generated objects in an environment, "
+        "with and without the background model",
         figures=(
             Figure("kitchen (320x240, 128^3, 6,000 steps) PSNR", "kitchen.psnr_mean", "dB", readme=True),
             Figure("kitchen SSIM", "kitchen.ssim_mean", "", "{:.3f}"),
@@ -91,7 +92,8 @@ BENCHES = {
     ),
     "fit_quality_full": Bench(
         "fit_quality.py",
-        "held-out PSNR at the sizes users fit: the kitchen at 640x480 (its camera-alignment schedule chosen on a validation split, then the test views scored once) and the lego at 400x400",
+        "held-out PSNR at the sizes users fit: the kitchen at 640x480 (its camera-alignment schedule chosen on a "
+        "validation split, then the test views scored once) and the lego at 400x400",
         args=("--full", "--select-align"),
         figures=(
             Figure("kitchen 640x480, recorded test poses: PSNR", "kitchen_full.psnr_mean", "dB", readme=True),
@@ -133,7 +135,7 @@ BENCHES = {
                 "x",
                 "{:.1f}",
                 readme=True,
-            ),  # fmt: skip
+            ),
             Figure("kernel speed-up over a naive dense grid_sample step", "ratio", "x", "{:.1f}", readme=True),
         ),
     ),
@@ -148,7 +150,8 @@ BENCHES = {
     ),
     "sparse_conv": Bench(
         "sparse_conv.py",
-        "our sparse convolution against spconv 2.3.8 and Open3D-ML, every engine on one thread (spconv's CPU build is only correct there; needs the bench extra)",
+        "our sparse convolution against spconv 2.3.8 and Open3D-ML, every engine on one thread (spconv's CPU build is "
+        "only correct there; needs the bench extra)",
         args=("--threads", "1"),
         figures=(
             Figure("spconv / ours, conv forward (1 thread each)", "ratios.spconv_over_ours_conv_fwd", "x", readme=True),
@@ -229,20 +232,20 @@ BENCHES = {
                 "dB",
                 "{:.1f}",
                 readme=True,
-            ),  # fmt: skip
+            ),
             Figure("ours -> svox2", "psnr_db_worst_of_3_views.ours -> svox2", "dB", "{:.1f}", readme=True),
             Figure(
                 "ours -> svox2, with MSI background",
                 "psnr_db_worst_of_3_views.ours -> svox2, with MSI background",
                 "dB",
                 "{:.1f}",
-            ),  # fmt: skip
+            ),
             Figure(
                 "svox2 -> ours, with MSI background (density 1)",
                 "psnr_db_worst_of_3_views.svox2 -> ours, with MSI background (layer density 1.0)",
                 "dB",
                 "{:.1f}",
-            ),  # fmt: skip
+            ),
             Figure(
                 "PeRFception release 128^3 (its own hooks, no config) -> ours, kernel",
                 "psnr_db_worst_of_3_views.release 128^3 (PeRFception's hooks, no config) -> ours, kernel",
@@ -280,12 +283,13 @@ BENCHES = {
     ),
     "paper_recipe": Bench(
         "paper_recipe.py",
-        "the paper's co3d preset in full on the fox and its scannet preset in full on the kitchen (hours on 2 cores; resumable)",
+        "the paper's co3d preset in full on the fox and its scannet preset in full on the kitchen (hours on 2 cores; "
+        "resumable)",
         figures=tuple(
             f
             for case, what in (("fox_co3d", "fox, co3d preset"), ("kitchen_scannet", "kitchen, scannet preset"))
             for f in _recipe_figures(case, what)
-        ),  # fmt: skip
+        ),
     ),
     "fit_memory": Bench(
         "fit_memory.py",
@@ -294,11 +298,12 @@ BENCHES = {
             Figure("peak resident memory", "peak_rss_gib", "GiB", readme=True),
             Figure("bytes per voxel of the largest grid above the imports", "bytes_per_voxel", "B", "{:.0f}"),
         ),
-    ),  # fmt: skip
+    ),
     "fit_step_profile": Bench("fit_step_profile.py", "where a 256^3 training step's time goes"),
     "classify_synthetic": Bench(
         "classify_synthetic.py",
-        "classification on generated objects with a background bias (the paper's claims), mean and std over 3 training seeds",
+        "classification on generated objects with a background bias (the paper's claims), mean and std over 3 "
+        "training seeds",
         figures=(
             Figure("test scenes (classes of 5; chance 20 %)", "test_scenes", "", "{:d}"),
             *(
@@ -325,7 +330,7 @@ BENCHES = {
             ),
             Figure("does p=1 beat none in 2D", "verdicts.2D: does p=1 beat p=0", "", "{}"),
         ),
-    ),  # fmt: skip
+    ),
     "segment_synthetic": Bench(
         "segment_synthetic.py",
         "3D segmentation end to end on generated rooms, held-out mIoU, mean and std over 3 training seeds",
@@ -343,7 +348,7 @@ BENCHES = {
                         f"modes.{mode}.one_room_shift",
                         "",
                         "{:.1%}",
-                    ),  # fmt: skip
+                    ),
                 )
             ),
             Figure("does SH+D beat no features", "verdict", "", "{}", readme=True),
@@ -352,7 +357,8 @@ BENCHES = {
     ),
     "background_step": Bench(
         "background_step.py",
-        "the background model's training step at the co3d preset's size (16 x 512 x 1024 MSI, 5,000 rays), kernel against the PyTorch path",
+        "the background model's training step at the co3d preset's size (16 x 512 x 1024 MSI, 5,000 rays), kernel "
+        "against the PyTorch path",
         args=("--threads", "1", "2"),
         figures=(
             Figure("kernel, 2 threads", "threads.2.kernel.total", "ms", "{:.1f}"),
@@ -412,7 +418,9 @@ def run(name: str, extra: tuple = ()) -> dict:
     args = (*bench.args, *extra)
     print(f"running bench/{bench.script} {' '.join(args)} ...", file=sys.stderr, flush=True)
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(REPO / "bench" / bench.script), "--json", *args], cwd=REPO, capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "bench" / bench.script), "--json", *args], cwd=REPO, capture_output=True, text=True
+    )
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"error: bench/{bench.script} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")

@@ -69,9 +69,13 @@ def child(threads: int, iterations: int, model: str, keep: bool) -> dict:
         times.append(time.perf_counter() - t)
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
     return {
-        "threads": threads, "voxels": len(scene), "s_per_iteration": statistics.median(times), "all_s": times,
-        "total_s": sum(times), "minor_faults_per_iteration": faults / iterations,
-    }  # fmt: skip
+        "threads": threads,
+        "voxels": len(scene),
+        "s_per_iteration": statistics.median(times),
+        "all_s": times,
+        "total_s": sum(times),
+        "minor_faults_per_iteration": faults / iterations,
+    }
 
 
 def main() -> None:

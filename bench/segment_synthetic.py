@@ -133,7 +133,8 @@ def main() -> None:
         "--iterations",
         type=int,
         default=600,
-        help="600 fits the 30-minute goal since the C++ sparse-conv kernel (measured: 282 s of rooms + 575 s and 617 s of training)",
+        help="600 fits the 30-minute goal since the C++ sparse-conv kernel "
+        "(measured: 282 s of rooms + 575 s and 617 s of training)",
     )
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=0.02, help="0.1 x batch / 8: the paper's 0.1 is for batch 8")
@@ -197,7 +198,8 @@ def main() -> None:
                     }
                 )
                 print(
-                    f"[{time.perf_counter() - t0:6.0f} s] {mode}, seed {seed}: held-out mIoU {held_out['miou'] * 100:.1f}%",
+                    f"[{time.perf_counter() - t0:6.0f} s] {mode}, seed {seed}: held-out mIoU "
+                    f"{held_out['miou'] * 100:.1f}%",
                     flush=True,
                 )
             result["modes"][mode] = {**mean_std(runs), "runs": runs}
@@ -206,8 +208,10 @@ def main() -> None:
         result["seconds"] = time.perf_counter() - t0
     lines = [
         f"segmentation on generated rooms: {result['train_rooms']} train / {result['test_rooms']} held-out rooms, "
-        f"Res16UNet14A, {args.iterations} iterations x batch {args.batch_size}, torch threads {torch.get_num_threads()}",
-        f"  rooms: {result['train_voxels']} train / {result['test_voxels']} held-out voxels, fit PSNR {result['fit_psnr_mean']:.1f} dB, prepared in {prep_seconds:.0f} s",
+        f"Res16UNet14A, {args.iterations} iterations x batch {args.batch_size}, torch threads "
+        f"{torch.get_num_threads()}",
+        f"  rooms: {result['train_voxels']} train / {result['test_voxels']} held-out voxels, fit PSNR "
+        f"{result['fit_psnr_mean']:.1f} dB, prepared in {prep_seconds:.0f} s",
         f"  baselines on the held-out voxels: random {result['random_miou'] * 100:.1f}% mIoU, "
         f"majority class ({result['majority_class']}) {result['majority_miou'] * 100:.1f}% mIoU",
     ]
@@ -215,11 +219,16 @@ def main() -> None:
     for mode, m in result["modes"].items():
         ratio = m["heldout_miou"] / max(result["majority_miou"], result["random_miou"])
         lines.append(
-            f"  features {mode:5s} ({len(m['runs'])} seeds): held-out mIoU {pm(m, 'heldout_miou')}%, mAcc {pm(m, 'heldout_macc')}%, "
-            f"overall acc {pm(m, 'heldout_overall_acc')}% ({ratio:.1f}x the best baseline), trained in {m['train_seconds']:.0f} s a seed"
+            f"  features {mode:5s} ({len(m['runs'])} seeds): held-out mIoU {pm(m, 'heldout_miou')}%, mAcc "
+            f"{pm(m, 'heldout_macc')}%, "
+            f"overall acc {pm(m, 'heldout_overall_acc')}% ({ratio:.1f}x the best baseline), trained in "
+            f"{m['train_seconds']:.0f} s a seed"
         )
         if m["one_room_shift"] is not None:
-            lines.append(f"    one held-out room left out moves a run's mIoU by at most {m['one_room_shift'] * 100:.1f} points (mean over seeds)")  # fmt: skip
+            lines.append(
+                f"    one held-out room left out moves a run's mIoU by at most {m['one_room_shift'] * 100:.1f} points "
+                "(mean over seeds)"
+            )
     if "verdict" in result:
         lines.append(f"  does {args.features[1]} beat {args.features[0]}? {result['verdict']}")
     lines.append(f"  total {result['seconds'] / 60:.1f} min")

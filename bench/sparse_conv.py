@@ -389,7 +389,8 @@ def main() -> None:
         print(json.dumps(results, indent=1))
         return
     print(
-        f"{ours.get('voxels', '?')} voxels, 3x3x3 submanifold conv 32->32 (kernel map cached), Res16UNet34C fwd+bwd; median of {args.repeats} ({args.unet_repeats} for the UNet)"
+        f"{ours.get('voxels', '?')} voxels, 3x3x3 submanifold conv 32->32 (kernel map cached), Res16UNet34C fwd+bwd; "
+        f"median of {args.repeats} ({args.unet_repeats} for the UNet)"
     )
     print(f"{'engine':10} {'threads':>7} {'fwd ms':>9} {'fwd+bwd ms':>11} {'UNet34C ms':>11} {'peak MB':>8}")
     for e in ENGINES:
@@ -399,7 +400,8 @@ def main() -> None:
             continue
         fmt = lambda v: f"{v:.1f}" if v is not None else "n/a"
         print(
-            f"{e:10} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} {fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}"
+            f"{e:10} {r['threads']:>7} {fmt(r['conv_fwd_ms']):>9} {fmt(r['conv_fwd_bwd_ms']):>11} "
+            f"{fmt(r['unet34c_fwd_bwd_ms']):>11} {fmt(r['peak_mb']):>8}"
         )
     for k, v in ratios.items():
         print(f"  {k}: {v:.2f}x")
@@ -411,7 +413,8 @@ def main() -> None:
         )
         for k, r in roof["by_shape"].items():
             print(
-                f"    {k:28} {r['ms']:7.0f} ms  {r['gflop']:6.1f} GFLOP  {r['gflop_per_s']:5.0f} GFLOP/s  ({r['calls']} calls)"
+                f"    {k:28} {r['ms']:7.0f} ms  {r['gflop']:6.1f} GFLOP  {r['gflop_per_s']:5.0f} GFLOP/s  "
+                f"({r['calls']} calls)"
             )
     for e in ENGINES:
         errs = {k: v for k, v in results[e].items() if k.startswith("max_error")}

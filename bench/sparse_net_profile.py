@@ -100,12 +100,20 @@ def main() -> None:
     result, lines = {}, []
     for t in args.threads:
         env = {**os.environ, "OMP_NUM_THREADS": str(t)}
-        proc = subprocess.run([sys.executable, __file__, "--child", str(t), "--repeats", str(args.repeats)], capture_output=True, text=True, env=env)  # fmt: skip
+        proc = subprocess.run(
+            [sys.executable, __file__, "--child", str(t), "--repeats", str(args.repeats)],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
         if proc.returncode != 0:
             sys.exit(f"error: the {t}-thread child failed:\n{proc.stderr[-2000:]}")
         r = json.loads(proc.stdout.strip().splitlines()[-1])
         result[f"threads_{t}"] = r
-        lines.append(f"{t} thread(s), {r['voxels']} voxels: Res16UNet34C forward + backward {r['total_ms']:.0f} ms (profiled {r['profiled_ms']:.0f} ms)")  # fmt: skip
+        lines.append(
+            f"{t} thread(s), {r['voxels']} voxels: Res16UNet34C forward + backward {r['total_ms']:.0f} ms (profiled "
+            f"{r['profiled_ms']:.0f} ms)"
+        )
         lines += [f"  {k:<15} {v:8.0f} ms  {100 * r['phases_share'][k]:5.1f} %" for k, v in r["phases_ms"].items()]
         lines += ["  top operators (self time):"] + [
             f"    {o['self_ms']:8.1f} ms  {o['calls']:5d}x  {o['op']}" for o in r["top_ops"]

@@ -51,7 +51,9 @@ def main() -> None:
             vals = []
             for eye in EYES:
                 cam, c2w = t._camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
-                vals.append(psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(g, c2w, t.F, t.W, t.H, 1.0)))  # fmt: skip
+                vals.append(
+                    psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(g, c2w, t.F, t.W, t.H, 1.0))
+                )
             rows[f"svox2 -> ours, SH basis {basis}, {backend}"] = min(vals)
     for density in (0.3, 1.0, 3.0):
         g = t.svox2_background_grid(svox2, density)
@@ -60,7 +62,12 @@ def main() -> None:
         vals = []
         for eye in EYES:
             cam, c2w = t._camera(eye, [0.0, 0.0, 0.0])
-            vals.append(psnr(render_camera(scene.grid, cam, scene.background_model, "kernel").rgb, svox2_render(g, c2w, t.F, t.W, t.H, 0.5)))  # fmt: skip
+            vals.append(
+                psnr(
+                    render_camera(scene.grid, cam, scene.background_model, "kernel").rgb,
+                    svox2_render(g, c2w, t.F, t.W, t.H, 0.5),
+                )
+            )
         rows[f"svox2 -> ours, with MSI background (layer density {density})"] = min(vals)
     for with_bg in (False, True):
         scene = t._our_scene(with_bg)
@@ -74,7 +81,9 @@ def main() -> None:
         rows[f"ours -> svox2{', with MSI background' if with_bg else ''}"] = min(vals)
     rows.update(release_rows(svox2, tmp))
     table = {k: round(v, 1) for k, v in rows.items()}
-    lines = ["PSNR (dB) of one renderer against the other, worst of 3 views:"] + [f"  {k:<58} {v:6.1f}" for k, v in table.items()]  # fmt: skip
+    lines = ["PSNR (dB) of one renderer against the other, worst of 3 views:"] + [
+        f"  {k:<58} {v:6.1f}" for k, v in table.items()
+    ]
     emit({"psnr_db_worst_of_3_views": table}, args.json, lines)
 
 
@@ -100,7 +109,7 @@ def release_rows(svox2, tmp: Path) -> dict:
                     svox2_render(restored, c2w, ro.F, ro.W, ro.H, 1.0),
                 )
                 for cam, c2w in pairs
-            ]  # noqa: E501
+            ]
             rows[f"release {r}^3 (PeRFception's hooks, no config) -> ours, {backend}"] = min(vals)
         if r == 128:
             (tmp / "ours").mkdir(exist_ok=True)
@@ -111,7 +120,7 @@ def release_rows(svox2, tmp: Path) -> dict:
                     svox2_render(back, c2w, ro.F, ro.W, ro.H, 1.0),
                 )
                 for cam, c2w in pairs
-            ]  # noqa: E501
+            ]
             rows["ours -> release checkpoint -> PeRFception's on_load_checkpoint"] = min(vals)
     return rows
 

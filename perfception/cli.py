@@ -85,7 +85,7 @@ def count_type(option: str, lo: int = 1, hi: int = MAX_COUNT) -> Callable[[str],
         if value > hi:
             raise argparse.ArgumentTypeError(
                 f"{value:,} is more than the {hi:,} one run may make; give {hi:,} or fewer"
-            )  # noqa: E501
+            )
         return value
 
     parse.__name__ = option.lstrip("-")
@@ -161,8 +161,20 @@ def train_eval_predict(
             p.add_argument("--out", required=True, help="where the predictions go")
         if name in ("train", "eval"):
             p.add_argument("--quiet", action="store_true", help="no progress bar")
-            p.add_argument("--scannet", default=None, metavar="ROOT", help="a released PeRFception-ScanNet dataset: the ScanNet folder whose label meshes (scans/<scene>/<scene>_vh_clean_2.labels.ply) label its scenes")  # fmt: skip
-            p.add_argument("--cache", default=None, metavar="DIR", help="where a released dataset's scenes are converted (default: $PERFCEPTION_CACHE or ~/.cache/perfception)")  # fmt: skip
+            p.add_argument(
+                "--scannet",
+                default=None,
+                metavar="ROOT",
+                help="a released PeRFception-ScanNet dataset: the ScanNet folder whose label meshes "
+                "(scans/<scene>/<scene>_vh_clean_2.labels.ply) label its scenes",
+            )
+            p.add_argument(
+                "--cache",
+                default=None,
+                metavar="DIR",
+                help="where a released dataset's scenes are converted "
+                "(default: $PERFCEPTION_CACHE or ~/.cache/perfception)",
+            )
         if extra is not None:
             extra(name, p)
         if name == "train":

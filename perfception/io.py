@@ -331,7 +331,7 @@ def read_json(path, what: str, fix: str, kind: type | tuple[type, ...] = dict) -
     except json.JSONDecodeError as e:
         raise InputError(
             path, f"the {what} is not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})", fix
-        ) from None  # noqa: E501
+        ) from None
     except RecursionError:
         raise InputError(path, f"the {what} nests too deeply to be read", fix) from None
     if not isinstance(value, kind):
@@ -343,7 +343,7 @@ def read_json(path, what: str, fix: str, kind: type | tuple[type, ...] = dict) -
 
 def json_field(
     data: dict, key: str, kind: type | tuple[type, ...], path, what: str, fix: str, default: Any = ...
-) -> Any:  # noqa: E501
+) -> Any:
     """``data[key]``, which must be a ``kind`` (bool is no number here), or the
     one-line error naming the file and the field; ``default`` when absent."""
     from .errors import InputError

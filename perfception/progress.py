@@ -71,10 +71,8 @@ class Progress:
         el = time.perf_counter() - self.start
         rate = self.n / el if el > 0 else 0.0
         eta = (self.total - self.n) / rate if rate > 0 else 0.0
-        self.stream.write(
-            f"{self.desc} {self.n}/{self.total} ({pct:5.1f}%) {el:6.1f}s elapsed, {eta:6.1f}s left {self.postfix}".rstrip()
-            + "\n"
-        )
+        line = f"{self.desc} {self.n}/{self.total} ({pct:5.1f}%) {el:6.1f}s elapsed, {eta:6.1f}s left {self.postfix}"
+        self.stream.write(line.rstrip() + "\n")
         self.stream.flush()
 
     def close(self) -> None:

@@ -31,8 +31,30 @@ def main() -> None:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="perfception_picture_"))
     apps = REPO / "apps"
     app(apps / "make_synthetic.py", "room", "--out", work / "room", "--seed", "1", "--frames", "40")
-    app(apps / "init_from_depth.py", work / "room", "--out", work / "init", "--image-size", "native", "--grid-resolution", "96", "--quiet")  # fmt: skip
-    app(apps / "fit.py", work / "room", "--out", work / "fit", "--init", work / "init" / "grid.npz", "--resolution", "96", "--steps", "1000", "--quiet")  # fmt: skip
+    app(
+        apps / "init_from_depth.py",
+        work / "room",
+        "--out",
+        work / "init",
+        "--image-size",
+        "native",
+        "--grid-resolution",
+        "96",
+        "--quiet",
+    )
+    app(
+        apps / "fit.py",
+        work / "room",
+        "--out",
+        work / "fit",
+        "--init",
+        work / "init" / "grid.npz",
+        "--resolution",
+        "96",
+        "--steps",
+        "1000",
+        "--quiet",
+    )
     app(apps / "segment.py", "label", work / "fit" / "scene.npz", work / "room" / "scene0001_00_vh_clean_2.labels.ply")
     app(apps / "export.py", work / "fit" / "scene.npz", "--out", work / "report", "--what", "views,report", "--quiet")
     chromium = shutil.which("chromium-headless-shell") or shutil.which("chromium")
@@ -40,10 +62,19 @@ def main() -> None:
         sys.exit("error: no headless Chromium (scripts/setup.sh installs chromium-headless-shell)")
     shot = work / "shot.png"
     subprocess.run(
-        [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=8000", "--window-size=1100,1900",
-         f"--screenshot={shot}", (work / "report" / "index.html").as_uri()],
-        check=True, capture_output=True,
-    )  # fmt: skip
+        [
+            chromium,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--virtual-time-budget=8000",
+            "--window-size=1100,1900",
+            f"--screenshot={shot}",
+            (work / "report" / "index.html").as_uri(),
+        ],
+        check=True,
+        capture_output=True,
+    )
     img = cv2.imread(str(shot))
     out = REPO / "docs" / "report.png"
     out.parent.mkdir(exist_ok=True)

@@ -35,8 +35,12 @@ def run_app(
         proc = subprocess.CompletedProcess([script, *argv], run.returncode, run.stdout, run.stderr)
     else:
         proc = subprocess.run(
-            [sys.executable, str(REPO / "apps" / script), *argv], capture_output=True, text=True, timeout=timeout, cwd=REPO
-        )  # fmt: skip
+            [sys.executable, str(REPO / "apps" / script), *argv],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            cwd=REPO,
+        )
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
     return proc

@@ -106,7 +106,8 @@ def test_no_private_name_is_imported_across_modules():
 
 
 def test_importing_the_dataset_package_is_cheap():
-    code = "import sys, perfception.dataset; print(sorted(m for m in ('torch', 'open3d', 'ray', 'cv2') if m in sys.modules))"
+    heavy = ("torch", "open3d", "ray", "cv2")
+    code = f"import sys, perfception.dataset; print(sorted(m for m in {heavy!r} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 
@@ -129,3 +130,18 @@ def test_every_cpp_source_fits_the_page():
     assert sources, "no C++ sources found"
     long = {str(p.relative_to(PACKAGE)): n for p in sources if (n := len(p.read_text().splitlines())) > MAX_CPP_LINES}
     assert not long, f"C++ files over {MAX_CPP_LINES} lines (split them by concern): {long}"
+
+
+def test_no_line_of_the_package_is_pinned_against_the_formatter():
+    """Lines are fitted to 120 columns (E501 is on), never pinned: no
+    ``# fmt: skip`` / ``# fmt: off`` / ``# noqa: E501`` in perfception/."""
+    pins = [
+        f"{p.relative_to(PACKAGE.parent)}:{i}"
+        for p in sorted(PACKAGE.rglob("*.py"))
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if re.search(r"#\s*(fmt:\s*(skip|off)|noqa:\s*E501)", line)
+    ]
+    assert not pins, f"pinned lines (wrap them instead): {pins[:10]}"
+    config = (PACKAGE.parent / "pyproject.toml").read_text()
+    ignored = re.search(r"^ignore\s*=\s*\[(.*?)\]", config, re.M | re.S)
+    assert ignored and "E501" not in ignored.group(1), "E501 (lines over 120 columns) must not be ignored"

@@ -23,8 +23,16 @@ def no_kernel_may_run(monkeypatch):
 
 
 def test_a_torch_fit_runs_no_kernel_op(object_scene, no_kernel_may_run):
-    cfg = preset("object-quick", steps=6, resolution=16, batch_size=256, backend="torch", background={"resolution": 8},
-                 foreground_delay_steps=2, upsample_steps=(4,))  # fmt: skip
+    cfg = preset(
+        "object-quick",
+        steps=6,
+        resolution=16,
+        batch_size=256,
+        backend="torch",
+        background={"resolution": 8},
+        foreground_delay_steps=2,
+        upsample_steps=(4,),
+    )
     views = ViewSet.from_scene(open_scene(object_scene), list(range(8)), (32, 32))
     fitter = Fitter(cfg, views, initial_grid(views.cameras, cfg.resolution, "dense", None))
     fitter.run(show_progress=False)  # background, foreground, TV, RMSProp and an upsample, all in PyTorch

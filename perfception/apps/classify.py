@@ -63,14 +63,19 @@ def cmd_train(args) -> int:
     trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra, inputs=(args.dataset,))
     copy_file(cset.splits_file, out / "splits.json", durable=True)
     print(
-        f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training scenes "
+        f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training "
+        "scenes "
         f"of {len(cfg.class_names)} classes, {trainer.step} iterations in {trainer.seconds:.0f} s"
     )
     if trainer.step < cfg.iterations:
         return 0
     model, cfg = load_model(out)
     metrics = _evaluate(model, cfg, cset, "test", "renders", out / "metrics.json", out / "confusion.png", args.quiet)
-    print(f"test split ({metrics['count']} {'scenes' if cfg.task == '3d' else 'images'}): Acc@1 {metrics['acc1'] * 100:.1f}%, Acc@5 {metrics['acc5'] * 100:.1f}%; wrote {out}/model.pt metrics.json confusion.png")  # fmt: skip
+    print(
+        f"test split ({metrics['count']} {'scenes' if cfg.task == '3d' else 'images'}): Acc@1 "
+        f"{metrics['acc1'] * 100:.1f}%, Acc@5 {metrics['acc5'] * 100:.1f}%; wrote {out}/model.pt metrics.json "
+        "confusion.png"
+    )
     return 0
 
 
@@ -89,9 +94,14 @@ def _evaluate(model, cfg, cset, split: str, source: str, out: Path, png: Path, q
     if not samples:
         raise InputError(cset.dataset.root / "splits.json", f"the {split} split is empty", "choose another --split")
     metrics = evaluate(model, cfg, samples)
-    metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels")  # fmt: skip
+    metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels")
     write_json_atomic(out, stamp(metrics, "classify eval"))
-    confusion_png(png, metrics["confusion"], cfg.class_names, f"{cfg.task} {cfg.network}, {split}: Acc@1 {metrics['acc1'] * 100:.1f}%")  # fmt: skip
+    confusion_png(
+        png,
+        metrics["confusion"],
+        cfg.class_names,
+        f"{cfg.task} {cfg.network}, {split}: Acc@1 {metrics['acc1'] * 100:.1f}%",
+    )
     return metrics
 
 
@@ -102,10 +112,17 @@ def cmd_eval(args) -> int:
     model, cfg = load_model(run)
     cset = open_classification(args.dataset, cfg.seed, cache=args.cache)
     if cset.class_names != cfg.class_names:
-        raise InputError(Path(args.dataset), f"has classes {', '.join(cset.class_names)}, the model {', '.join(cfg.class_names)}", "evaluate on the dataset the model was trained on")  # fmt: skip
+        raise InputError(
+            Path(args.dataset),
+            f"has classes {', '.join(cset.class_names)}, the model {', '.join(cfg.class_names)}",
+            "evaluate on the dataset the model was trained on",
+        )
     m = _evaluate(model, cfg, cset, args.split, args.on, out, out.with_suffix(".png"), args.quiet)
     worst = sorted((v, k) for k, v in m["per_class"].items() if v is not None)[:3]
-    print(f"{args.split} ({args.on}): Acc@1 {m['acc1'] * 100:.1f}%, Acc@5 {m['acc5'] * 100:.1f}% over {m['count']}; weakest: {', '.join(f'{k} {v * 100:.0f}%' for v, k in worst)}; wrote {out}")  # fmt: skip
+    print(
+        f"{args.split} ({args.on}): Acc@1 {m['acc1'] * 100:.1f}%, Acc@5 {m['acc5'] * 100:.1f}% over {m['count']}; "
+        f"weakest: {', '.join(f'{k} {v * 100:.0f}%' for v, k in worst)}; wrote {out}"
+    )
     return 0
 
 
@@ -117,20 +134,35 @@ def cmd_predict(args) -> int:
     if cfg.task == "3d" or (src.is_dir() and (src / "scene.npz").is_file()) or src.suffix == ".npz":
         scene_file = src / "scene.npz" if src.is_dir() else src
         if cfg.task == "3d":
-            p = sample_scores(model, cfg, Sample(src.name, -1, voxels=object_voxels(scene_file, cfg.stride, cfg.min_density)))  # fmt: skip
+            p = sample_scores(
+                model, cfg, Sample(src.name, -1, voxels=object_voxels(scene_file, cfg.stride, cfg.min_density))
+            )
             results.append({"input": str(scene_file), "top5": top5(p[0], cfg.class_names)})
         else:
             views = render_views(scene_file.parent / "poses", scene_file)
             p = sample_scores(model, cfg, Sample(src.name, -1, views=views))
             results.append({"input": str(scene_file), "views": len(views), "top5": top5(p.mean(0), cfg.class_names)})
-            results += [{"input": f"{scene_file.parent / 'poses'} view {i}", "top5": top5(q, cfg.class_names)} for i, q in enumerate(p)]  # fmt: skip
+            results += [
+                {"input": f"{scene_file.parent / 'poses'} view {i}", "top5": top5(q, cfg.class_names)}
+                for i, q in enumerate(p)
+            ]
     else:
-        files = sorted(f for f in src.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not _is_layer(f)) if src.is_dir() else [src]  # fmt: skip
+        files = (
+            sorted(f for f in src.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not _is_layer(f))
+            if src.is_dir()
+            else [src]
+        )
         if not files:
             raise InputError(src, "holds no image (png/jpg)", "pass an image, a folder of images or a scene")
         p = sample_scores(model, cfg, Sample(src.name, -1, views=[]), images=[read_rgb(f) for f in files])
         results += [{"input": str(f), "top5": top5(q, cfg.class_names)} for f, q in zip(files, p)]
-    write_json_atomic(out, stamp({"model": cfg.network, "task": cfg.task, "class_names": list(cfg.class_names), "predictions": results}, "classify predict"))  # fmt: skip
+    write_json_atomic(
+        out,
+        stamp(
+            {"model": cfg.network, "task": cfg.task, "class_names": list(cfg.class_names), "predictions": results},
+            "classify predict",
+        ),
+    )
     best = results[0]["top5"][0]
     print(f"{len(results)} prediction(s); first: {best['class']} ({best['score']:.2f}); wrote {args.out}")
     return 0
@@ -143,7 +175,9 @@ def _is_layer(f: Path) -> bool:
 
 def _arguments(name: str, p: argparse.ArgumentParser) -> None:
     if name == "train":
-        p.add_argument("--train-on", choices=("renders", "photos"), default="renders", help="2d: train images (default renders)")  # fmt: skip
+        p.add_argument(
+            "--train-on", choices=("renders", "photos"), default="renders", help="2d: train images (default renders)"
+        )
     elif name == "eval":
         p.add_argument("--split", choices=("train", "val", "test"), default="test")
         p.add_argument(
@@ -161,7 +195,7 @@ def main(argv=None) -> int:
         "predict": (
             "top-5 classes of scenes or images (INPUT: a scene file or folder, an image or a folder of them)",
             cmd_predict,
-        ),  # fmt: skip
+        ),
     }
     return train_eval_predict(
         __doc__.splitlines()[0], commands, argv, options=CLASSIFY, base=ClassifyConfig(), extra=_arguments

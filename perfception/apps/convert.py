@@ -39,11 +39,25 @@ TARGETS = ("scene", "svox2", "perfception-ckpt")
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("src", help="a svox2 grid, a PeRFception release scene folder / checkpoint, a data.npz, or (with --to) our scene.npz")  # fmt: skip
-    ap.add_argument("--out", required=True, help="output: a scene folder (--to scene, perfception-ckpt) or a .npz (--to svox2)")  # fmt: skip
-    ap.add_argument("--to", choices=TARGETS, default="scene", help="what to write (default: scene, one of our scene folders)")  # fmt: skip
-    ap.add_argument("--layout", choices=("co3d", "scannet"), default="co3d", help="--to perfception-ckpt: CO3D's last.ckpt + config.gin, or ScanNet's data.ckpt + args.txt + trans_info.npz")  # fmt: skip
-    ap.add_argument("--no-quantize", action="store_true", help="--to perfception-ckpt: keep the SH (and background) in float32")  # fmt: skip
+    ap.add_argument(
+        "src",
+        help="a svox2 grid, a PeRFception release scene folder / checkpoint, a data.npz, or (with --to) our scene.npz",
+    )
+    ap.add_argument(
+        "--out", required=True, help="output: a scene folder (--to scene, perfception-ckpt) or a .npz (--to svox2)"
+    )
+    ap.add_argument(
+        "--to", choices=TARGETS, default="scene", help="what to write (default: scene, one of our scene folders)"
+    )
+    ap.add_argument(
+        "--layout",
+        choices=("co3d", "scannet"),
+        default="co3d",
+        help="--to perfception-ckpt: CO3D's last.ckpt + config.gin, or ScanNet's data.ckpt + args.txt + trans_info.npz",
+    )
+    ap.add_argument(
+        "--no-quantize", action="store_true", help="--to perfception-ckpt: keep the SH (and background) in float32"
+    )
     return ap
 
 
@@ -54,7 +68,10 @@ def main(argv=None) -> int:
         foreign = read_foreign(src)
         path = write_scene_folder(foreign, Path(args.out), PROGRAM)
         extra = [k for k, v in (("labels", foreign.labels), ("init grid", foreign.init_grid)) if v is not None]
-        print(f"{foreign.kind} -> {path}: {scene_tensor_summary(foreign.scene)}" + (f"; with {', '.join(extra)}" if extra else ""))  # fmt: skip
+        print(
+            f"{foreign.kind} -> {path}: {scene_tensor_summary(foreign.scene)}"
+            + (f"; with {', '.join(extra)}" if extra else "")
+        )
         return 0
     scene = load_scene(src)
     if args.to == "svox2":

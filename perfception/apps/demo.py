@@ -83,7 +83,8 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
         {"label": pred.astype(np.uint16), "confidence": prob.max(1).astype(np.float32)},
     )
     log(
-        f"room: Res16UNet14A trained {trainer.step} iterations ({trainer.seconds:.0f} s), mIoU on this room {metrics['miou'] * 100:.1f}% (a fit, not a held-out score)"
+        f"room: Res16UNet14A trained {trainer.step} iterations ({trainer.seconds:.0f} s), mIoU on this room "
+        f"{metrics['miou'] * 100:.1f}% (a fit, not a held-out score)"
     )
     return {
         "psnr_mean": fit.metrics["psnr_mean"],
@@ -101,7 +102,8 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
     init = run_init(scene, init_cfg, show_progress=False)
     write_outputs(out / "init", init, config_to_json(init_cfg, scene))
     log(
-        f"label-fusion: init from depth, {init.summary['points_kept']} 5 cm voxels kept, {init.summary['points_removed']} outliers removed"
+        f"label-fusion: init from depth, {init.summary['points_kept']} 5 cm voxels kept, "
+        f"{init.summary['points_removed']} outliers removed"
     )
     fit_cfg = preset(
         "quick",

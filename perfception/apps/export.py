@@ -25,9 +25,22 @@ EXPORT = ConfigOptions(ExportConfig, title="export options")
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene_file", nargs="?", help="scene.npz (or a scene folder holding one)")
-    ap.add_argument("--dataset", help="a dataset folder of apps/build_dataset.py or a released PeRFception dataset, instead of one scene")  # fmt: skip
-    ap.add_argument("--scannet", default=None, metavar="ROOT", help="--dataset of PeRFception-ScanNet: the ScanNet folder whose label meshes label its scenes")  # fmt: skip
-    ap.add_argument("--cache", default=None, metavar="DIR", help="where a released dataset's scenes are converted (default: $PERFCEPTION_CACHE or ~/.cache/perfception)")  # fmt: skip
+    ap.add_argument(
+        "--dataset",
+        help="a dataset folder of apps/build_dataset.py or a released PeRFception dataset, instead of one scene",
+    )
+    ap.add_argument(
+        "--scannet",
+        default=None,
+        metavar="ROOT",
+        help="--dataset of PeRFception-ScanNet: the ScanNet folder whose label meshes label its scenes",
+    )
+    ap.add_argument(
+        "--cache",
+        default=None,
+        metavar="DIR",
+        help="where a released dataset's scenes are converted (default: $PERFCEPTION_CACHE or ~/.cache/perfception)",
+    )
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--labels", help="labels.npz of apps/segment.py label (default: the one beside the scene file)")
     ap.add_argument("--predictions", help="prediction.npz of apps/segment.py predict")
@@ -50,7 +63,9 @@ def main(argv=None) -> int:
     res = export_scene(scene, Path(args.out), config, labels, args.predictions, args.classification, not args.quiet)
     out = resolve(args.out)
     for what, files in res.files.items():
-        shown = ", ".join(str(f.relative_to(out)) for f in files[:4]) + (f", ... ({len(files)} files)" if len(files) > 4 else "")  # fmt: skip
+        shown = ", ".join(str(f.relative_to(out)) for f in files[:4]) + (
+            f", ... ({len(files)} files)" if len(files) > 4 else ""
+        )
         print(f"{what}: {shown or 'nothing'}")
     for n in res.notes:
         print(n)

@@ -51,15 +51,18 @@ def main(argv=None) -> int:
         print(w, file=sys.stderr)
     s = result.summary
     print(
-        f"{s['frames_used']}/{s['frames_total']} frames used ({s['frames_blurry']} blurry, {s['frames_bad_pose']} bad pose); "
-        f"{s['points_kept']} voxels kept, {s['points_removed']} removed in {s['components'] - s['components_kept']} outlier components; "
+        f"{s['frames_used']}/{s['frames_total']} frames used ({s['frames_blurry']} blurry, {s['frames_bad_pose']} bad "
+        "pose); "
+        f"{s['points_kept']} voxels kept, {s['points_removed']} removed in {s['components'] - s['components_kept']} "
+        "outlier components; "
         f"{s['occupied_voxels']} of {s['grid_resolution']}^3 grid voxels occupied; {s['seconds']:.1f} s"
     )
     if "tsdf_check" in s:
         t = s["tsdf_check"]
         chamfer = "none" if t["chamfer_m"] is None else f"{t['chamfer_m'] * 100:.2f} cm"
         print(
-            f"TSDF check: precision {t['precision']:.3f}, recall {t['recall']:.3f} at {t['threshold_m'] * 100:.0f} cm, Chamfer {chamfer}"
+            f"TSDF check: precision {t['precision']:.3f}, recall {t['recall']:.3f} at {t['threshold_m'] * 100:.0f} "
+            f"cm, Chamfer {chamfer}"
         )
     print(f"wrote {args.out}/: init.ply removed.ply grid.npz summary.json config.json")
     return 0

@@ -41,7 +41,8 @@ def cmd_label(args) -> int:
     res = label_scene_file(args.scene_file, args.labelled_ply, args.max_distance, args.out)
     top = ", ".join(f"{k} {v}" for k, v in sorted(res.counts.items(), key=lambda kv: -kv[1])[:6])
     print(
-        f"{res.voxels} voxels, {res.labels.share_labelled * 100:.1f}% labelled within {args.max_distance * 100:.0f} cm ({top}); wrote {res.path}"
+        f"{res.voxels} voxels, {res.labels.share_labelled * 100:.1f}% labelled within {args.max_distance * 100:.0f} "
+        f"cm ({top}); wrote {res.path}"
     )
     return 0
 
@@ -49,9 +50,14 @@ def cmd_label(args) -> int:
 def _labelled_scenes(args, cfg: TrainConfig) -> list:
     """The dataset's labelled scenes as ``cfg`` voxelises them (a release through --scannet / --cache)."""
     return load_dataset(
-        Path(args.dataset), cfg.voxel_size, cfg.class_names, need_labels=True, min_density=cfg.min_density,
-        scannet=args.scannet, cache=args.cache,
-    )  # fmt: skip
+        Path(args.dataset),
+        cfg.voxel_size,
+        cfg.class_names,
+        need_labels=True,
+        min_density=cfg.min_density,
+        scannet=args.scannet,
+        cache=args.cache,
+    )
 
 
 def cmd_train(args) -> int:
@@ -59,7 +65,8 @@ def cmd_train(args) -> int:
     scenes = _labelled_scenes(args, cfg)
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
     print(
-        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.step} iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
+        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.step} "
+        f"iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
     )
     return 0
 
@@ -72,7 +79,8 @@ def cmd_eval(args) -> int:
     write_json_atomic(out, stamp(metrics, "segment eval"))
     present = ", ".join(f"{n} {metrics['per_class'][n]['iou'] * 100:.0f}" for n in metrics["classes_present"])
     print(
-        f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} classes present ({present}); wrote {out}"
+        f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} "
+        f"classes present ({present}); wrote {out}"
     )
     return 0
 

@@ -113,7 +113,10 @@ def build_dataset(
     try:
         run_jobs(todo, layout.root, config, engine, on_result)
     except KeyboardInterrupt:
-        echo(f"stopped after {len(summary.ran)} scene(s); the same command continues the build (killed fits resume from their checkpoints)")  # fmt: skip
+        echo(
+            f"stopped after {len(summary.ran)} scene(s); the same command continues the build (killed fits resume "
+            "from their checkpoints)"
+        )
         raise
     finally:
         bar.close()

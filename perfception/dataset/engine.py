@@ -221,7 +221,8 @@ def _start_ray(ray, engine: EngineConfig, threads: int) -> None:
     except (ConnectionError, ValueError, RuntimeError) as e:
         raise InputError(
             None,
-            f"Ray could not start{' at ' + engine.address if engine.address else ''} ({type(e).__name__}: {' '.join(str(e).split())[:200]})",
+            f"Ray could not start{' at ' + engine.address if engine.address else ''} ({type(e).__name__}: "
+            f"{' '.join(str(e).split())[:200]})",
             "check the cluster and ${address}",
         ) from None
 

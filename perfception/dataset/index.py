@@ -134,7 +134,11 @@ def _release_dataset(root: Path, folders: list, scannet: Path | None, cache) -> 
     )
 
     if scannet is not None and not scannet.is_dir():
-        raise InputError(scannet, "the ScanNet folder does not exist", "pass the folder holding scans/<scene>/<scene>_vh_clean_2.labels.ply")  # fmt: skip
+        raise InputError(
+            scannet,
+            "the ScanNet folder does not exist",
+            "pass the folder holding scans/<scene>/<scene>_vh_clean_2.labels.ply",
+        )
     base = cache_folder(root, Path(cache) if cache else None)
     ids = [folder_scene_id(f.name) for f in folders]
     seen: dict = {}
@@ -168,7 +172,9 @@ def _builder_dataset(layout: DatasetLayout) -> Dataset:
     scenes = []
     for n, r in enumerate(rows if isinstance(rows, list) else [None]):
         if not isinstance(r, dict) or "id" not in r:
-            raise InputError(layout.index, f"scene {n} of the index is not an object with an id", "re-run the builder to rewrite it")  # fmt: skip
+            raise InputError(
+                layout.index, f"scene {n} of the index is not an object with an id", "re-run the builder to rewrite it"
+            )
         if (problem := id_problem(r["id"])) is not None or r.get("path", f"scenes/{r['id']}") != f"scenes/{r['id']}":
             raise InputError(
                 layout.index,
@@ -182,7 +188,11 @@ def _builder_dataset(layout: DatasetLayout) -> Dataset:
         src = Path(r["source"]) if r.get("source") else None
         label, split = r.get("label"), r.get("split")
         if not (label is None or isinstance(label, str)) or split not in (None, "train", "val", "test"):
-            raise InputError(layout.index, f"scene {r['id']}: label {label!r} or split {split!r} is not valid", "re-run the builder to rewrite the index")  # fmt: skip
+            raise InputError(
+                layout.index,
+                f"scene {r['id']}: label {label!r} or split {split!r} is not valid",
+                "re-run the builder to rewrite the index",
+            )
         scenes.append(DatasetScene(r["id"], f, label, split, r.get("kind"), r.get("metrics", {}), src))
     return Dataset(layout.root, tuple(scenes), tuple(info.get("class_names", ())), info)
 

@@ -160,7 +160,11 @@ def _convert(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, show
     frames = {"frames_total": len(scene) + len(scene.skipped), "frames_usable": usable}
     if usable < config.min_frames:
         skipped = ", ".join(f"{k} {v}" for k, v in _skip_counts(scene).items())
-        return "defective", f"{usable} usable frames, fewer than {config.min_frames}" + (f" (skipped: {skipped})" if skipped else ""), frames  # fmt: skip
+        return (
+            "defective",
+            f"{usable} usable frames, fewer than {config.min_frames}" + (f" (skipped: {skipped})" if skipped else ""),
+            frames,
+        )
     init_grid = _depth_init(scene, work / "init", config.init) if entry.spec.depth_init else None
     checkpoint = work / "fit" / "checkpoint.pt"
     if checkpoint.exists():

@@ -55,7 +55,19 @@ KINDS = {
 #: reader format -> kind (for discovery)
 KIND_OF_FORMAT = {fmt: k.name for k in KINDS.values() for fmt in k.formats}
 SPLITS = ("train", "val", "test")
-COLUMNS = ("id", "path", "kind", "label", "split", "preset", "format", "depth_encoding", "color_intrinsics", "sequence", "nerf_split")  # fmt: skip
+COLUMNS = (
+    "id",
+    "path",
+    "kind",
+    "label",
+    "split",
+    "preset",
+    "format",
+    "depth_encoding",
+    "color_intrinsics",
+    "sequence",
+    "nerf_split",
+)
 _ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 #: the id rule in words, for messages
 ID_RULE = "letters, digits and _ . + - (not starting with . or -; no spaces or slashes)"

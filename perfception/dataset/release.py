@@ -16,8 +16,9 @@ modification time).
 
 Labels: a CO3D scene's class is its category, from the authors'
 ``co3d_list.json`` (sequence -> category) at the root, or a ``labels.csv``
-(``scene,label``, scene = the folder name without its prefix) there; a ScanNet scene's voxels take the labels of its ScanNet label
-mesh (``<scene>_vh_clean_2.labels.ply`` under ``scannet_root``, in
+(``scene,label``, scene = the folder name without its prefix) there; a
+ScanNet scene's voxels take the labels of its ScanNet label mesh
+(``<scene>_vh_clean_2.labels.ply`` under ``scannet_root``, in
 ``scans/<scene>/``, ``<scene>/`` or flat), transferred at 5 cm as the
 builder does.
 """
@@ -70,7 +71,11 @@ def cache_folder(root: Path, cache: Path | None) -> Path:
     root = resolve(root)
     base = resolve(cache if cache is not None else cache_dir())
     if base == root or root in base.parents:
-        raise InputError(base, "is inside the release it would cache", "give a cache folder outside the release (PERFCEPTION_CACHE or cache=)")  # fmt: skip
+        raise InputError(
+            base,
+            "is inside the release it would cache",
+            "give a cache folder outside the release (PERFCEPTION_CACHE or cache=)",
+        )
     digest = hashlib.sha1(str(root).encode()).hexdigest()[:10]
     return base / "releases" / f"{root.name}-{digest}"
 
@@ -78,7 +83,12 @@ def cache_folder(root: Path, cache: Path | None) -> Path:
 def scannet_mesh(scannet_root: Path, scene: str) -> Path | None:
     """The ScanNet label mesh of ``scene`` under ``scannet_root``, or None."""
     name = f"{scene}_vh_clean_2.labels.ply"
-    for p in (scannet_root / "scans" / scene / name, scannet_root / scene / name, scannet_root / name, scannet_root / f"{scene}.ply"):  # fmt: skip
+    for p in (
+        scannet_root / "scans" / scene / name,
+        scannet_root / scene / name,
+        scannet_root / name,
+        scannet_root / f"{scene}.ply",
+    ):
         if p.is_file():
             return p
     return None

@@ -88,18 +88,23 @@ def _fmt(v, kind: str = "") -> str:
     return str(v)
 
 
+def _row(cells) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
 def stats_markdown(stats: dict) -> str:
     """The dataset table (the paper's Table 1/2 columns) and the outcomes."""
     rows = [("all", stats["all"])] + list(stats["per_kind"].items())
-    head = "| scenes | kind | frames | source | scene files | compression | folders | PSNR mean / median | SSIM mean | LPIPS-VGG mean / median | >= 15 / 20 / 25 dB | s per scene |"
-    lines = ["# Dataset statistics", "", head, "|" + "---|" * 12]
+    head = ("scenes", "kind", "frames", "source", "scene files", "compression", "folders", "PSNR mean / median")
+    head += ("SSIM mean", "LPIPS-VGG mean / median", ">= 15 / 20 / 25 dB", "s per scene")
+    lines = ["# Dataset statistics", "", _row(head), "|" + "---|" * len(head)]
     for name, s in rows:
-        shares = " / ".join(_fmt(s[f"share_above_{t}db"], "%") for t in THRESHOLDS_DB)
-        lines.append(
-            f"| {s['scenes']} | {name} | {s['frames']} | {_fmt(s['source_bytes'], 'bytes')} | {_fmt(s['scene_file_bytes'], 'bytes')} "
-            f"| {_fmt(s['compression'], '%')} | {_fmt(s['folder_bytes'], 'bytes')} | {_fmt(s['psnr_mean'])} / {_fmt(s['psnr_median'])} "
-            f"| {_fmt(s['ssim_mean'])} | {_fmt(s.get('lpips_mean'), 'lpips')} / {_fmt(s.get('lpips_median'), 'lpips')} | {shares} | {_fmt(s['seconds_mean'])} |"
-        )
+        cells = (s["scenes"], name, s["frames"], _fmt(s["source_bytes"], "bytes"), _fmt(s["scene_file_bytes"], "bytes"))
+        cells += (_fmt(s["compression"], "%"), _fmt(s["folder_bytes"], "bytes"))
+        cells += (f"{_fmt(s['psnr_mean'])} / {_fmt(s['psnr_median'])}", _fmt(s["ssim_mean"]))
+        cells += (f"{_fmt(s.get('lpips_mean'), 'lpips')} / {_fmt(s.get('lpips_median'), 'lpips')}",)
+        cells += (" / ".join(_fmt(s[f"share_above_{t}db"], "%") for t in THRESHOLDS_DB), _fmt(s["seconds_mean"]))
+        lines.append(_row(cells))
     states = ", ".join(f"{k} {v}" for k, v in sorted(stats["states"].items())) or "none"
     lines += ["", f"Outcomes: {states}; not yet built: {stats['pending']}.", ""]
     return "\n".join(lines)

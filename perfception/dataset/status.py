@@ -61,7 +61,9 @@ class StatusLog:
 
     def append(self, record: StatusRecord) -> StatusRecord:
         """Append ``record`` (stamped with the time and host) as one line."""
-        rec = StatusRecord(**{**asdict(record), "time": record.time or time.time(), "host": record.host or socket.gethostname()})  # fmt: skip
+        rec = StatusRecord(
+            **{**asdict(record), "time": record.time or time.time(), "host": record.host or socket.gethostname()}
+        )
         data = (json.dumps(asdict(rec), default=_plain) + "\n").encode()
         make_folder(self.path.parent)
         check_write(self.path, append=True)

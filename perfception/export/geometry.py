@@ -133,7 +133,12 @@ def write_mesh(mesh, path: Path) -> None:
 
             colors = to_uint8(np.asarray(mesh.vertex_colors))
             alpha = np.full((len(colors), 1), 255, np.uint8)
-            tm = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), vertex_colors=np.hstack([colors, alpha]), process=False)  # fmt: skip
+            tm = trimesh.Trimesh(
+                np.asarray(mesh.vertices),
+                np.asarray(mesh.triangles),
+                vertex_colors=np.hstack([colors, alpha]),
+                process=False,
+            )
             tmp.write_bytes(tm.export(file_type="glb"))
             return
         tmp_named = tmp.with_name(tmp.name + path.suffix)  # Open3D picks the format by suffix

@@ -130,7 +130,9 @@ def export_scene(
         elif what == "turntable":
             from .turntable import turntable
 
-            result.files["turntable"] = turntable(scene, out / "turntable", config.frames, config.turntable_side, config.fps, show_progress=False)  # fmt: skip
+            result.files["turntable"] = turntable(
+                scene, out / "turntable", config.frames, config.turntable_side, config.fps, show_progress=False
+            )
         elif what == "report":
             shown, cols = _visible(points, colors, config.view_min_density)
             result.files["report"] = [_write_report(scene_file, scene, shown, cols, out, result, classification)]
@@ -161,7 +163,12 @@ def _read_predictions(path: Path, points: VoxelPoints) -> np.ndarray:
         raise InputError(
             path, "the predictions file does not exist", "pass prediction.npz from apps/segment.py predict"
         )
-    z = read_npz(path, "segmentation prediction", "pass prediction.npz from apps/segment.py predict", required=("centers", "labels"))  # fmt: skip
+    z = read_npz(
+        path,
+        "segmentation prediction",
+        "pass prediction.npz from apps/segment.py predict",
+        required=("centers", "labels"),
+    )
     return align_predictions(points, z["centers"], z["labels"].astype(np.int64), points.voxel_size)
 
 
@@ -173,7 +180,11 @@ def _write_points(out: Path, points: VoxelPoints, colors: dict, lab, pred) -> li
         props["prediction"] = pred.astype(np.int32)
     files = [out / "points.ply"]
     write_ply(files[0], points.xyz, points.rgb, props)
-    for mode, name in (("label", "points_labels.ply"), ("prediction", "points_predictions.ply"), ("error", "points_errors.ply")):  # fmt: skip
+    for mode, name in (
+        ("label", "points_labels.ply"),
+        ("prediction", "points_predictions.ply"),
+        ("error", "points_errors.ply"),
+    ):
         if mode in colors:
             write_ply(out / name, points.xyz, colors[mode])
             files.append(out / name)
@@ -227,7 +238,9 @@ def _write_views(scene: SceneFile, points: VoxelPoints, colors: dict, out: Path,
     return files
 
 
-def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path, result: ExportResult, classification) -> Path:  # fmt: skip
+def _write_report(
+    scene_file: Path, scene: SceneFile, points, colors, out: Path, result: ExportResult, classification
+) -> Path:
     from .report import psnr_plot, scene_report, viewer_data
 
     metrics = dict(scene.metrics)
@@ -250,12 +263,25 @@ def _write_report(scene_file: Path, scene: SceneFile, points, colors, out: Path,
     views = {}
     for p in result.files.get("views", []):
         views.setdefault(p.parent.name, []).append(str(p.relative_to(out)))
-    extra = [("voxels shown", str(len(points))), ("background", "model" if scene.background_model is not None else "constant")]  # fmt: skip
+    extra = [
+        ("voxels shown", str(len(points))),
+        ("background", "model" if scene.background_model is not None else "constant"),
+    ]
     if classification is not None:
         extra.append(("classified as", _classified_as(Path(classification))))
     extra += [("note", n) for n in result.notes]
     tt = "turntable/turntable.mp4" if result.files.get("turntable") else None
-    return scene_report(out, f"{folder.name}: {scene_file.name}", metrics, viewer_data(points, colors), strips, views, extra, psnr_png, tt)  # fmt: skip
+    return scene_report(
+        out,
+        f"{folder.name}: {scene_file.name}",
+        metrics,
+        viewer_data(points, colors),
+        strips,
+        views,
+        extra,
+        psnr_png,
+        tt,
+    )
 
 
 def _classified_as(path: Path) -> str:
@@ -299,7 +325,11 @@ def export_dataset(
     excluded = data.info.get("excluded", {})
     bad = [i for i in excluded if id_problem(i) is not None] if isinstance(excluded, dict) else ["(not a table)"]
     if bad:
-        raise InputError(layout.index, f"names an excluded scene {bad[0]!r} that is not a scene id", "re-run the builder to rewrite the index")  # fmt: skip
+        raise InputError(
+            layout.index,
+            f"names an excluded scene {bad[0]!r} that is not a scene id",
+            "re-run the builder to rewrite the index",
+        )
     out = claim(out, "export", (layout.root,))
     remove_ours(out / "index.html")
     latest = StatusLog(layout.status).latest() if built else {}
@@ -307,7 +337,13 @@ def export_dataset(
     done = {s.id: s for s in data.scenes}
     ids = list(done) + [i for i in excluded if i not in done]
     bar = Progress(len(done), "scene reports", enabled=show_progress)
-    per_scene = ExportConfig(**{**config.__dict__, "what": tuple(w for w in config.what if w in ("views", "report")) or ("report",), "views_per_kind": 1})  # fmt: skip
+    per_scene = ExportConfig(
+        **{
+            **config.__dict__,
+            "what": tuple(w for w in config.what if w in ("views", "report")) or ("report",),
+            "views_per_kind": 1,
+        }
+    )
     for sid in ids:
         rec = latest.get(sid)
         state = rec.state if rec else ("done" if sid in done else "to do")
@@ -320,7 +356,14 @@ def export_dataset(
             thumb = next((p for p in res.files.get("views", []) if p.parent.name == "rgb"), None)
             strips = sorted((scene_dir / "strips").glob("*.png")) if (scene_dir / "strips").is_dir() else []
             thumb = thumb or (strips[0] if strips else None)
-            row.update(psnr=m.get("psnr"), ssim=m.get("ssim"), lpips=m.get("lpips"), voxels=m.get("voxels"), link=f"scenes/{sid}/index.html", thumbnail=str(thumb.relative_to(out)) if thumb else None)  # fmt: skip
+            row.update(
+                psnr=m.get("psnr"),
+                ssim=m.get("ssim"),
+                lpips=m.get("lpips"),
+                voxels=m.get("voxels"),
+                link=f"scenes/{sid}/index.html",
+                thumbnail=str(thumb.relative_to(out)) if thumb else None,
+            )
             bar.update()
         elif rec is not None:
             row.update(psnr=rec.metrics.get("psnr"), ssim=rec.metrics.get("ssim"), lpips=rec.metrics.get("lpips"))

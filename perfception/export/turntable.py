@@ -16,7 +16,9 @@ from ..radiance.render_job import scene_background
 from ..radiance.scene_file import SceneFile
 
 
-def turntable(scene: SceneFile, out: Path, frames: int = 36, longest_side: int = 320, fps: int = 12, show_progress: bool = True) -> list[Path]:  # fmt: skip
+def turntable(
+    scene: SceneFile, out: Path, frames: int = 36, longest_side: int = 320, fps: int = 12, show_progress: bool = True
+) -> list[Path]:
     """``frames`` renders on a circle about the scene's up axis through its
     centre (:func:`~perfception.geometry.poses.orbit_cameras`) as
     ``out/frame_XXXX.png`` and ``out/turntable.mp4``. Returns the files."""

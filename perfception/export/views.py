@@ -36,7 +36,9 @@ class NamedView:
     camera: Camera
 
 
-def inspection_cameras(points: VoxelPoints, train: Sequence[Camera], size: tuple[int, int] = (320, 240), count: int = 4) -> list[NamedView]:  # fmt: skip
+def inspection_cameras(
+    points: VoxelPoints, train: Sequence[Camera], size: tuple[int, int] = (320, 240), count: int = 4
+) -> list[NamedView]:
     """Up to ``count`` training cameras (evenly chosen), ``count`` cameras on
     an orbit around the voxels and one looking straight down (world +z up
     for object cubes; rooms are ScanNet's z up too)."""
@@ -59,7 +61,9 @@ def inspection_cameras(points: VoxelPoints, train: Sequence[Camera], size: tuple
     return views
 
 
-def render_views(points: VoxelPoints, colors: np.ndarray, views: Sequence[NamedView], frusta: Sequence[Camera] = ()) -> list[np.ndarray]:  # fmt: skip
+def render_views(
+    points: VoxelPoints, colors: np.ndarray, views: Sequence[NamedView], frusta: Sequence[Camera] = ()
+) -> list[np.ndarray]:
     """(H, W, 3) uint8 images of the voxels in ``colors`` (N, 3) uint8 from each view."""
     try:
         return _render_filament(points, colors, views, frusta)
@@ -157,7 +161,11 @@ def _render_raycast(points: VoxelPoints, colors, cam: Camera, max_voxels: int = 
     import open3d as o3d
 
     rng = np.random.default_rng(0)
-    idx = np.arange(len(points)) if len(points) <= max_voxels else np.sort(rng.choice(len(points), max_voxels, replace=False))  # fmt: skip
+    idx = (
+        np.arange(len(points))
+        if len(points) <= max_voxels
+        else np.sort(rng.choice(len(points), max_voxels, replace=False))
+    )
     verts, tris = _cubes(points.xyz[idx], points.voxel_size)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
@@ -177,8 +185,22 @@ def _render_raycast(points: VoxelPoints, colors, cam: Camera, max_voxels: int = 
 def _cubes(centers: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned cubes: (8N, 3) vertices and (12N, 3) triangles, voxel i's at rows 12 i .. 12 i + 11."""
     corner = (np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)]) - 0.5) * size
-    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])  # fmt: skip
+    faces = np.array(
+        [
+            [0, 1, 3],
+            [0, 3, 2],
+            [4, 6, 7],
+            [4, 7, 5],
+            [0, 4, 5],
+            [0, 5, 1],
+            [2, 3, 7],
+            [2, 7, 6],
+            [0, 2, 6],
+            [0, 6, 4],
+            [1, 5, 7],
+            [1, 7, 3],
+        ]
+    )
     verts = (centers[:, None, :] + corner[None]).reshape(-1, 3)
     tris = (faces[None] + 8 * np.arange(len(centers))[:, None, None]).reshape(-1, 3)
     return verts, tris

@@ -117,7 +117,8 @@ def train_labels(cloud: LabelledCloud, class_names: Sequence[str] = SCANNET20_NA
     if tuple(cloud.class_names) != tuple(class_names):
         raise InputError(
             cloud.path,
-            f"its class table ({', '.join(cloud.class_names[:4])}...) differs from the one in use ({', '.join(list(class_names)[:4])}...)",
+            f"its class table ({', '.join(cloud.class_names[:4])}...) differs from the one in use "
+            f"({', '.join(list(class_names)[:4])}...)",
             "relabel the cloud to the same classes in the same order",
         )
     return cloud.labels.copy()
@@ -158,7 +159,8 @@ def check_overlap(centers: np.ndarray, points: np.ndarray, where: Path | None, s
     if np.any(hi_c < lo_p) or np.any(hi_p < lo_c):
         raise InputError(
             where,
-            f"the labelled cloud (box {np.round(lo_p, 2).tolist()}..{np.round(hi_p, 2).tolist()}) does not overlap the scene"
+            f"the labelled cloud (box {np.round(lo_p, 2).tolist()}..{np.round(hi_p, 2).tolist()}) does not overlap "
+            "the scene"
             f"{' ' + str(scene) if scene else ''} (box {np.round(lo_c, 2).tolist()}..{np.round(hi_c, 2).tolist()})",
             "the cloud and the scene must be in the same world frame and units (metres)",
         )
@@ -210,9 +212,10 @@ def read_voxel_labels(path: Path, n: int) -> np.ndarray:
     if bad.any():
         raise InputError(
             path,
-            f"holds label {int(labels[bad][0])}, outside its {classes} classes (0-{classes - 1}, or {IGNORE_LABEL} for none)",
+            f"holds label {int(labels[bad][0])}, outside its {classes} classes (0-{classes - 1}, or {IGNORE_LABEL} "
+            "for none)",
             fix,
-        )  # noqa: E501
+        )
     return labels
 
 

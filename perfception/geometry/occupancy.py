@@ -120,9 +120,13 @@ class OccupancyGrid:
     def load(path) -> OccupancyGrid:
         path = Path(path)
         data = read_npz(
-            path, "perfception occupancy grid", "pass the grid.npz written by apps/init_from_depth.py (run it again)",
-            FORMAT, (FORMAT_VERSION,), ("resolution", "indices", "world_to_unit", "source_voxel_m", "dilation"),
-        )  # fmt: skip
+            path,
+            "perfception occupancy grid",
+            "pass the grid.npz written by apps/init_from_depth.py (run it again)",
+            FORMAT,
+            (FORMAT_VERSION,),
+            ("resolution", "indices", "world_to_unit", "source_voxel_m", "dilation"),
+        )
         res = int(data["resolution"])
         require_memory(res**3, f"a {res}^3 occupancy grid", path, "run apps/init_from_depth.py with a smaller grid")
         idx = data["indices"].astype(np.int64)

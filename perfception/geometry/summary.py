@@ -101,7 +101,8 @@ def format_summary(s: SceneSummary) -> str:
         d = s.depth
         lines.append(f"depth:       {s.depth_units}")
         lines.append(
-            f"             {d.valid_fraction * 100:.1f}% valid, median {d.median_m:.3f} m, range {d.min_m:.3f}-{d.max_m:.3f} m (over {d.frames_sampled} frames)"
+            f"             {d.valid_fraction * 100:.1f}% valid, median {d.median_m:.3f} m, range "
+            f"{d.min_m:.3f}-{d.max_m:.3f} m (over {d.frames_sampled} frames)"
         )
     else:
         lines.append("depth:       none")

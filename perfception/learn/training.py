@@ -122,9 +122,16 @@ def train_in_folder(
         folder.resume(trainer, cfg)
     until = cfg.iterations if stop_after is None else min(cfg.iterations, trainer.step + stop_after)
     run_steps(
-        trainer, until, cfg.iterations, folder, cfg, Checkpointer(cfg.checkpoint_every),
-        desc=desc, show_progress=show_progress, postfix=postfix,
-    )  # fmt: skip
+        trainer,
+        until,
+        cfg.iterations,
+        folder,
+        cfg,
+        Checkpointer(cfg.checkpoint_every),
+        desc=desc,
+        show_progress=show_progress,
+        postfix=postfix,
+    )
     if trainer.step >= cfg.iterations:
         save_state(folder.path / MODEL_FILE, trainer.model_state(), model_format)
         folder.finish(cfg, extra)

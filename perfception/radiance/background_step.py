@@ -111,9 +111,15 @@ class BackgroundStep:
         b = self._kernel_buffers(bg)
         dtype = bg.density.dtype
         mod.background_backward_cached(
-            self._cache, t, grad_rgb.to(dtype).contiguous(), torch.zeros(len(grad_rgb), dtype=dtype),
-            b.grad_color, b.grad_density, b.marks, background_kernel_options(mod),
-        )  # fmt: skip
+            self._cache,
+            t,
+            grad_rgb.to(dtype).contiguous(),
+            torch.zeros(len(grad_rgb), dtype=dtype),
+            b.grad_color,
+            b.grad_density,
+            b.marks,
+            background_kernel_options(mod),
+        )
 
     def add_tv(
         self,
@@ -159,10 +165,20 @@ class BackgroundStep:
         else:
             b = self._kernel_buffers(bg)
             mod.background_rmsprop_marked(
-                bg.density, b.grad_density, opt_density.avg_sq, bg.color, b.grad_color, opt_color.avg_sq,
-                bg.active.contiguous().view(torch.uint8), b.marks, lr_density, lr_color, opt_density.beta,
-                opt_density.eps, torch.get_num_threads(),
-            )  # fmt: skip
+                bg.density,
+                b.grad_density,
+                opt_density.avg_sq,
+                bg.color,
+                b.grad_color,
+                opt_color.avg_sq,
+                bg.active.contiguous().view(torch.uint8),
+                b.marks,
+                lr_density,
+                lr_color,
+                opt_density.beta,
+                opt_density.eps,
+                torch.get_num_threads(),
+            )
         self.grad_color = self.grad_density = None
 
     def _kernel_buffers(self, bg: Background) -> _KernelBuffers:

@@ -244,18 +244,31 @@ class FitConfig(JsonConfig):
             self,
             positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side"),
             nonnegative=(
-                "upsample_threshold", "prune_threshold", "prune_dilate", "init_density", "lambda_tv_density",
-                "lambda_tv_sh", "lambda_sparsity", "lambda_beta", "eval_every", "seed", "foreground_delay_steps",
+                "upsample_threshold",
+                "prune_threshold",
+                "prune_dilate",
+                "init_density",
+                "lambda_tv_density",
+                "lambda_tv_sh",
+                "lambda_sparsity",
+                "lambda_beta",
+                "eval_every",
+                "seed",
+                "foreground_delay_steps",
                 "checkpoint_seconds",
             ),
             fraction=("rms_beta", "tv_fraction", "near_clip"),
             at_least={"resolution": 2, "object_margin": 0.1},
-        )  # fmt: skip
+        )
         if not _HOLDOUT.fullmatch(self.holdout):
             raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
         if self.image_size is not None and min(self.image_size) <= 0:
             raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
-        for name, steps in (("upsample_steps", self.upsample_steps), ("prune_steps", self.prune_steps), ("align.steps", self.align.steps)):  # fmt: skip
+        for name, steps in (
+            ("upsample_steps", self.upsample_steps),
+            ("prune_steps", self.prune_steps),
+            ("align.steps", self.align.steps),
+        ):
             if any(s < 0 or s > self.steps for s in steps):
                 raise ConfigError(name, steps, f"must lie in [0, steps={self.steps}]", "move the steps")
 
@@ -357,7 +370,7 @@ PRESETS = {
             resolution=64,
             lr_density=LRSchedule(30.0, 3e-2, 25000),
             lr_color=LRSchedule(0.1, 5e-6, 25000),
-        ),  # fmt: skip
+        ),
         foreground_delay_steps=167,
         checkpoint_every=500,
     ),

@@ -162,9 +162,15 @@ class Fitter:
             base = sample_tv_rows(grid, c.tv_fraction, self.generator)
             norm = tv_norm(grid, c.tv_fraction)
             tv_rows = add_tv_grads_(
-                grid, gd, gs, weight_density=c.lambda_tv_density, weight_sh=c.lambda_tv_sh, base_rows=base, norm=norm,
+                grid,
+                gd,
+                gs,
+                weight_density=c.lambda_tv_density,
+                weight_sh=c.lambda_tv_sh,
+                base_rows=base,
+                norm=norm,
                 backend=self.backend,
-            )  # fmt: skip
+            )
             clock.lap("tv")
             rows = union_rows(grid.num_voxels, rows, tv_rows)
             self.train_step.dirty(tv_rows)
@@ -293,9 +299,17 @@ class Fitter:
             self.phase_seconds["checkpoint"] = self.phase_seconds.get("checkpoint", 0.0) + seconds
 
         run_steps(
-            self, until, c.steps, folder, c, checkpointer,
-            desc="fit", show_progress=show_progress, postfix=postfix, on_checkpoint=timed,
-        )  # fmt: skip
+            self,
+            until,
+            c.steps,
+            folder,
+            c,
+            checkpointer,
+            desc="fit",
+            show_progress=show_progress,
+            postfix=postfix,
+            on_checkpoint=timed,
+        )
 
     def state_dict(self) -> dict:
         """Everything a resumed fit needs (tensors and plain values)."""

@@ -98,13 +98,19 @@ def detect_kind(path) -> str:
     if "format" in keys and path.suffix == ".npz":
         fmt = str(np.load(path, allow_pickle=False)["format"])
         if fmt == FORMAT:
-            raise InputError(path, "is already a perfception scene file", "use it as it is, or pass --to svox2 / perfception-ckpt to write it out")  # fmt: skip
+            raise InputError(
+                path,
+                "is already a perfception scene file",
+                "use it as it is, or pass --to svox2 / perfception-ckpt to write it out",
+            )
     if {"links", "density_data", "sh_data"} <= keys:
         return "svox2"
     if {"links", "density", "sh", "reso"} <= keys:
         return "downstream-npz"
     if keys:
-        raise InputError(path, f"is an .npz of none of the known layouts (it holds {', '.join(sorted(keys)[:6])})", _FIX_ANY)  # fmt: skip
+        raise InputError(
+            path, f"is an .npz of none of the known layouts (it holds {', '.join(sorted(keys)[:6])})", _FIX_ANY
+        )
     raise InputError(path, "is neither an .npz grid nor a Lightning checkpoint", _FIX_ANY)
 
 
@@ -143,7 +149,9 @@ def read_downstream_npz(path) -> ForeignScene:
     if sh.dtype == np.uint8:
         if "sh_min" not in d or "sh_scale" not in d:
             raise InputError(path, "holds uint8 SH without sh_min and sh_scale", DOWNSTREAM_FIX)
-        sh = sh.astype(np.float32) * d["sh_scale"].astype(np.float32).reshape(1, -1) + d["sh_min"].astype(np.float32).reshape(1, -1)  # fmt: skip
+        sh = sh.astype(np.float32) * d["sh_scale"].astype(np.float32).reshape(1, -1) + d["sh_min"].astype(
+            np.float32
+        ).reshape(1, -1)
     density = np.asarray(d["density"], np.float32).reshape(n, -1) if d["density"].size == n else None
     if density is None or sh.shape[0] != n:
         raise InputError(path, f"holds {d['density'].shape} densities and {sh.shape} SH for {n} links", DOWNSTREAM_FIX)
@@ -179,7 +187,9 @@ def write_scene_files(foreign: ForeignScene, folder: Path, program: str = "conve
     if foreign.labels is not None:
         lab = foreign.labels
         share = float(np.mean(lab != IGNORE_LABEL)) if len(lab) else 0.0
-        write_voxel_labels(folder / "labels.npz", lab, foreign.label_distance, SCANNET20_NAMES, share, str(foreign.source))  # fmt: skip
+        write_voxel_labels(
+            folder / "labels.npz", lab, foreign.label_distance, SCANNET20_NAMES, share, str(foreign.source)
+        )
     g = foreign.scene.grid
     source = {
         "kind": foreign.kind,

@@ -90,7 +90,10 @@ def find_checkpoint(src: Path) -> Path:
 def read_config(folder: Path) -> dict:
     """``LitPlenoxel.*`` of ``config.gin`` or the ``key = value`` lines of
     ``args.txt`` (values as Python literals where they parse)."""
-    for name, pattern in (("config.gin", r"^\s*LitPlenoxel\.(\w+)\s*=\s*(.+?)\s*$"), ("args.txt", r"^\s*(\w+)\s*=\s*(.+?)\s*$")):  # fmt: skip
+    for name, pattern in (
+        ("config.gin", r"^\s*LitPlenoxel\.(\w+)\s*=\s*(.+?)\s*$"),
+        ("args.txt", r"^\s*(\w+)\s*=\s*(.+?)\s*$"),
+    ):
         p = folder / name
         if p.is_file():
             out = {}
@@ -166,7 +169,7 @@ def release_resolution(path: Path, reso_list, reso_idx, voxel_index: np.ndarray,
                     path,
                     f"it links voxel {top:,}, past the {r}^3 grid that reso_idx {reso_idx} of {source} gives",
                     "keep the scene folder's own config.gin (or args.txt) beside its checkpoint",
-                )  # noqa: E501
+                )
             return r
     else:
         candidates = sorted({r for rs in lists for r in rs})
@@ -175,7 +178,8 @@ def release_resolution(path: Path, reso_list, reso_idx, voxel_index: np.ndarray,
         return fitting[0]
     raise InputError(
         folder,
-        f"cannot tell the grid's resolution: no reso_idx in the checkpoint, no config.gin or args.txt, and its voxel indices fit {', '.join(f'{r}^3' for r in fitting) or 'none'} of {source}",  # noqa: E501
+        "cannot tell the grid's resolution: no reso_idx in the checkpoint, no config.gin or args.txt, and its voxel "
+        f"indices fit {', '.join(f'{r}^3' for r in fitting) or 'none'} of {source}",
         "keep the scene folder's config.gin (or args.txt) beside its checkpoint",
     )
 
@@ -270,7 +274,7 @@ def read_label_info(folder: Path) -> dict | None:
                 path,
                 f"its cameras do not fit together (extrinsics {e.shape}, intrinsics {k.shape}, image_sizes {hw.shape})",
                 fix,
-            )  # noqa: E501
+            )
         if not (np.all(np.isfinite(e)) and np.all(np.isfinite(k)) and np.all(hw >= 1)):
             raise InputError(path, "its cameras hold non-finite numbers or empty images", fix)
         info["cameras"] = [_world_camera(e[i], k[i], hw[i], T, scale) for i in range(n)]
@@ -352,7 +356,7 @@ def read_perfception_checkpoint(src, scan_center=None) -> SceneFile:
     except (ValueError, TypeError, KeyError, AttributeError, IndexError) as e:  # JSON or arrays that do not fit
         raise InputError(
             path, f"its perfception extras (background, cameras, options) cannot be read ({type(e).__name__}: {e})", FIX
-        ) from None  # noqa: E501
+        ) from None
     return scene
 
 
@@ -451,7 +455,8 @@ def write_perfception_checkpoint(scene: SceneFile, out: Path, layout: str = "co3
             out / "config.gin",
             "# Parameters for LitPlenoxel (written by perfception: the grid's resolution and background)\n"
             f"LitPlenoxel.reso = [[{r}, {r}, {r}]]\nLitPlenoxel.background_brightness = {a.brightness}\n"
-            f"LitPlenoxel.background_nlayers = {nl}\nLitPlenoxel.background_reso = {rows}\nLitPlenoxel.quantize = {quantize}\n",
+            f"LitPlenoxel.background_nlayers = {nl}\nLitPlenoxel.background_reso = {rows}\nLitPlenoxel.quantize = "
+            f"{quantize}\n",
         )
     else:
         write_text_atomic(out / "args.txt", f"reso = [[{r}, {r}, {r}]]\nbackground_nlayers = {nl}\n")

@@ -98,7 +98,12 @@ def render_cameras(
     check_writes([out / "transforms.json", *(out / _file_name(n, layer) for n in names for layer in config.layers)])
     remove_ours(out / "transforms.json")  # written last: a killed re-render never lists the last run's cameras
     background = scene_background(scene, config.background)
-    cams = [c if config.scale == 1.0 else c.scaled(max(1, round(c.width * config.scale)), max(1, round(c.height * config.scale))) for c in cameras]  # fmt: skip
+    cams = [
+        c
+        if config.scale == 1.0
+        else c.scaled(max(1, round(c.width * config.scale)), max(1, round(c.height * config.scale)))
+        for c in cameras
+    ]
     written: list[Path] = []
     bar = Progress(len(cams), "render", enabled=show_progress)
     for cam, name in zip(cams, names):
@@ -145,7 +150,7 @@ def _check_render_size(cameras: Sequence[Camera], scale: float) -> None:
         f"rendering {w:,}x{h:,}-pixel images (--scale {scale:g})",
         None,
         "give a smaller --scale",
-    )  # noqa: E501
+    )
 
 
 def _file_name(name: str, layer: str) -> str:

@@ -160,7 +160,7 @@ def background_from_arrays(path: Path, desc: dict, data: dict) -> Background:
     n = layers * rows * 2 * rows
     require_memory(
         n * 21.0, f"the background model of {layers} layers of {rows}x{2 * rows} texels", path, "fit it again"
-    )  # noqa: E501
+    )
     idx = data["bg_texel_index"].astype(np.int64)
     q, dens = data["bg_color_quantized"], data["bg_density"].astype(np.float32)
     if q.shape != (len(idx), 3) or dens.shape != (len(idx),) or (len(idx) and (idx.min() < 0 or idx.max() >= n)):
@@ -356,7 +356,7 @@ def _scene_from_arrays(path: Path, data: dict, r: int, idx, dens, q, lo, sc, dev
                 path,
                 f"its {key!r} is {type(value).__name__}, not {type(default).__name__}",
                 "the file is damaged; fit the scene again",
-            )  # noqa: E501
+            )
         return value
 
     background = js("background", {"type": "constant", "color": [0, 0, 0]})

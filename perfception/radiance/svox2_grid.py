@@ -108,7 +108,11 @@ def check_svox2_arrays(a: Svox2Arrays, path: Path, fix: str) -> None:
     dim = a.sh.shape[1] // 3
     if dim not in (1, 4, 9):
         degree = math.isqrt(dim) - 1 if math.isqrt(dim) ** 2 == dim else None
-        raise InputError(path, f"holds SH of {dim} coefficients a channel (degree {degree}); perfception reads degree 0 to 2", "refit with sh_dim 9 (or fewer)")  # fmt: skip
+        raise InputError(
+            path,
+            f"holds SH of {dim} coefficients a channel (degree {degree}); perfception reads degree 0 to 2",
+            "refit with sh_dim 9 (or fewer)",
+        )
     require_memory(grid_bytes(r, n), f"the {r}^3 grid of {n:,} voxels", path)
     idx = a.voxel_index
     if idx.shape != (n,) or (n and (idx.min() < 0 or idx.max() >= r**3 or len(np.unique(idx)) != n)):
@@ -200,16 +204,20 @@ def read_svox2(path) -> SceneFile:
     path = Path(path)
     data = read_npz(
         path, "svox2 grid file", SVOX2_FIX, required=("links", "density_data", "sh_data"), fields=SVOX2_FIELDS
-    )  # noqa: E501
+    )
     basis = (
         npz_scalar(data, "basis_type", "int", path, "svox2 grid file", SVOX2_FIX) if "basis_type" in data else BASIS_SH
     )
     if basis != BASIS_SH:
         kind = {4: "a learned 3D texture", 255: "an MLP"}.get(basis, f"basis type {basis}")
-        raise InputError(path, f"holds {kind} basis, not spherical harmonics", "convert a grid fitted with SH (basis_type 1)")  # fmt: skip
+        raise InputError(
+            path, f"holds {kind} basis, not spherical harmonics", "convert a grid fitted with SH (basis_type 1)"
+        )
     links = data["links"]
     if links.ndim != 3 or len(set(links.shape)) != 1:
-        raise InputError(path, f"holds a {'x'.join(map(str, links.shape))} grid; perfception's grids are cubes", SVOX2_FIX)  # fmt: skip
+        raise InputError(
+            path, f"holds a {'x'.join(map(str, links.shape))} grid; perfception's grids are cubes", SVOX2_FIX
+        )
     radius = data.get("radius", np.ones(3)).astype(np.float64).reshape(-1)
     center = data.get("center", np.zeros(3)).astype(np.float64).reshape(-1)
     if radius.shape != (3,) or center.shape != (3,) or np.ptp(radius) > 1e-6 * radius.max() or radius.min() <= 0:
@@ -246,7 +254,11 @@ def _file_frame(center: np.ndarray, radius: float, world_to_svox2, path: Path) -
     a = np.asarray(world_to_svox2, np.float64)
     q, t = a[:3, :3], a[:3, 3]
     if a.shape != (4, 4) or not np.allclose(q @ q.T, np.eye(3), atol=1e-6) or not np.all(np.isfinite(a)):
-        raise InputError(path, f"its {WORLD_KEY} is not a rigid 4x4 transform", "write the file again with apps/convert.py --to svox2")  # fmt: skip
+        raise InputError(
+            path,
+            f"its {WORLD_KEY} is not a rigid 4x4 transform",
+            "write the file again with apps/convert.py --to svox2",
+        )
     identity = np.allclose(q, np.eye(3), atol=1e-12)
     return Normalization(q.T @ (center - t), radius, None if identity else q)
 
@@ -313,7 +325,13 @@ def background_from_svox2(a: Svox2Arrays, path: Path, fix: str) -> Background:
     """Our background model from svox2's (see the module docstring: its axes
     are turned onto ours, texels resampled half a texel, densities scaled)."""
     links, values = a.background_links, a.background_data
-    if links is None or links.ndim != 2 or links.shape[0] != 2 * links.shape[1] or values.ndim != 3 or values.shape[2] != 4:  # fmt: skip
+    if (
+        links is None
+        or links.ndim != 2
+        or links.shape[0] != 2 * links.shape[1]
+        or values.ndim != 3
+        or values.shape[2] != 4
+    ):
         raise InputError(path, "its background links and data are not a multi-sphere image", fix)
     w, h = links.shape
     nl = values.shape[1]

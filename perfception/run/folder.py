@@ -243,7 +243,9 @@ def claim_file(out: PathLike, inputs: Iterable[PathLike | None] = ()) -> Path:
     target = resolve(out)
     ours = file_is_ours(target) or is_ours(target.parent)
     if os.path.lexists(target) and (not target.is_file() or not ours):
-        raise InputError(out, "is a file (or folder) that perfception did not write", _NOT_OURS_FIX.replace("empty it", "delete it"))  # fmt: skip
+        raise InputError(
+            out, "is a file (or folder) that perfception did not write", _NOT_OURS_FIX.replace("empty it", "delete it")
+        )
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
     except PermissionError as e:

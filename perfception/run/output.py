@@ -66,7 +66,10 @@ APPEND = "append"
 #: eight random characters): ours, whether or not a killed write left it
 _TEMPORARY = re.compile(r"\..+\.[A-Za-z0-9_]{8}\.tmp")
 
-_MOVE_OUT = "move it out of the folder (perfception never replaces or deletes a file it did not write), or choose another output folder"  # noqa: E501
+_MOVE_OUT = (
+    "move it out of the folder (perfception never replaces or deletes a file it did not write), "
+    "or choose another output folder"
+)
 
 
 @dataclass
@@ -188,7 +191,7 @@ def acquire(root: Path, program: str, shared: bool = False, fresh: bool = False)
         if e.errno == errno.ELOOP:
             raise InputError(
                 root / LOCK, "is a symbolic link", "remove it; perfception never writes through a link"
-            ) from None  # noqa: E501
+            ) from None
         raise InputError(root, f"cannot be written ({e.strerror})", "choose a folder you may write to") from None
     try:
         fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
@@ -196,7 +199,8 @@ def acquire(root: Path, program: str, shared: bool = False, fresh: bool = False)
         os.close(fd)
         raise InputError(
             root,
-            f"is being written by {_holder(root)} right now; two programs writing one folder would replace each other's files",  # noqa: E501
+            f"is being written by {_holder(root)} right now; two programs writing one folder would replace each "
+            "other's files",
             "wait for it to finish (or stop it), or choose another output folder",
         ) from None
     if not shared:
@@ -220,7 +224,7 @@ def release(root: Path, complete: bool = True) -> None:
                 out,
                 lambda d: d.__setitem__("state", "complete") if d.get("state") == "writing" else False,
                 True,
-            )  # noqa: E501
+            )
     finally:
         if out.lock_fd is not None and out.pid == os.getpid():
             os.close(out.lock_fd)
@@ -411,7 +415,7 @@ class Guard:
                 path,
                 f"is a symbolic link (to {os.readlink(path)})",
                 "remove the link (perfception never writes through a link), or choose another output folder",
-            )  # noqa: E501
+            )
 
     def before_remove(self, path) -> None:
         found = _checked(path)
@@ -491,7 +495,7 @@ def require_complete(path, what: str = "output") -> None:
             path,
             f"is in a folder that {_holder(folder)} is writing right now",
             f"wait for it to finish, then read the {what}",
-        )  # noqa: E501
+        )
     raise InputError(
         path,
         f"is in a folder that perfception {program} left half-written (it stopped before finishing)",

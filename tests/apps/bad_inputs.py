@@ -72,7 +72,9 @@ def make_samples(root: Path) -> Samples:
     shutil.copy2(root / "fit" / "scene.npz", dataset / "scenes" / "toy" / "scene.npz")
     n = np.load(root / "fit" / "scene.npz")["voxel_index"].shape[0]
     labels = np.random.default_rng(0).integers(0, 3, n)
-    write_voxel_labels(dataset / "scenes" / "toy" / "labels.npz", labels, np.zeros(n, np.float32), SCANNET20_NAMES, 1.0, "test")  # fmt: skip
+    write_voxel_labels(
+        dataset / "scenes" / "toy" / "labels.npz", labels, np.zeros(n, np.float32), SCANNET20_NAMES, 1.0, "test"
+    )
     index = {"version": 1, "scenes": [{"id": "toy", "path": "scenes/toy", "label": "thing", "metrics": {"psnr": 20.0}}]}
     (dataset / "dataset.json").write_text(json.dumps(index))
     (dataset / "status.jsonl").write_text(json.dumps({"id": "toy", "state": "done", "metrics": {"psnr": 20.0}}) + "\n")
@@ -264,7 +266,7 @@ CASES: list[Case] = [
             _payload(_marked(w / "out", "fit") / "checkpoint.pt", w, "perfception-checkpoint").parent,
             *FIT,
             "--resume",
-        ],  # noqa: E501
+        ],
         2,
         r"checkpoint\.pt: holds pickled objects other than tensors",
     ),
@@ -277,7 +279,7 @@ CASES: list[Case] = [
             s.scene_file,
             "--out",
             w / "out",
-        ],  # noqa: E501
+        ],
         2,
         r"model\.pt: holds pickled objects",
     ),
@@ -290,7 +292,7 @@ CASES: list[Case] = [
             s.dataset,
             "--out",
             w / "m.json",
-        ],  # noqa: E501
+        ],
         2,
         r"model\.pt: holds pickled objects",
     ),
@@ -308,7 +310,7 @@ CASES: list[Case] = [
             "2",
             "--resume",
             "--quiet",
-        ],  # noqa: E501
+        ],
         2,
         r"checkpoint\.pt: holds pickled objects",
     ),
@@ -321,7 +323,7 @@ CASES: list[Case] = [
             s.scene_file,
             "--out",
             w / "p.json",
-        ],  # noqa: E501
+        ],
         2,
         r"model\.pt: holds pickled objects",
     ),
@@ -334,7 +336,7 @@ CASES: list[Case] = [
             s.dataset,
             "--out",
             w / "m.json",
-        ],  # noqa: E501
+        ],
         2,
         r"model\.pt: holds pickled objects",
     ),
@@ -435,7 +437,7 @@ CASES: list[Case] = [
             s.dataset,
             "--out",
             _text(w / "thesis.json", "{}"),
-        ],  # noqa: E501
+        ],
         2,
         r"thesis\.json: is a file \(or folder\) that perfception did not write",
     ),
@@ -448,7 +450,7 @@ CASES: list[Case] = [
             s.scene_file,
             "--out",
             _text(w / "top5.json", "[1]"),
-        ],  # noqa: E501
+        ],
         2,
         r"top5\.json: is a file \(or folder\) that perfception did not write",
     ),
@@ -471,7 +473,7 @@ CASES: list[Case] = [
         _fit_with(_frame0("transform_matrix", "identity")),
         2,
         r"transform_matrix is not a matrix of numbers",
-    ),  # noqa: E501
+    ),
     Case(
         "a transform_matrix of the wrong shape",
         "fit",
@@ -498,7 +500,7 @@ CASES: list[Case] = [
         _fit_with(_frame0("file_path", "../../etc/passwd")),
         2,
         r"leaves the capture folder",
-    ),  # noqa: E501
+    ),
     Case(
         "an absolute image path",
         "fit",
@@ -558,7 +560,7 @@ CASES: list[Case] = [
             _dataset(w, s, lambda i: i["scenes"][0].update(id=str(w / "victim"), path=str(w / "victim"))),
             "--out",
             w / "out",
-        ],  # noqa: E501
+        ],
         2,
         r"dataset\.json: scene id .* is not a folder name",
     ),
@@ -570,7 +572,7 @@ CASES: list[Case] = [
             _dataset(w, s, lambda i: i["scenes"][0].update(path="../../elsewhere")),
             "--out",
             w / "out",
-        ],  # noqa: E501
+        ],
         2,
         r"outside its scenes/toy folder",
     ),
@@ -582,7 +584,7 @@ CASES: list[Case] = [
             _dataset(w, s, status_line=json.dumps({"id": "../x", "state": "done"})),
             "--out",
             w / "out",
-        ],  # noqa: E501
+        ],
         2,
         r"status\.jsonl: line 2: scene id '\.\./x' is not a folder name",
     ),
@@ -595,7 +597,7 @@ CASES: list[Case] = [
             "--out",
             w / "out",
             "--quiet",
-        ],  # noqa: E501
+        ],
         0,
         r"wrote .*index\.html",
     ),
@@ -627,28 +629,28 @@ CASES: list[Case] = [
         lambda w, s: [_capture(w, s), "--out", w / "out", *FIT, "--resolution", "2000"],
         2,
         r"2000\^3 grid .* needs about",
-    ),  # noqa: E501
+    ),
     Case(
         "--image-size 100000x100000 (fit)",
         "fit",
         lambda w, s: [_capture(w, s), "--out", w / "out", *FIT, "--image-size", "100000x100000"],
         2,
         r"training images .* needs about",
-    ),  # noqa: E501
+    ),
     Case(
         "--batch-size 1e10",
         "fit",
         lambda w, s: [_capture(w, s), "--out", w / "out", *FIT, "--batch-size", "1e10"],
         2,
         r"--batch-size: invalid int value",
-    ),  # noqa: E501
+    ),
     Case(
         "--batch-size 10000000000",
         "fit",
         lambda w, s: [_capture(w, s), "--out", w / "out", *FIT, "--batch-size", "10000000000"],
         2,
         r"batch of 10,000,000,000 rays needs about",
-    ),  # noqa: E501
+    ),
     # -- options out of range
     Case(
         "--min-psnr nan",
@@ -660,7 +662,7 @@ CASES: list[Case] = [
             w / "ds",
             "--min-psnr",
             "nan",
-        ],  # noqa: E501
+        ],
         2,
         r"--min-psnr nan: is not a finite number",
     ),
@@ -675,7 +677,7 @@ CASES: list[Case] = [
             "--engine",
             "ray",
             "--quiet",
-        ],  # noqa: E501
+        ],
         2,
         r"RAY_ADDRESS is set \(127\.0\.0\.1:6379\) but no Ray address was given.*--address auto",
         env={"RAY_ADDRESS": "127.0.0.1:6379"},
@@ -827,8 +829,10 @@ def _held(folder: Path, program: str, seconds: float = 120.0) -> Path:
     ready = folder.parent / f".{folder.name}.held"
     proc = subprocess.Popen(
         [sys.executable, "-c", _HOLDER, str(folder), program, str(ready), str(seconds)],
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     for _ in range(600):
         if ready.exists() or proc.poll() is not None:
             break
@@ -893,7 +897,10 @@ def _inflating_scene(w: Path, s: Samples) -> Path:
 
 def _ply_claiming(w: Path, count: int) -> Path:
     p = w / "labels.ply"
-    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\nproperty float x\nproperty float y\nproperty float z\nproperty ushort label\nend_header\n"  # noqa: E501
+    header = (
+        f"ply\nformat binary_little_endian 1.0\nelement vertex {count}\n"
+        "property float x\nproperty float y\nproperty float z\nproperty ushort label\nend_header\n"
+    )
     p.write_bytes(header.encode() + bytes(14 * 4))
     return p
 
@@ -925,7 +932,7 @@ def _transforms_encoded(encoding: str, bom: bool = False):
         text = (cap / "transforms.json").read_text()
         (cap / "transforms.json").write_bytes(
             (b"\xef\xbb\xbf" if bom else b"") + text.replace("\\u00e0", "à").encode(encoding)
-        )  # noqa: E501
+        )
         return [cap]
 
     return build
@@ -939,7 +946,7 @@ ROUND_TWO: list[Case] = [
         _convert_over_user_file,
         2,
         r"notes\.txt: was not written by perfception.*would delete it",
-    ),  # noqa: E501
+    ),
     Case(
         "init_from_depth --out an earlier init holding a file of the user's",
         "init_from_depth",
@@ -950,7 +957,7 @@ ROUND_TWO: list[Case] = [
             "--image-size",
             "native",
             "--quiet",
-        ],  # noqa: E501
+        ],
         2,
         r"notes\.txt: was not written by perfception",
     ),
@@ -965,7 +972,7 @@ ROUND_TWO: list[Case] = [
             "4",
             "--size",
             "16x16",
-        ],  # noqa: E501
+        ],
         2,
         r"keep\.md: was not written by perfception",
     ),
@@ -975,14 +982,14 @@ ROUND_TWO: list[Case] = [
         _fit_over_user_file_in_renders,
         2,
         r"my_notes\.txt: was not written by perfception",
-    ),  # noqa: E501
+    ),
     Case(
         "render over an output file the user has replaced",
         "render",
         _render_over_changed_file,
         2,
         r"has changed since perfception wrote it",
-    ),  # noqa: E501
+    ),
     # -- 2. never write through a link
     Case(
         "export whose strips/ links to a folder of the user's",
@@ -990,28 +997,28 @@ ROUND_TWO: list[Case] = [
         _export_through_linked_strips,
         2,
         r"strips: is a symbolic link to .* outside the output folder",
-    ),  # noqa: E501
+    ),
     Case(
         "render whose output file is a link to a file of the user's",
         "render",
         _render_into_linked_file,
         2,
         r"is a symbolic link \(to .*figure\.png\)",
-    ),  # noqa: E501
+    ),
     Case(
         "fit whose renders/ links to a folder of the user's",
         "fit",
         _fit_into_linked_renders,
         2,
         r"renders: is a symbolic link",
-    ),  # noqa: E501
+    ),
     Case(
         "make_synthetic over an output whose images/ links to the user's",
         "make_synthetic",
         _synthetic_over_linked_images,
         2,
         r"images: is a symbolic link",
-    ),  # noqa: E501
+    ),
     # -- 3. one writer per output folder
     Case(
         "fit --out a folder another fit is writing",
@@ -1019,35 +1026,35 @@ ROUND_TWO: list[Case] = [
         lambda w, s: [_capture(w, s), "--out", _held(w / "fit", "fit"), *FIT, "--resume"],
         2,
         r"fit: is being written by perfception fit \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "render --out a folder another render is writing",
         "render",
         lambda w, s: [s.scene_file, "--out", _held(w / "r", "render"), "--test-views"],
         2,
         r"is being written by perfception render \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "export --out a folder another export is writing",
         "export",
         lambda w, s: [s.scene_file, "--out", _held(w / "e", "export"), "--what", "points"],
         2,
         r"is being written by perfception export \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "convert --out a folder another convert is writing",
         "convert",
         lambda w, s: [_converted(w, s)[0], "--out", _held(w / "c2", "convert")],
         2,
         r"is being written by perfception convert \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "init_from_depth --out a folder another init is writing",
         "init_from_depth",
         lambda w, s: [s.room_capture, "--out", _held(w / "i", "init-from-depth"), "--image-size", "native"],
         2,
         r"is being written by perfception init-from-depth \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "segment train --out a run another training is writing",
         "segment",
@@ -1062,7 +1069,7 @@ ROUND_TWO: list[Case] = [
         ],
         2,
         r"is being written by perfception segment train \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "classify train --out a run another training is writing",
         "classify",
@@ -1077,14 +1084,14 @@ ROUND_TWO: list[Case] = [
         ],
         2,
         r"is being written by perfception classify train \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "make_synthetic --out a folder another make_synthetic is writing",
         "make_synthetic",
         lambda w, s: ["object", "--out", _held(w / "o", "make-synthetic"), "--views", "4", "--size", "16x16"],
         2,
         r"is being written by perfception make-synthetic \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "segment predict --out a folder another predict is writing",
         "segment",
@@ -1097,14 +1104,14 @@ ROUND_TWO: list[Case] = [
         ],
         2,
         r"is being written by perfception segment predict \(process \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "convert --to perfception-ckpt over an output holding a link",
         "convert",
         _ckpt_over_link,
         2,
         r"is a symbolic link",
-    ),  # noqa: E501
+    ),
     # -- 4. a killed rewrite must not look finished
     Case(
         "export of a scene whose fit was killed mid-rewrite",
@@ -1112,28 +1119,28 @@ ROUND_TWO: list[Case] = [
         lambda w, s: [_half_written(w, s) / "scene.npz", "--out", w / "out", "--what", "points"],
         2,
         r"scene\.npz: is in a folder that perfception fit left half-written",
-    ),  # noqa: E501
+    ),
     Case(
         "render of a scene whose fit was killed mid-rewrite",
         "render",
         lambda w, s: [_half_written(w, s) / "scene.npz", "--out", w / "out", "--test-views"],
         2,
         r"left half-written.*run fit again",
-    ),  # noqa: E501
+    ),
     Case(
         "segment train on a folder of fits, one killed mid-rewrite",
         "segment",
         lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--iterations", "2", "--quiet"],
         2,
         r"fit/scene\.npz: is in a folder that perfception fit left half-written",
-    ),  # noqa: E501
+    ),
     Case(
         "classify train on a folder of fits, one killed mid-rewrite",
         "classify",
         lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--iterations", "2", "--quiet"],
         2,
         r"left half-written",
-    ),  # noqa: E501
+    ),
     # -- 5. sizes from input, checked before allocating
     Case(
         "a scene file whose honest arrays inflate 400 MB from a few hundred KB",
@@ -1141,28 +1148,28 @@ ROUND_TWO: list[Case] = [
         lambda w, s: [_inflating_scene(w, s), "--out", w / "out", "--test-views"],
         2,
         r"inflate .* a decompression bomb.*needs about",
-    ),  # noqa: E501
+    ),
     Case(
         "render --scale 10000",
         "render",
         lambda w, s: [s.scene_file, "--out", w / "out", "--test-views", "--scale", "10000"],
         2,
         r"--scale 10000 makes .*-pixel images",
-    ),  # noqa: E501
+    ),
     Case(
         "render --orbit 1000000000",
         "render",
         lambda w, s: [s.scene_file, "--out", w / "out", "--orbit", "1000000000"],
         2,
         r"--orbit: 1,000,000,000 is more than the 100,000",
-    ),  # noqa: E501
+    ),
     Case(
         "a PLY header claiming 10^12 vertices",
         "segment",
         lambda w, s: ["label", s.scene_file, _ply_claiming(w, 10**12), "--out", w / "labels.npz"],
         2,
         r"labels\.ply: its header claims 1,000,000,000,000 vertex rows.*needs? .*memory",
-    ),  # noqa: E501
+    ),
     # -- 6. one reader for every structured file
     Case(
         "a scene file whose resolution is an array",
@@ -1170,42 +1177,42 @@ ROUND_TWO: list[Case] = [
         lambda w, s: [_scene_with(w, s, _resolution_as_array), "--out", w / "out", "--test-views"],
         2,
         r"'resolution' is a int64 array of shape \(2,\), not one int",
-    ),  # noqa: E501
+    ),
     Case(
         "a truncated metrics.json beside the scene",
         "export",
         lambda w, s: [_fit_with_truncated_metrics(w, s), "--out", w / "out", "--what", "report"],
         2,
         r"metrics\.json: the fit's metrics is not valid JSON \(.* line \d+, column \d+\)",
-    ),  # noqa: E501
+    ),
     Case(
         "a manifest saved as cp1252",
         "build_dataset",
         lambda w, s: ["--manifest", _manifest(w, s, "cp1252"), "--out", w / "ds", "--list"],
         2,
         r"manifest\.csv: the manifest is not UTF-8 text \(byte 0x96 on line 2",
-    ),  # noqa: E501
+    ),
     Case(
         "a manifest in UTF-8 with a byte-order mark",
         "build_dataset",
         lambda w, s: ["--manifest", _manifest(w, s, "utf-8", bom=True), "--out", w / "ds", "--list"],
         0,
         r"toy",
-    ),  # noqa: E501
+    ),
     Case(
         "a transforms.json in UTF-8 with a byte-order mark",
         "scene_info",
         _transforms_encoded("utf-8", bom=True),
         0,
         r"frames",
-    ),  # noqa: E501
+    ),
     Case(
         "a transforms.json saved as Latin-1",
         "scene_info",
         _transforms_encoded("latin-1"),
         2,
         r"transforms\.json: the transforms file is not UTF-8 text",
-    ),  # noqa: E501
+    ),
     Case(
         "a fit under a 64 KB file-size limit (ulimit -f)",
         "fit",
@@ -1213,7 +1220,7 @@ ROUND_TWO: list[Case] = [
         1,
         r"larger than this process may write \(a file-size limit of 65,536 bytes",
         file_size_limit=65536,
-    ),  # noqa: E501
+    ),
     # -- 7. every count and scale option is bounded
     Case(
         "render --orbit -3",
@@ -1221,21 +1228,21 @@ ROUND_TWO: list[Case] = [
         lambda w, s: [s.scene_file, "--out", w / "out", "--orbit", "-3"],
         2,
         r"--orbit: -3 must be at least 1",
-    ),  # noqa: E501
+    ),
     Case(
         "render --orbit 0",
         "render",
         lambda w, s: [s.scene_file, "--out", w / "out", "--orbit", "0"],
         2,
         r"--orbit: 0 must be at least 1",
-    ),  # noqa: E501
+    ),
     Case(
         "render --random-poses 0",
         "render",
         lambda w, s: [s.scene_file, "--out", w / "out", "--random-poses", "0"],
         2,
         r"--random-poses: 0 must be at least 1",
-    ),  # noqa: E501
+    ),
     Case(
         "fit --steps -5 (a preset's schedules are scaled by it)",
         "fit",
@@ -1249,14 +1256,14 @@ ROUND_TWO: list[Case] = [
         lambda w, s: ["object", "--out", w / "o", "--views", "0"],
         2,
         r"--views: 0 must be at least 1",
-    ),  # noqa: E501
+    ),
     Case(
         "segment label --max-distance -1",
         "segment",
         lambda w, s: ["label", s.scene_file, _ply_claiming(w, 1), "--max-distance", "-1"],
         2,
         r"--max-distance: -1 must lie in",
-    ),  # noqa: E501
+    ),
 ]
 
 CASES += ROUND_TWO
@@ -1382,8 +1389,13 @@ def _subprocess(case: Case, argv: list, cwd: Path):
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(
             [sys.executable, str(REPO / "apps" / f"{case.program}.py"), *argv],
-            stdout=out, stderr=err, text=True, cwd=cwd, env=env, preexec_fn=limit,
-        )  # fmt: skip
+            stdout=out,
+            stderr=err,
+            text=True,
+            cwd=cwd,
+            env=env,
+            preexec_fn=limit,
+        )
         import threading
 
         timer = threading.Timer(600, proc.kill)  # a hung case ends as a crash, not a hung bench

@@ -28,7 +28,9 @@ def object_dataset(tmp_path_factory):
     for k, fam in enumerate(FAMILIES):
         for i in range(3):
             sid = f"{fam}{i}"
-            cap = generate_object(root / sid, ObjectConfig(seed=10 * k + i, family=fam), views=40, width=48, height=48, distance=2.6)  # fmt: skip
+            cap = generate_object(
+                root / sid, ObjectConfig(seed=10 * k + i, family=fam), views=40, width=48, height=48, distance=2.6
+            )
             e = SceneEntry(sid, "nerf", SourceConfig(cap), label=fam)
             out = build_scene(e, ds, tiny_config())
             assert out.state == "done", out.reason
@@ -40,8 +42,26 @@ def object_dataset(tmp_path_factory):
 
 def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dataset, tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "apps" / "classify.py"), "train", str(object_dataset), "--out", str(run),
-           "--task", "3d", "--features", "SH+D", "--stride", "2", "--iterations", "12", "--batch-size", "2", "--checkpoint-every", "2"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        str(REPO / "apps" / "classify.py"),
+        "train",
+        str(object_dataset),
+        "--out",
+        str(run),
+        "--task",
+        "3d",
+        "--features",
+        "SH+D",
+        "--stride",
+        "2",
+        "--iterations",
+        "12",
+        "--batch-size",
+        "2",
+        "--checkpoint-every",
+        "2",
+    ]
     kill_when(run / "checkpoint.pt", cmd)
     splits = json.loads((object_dataset / "splits.json").read_text())["splits"]
     assert [len(splits[s]) for s in ("train", "val", "test")] == [3, 3, 3]  # 1/1/1 per class
@@ -56,14 +76,34 @@ def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dat
     assert (run / "confusion.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((run / "splits.json").read_text())["splits"] == splits
 
-    pred = run_app("classify.py", "predict", run, object_dataset / "scenes" / "table0", "--out", tmp_path / "p.json", check=True)  # fmt: skip
+    pred = run_app(
+        "classify.py", "predict", run, object_dataset / "scenes" / "table0", "--out", tmp_path / "p.json", check=True
+    )
     top = json.loads((tmp_path / "p.json").read_text())["predictions"][0]["top5"]
     assert len(top) == 3 and abs(sum(t["score"] for t in top) - 1) < 1e-5 and "prediction" in pred.stdout
 
 
 def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, tmp_path):
     run = tmp_path / "run2d"
-    run_app("classify.py", "train", object_dataset, "--out", run, "--task", "2d", "--iterations", "3", "--batch-size", "4", "--image-size", "32", "--bg-aug", "0.5", "--quiet", check=True)  # fmt: skip
+    run_app(
+        "classify.py",
+        "train",
+        object_dataset,
+        "--out",
+        run,
+        "--task",
+        "2d",
+        "--iterations",
+        "3",
+        "--batch-size",
+        "4",
+        "--image-size",
+        "32",
+        "--bg-aug",
+        "0.5",
+        "--quiet",
+        check=True,
+    )
     m = json.loads((run / "metrics.json").read_text())
     assert m["count"] == 9 and m["source"] == "renders"  # 3 test scenes x 3 renders
     run_app("classify.py", "eval", run, object_dataset, "--on", "photos", "--quiet", check=True)

@@ -33,7 +33,9 @@ def _scene_on_points(points: np.ndarray, r: int = 40, seed: int = 0) -> SceneFil
     idx = np.unique(np.floor(points @ g[:3, :3].T + g[:3, 3] + 0.5).astype(np.int64), axis=0)
     idx = idx[np.all((idx >= 0) & (idx < r), axis=1)]
     gen = torch.Generator().manual_seed(seed)
-    grid = PlenoxelGrid.from_coords(r, idx, norm, dens=torch.full((len(idx),), 30.0), sh=torch.randn(len(idx), 27, generator=gen) * 0.3)  # fmt: skip
+    grid = PlenoxelGrid.from_coords(
+        r, idx, norm, dens=torch.full((len(idx),), 30.0), sh=torch.randn(len(idx), 27, generator=gen) * 0.3
+    )
     return SceneFile(grid, {"type": "constant", "color": [1.0, 1.0, 1.0]})
 
 
@@ -66,7 +68,23 @@ def test_segment_trains_on_a_released_scannet_dataset_with_the_scannet_meshes(ro
     assert [s.id for s in ds.scenes] == ["scene0000_00"] and ds.scenes[0].kind == "scannet"
     assert not cache.exists()  # nothing converted until a scene file is read
     run = tmp_path / "run"
-    out = run_app("segment.py", "train", release, "--scannet", scannet, "--cache", cache, "--out", run, "--iterations", "2", "--batch-size", "1", "--quiet", check=True)  # fmt: skip
+    out = run_app(
+        "segment.py",
+        "train",
+        release,
+        "--scannet",
+        scannet,
+        "--cache",
+        cache,
+        "--out",
+        run,
+        "--iterations",
+        "2",
+        "--batch-size",
+        "1",
+        "--quiet",
+        check=True,
+    )
     assert "1 scenes" in out.stdout and (run / "model.pt").is_file()
     assert _listing(release) == before  # never written in place
     converted = next(cache.glob("releases/*/scene0000_00"))
@@ -93,9 +111,30 @@ def test_convert_reads_svox2_and_release_scenes_that_segment_then_labels_and_tra
         src = json.loads((scenes / name / "source.json").read_text())
         assert src["voxels"] == scene.grid.num_voxels
         run_app("segment.py", "label", scenes / name / "scene.npz", ply, check=True)
-    run_app("segment.py", "train", scenes, "--out", tmp_path / "run", "--iterations", "2", "--batch-size", "2", "--quiet", check=True)  # fmt: skip
+    run_app(
+        "segment.py",
+        "train",
+        scenes,
+        "--out",
+        tmp_path / "run",
+        "--iterations",
+        "2",
+        "--batch-size",
+        "2",
+        "--quiet",
+        check=True,
+    )
     # a scene that came without cameras renders on a ring about its cube
-    run_app("render.py", scenes / "from_svox2" / "scene.npz", "--out", tmp_path / "orbit", "--orbit", "2", "--quiet", check=True)  # fmt: skip
+    run_app(
+        "render.py",
+        scenes / "from_svox2" / "scene.npz",
+        "--out",
+        tmp_path / "orbit",
+        "--orbit",
+        "2",
+        "--quiet",
+        check=True,
+    )
     assert len(list((tmp_path / "orbit").glob("orbit_*.png"))) == 2
     # and the converted scene renders with our renderer, unchanged by the trip through svox2
     a, b = load_scene(scenes / "from_svox2" / "scene.npz").grid, load_scene(tmp_path / "scene.npz").grid
@@ -128,7 +167,13 @@ def _object_release(root, shapes: dict) -> None:
             u = (c + 0.5) / 16 * 2 - 1 + 0.05 * i
             keep = fn(u)
             gen = torch.Generator().manual_seed(k * 10 + i)
-            grid = PlenoxelGrid.from_coords(16, c[keep], Normalization(np.zeros(3), 1.0), dens=torch.full((int(keep.sum()),), 40.0), sh=torch.randn(int(keep.sum()), 27, generator=gen) * 0.2)  # fmt: skip
+            grid = PlenoxelGrid.from_coords(
+                16,
+                c[keep],
+                Normalization(np.zeros(3), 1.0),
+                dens=torch.full((int(keep.sum()),), 40.0),
+                sh=torch.randn(int(keep.sum()), 27, generator=gen) * 0.2,
+            )
             folder = root / f"plenoxel_co3d_{seq}"
             folder.mkdir(parents=True)
             _strip_ours(write_perfception_checkpoint(SceneFile(grid, {"type": "constant", "color": [1.0] * 3}), folder))
@@ -138,16 +183,35 @@ def _object_release(root, shapes: dict) -> None:
 
 def test_classify_trains_on_a_released_co3d_dataset_with_its_categories(tmp_path):
     release = tmp_path / "PeRFception-CO3D"
-    _object_release(release, {
-        "ball": lambda u: np.linalg.norm(u, axis=1) < 0.6,
-        "box": lambda u: np.abs(u).max(1) < 0.5,
-        "rod": lambda u: (np.abs(u[:, :2]).max(1) < 0.2) & (np.abs(u[:, 2]) < 0.8),
-    })  # fmt: skip
+    _object_release(
+        release,
+        {
+            "ball": lambda u: np.linalg.norm(u, axis=1) < 0.6,
+            "box": lambda u: np.abs(u).max(1) < 0.5,
+            "rod": lambda u: (np.abs(u[:, :2]).max(1) < 0.2) & (np.abs(u[:, 2]) < 0.8),
+        },
+    )
     before = _listing(release)
     ds = open_dataset(release, cache=tmp_path / "cache")
     assert ds.class_names == ("ball", "box", "rod") and len(ds) == 9 and {s.kind for s in ds.scenes} == {"co3d"}
     run = tmp_path / "run"
-    run_app("classify.py", "train", release, "--cache", tmp_path / "cache", "--out", run, "--task", "3d", "--iterations", "3", "--batch-size", "3", "--quiet", check=True)  # fmt: skip
+    run_app(
+        "classify.py",
+        "train",
+        release,
+        "--cache",
+        tmp_path / "cache",
+        "--out",
+        run,
+        "--task",
+        "3d",
+        "--iterations",
+        "3",
+        "--batch-size",
+        "3",
+        "--quiet",
+        check=True,
+    )
     m = json.loads((run / "metrics.json").read_text())
     assert m["count"] == 3 and set(m["per_class"]) == {"ball", "box", "rod"}
     assert _listing(release) == before  # the splits and the conversions went to the cache

@@ -17,10 +17,26 @@ from perfception.radiance.scene_file import load_scene
 from tests.conftest import run_app
 
 OBJECT_ARGS = [
-    "--preset", "object-quick", "--steps", "80", "--resolution", "16", "--upsample-steps", "40",
-    "--background.resolution", "8", "--batch-size", "1024", "--holdout", "every:6", "--max-image-side", "64",
-    "--checkpoint-every", "20", "--quiet",
-]  # fmt: skip
+    "--preset",
+    "object-quick",
+    "--steps",
+    "80",
+    "--resolution",
+    "16",
+    "--upsample-steps",
+    "40",
+    "--background.resolution",
+    "8",
+    "--batch-size",
+    "1024",
+    "--holdout",
+    "every:6",
+    "--max-image-side",
+    "64",
+    "--checkpoint-every",
+    "20",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -69,9 +85,23 @@ def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3
 def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):
     out = tmp_path / "poses"
     run_app(
-        "render.py", object_fit / "scene.npz", "--out", out, "--random-poses", "5", "--layers", "rgb,fg,bg,mask",
-        "--max-rotation-deg", "90", "--max-translation", "3", "--pose-longest-side", "40", "--quiet", check=True,
-    )  # fmt: skip
+        "render.py",
+        object_fit / "scene.npz",
+        "--out",
+        out,
+        "--random-poses",
+        "5",
+        "--layers",
+        "rgb,fg,bg,mask",
+        "--max-rotation-deg",
+        "90",
+        "--max-translation",
+        "3",
+        "--pose-longest-side",
+        "40",
+        "--quiet",
+        check=True,
+    )
     cams = read_cameras(out / "transforms.json")
     assert len(cams) == 5 and all(max(c.width, c.height) == 40 for _, c in cams)
     for fp, _ in cams:
@@ -97,9 +127,17 @@ def test_a_background_fit_resumes_exactly(co3d_object, tmp_path):
     from perfception.radiance.fit_job import run_fit
 
     cfg = preset(
-        "object-quick", steps=40, resolution=16, upsample_steps=(20,), background={"resolution": 8}, batch_size=512,
-        holdout="every:6", max_image_side=48, checkpoint_every=10, foreground_delay_steps=5,
-    )  # fmt: skip
+        "object-quick",
+        steps=40,
+        resolution=16,
+        upsample_steps=(20,),
+        background={"resolution": 8},
+        batch_size=512,
+        holdout="every:6",
+        max_image_side=48,
+        checkpoint_every=10,
+        foreground_delay_steps=5,
+    )
     scene = open_scene(co3d_object)
     full = run_fit(scene, tmp_path / "full", cfg, show_progress=False)
     assert run_fit(scene, tmp_path / "split", cfg, show_progress=False, stop_after=15) is None  # past the delay

@@ -23,8 +23,22 @@ def _wait_for(cond, proc, timeout=240.0):
 
 def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(object_scene, tmp_path):
     out = tmp_path / "fit"
-    cmd = [sys.executable, str(REPO / "apps" / "fit.py"), str(object_scene), "--out", str(out), "--steps", "4000",
-           "--resolution", "24", "--batch-size", "256", "--checkpoint-every", "5", "--quiet"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        str(REPO / "apps" / "fit.py"),
+        str(object_scene),
+        "--out",
+        str(out),
+        "--steps",
+        "4000",
+        "--resolution",
+        "24",
+        "--batch-size",
+        "256",
+        "--checkpoint-every",
+        "5",
+        "--quiet",
+    ]
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     try:
         _wait_for(lambda: (out / "checkpoint.pt").exists(), first)
@@ -34,7 +48,7 @@ def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(objec
         errors = [ln for ln in second.stderr.splitlines() if "error:" in ln]
         assert len(errors) == 1 and f"is being written by perfception fit (process {first.pid})" in errors[0], (
             second.stderr
-        )  # noqa: E501
+        )
         assert first.poll() is None  # the first run goes on, its checkpoint its own
         assert (out / "checkpoint.pt").stat().st_mtime_ns >= before
     finally:
@@ -62,13 +76,17 @@ def test_a_killed_re_export_is_never_taken_for_a_finished_one(object_scene, tmp_
         "256",
         "--quiet",
         check=True,
-    )  # noqa: E501
+    )
     out = tmp_path / "report"
     args = [str(fit / "scene.npz"), "--out", str(out), "--what", "points,views,report", "--quiet"]
     run_app("export.py", *args, check=True)
     assert (out / "index.html").is_file() and output.read_marker(out)["state"] == "complete"
-    proc = subprocess.Popen([sys.executable, str(REPO / "apps" / "export.py"), *args], cwd=REPO,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO / "apps" / "export.py"), *args],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     _wait_for(lambda: not (out / "index.html").exists(), proc)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()

@@ -161,8 +161,21 @@ def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_t
     m.write_text(f"id,path,kind\nroom,{room_scene},scannet\ntoy,{small_object},nerf\n")
     out = tmp_path / "ds"
     # the room first, then the toy: slow the toy's fit down so the kill lands in it
-    cmd = [sys.executable, str(REPO / "apps" / "build_dataset.py"), "--manifest", str(m), "--out", str(out),
-           *tiny_flags(), "--workers", "1", "--fit.steps", "200", "--fit.checkpoint-every", "50"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        str(REPO / "apps" / "build_dataset.py"),
+        "--manifest",
+        str(m),
+        "--out",
+        str(out),
+        *tiny_flags(),
+        "--workers",
+        "1",
+        "--fit.steps",
+        "200",
+        "--fit.checkpoint-every",
+        "50",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     deadline = time.monotonic() + 240
     while proc.poll() is None and time.monotonic() < deadline:
@@ -190,16 +203,31 @@ def test_ctrl_c_stops_the_builder_and_its_workers(small_object, tmp_path):
     m = tmp_path / "m.csv"
     m.write_text(f"id,path,kind\ntoy,{small_object},nerf\n")
     out = tmp_path / "ds"
-    cmd = [sys.executable, str(REPO / "apps" / "build_dataset.py"), "--manifest", str(m), "--out", str(out),
-           *tiny_flags(), "--fit.steps", "100000", "--fit.checkpoint-every", "50"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        str(REPO / "apps" / "build_dataset.py"),
+        "--manifest",
+        str(m),
+        "--out",
+        str(out),
+        *tiny_flags(),
+        "--fit.steps",
+        "100000",
+        "--fit.checkpoint-every",
+        "50",
+    ]
     # A shell without job control starts background commands with SIGINT
     # ignored, and Python keeps an inherited SIG_IGN, so under `make test &`
     # or nohup the builder would rightly not hear Ctrl-C: give it the
     # disposition an interactive terminal gives.
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )  # fmt: skip
+    )
     deadline = time.monotonic() + 240
     while not (out / "work" / "toy" / "fit" / "checkpoint.pt").exists() and time.monotonic() < deadline:
         time.sleep(0.05)

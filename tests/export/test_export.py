@@ -33,7 +33,9 @@ def sphere_grid() -> PlenoxelGrid:
     sh = np.zeros((keep.sum(), 27), np.float32)
     top = p[keep][:, 2] > 0
     sh[top, 0], sh[~top, 18] = 1.5, 1.5  # DC of red / blue
-    return PlenoxelGrid.from_coords(R, g[keep], Normalization(np.zeros(3), 1.0), dens=torch.tensor(dens), sh=torch.tensor(sh))  # fmt: skip
+    return PlenoxelGrid.from_coords(
+        R, g[keep], Normalization(np.zeros(3), 1.0), dens=torch.tensor(dens), sh=torch.tensor(sh)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -44,11 +46,23 @@ def scene_file(tmp_path_factory):
     cams = sphere_cameras(8, 64, 48, radius=3.0)
     bg = Background.empty(2, 4)
     bg.color[0, :, :, 0] = 1.0
-    scene = SceneFile(grid, {"type": "model"}, cams, cams[:2], [str(i) for i in range(8)], ["0", "1"], {}, {"psnr_mean": 30.0, "per_view": [{"name": "0", "psnr": 29.0}, {"name": "1", "psnr": 31.0}]}, bg)  # fmt: skip
+    scene = SceneFile(
+        grid,
+        {"type": "model"},
+        cams,
+        cams[:2],
+        [str(i) for i in range(8)],
+        ["0", "1"],
+        {},
+        {"psnr_mean": 30.0, "per_view": [{"name": "0", "psnr": 29.0}, {"name": "1", "psnr": 31.0}]},
+        bg,
+    )
     save_scene(folder / "scene.npz", scene)
     z = grid.coords.numpy()[:, 2]
     labels = np.where(z >= R // 2, 1, 5).astype(np.int64)  # two ScanNet-20 classes, top and bottom
-    write_voxel_labels(folder / "labels.npz", labels, np.zeros(len(labels), np.float32), [str(i) for i in range(20)], 1.0, "test")  # fmt: skip
+    write_voxel_labels(
+        folder / "labels.npz", labels, np.zeros(len(labels), np.float32), [str(i) for i in range(20)], 1.0, "test"
+    )
     return folder / "scene.npz"
 
 
@@ -210,8 +224,21 @@ def test_without_the_offscreen_renderer_views_are_ray_cast_and_it_is_said_once(s
 
 def test_the_app_exports_everything_and_exits_0(scene_file, tmp_path):
     # Filament once aborted the process at exit (code 134) after writing every file
-    proc = run_app("export.py", scene_file, "--out", tmp_path / "all", "--frames", "4", "--turntable-side", "32",
-                   "--view-size", "64x48", "--views-per-kind", "1", "--quiet")  # fmt: skip
+    proc = run_app(
+        "export.py",
+        scene_file,
+        "--out",
+        tmp_path / "all",
+        "--frames",
+        "4",
+        "--turntable-side",
+        "32",
+        "--view-size",
+        "64x48",
+        "--views-per-kind",
+        "1",
+        "--quiet",
+    )
     assert proc.returncode == 0, proc.stderr[-1000:]
     assert "Precondition" not in proc.stderr and (tmp_path / "all" / "turntable" / "turntable.mp4").is_file()
     assert len(list((tmp_path / "all" / "views").rglob("*.png"))) >= 6

@@ -20,12 +20,18 @@ def test_binary_round_trip_keeps_ushort_labels(tmp_path):
 
 
 def test_ascii_and_big_endian(tmp_path):
-    ascii_ply = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nproperty ushort label\nend_header\n0 1 2 7\n3 4 5 9\n"
+    ascii_ply = (
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+        "property ushort label\nend_header\n0 1 2 7\n3 4 5 9\n"
+    )
     (tmp_path / "a.ply").write_text(ascii_ply)
     d = read_ply(tmp_path / "a.ply")
     np.testing.assert_allclose(d.points, [[0, 1, 2], [3, 4, 5]])
     np.testing.assert_array_equal(d.labels, [7, 9])
-    header = b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty double x\nproperty double y\nproperty double z\nproperty int label\nend_header\n"
+    header = (
+        b"ply\nformat binary_big_endian 1.0\nelement vertex 1\nproperty double x\nproperty double y\n"
+        b"property double z\nproperty int label\nend_header\n"
+    )
     body = np.array(
         [(1.5, -2.0, 3.25, 70000)], dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("label", ">i4")]
     ).tobytes()

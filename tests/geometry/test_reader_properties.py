@@ -22,7 +22,7 @@ def capture(tmp_path_factory):
 
     return generate_object(
         tmp_path_factory.mktemp("cap") / "object", ObjectConfig(seed=2), views=4, width=16, height=16
-    )  # noqa: E501
+    )
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def ply_bytes(tmp_path_factory):
         (pts * 255).astype(np.uint8),
         {"label": np.arange(20, dtype=np.uint16)},
         np.array([[0, 1, 2], [2, 3, 4]]),
-    )  # noqa: E501
+    )
     return p.read_bytes()
 
 
@@ -70,7 +70,7 @@ def mutated_header(draw, data: bytes) -> bytes:
     elif words[0] == "property":
         words[-2 if words[1] != "list" else 2] = draw(
             st.sampled_from(["uchar", "int", "double", "float", "list", "bogus"])
-        )  # noqa: E501
+        )
     else:
         words[1] = draw(st.sampled_from(["ascii", "binary_big_endian", "binary_little_endian", "utf8"]))
     lines[i] = " ".join(words)
@@ -95,7 +95,7 @@ def sens_bytes(tmp_path_factory):
     k = np.array([[20.0, 0, 8], [0, 20.0, 6], [0, 0, 1]])
     sens.write(
         p, [rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)] * 2, [np.full((12, 16), 1.5)] * 2, [np.eye(4)] * 2, k, k
-    )  # noqa: E501
+    )
     return p.read_bytes()
 
 

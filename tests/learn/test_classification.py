@@ -87,8 +87,18 @@ def test_background_augmentation_equals_a_hand_composite():
 
 
 def test_the_trainer_pastes_over_another_scenes_background_only():
-    a = ImageView(np.zeros((8, 8, 3), np.float32), np.ones((8, 8, 3), np.float32), np.zeros((8, 8), np.float32), np.full((8, 8, 3), 0.1, np.float32))  # fmt: skip
-    b = ImageView(np.zeros((8, 8, 3), np.float32), np.ones((8, 8, 3), np.float32), np.zeros((8, 8), np.float32), np.full((8, 8, 3), 0.9, np.float32))  # fmt: skip
+    a = ImageView(
+        np.zeros((8, 8, 3), np.float32),
+        np.ones((8, 8, 3), np.float32),
+        np.zeros((8, 8), np.float32),
+        np.full((8, 8, 3), 0.1, np.float32),
+    )
+    b = ImageView(
+        np.zeros((8, 8, 3), np.float32),
+        np.ones((8, 8, 3), np.float32),
+        np.zeros((8, 8), np.float32),
+        np.full((8, 8, 3), 0.9, np.float32),
+    )
     cfg = ClassifyConfig(task="2d", bg_aug=1.0, iterations=2, class_names=("a", "b"))
     t = ClassifierTrainer(cfg, [Sample("a", 0, views=[a]), Sample("b", 1, views=[b])])
     for _ in range(5):
@@ -105,10 +115,16 @@ def test_the_schedule_warms_up_linearly_then_follows_a_cosine():
 
 
 TORCHVISION_PARAMETERS = {  # torchvision.models.<name>(): sum(p.numel() for p in m.parameters())
-    "resnet18": 11_689_512, "resnet34": 21_797_672, "resnet50": 25_557_032, "resnet101": 44_549_160,
-    "resnet152": 60_192_808, "resnext50_32x4d": 25_028_904, "resnext101_32x8d": 88_791_336,
-    "wide_resnet50_2": 68_883_240, "wide_resnet101_2": 126_886_696,
-}  # fmt: skip
+    "resnet18": 11_689_512,
+    "resnet34": 21_797_672,
+    "resnet50": 25_557_032,
+    "resnet101": 44_549_160,
+    "resnet152": 60_192_808,
+    "resnext50_32x4d": 25_028_904,
+    "resnext101_32x8d": 88_791_336,
+    "wide_resnet50_2": 68_883_240,
+    "wide_resnet101_2": 126_886_696,
+}
 
 
 @pytest.mark.parametrize("name", list(CONFIGS_2D))
@@ -118,7 +134,11 @@ def test_2d_resnets_have_torchvisions_parameter_counts(name):
 
 def torchvision_resnet_keys(blocks, bottleneck, width=64, groups=1, num_classes=1000):
     """torchvision's state-dict keys and shapes, written from its architecture description."""
-    keys = {"conv1.weight": (64, 3, 7, 7), "fc.weight": (num_classes, 512 * (4 if bottleneck else 1)), "fc.bias": (num_classes,)}  # fmt: skip
+    keys = {
+        "conv1.weight": (64, 3, 7, 7),
+        "fc.weight": (num_classes, 512 * (4 if bottleneck else 1)),
+        "fc.bias": (num_classes,),
+    }
 
     def bn(prefix, c):
         for k in ("weight", "bias", "running_mean", "running_var"):
@@ -148,10 +168,15 @@ def torchvision_resnet_keys(blocks, bottleneck, width=64, groups=1, num_classes=
     return keys
 
 
-@pytest.mark.parametrize("name, blocks, bottleneck, width, groups", [
-    ("resnet18", (2, 2, 2, 2), False, 64, 1), ("resnet50", (3, 4, 6, 3), True, 64, 1),
-    ("resnext50_32x4d", (3, 4, 6, 3), True, 4, 32), ("wide_resnet50_2", (3, 4, 6, 3), True, 128, 1),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "name, blocks, bottleneck, width, groups",
+    [
+        ("resnet18", (2, 2, 2, 2), False, 64, 1),
+        ("resnet50", (3, 4, 6, 3), True, 64, 1),
+        ("resnext50_32x4d", (3, 4, 6, 3), True, 4, 32),
+        ("wide_resnet50_2", (3, 4, 6, 3), True, 128, 1),
+    ],
+)
 def test_a_state_dict_in_torchvisions_layout_loads_strictly(name, blocks, bottleneck, width, groups):
     keys = torchvision_resnet_keys(blocks, bottleneck, width, groups, num_classes=7)
     g = torch.Generator().manual_seed(0)
@@ -181,14 +206,18 @@ def _shape_scene(kind: int, rng) -> VoxelScene:
     keep = {0: r < 5, 1: np.abs(c[:, :2]).max(1) < 1.6, 2: np.abs(c[:, 2]) < 1.2}[kind]  # ball, pole, plate
     p = g[keep]
     n = len(p)
-    return VoxelScene(f"s{kind}", p, 1.0, None, np.full(n, 5.0, np.float32), rng.normal(0, 0.1, (n, 27)).astype(np.float32))  # fmt: skip
+    return VoxelScene(
+        f"s{kind}", p, 1.0, None, np.full(n, 5.0, np.float32), rng.normal(0, 0.1, (n, 27)).astype(np.float32)
+    )
 
 
 def test_a_short_3d_run_learns_an_easy_set_well_above_chance():
     rng = np.random.default_rng(0)
     train = [Sample(f"t{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(12)]
     test = [Sample(f"v{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(9)]
-    cfg = ClassifyConfig(task="3d", features="none", iterations=80, batch_size=12, lr=0.1, class_names=("ball", "pole", "plate"))  # fmt: skip
+    cfg = ClassifyConfig(
+        task="3d", features="none", iterations=80, batch_size=12, lr=0.1, class_names=("ball", "pole", "plate")
+    )
     t = ClassifierTrainer(cfg, train)
     run_steps(t, cfg.iterations, cfg.iterations, show_progress=False)
     m = evaluate(t.model, cfg, test)
@@ -199,7 +228,11 @@ def _shape_image(kind: int, rng, size=32) -> np.ndarray:
     img = rng.uniform(0, 1, (size, size, 3)).astype(np.float32) * 0.5
     yy, xx = np.mgrid[:size, :size]
     cy, cx = rng.uniform(10, 22, 2)
-    mask = {0: (yy - cy) ** 2 + (xx - cx) ** 2 < 36, 1: (np.abs(yy - cy) < 6) & (np.abs(xx - cx) < 6), 2: np.abs(yy - cy) < 2}[kind]  # fmt: skip
+    mask = {
+        0: (yy - cy) ** 2 + (xx - cx) ** 2 < 36,
+        1: (np.abs(yy - cy) < 6) & (np.abs(xx - cx) < 6),
+        2: np.abs(yy - cy) < 2,
+    }[kind]
     img[mask] = [(0.9, 0.1, 0.1), (0.1, 0.9, 0.1), (0.1, 0.1, 0.9)][kind]  # shape and colour both tell the class
     return img
 
@@ -209,9 +242,15 @@ def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
     train = [Sample(f"t{c}", c, views=[ImageView(_shape_image(c, rng)) for _ in range(20)]) for c in range(3)]
     test = [Sample(f"v{c}", c, views=[ImageView(_shape_image(c, rng)) for _ in range(10)]) for c in range(3)]
     cfg = ClassifyConfig(
-        task="2d", iterations=30, batch_size=12, lr=0.05, image_size=32, bg_aug=0.0,
-        augment2d=Augment2dConfig(crop_scale=(0.8, 1.0), color_jitter=0.1), class_names=("disk", "square", "bar"),
-    )  # fmt: skip
+        task="2d",
+        iterations=30,
+        batch_size=12,
+        lr=0.05,
+        image_size=32,
+        bg_aug=0.0,
+        augment2d=Augment2dConfig(crop_scale=(0.8, 1.0), color_jitter=0.1),
+        class_names=("disk", "square", "bar"),
+    )
     t = ClassifierTrainer(cfg, train)
     run_steps(t, cfg.iterations, cfg.iterations, show_progress=False)
     m = evaluate(t.model, cfg, test)

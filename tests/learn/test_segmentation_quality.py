@@ -28,7 +28,8 @@ def test_segmentation_beats_the_majority_class_on_an_unseen_room(tmp_path):
     majority = np.bincount(seen[seen != 255]).argmax()
     gt = test[0].labels
     baseline = scores(confusion(np.full(len(gt), majority), gt, len(cfg.class_names)), cfg.class_names)
-    # today: 16.6 % against 6.3 % (17.5 % at 60 iterations); geometry alone (no colour) separates walls, floor and furniture
+    # today: 16.6 % against 6.3 % (17.5 % at 60 iterations); geometry alone (no colour)
+    # separates walls, floor and furniture
     assert got["miou"] >= baseline["miou"] + 0.05, (got["miou"], baseline["miou"])
     assert len(got["classes_present"]) >= 5
     # each room's confusion matrix is kept, and the rooms' sum to the total (the bench's leave-one-room-out figure)

@@ -34,7 +34,9 @@ class Grid(torch.nn.Module):
         self.sh_data = torch.nn.Parameter(torch.randn(n, 27, generator=g) * 0.4)
         self.basis_data = torch.nn.Parameter(torch.empty(0, 0, 0, 0), requires_grad=False)
         if nlayers:
-            self.register_buffer("background_links", torch.arange(2 * bg_reso**2, dtype=torch.int32).reshape(2 * bg_reso, bg_reso))  # fmt: skip
+            self.register_buffer(
+                "background_links", torch.arange(2 * bg_reso**2, dtype=torch.int32).reshape(2 * bg_reso, bg_reso)
+            )
             self.background_data = torch.nn.Parameter(torch.rand(2 * bg_reso**2, nlayers, 4, generator=g))
         else:
             self.background_data = torch.nn.Parameter(torch.empty(0, 0, 0), requires_grad=False)
@@ -57,7 +59,15 @@ class OneStep:
 class LitPlenoxel(OneStep, pl.LightningModule):
     """The releases' module, as far as its checkpoint shows it."""
 
-    def __init__(self, reso: str = "[[8, 8, 8], [16, 16, 16]]", reso_idx: int = 1, n: int = 300, quantize: bool = True, background_nlayers: int = 0, background_reso: int = 4):  # fmt: skip
+    def __init__(
+        self,
+        reso: str = "[[8, 8, 8], [16, 16, 16]]",
+        reso_idx: int = 1,
+        n: int = 300,
+        quantize: bool = True,
+        background_nlayers: int = 0,
+        background_reso: int = 4,
+    ):
         super().__init__()
         self.save_hyperparameters()  # -> hyper_parameters, an AttributeDict, as the releases hold
         self.automatic_optimization = False
@@ -89,10 +99,15 @@ def write_release(folder: Path, name: str = "last.ckpt", config: str | None = "g
     """Fit nothing for one step and save the checkpoint as the releases do."""
     module = LitPlenoxel(**kw)
     trainer = pl.Trainer(
-        max_epochs=1, limit_train_batches=1, logger=False, enable_progress_bar=False,
-        enable_model_summary=False, default_root_dir=str(folder), accelerator="cpu",
+        max_epochs=1,
+        limit_train_batches=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=str(folder),
+        accelerator="cpu",
         callbacks=[pl.callbacks.ModelCheckpoint(dirpath=str(folder), save_last=False)],
-    )  # fmt: skip
+    )
     trainer.fit(module)
     folder.mkdir(parents=True, exist_ok=True)
     trainer.save_checkpoint(str(folder / name))
@@ -105,7 +120,10 @@ def write_release(folder: Path, name: str = "last.ckpt", config: str | None = "g
     ckpt["pytorch-lightning_version"] = "1.5.5"
     torch.save(ckpt, folder / name)
     if config == "gin":
-        (folder / "config.gin").write_text(f"LitPlenoxel.reso = {module.hparams.reso}\nLitPlenoxel.background_nlayers = {module.hparams.background_nlayers}\n")  # fmt: skip
+        (folder / "config.gin").write_text(
+            f"LitPlenoxel.reso = {module.hparams.reso}\nLitPlenoxel.background_nlayers = "
+            f"{module.hparams.background_nlayers}\n"
+        )
     elif config == "args":
         (folder / "args.txt").write_text(f"basedir = ./logs\nreso = {module.hparams.reso}\nseed = 0\n")
     return module

@@ -73,7 +73,7 @@ def _compiled(path: Path, cls_name: str, methods: tuple, base: str, namespace: d
     assert {f.name for f in body} == set(methods), f"the reference {cls_name} lacks some of {methods}"
     cls = ast.ClassDef(
         name=f"Reference{cls_name}", bases=[ast.Name(base, ast.Load())], keywords=[], body=body, decorator_list=[]
-    )  # noqa: E501
+    )
     module = ast.fix_missing_locations(ast.Module(body=[cls], type_ignores=[]))
     exec(compile(module, str(path), "exec"), namespace)
     return namespace[f"Reference{cls_name}"]
@@ -83,7 +83,7 @@ def init_defaults() -> dict:
     """``LitPlenoxel.__init__``'s keyword defaults (literals), read from its source."""
     init = next(
         n for n in _source_class(MODEL, "LitPlenoxel").body if isinstance(n, ast.FunctionDef) and n.name == "__init__"
-    )  # noqa: E501
+    )
     args = init.args.args[-len(init.args.defaults) :]
     out = {}
     for a, d in zip(args, init.args.defaults):
@@ -128,9 +128,15 @@ def save_release(module, folder: Path, name: str = "last.ckpt") -> Path:
     """``Trainer.save_checkpoint`` of ``module`` after one step (the hooks run inside it)."""
     folder.mkdir(parents=True, exist_ok=True)
     trainer = pl.Trainer(
-        max_epochs=1, limit_train_batches=1, logger=False, enable_progress_bar=False, enable_model_summary=False,
-        default_root_dir=str(folder), accelerator="cpu", enable_checkpointing=False,
-    )  # fmt: skip
+        max_epochs=1,
+        limit_train_batches=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=str(folder),
+        accelerator="cpu",
+        enable_checkpointing=False,
+    )
     trainer.fit(module)
     trainer.save_checkpoint(str(folder / name))
     return folder / name

@@ -65,7 +65,7 @@ def test_a_mutated_state_file_is_read_or_refused_in_one_line(tmp_path_factory, d
         src = d / "checkpoint.pt"
         save_state(
             src, {"step": 3, "grid": torch.arange(12.0).view(3, 4), "config": {"a": 1}}, "perfception-checkpoint"
-        )  # noqa: E501
+        )
         src.write_bytes(data.draw(mutated_bytes(src.read_bytes())))
         reads_or_refuses(lambda: load_state(src, "perfception-checkpoint", "fit checkpoint", "delete it"))
 
@@ -87,7 +87,7 @@ def release_folder(tmp_path_factory):
         extrinsics=c2w,
         intrinsics=k,
         image_sizes=np.tile([12, 16], (3, 1)),
-    )  # noqa: E501
+    )
     return folder
 
 

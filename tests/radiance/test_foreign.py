@@ -28,7 +28,15 @@ def test_the_stride_2_co3d_variant_keeps_the_even_voxels_at_half_resolution(tmp_
     links = even[:, 0] // 2 * 64 + even[:, 1] // 2 * 8 + even[:, 2] // 2
     q, lo, scale = _quantized(len(links), rng)
     density = rng.uniform(0, 40, (len(links), 1)).astype(np.float32)
-    np.savez(tmp_path / "data.npz", links=links, density=density, sh=q, sh_min=lo, sh_scale=scale, reso=[[8, 8, 8], [16, 16, 16]])  # fmt: skip
+    np.savez(
+        tmp_path / "data.npz",
+        links=links,
+        density=density,
+        sh=q,
+        sh_min=lo,
+        sh_scale=scale,
+        reso=[[8, 8, 8], [16, 16, 16]],
+    )
     assert detect_kind(tmp_path) == "downstream-npz"
     f = read_foreign(tmp_path)
     g = f.scene.grid
@@ -45,7 +53,17 @@ def test_scannet_data_npz_labels_map_to_scannet20_and_far_ones_are_ignored(tmp_p
     q, lo, scale = _quantized(50, rng)
     nyu = np.array(SCANNET20_IDS)[rng.integers(0, 20, 50)]
     dists = rng.uniform(0, 0.1, 50).astype(np.float16)
-    np.savez(tmp_path / "data.npz", links=links, density=np.ones((50, 1), np.float32), sh=q, sh_min=lo, sh_scale=scale, reso=[16, 16, 16], labels=nyu, dists=dists)  # fmt: skip
+    np.savez(
+        tmp_path / "data.npz",
+        links=links,
+        density=np.ones((50, 1), np.float32),
+        sh=q,
+        sh_min=lo,
+        sh_scale=scale,
+        reso=[16, 16, 16],
+        labels=nyu,
+        dists=dists,
+    )
     f = read_downstream_npz(tmp_path / "data.npz")
     order = np.argsort(links)
     expect = np.array([SCANNET20_IDS.index(i) for i in nyu[order]])
@@ -65,7 +83,13 @@ def test_every_kind_is_told_apart_and_the_rest_refused(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(InputError, match=r"junk.npz.*neither an .npz grid nor a Lightning checkpoint"):
         detect_kind(tmp_path / "junk.npz")
-    np.savez(tmp_path / "d.npz", links=np.arange(3), density=np.ones((2, 1)), sh=np.zeros((3, 27), np.float32), reso=[4, 4, 4])  # fmt: skip
+    np.savez(
+        tmp_path / "d.npz",
+        links=np.arange(3),
+        density=np.ones((2, 1)),
+        sh=np.zeros((3, 27), np.float32),
+        reso=[4, 4, 4],
+    )
     with pytest.raises(InputError, match=r"d.npz.*densities and .* SH for 3 links"):
         read_foreign(tmp_path / "d.npz")
 

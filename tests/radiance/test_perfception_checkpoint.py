@@ -108,8 +108,9 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
     links = _bad(tmp_path, "links", past)
     with pytest.raises(
         InputError,
-        match=r"links/last.ckpt.*links voxel 4,103, past the 16\^3 grid that reso_idx 1 of its config's reso list gives",
-    ):  # noqa: E501
+        match=r"links/last.ckpt.*links voxel 4,103, past the 16\^3 grid "
+        r"that reso_idx 1 of its config's reso list gives",
+    ):
         read_perfception_checkpoint(links)
     cut = tmp_path / "cut"
     write_release(cut)
@@ -131,5 +132,5 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
     torch.save(raw, tmp_path / "noconf" / "grid.ckpt")
     with pytest.raises(
         InputError, match=r"noconf: cannot tell the grid's resolution: no reso_idx .* fit 128\^3, 256\^3"
-    ):  # noqa: E501
+    ):
         read_perfception_checkpoint(tmp_path / "noconf" / "grid.ckpt")

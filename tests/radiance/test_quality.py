@@ -32,11 +32,18 @@ def test_a_small_object_fit_scores_what_it_scored(tmp_path):
 def test_the_background_model_beats_a_constant_background_by_3_db(tmp_path):
     """An object in a textured room (every ray hits something): no constant
     colour can stand for what is behind it, the background model can."""
-    capture = generate_object(tmp_path / "env", ObjectConfig(seed=3, ground=True, environment=True), views=36, width=48, height=36)  # fmt: skip
+    capture = generate_object(
+        tmp_path / "env", ObjectConfig(seed=3, ground=True, environment=True), views=36, width=48, height=36
+    )
     base = {"steps": 1200, "resolution": 32, "batch_size": 1024, "holdout": "every:6", "seed": 0, "max_image_side": 48}
     psnr = {}
-    for name, background in (("model", {"resolution": 64}), ("constant", {"layers": 0, "color": "white", "eval_color": "white"})):  # fmt: skip
+    for name, background in (
+        ("model", {"resolution": 64}),
+        ("constant", {"layers": 0, "color": "white", "eval_color": "white"}),
+    ):
         cfg = with_overrides(PRESETS["object-quick"], {**base, "background": background})
-        psnr[name] = run_fit(open_scene(capture), tmp_path / name, cfg, show_progress=False, lpips_fn=None).metrics["psnr_mean"]  # fmt: skip
+        psnr[name] = run_fit(open_scene(capture), tmp_path / name, cfg, show_progress=False, lpips_fn=None).metrics[
+            "psnr_mean"
+        ]
     assert psnr["model"] >= psnr["constant"] + 3.0, psnr
     assert np.isfinite(list(psnr.values())).all()

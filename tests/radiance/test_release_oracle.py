@@ -48,7 +48,7 @@ def _sparse_grid(svox2, r: int, seed: int = 0):
     allocated) and a 16-layer background whose dim cells the authors' sparsify drops."""
     g = svox2.SparseGrid(
         reso=8, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=16, background_reso=8, device="cpu"
-    )  # noqa: E501
+    )
     gen = torch.Generator().manual_seed(seed)
     ax = (torch.arange(r) + 0.5) / r * 2 - 1
     x, y, z = torch.meshgrid(ax, ax, ax, indexing="ij")
@@ -100,7 +100,7 @@ def _release_folder(tmp_path, svox2, r: int, reso_idx: int):
         extrinsics=extr,
         intrinsics=K,
         image_sizes=np.tile([H, W], (len(world), 1)),
-    )  # noqa: E501
+    )
     (folder / "class_info.txt").write_text("teddybear")
     return folder, ckpt, world, extr
 
@@ -123,7 +123,7 @@ def svox2():
 @pytest.mark.parametrize(("r", "reso_idx"), [(128, 0), (256, 1)])
 def test_a_release_folder_as_perfceptions_code_writes_it_converts_and_renders_at_its_cameras(
     svox2, tmp_path, r, reso_idx
-):  # noqa: E501
+):
     folder, ckpt, world, extr = _release_folder(tmp_path, svox2, r, reso_idx)
     raw = torch.load(ckpt, map_location="cpu", weights_only=False)
     assert "config.gin" not in {p.name for p in folder.iterdir()} and raw["reso_idx"] == reso_idx
@@ -152,7 +152,7 @@ def test_a_release_folder_as_perfceptions_code_writes_it_converts_and_renders_at
 
     poses = np.array(
         [f["transform_matrix"] for f in json.loads((tmp_path / "p" / "transforms.json").read_text())["frames"]]
-    )  # noqa: E501
+    )
     dist = np.linalg.norm(poses[:, :3, 3] - np.array([3.0, -2.0, 1.5]), axis=1)
     assert np.all(
         (dist > 3.0) & (dist < 5.0)

@@ -61,7 +61,9 @@ def _svox2_grid(svox2, basis_dim: int, r: int = 16):
 
 def svox2_background_grid(svox2, density: float = 1.0):
     """A svox2 grid with an 8-layer MSI of a smooth colour ramp plus noise at ``density``."""
-    g = svox2.SparseGrid(reso=16, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=8, background_reso=8, device="cpu")  # fmt: skip
+    g = svox2.SparseGrid(
+        reso=16, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=8, background_reso=8, device="cpu"
+    )
     _fill(g, 16, 2)
     smooth = torch.linspace(-0.6, 0.6, g.background_data.shape[0])[:, None, None]
     g.background_data.data[..., :3] = smooth + 0.1 * torch.randn_like(g.background_data[..., :3])

@@ -159,7 +159,7 @@ def test_one_writer_per_folder_and_a_killed_writer_leaves_it_half_written(tmp_pa
         with pytest.raises(
             InputError,
             match=r"checkpoint\.pt: is in a folder that perfception fit \(process \d+\) is writing right now",
-        ):  # noqa: E501
+        ):
             output.require_complete(folder / "checkpoint.pt")
     finally:
         os.kill(proc.pid, signal.SIGKILL)

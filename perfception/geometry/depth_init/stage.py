@@ -245,7 +245,8 @@ def _require_frames(scene: Scene, selected: int, config: InitConfig, summary: di
         summary["seconds"] = seconds
         reason = (
             f"only {summary['frames_used']} usable frames of {selected} selected "
-            f"({summary['frames_blurry']} blurry below {config.blur_threshold}, {summary['frames_no_depth']} without depth); "
+            f"({summary['frames_blurry']} blurry below {config.blur_threshold}, {summary['frames_no_depth']} without "
+            "depth); "
             f"at least {config.min_frames} are needed"
         )
         summary["defective"] = reason

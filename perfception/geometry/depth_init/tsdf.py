@@ -35,9 +35,10 @@ class TsdfConfig:
 
     def __post_init__(self):
         check_fields(
-            self, positive=("voxel_size", "trunc_voxels", "block_resolution", "block_count", "max_depth"),
+            self,
+            positive=("voxel_size", "trunc_voxels", "block_resolution", "block_count", "max_depth"),
             nonnegative=("weight_threshold",),
-        )  # fmt: skip
+        )
 
 
 class TsdfIntegrator:

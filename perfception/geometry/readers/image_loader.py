@@ -93,7 +93,8 @@ def _check_aspect(color_shape, depth_shape, path: Path) -> None:
     if abs(ac - ad) / ad > 0.05:
         raise InputError(
             path,
-            f"colour is {color_shape[1]}x{color_shape[0]} and depth {depth_shape[1]}x{depth_shape[0]}: aspect ratios differ too much to register by resizing",
+            f"colour is {color_shape[1]}x{color_shape[0]} and depth {depth_shape[1]}x{depth_shape[0]}: aspect ratios "
+            "differ too much to register by resizing",
             "export colour and depth with the same field of view",
         )
 

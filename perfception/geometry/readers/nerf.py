@@ -120,7 +120,11 @@ def _frame(fr, i: int, path: Path) -> tuple[str, np.ndarray]:
     stored: OpenGL axes), checked for shape and numbers; the transforms
     file's one parser of a frame."""
     if not isinstance(fr, dict):
-        raise InputError(path, f"frame {i} is {type(fr).__name__} {fr!r:.40}, not an object", "each frame is an object {file_path, transform_matrix, ...}")  # fmt: skip
+        raise InputError(
+            path,
+            f"frame {i} is {type(fr).__name__} {fr!r:.40}, not an object",
+            "each frame is an object {file_path, transform_matrix, ...}",
+        )
     fp = fr.get("file_path")
     if fp is None or "transform_matrix" not in fr:
         raise InputError(path, f"frame {i} lacks file_path or transform_matrix", "every frame needs both")
@@ -164,7 +168,11 @@ def inside(base: Path, relative: str, path: Path, what: str) -> Path:
         if depth < 0:
             break
     if rel.is_absolute() or depth < 0:
-        raise InputError(path, f"the {what} path {relative!r} leaves the capture folder", "give paths relative to the capture, inside it")  # fmt: skip
+        raise InputError(
+            path,
+            f"the {what} path {relative!r} leaves the capture folder",
+            "give paths relative to the capture, inside it",
+        )
     return base / rel
 
 
@@ -201,7 +209,9 @@ def read(root: Path, split: str | None = None) -> Scene:
                 continue
             key = img.resolve()
             if key in seen:  # the same photograph twice: it could land in both the training and the held-out set
-                skipped.append(SkippedFrame(name, f"image {fp} is listed again (first as {seen[key]})", SKIP_DUPLICATE_FRAME))  # fmt: skip
+                skipped.append(
+                    SkippedFrame(name, f"image {fp} is listed again (first as {seen[key]})", SKIP_DUPLICATE_FRAME)
+                )
                 continue
             seen[key] = name
             if not accept_pose(m, tf, name, skipped):

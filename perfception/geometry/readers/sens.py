@@ -158,7 +158,11 @@ def read(path: Path) -> Scene:
             _, _, cb, db = r.take("<QQQQ")
             coff = f.tell()
             if coff + cb + db > size:
-                raise InputError(path, f"frame {i} claims more bytes than the file holds (truncated or corrupt)", "download or export it again")  # fmt: skip
+                raise InputError(
+                    path,
+                    f"frame {i} claims more bytes than the file holds (truncated or corrupt)",
+                    "download or export it again",
+                )
             doff = coff + cb
             f.seek(doff + db)
             name = f"{i:06d}"
@@ -197,7 +201,11 @@ def _load(path: Path, h: SensHeader, index: int, rec: FrameRecord) -> Frame:
         raise InputError(path, f"frame {rec.name} is truncated", "download or export the .sens file again")
     if h.color_compression == "raw":
         if len(cbytes) != h.color_width * h.color_height * 3:
-            raise InputError(path, f"frame {rec.name}: raw colour holds {len(cbytes)} bytes for {h.color_width}x{h.color_height}", "the file is corrupt; export it again")  # fmt: skip
+            raise InputError(
+                path,
+                f"frame {rec.name}: raw colour holds {len(cbytes)} bytes for {h.color_width}x{h.color_height}",
+                "the file is corrupt; export it again",
+            )
         color = np.frombuffer(cbytes, np.uint8).reshape(h.color_height, h.color_width, 3).copy()
     else:
         bgr = decode_image(cbytes, cv2.IMREAD_COLOR, path, f"colour image of frame {rec.name}")

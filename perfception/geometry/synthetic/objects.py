@@ -93,7 +93,11 @@ def _family_parts(family: str, rng: np.random.Generator, sp: float) -> list:
     if family == "table":
         w, d, top = u(0.8, 1.1), u(0.5, 0.8), u(-0.05, 0.15)
         r = u(0.035, 0.06)
-        legs = [cylinder([sx * (w / 2 - 0.08), sy * (d / 2 - 0.08), -0.5], r, top + 0.5, sp) for sx in (-1, 1) for sy in (-1, 1)]  # fmt: skip
+        legs = [
+            cylinder([sx * (w / 2 - 0.08), sy * (d / 2 - 0.08), -0.5], r, top + 0.5, sp)
+            for sx in (-1, 1)
+            for sy in (-1, 1)
+        ]
         return [box([0, 0, top + 0.03], [w, d, 0.06], sp), *legs]
     if family == "snowman":
         parts, z = [], -0.5

@@ -107,5 +107,7 @@ def photo_views(scene: DatasetScene, size: int) -> list[ImageView]:
             img = img * frame.alpha[..., None] + (1 - frame.alpha[..., None])
         h, w = img.shape[:2]
         s = size / min(h, w)
-        views.append(ImageView(cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)))  # fmt: skip
+        views.append(
+            ImageView(cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA))
+        )
     return views

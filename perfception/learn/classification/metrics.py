@@ -59,6 +59,14 @@ def confusion_png(path: Path, confusion, class_names: Sequence[str], title: str 
             for i in range(n):
                 for j in range(n):
                     if cm[i, j]:
-                        ax.text(j, i, int(cm[i, j]), ha="center", va="center", fontsize=7, color="w" if rows[i, j] > 0.5 else "k")  # fmt: skip
+                        ax.text(
+                            j,
+                            i,
+                            int(cm[i, j]),
+                            ha="center",
+                            va="center",
+                            fontsize=7,
+                            color="w" if rows[i, j] > 0.5 else "k",
+                        )
         fig.colorbar(im, ax=ax, fraction=0.046)
         ax.set_title(title, fontsize=9)

@@ -120,7 +120,8 @@ def render_views(poses: Path | None, scene_file: Path) -> list[ImageView]:
         raise InputError(
             scene_file.parent,
             "the scene has no random-pose renders (poses/random_*.png)",
-            "build the dataset with ${random_poses} N (object kinds), or render them with apps/render.py (random poses)",
+            "build the dataset with ${random_poses} N (object kinds), or render them with apps/render.py (random "
+            "poses)",
         )
     views = []
     for rgb in sorted(poses.glob("random_[0-9][0-9][0-9][0-9].png")):

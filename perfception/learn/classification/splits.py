@@ -22,7 +22,9 @@ SPLITS = ("train", "val", "test")
 FRACTIONS = (0.8, 0.1, 0.1)
 
 
-def make_splits(ids: Sequence[str], labels: Sequence[str | None], seed: int = 0, given: Sequence[str | None] | None = None) -> dict:  # fmt: skip
+def make_splits(
+    ids: Sequence[str], labels: Sequence[str | None], seed: int = 0, given: Sequence[str | None] | None = None
+) -> dict:
     """``{"train": [...], "val": [...], "test": [...]}`` of scene ids (see the
     module docstring). ``given`` are the scenes' own splits, if any."""
     if len(ids) != len(labels):

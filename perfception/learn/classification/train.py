@@ -226,10 +226,19 @@ def train_run(
         return f"loss {e['loss']:.3f} acc {running[0] * 100:.0f}%"
 
     return train_in_folder(
-        run_dir, ClassifierTrainer(cfg, samples), program="classify train", checkpoint_format=CHECKPOINT_FORMAT,
-        model_format=MODEL_FORMAT, resume=resume, show_progress=show_progress, stop_after=stop_after, extra=extra,
-        inputs=inputs, desc=f"train {cfg.task}", postfix=postfix,
-    )  # fmt: skip
+        run_dir,
+        ClassifierTrainer(cfg, samples),
+        program="classify train",
+        checkpoint_format=CHECKPOINT_FORMAT,
+        model_format=MODEL_FORMAT,
+        resume=resume,
+        show_progress=show_progress,
+        stop_after=stop_after,
+        extra=extra,
+        inputs=inputs,
+        desc=f"train {cfg.task}",
+        postfix=postfix,
+    )
 
 
 def load_model(run_or_file: Path) -> tuple[torch.nn.Module, ClassifyConfig]:
@@ -247,8 +256,14 @@ def sample_scores(model, cfg: ClassifyConfig, sample: Sample, images: Sequence[n
         if cfg.task == "3d":
             x = voxel_batch([sample.voxels], cfg.features, NO_AUGMENT, np.random.default_rng(0), device)
             return torch.softmax(model(x), 1).cpu().numpy()
-        imgs = [center_crop(v.rgb, cfg.image_size) for v in sample.views] if images is None else [center_crop(i, cfg.image_size) for i in images]  # fmt: skip
-        out = [torch.softmax(model(to_tensor(imgs[k : k + 32], device)), 1).cpu().numpy() for k in range(0, len(imgs), 32)]  # fmt: skip
+        imgs = (
+            [center_crop(v.rgb, cfg.image_size) for v in sample.views]
+            if images is None
+            else [center_crop(i, cfg.image_size) for i in images]
+        )
+        out = [
+            torch.softmax(model(to_tensor(imgs[k : k + 32], device)), 1).cpu().numpy() for k in range(0, len(imgs), 32)
+        ]
     return np.concatenate(out)
 
 
@@ -260,7 +275,9 @@ def evaluate(model, cfg: ClassifyConfig, samples: Sequence[Sample]) -> dict:
         p = sample_scores(model, cfg, s)
         scores.append(p)
         labels += [s.label] * len(p)
-        per_scene.append({"scene": s.id, "label": cfg.class_names[s.label], "acc1": float(np.mean(p.argmax(1) == s.label))})  # fmt: skip
+        per_scene.append(
+            {"scene": s.id, "label": cfg.class_names[s.label], "acc1": float(np.mean(p.argmax(1) == s.label))}
+        )
     metrics = classification_metrics(np.concatenate(scores), np.array(labels), cfg.class_names)
     return {**metrics, "per_scene": per_scene}
 

@@ -8,6 +8,14 @@ from .resnet3d import CONFIGS as RESNET_CONFIGS
 from .resnet3d import ResNet3d, resnet3d
 
 __all__ = [
-    "Res16UNet", "res16unet", "ResNet3d", "resnet3d", "ResNet2d", "resnet2d", "parameter_count",
-    "UNET_CONFIGS", "RESNET_CONFIGS", "CONFIGS_2D",
-]  # fmt: skip
+    "Res16UNet",
+    "res16unet",
+    "ResNet3d",
+    "resnet3d",
+    "ResNet2d",
+    "resnet2d",
+    "parameter_count",
+    "UNET_CONFIGS",
+    "RESNET_CONFIGS",
+    "CONFIGS_2D",
+]

@@ -76,9 +76,11 @@ class TrainConfig(JsonConfig):
 
     def __post_init__(self):
         check_fields(
-            self, positive=("iterations", "batch_size", "lr", "voxel_size", "checkpoint_every"),
-            nonnegative=("momentum", "weight_decay", "min_density", "seed"), fraction=("bn_momentum",),
-        )  # fmt: skip
+            self,
+            positive=("iterations", "batch_size", "lr", "voxel_size", "checkpoint_every"),
+            nonnegative=("momentum", "weight_decay", "min_density", "seed"),
+            fraction=("bn_momentum",),
+        )
         if self.model not in UNET_CONFIGS:
             raise ConfigError("model", self.model, "is not a known network", f"use one of {', '.join(UNET_CONFIGS)}")
 
@@ -173,11 +175,18 @@ def train_run(
 ) -> Trainer:
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
     return train_in_folder(
-        run_dir, Trainer(cfg, scenes), program="segment train", checkpoint_format=CHECKPOINT_FORMAT,
-        model_format=MODEL_FORMAT, resume=resume, show_progress=show_progress, stop_after=stop_after,
-        extra={"scenes": [str(s.source or s.name) for s in scenes]}, inputs=[s.source for s in scenes],
+        run_dir,
+        Trainer(cfg, scenes),
+        program="segment train",
+        checkpoint_format=CHECKPOINT_FORMAT,
+        model_format=MODEL_FORMAT,
+        resume=resume,
+        show_progress=show_progress,
+        stop_after=stop_after,
+        extra={"scenes": [str(s.source or s.name) for s in scenes]},
+        inputs=[s.source for s in scenes],
         postfix=lambda e: f"loss {e['loss']:.3f} mIoU {e['running_miou'] * 100:.1f}%",
-    )  # fmt: skip
+    )
 
 
 def load_model(run_or_file: Path):

@@ -49,7 +49,9 @@ class NormActFunction(torch.autograd.Function):
         x, y, weight, mean, invstd = ctx.saved_tensors
         gx, gw, gb = torch.empty_like(x), torch.empty_like(weight), torch.empty_like(weight)
         gr = torch.empty_like(x) if ctx.has_residual and ctx.needs_input_grad[3] else x.new_empty(0)
-        ctx.mod.norm_act_backward(gx, gw, gb, gr, grad_y.contiguous(), x, y, weight.contiguous(), mean, invstd, ctx.relu)  # fmt: skip
+        ctx.mod.norm_act_backward(
+            gx, gw, gb, gr, grad_y.contiguous(), x, y, weight.contiguous(), mean, invstd, ctx.relu
+        )
         return gx, gw, gb, (gr if gr.numel() else None), None, None, None
 
 

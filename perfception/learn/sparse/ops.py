@@ -55,7 +55,8 @@ class SparseConv3d(nn.Module):
             if self.transposed
             else ("submanifold" if self.stride == 1 and self.kernel_size == 3 else f"stride {self.stride}")
         )
-        return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, {kind}, bias={self.bias is not None}"
+        shape = f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}"
+        return f"{shape}, {kind}, bias={self.bias is not None}"
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         m = x.manager
@@ -86,7 +87,15 @@ class SparseBatchNorm(nn.BatchNorm1d):
     :mod:`.norm`; ``backend`` as there). The parameters and running
     statistics are ``nn.BatchNorm1d``'s, so state dicts are unchanged."""
 
-    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float | None = 0.1, relu: bool = False, backend: str = "auto", **kw):  # fmt: skip
+    def __init__(
+        self,
+        num_features: int,
+        eps: float = 1e-5,
+        momentum: float | None = 0.1,
+        relu: bool = False,
+        backend: str = "auto",
+        **kw,
+    ):
         super().__init__(num_features, eps, momentum, **kw)
         self.relu, self.backend = relu, backend
 

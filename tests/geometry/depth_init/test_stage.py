@@ -186,7 +186,7 @@ def test_app_rerun_replaces_the_folder_but_never_a_file_of_the_users(room_scene,
     assert refused.returncode == 2 and "notes.txt: was not written by perfception" in refused.stderr
     assert (out / "notes.txt").read_text() == "mine" and json.loads((out / "config.json").read_text())[
         "grid_resolution"
-    ] == 64  # noqa: E501
+    ] == 64
     (out / "notes.txt").unlink()
     run_app("init_from_depth.py", *args, "--grid-resolution", "48", check=True)
     assert sorted(p.name for p in out.iterdir()) == first  # every file of the first run replaced, none left over
@@ -209,7 +209,7 @@ def assert_untouched(out):
     assert sorted(p.name for p in out.iterdir() if p.name != ".perfception.lock") == [
         ".perfception.json",
         "previous.txt",
-    ]  # noqa: E501
+    ]
     assert not any(p.name.startswith(".") for p in out.parent.iterdir() if p.name.startswith(".out"))
 
 
