@@ -53,7 +53,7 @@ def main() -> None:
     cfg = preset(
         "quick", resolution=256, steps=6000, image_size=(640, 480), background={"color": "black", "eval_color": "black"}
     )
-    fitter = Fitter(cfg, views, initial_grid(views.cameras, 256, "grid", init.grid, cfg.init_density))
+    fitter = Fitter(cfg, views, initial_grid(views.cameras, 256, "grid", init.grid, cfg.grid.init_density))
     for _ in range(5):
         fitter.advance()
     fitter.phase_seconds.clear()
@@ -65,13 +65,13 @@ def main() -> None:
 
     grid = fitter.grid
     gen = torch.Generator().manual_seed(1)
-    base = sample_tv_rows(grid, cfg.tv_fraction, gen)
-    norm = tv_norm(grid, cfg.tv_fraction)
+    base = sample_tv_rows(grid, cfg.loss.tv_fraction, gen)
+    norm = tv_norm(grid, cfg.loss.tv_fraction)
     gd, gs = torch.zeros_like(grid.density), torch.zeros_like(grid.sh)
 
     def tv_torch():
-        add_tv_grad_(grid, grid.density[:, None], gd[:, None], cfg.lambda_tv_density, base, norm)
-        add_tv_grad_(grid, grid.sh, gs, cfg.lambda_tv_sh, base, norm)
+        add_tv_grad_(grid, grid.density[:, None], gd[:, None], cfg.loss.lambda_tv_density, base, norm)
+        add_tv_grad_(grid, grid.sh, gs, cfg.loss.lambda_tv_sh, base, norm)
 
     tv = {
         "fused_ms": median_ms(
@@ -79,8 +79,8 @@ def main() -> None:
                 grid,
                 gd,
                 gs,
-                weight_density=cfg.lambda_tv_density,
-                weight_sh=cfg.lambda_tv_sh,
+                weight_density=cfg.loss.lambda_tv_density,
+                weight_sh=cfg.loss.lambda_tv_sh,
                 base_rows=base,
                 norm=norm,
             )
@@ -95,7 +95,7 @@ def main() -> None:
     out = {
         "voxels": grid.num_voxels,
         "threads": torch.get_num_threads(),
-        "batch_size": cfg.batch_size,
+        "batch_size": cfg.optim.batch_size,
         "step_ms": step_ms,
         "phase_ms": phases,
         "tv": {**tv, "speedup": tv["torch_ms"] / tv["fused_ms"]},
@@ -105,7 +105,7 @@ def main() -> None:
         out,
         args.json,
         [
-            f"kitchen 640x480, 256^3 ({grid.num_voxels} voxels), {cfg.batch_size} rays/step, {out['threads']} "
+            f"kitchen 640x480, 256^3 ({grid.num_voxels} voxels), {cfg.optim.batch_size} rays/step, {out['threads']} "
             f"threads: {step_ms:.1f} ms/step over {args.steps} steps",
             "  " + ", ".join(f"{k} {v:.2f} ms" for k, v in phases.items()),
             f"  TV: fused {tv['fused_ms']:.2f} ms against the PyTorch path {tv['torch_ms']:.2f} ms "

@@ -43,6 +43,8 @@ from pathlib import Path
 
 from _common import FOX, KITCHEN, KITCHEN_COLOR_K, REPO, emit, require
 
+from perfception.radiance.config import FitConfig
+
 PROBE_EVERY = 1280  # divides every event step of both presets
 K = ",".join(f"{v:g}" for v in KITCHEN_COLOR_K)
 
@@ -138,12 +140,11 @@ def invocations(log: Path, seconds: float, peak_kb: int) -> list:
 
 def stages(folder: Path) -> dict:
     """The probe's PSNR before each event and at the end, and when it converged."""
-    config = json.loads((folder / "config.json").read_text())
+    config = FitConfig.from_json(json.loads((folder / "config.json").read_text()))
     log = [json.loads(x) for x in (folder / "train_log.jsonl").read_text().splitlines() if x.strip()]
     probes = [(e["step"], e["test_psnr"]) for e in log if "test_psnr" in e]
     events = sorted(
-        {("upsample", s) for s in config.get("upsample_steps", [])}
-        | {("prune", s) for s in config.get("prune_steps", [])},
+        {("upsample", s) for s in config.grid.upsample_steps} | {("prune", s) for s in config.grid.prune_steps},
         key=lambda e: e[1],
     )
     out = []
@@ -152,8 +153,8 @@ def stages(folder: Path) -> dict:
         out.append({"before": name, "step": step, "probe_psnr": before[-1] if before else None})
     final = probes[-1][1] if probes else None
     converged = next((s for s, p in probes if final is not None and p >= final - 0.1), None)
-    out.append({"before": "end", "step": config["steps"], "probe_psnr": final})
-    return {"stages": out, "converged_step": converged, "steps": config["steps"]}
+    out.append({"before": "end", "step": config.steps, "probe_psnr": final})
+    return {"stages": out, "converged_step": converged, "steps": config.steps}
 
 
 def summary(folder: Path, runs: list) -> dict:

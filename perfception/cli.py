@@ -280,7 +280,10 @@ class ConfigOptions:
     -> ``none``). Only options the user gives override the base config (a
     preset), so defaults live in one place: the dataclass or the preset.
     A ``prefix`` (``"fit."``) puts every flag under it (``--fit.steps``), for
-    a program that passes a stage's options on.
+    a program that passes a stage's options on. ``short`` gives nested
+    fields a flag of their own name as well (``{"grid.resolution":
+    "resolution"}``: ``--resolution``, the flag named in messages, and
+    ``--grid.resolution``).
 
     >>> from perfception.geometry.depth_init.tsdf import TsdfConfig
     >>> parser = argparse.ArgumentParser(prog="demo")
@@ -299,9 +302,11 @@ class ConfigOptions:
         positional: tuple[str, ...] = (),
         title: str | None = None,
         prefix: str = "",
+        short: dict[str, str] | None = None,
     ):
         self.cls, self.exclude, self.positional = cls, set(exclude), positional
         self.flags = dict(flags or {})
+        self.short = dict(short or {})
         self.title = title
         self.prefix = prefix
         self._dests: dict[str, str] = {}  # argparse dest -> dotted field
@@ -310,7 +315,25 @@ class ConfigOptions:
     def _flag(self, dotted: str) -> str:
         if dotted in self.flags:
             return self.flags[dotted]
+        return self._dashed(self._shortened(dotted))
+
+    def _shortened(self, dotted: str) -> str:
+        """``dotted`` with its longest prefix that has a short name replaced by it."""
+        parts = dotted.split(".")
+        for n in range(len(parts), 0, -1):
+            head = ".".join(parts[:n])
+            if head in self.short:
+                return ".".join([self.short[head], *parts[n:]])
+        return dotted
+
+    def _dashed(self, dotted: str) -> str:
         return "--" + self.prefix + ".".join(p.replace("_", "-") for p in dotted.split("."))
+
+    def _also(self, dotted: str) -> tuple[str, ...]:
+        """The field's dotted flag beside its short one."""
+        if dotted in self.flags or self._shortened(dotted) == dotted:
+            return ()
+        return (self._dashed(dotted),)
 
     def add_to(self, parser: argparse.ArgumentParser, base) -> None:
         """Add one option per field to ``parser``; ``base`` supplies the
@@ -346,7 +369,12 @@ class ConfigOptions:
             shown = f"{help_text.rstrip('.')} (default: {_show(current)})".strip()
             if is_bool:
                 group.add_argument(
-                    flag, dest=dest, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=shown
+                    flag,
+                    *self._also(dotted),
+                    dest=dest,
+                    action=argparse.BooleanOptionalAction,
+                    default=argparse.SUPPRESS,
+                    help=shown,
                 )
                 continue
             if parse is None:
@@ -354,6 +382,7 @@ class ConfigOptions:
             choices = literal_choices(tp)
             group.add_argument(
                 flag,
+                *self._also(dotted),
                 dest=dest,
                 type=parse,
                 default=argparse.SUPPRESS,

@@ -63,8 +63,17 @@ class ConfigError(InputError):
 def field_docs(cls: type) -> dict[str, str]:
     """``{field: help}`` from the ``Attributes:`` section of ``cls``'s
     docstring (Google style; ``a, b: text`` documents both; continuation lines
-    are indented deeper). Fields without an entry are left out."""
-    doc = cls.__doc__ or ""
+    are indented deeper); a subclass inherits its bases' entries. Fields
+    without an entry are left out."""
+    inherited: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if dataclasses.is_dataclass(base):
+            inherited.update(_own_field_docs(base))
+    return {**inherited, **_own_field_docs(cls)}
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    doc = cls.__dict__.get("__doc__") or ""
     lines = doc.expandtabs().splitlines()
     try:
         start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:")

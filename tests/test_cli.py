@@ -2,6 +2,7 @@
 
 import argparse
 import dataclasses
+import typing
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,7 @@ from perfception.errors import InputError
 from perfception.geometry.depth_init import InitConfig
 from perfception.geometry.readers import SourceConfig
 from perfception.options import ConfigError, field_docs
-from perfception.radiance.config import PRESETS, FitConfig, preset, with_overrides
+from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, preset, with_overrides
 from tests.conftest import run_app
 
 
@@ -21,49 +22,92 @@ def parse(options: ConfigOptions, base, argv):
     return ap, ap.parse_args(argv)
 
 
+def _leaves(cls, parent=""):
+    """Every (dotted field, its config class) of ``cls``, nested configs walked."""
+    for f in dataclasses.fields(cls):
+        if dataclasses.is_dataclass(f.type) or (isinstance(f.type, type) and dataclasses.is_dataclass(f.type)):
+            yield from _leaves(f.type, f"{parent}{f.name}.")
+        else:
+            yield f"{parent}{f.name}", cls
+
+
 def test_every_field_becomes_an_option_with_its_docstring_as_help():
-    opts = ConfigOptions(FitConfig, exclude=("preset",))
+    opts = ConfigOptions(FitConfig, exclude=("preset",), short=SHORT_FLAGS)
     ap, _ = parse(opts, PRESETS["quick"], [])
     text = ap.format_help()
-    docs = field_docs(FitConfig)
+    hints = typing.get_type_hints(FitConfig)
+    groups = [f.name for f in dataclasses.fields(FitConfig) if dataclasses.is_dataclass(hints[f.name])]
+    assert set(groups) == {"grid", "optim", "loss", "background", "align", "views", "run"}
+    assert len(dataclasses.fields(FitConfig)) <= 12
     for f in dataclasses.fields(FitConfig):
-        assert docs[f.name], f"FitConfig.{f.name} has no docstring entry"
-        if f.name in ("preset", "lr_density", "lr_sh", "background", "align"):
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        assert flag in text, flag
+        assert field_docs(FitConfig)[f.name], f"FitConfig.{f.name} has no docstring entry"
+    for group in groups:
+        cls = hints[group]
+        for f in dataclasses.fields(cls):
+            assert field_docs(cls)[f.name], f"{cls.__name__}.{f.name} has no docstring entry"
+            if dataclasses.is_dataclass(typing.get_type_hints(cls)[f.name]):
+                continue
+            dotted = f"{group}.{f.name}"
+            assert "--" + dotted.replace("_", "-") in text, dotted  # every nested option by its dotted name
+            if dotted in SHORT_FLAGS:  # and by its short one
+                assert "--" + SHORT_FLAGS[dotted].replace("_", "-") in text, dotted
     assert "--lr-density.lr-init" in text and "--lr-sh.decay-steps" in text
-    # nested configs: their fields under the parent's name
+    assert "--optim.lr-density.lr-init" in text
     assert "--background.layers" in text and "--background.lr-color.lr-init" in text
     assert "--align.steps" in text and "--align.max-side" in text and "--align.interpolate" in text
     assert "rays per step" in text and "(default: 4096)" in text
 
 
+def test_short_and_dotted_flags_set_one_option_and_old_flat_files_read():
+    opts = ConfigOptions(FitConfig, exclude=("preset",), short=SHORT_FLAGS)
+    base = PRESETS["quick"]
+    _, a = parse(opts, base, ["--resolution", "32", "--loss.lambda-beta", "0.5", "--foreground-delay-steps", "3"])
+    _, b = parse(
+        opts, base, ["--grid.resolution", "32", "--lambda-beta", "0.5", "--background.foreground-delay-steps", "3"]
+    )
+    assert (
+        opts.build(a, base)
+        == opts.build(b, base)
+        == preset("quick", grid={"resolution": 32}, loss={"lambda_beta": 0.5}, background={"foreground_delay_steps": 3})
+    )
+    cfg = preset("co3d", resolution=64, eval_every=7, background={"layers": 4})
+    flat = {k: v for k, v in cfg.to_json().items() if not isinstance(v, dict) or k in ("background", "align")}
+    for group in ("grid", "optim", "loss", "views", "run"):
+        flat.update(cfg.to_json()[group])  # as a config.json written before the options were nested
+    flat["foreground_delay_steps"] = flat["background"].pop("foreground_delay_steps")
+    assert FitConfig.from_json(flat) == cfg
+    assert FitConfig.from_json(cfg.to_json()) == cfg
+
+
 def test_only_given_options_override_the_preset_and_steps_rescale_it():
-    opts = ConfigOptions(FitConfig, exclude=("preset",))
+    opts = ConfigOptions(FitConfig, exclude=("preset",), short=SHORT_FLAGS)
     base = PRESETS["co3d"]
     _, args = parse(opts, base, ["--steps", "7680", "--batch-size", "100", "--lr-sh.lr-final", "1e-6"])
     cfg = opts.build(args, base, apply=with_overrides)
     assert cfg == preset("co3d", steps=7680, batch_size=100, lr_sh={"lr_final": 1e-6})
-    assert cfg.upsample_steps == (2560,) and cfg.lr_sh.lr_final == 1e-6 and cfg.lr_sh.lr_init == base.lr_sh.lr_init
-    assert cfg.resolution == base.resolution and cfg.background.color == base.background.color
+    assert (
+        cfg.grid.upsample_steps == (2560,)
+        and cfg.optim.lr_sh.lr_final == 1e-6
+        and cfg.optim.lr_sh.lr_init == base.optim.lr_sh.lr_init
+    )
+    assert cfg.grid.resolution == base.grid.resolution and cfg.background.color == base.background.color
     assert cfg.background.lr_density.decay_steps == base.background.lr_density.decay_steps // 10  # rescaled too
     _, args = parse(opts, base, [])
     assert opts.build(args, base, apply=with_overrides) == base
 
 
 def test_types_from_annotations():
-    opts = ConfigOptions(FitConfig, exclude=("preset",))
+    opts = ConfigOptions(FitConfig, exclude=("preset",), short=SHORT_FLAGS)
     base = PRESETS["quick"]
     _, args = parse(
         opts, base, ["--image-size", "native", "--upsample-steps", "100,200", "--background.color", "white"]
     )
     cfg = opts.build(args, base)
-    assert cfg.image_size is None and cfg.upsample_steps == (100, 200) and cfg.background.color == "white"
+    assert cfg.views.image_size is None and cfg.grid.upsample_steps == (100, 200) and cfg.background.color == "white"
     assert cfg.background.layers == base.background.layers  # the rest of the nested config is the preset's
     _, args = parse(opts, base, ["--image-size", "320x240", "--upsample-steps", ""])
     cfg = opts.build(args, base)
-    assert cfg.image_size == (320, 240) and cfg.upsample_steps == ()
+    assert cfg.views.image_size == (320, 240) and cfg.grid.upsample_steps == ()
     with pytest.raises(argparse.ArgumentError):
         parse(opts, base, ["--background.color", "purple"])
     init = ConfigOptions(InitConfig)

@@ -34,7 +34,7 @@ def test_a_torch_fit_runs_no_kernel_op(object_scene, no_kernel_may_run):
         upsample_steps=(4,),
     )
     views = ViewSet.from_scene(open_scene(object_scene), list(range(8)), (32, 32))
-    fitter = Fitter(cfg, views, initial_grid(views.cameras, cfg.resolution, "dense", None))
+    fitter = Fitter(cfg, views, initial_grid(views.cameras, cfg.grid.resolution, "dense", None))
     fitter.run(show_progress=False)  # background, foreground, TV, RMSProp and an upsample, all in PyTorch
     assert fitter.step == 6 and fitter.backend == "torch"
     img = render_camera(fitter.grid, views.cameras[0], fitter.background, "torch")

@@ -24,7 +24,7 @@ from pathlib import Path
 from perfception.cli import ConfigOptions, run_app
 from perfception.dataset import BuildConfig, EngineConfig, build_dataset, load_entries
 from perfception.dataset.manifest import parse_shard
-from perfception.radiance.config import PRESETS, FitConfig, with_overrides
+from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, with_overrides
 
 BUILD = ConfigOptions(
     BuildConfig, exclude=("fit_overrides", "init.tsdf.max_depth", "poses.count"), title="scene conversion"
@@ -34,6 +34,7 @@ FIT = ConfigOptions(
     FitConfig,
     exclude=("preset",),
     prefix="fit.",
+    short=SHORT_FLAGS,
     title="fit options applied over every kind's preset (defaults shown are the quick preset's)",
 )
 

@@ -17,14 +17,15 @@ from pathlib import Path
 
 from perfception.cli import ConfigOptions, name_flags, run_app
 from perfception.geometry.readers import SourceConfig, open_source
-from perfception.radiance.config import PRESETS, FitConfig, with_overrides
+from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, with_overrides
 from perfception.radiance.fit_job import run_fit
 
 SOURCE = ConfigOptions(SourceConfig, positional=("path",), title="capture")
 FIT = ConfigOptions(
     FitConfig,
     exclude=("preset",),
-    flags={"init": "--init-mode"},
+    flags={"grid.init": "--init-mode"},
+    short=SHORT_FLAGS,
     title="fit options (defaults shown are the quick preset's; --preset changes them)",
 )
 
@@ -54,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    name_flags({"init_grid": "--init", "init": "--init-mode"})
+    name_flags({"init_grid": "--init", "init": "--init-mode", "grid.init": "--init-mode"})
     args = build_parser().parse_args(argv)
     source = SOURCE.build(args, SourceConfig(Path(".")))
     config = FIT.build(args, PRESETS[args.preset], apply=with_overrides)

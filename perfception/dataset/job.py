@@ -156,7 +156,7 @@ def _convert(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, show
     work = layout.work(entry.id)
     scene = open_source(entry.source)
     fit_cfg = config.fit_config(entry)
-    usable = len(object_frames(scene)) if fit_cfg.object_frames else len(scene)
+    usable = len(object_frames(scene)) if fit_cfg.views.object_frames else len(scene)
     frames = {"frames_total": len(scene) + len(scene.skipped), "frames_usable": usable}
     if usable < config.min_frames:
         skipped = ", ".join(f"{k} {v}" for k, v in _skip_counts(scene).items())

@@ -28,7 +28,7 @@ def turntable(
     around = scene.train_cameras or cube_ring_cameras(scene.grid.normalization)
     cams = orbit_cameras(around, scene.grid.normalization.center, frames, longest_side)
     bg = scene_background(scene)
-    near = float(scene.config.get("near_clip", 0.0))
+    near = scene.near_clip
     written, images = [], []
     bar = Progress(len(cams), "turntable", enabled=show_progress)
     for i, cam in enumerate(cams):

@@ -21,6 +21,7 @@ from ..options import ConfigError, JsonConfig, apply_overrides, check_fields
 from .optim import LRSchedule
 
 Background = Literal["white", "black", "gray", "random"]
+_HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,8 @@ class BackgroundConfig(JsonConfig):
         lambda_tv_density: TV weight on the model's density.
         lambda_tv_color: TV weight on the model's colour.
         tv_fraction: share of the texels whose TV enters each step.
+        foreground_delay_steps: steps at the start that render and fit the
+            background model alone (the foreground is skipped so the background settles first).
     """
 
     color: Background = "black"
@@ -57,11 +60,13 @@ class BackgroundConfig(JsonConfig):
     lambda_tv_density: float = 1e-3
     lambda_tv_color: float = 1e-3
     tv_fraction: float = 0.01
+    foreground_delay_steps: int = 0
 
     def __post_init__(self):
         check_fields(
             self,
-            nonnegative=("layers", "brightness", "init_density", "threshold", "lambda_tv_density", "lambda_tv_color"),
+            nonnegative=("layers", "brightness", "init_density", "threshold", "lambda_tv_density", "lambda_tv_color")
+            + ("foreground_delay_steps",),
             fraction=("tv_fraction",),
         )
         if self.layers == 1 or (self.layers and self.resolution < 2):
@@ -146,49 +151,129 @@ class FitAlignConfig(AlignConfig):
 
 
 @dataclass(frozen=True)
-class FitConfig(JsonConfig):
-    """Every option of a fit.
+class GridConfig(JsonConfig):
+    """The grid a fit starts from and how it grows and shrinks.
 
     Attributes:
-        preset: the preset these values started from.
         resolution: initial grid resolution R (R^3 voxels over the scene cube).
-        steps: total optimisation steps.
-        batch_size: rays per step.
-        upsample_steps: steps at which the grid is resampled at twice the resolution.
-        upsample_threshold: density below which voxels are dropped when upsampling.
-        prune_steps: steps with a prune-only pass (ScanNet recipe).
-        prune_threshold: density below which a prune pass drops voxels.
-        prune_dilate: 3x3x3 dilations of the kept set after a prune/upsample.
         init: ``"grid"`` (an init grid from init_from_depth), ``"dense"`` (every
             voxel of the cube around the cameras' target) or ``"auto"``
             (grid when one is given).
         init_density: starting density of the initial voxels (0.1).
         object_margin: the dense object cube's half-size over the largest object
             that fits the narrowest view (more takes in more of the surroundings).
+        upsample_steps: steps at which the grid is resampled at twice the resolution.
+        upsample_threshold: density below which voxels are dropped when upsampling.
+        prune_steps: steps with a prune-only pass (ScanNet recipe).
+        prune_threshold: density below which a prune pass drops voxels.
+        prune_dilate: 3x3x3 dilations of the kept set after a prune/upsample.
+        density_dtype: ``float32`` or ``float16`` density in the scene file.
+    """
+
+    resolution: int = 64
+    init: Literal["auto", "grid", "dense"] = "auto"
+    init_density: float = 0.1
+    object_margin: float = 1.05
+    upsample_steps: tuple[int, ...] = ()
+    upsample_threshold: float = 5.0
+    prune_steps: tuple[int, ...] = ()
+    prune_threshold: float = 5.0
+    prune_dilate: int = 2
+    density_dtype: Literal["float32", "float16"] = "float32"
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            nonnegative=("upsample_threshold", "prune_threshold", "prune_dilate", "init_density"),
+            at_least={"resolution": 2, "object_margin": 0.1},
+        )
+
+
+@dataclass(frozen=True)
+class OptimConfig(JsonConfig):
+    """The optimiser: rays per step and RMSProp on the grid's values.
+
+    Attributes:
+        batch_size: rays per step.
         lr_density: the density's learning-rate schedule (RMSProp).
         lr_sh: the SH coefficients' learning-rate schedule (RMSProp).
         rms_beta: RMSProp decay.
+    """
+
+    batch_size: int = 4096
+    lr_density: LRSchedule = LRSchedule(30.0, 0.05, 250000, 15000, 0.01)
+    lr_sh: LRSchedule = LRSchedule(1e-2, 5e-6, 250000, 0, 0.01)
+    rms_beta: float = 0.95
+
+    def __post_init__(self):
+        check_fields(self, positive=("batch_size",), fraction=("rms_beta",))
+
+
+@dataclass(frozen=True)
+class LossConfig(JsonConfig):
+    """The regularisers added to the photometric loss.
+
+    Attributes:
         lambda_tv_density: TV weight on density.
         lambda_tv_sh: TV weight on the SH coefficients.
         tv_fraction: share of the voxels whose TV enters each step.
         lambda_sparsity: Cauchy sparsity weight on samples.
         lambda_beta: beta loss weight on foreground transmittance (object scenes).
-        background: what lies behind the grid (a constant colour or the model).
-        foreground_delay_steps: steps at the start that render and fit the
-            background model alone (the foreground is skipped so the background settles first).
-        align: camera alignment during the fit and at evaluation.
+    """
+
+    lambda_tv_density: float = 5e-5
+    lambda_tv_sh: float = 5e-3
+    tv_fraction: float = 0.01
+    lambda_sparsity: float = 1e-10
+    lambda_beta: float = 0.0
+
+    def __post_init__(self):
+        check_fields(
+            self,
+            nonnegative=("lambda_tv_density", "lambda_tv_sh", "lambda_sparsity", "lambda_beta"),
+            fraction=("tv_fraction",),
+        )
+
+
+@dataclass(frozen=True)
+class ViewsConfig(JsonConfig):
+    """Which frames a fit reads, at what size, and which it holds out.
+
+    Attributes:
         image_size: (width, height) frames are resized to, or None.
+        max_image_side: without image_size: frames are resized (keeping the
+            first frame's aspect) so their longest side is at most this (None: as they are).
         near_clip: rays start at this share of the camera's distance to the cube
             centre (the reference's CO3D near clip of 0.35, whose unit is the median
             camera distance); matters only for cameras inside the cube.
-        max_image_side: without image_size: frames are resized (keeping the
-            first frame's aspect) so their longest side is at most this (None: as they are).
         holdout: ``"every:N"`` (every Nth frame), ``"evenly:N"`` (N evenly
             spaced frames) or ``"split"`` (the data set's own test split).
         max_frames: at most this many frames, evenly spaced.
         object_frames: first drop the frames an object capture should not fit
             with (image size over 10 % from the median, cameras over 5x the
             median distance away, repeated poses; PeRFception's CO3D reading).
+    """
+
+    image_size: tuple[int, int] | None = None
+    max_image_side: int | None = None
+    near_clip: float = 0.0
+    holdout: str = "every:10"
+    max_frames: int = 1500
+    object_frames: bool = False
+
+    def __post_init__(self):
+        check_fields(self, positive=("max_frames", "max_image_side"), fraction=("near_clip",))
+        if not _HOLDOUT.fullmatch(self.holdout):
+            raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
+        if self.image_size is not None and min(self.image_size) <= 0:
+            raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
+
+
+@dataclass(frozen=True)
+class RunConfig(JsonConfig):
+    """Where and how a fit runs, and what it leaves on the way.
+
+    Attributes:
         checkpoint_every: steps between checkpoints (resume points).
         checkpoint_seconds: at least this many seconds (wall clock) between
             checkpoints: the next is written at the first multiple of
@@ -199,81 +284,100 @@ class FitConfig(JsonConfig):
         seed: seeds ray sampling and TV voxel choice.
         backend: ``auto``, ``kernel`` or ``torch``.
         device: ``cpu`` or ``cuda``.
-        density_dtype: ``float32`` or ``float16`` density in the scene file.
     """
 
-    preset: str = "quick"
-    resolution: int = 64
-    steps: int = 1500
-    batch_size: int = 4096
-    upsample_steps: tuple[int, ...] = ()
-    upsample_threshold: float = 5.0
-    prune_steps: tuple[int, ...] = ()
-    prune_threshold: float = 5.0
-    prune_dilate: int = 2
-    init: Literal["auto", "grid", "dense"] = "auto"
-    init_density: float = 0.1
-    object_margin: float = 1.05
-    lr_density: LRSchedule = LRSchedule(30.0, 0.05, 250000, 15000, 0.01)
-    lr_sh: LRSchedule = LRSchedule(1e-2, 5e-6, 250000, 0, 0.01)
-    rms_beta: float = 0.95
-    lambda_tv_density: float = 5e-5
-    lambda_tv_sh: float = 5e-3
-    tv_fraction: float = 0.01
-    lambda_sparsity: float = 1e-10
-    lambda_beta: float = 0.0
-    background: BackgroundConfig = BackgroundConfig()
-    foreground_delay_steps: int = 0
-    align: FitAlignConfig = FitAlignConfig()
-    image_size: tuple[int, int] | None = None
-    max_image_side: int | None = None
-    near_clip: float = 0.0
-    holdout: str = "every:10"
-    max_frames: int = 1500
-    object_frames: bool = False
     checkpoint_every: int = 500
     checkpoint_seconds: float = 60.0
     eval_every: int = 0
     seed: int = 0
     backend: Literal["auto", "kernel", "torch"] = "auto"
     device: str = "cpu"
-    density_dtype: Literal["float32", "float16"] = "float32"
 
     def __post_init__(self):
-        check_fields(
-            self,
-            positive=("steps", "batch_size", "checkpoint_every", "max_frames", "max_image_side"),
-            nonnegative=(
-                "upsample_threshold",
-                "prune_threshold",
-                "prune_dilate",
-                "init_density",
-                "lambda_tv_density",
-                "lambda_tv_sh",
-                "lambda_sparsity",
-                "lambda_beta",
-                "eval_every",
-                "seed",
-                "foreground_delay_steps",
-                "checkpoint_seconds",
-            ),
-            fraction=("rms_beta", "tv_fraction", "near_clip"),
-            at_least={"resolution": 2, "object_margin": 0.1},
-        )
-        if not _HOLDOUT.fullmatch(self.holdout):
-            raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
-        if self.image_size is not None and min(self.image_size) <= 0:
-            raise ConfigError("image_size", self.image_size, "must be positive", "write it like 320x240")
+        check_fields(self, positive=("checkpoint_every",), nonnegative=("checkpoint_seconds", "eval_every", "seed"))
+
+
+@dataclass(frozen=True)
+class FitConfig(JsonConfig):
+    """Every option of a fit, by concern.
+
+    Attributes:
+        preset: the preset these values started from.
+        steps: total optimisation steps.
+        grid: the starting grid, its upsampling and pruning.
+        optim: rays per step and RMSProp.
+        loss: the regularisers' weights.
+        background: what lies behind the grid (a constant colour or the model).
+        align: camera alignment during the fit and at evaluation.
+        views: the frames read, their size and the held-out split.
+        run: checkpoints, probes, seed, backend and device.
+    """
+
+    preset: str = "quick"
+    steps: int = 1500
+    grid: GridConfig = GridConfig()
+    optim: OptimConfig = OptimConfig()
+    loss: LossConfig = LossConfig()
+    background: BackgroundConfig = BackgroundConfig()
+    align: FitAlignConfig = FitAlignConfig()
+    views: ViewsConfig = ViewsConfig()
+    run: RunConfig = RunConfig()
+
+    def __post_init__(self):
+        check_fields(self, positive=("steps",))
         for name, steps in (
-            ("upsample_steps", self.upsample_steps),
-            ("prune_steps", self.prune_steps),
+            ("grid.upsample_steps", self.grid.upsample_steps),
+            ("grid.prune_steps", self.grid.prune_steps),
             ("align.steps", self.align.steps),
         ):
             if any(s < 0 or s > self.steps for s in steps):
                 raise ConfigError(name, steps, f"must lie in [0, steps={self.steps}]", "move the steps")
 
+    @classmethod
+    def from_json(cls, data: dict):
+        """A config as :meth:`to_json` wrote it; one written before the options
+        were nested (every option at the top) is read too."""
+        return super().from_json(_nested(data) if isinstance(data, dict) else data)
 
-_HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
+
+#: each nested option's short name (its own, and its name before the options
+#: were nested): ``--resolution`` for ``--grid.resolution``, and
+#: ``preset("quick", resolution=32)``
+SHORT_NAMES = {
+    **{
+        f: f"{group}.{f}"
+        for group, cls in (
+            ("grid", GridConfig),
+            ("optim", OptimConfig),
+            ("loss", LossConfig),
+            ("views", ViewsConfig),
+            ("run", RunConfig),
+        )
+        for f in cls.__dataclass_fields__
+    },
+    "foreground_delay_steps": "background.foreground_delay_steps",
+}
+
+
+#: the dotted option each short name stands for
+_DOTTED = {short: dotted for short, dotted in SHORT_NAMES.items()}
+#: the short flag of each dotted option (for the command line)
+SHORT_FLAGS = {dotted: short for short, dotted in SHORT_NAMES.items()}
+
+
+def _nested(data: dict) -> dict:
+    """``data`` with options given by their short names (or written flat, by
+    an older perfception) moved into their groups; the nested form wins."""
+    out: dict = {}
+    for key, value in data.items():
+        if key in _DOTTED:
+            group, leaf = _DOTTED[key].split(".")
+            out.setdefault(group, {}).setdefault(leaf, value)
+        elif isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = {**out[key], **value}
+        else:
+            out[key] = value
+    return out
 
 
 def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
@@ -293,99 +397,82 @@ def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
     return replace(
         cfg,
         steps=steps,
-        upsample_steps=at(cfg.upsample_steps),
-        prune_steps=at(cfg.prune_steps),
+        grid=replace(cfg.grid, upsample_steps=at(cfg.grid.upsample_steps), prune_steps=at(cfg.grid.prune_steps)),
         align=replace(cfg.align, steps=at(cfg.align.steps)),
-        foreground_delay_steps=int(round(cfg.foreground_delay_steps * s)),
-        lr_density=sched(cfg.lr_density),
-        lr_sh=sched(cfg.lr_sh),
-        background=replace(bg, lr_density=sched(bg.lr_density), lr_color=sched(bg.lr_color)),
+        optim=replace(cfg.optim, lr_density=sched(cfg.optim.lr_density), lr_sh=sched(cfg.optim.lr_sh)),
+        background=replace(
+            bg,
+            lr_density=sched(bg.lr_density),
+            lr_color=sched(bg.lr_color),
+            foreground_delay_steps=int(round(bg.foreground_delay_steps * s)),
+        ),
     )
 
 
-PRESETS = {
-    # PeRFception ScanNet: 256^3 from the depth init, 51,200 steps, one prune at 25,600.
-    "scannet": FitConfig(
-        preset="scannet",
-        resolution=256,
-        steps=51200,
-        batch_size=5000,
-        prune_steps=(25600,),
-        prune_threshold=5.0,
-        init="grid",
-        background=BackgroundConfig(color="black", eval_color="black"),
-        image_size=(640, 480),
-        holdout="evenly:20",
+#: Minutes on 2 CPU cores: a coarse grid and a compressed schedule (the defaults).
+_QUICK = FitConfig(
+    optim=OptimConfig(
+        lr_density=LRSchedule(30.0, 0.05, 1500 * 5, 300, 0.01), lr_sh=LRSchedule(1e-2, 5e-6, 1500 * 5, 0, 0.01)
+    )
+)
+
+#: PeRFception ScanNet: 256^3 from the depth init, 51,200 steps, one prune at 25,600.
+_SCANNET = FitConfig(
+    preset="scannet",
+    steps=51200,
+    grid=GridConfig(resolution=256, init="grid", prune_steps=(25600,), prune_threshold=5.0),
+    optim=OptimConfig(batch_size=5000),
+    background=BackgroundConfig(color="black", eval_color="black"),
+    views=ViewsConfig(image_size=(640, 480), holdout="evenly:20"),
+)
+
+#: PeRFception CO3D: 128^3 for 25,600 steps, upsample to 256^3, 51,200 more.
+_CO3D = FitConfig(
+    preset="co3d",
+    steps=76800,
+    grid=GridConfig(resolution=128, init="dense", upsample_steps=(25600,), upsample_threshold=20.0),
+    optim=OptimConfig(batch_size=5000),
+    loss=LossConfig(lambda_beta=1e-5),
+    background=BackgroundConfig(
+        color="random", eval_color="white", layers=16, resolution=512, foreground_delay_steps=1000
     ),
-    # PeRFception CO3D: 128^3 for 25,600 steps, upsample to 256^3, 51,200 more.
-    "co3d": FitConfig(
-        preset="co3d",
-        resolution=128,
-        steps=76800,
-        batch_size=5000,
-        upsample_steps=(25600,),
-        upsample_threshold=20.0,
-        init="dense",
-        lambda_beta=1e-5,
-        background=BackgroundConfig(color="random", eval_color="white", layers=16, resolution=512),
-        holdout="every:10",
-        max_image_side=800,
-        near_clip=0.35,
-        object_frames=True,
-        foreground_delay_steps=1000,
-    ),
-    # Object captures in minutes on 2 CPU cores (at most 10 at about 480 px):
-    # the co3d recipe (background model, foreground delay, beta, coarse to
-    # fine with co3d's upsample threshold of 20) on 64^3 -> 128^3 with a
-    # compressed schedule, a 16-layer background of 64 rows, and a cube 1.5x
-    # the object that fits the narrowest view, so the surroundings next to
-    # the object (a table, the wall behind it) are fitted by the grid, with
-    # parallax, rather than by the background shells. On the fox sample
-    # (50 photos, 1080x1920, every 10th held out) the larger cube gave 21.1 dB
-    # held-out against 19.5 dB at 1.05, in 6 minutes end to end.
-    "object-quick": FitConfig(
-        preset="object-quick",
-        resolution=64,
-        steps=5000,
+    views=ViewsConfig(holdout="every:10", max_image_side=800, near_clip=0.35, object_frames=True),
+)
+
+# Object captures in minutes on 2 CPU cores (at most 10 at about 480 px):
+# the co3d recipe (background model, foreground delay, beta, coarse to fine
+# with co3d's upsample threshold of 20) on 64^3 -> 128^3 with a compressed
+# schedule, a 16-layer background of 64 rows, and a cube 1.5x the object
+# that fits the narrowest view, so the surroundings next to the object (a
+# table, the wall behind it) are fitted by the grid, with parallax, rather
+# than by the background shells. On the fox sample (50 photos, 1080x1920,
+# every 10th held out) the larger cube gave 21.1 dB held-out against 19.5 dB
+# at 1.05, in 6 minutes end to end.
+_OBJECT_QUICK = replace(
+    _CO3D,
+    preset="object-quick",
+    steps=5000,
+    grid=replace(_CO3D.grid, resolution=64, upsample_steps=(2000,), object_margin=1.5),
+    optim=replace(
+        _CO3D.optim,
         batch_size=4096,
-        upsample_steps=(2000,),
-        upsample_threshold=20.0,
-        init="dense",
-        object_margin=1.5,
-        lambda_beta=1e-5,
-        lambda_sparsity=1e-10,
-        max_image_side=480,
-        near_clip=0.35,
-        object_frames=True,
-        holdout="every:10",
         lr_density=LRSchedule(30.0, 0.05, 25000, 500, 0.01),
         lr_sh=LRSchedule(1e-2, 5e-6, 25000, 0, 0.01),
-        # 10x the reference's background density rate: at 5,000 steps the
-        # reference's 3 leaves the shells nearly transparent for most of the
-        # fit (fox: 22.3 dB held-out at 3, 23.5 dB at 30).
-        background=BackgroundConfig(
-            color="random",
-            eval_color="white",
-            layers=16,
-            resolution=64,
-            lr_density=LRSchedule(30.0, 3e-2, 25000),
-            lr_color=LRSchedule(0.1, 5e-6, 25000),
-        ),
-        foreground_delay_steps=167,
-        checkpoint_every=500,
     ),
-    # Minutes on 2 CPU cores: a coarse grid and a compressed schedule.
-    "quick": FitConfig(
-        preset="quick",
+    views=replace(_CO3D.views, max_image_side=480),
+    # 10x the reference's background density rate: at 5,000 steps the
+    # reference's 3 leaves the shells nearly transparent for most of the
+    # fit (fox: 22.3 dB held-out at 3, 23.5 dB at 30).
+    background=replace(
+        _CO3D.background,
         resolution=64,
-        steps=1500,
-        batch_size=4096,
-        init="auto",
-        lr_density=LRSchedule(30.0, 0.05, 1500 * 5, 300, 0.01),
-        lr_sh=LRSchedule(1e-2, 5e-6, 1500 * 5, 0, 0.01),
-        checkpoint_every=500,
+        lr_density=LRSchedule(30.0, 3e-2, 25000),
+        lr_color=LRSchedule(0.1, 5e-6, 25000),
+        foreground_delay_steps=167,
     ),
-}
+)
+
+PRESETS = {"scannet": _SCANNET, "co3d": _CO3D, "object-quick": _OBJECT_QUICK, "quick": _QUICK}
 
 
 def preset(name: str, **overrides) -> FitConfig:
@@ -398,9 +485,10 @@ def preset(name: str, **overrides) -> FitConfig:
 
 
 def with_overrides(cfg: FitConfig, overrides: dict) -> FitConfig:
-    """``cfg`` with ``overrides`` applied; a new ``steps`` scales the
+    """``cfg`` with ``overrides`` applied (nested options as dicts of their
+    group, or by their :data:`SHORT_NAMES`); a new ``steps`` scales the
     event steps and schedules with it (unless they are given too)."""
-    overrides = dict(overrides)
+    overrides = _nested(overrides)
     steps = overrides.pop("steps", None)
     if steps is not None and steps != cfg.steps:
         cfg = _scaled(cfg, int(steps))

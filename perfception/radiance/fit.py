@@ -47,7 +47,7 @@ EVENTS = ("upsample", "prune", "align")
 def event_schedule(config: FitConfig) -> dict[int, tuple[str, ...]]:
     """Step -> the events (:data:`EVENTS`) that run before that step: the
     configured upsample, prune and camera-alignment steps."""
-    at = {"upsample": config.upsample_steps, "prune": config.prune_steps, "align": config.align.steps}
+    at = {"upsample": config.grid.upsample_steps, "prune": config.grid.prune_steps, "align": config.align.steps}
     out: dict[int, list] = {}
     for event in EVENTS:
         for step in at[event]:
@@ -60,7 +60,7 @@ class Fitter:
 
     def __init__(self, config: FitConfig, train: ViewSet, grid: PlenoxelGrid, background: Background | None = None):
         self.config = config
-        self.device = torch.device(config.device)
+        self.device = torch.device(config.run.device)
         self.views = train
         self.sampler = RaySampler(train, self.device)
         self.grid = grid.to(self.device)
@@ -76,10 +76,10 @@ class Fitter:
         self.align_seconds = 0.0
         self.samples_in_box = 0
         self.samples_used = 0
-        self.generator = torch.Generator().manual_seed(config.seed)
-        self.train_step = TrainStep(config.backend)
-        self.background_step = BackgroundStep(config.backend)
-        self.backend = resolve_backend(config.backend, self.device)
+        self.generator = torch.Generator().manual_seed(config.run.seed)
+        self.train_step = TrainStep(config.run.backend)
+        self.background_step = BackgroundStep(config.run.backend)
+        self.backend = resolve_backend(config.run.backend, self.device)
         self._new_optimizers()
         #: the steps this run was resumed from (one entry per resume of a killed run)
         self.resumed_from: list = []
@@ -95,11 +95,11 @@ class Fitter:
         self._show_progress = False
 
     def _new_optimizers(self) -> None:
-        self.opt_density = RMSProp(self.grid.density, self.config.rms_beta)
-        self.opt_sh = RMSProp(self.grid.sh, self.config.rms_beta)
+        self.opt_density = RMSProp(self.grid.density, self.config.optim.rms_beta)
+        self.opt_sh = RMSProp(self.grid.sh, self.config.optim.rms_beta)
         if self.background is not None and not hasattr(self, "opt_bg_density"):
-            self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.rms_beta)
-            self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.rms_beta)
+            self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.optim.rms_beta)
+            self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.optim.rms_beta)
 
     # -- step-scheduled events ---------------------------------------------------
     def upsample(self) -> None:
@@ -107,7 +107,7 @@ class Fitter:
         upsample threshold dropped); the background model drops its faint
         texels at the first one."""
         c = self.config
-        self.grid = self.grid.resample(self.grid.resolution * 2, c.upsample_threshold, c.prune_dilate)
+        self.grid = self.grid.resample(self.grid.resolution * 2, c.grid.upsample_threshold, c.grid.prune_dilate)
         if self.background is not None and not self._background_dropped:
             self.background = self.background.drop_below(c.background.threshold)
             self._background_dropped = True
@@ -116,7 +116,7 @@ class Fitter:
     def prune(self) -> None:
         """The voxels under the prune threshold dropped (the kept set dilated)."""
         c = self.config
-        self.grid = self.grid.prune(c.prune_threshold, c.prune_dilate)
+        self.grid = self.grid.prune(c.grid.prune_threshold, c.grid.prune_dilate)
         self._new_optimizers()
 
     def _run_events(self, clock) -> None:
@@ -144,10 +144,10 @@ class Fitter:
         c = self.config
         clock = _PhaseClock(self.phase_seconds)
         self._run_events(clock)
-        bg = background_color(c.background.color, c.batch_size, self.generator, self.device)
-        rays, target = self.sampler.sample(c.batch_size, self.generator, bg)
+        bg = background_color(c.background.color, c.optim.batch_size, self.generator, self.device)
+        rays, target = self.sampler.sample(c.optim.batch_size, self.generator, bg)
         grid = self.grid
-        g = to_grid_space(rays, grid.world_to_grid, grid.resolution, c.near_clip)
+        g = to_grid_space(rays, grid.world_to_grid, grid.resolution, c.views.near_clip)
         clock.lap("rays")
         if self.background is not None:
             res = self._background_step(g, target, clock)
@@ -155,18 +155,18 @@ class Fitter:
                 self.train_seconds += clock.total
                 return self._log(self._last_mse, 0, 0)
         else:
-            res = self.train_step(grid, g, target, bg, c.lambda_sparsity, c.lambda_beta)
+            res = self.train_step(grid, g, target, bg, c.loss.lambda_sparsity, c.loss.lambda_beta)
         gd, gs, rows = res.grad_density, res.grad_sh, res.rows
         clock.lap("render_backward")
-        if c.lambda_tv_density > 0 or c.lambda_tv_sh > 0:
-            base = sample_tv_rows(grid, c.tv_fraction, self.generator)
-            norm = tv_norm(grid, c.tv_fraction)
+        if c.loss.lambda_tv_density > 0 or c.loss.lambda_tv_sh > 0:
+            base = sample_tv_rows(grid, c.loss.tv_fraction, self.generator)
+            norm = tv_norm(grid, c.loss.tv_fraction)
             tv_rows = add_tv_grads_(
                 grid,
                 gd,
                 gs,
-                weight_density=c.lambda_tv_density,
-                weight_sh=c.lambda_tv_sh,
+                weight_density=c.loss.lambda_tv_density,
+                weight_sh=c.loss.lambda_tv_sh,
                 base_rows=base,
                 norm=norm,
                 backend=self.backend,
@@ -183,8 +183,8 @@ class Fitter:
             grid.sh,
             gs,
             self.opt_sh,
-            lr_density=c.lr_density(self.step),
-            lr_sh=c.lr_sh(self.step),
+            lr_density=c.optim.lr_density(self.step),
+            lr_sh=c.optim.lr_sh(self.step),
             backend=self.backend,
         )
         clock.lap("rmsprop")
@@ -209,7 +209,7 @@ class Fitter:
             background=background,
             config=c.align,
             backend=self.backend,
-            near_clip=c.near_clip,
+            near_clip=c.views.near_clip,
             on_camera=bar.update,
         )
         bar.close()
@@ -225,7 +225,7 @@ class Fitter:
     def _log(self, mse: float, in_box: int, used: int) -> dict:
         entry = {"step": self.step + 1, "mse": mse, "voxels": self.grid.num_voxels, "samples": in_box, "used": used}
         self.step += 1
-        every = self.config.eval_every
+        every = self.config.run.eval_every
         if self.probe is not None and every and self.step % every == 0:
             entry["test_psnr"] = self.probe_psnr()
         return entry
@@ -236,7 +236,7 @@ class Fitter:
 
         camera, target = self.probe
         background = self.config.background.eval_color if self.background is None else self.background
-        img = render_camera(self.grid, camera, background, self.backend, self.config.near_clip)
+        img = render_camera(self.grid, camera, background, self.backend, self.config.views.near_clip)
         return psnr(img.rgb, target)
 
     def _background_step(self, g, target: torch.Tensor, clock):
@@ -251,9 +251,9 @@ class Fitter:
             bg,
             g,
             target,
-            lambda_sparsity=c.lambda_sparsity,
-            lambda_beta=c.lambda_beta,
-            foreground=self.step >= c.foreground_delay_steps,
+            lambda_sparsity=c.loss.lambda_sparsity,
+            lambda_beta=c.loss.lambda_beta,
+            foreground=self.step >= c.background.foreground_delay_steps,
         )
         self._last_mse = step.mse
         clock.lap("background")
@@ -378,8 +378,8 @@ class Fitter:
             b = state["background"]
             self.background = Background(b["color"], b["density"], b["active"], float(b["brightness"])).to(self.device)
             self._background_dropped = bool(b["dropped"])
-            self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.rms_beta)
-            self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.rms_beta)
+            self.opt_bg_density = RMSProp(self.background.density.reshape(-1), self.config.optim.rms_beta)
+            self.opt_bg_color = RMSProp(self.background.color.reshape(-1, 3), self.config.optim.rms_beta)
             self.opt_bg_density.avg_sq = b["opt_density"].to(self.device)
             self.opt_bg_color.avg_sq = b["opt_color"].to(self.device)
         self._new_optimizers()

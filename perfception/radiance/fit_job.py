@@ -126,17 +126,17 @@ def run_fit(
         return completed_fit(folder.path, config)
     train, test = _views(scene, config, show_progress)
     fitter = _fitter(config, train, init_grid)
-    if test is not None and config.eval_every:
+    if test is not None and config.run.eval_every:
         fitter.probe = (test.cameras[0], test.target(0, _bg_value(config.background.eval_color)))
     if resume:
         folder.resume(fitter, config)
     until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
-    fitter.run(until, folder, Checkpointer(config.checkpoint_every, config.checkpoint_seconds), show_progress)
+    fitter.run(until, folder, Checkpointer(config.run.checkpoint_every, config.run.checkpoint_seconds), show_progress)
     if fitter.step < config.steps:
         return None
     done = _evaluate(fitter, config, train, test, folder.path / "renders", lpips_fn)
     metrics, path = done.metrics, folder.path / "scene.npz"
-    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, done), config.density_dtype)
+    metrics["file_bytes"] = save_scene(path, _scene_file(fitter, config, test, done), config.grid.density_dtype)
     write_json_atomic(folder.path / "metrics.json", metrics)
     extra = {
         "scene": str(scene.root),
@@ -151,16 +151,18 @@ def run_fit(
 def _views(scene: Scene, config: FitConfig, show_progress: bool) -> tuple[ViewSet, ViewSet | None]:
     """The training and held-out views (the object-capture filter when asked,
     at most ``max_frames``, then the holdout rule)."""
-    if config.object_frames:
+    if config.views.object_frames:
         scene = object_frames(scene)
-    frames = evenly_spaced(len(scene), config.max_frames)
+    frames = evenly_spaced(len(scene), config.views.max_frames)
     splits = scene.metadata.get("splits")
-    train_pos, test_pos = split_indices(len(frames), config.holdout, [splits[i] for i in frames] if splits else None)
+    train_pos, test_pos = split_indices(
+        len(frames), config.views.holdout, [splits[i] for i in frames] if splits else None
+    )
     if not train_pos:
         raise InputError(
             scene.root, "no training frame left after holding out test views", "use fewer held-out views (${holdout})"
         )
-    size = config.image_size or _longest_side(scene, config.max_image_side)
+    size = config.views.image_size or _longest_side(scene, config.views.max_image_side)
     check_image_memory(len(frames), size or scene.records[frames[0]].camera.size)
     train = ViewSet.from_scene(scene, [frames[i] for i in train_pos], size, show_progress, "training views")
     if not test_pos:
@@ -180,7 +182,12 @@ def _fitter(config: FitConfig, train: ViewSet, init_grid: Path | None) -> Fitter
     occupancy = OccupancyGrid.load(init_grid) if init_grid is not None else None
     check_fit_memory(config, train, occupancy)
     grid = initial_grid(
-        train.cameras, config.resolution, config.init, occupancy, config.init_density, config.object_margin
+        train.cameras,
+        config.grid.resolution,
+        config.grid.init,
+        occupancy,
+        config.grid.init_density,
+        config.grid.object_margin,
     )
     return Fitter(config, train, grid)
 
@@ -212,9 +219,15 @@ def _evaluate(
         model = fitter.background
         bg = config.background.eval_color if model is None else model
         float_metrics = evaluate_views(
-            final, test.cameras, targets, test.names, background=bg, backend=config.backend, near_clip=config.near_clip
+            final,
+            test.cameras,
+            targets,
+            test.names,
+            background=bg,
+            backend=config.run.backend,
+            near_clip=config.views.near_clip,
         )
-        stored = quantized_grid(final, config.density_dtype)
+        stored = quantized_grid(final, config.grid.density_dtype)
         stored_bg = bg if model is None else quantized_background(model)
         metrics = evaluate_views(
             stored,
@@ -222,11 +235,11 @@ def _evaluate(
             targets,
             test.names,
             background=stored_bg,
-            backend=config.backend,
+            backend=config.run.backend,
             strips_dir=renders,
             lpips_fn=lpips_fn,
             masks=test.masks,
-            near_clip=config.near_clip,
+            near_clip=config.views.near_clip,
         )
         metrics["psnr_float_mean"] = float_metrics["psnr_mean"]
         metrics["quantization_loss_db"] = float_metrics["psnr_mean"] - metrics["psnr_mean"]
@@ -238,8 +251,8 @@ def _evaluate(
                 targets,
                 background=stored_bg,
                 config=config.align,
-                backend=config.backend,
-                near_clip=config.near_clip,
+                backend=config.run.backend,
+                near_clip=config.views.near_clip,
             )
             refined["aligned"] = [a.camera for a in found]
             shifts = [a.correction for a in found]
@@ -286,7 +299,13 @@ def _scored_at(
     ``<prefix>_psnr_mean``, ``<prefix>_ssim_mean`` and ``<prefix>_per_view``
     (each view's figures with its shift's translation and rotation)."""
     got = evaluate_views(
-        grid, cameras, targets, test.names, background=background, backend=config.backend, near_clip=config.near_clip
+        grid,
+        cameras,
+        targets,
+        test.names,
+        background=background,
+        backend=config.run.backend,
+        near_clip=config.views.near_clip,
     )
     per_view = [
         {**row, "translation": float(np.linalg.norm(m[:3, 3])), "rotation_deg": motion_angle_deg(m)}

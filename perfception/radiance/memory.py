@@ -45,9 +45,9 @@ def check_image_memory(frames: int, size: tuple[int, int], what: str = "the trai
 def check_fit_memory(config, train, occupancy=None) -> None:
     """Refuse a fit whose start cannot fit: the initial voxels (every voxel of
     a dense cube, or the init grid's), the finest grid's links and a batch."""
-    r0 = config.resolution
-    finest = r0 * 2 ** len(config.upsample_steps)
-    dense = config.init == "dense" or (config.init == "auto" and occupancy is None)
+    r0 = config.grid.resolution
+    finest = r0 * 2 ** len(config.grid.upsample_steps)
+    dense = config.grid.init == "dense" or (config.grid.init == "auto" and occupancy is None)
     voxels = r0**3 if dense else (len(occupancy.indices) if occupancy is not None else 0)
     require_memory(
         grid_bytes(r0, voxels) + GRID_BYTES_PER_CELL * finest**3,
@@ -55,5 +55,7 @@ def check_fit_memory(config, train, occupancy=None) -> None:
         fix="give a smaller ${resolution}, or fewer ${upsample_steps}",
     )
     require_memory(
-        config.batch_size * RAY_BYTES, f"a batch of {config.batch_size:,} rays", fix="give a smaller ${batch_size}"
+        config.optim.batch_size * RAY_BYTES,
+        f"a batch of {config.optim.batch_size:,} rays",
+        fix="give a smaller ${batch_size}",
     )

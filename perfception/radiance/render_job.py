@@ -107,7 +107,7 @@ def render_cameras(
     written: list[Path] = []
     bar = Progress(len(cams), "render", enabled=show_progress)
     for cam, name in zip(cams, names):
-        img = render_camera(scene.grid, cam, background, config.backend, float(scene.config.get("near_clip", 0.0)))
+        img = render_camera(scene.grid, cam, background, config.backend, scene.near_clip)
         for layer in config.layers:
             path = out / _file_name(name, layer)
             make_folder(path.parent)

@@ -84,6 +84,15 @@ class SceneFile:
     background_model: Background | None = None
     refined_test_cameras: dict = field(default_factory=dict)
 
+    @property
+    def near_clip(self) -> float:
+        """The fit's near clip: rays start at this share of each camera's
+        distance to the cube centre (``views.near_clip`` of the fit's options;
+        at the top in files written before they were nested; 0 for none)."""
+        views = self.config.get("views")
+        value = views.get("near_clip") if isinstance(views, dict) else self.config.get("near_clip")
+        return float(value or 0.0)
+
 
 #: the evaluation poses a scene file may hold beside the recorded test cameras:
 #: ``aligned`` (each camera aligned to its own photograph) and ``interpolated``

@@ -60,7 +60,7 @@ def test_fit_writes_the_documented_files(fitted):
     assert 0 < m["lpips_mean"] < 1 and 0 < m["lpips_alex_mean"] < 1 and "lpips_note" not in m
     assert m["lpips_mean"] == pytest.approx(np.mean([v["lpips"] for v in m["per_view"]]))
     cfg = json.loads((fitted / "config.json").read_text())
-    assert cfg["steps"] == 40 and cfg["resolution"] == 32 and cfg["scene"]
+    assert cfg["steps"] == 40 and cfg["grid"]["resolution"] == 32 and cfg["scene"]
     assert len(list((fitted / "renders").glob("test_*.png"))) == 4
 
 

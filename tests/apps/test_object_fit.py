@@ -79,7 +79,7 @@ def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3
     assert scene.background["type"] == "msi" and float(bg.density.abs().max()) > 0
     assert scene.grid.normalization.rotation is not None  # turned so the cameras' up is +z
     cfg = json.loads((object_fit / "config.json").read_text())
-    assert cfg["background"]["layers"] == 16 and cfg["object_frames"] is True
+    assert cfg["background"]["layers"] == 16 and cfg["views"]["object_frames"] is True
 
 
 def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):

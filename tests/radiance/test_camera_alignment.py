@@ -122,7 +122,7 @@ def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jitte
     (entry,) = full.metrics["camera_alignment"]
     assert entry["step"] == 30 and entry["cameras"] == len(full.fitter.views) and entry["moved"] > 0
     assert entry["mse_after"] < entry["mse_before"]
-    train, _ = split_indices(len(scene), cfg.holdout)
+    train, _ = split_indices(len(scene), cfg.views.holdout)
     moved = [not np.array_equal(a.c2w, scene.cameras[i].c2w) for a, i in zip(full.fitter.views.cameras, train)]
     assert sum(moved) == entry["moved"]
     # stopped after the alignment (checkpoint at 40), resumed: the same run, poses included

@@ -1,13 +1,11 @@
 """Fitting on a tiny synthetic scene: it learns, and a resumed run is the same run."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
 
 from perfception.geometry.readers import open_scene
-from perfception.radiance.config import preset
+from perfception.radiance.config import preset, with_overrides
 from perfception.radiance.evaluate import psnr, render_camera
 from perfception.radiance.fit import Fitter
 from perfception.radiance.fit_job import run_fit
@@ -55,7 +53,7 @@ def test_psnr_rises_well_above_the_start(object_scene, backend):
         },
     )
     views = ViewSet.from_scene(scene, list(range(1, 20)))
-    grid = initial_grid(views.cameras, cfg.resolution, "dense", None)
+    grid = initial_grid(views.cameras, cfg.grid.resolution, "dense", None)
     fitter = Fitter(cfg, views, grid)
     gt = views.target(0, [1.0, 1.0, 1.0])
     before = psnr(render_camera(fitter.grid, views.cameras[0], "white", backend).rgb, gt)
@@ -89,7 +87,7 @@ def test_a_leftover_checkpoint_is_not_silently_overwritten(object_scene, tmp_pat
     run_fit(scene, tmp_path / "x", cfg, show_progress=False, stop_after=20)
     with pytest.raises(InputError, match="checkpoint"):
         run_fit(scene, tmp_path / "x", cfg, show_progress=False)
-    other = dataclasses.replace(cfg, lambda_tv_sh=0.1)
+    other = with_overrides(cfg, {"lambda_tv_sh": 0.1})
     with pytest.raises(InputError, match="other options"):
         run_fit(scene, tmp_path / "x", other, resume=True, show_progress=False)
 
@@ -121,11 +119,11 @@ def test_a_finished_fit_is_recognised_and_an_option_newer_than_it_takes_its_defa
     run_fit(open_scene(object_scene), out, cfg, show_progress=False)
     assert completed_fit(out, cfg).already_complete
     saved = json.loads((out / "config.json").read_text())
-    del saved["checkpoint_seconds"]  # as a fit written before the option existed
+    del saved["run"]["checkpoint_seconds"]  # as a fit written before the option existed
     (out / "config.json").write_text(json.dumps(saved))
     assert completed_fit(out, cfg).already_complete
     with pytest.raises(InputError, match="other options"):
-        completed_fit(out, dataclasses.replace(cfg, checkpoint_seconds=5.0))
+        completed_fit(out, with_overrides(cfg, {"checkpoint_seconds": 5.0}))
     (out / "config.json").write_text(json.dumps({**saved, "steps": -3}))
     with pytest.raises(InputError, match="cannot be read"):
         completed_fit(out, cfg)
@@ -143,5 +141,5 @@ def test_events_are_scheduled_by_step_and_eval_every_probes_a_held_out_view(obje
     assert [e["step"] for e in log] == list(range(1, 21))
     probed = [e for e in log if "test_psnr" in e]
     assert [e["step"] for e in probed] == [5, 10, 15, 20] and all(8 < e["test_psnr"] < 60 for e in probed)
-    assert log[9]["voxels"] == cfg.resolution**3 != log[10]["voxels"]  # the dense cube, then upsampled and pruned
-    assert result.metrics["resolution"] == 2 * cfg.resolution
+    assert log[9]["voxels"] == cfg.grid.resolution**3 != log[10]["voxels"]  # the dense cube, then upsampled and pruned
+    assert result.metrics["resolution"] == 2 * cfg.grid.resolution
