@@ -3,7 +3,7 @@
 
     python bench/background_step.py [--json] [--repeats N] [--threads N [N ...]]
 
-One :class:`~perfception.radiance.background_step.BackgroundStep` on the
+One :class:`~perfception.radiance.train.background_step.BackgroundStep` on the
 ``co3d`` preset's multi-sphere image (16 layers of 512 x 1024 texels:
 8.4M texels, 134 MB per float32 array) and its batch of 5,000 rays, from
 random origins inside the object cube in random directions (a batch of the
@@ -31,10 +31,10 @@ import time
 import torch
 from _common import emit
 
-from perfception.radiance.background import Background
-from perfception.radiance.background_step import BackgroundStep
 from perfception.radiance.config import preset
-from perfception.radiance.optim import RMSProp
+from perfception.radiance.render.background import Background
+from perfception.radiance.train.background_step import BackgroundStep
+from perfception.radiance.train.optim import RMSProp
 
 PHASES = ("render", "backward", "tv", "update")
 

@@ -29,12 +29,12 @@ from _common import KITCHEN, KITCHEN_COLOR_K, emit, median_time, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
-from perfception.radiance.backend import union_rows
 from perfception.radiance.config import preset
-from perfception.radiance.fit import Fitter
-from perfception.radiance.initialization import initial_grid
-from perfception.radiance.losses import add_tv_grad_, add_tv_grads_, sample_tv_rows, tv_norm
-from perfception.radiance.views import ViewSet, split_indices
+from perfception.radiance.grid.initialization import initial_grid
+from perfception.radiance.train.fitter import Fitter
+from perfception.radiance.train.losses import add_tv_grad_, add_tv_grads_, sample_tv_rows, tv_norm
+from perfception.radiance.train.step import union_rows
+from perfception.radiance.train.views import ViewSet, split_indices
 
 
 def median_ms(fn, n: int = 20) -> float:

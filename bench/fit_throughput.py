@@ -48,12 +48,12 @@ from _common import KITCHEN, emit, median_time, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
-from perfception.radiance.backend import TrainStep
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.rays import STEP, to_grid_space
-from perfception.radiance.render_torch import lattice_samples
-from perfception.radiance.sh import SH_DIM, sh_basis
-from perfception.radiance.views import RaySampler, ViewSet
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+from perfception.radiance.grid.sh import SH_DIM, sh_basis
+from perfception.radiance.render.rays import STEP, to_grid_space
+from perfception.radiance.render.torch_renderer import lattice_samples
+from perfception.radiance.train.step import TrainStep
+from perfception.radiance.train.views import RaySampler, ViewSet
 
 
 def build(seed: int = 0):

@@ -52,7 +52,7 @@ from perfception.learn.segmentation.data import scene_from_fit
 from perfception.learn.segmentation.metrics import confusion, scores
 from perfception.learn.segmentation.train import TrainConfig, evaluate, train_run
 from perfception.radiance.config import preset
-from perfception.radiance.fit_job import run_fit
+from perfception.radiance.train.fit_job import run_fit
 
 RESOLUTION = 96
 FRAMES, WIDTH, HEIGHT = 30, 128, 96

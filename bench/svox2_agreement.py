@@ -28,8 +28,8 @@ from _common import REPO, emit
 
 sys.path.insert(0, str(REPO))
 
-from perfception.radiance.evaluate import psnr, render_camera  # noqa: E402
-from perfception.radiance.svox2_grid import read_svox2, write_svox2  # noqa: E402
+from perfception.radiance.evaluate.metrics import psnr, render_camera  # noqa: E402
+from perfception.radiance.formats.svox2 import read_svox2, write_svox2  # noqa: E402
 from tests.radiance import test_svox2_grid as t  # noqa: E402
 from tests.radiance.svox2_oracle import import_svox2, svox2_render  # noqa: E402
 
@@ -93,7 +93,10 @@ def release_rows(svox2, tmp: Path) -> dict:
     cameras in label_info.npz) against svox2's render of the grid the
     authors' on_load_checkpoint restores, at the capture's held-out cameras
     (white background); and our checkpoint read back by on_load_checkpoint."""
-    from perfception.radiance.perfception_checkpoint import read_perfception_checkpoint, write_perfception_checkpoint
+    from perfception.radiance.formats.perfception_release import (
+        read_perfception_checkpoint,
+        write_perfception_checkpoint,
+    )
     from tests.radiance import test_release_oracle as ro
 
     rows = {}

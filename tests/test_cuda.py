@@ -11,9 +11,10 @@ import torch.nn.functional as F
 
 from perfception.learn.models import res16unet
 from perfception.learn.sparse import SparseConv3d, SparseTensor
-from perfception.radiance.backend import TrainStep, render
-from perfception.radiance.rays import GridRays
-from perfception.radiance.render_reference import reference_loss, render_rays_reference
+from perfception.radiance.render.backend import render
+from perfception.radiance.render.rays import GridRays
+from perfception.radiance.render.reference import reference_loss, render_rays_reference
+from perfception.radiance.train.step import TrainStep
 from tests.radiance.helpers import as_double, random_grid, random_rays
 
 pytestmark = pytest.mark.skipif(

@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "perfception"
 #: the stages, in the order data flows; each may import the core and the stages before it
 ORDER = ("geometry", "radiance", "dataset", "learn", "export", "apps")
 #: the core: modules every stage may use (errors, options, files, the run layer, ...)
-CORE = ("errors", "options", "io", "resources", "progress", "shapes", "extension", "run")
+CORE = ("errors", "options", "io", "resources", "progress", "shapes", "extension", "exports", "run")
 
 
 def allowed_third_party(design: Path) -> list:
@@ -80,6 +80,32 @@ def test_a_stage_imports_only_the_stages_before_it(sub):
         elif not any(name == a or name.startswith(a + ".") for a in third):
             bad.append(f"{name} (in {where}; not in {sub}/DESIGN.md's May import line)")
     assert not bad, f"perfception/{sub} imports: {', '.join(bad)}"
+
+
+#: radiance's stages, in the order data flows; each may import the ones before it
+#: and radiance's shared modules (its config and its compiled kernel)
+RADIANCE_STAGES = ("grid", "render", "formats", "evaluate", "train")
+RADIANCE_SHARED = ("config", "_kernel")
+
+
+@pytest.mark.parametrize("stage", RADIANCE_STAGES)
+def test_a_radiance_stage_imports_only_the_stages_before_it_and_exports_its_entry_points(stage):
+    import importlib
+
+    own = RADIANCE_STAGES.index(stage)
+    allowed = (*RADIANCE_SHARED, *RADIANCE_STAGES[: own + 1])
+    bad = [
+        f"{name} (in {where})"
+        for name, where in imports_of(sorted((PACKAGE / "radiance" / stage).rglob("*.py"))).items()
+        if name.startswith("perfception.radiance.") and name.split(".")[2] not in allowed
+    ]
+    assert not bad, f"perfception/radiance/{stage} imports later stages: {', '.join(bad)}"
+    module = importlib.import_module(f"perfception.radiance.{stage}")
+    assert module.__all__ and all(getattr(module, n) is not None for n in module.__all__)
+    flat = sorted(p.name for p in (PACKAGE / "radiance").glob("*.py"))
+    assert flat == ["__init__.py", "_kernel.py", "config.py"], f"modules outside a stage: {flat}"
+    shared = imports_of([PACKAGE / "radiance" / f"{m}.py" for m in RADIANCE_SHARED])
+    assert not [n for n in shared if n.split(".")[:3] in [["perfception", "radiance", s] for s in RADIANCE_STAGES]]
 
 
 def test_the_core_imports_no_stage():

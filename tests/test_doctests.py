@@ -10,8 +10,8 @@ MODULES = [
     "perfception.options",
     "perfception.shapes",
     "perfception.cli",
-    "perfception.radiance.rays",
-    "perfception.radiance.render_torch",
+    "perfception.radiance.render.rays",
+    "perfception.radiance.render.torch_renderer",
     "perfception.learn.sparse.conv",
     "perfception.dataset.manifest",
 ]

@@ -13,7 +13,7 @@ from perfception.learn.sparse import conv as conv_module
 from perfception.learn.sparse.conv import conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
 from perfception.learn.sparse.manager import CoordinateManager
-from perfception.radiance import kernel as plenoxel_kernel
+from perfception.radiance import _kernel as plenoxel_kernel
 
 
 @pytest.mark.parametrize("kernel", [plenoxel_kernel._KERNEL, conv_module._KERNEL], ids=["plenoxel", "sparse_conv"])

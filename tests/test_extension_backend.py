@@ -8,10 +8,10 @@ import torch
 from perfception.extension import CppKernel
 from perfception.geometry.readers import open_scene
 from perfception.radiance.config import preset
-from perfception.radiance.evaluate import render_camera
-from perfception.radiance.fit import Fitter
-from perfception.radiance.initialization import initial_grid
-from perfception.radiance.views import ViewSet
+from perfception.radiance.evaluate.metrics import render_camera
+from perfception.radiance.grid.initialization import initial_grid
+from perfception.radiance.train.fitter import Fitter
+from perfception.radiance.train.views import ViewSet
 
 
 @pytest.fixture

@@ -27,10 +27,10 @@ import argparse
 from pathlib import Path
 
 from perfception.errors import InputError
-from perfception.radiance.foreign import read_foreign, scene_tensor_summary, write_scene_folder
-from perfception.radiance.perfception_checkpoint import write_perfception_checkpoint
-from perfception.radiance.scene_file import load_scene
-from perfception.radiance.svox2_grid import write_svox2
+from perfception.radiance.formats.foreign import read_foreign, scene_tensor_summary, write_scene_folder
+from perfception.radiance.formats.perfception_release import write_perfception_checkpoint
+from perfception.radiance.formats.scene_file import load_scene
+from perfception.radiance.formats.svox2 import write_svox2
 from perfception.run.folder import atomic_folder, claim_file
 
 PROGRAM = "convert"

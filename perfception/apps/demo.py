@@ -33,7 +33,7 @@ from perfception.learn.augment import SEGMENTATION_AUGMENT
 from perfception.learn.segmentation.data import scene_from_fit
 from perfception.learn.segmentation.train import TrainConfig, evaluate, predict, train_run
 from perfception.radiance.config import preset
-from perfception.radiance.fit_job import run_fit
+from perfception.radiance.train.fit_job import run_fit
 from perfception.run.folder import atomic_folder, claim, resolve
 
 #: the repository (this file is perfception/apps/demo.py in it)

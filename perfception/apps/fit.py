@@ -18,7 +18,7 @@ from pathlib import Path
 from perfception.cli import ConfigOptions, name_flags, run_app
 from perfception.geometry.readers import SourceConfig, open_source
 from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, with_overrides
-from perfception.radiance.fit_job import run_fit
+from perfception.radiance.train.fit_job import run_fit
 
 SOURCE = ConfigOptions(SourceConfig, positional=("path",), title="capture")
 FIT = ConfigOptions(
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     config = FIT.build(args, PRESETS[args.preset], apply=with_overrides)
     lpips_fn = None if args.no_lpips else "default"
     if args.lpips_weights:
-        from perfception.radiance.lpips import load_lpips
+        from perfception.radiance.evaluate.lpips import load_lpips
 
         lpips_fn = load_lpips(args.lpips_weights)
     result = run_fit(

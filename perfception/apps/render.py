@@ -23,8 +23,8 @@ from perfception.cli import ConfigOptions, count_type
 from perfception.errors import InputError
 from perfception.geometry.poses import RandomPoseConfig, cube_ring_cameras, orbit_cameras, pose_unit, random_poses
 from perfception.geometry.readers.nerf import read_cameras
-from perfception.radiance.render_job import RenderConfig, render_cameras
-from perfception.radiance.scene_file import REFINED_POSES, load_scene
+from perfception.radiance.evaluate.render_job import RenderConfig, render_cameras
+from perfception.radiance.formats.scene_file import REFINED_POSES, load_scene
 
 RENDER = ConfigOptions(RenderConfig, title="render options")
 POSES = ConfigOptions(

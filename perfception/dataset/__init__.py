@@ -8,7 +8,7 @@ is imported from its module on first use.
 
 from __future__ import annotations
 
-import importlib
+from ..exports import lazy_exports
 
 #: public name -> the module of this package that defines it
 _WHERE = {
@@ -34,16 +34,4 @@ _WHERE = {
     "read_manifest": "manifest",
 }
 
-__all__ = sorted(_WHERE)
-
-
-def __getattr__(name: str):
-    if name not in _WHERE:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+__all__, __getattr__, __dir__ = lazy_exports(__name__, _WHERE)

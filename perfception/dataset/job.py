@@ -151,7 +151,7 @@ def build_scene(entry: SceneEntry, dataset, config: BuildConfig, show_progress: 
 def _convert(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, show_progress: bool):
     from ..geometry.poses import object_frames
     from ..geometry.readers import open_source
-    from ..radiance.fit_job import run_fit
+    from ..radiance.train.fit_job import run_fit
 
     work = layout.work(entry.id)
     scene = open_source(entry.source)
@@ -252,8 +252,8 @@ def _assemble(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, wor
 
 def _random_pose_renders(scene_path: Path, out: Path, config: BuildConfig) -> int:
     from ..geometry.poses import pose_unit, random_poses
-    from ..radiance.render_job import RenderConfig, render_cameras
-    from ..radiance.scene_file import load_scene
+    from ..radiance.evaluate.render_job import RenderConfig, render_cameras
+    from ..radiance.formats.scene_file import load_scene
 
     scene = load_scene(scene_path)
     unit = pose_unit(scene.train_cameras, scene.grid.normalization.center)

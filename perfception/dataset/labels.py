@@ -34,7 +34,7 @@ def label_scene_file(scene_file, cloud_path, max_distance: float = 0.05, out: Pa
     Raises :class:`InputError` for an empty scene, a cloud in another frame
     (no overlap) or one that reaches under 5 % of the voxels.
     """
-    from ..radiance.scene_file import load_scene
+    from ..radiance.formats.scene_file import load_scene
 
     scene_file = Path(scene_file)
     out = claim_file(out if out is not None else scene_file.with_name("labels.npz"), (scene_file, cloud_path))

@@ -7,7 +7,7 @@ and ``plenoxel_scannet_<scene>`` / ``plenoxel_torch_<scene>`` (``data.ckpt`` +
 ``args.txt`` + ``trans_info.npz``; PeRFception-ScanNet), or the
 NeRF-Downstream ``data.npz`` made from them.
 
-Each scene is converted (:mod:`perfception.radiance.foreign`) the first time
+Each scene is converted (:mod:`perfception.radiance.formats.foreign`) the first time
 something reads its scene file, into a cache folder
 (``PERFCEPTION_CACHE``, default ``~/.cache/perfception``, then
 ``releases/<root name>-<hash>/<id>/``), never into the release itself; a
@@ -103,7 +103,7 @@ def release_class(folder: Path) -> str | None:
         name = read_text(info, "class name", "restore the release's class_info.txt").strip()
         if name:
             return name
-    from ..radiance.perfception_checkpoint import read_label_info
+    from ..radiance.formats.perfception_release import read_label_info
 
     label = read_label_info(folder)
     return None if label is None else label["class_label"]
@@ -128,7 +128,7 @@ def convert_release_scene(src: Path, out: Path, mesh: Path | None) -> Path:
     with voxel labels from ``mesh`` when given; reused when ``out`` holds this
     source's conversion already. Returns the scene file."""
     from ..geometry.labels import read_labelled_cloud
-    from ..radiance.foreign import read_foreign, write_scene_files
+    from ..radiance.formats.foreign import read_foreign, write_scene_files
     from .labels import label_scene_file
 
     stamp = {"source": str(resolve(src)), "files": _stamp(src), "mesh": str(mesh) if mesh else None}

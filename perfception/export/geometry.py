@@ -14,8 +14,8 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.classes import IGNORE_LABEL, palette_colors
 from ..io import to_uint8
-from ..radiance.grid import PlenoxelGrid
-from ..radiance.sh import C0 as SH_C0
+from ..radiance.grid.plenoxel_grid import PlenoxelGrid
+from ..radiance.grid.sh import C0 as SH_C0
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from ..geometry.ply import write_ply
 from ..io import copy_file, make_folder, read_json, read_npz, write_image
 from ..options import ConfigError, check_fields
 from ..progress import Progress
-from ..radiance.scene_file import SceneFile, load_scene
+from ..radiance.formats.scene_file import SceneFile, load_scene
 from ..run.folder import claim, finish, remove_ours
 from .geometry import VoxelPoints, align_predictions, error_colors, extract_mesh, label_colors, voxel_points, write_mesh
 
@@ -204,7 +204,7 @@ def _write_mesh(scene: SceneFile, out: Path, level: float, result: ExportResult)
 
 
 def _write_background(scene: SceneFile, out: Path, result: ExportResult) -> list[Path]:
-    from ..radiance.sh import C0
+    from ..radiance.grid.sh import C0
 
     bg = scene.background_model
     if bg is None:

@@ -11,9 +11,9 @@ from pathlib import Path
 from ..geometry.poses import cube_ring_cameras, orbit_cameras
 from ..io import atomic_path, make_folder, to_uint8, write_image
 from ..progress import Progress
-from ..radiance.evaluate import render_camera
-from ..radiance.render_job import scene_background
-from ..radiance.scene_file import SceneFile
+from ..radiance.evaluate.metrics import render_camera
+from ..radiance.evaluate.render_job import scene_background
+from ..radiance.formats.scene_file import SceneFile
 
 
 def turntable(

@@ -12,16 +12,58 @@ sample 64 rows gave 19.1 dB held-out against 18.4 dB for 128 at 3,000 steps).
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, replace
 from typing import Literal
 
 from ..errors import InputError
 from ..options import ConfigError, JsonConfig, apply_overrides, check_fields
-from .optim import LRSchedule
 
 Background = Literal["white", "black", "gray", "random"]
 _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
+
+
+@dataclass(frozen=True)
+class LRSchedule:
+    """A learning rate per step, svox2's ``get_expon_lr_func``: log-linear
+    from ``lr_init`` to ``lr_final`` over ``decay_steps``, optionally after a
+    delay in which it ramps up from ``lr_init * delay_mult`` along a quarter sine.
+
+    Attributes:
+    lr_init: learning rate at step 0 (after the delay).
+    lr_final: learning rate from ``decay_steps`` on.
+    decay_steps: steps of the log-linear decay.
+    delay_steps: steps of the quarter-sine ramp-up (0: none).
+    delay_mult: share of the rate at step 0 of the ramp.
+    """
+
+    lr_init: float
+    lr_final: float
+    decay_steps: int
+    delay_steps: int = 0
+    delay_mult: float = 1.0
+
+    def __post_init__(self):
+        check_fields(self, positive=("decay_steps",), nonnegative=("lr_init", "lr_final", "delay_steps", "delay_mult"))
+        if (self.lr_init == 0) != (self.lr_final == 0):
+            raise ConfigError(
+                "lr_final" if self.lr_final == 0 else "lr_init",
+                0.0,
+                "a log-linear decay cannot reach or leave 0",
+                "give both rates as 0 (frozen) or both above 0",
+            )
+
+    def __call__(self, step: int) -> float:
+        if step < 0 or (self.lr_init == 0 and self.lr_final == 0):
+            return 0.0
+        if self.delay_steps > 0:
+            ramp = math.sin(0.5 * math.pi * min(max(step / self.delay_steps, 0.0), 1.0))
+            delay = self.delay_mult + (1 - self.delay_mult) * ramp
+        else:
+            delay = 1.0
+        t = min(max(step / max(self.decay_steps, 1), 0.0), 1.0)
+        return delay * math.exp(math.log(self.lr_init) * (1 - t) + math.log(self.lr_final) * t)
 
 
 @dataclass(frozen=True)

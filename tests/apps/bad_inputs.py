@@ -61,7 +61,7 @@ def make_samples(root: Path) -> Samples:
     from perfception.geometry.readers import open_scene
     from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
     from perfception.radiance.config import preset
-    from perfception.radiance.fit_job import run_fit
+    from perfception.radiance.train.fit_job import run_fit
 
     obj = generate_object(root / "object", ObjectConfig(seed=2), views=8, width=24, height=24)
     room = generate_room(root / "room", RoomConfig(seed=3, furniture=2), frames=6, width=32, height=24)
@@ -715,9 +715,9 @@ def _ours(folder: Path, program: str, files: dict | None = None, state: str = "c
 
 def _converted(w: Path, s: Samples) -> tuple[Path, Path]:
     """An svox2 grid of the sample scene, and a finished conversion of it into ``w/conv``."""
-    from perfception.radiance.foreign import read_foreign, write_scene_folder
-    from perfception.radiance.scene_file import load_scene
-    from perfception.radiance.svox2_grid import write_svox2
+    from perfception.radiance.formats.foreign import read_foreign, write_scene_folder
+    from perfception.radiance.formats.scene_file import load_scene
+    from perfception.radiance.formats.svox2 import write_svox2
 
     grid = w / "grid.npz"
     write_svox2(load_scene(s.scene_file), grid)
@@ -733,7 +733,7 @@ def _convert_over_user_file(w: Path, s: Samples) -> list:
 
 
 def _first_test_name(s: Samples) -> str:
-    from perfception.radiance.scene_file import load_scene
+    from perfception.radiance.formats.scene_file import load_scene
 
     return "test_" + str(load_scene(s.scene_file).test_names[0]).replace("/", "_") + ".png"
 

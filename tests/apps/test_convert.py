@@ -13,9 +13,9 @@ import torch
 from perfception.dataset.index import open_dataset
 from perfception.geometry.normalization import Normalization
 from perfception.geometry.ply import read_ply
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.perfception_checkpoint import write_perfception_checkpoint
-from perfception.radiance.scene_file import SceneFile, load_scene, save_scene
+from perfception.radiance.formats.perfception_release import write_perfception_checkpoint
+from perfception.radiance.formats.scene_file import SceneFile, load_scene, save_scene
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
 from tests.conftest import run_app
 
 

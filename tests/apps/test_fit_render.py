@@ -141,14 +141,14 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
 
 
 def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jittered_object, tmp_path):
-    from perfception.radiance.camera_alignment import (
+    from perfception.radiance.formats.scene_file import load_scene
+    from perfception.radiance.train.camera_alignment import (
         corrections_between,
         drift_correlation,
         interpolated_cameras,
         motion_angle_deg,
     )
-    from perfception.radiance.scene_file import load_scene
-    from perfception.radiance.views import split_indices
+    from perfception.radiance.train.views import split_indices
 
     out = tmp_path / "aligned"
     proc = run_app(
@@ -197,7 +197,7 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
         atol=1e-4,
     )
     # render renders the held-out views at either: the same pixels as a render at those cameras
-    from perfception.radiance.evaluate import render_camera
+    from perfception.radiance.evaluate.metrics import render_camera
 
     shown = tmp_path / "shown"
     run_app("render.py", out / "scene.npz", "--out", shown, "--test-poses", "interpolated", "--quiet", check=True)

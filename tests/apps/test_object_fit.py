@@ -13,7 +13,7 @@ from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import read_cameras
 from perfception.geometry.synthetic import ObjectConfig, make_object_world, sphere_cameras
 from perfception.geometry.synthetic.export import render_views, write_co3d_sequence
-from perfception.radiance.scene_file import load_scene
+from perfception.radiance.formats.scene_file import load_scene
 from tests.conftest import run_app
 
 OBJECT_ARGS = [
@@ -63,7 +63,7 @@ def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3
     assert m["mask_iou_mean"] == pytest.approx(np.mean([v["mask_iou"] for v in m["per_view"]]))
     scene = load_scene(object_fit / "scene.npz")
     # each view's mask IoU again, from the scene file and the capture's own masks
-    from perfception.radiance.evaluate import render_camera
+    from perfception.radiance.evaluate.metrics import render_camera
 
     capture = open_scene(co3d_object)
     index = {r.name: i for i, r in enumerate(capture.records)}
@@ -124,7 +124,7 @@ def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):
 
 def test_a_background_fit_resumes_exactly(co3d_object, tmp_path):
     from perfception.radiance.config import preset
-    from perfception.radiance.fit_job import run_fit
+    from perfception.radiance.train.fit_job import run_fit
 
     cfg = preset(
         "object-quick",

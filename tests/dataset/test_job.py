@@ -9,7 +9,7 @@ import pytest
 from perfception.dataset import SceneEntry, build_scene
 from perfception.dataset.job import SceneBusy
 from perfception.geometry.readers import SourceConfig
-from perfception.radiance.scene_file import load_scene
+from perfception.radiance.formats.scene_file import load_scene
 
 from .conftest import tiny_config
 

@@ -14,9 +14,9 @@ from perfception.export.geometry import extract_mesh
 from perfception.geometry.labels import write_voxel_labels
 from perfception.geometry.normalization import Normalization
 from perfception.geometry.synthetic import sphere_cameras
-from perfception.radiance.background import Background
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.scene_file import SceneFile, load_scene, save_scene
+from perfception.radiance.formats.scene_file import SceneFile, load_scene, save_scene
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+from perfception.radiance.render.background import Background
 
 from ..conftest import run_app
 

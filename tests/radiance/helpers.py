@@ -1,11 +1,15 @@
-"""Tiny grids and rays for the renderer tests."""
+"""Tiny grids and rays for the renderer tests, and the kernel's rendering as
+an autograd Function (for gradient checks; test-only, so not in the library)."""
 
 import numpy as np
 import torch
 
 from perfception.geometry.normalization import Normalization
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.rays import RayBatch, to_grid_space
+from perfception.radiance._kernel import load_kernel
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+from perfception.radiance.render.backend import grid_tensors, kernel_options, ray_tensors
+from perfception.radiance.render.rays import GridRays, RayBatch, to_grid_space
+from perfception.radiance.train.step import StepBuffers
 
 
 def random_grid(r=8, fill=0.4, seed=0, dtype=torch.float32, density_range=(-5.0, 40.0)) -> PlenoxelGrid:
@@ -32,3 +36,36 @@ def random_rays(grid, n=40, seed=1, dtype=torch.float32):
 
 def as_double(grid: PlenoxelGrid) -> PlenoxelGrid:
     return grid.with_data(grid.density.double(), grid.sh.double())
+
+
+class KernelRender(torch.autograd.Function):
+    """The kernel's rendering as an autograd Function (forward: ``render``;
+    backward: ``forward_backward`` with dL/dC given), for gradient checks."""
+
+    @staticmethod
+    def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background):
+        mod = load_kernel()
+        rgb, _, _, _ = mod.render(
+            *ray_tensors(rays, background, density.dtype),
+            grid_tensors(mod, grid, density, sh),
+            kernel_options(mod, grid, near_clip=rays.near_clip),
+        )
+        ctx.save_for_backward(density, sh)
+        ctx.grid, ctx.rays, ctx.background = grid, rays, background
+        return rgb
+
+    @staticmethod
+    def backward(ctx, grad_rgb):
+        density, sh = ctx.saved_tensors
+        mod = load_kernel()
+        op = kernel_options(mod, ctx.grid, near_clip=ctx.rays.near_clip)
+        b = StepBuffers.zeros(len(density), density.dtype, op.threads)
+        mod.forward_backward(
+            *ray_tensors(ctx.rays, ctx.background, density.dtype),
+            grad_rgb.contiguous(),
+            mod.Target.GRAD_COLOR,
+            grid_tensors(mod, ctx.grid, density, sh),
+            b.for_kernel(mod),
+            op,
+        )
+        return b.grad_density, b.grad_sh, None, None, None

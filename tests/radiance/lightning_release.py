@@ -3,7 +3,7 @@ layout, written by Lightning itself (its own top-level keys,
 ``hyper_parameters``, versions, callback states) around a state dict laid
 out as the authors' ``LitPlenoxel.on_save_checkpoint`` lays it out. The
 layout is written here from the format's description (see
-``perfception/radiance/perfception_checkpoint.py``), not from their code."""
+``perfception/radiance/formats/perfception_release.py``), not from their code."""
 
 from __future__ import annotations
 

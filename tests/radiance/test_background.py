@@ -7,14 +7,14 @@ import math
 import pytest
 import torch
 
-from perfception.radiance.background import (
+from perfception.radiance.render.background import (
     BACKGROUND_DELTA,
     Background,
     background_samples,
     render_background,
     sample_radii,
 )
-from perfception.radiance.render_reference import render_background_reference
+from perfception.radiance.render.reference import render_background_reference
 
 
 def random_background(seed=0, layers=3, height=4, dtype=torch.float64, density_scale=400.0) -> Background:
@@ -62,7 +62,7 @@ def test_rays_meet_the_shells_where_they_leave_them():
 
 
 needs_kernel = pytest.mark.skipif(
-    __import__("perfception.radiance.kernel", fromlist=["load_kernel"]).load_kernel() is None,
+    __import__("perfception.radiance._kernel", fromlist=["load_kernel"]).load_kernel() is None,
     reason="the fused C++ kernel could not be built here (no compiler)",
 )
 BACKENDS = ["torch", pytest.param("kernel", marks=needs_kernel)]
@@ -118,7 +118,7 @@ def test_gradcheck_on_a_tiny_background(backend):
 
 
 def test_dropped_texels_read_zero_and_opaque_shells_hide_the_brightness():
-    from perfception.radiance.sh import C0
+    from perfception.radiance.grid.sh import C0
 
     bg = Background.empty(2, 4, density=1e6)
     bg.color.fill_(0.3 / C0)  # colour 0.8, against the brightness 0.5
@@ -140,10 +140,10 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
     """Both fast paths (foreground kernel or PyTorch, background PyTorch)
     against autograd through the float64 references of both renderers: the
     gradients of the whole loss w.r.t. every foreground and background value."""
-    from perfception.radiance.backend import TrainStep, composite_step
-    from perfception.radiance.background import grid_rays_to_unit
-    from perfception.radiance.background_step import BackgroundStep
-    from perfception.radiance.render_reference import reference_loss, render_rays_reference
+    from perfception.radiance.render.background import grid_rays_to_unit
+    from perfception.radiance.render.reference import reference_loss, render_rays_reference
+    from perfception.radiance.train.background_step import BackgroundStep
+    from perfception.radiance.train.step import TrainStep, composite_step
     from tests.radiance.helpers import as_double, random_grid
     from tests.radiance.helpers import random_rays as grid_rays
 
@@ -183,7 +183,7 @@ def test_the_training_step_over_the_background_matches_the_reference(backend, sp
 
 
 def test_background_tv_gradient_is_the_gradient_of_its_loss():
-    from perfception.radiance.background_step import add_background_tv_, background_tv
+    from perfception.radiance.train.background_step import add_background_tv_, background_tv
 
     bg = random_background(seed=8, layers=3, height=4)
     gen = torch.Generator().manual_seed(3)
@@ -208,8 +208,8 @@ def test_the_kernels_background_step_is_the_pytorch_one():
     dropped texels: same parameters and RMSProp state; on 1 and 2 threads
     the kernel gives the same bits; its gradients and marks are left
     zeroed, and dropped texels never move."""
-    from perfception.radiance.background_step import BackgroundStep
-    from perfception.radiance.optim import RMSProp
+    from perfception.radiance.train.background_step import BackgroundStep
+    from perfception.radiance.train.optim import RMSProp
 
     def dropped():
         return random_background(seed=12, layers=3, height=6).drop_below(50.0)

@@ -14,7 +14,11 @@ from perfception.geometry.camera import Camera
 from perfception.geometry.normalization import Normalization
 from perfception.geometry.readers import open_scene
 from perfception.options import ConfigError
-from perfception.radiance.camera_alignment import (
+from perfception.radiance.config import BackgroundConfig, FitAlignConfig, FitConfig, preset
+from perfception.radiance.evaluate.metrics import render_camera
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+from perfception.radiance.grid.sh import rgb_to_sh_dc
+from perfception.radiance.train.camera_alignment import (
     AlignConfig,
     align_camera,
     corrections_between,
@@ -23,13 +27,9 @@ from perfception.radiance.camera_alignment import (
     interpolated_cameras,
     motion_angle_deg,
 )
-from perfception.radiance.config import BackgroundConfig, FitAlignConfig, FitConfig, preset
-from perfception.radiance.evaluate import render_camera
-from perfception.radiance.fit import Fitter
-from perfception.radiance.fit_job import run_fit
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.sh import rgb_to_sh_dc
-from perfception.radiance.views import ViewSet, split_indices
+from perfception.radiance.train.fit_job import run_fit
+from perfception.radiance.train.fitter import Fitter
+from perfception.radiance.train.views import ViewSet, split_indices
 from tests.radiance.test_fit import TINY
 
 R = 64

@@ -9,7 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from perfception.geometry.camera import Camera
-from perfception.radiance.scene_file import SceneFile, load_scene, save_scene
+from perfception.radiance.formats.scene_file import SceneFile, load_scene, save_scene
 from tests.mutations import FUZZ, mutated_bytes, mutated_npz, reads_or_refuses, scratch
 from tests.radiance.helpers import random_grid
 
@@ -26,7 +26,7 @@ def scene_path(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def svox2_path(scene_path, tmp_path_factory):
-    from perfception.radiance.svox2_grid import write_svox2
+    from perfception.radiance.formats.svox2 import write_svox2
 
     path = tmp_path_factory.mktemp("svox2") / "grid.npz"
     write_svox2(load_scene(scene_path), path)
@@ -49,7 +49,7 @@ def test_a_mutated_scene_file_is_read_or_refused_in_one_line(scene_path, data):
 @FUZZ
 @given(data=st.data())
 def test_a_mutated_svox2_grid_is_read_or_refused_in_one_line(svox2_path, data):
-    from perfception.radiance.foreign import read_foreign
+    from perfception.radiance.formats.foreign import read_foreign
 
     _check_npz(data.draw(mutated_npz(svox2_path)), read_foreign)
 
@@ -96,7 +96,7 @@ def release_folder(tmp_path_factory):
 def test_a_release_folder_with_a_mutated_label_info_or_checkpoint_is_read_or_refused_in_one_line(release_folder, data):
     import shutil
 
-    from perfception.radiance.perfception_checkpoint import read_perfception_checkpoint
+    from perfception.radiance.formats.perfception_release import read_perfception_checkpoint
 
     with scratch() as d:
         folder = shutil.copytree(release_folder, d / release_folder.name)

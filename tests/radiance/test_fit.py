@@ -5,13 +5,13 @@ import pytest
 import torch
 
 from perfception.geometry.readers import open_scene
+from perfception.radiance._kernel import load_kernel
 from perfception.radiance.config import preset, with_overrides
-from perfception.radiance.evaluate import psnr, render_camera
-from perfception.radiance.fit import Fitter
-from perfception.radiance.fit_job import run_fit
-from perfception.radiance.initialization import initial_grid, object_normalization
-from perfception.radiance.kernel import load_kernel
-from perfception.radiance.views import ViewSet, split_indices
+from perfception.radiance.evaluate.metrics import psnr, render_camera
+from perfception.radiance.grid.initialization import initial_grid, object_normalization
+from perfception.radiance.train.fit_job import run_fit
+from perfception.radiance.train.fitter import Fitter
+from perfception.radiance.train.views import ViewSet, split_indices
 
 TINY = dict(
     resolution=32,
@@ -112,7 +112,7 @@ def test_a_finished_fit_is_recognised_and_an_option_newer_than_it_takes_its_defa
     import json
 
     from perfception.errors import InputError
-    from perfception.radiance.fit_job import completed_fit
+    from perfception.radiance.train.fit_job import completed_fit
 
     cfg = preset("quick", **{**TINY, "steps": 20})
     out = tmp_path / "done"
@@ -132,7 +132,7 @@ def test_a_finished_fit_is_recognised_and_an_option_newer_than_it_takes_its_defa
 def test_events_are_scheduled_by_step_and_eval_every_probes_a_held_out_view(object_scene, tmp_path):
     import json
 
-    from perfception.radiance.fit import event_schedule
+    from perfception.radiance.train.fitter import event_schedule
 
     cfg = preset("quick", **{**TINY, "steps": 20, "upsample_steps": (10,), "prune_steps": (10, 15), "eval_every": 5})
     assert event_schedule(cfg) == {10: ("upsample", "prune"), 15: ("prune",)}

@@ -8,10 +8,10 @@ import pytest
 from perfception.errors import InputError
 from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_IDS
 from perfception.geometry.voxel_index import linear_index
-from perfception.radiance.foreign import detect_kind, read_downstream_npz, read_foreign
-from perfception.radiance.perfception_checkpoint import write_perfception_checkpoint
-from perfception.radiance.scene_file import save_scene
-from perfception.radiance.svox2_grid import write_svox2
+from perfception.radiance.formats.foreign import detect_kind, read_downstream_npz, read_foreign
+from perfception.radiance.formats.perfception_release import write_perfception_checkpoint
+from perfception.radiance.formats.scene_file import save_scene
+from perfception.radiance.formats.svox2 import write_svox2
 from tests.radiance.test_svox2_grid import _our_scene
 
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from perfception.geometry.normalization import Normalization
-from perfception.radiance.grid import PlenoxelGrid
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
 
 
 def linear_grid(r=8):

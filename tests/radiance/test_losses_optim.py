@@ -3,8 +3,9 @@ import math
 import pytest
 import torch
 
-from perfception.radiance.losses import add_tv_grad_, add_tv_grads_, tv_loss
-from perfception.radiance.optim import LRSchedule, RMSProp, rmsprop_step_rows
+from perfception.radiance.config import LRSchedule
+from perfception.radiance.train.losses import add_tv_grad_, add_tv_grads_, tv_loss
+from perfception.radiance.train.optim import RMSProp, rmsprop_step_rows
 from tests.radiance.helpers import random_grid
 
 
@@ -21,7 +22,7 @@ def test_tv_gradient_is_the_gradient_of_tv_loss():
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_fused_tv_matches_the_pytorch_path(dtype):
-    from perfception.radiance.kernel import load_kernel
+    from perfception.radiance._kernel import load_kernel
 
     if load_kernel() is None:
         pytest.skip("the fused C++ kernel could not be built here (no compiler)")
@@ -89,7 +90,7 @@ def test_rmsprop_updates_only_the_given_rows_and_matches_the_formula():
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fused_rmsprop_matches_the_pytorch_path_on_the_same_rows(dtype):
-    from perfception.radiance.kernel import load_kernel
+    from perfception.radiance._kernel import load_kernel
 
     if load_kernel() is None:
         pytest.skip("the fused C++ kernel could not be built here (no compiler)")

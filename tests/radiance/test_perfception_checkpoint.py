@@ -9,8 +9,8 @@ import torch
 
 from perfception.errors import InputError
 from perfception.geometry.voxel_index import linear_index
-from perfception.radiance.perfception_checkpoint import read_perfception_checkpoint, write_perfception_checkpoint
-from perfception.radiance.scene_file import quantized_background
+from perfception.radiance.formats.perfception_release import read_perfception_checkpoint, write_perfception_checkpoint
+from perfception.radiance.formats.scene_file import quantized_background
 from tests.radiance.lightning_release import voxels_of, write_release
 from tests.radiance.test_svox2_grid import _our_scene
 

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from perfception.geometry.conventions import look_at
-from perfception.radiance.evaluate import psnr, render_camera
-from perfception.radiance.perfception_checkpoint import read_perfception_checkpoint, write_perfception_checkpoint
-from perfception.radiance.scene_file import load_scene
+from perfception.radiance.evaluate.metrics import psnr, render_camera
+from perfception.radiance.formats.perfception_release import read_perfception_checkpoint, write_perfception_checkpoint
+from perfception.radiance.formats.scene_file import load_scene
 from tests.conftest import run_app
 from tests.radiance.perfception_oracle import (
     REFERENCE,

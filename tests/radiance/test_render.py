@@ -5,13 +5,14 @@ import pytest
 import torch
 
 from perfception.geometry.normalization import Normalization
-from perfception.radiance.backend import KernelRender, TrainStep, render
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.kernel import load_kernel
-from perfception.radiance.rays import RayBatch, to_grid_space
-from perfception.radiance.render_reference import reference_loss, render_rays_reference
-from perfception.radiance.render_torch import render_rays
-from tests.radiance.helpers import as_double, random_grid, random_rays
+from perfception.radiance._kernel import load_kernel
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+from perfception.radiance.render.backend import render
+from perfception.radiance.render.rays import RayBatch, to_grid_space
+from perfception.radiance.render.reference import reference_loss, render_rays_reference
+from perfception.radiance.render.torch_renderer import render_rays
+from perfception.radiance.train.step import TrainStep
+from tests.radiance.helpers import KernelRender, as_double, random_grid, random_rays
 
 needs_kernel = pytest.mark.skipif(
     load_kernel() is None, reason="the fused C++ kernel could not be built here (no compiler)"
@@ -212,32 +213,32 @@ def test_the_step_sums_every_threads_rows_like_one_thread(threads):
 
 @needs_kernel
 def test_kernel_entry_points_check_shapes_dtypes_and_rows():
-    from perfception.radiance.backend import _grid_tensors, _options, _ray_tensors
+    from perfception.radiance.render.backend import grid_tensors, kernel_options, ray_tensors
 
     mod = load_kernel()
     grid = random_grid(r=6, fill=0.5, seed=40)
     rays, bg = random_rays(grid, n=8, seed=41)
-    o, d, b = _ray_tensors(rays, bg, torch.float32)
-    op = _options(mod, grid)
-    mod.render(o, d, b, _grid_tensors(mod, grid), op)  # well formed
+    o, d, b = ray_tensors(rays, bg, torch.float32)
+    op = kernel_options(mod, grid)
+    mod.render(o, d, b, grid_tensors(mod, grid), op)  # well formed
     cases = {
-        "origins must be": lambda: mod.render(o[:, :2].contiguous(), d, b, _grid_tensors(mod, grid), op),
-        "background must be": lambda: mod.render(o, d, b[:4].contiguous(), _grid_tensors(mod, grid), op),
-        "dtype": lambda: mod.render(o.double(), d, b, _grid_tensors(mod, grid), op),
-        "sh must be": lambda: mod.render(o, d, b, _grid_tensors(mod, grid, sh=grid.sh[:, :9].contiguous()), op),
+        "origins must be": lambda: mod.render(o[:, :2].contiguous(), d, b, grid_tensors(mod, grid), op),
+        "background must be": lambda: mod.render(o, d, b[:4].contiguous(), grid_tensors(mod, grid), op),
+        "dtype": lambda: mod.render(o.double(), d, b, grid_tensors(mod, grid), op),
+        "sh must be": lambda: mod.render(o, d, b, grid_tensors(mod, grid, sh=grid.sh[:, :9].contiguous()), op),
         "cells must be": lambda: mod.render(
-            o, d, b, _set(_grid_tensors(mod, grid), cells=torch.zeros(2, 2, 2, dtype=torch.uint8)), op
+            o, d, b, _set(grid_tensors(mod, grid), cells=torch.zeros(2, 2, 2, dtype=torch.uint8)), op
         ),
         "blocks must be": lambda: mod.render(
-            o, d, b, _set(_grid_tensors(mod, grid), blocks=torch.zeros(3, 3, 3, dtype=torch.uint8)), op
+            o, d, b, _set(grid_tensors(mod, grid), blocks=torch.zeros(3, 3, 3, dtype=torch.uint8)), op
         ),
-        "links must be": lambda: mod.render(o, d, b, _set(_grid_tensors(mod, grid), links=grid.links.long()), op),
+        "links must be": lambda: mod.render(o, d, b, _set(grid_tensors(mod, grid), links=grid.links.long()), op),
     }
     for message, call in cases.items():
         with pytest.raises(RuntimeError, match=message):
             call()
     # links that point past the data arrays: refused where they are read, not read.
-    short = _grid_tensors(mod, grid, density=grid.density[:5].contiguous(), sh=grid.sh[:5].contiguous())
+    short = grid_tensors(mod, grid, density=grid.density[:5].contiguous(), sh=grid.sh[:5].contiguous())
     with pytest.raises(RuntimeError, match="links hold rows outside"):
         mod.render(o, d, b, short, op)
     step = TrainStep("kernel")
@@ -288,7 +289,7 @@ def test_a_turned_cube_renders_the_same_world(backend):
     turned into the cube's frame with their origins."""
     import dataclasses
 
-    from perfception.radiance.evaluate import render_camera
+    from perfception.radiance.evaluate.metrics import render_camera
 
     r = 8
     a = random_grid(r=r, fill=0.4, seed=51, density_range=(-5.0, 40.0))

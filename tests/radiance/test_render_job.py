@@ -1,4 +1,4 @@
-"""Separable renders of a scene file (perfception/radiance/render_job.py)."""
+"""Separable renders of a scene file (perfception/radiance/evaluate/render_job.py)."""
 
 import cv2
 import numpy as np
@@ -9,9 +9,9 @@ from perfception.geometry.camera import Camera
 from perfception.geometry.conventions import look_at
 from perfception.geometry.readers.nerf import read_cameras
 from perfception.options import ConfigError
-from perfception.radiance.background import Background
-from perfception.radiance.render_job import RenderConfig, render_cameras
-from perfception.radiance.scene_file import SceneFile
+from perfception.radiance.evaluate.render_job import RenderConfig, render_cameras
+from perfception.radiance.formats.scene_file import SceneFile
+from perfception.radiance.render.background import Background
 from tests.radiance.helpers import random_grid
 
 
@@ -74,7 +74,7 @@ def test_a_distorted_camera_renders_the_pinhole_render_remapped_by_opencv():
     the render of the same camera without distortion, remapped with OpenCV
     (cv2.undistortPoints for the map, cv2.remap to resample)."""
     from perfception.geometry.camera import Distortion
-    from perfception.radiance.evaluate import render_camera
+    from perfception.radiance.evaluate.metrics import render_camera
 
     grid = random_grid(r=8, fill=0.2, seed=1, density_range=(-5.0, -1.0))  # empty: only the background shows
     bg = Background.empty(3, 32, density=2000.0)

@@ -4,8 +4,8 @@ import torch
 
 from perfception.errors import InputError
 from perfception.geometry.camera import Camera
-from perfception.radiance.evaluate import render_camera
-from perfception.radiance.scene_file import (
+from perfception.radiance.evaluate.metrics import render_camera
+from perfception.radiance.formats.scene_file import (
     SceneFile,
     dequantize_sh,
     load_scene,
@@ -104,7 +104,7 @@ def test_version_2_keeps_the_background_model_and_version_1_files_still_load(tmp
     from scipy.spatial.transform import Rotation
 
     from perfception.geometry.normalization import Normalization
-    from perfception.radiance.background import Background
+    from perfception.radiance.render.background import Background
 
     grid, cam, path, _ = saved
     # version 1: the same file without a background model, as older perfception wrote it

@@ -11,13 +11,13 @@ from perfception.errors import InputError
 from perfception.geometry.camera import Camera
 from perfception.geometry.conventions import look_at
 from perfception.geometry.normalization import Normalization
-from perfception.radiance.background import Background
-from perfception.radiance.evaluate import psnr, render_camera
-from perfception.radiance.grid import PlenoxelGrid
-from perfception.radiance.rays import camera_rays, to_grid_space
-from perfception.radiance.render_reference import render_rays_reference
-from perfception.radiance.scene_file import SceneFile
-from perfception.radiance.svox2_grid import read_svox2, write_svox2
+from perfception.radiance.evaluate.metrics import psnr, render_camera
+from perfception.radiance.formats.scene_file import SceneFile
+from perfception.radiance.formats.svox2 import read_svox2, write_svox2
+from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+from perfception.radiance.render.background import Background
+from perfception.radiance.render.rays import camera_rays, to_grid_space
+from perfception.radiance.render.reference import render_rays_reference
 from tests.radiance.svox2_oracle import import_svox2, svox2_render
 
 W = H = 24
@@ -167,7 +167,7 @@ def test_svox2_grids_we_cannot_hold_are_refused_with_the_reason(svox2, tmp_path)
 
 
 def test_rotated_sh_give_the_same_colour_in_the_turned_directions():
-    from perfception.radiance.sh import rotate_sh, sh_basis
+    from perfception.radiance.grid.sh import rotate_sh, sh_basis
 
     rot = Rotation.from_euler("zyx", [33, -71, 12], degrees=True).as_matrix()
     g = torch.Generator().manual_seed(5)

@@ -39,7 +39,7 @@ FEATURES_3D = ("none", "D", "SH", "SH+D")
 def object_voxels(scene_file: Path, stride: int = 1, min_density: float = 0.0, name: str | None = None) -> VoxelScene:
     """A fitted scene's voxels for 3D classification (see the module
     docstring): ``centers`` are grid coordinates divided by ``stride``."""
-    from ...radiance.scene_file import load_scene
+    from ...radiance.formats.scene_file import load_scene
 
     g = load_scene(scene_file).grid
     coords = g.coords.numpy()

@@ -95,7 +95,7 @@ def scene_from_fit(
     """The voxels of a fitted scene (``folder/scene.npz``, or a scene file
     itself) and, when ``load_labels`` and present, their labels
     (``labels_file``, default ``labels.npz`` beside the scene file)."""
-    from ...radiance.scene_file import load_scene
+    from ...radiance.formats.scene_file import load_scene
 
     path = Path(folder)
     scene_file = path if path.suffix == ".npz" else path / "scene.npz"

@@ -24,15 +24,15 @@ from typing import Literal
 
 import numpy as np
 
-from ..errors import InputError
-from ..geometry.camera import Camera
-from ..geometry.readers.nerf import write_transforms
-from ..io import check_writes, make_folder, to_uint8, write_image
-from ..options import ConfigError, check_fields
-from ..progress import Progress
-from ..run.folder import claim, finish, remove_ours
-from .evaluate import render_camera
-from .scene_file import SceneFile
+from ...errors import InputError
+from ...geometry.camera import Camera
+from ...geometry.readers.nerf import write_transforms
+from ...io import check_writes, make_folder, to_uint8, write_image
+from ...options import ConfigError, check_fields
+from ...progress import Progress
+from ...run.folder import claim, finish, remove_ours
+from ..formats.scene_file import SceneFile
+from .metrics import render_camera
 
 LAYERS = ("rgb", "fg", "bg", "mask", "depth")
 #: foreground alpha above which a pixel belongs to the mask (T < 0.9)
@@ -133,7 +133,7 @@ MAX_SIDE = 32768
 def _check_render_size(cameras: Sequence[Camera], scale: float) -> None:
     """Refuse a render whose image size (the cameras' sizes times ``scale``)
     exceeds :data:`MAX_SIDE` or the memory here, before anything is made."""
-    from ..resources import require_memory
+    from ...resources import require_memory
 
     if not cameras:
         return
@@ -173,7 +173,7 @@ def _layer(img, layer: str, background) -> np.ndarray:
     if layer == "bg":
         if img.background is not None:
             return to_uint8(img.background)
-        from .config import background_value
+        from ..config import background_value
 
         return np.full(img.rgb.shape, to_uint8(np.array(background_value(background))), np.uint8)
     raise ValueError(layer)
@@ -181,6 +181,6 @@ def _layer(img, layer: str, background) -> np.ndarray:
 
 def _foreground_over_constant(img, background) -> np.ndarray:
     """The grid's premultiplied colour from a render over a constant: rgb - (1 - alpha) * bg."""
-    from .config import background_value
+    from ..config import background_value
 
     return np.clip(img.rgb - (1 - img.alpha[..., None]) * background_value(background), 0, None)

@@ -54,16 +54,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..geometry.normalization import Normalization
-from ..geometry.voxel_index import grid_coords, linear_index
-from ..io import atomic_file, npz_scalar, read_npz
-from ..resources import require_memory
-from .background import BACKGROUND_DELTA, Background, sample_radii
-from .grid import PlenoxelGrid
-from .memory import grid_bytes
+from ...errors import InputError
+from ...geometry.normalization import Normalization
+from ...geometry.voxel_index import grid_coords, linear_index
+from ...io import atomic_file, npz_scalar, read_npz
+from ...resources import require_memory
+from ..grid.memory import grid_bytes
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..grid.sh import SH_DIM, rotate_sh
+from ..render.background import BACKGROUND_DELTA, Background, sample_radii
 from .scene_file import SceneFile
-from .sh import SH_DIM, rotate_sh
 
 #: svox2's basis-type code of spherical harmonics
 BASIS_SH = 1
@@ -360,9 +360,3 @@ def background_to_svox2(bg: Background, radius: float) -> tuple[np.ndarray, np.n
     xs, ys = np.meshgrid(np.arange(2 * h) - 0.5, np.arange(h) - 0.5, indexing="ij")
     flat = _bilinear(ours.reshape(2 * h, h, nl * 4), xs, ys).reshape(2 * h * h, nl, 4)
     return np.arange(2 * h * h, dtype=np.int32).reshape(2 * h, h), flat.astype(np.float32)
-
-
-def svox2_cameras_frame(path) -> np.ndarray:
-    """The ``world_to_svox2`` a file written by :func:`write_svox2` holds (identity otherwise)."""
-    data = read_npz(path, "svox2 grid file", SVOX2_FIX)
-    return data[WORLD_KEY] if WORLD_KEY in data else np.eye(4)

@@ -12,7 +12,7 @@ guessed; ``bench/fit_memory.py`` measures a whole fit.
 
 from __future__ import annotations
 
-from ..resources import require_memory
+from ...resources import require_memory
 
 #: bytes a fit holds per voxel: density and 27 SH (float32), their gradients
 #: and RMSProp's squares (3 x 112), and the int64 coordinates (24)

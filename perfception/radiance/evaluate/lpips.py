@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import InputError
+from ...errors import InputError
 from .lpips_weights import CONVS, TAPS, lpips_arrays
 
 #: the smallest image side both networks take

@@ -20,25 +20,23 @@ from dataclasses import replace
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..geometry.normalization import Normalization
-from ..geometry.voxel_index import grid_coords, linear_index
-from ..progress import Progress
-from ..resources import require_memory
-from .backend import TrainStep, composite_step, resolve_backend, union_rows
-from .background import Background
+from ...errors import InputError
+from ...geometry.normalization import Normalization
+from ...geometry.voxel_index import grid_coords, linear_index
+from ...progress import Progress
+from ...resources import require_memory
+from ..config import FitConfig, background_color, background_value
+from ..grid.memory import grid_bytes
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..render.backend import resolve_backend
+from ..render.background import Background
+from ..render.rays import to_grid_space
 from .background_step import BackgroundStep
 from .camera_alignment import align_cameras, summarize
-from .config import FitConfig, background_color, background_value
-from .grid import PlenoxelGrid
 from .losses import add_tv_grads_, sample_tv_rows, tv_norm
-from .memory import grid_bytes
 from .optim import RMSProp, rmsprop_step_rows
-from .rays import to_grid_space
+from .step import TrainStep, composite_step, union_rows
 from .views import RaySampler, ViewSet
-
-CHECKPOINT = "checkpoint.pt"
-
 
 #: what may happen at a scheduled step, in the order it happens
 EVENTS = ("upsample", "prune", "align")
@@ -232,7 +230,7 @@ class Fitter:
 
     def probe_psnr(self) -> float:
         """The held-out PSNR (dB) of the probe view at the grid as it is."""
-        from .evaluate import psnr, render_camera
+        from ..evaluate.metrics import psnr, render_camera
 
         camera, target = self.probe
         background = self.config.background.eval_color if self.background is None else self.background
@@ -280,7 +278,7 @@ class Fitter:
         """Advance to step ``until`` (default: the configured total), through
         :func:`perfception.run.job.run_steps`: checkpoints into ``folder``
         (a :class:`~perfception.run.job.RunFolder`) when ``checkpointer`` says."""
-        from ..run.job import run_steps
+        from ...run.job import run_steps
 
         c = self.config
         until = c.steps if until is None else min(until, c.steps)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..shapes import check_shape
+from ...shapes import check_shape
 
 STEP = 0.5  #: sample spacing in voxels
 STOP_THRESH = 1e-7  #: transmittance below which a ray stops (svox2's stop_thresh)

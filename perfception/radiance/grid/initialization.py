@@ -24,12 +24,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..errors import InputError
-from ..geometry.camera import Camera
-from ..geometry.normalization import Normalization
-from ..geometry.occupancy import OccupancyGrid
-from ..geometry.poses import up_rotation
-from .grid import PlenoxelGrid
+from ...errors import InputError
+from ...geometry.camera import Camera
+from ...geometry.normalization import Normalization
+from ...geometry.occupancy import OccupancyGrid
+from ...geometry.poses import up_rotation
+from .plenoxel_grid import PlenoxelGrid
 
 
 def look_at_point(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:

@@ -52,13 +52,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..geometry.camera import Camera
-from ..geometry.normalization import Normalization
-from ..geometry.occupancy import OccupancyGrid
-from ..geometry.voxel_index import grid_coords, linear_index
-from ..io import read_npz, savez_atomic, write_text_atomic
-from ..run.state import load_foreign_state, save_foreign_state
+from ...errors import InputError
+from ...geometry.camera import Camera
+from ...geometry.normalization import Normalization
+from ...geometry.occupancy import OccupancyGrid
+from ...geometry.voxel_index import grid_coords, linear_index
+from ...io import read_npz, savez_atomic, write_text_atomic
+from ...run.state import load_foreign_state, save_foreign_state
 from .scene_file import (
     SceneFile,
     background_arrays,
@@ -66,7 +66,7 @@ from .scene_file import (
     camera_arrays,
     cameras_from_arrays,
 )
-from .svox2_grid import Svox2Arrays, scene_from_svox2, svox2_from_scene
+from .svox2 import Svox2Arrays, scene_from_svox2, svox2_from_scene
 
 #: checkpoint file names, in the order they are looked for
 CHECKPOINTS = ("last.ckpt", "data.ckpt")

@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..geometry.normalization import Normalization
-from ..geometry.occupancy import OccupancyGrid, dilate_dense
-from ..geometry.voxel_index import linear_index
+from ...geometry.normalization import Normalization
+from ...geometry.occupancy import OccupancyGrid, dilate_dense
+from ...geometry.voxel_index import linear_index
 from .sh import SH_CHANNELS
 
 #: Cells grouped per empty-space-skipping block edge.

@@ -34,16 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..geometry.classes import IGNORE_LABEL, SCANNET20_NAMES, nyu40_to_scannet20
-from ..geometry.labels import write_voxel_labels
-from ..geometry.normalization import Normalization
-from ..geometry.occupancy import OccupancyGrid
-from ..io import read_npz, write_json_atomic
-from ..run.folder import atomic_folder, stamp
-from .perfception_checkpoint import CHECKPOINTS, init_grid_from_release, read_perfception_checkpoint
+from ...errors import InputError
+from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES, nyu40_to_scannet20
+from ...geometry.labels import write_voxel_labels
+from ...geometry.normalization import Normalization
+from ...geometry.occupancy import OccupancyGrid
+from ...io import read_npz, write_json_atomic
+from ...run.folder import atomic_folder, stamp
+from .perfception_release import CHECKPOINTS, init_grid_from_release, read_perfception_checkpoint
 from .scene_file import FORMAT, SceneFile, save_scene
-from .svox2_grid import Svox2Arrays, read_svox2, scene_from_svox2
+from .svox2 import Svox2Arrays, read_svox2, scene_from_svox2
 
 KINDS = ("svox2", "perfception-ckpt", "downstream-npz")
 DOWNSTREAM_FIX = "pass a data.npz written by NeRF-Downstream's preprocess scripts (links, density, sh, reso)"

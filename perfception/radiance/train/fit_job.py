@@ -29,12 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..geometry.occupancy import OccupancyGrid
-from ..geometry.poses import object_frames
-from ..geometry.scene import Scene, evenly_spaced
-from ..io import make_folder, read_json, write_json_atomic
-from ..run.job import Checkpointer, RunFolder
+from ...errors import InputError
+from ...geometry.occupancy import OccupancyGrid
+from ...geometry.poses import object_frames
+from ...geometry.scene import Scene, evenly_spaced
+from ...io import make_folder, read_json, write_json_atomic
+from ...run.job import Checkpointer, RunFolder
+from ..config import FitConfig, background_value
+from ..evaluate.lpips import MIN_SIDE, default_lpips
+from ..evaluate.metrics import evaluate_views
+from ..formats.scene_file import SceneFile, quantized_background, quantized_grid, save_scene
+from ..grid.initialization import initial_grid
+from ..grid.memory import check_fit_memory, check_image_memory
 from .camera_alignment import (
     align_cameras,
     corrections_between,
@@ -44,13 +50,7 @@ from .camera_alignment import (
     motion_rms,
     summarize,
 )
-from .config import FitConfig, background_value
-from .evaluate import evaluate_views
-from .fit import Fitter
-from .initialization import initial_grid
-from .lpips import MIN_SIDE, default_lpips
-from .memory import check_fit_memory, check_image_memory
-from .scene_file import SceneFile, quantized_background, quantized_grid, save_scene
+from .fitter import Fitter
 from .views import ViewSet, split_indices
 
 
@@ -114,7 +114,7 @@ def run_fit(
 
     ``init_grid`` is a ``grid.npz`` from the depth-init stage. ``lpips_fn``
     scores the held-out views' LPIPS: ``"default"`` is LPIPS-VGG and -Alex
-    (:func:`~perfception.radiance.lpips.default_lpips`), None none. ``stop_after``
+    (:func:`~perfception.radiance.evaluate.lpips.default_lpips`), None none. ``stop_after``
     ends the run (with a checkpoint) after that many steps, as a crash would;
     a later call with ``resume=True`` continues it. Returns None when stopped
     early. With ``resume`` a fit that already finished in ``out`` is not run

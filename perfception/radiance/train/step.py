@@ -1,10 +1,8 @@
-"""One interface, two implementations of rendering and of the training step.
+"""The fused training step (forward + backward of the photometric, sparsity
+and beta losses) on either backend, and the step over the background model.
 
-``backend="kernel"`` is the fused C++/OpenMP CPU kernel (:mod:`.kernel`);
-``"torch"`` the vectorised PyTorch path (:mod:`.render_torch`, CPU or CUDA);
-``"auto"`` takes the kernel for CPU tensors when it builds, else PyTorch.
-Both give the same colours and gradients (to float rounding and the 1e-7
-early-termination threshold).
+The kernel keeps its gradient buffers between calls (:class:`StepBuffers`);
+the PyTorch path returns fresh gradients each call.
 """
 
 from __future__ import annotations
@@ -13,26 +11,14 @@ from dataclasses import dataclass
 
 import torch
 
-from .background import Background, grid_rays_to_unit
+from .._kernel import kernel_for
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..render.backend import grid_tensors, kernel_options, ray_tensors
+from ..render.background import Background, grid_rays_to_unit
+from ..render.rays import GridRays
+from ..render.torch_renderer import render_rays
+from ..render.transmittance import background_transmittance, beta_loss
 from .background_step import BackgroundStep
-from .grid import BLOCK, PlenoxelGrid
-from .kernel import kernel_for, load_kernel
-from .losses import beta_loss
-from .rays import MAX_OPTICAL_DEPTH, SIGMA_THRESH, STEP, STOP_THRESH, GridRays
-from .render_torch import RenderOutput, render_chunked, render_rays
-
-
-def resolve_backend(backend: str, device: torch.device) -> str:
-    """``"kernel"`` or ``"torch"``: which path ``backend`` takes on ``device``
-    (:func:`.kernel.kernel_for`'s rule)."""
-    return "torch" if kernel_for(backend, device) is None else "kernel"
-
-
-def background_transmittance(log_t: torch.Tensor) -> torch.Tensor:
-    """What a ray's foreground leaves for the background: ``exp(log T)``, or 0
-    for a ray that stopped early (T below the 1e-7 threshold), as every
-    renderer composites it."""
-    return torch.where(-log_t > MAX_OPTICAL_DEPTH, torch.zeros_like(log_t), torch.exp(log_t))
 
 
 def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:
@@ -44,31 +30,6 @@ def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:
     for p in parts:
         mask[p.to(mask.device)] = True
     return torch.nonzero(mask).squeeze(1)
-
-
-def _grid_tensors(mod, grid: PlenoxelGrid, density=None, sh=None):
-    """The kernel's view of a grid (``GridTensors``), optionally with other values."""
-    t = mod.GridTensors()
-    t.links = grid.links.contiguous()
-    t.density = (grid.density if density is None else density).contiguous()
-    t.sh = (grid.sh if sh is None else sh).contiguous()
-    t.cells = grid.cell_occupancy()
-    t.blocks = grid.block_occupancy()
-    return t
-
-
-def _options(mod, grid: PlenoxelGrid, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0, near_clip: float = 0.0):
-    """The kernel's scalar ``Options`` for a call on ``grid``."""
-    op = mod.Options()
-    op.near_clip = float(near_clip)
-    op.delta, op.step, op.sigma_thresh, op.stop_thresh = STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH
-    op.block, op.threads = BLOCK, torch.get_num_threads()
-    op.lambda_sparsity, op.lambda_beta = float(lambda_sparsity), float(lambda_beta)
-    return op
-
-
-def _ray_tensors(rays: GridRays, background: torch.Tensor, dtype) -> tuple:
-    return rays.origins.to(dtype).contiguous(), rays.dirs.to(dtype).contiguous(), background.to(dtype).contiguous()
 
 
 @dataclass
@@ -109,22 +70,6 @@ class StepBuffers:
             self.dirty_rows,
         )
         return b
-
-
-def render(
-    grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384
-) -> RenderOutput:
-    """Forward rendering of grid-space rays (no gradients)."""
-    mod = kernel_for(backend, grid.device)
-    if mod is None:
-        return render_chunked(grid, rays, background, chunk)
-    rgb, log_t, depth, counts = mod.render(
-        *_ray_tensors(rays, background, grid.density.dtype),
-        _grid_tensors(mod, grid),
-        _options(mod, grid, near_clip=rays.near_clip),
-    )
-    trans = torch.exp(log_t)
-    return RenderOutput(rgb, trans, depth, log_t, int(counts[0]), int(counts[1]))
 
 
 @dataclass
@@ -183,16 +128,16 @@ class TrainStep:
         mod = kernel_for(self.backend, grid.device)
         if mod is None:
             return _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta)
-        op = _options(mod, grid, lambda_sparsity, lambda_beta, rays.near_clip)
+        op = kernel_options(mod, grid, lambda_sparsity, lambda_beta, rays.near_clip)
         dtype = grid.density.dtype
         if self._buffers is None or not self._buffers.fits(grid.num_voxels, dtype, op.threads):
             self._buffers = StepBuffers.zeros(grid.num_voxels, dtype, op.threads)
         b = self._buffers
         rgb, stats, rows, log_t = mod.forward_backward(
-            *_ray_tensors(rays, background, dtype),
+            *ray_tensors(rays, background, dtype),
             targets.to(dtype).contiguous(),
             mod.Target.COLOR,
-            _grid_tensors(mod, grid),
+            grid_tensors(mod, grid),
             b.for_kernel(mod),
             op,
         )
@@ -224,39 +169,6 @@ def _torch_step(grid, rays, targets, background, lambda_sparsity, lambda_beta) -
         out.samples_in_box,
         out.samples_used,
     )
-
-
-class KernelRender(torch.autograd.Function):
-    """The kernel's rendering as an autograd Function (forward: ``render``;
-    backward: ``forward_backward`` with dL/dC given), for gradient checks."""
-
-    @staticmethod
-    def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background):
-        mod = load_kernel()
-        rgb, _, _, _ = mod.render(
-            *_ray_tensors(rays, background, density.dtype),
-            _grid_tensors(mod, grid, density, sh),
-            _options(mod, grid, near_clip=rays.near_clip),
-        )
-        ctx.save_for_backward(density, sh)
-        ctx.grid, ctx.rays, ctx.background = grid, rays, background
-        return rgb
-
-    @staticmethod
-    def backward(ctx, grad_rgb):
-        density, sh = ctx.saved_tensors
-        mod = load_kernel()
-        op = _options(mod, ctx.grid, near_clip=ctx.rays.near_clip)
-        b = StepBuffers.zeros(len(density), density.dtype, op.threads)
-        mod.forward_backward(
-            *_ray_tensors(ctx.rays, ctx.background, density.dtype),
-            grad_rgb.contiguous(),
-            mod.Target.GRAD_COLOR,
-            _grid_tensors(mod, ctx.grid, density, sh),
-            b.for_kernel(mod),
-            op,
-        )
-        return b.grad_density, b.grad_sh, None, None, None
 
 
 @dataclass

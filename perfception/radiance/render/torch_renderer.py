@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import torch
 
-from ..shapes import check_shape
-from .grid import PlenoxelGrid
+from ...shapes import check_shape
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..grid.sh import SH_DIM, sh_basis
 from .rays import MAX_OPTICAL_DEPTH, SIGMA_THRESH, STEP, GridRays
-from .sh import SH_DIM, sh_basis
 
 
 @dataclass(frozen=True)
@@ -110,7 +110,7 @@ def render_rays(
 
     >>> import numpy as np, torch
     >>> from perfception.geometry.normalization import Normalization
-    >>> from perfception.radiance.rays import RayBatch, to_grid_space
+    >>> from perfception.radiance.render.rays import RayBatch, to_grid_space
     >>> grid = PlenoxelGrid.dense(8, Normalization(np.zeros(3), 1.0), density=50.0)
     >>> rays = RayBatch(torch.tensor([[0.0, 0, -3], [0, 3, -3]]), torch.tensor([[0.0, 0, 1], [0, 0, 1]]))
     >>> out = render_rays(grid, to_grid_space(rays, grid.world_to_grid, 8), torch.ones(2, 3))

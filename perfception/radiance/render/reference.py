@@ -11,11 +11,11 @@ from dataclasses import dataclass
 
 import torch
 
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..grid.sh import C0, SH_DIM, sh_basis
 from .background import BACKGROUND_DELTA, Background, sample_radii
-from .grid import PlenoxelGrid
-from .losses import beta_loss
 from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
-from .sh import C0, SH_DIM, sh_basis
+from .transmittance import beta_loss
 
 
 @dataclass(frozen=True)

@@ -1,56 +1,9 @@
-"""RMSProp and the learning-rate schedule of the reference (svox2).
-
-Learning rates decay log-linearly from ``lr_init`` to ``lr_final`` over
-``decay_steps``, optionally after a delay in which they ramp up from
-``lr_init * delay_mult`` along a quarter sine (svox2's ``get_expon_lr_func``).
-"""
+"""RMSProp on the rows a step touched, as the reference (svox2) updates
+them; its learning rates follow :class:`..config.LRSchedule`."""
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import torch
-
-from ..options import ConfigError, check_fields
-
-
-@dataclass(frozen=True)
-class LRSchedule:
-    """Attributes:
-    lr_init: learning rate at step 0 (after the delay).
-    lr_final: learning rate from ``decay_steps`` on.
-    decay_steps: steps of the log-linear decay.
-    delay_steps: steps of the quarter-sine ramp-up (0: none).
-    delay_mult: share of the rate at step 0 of the ramp.
-    """
-
-    lr_init: float
-    lr_final: float
-    decay_steps: int
-    delay_steps: int = 0
-    delay_mult: float = 1.0
-
-    def __post_init__(self):
-        check_fields(self, positive=("decay_steps",), nonnegative=("lr_init", "lr_final", "delay_steps", "delay_mult"))
-        if (self.lr_init == 0) != (self.lr_final == 0):
-            raise ConfigError(
-                "lr_final" if self.lr_final == 0 else "lr_init",
-                0.0,
-                "a log-linear decay cannot reach or leave 0",
-                "give both rates as 0 (frozen) or both above 0",
-            )
-
-    def __call__(self, step: int) -> float:
-        if step < 0 or (self.lr_init == 0 and self.lr_final == 0):
-            return 0.0
-        if self.delay_steps > 0:
-            ramp = math.sin(0.5 * math.pi * min(max(step / self.delay_steps, 0.0), 1.0))
-            delay = self.delay_mult + (1 - self.delay_mult) * ramp
-        else:
-            delay = 1.0
-        t = min(max(step / max(self.decay_steps, 1), 0.0), 1.0)
-        return delay * math.exp(math.log(self.lr_init) * (1 - t) + math.log(self.lr_final) * t)
 
 
 class RMSProp:
@@ -98,7 +51,7 @@ def rmsprop_step_rows(
     voxels the step touched, as svox2 updates. ``backend`` ``auto`` fuses
     both groups in one pass of the C++ kernel on CPU; ``torch`` (or no
     kernel, or CUDA) runs :meth:`RMSProp.step` on each group."""
-    from .kernel import kernel_for
+    from .._kernel import kernel_for
 
     mod = kernel_for(backend, density.device)
     if mod is not None and density.is_contiguous() and sh.is_contiguous():

@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..geometry.camera import Camera
-from ..geometry.scene import Scene
-from ..progress import Progress
-from .rays import RayBatch
+from ...errors import InputError
+from ...geometry.camera import Camera
+from ...geometry.scene import Scene
+from ...progress import Progress
+from ..render.rays import RayBatch
 
 
 @dataclass
@@ -157,30 +157,6 @@ class RaySampler:
             a = self.alpha[f, v, u].to(torch.float32)[:, None] / 255.0
             rgb = rgb * a + background * (1 - a)
         return self.rays_for(f, u, v), rgb
-
-
-def camera_to_tensors(cameras: Sequence[Camera]) -> dict:
-    """Cameras as arrays (for scene files): c2w (F, 4, 4), intrinsics (F, 4)
-    fx fy cx cy, size (F, 2) w h, distortion (F, 5)."""
-    return {
-        "c2w": np.stack([c.c2w for c in cameras]) if cameras else np.zeros((0, 4, 4)),
-        "intrinsics": np.array([[c.fx, c.fy, c.cx, c.cy] for c in cameras]).reshape(-1, 4),
-        "size": np.array([[c.width, c.height] for c in cameras], dtype=np.int64).reshape(-1, 2),
-        "distortion": np.array(
-            [c.distortion.as_array() if c.distortion is not None else np.zeros(5) for c in cameras]
-        ).reshape(-1, 5),
-    }
-
-
-def cameras_from_tensors(c2w, intrinsics, size, distortion) -> list:
-    from ..geometry.camera import Distortion
-
-    return [
-        Camera(
-            int(size[i, 0]), int(size[i, 1]), *map(float, intrinsics[i]), c2w[i], Distortion(*map(float, distortion[i]))
-        )
-        for i in range(len(c2w))
-    ]
 
 
 def split_indices(n: int, holdout: str, splits: list | None = None) -> tuple[list, list]:

@@ -30,8 +30,3 @@ def kernel_for(backend: str, device="cpu"):
     PyTorch path (:meth:`perfception.extension.CppKernel.for_backend`: the
     one rule every fused op of the fitter and renderers follows)."""
     return _KERNEL.for_backend(backend, device)
-
-
-def kernel_status() -> str:
-    """'ready', 'not built yet' or why it is unavailable."""
-    return _KERNEL.status()

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from .grid import PlenoxelGrid
+from ..grid.plenoxel_grid import PlenoxelGrid
 
 
 def tv_terms(grid: PlenoxelGrid, values: torch.Tensor, base_rows: torch.Tensor):
@@ -89,7 +89,7 @@ def add_tv_grads_(
     ``grad_sh`` (N, 27); returns the rows written (with repeats). On CPU the
     fused kernel does both in one loop: the PyTorch path's many small
     (M, 3, 27) broadcasts cost more than the arithmetic."""
-    from .kernel import kernel_for
+    from .._kernel import kernel_for
 
     mod = kernel_for(backend, grad_density.device)
     if mod is None:
@@ -108,18 +108,6 @@ def add_tv_grads_(
         weight_density * s,
         weight_sh * s,
     )
-
-
-def beta_loss(log_transmittance: torch.Tensor) -> torch.Tensor:
-    """Plenoxels' beta loss on the foreground transmittance T of each ray,
-    ``mean(log T + log(1 - T + 1e-3))``, which pushes T towards 0 or 1.
-
-    It takes ``log T`` (minus the ray's optical depth) rather than T: on an
-    opaque ray T = exp(-optical depth) underflows to 0 in float32 and
-    ``log(0)`` makes the density gradient NaN; ``log T`` itself stays finite
-    and its gradient is exactly -1 per unit of optical depth."""
-    t = torch.exp(log_transmittance)
-    return torch.mean(log_transmittance + torch.log1p(1e-3 - t))
 
 
 def sample_tv_rows(grid: PlenoxelGrid, fraction: float, generator: torch.Generator) -> torch.Tensor:

@@ -36,11 +36,6 @@ def sh_basis(dirs: torch.Tensor) -> torch.Tensor:
     )
 
 
-def sh_to_rgb(sh: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """(N, 27) coefficients and (N, 9) basis -> (N, 3) colour (clamped at 0)."""
-    return torch.clamp_min((sh.view(-1, 3, SH_DIM) * basis[:, None, :]).sum(-1) + 0.5, 0.0)
-
-
 def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:
     """The (N, 27) coefficients of a view-independent colour (DC terms only)."""
     out = torch.zeros(rgb.shape[0], SH_CHANNELS, dtype=rgb.dtype, device=rgb.device)

@@ -41,21 +41,22 @@ version, shapes and ranges; a truncated or foreign file is a clear error.
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..errors import InputError
-from ..geometry.normalization import Normalization
-from ..geometry.voxel_index import grid_coords, linear_index
-from ..io import npz_scalar, read_npz, savez_atomic
-from ..resources import require_memory
-from .background import Background
-from .grid import PlenoxelGrid
-from .memory import grid_bytes
-from .views import camera_to_tensors, cameras_from_tensors
+from ...errors import InputError
+from ...geometry.camera import Camera, Distortion
+from ...geometry.normalization import Normalization
+from ...geometry.voxel_index import grid_coords, linear_index
+from ...io import npz_scalar, read_npz, savez_atomic
+from ...resources import require_memory
+from ..grid.memory import grid_bytes
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..render.background import Background
 
 FORMAT = "perfception-plenoxel"
 FORMAT_VERSION = 2
@@ -92,6 +93,29 @@ class SceneFile:
         views = self.config.get("views")
         value = views.get("near_clip") if isinstance(views, dict) else self.config.get("near_clip")
         return float(value or 0.0)
+
+
+def camera_to_tensors(cameras: Sequence[Camera]) -> dict:
+    """Cameras as arrays (for scene files): c2w (F, 4, 4), intrinsics (F, 4)
+    fx fy cx cy, size (F, 2) w h, distortion (F, 5)."""
+    return {
+        "c2w": np.stack([c.c2w for c in cameras]) if cameras else np.zeros((0, 4, 4)),
+        "intrinsics": np.array([[c.fx, c.fy, c.cx, c.cy] for c in cameras]).reshape(-1, 4),
+        "size": np.array([[c.width, c.height] for c in cameras], dtype=np.int64).reshape(-1, 2),
+        "distortion": np.array(
+            [c.distortion.as_array() if c.distortion is not None else np.zeros(5) for c in cameras]
+        ).reshape(-1, 5),
+    }
+
+
+def cameras_from_tensors(c2w, intrinsics, size, distortion) -> list:
+    """The cameras :func:`camera_to_tensors` stored."""
+    return [
+        Camera(
+            int(size[i, 0]), int(size[i, 1]), *map(float, intrinsics[i]), c2w[i], Distortion(*map(float, distortion[i]))
+        )
+        for i in range(len(c2w))
+    ]
 
 
 #: the evaluation poses a scene file may hold beside the recorded test cameras:
@@ -302,7 +326,7 @@ def load_scene(path, device="cpu") -> SceneFile:
     every float array finite, and the grid's size against the memory it
     needs (a file claiming a huge resolution is refused before anything is
     allocated)."""
-    from ..run.output import require_complete
+    from ...run.output import require_complete
 
     path = Path(path)
     fix = "pass a scene.npz written by apps/fit.py (the file may be damaged: fit the scene again)"

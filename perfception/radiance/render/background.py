@@ -40,9 +40,9 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..grid.sh import C0
 from .rays import MAX_OPTICAL_DEPTH, STEP, STOP_THRESH
-from .render_torch import TrilinearGather
-from .sh import C0
+from .torch_renderer import TrilinearGather
 
 #: Scale of the background's optical depth per unit of 1/r: svox2's world
 #: step at 256^3 (``STEP * 2 / 256``). svox2 uses the current foreground
@@ -209,7 +209,7 @@ def render_background(
     CUDA) or ``auto`` (the kernel for CPU tensors when it builds)."""
     color = bg.color if color is None else color
     density = bg.density if density is None else density
-    from .kernel import kernel_for
+    from .._kernel import kernel_for
 
     if kernel_for(backend, density.device) is not None:
         rgb, log_t = _KernelBackground.apply(color, density, bg, origins, dirs)
@@ -239,7 +239,7 @@ class _KernelBackground(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, color, density, bg: Background, origins, dirs):
-        from .kernel import load_kernel
+        from .._kernel import load_kernel
 
         mod = load_kernel()
         o, d = origins.to(density.dtype).contiguous(), dirs.to(density.dtype).contiguous()
@@ -251,7 +251,7 @@ class _KernelBackground(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_rgb, grad_log_t):
-        from .kernel import load_kernel
+        from .._kernel import load_kernel
 
         mod = load_kernel()
         color, density = ctx.saved_tensors

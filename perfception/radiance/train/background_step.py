@@ -24,14 +24,14 @@ from dataclasses import dataclass
 
 import torch
 
-from .background import (
+from .._kernel import kernel_for
+from ..render.background import (
     Background,
     BackgroundOutput,
     background_kernel_options,
     background_kernel_tensors,
     render_background,
 )
-from .kernel import kernel_for
 from .optim import RMSProp
 
 

@@ -42,10 +42,10 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ..geometry.camera import Camera
-from .config import AlignConfig
-from .evaluate import mse, render_camera
-from .grid import PlenoxelGrid
+from ...geometry.camera import Camera
+from ..config import AlignConfig
+from ..evaluate.metrics import mse, render_camera
+from ..grid.plenoxel_grid import PlenoxelGrid
 
 
 @dataclass(frozen=True)

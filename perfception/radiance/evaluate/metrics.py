@@ -17,13 +17,14 @@ import numpy as np
 import torch
 from skimage.metrics import structural_similarity
 
-from ..geometry.camera import Camera
-from ..io import to_uint8, write_image
-from .backend import background_transmittance, render
-from .background import Background, grid_rays_to_unit, render_background
-from .config import background_value
-from .grid import PlenoxelGrid
-from .rays import camera_rays, to_grid_space
+from ...geometry.camera import Camera
+from ...io import to_uint8, write_image
+from ..config import background_value
+from ..grid.plenoxel_grid import PlenoxelGrid
+from ..render.backend import render
+from ..render.background import Background, grid_rays_to_unit, render_background
+from ..render.rays import camera_rays, to_grid_space
+from ..render.transmittance import background_transmittance
 
 
 @dataclass(frozen=True)
@@ -138,7 +139,7 @@ def evaluate_views(
 
     Returns ``psnr_mean``, ``ssim_mean``, ``lpips_mean`` (LPIPS-VGG) and
     ``lpips_alex_mean`` (or None: no ``lpips_fn``, see
-    :class:`~perfception.radiance.lpips.LpipsMetrics`, or views too small),
+    :class:`~perfception.radiance.evaluate.lpips.LpipsMetrics`, or views too small),
     ``per_view`` (name, psnr, ssim[, lpips, lpips_alex]) and
     ``share_above_{15,20,25}_db``.
     With foreground ``masks`` (H, W) bool also, per view and averaged, the
