@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 OUT ?= outputs/demo
 
-.PHONY: setup demo lint test bench clean
+.PHONY: setup demo lint test quick bench clean
 setup:
 	@scripts/setup.sh
 
@@ -15,6 +15,10 @@ lint: setup
 
 test: lint
 	$(PY) -m pytest tests
+
+# the quick loop: every test but the slow ones (about 145 fits, trainings and whole programs)
+quick: lint
+	$(PY) -m pytest tests -m "not slow"
 
 bench: setup
 	PERFCEPTION_EXTRAS=test,ray,bench scripts/setup.sh

@@ -12,7 +12,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tests.data_paths import FOX, KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
+from testkit.data_paths import FOX, KITCHEN, LEGO, SHARED_DATA  # noqa: E402  (after the path)
 
 #: The 7-Scenes Kinect colour camera (fx, fy, cx, cy): the sample ships only
 #: the depth camera's 585 px; colour is resampled onto it (--color-intrinsics).

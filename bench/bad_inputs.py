@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Every bad and hostile input of the catalogue (``tests/apps/bad_inputs.py``)
+"""Every bad and hostile input of the catalogue (``testkit/bad_inputs.py``)
 through the real programs, each in a process of its own as a user would run
 it, and how they ended.
 
@@ -29,7 +29,7 @@ from _common import REPO, emit
 
 sys.path.insert(0, str(REPO))
 
-from tests.apps.bad_inputs import CASES, make_samples, run_case  # noqa: E402
+from testkit.bad_inputs import CASES, make_samples, run_case  # noqa: E402
 
 #: the most memory one case may take: a program's imports and a tiny fit take
 #: under 1 GiB; a size taken from the input and allocated unchecked takes more

@@ -30,8 +30,8 @@ sys.path.insert(0, str(REPO))
 
 from perfception.radiance.evaluate.metrics import psnr, render_camera  # noqa: E402
 from perfception.radiance.formats.svox2 import read_svox2, write_svox2  # noqa: E402
-from tests.radiance import test_svox2_grid as t  # noqa: E402
-from tests.radiance.svox2_oracle import import_svox2, svox2_render  # noqa: E402
+from testkit import svox2_oracle as t  # noqa: E402
+from testkit.svox2_oracle import import_svox2, svox2_render  # noqa: E402
 
 EYES = ([0.3, -3.5, 1.0], [2.8, 1.5, -1.2], [-2.0, 2.0, 2.0])
 
@@ -44,15 +44,18 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     rows = {}
     for basis in (9, 4, 1):
-        g = t._svox2_grid(svox2, basis)
+        g = t.svox2_grid(svox2, basis)
         g.save(str(tmp / "g.npz"))
         scene = read_svox2(tmp / "g.npz")
         for backend in ("torch", "kernel"):
             vals = []
             for eye in EYES:
-                cam, c2w = t._camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
+                cam, c2w = t.camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
                 vals.append(
-                    psnr(render_camera(scene.grid, cam, "white", backend).rgb, svox2_render(g, c2w, t.F, t.W, t.H, 1.0))
+                    psnr(
+                        render_camera(scene.grid, cam, "white", backend).rgb,
+                        svox2_render(g, c2w, t.FOCAL, t.VIEW, t.VIEW, 1.0),
+                    )
                 )
             rows[f"svox2 -> ours, SH basis {basis}, {backend}"] = min(vals)
     for density in (0.3, 1.0, 3.0):
@@ -61,23 +64,23 @@ def main() -> None:
         scene = read_svox2(tmp / "g.npz")
         vals = []
         for eye in EYES:
-            cam, c2w = t._camera(eye, [0.0, 0.0, 0.0])
+            cam, c2w = t.camera(eye, [0.0, 0.0, 0.0])
             vals.append(
                 psnr(
                     render_camera(scene.grid, cam, scene.background_model, "kernel").rgb,
-                    svox2_render(g, c2w, t.F, t.W, t.H, 0.5),
+                    svox2_render(g, c2w, t.FOCAL, t.VIEW, t.VIEW, 0.5),
                 )
             )
         rows[f"svox2 -> ours, with MSI background (layer density {density})"] = min(vals)
     for with_bg in (False, True):
-        scene = t._our_scene(with_bg)
+        scene = t.our_scene(with_bg)
         a = write_svox2(scene, tmp / "o.npz")
         g = svox2.SparseGrid.load(str(tmp / "o.npz"))
         vals = []
         for eye in EYES:
-            cam, c2w = t._camera(eye, scene.grid.normalization.center)
+            cam, c2w = t.camera(eye, scene.grid.normalization.center)
             ours = render_camera(scene.grid, cam, scene.background_model or "white", "kernel").rgb
-            vals.append(psnr(ours, svox2_render(g, a @ c2w, t.F, t.W, t.H, 0.5 if with_bg else 1.0)))
+            vals.append(psnr(ours, svox2_render(g, a @ c2w, t.FOCAL, t.VIEW, t.VIEW, 0.5 if with_bg else 1.0)))
         rows[f"ours -> svox2{', with MSI background' if with_bg else ''}"] = min(vals)
     rows.update(release_rows(svox2, tmp))
     table = {k: round(v, 1) for k, v in rows.items()}
@@ -97,30 +100,30 @@ def release_rows(svox2, tmp: Path) -> dict:
         read_perfception_checkpoint,
         write_perfception_checkpoint,
     )
-    from tests.radiance import test_release_oracle as ro
+    from testkit import perfception_oracle as ro
 
     rows = {}
     for r, idx in ((128, 0), (256, 1)):
-        folder, ckpt, _, extr = ro._release_folder(tmp / f"release{r}", svox2, r, idx)
+        folder, ckpt, _, extr = ro.release_folder(tmp / f"release{r}", svox2, r, idx)
         scene = read_perfception_checkpoint(folder)
-        restored = ro._restored(svox2, ckpt, r)
+        restored = ro.restored_grid(svox2, ckpt, r)
         pairs = list(zip(scene.test_cameras, extr[::10]))
         for backend in ("torch", "kernel"):
             vals = [
                 psnr(
                     render_camera(scene.grid, cam, "white", backend).rgb,
-                    svox2_render(restored, c2w, ro.F, ro.W, ro.H, 1.0),
+                    svox2_render(restored, c2w, ro.RELEASE_FOCAL, ro.RELEASE_VIEW, ro.RELEASE_VIEW, 1.0),
                 )
                 for cam, c2w in pairs
             ]
             rows[f"release {r}^3 (PeRFception's hooks, no config) -> ours, {backend}"] = min(vals)
         if r == 128:
             (tmp / "ours").mkdir(exist_ok=True)
-            back = ro._restored(svox2, write_perfception_checkpoint(scene, tmp / "ours", "co3d"), r)
+            back = ro.restored_grid(svox2, write_perfception_checkpoint(scene, tmp / "ours", "co3d"), r)
             vals = [
                 psnr(
                     render_camera(scene.grid, cam, "white", "kernel").rgb,
-                    svox2_render(back, c2w, ro.F, ro.W, ro.H, 1.0),
+                    svox2_render(back, c2w, ro.RELEASE_FOCAL, ro.RELEASE_VIEW, ro.RELEASE_VIEW, 1.0),
                 )
                 for cam, c2w in pairs
             ]

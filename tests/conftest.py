@@ -7,7 +7,9 @@ bundled in ``samples/``. Generated scenes are built once per test session.
 
 from __future__ import annotations
 
+import inspect
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -16,18 +18,72 @@ from pathlib import Path
 
 import pytest
 
-from .data_paths import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
-from .in_process import run_in_process
+from testkit.data_paths import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
+from testkit.in_process import run_in_process
 
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason=f"the 7-Scenes kitchen sample is not at {KITCHEN}")
 needs_lego = pytest.mark.skipif(not LEGO.is_dir(), reason=f"the lego sample is not at {LEGO}")
+
+#: the backends every fused op runs on; "kernel" carries the ``kernel`` marker
+BACKENDS = ("torch", pytest.param("kernel", marks=pytest.mark.kernel))
+#: names whose use in a test (its source, or its module's imports) means it reads ../shared
+SHARED_NAMES = re.compile(
+    r"\b(KITCHEN|LEGO|FOX|SHARED_DATA|needs_kitchen|needs_lego|import_svox2|perfception_oracle)\b"
+)
+#: fixtures that read ../shared
+SHARED_FIXTURES = {"svox2"}
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> str:
+    """Each backend a fused op has: ``"torch"`` (everywhere) and ``"kernel"``
+    (the C++ kernel, skipped where it cannot be built)."""
+    return request.param
+
+
+def _kernel_for_test(item):
+    """The compiled kernel a test's package needs (the sparse convolution's
+    under tests/learn, the Plenoxel kernel elsewhere)."""
+    if "learn" in Path(item.path).relative_to(REPO / "tests").parts[:1]:
+        from perfception.learn.sparse.conv import load_kernel
+    else:
+        from perfception.radiance._kernel import load_kernel
+    return load_kernel()
+
+
+def _reads_shared_data(item) -> bool:
+    if SHARED_FIXTURES & set(getattr(item, "fixturenames", ())):
+        return True
+    function = getattr(item, "function", None)
+    try:
+        source = inspect.getsource(function) if function else ""
+    except (OSError, TypeError):
+        source = ""
+    module = getattr(item, "module", None)
+    head = Path(module.__file__).read_text() if module is not None and module.__file__ else ""
+    imports = "\n".join(line for line in head.splitlines() if line.startswith(("from ", "import ")))
+    return bool(SHARED_NAMES.search(source) or SHARED_NAMES.search(imports))
+
+
+def pytest_collection_modifyitems(config, items):
+    """``data`` on every test that reads ../shared (found from its source,
+    so the marker cannot be forgotten); ``kernel`` comes from the tests."""
+    for item in items:
+        if _reads_shared_data(item):
+            item.add_marker(pytest.mark.data)
+
+
+def pytest_runtest_setup(item):
+    """A ``kernel`` test is skipped where its kernel cannot be built."""
+    if item.get_closest_marker("kernel") is not None and _kernel_for_test(item) is None:
+        pytest.skip("the C++ kernel could not be built here (no compiler)")
 
 
 def run_app(
     script: str, *args, check: bool = False, timeout: float = 600, in_process: bool = True
 ) -> subprocess.CompletedProcess:
     """Run ``apps/<script>`` from the repository root: in this process (see
-    :mod:`tests.in_process`; ``timeout`` does not apply), or with
+    :mod:`testkit.in_process`; ``timeout`` does not apply), or with
     ``in_process=False`` in a fresh interpreter, as a user would."""
     argv = [str(a) for a in args]
     if in_process:

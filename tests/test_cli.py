@@ -148,6 +148,7 @@ def test_the_source_config_is_shared_and_positional():
         parse(src, SourceConfig(Path(".")), ["x", "--color-intrinsics", "1,2,3"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "app",
     [
@@ -190,6 +191,7 @@ def test_console_entry_points_resolve_to_the_programs():
         assert callable(importlib.import_module(f"perfception.apps.{module}").main)
 
 
+@pytest.mark.slow
 def test_the_perfception_command_dispatches_to_each_program():
     import subprocess
     import sys

@@ -171,3 +171,31 @@ def test_no_line_of_the_package_is_pinned_against_the_formatter():
     config = (PACKAGE.parent / "pyproject.toml").read_text()
     ignored = re.search(r"^ignore\s*=\s*\[(.*?)\]", config, re.M | re.S)
     assert ignored and "E501" not in ignored.group(1), "E501 (lines over 120 columns) must not be ignored"
+
+
+def test_benchmarks_never_import_the_tests():
+    """What a bench shares with the tests lives in testkit/ (oracles, the
+    bad-input catalogue, data paths), never in a test module."""
+    bench = PACKAGE.parent / "bench"
+    bad = [
+        f"{name} (in {where})"
+        for name, where in imports_of_anywhere(sorted(bench.glob("*.py"))).items()
+        if name == "tests" or name.startswith("tests.")
+    ]
+    assert not bad, f"benchmarks import test modules: {', '.join(bad)}"
+
+
+def imports_of_anywhere(files) -> dict:
+    """Every absolute module name the files import: name -> first file."""
+    found = {}
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            else:
+                continue
+            for n in names:
+                found.setdefault(n, f.name)
+    return found

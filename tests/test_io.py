@@ -106,6 +106,7 @@ FULL_DISK = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("unshare") is None, reason="no unshare(1) here to mount a small file system")
 def test_a_full_disk_is_one_line_exit_1_and_the_old_files_survive(tmp_path):
     disk = tmp_path / "disk"

@@ -4,7 +4,7 @@ traceback, no payload run, nothing outside ``--out`` changed."""
 
 import pytest
 
-from .bad_inputs import CASES, make_samples, run_case
+from testkit.bad_inputs import CASES, make_samples, run_case
 
 
 @pytest.fixture(scope="module")
@@ -12,6 +12,7 @@ def samples(tmp_path_factory):
     return make_samples(tmp_path_factory.mktemp("samples"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_a_bad_input_ends_cleanly(case, samples, tmp_path):
     outcome = run_case(case, samples, tmp_path / "work")

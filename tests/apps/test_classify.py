@@ -40,6 +40,7 @@ def object_dataset(tmp_path_factory):
     return ds
 
 
+@pytest.mark.slow
 def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dataset, tmp_path):
     run = tmp_path / "run"
     cmd = [
@@ -83,6 +84,7 @@ def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dat
     assert len(top) == 3 and abs(sum(t["score"] for t in top) - 1) < 1e-5 and "prediction" in pred.stdout
 
 
+@pytest.mark.slow
 def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, tmp_path):
     run = tmp_path / "run2d"
     run_app(

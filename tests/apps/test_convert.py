@@ -60,6 +60,7 @@ def _listing(root):
     return sorted((str(p.relative_to(root)), p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*"))
 
 
+@pytest.mark.slow
 def test_segment_trains_on_a_released_scannet_dataset_with_the_scannet_meshes(room_release, tmp_path):
     release, scannet, scene, _ = room_release
     before = _listing(release)

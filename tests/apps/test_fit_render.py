@@ -111,6 +111,7 @@ def test_fit_refuses_to_overwrite_a_run_in_progress(object_scene, tmp_path):
     assert proc.returncode == 2 and "--resume" in proc.stderr
 
 
+@pytest.mark.slow
 def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alone(object_scene, tmp_path):
     import torch
 

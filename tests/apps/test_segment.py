@@ -96,6 +96,7 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
     np.testing.assert_array_equal(confusion(arr["labels"], labels, 20), cm)
 
 
+@pytest.mark.slow
 def test_training_resumes_from_its_checkpoint(fitted_room, tmp_path):
     root, scene_dir, ply = fitted_room
     if not (scene_dir / "labels.npz").exists():
@@ -108,6 +109,7 @@ def test_training_resumes_from_its_checkpoint(fitted_room, tmp_path):
     assert len((tmp_path / "a" / "train_log.jsonl").read_text().splitlines()) == 4  # nothing left to do
 
 
+@pytest.mark.slow
 def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path):
     root, scene_dir, ply = fitted_room
     if not (scene_dir / "labels.npz").exists():

@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from perfception.run import output
 from tests.conftest import REPO, run_app
 
@@ -21,6 +23,7 @@ def _wait_for(cond, proc, timeout=240.0):
     assert cond(), "the run ended before the moment it was to be caught at"
 
 
+@pytest.mark.slow
 def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(object_scene, tmp_path):
     out = tmp_path / "fit"
     cmd = [
@@ -61,6 +64,7 @@ def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(objec
     )  # no lock now
 
 
+@pytest.mark.slow
 def test_a_killed_re_export_is_never_taken_for_a_finished_one(object_scene, tmp_path):
     fit = tmp_path / "fit"
     run_app(

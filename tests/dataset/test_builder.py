@@ -51,6 +51,7 @@ def built(manifest, tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.slow
 def test_the_local_engine_builds_every_scene_and_records_one_line_each(built):
     out, summary = built
     assert summary.states == {"room": "done", "toy": "done", "broken": "defective"}
@@ -101,6 +102,7 @@ def test_a_plain_folder_with_labels_csv_loads_too(built, tmp_path):
         open_dataset(tmp_path)
 
 
+@pytest.mark.slow
 def test_a_rerun_skips_finished_scenes_and_retries_failed_ones_only_when_asked(manifest, tmp_path):
     entries = read_manifest(manifest)[:2]
     claim(tmp_path, "build-dataset")  # an earlier build's folder, whose status says toy failed
@@ -114,6 +116,7 @@ def test_a_rerun_skips_finished_scenes_and_retries_failed_ones_only_when_asked(m
     assert [o.id for o in retry.ran] == ["toy"] and retry.states == {"room": "done", "toy": "done"}
 
 
+@pytest.mark.slow
 def test_shards_build_disjoint_parts_into_one_dataset(manifest, tmp_path):
     entries = read_manifest(manifest)
     cfg, eng = tiny_config(), EngineConfig(workers=1, threads_per_worker=1)
@@ -125,6 +128,7 @@ def test_shards_build_disjoint_parts_into_one_dataset(manifest, tmp_path):
     assert [s.id for s in open_dataset(tmp_path).scenes] == ["room", "toy"]
 
 
+@pytest.mark.slow
 def test_a_scene_id_given_another_capture_is_refused(manifest, tmp_path, small_object):
     build_dataset(read_manifest(manifest)[2:], tmp_path, tiny_config(), EngineConfig(), show_progress=False)
     with pytest.raises(InputError, match="scene broken was built from"):
@@ -154,6 +158,7 @@ def _records(out):
     return [json.loads(x) for x in p.read_text().splitlines()] if p.exists() else []
 
 
+@pytest.mark.slow
 def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_twice(
     room_scene, small_object, tmp_path
 ):
@@ -197,6 +202,7 @@ def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_t
     assert sorted(p.name for p in (out / "scenes").iterdir()) == ["room", "toy"]  # no half-built folder
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_the_builder_and_its_workers(small_object, tmp_path):
     import fcntl
 
@@ -252,6 +258,7 @@ def test_the_app_refuses_two_inputs(tmp_path):
     assert proc.returncode == 2 and "exactly one of" in proc.stderr
 
 
+@pytest.mark.slow
 def test_the_ray_engine_builds_the_same_dataset_as_the_local_one(manifest, built, tmp_path):
     pytest.importorskip("ray", reason="Ray is not installed (PERFCEPTION_EXTRAS=test,ray scripts/setup.sh)")
     ref, _ = built

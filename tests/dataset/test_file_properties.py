@@ -20,11 +20,12 @@ from tests.mutations import FUZZ, mutated_bytes, mutated_json, mutated_npz, read
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from tests.apps.bad_inputs import make_samples
+    from testkit.bad_inputs import make_samples
 
     return make_samples(tmp_path_factory.mktemp("samples")).dataset
 
 
+@pytest.mark.slow
 @FUZZ
 @given(data=st.data())
 def test_a_mutated_dataset_index_is_read_or_refused_in_one_line(dataset, data):

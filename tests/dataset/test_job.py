@@ -14,6 +14,7 @@ from perfception.radiance.formats.scene_file import load_scene
 from .conftest import tiny_config
 
 
+@pytest.mark.slow
 def test_a_room_becomes_a_complete_scene_folder_with_voxel_labels(room_scene, tmp_path):
     out = build_scene(SceneEntry("room", "scannet", SourceConfig(room_scene)), tmp_path, tiny_config())
     assert out.state == "done", out.reason
@@ -46,6 +47,7 @@ def test_an_object_gets_random_pose_layers(small_object, tmp_path):
     assert (poses / "transforms.json").is_file() and out.metrics["random_poses"] == 3
 
 
+@pytest.mark.slow
 def test_the_gate_rejects_a_fit_below_the_threshold_and_writes_no_scene(small_object, tmp_path):
     out = build_scene(SceneEntry("toy", "nerf", SourceConfig(small_object)), tmp_path, tiny_config(min_psnr=99.0))
     assert out.state == "rejected"
@@ -66,6 +68,7 @@ def test_a_capture_the_reader_refuses_is_defective_with_the_readers_reason(tmp_p
     assert out.state == "defective" and "transforms.json" in out.reason
 
 
+@pytest.mark.slow
 def test_a_failure_while_assembling_leaves_no_scene_folder(room_scene, tmp_path, monkeypatch):
     import perfception.dataset.labels as labeling
 
@@ -109,6 +112,7 @@ def test_a_pickled_payload_in_a_scenes_checkpoint_never_runs(small_object, tmp_p
     assert not ran.exists()
 
 
+@pytest.mark.slow
 def test_a_scene_folder_that_is_not_ours_is_never_replaced(small_object, tmp_path):
     theirs = tmp_path / "scenes" / "toy"
     theirs.mkdir(parents=True)

@@ -176,6 +176,7 @@ def test_the_app_exports_and_says_what_it_wrote(scene_file, tmp_path):
     assert bad.returncode == 2 and "holograms" in bad.stderr
 
 
+@pytest.mark.slow
 def test_a_dataset_gets_a_page_linking_every_scene(tmp_path, room_scene):
     from perfception.dataset import DatasetLayout, SceneEntry, StatusLog, StatusRecord, build_scene
     from perfception.dataset.index import write_index

@@ -33,6 +33,7 @@ def _child(mode: str) -> tuple:
     return out[0], int(out[1])
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(
     platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's malloc options only"
 )

@@ -211,6 +211,7 @@ def _shape_scene(kind: int, rng) -> VoxelScene:
     )
 
 
+@pytest.mark.slow
 def test_a_short_3d_run_learns_an_easy_set_well_above_chance():
     rng = np.random.default_rng(0)
     train = [Sample(f"t{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(12)]
@@ -237,6 +238,7 @@ def _shape_image(kind: int, rng, size=32) -> np.ndarray:
     return img
 
 
+@pytest.mark.slow
 def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
     rng = np.random.default_rng(1)
     train = [Sample(f"t{c}", c, views=[ImageView(_shape_image(c, rng)) for _ in range(20)]) for c in range(3)]

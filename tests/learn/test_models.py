@@ -44,6 +44,7 @@ def test_res16unet_keeps_the_input_voxels():
     assert y.coords is x.coords and y.feats.shape == (len(coords), 7)
 
 
+@pytest.mark.slow
 def test_res16unet14a_overfits_a_synthetic_room():
     torch.manual_seed(0)
     world = make_room(RoomConfig(seed=3, furniture=5, spacing=0.05))
@@ -95,6 +96,7 @@ def shape_batch(n: int, rng):
     return SparseTensor.from_coords(c, f), torch.tensor(ys)
 
 
+@pytest.mark.slow
 def test_resnet14_separates_shape_classes():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
@@ -120,10 +122,7 @@ def test_other_resnets_run(name):
     assert resnet3d(name, 1, 5)(x).shape == (2, 5)
 
 
-@pytest.mark.skipif(
-    __import__("perfception.learn.sparse.conv", fromlist=["load_kernel"]).load_kernel() is None,
-    reason="the C++ sparse-conv kernel could not be built here (no compiler)",
-)
+@pytest.mark.kernel
 def test_res16unet_on_the_kernel_matches_its_pytorch_path(monkeypatch):
     """The whole network (every map kind, the mirrored input-gradient tables,
     batch norm and skips) gives the same logits and parameter gradients on the

@@ -97,6 +97,7 @@ def room_scene(seed=0):
     return voxelize_cloud("room", world.mesh.vertices, labels, world.vertex_colors(), 0.15)
 
 
+@pytest.mark.slow
 def test_a_few_training_steps_lower_the_loss():
     scene = room_scene()
     cfg = TrainConfig(features="RGB", iterations=12, batch_size=1, augment=NO_AUGMENT, lr=0.05)

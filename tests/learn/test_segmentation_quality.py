@@ -4,6 +4,7 @@ majority-class baseline on a room it never saw (under a minute on 2 cores)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from perfception.geometry.classes import nyu40_to_scannet20
 from perfception.geometry.synthetic.room import RoomConfig, make_room
@@ -19,6 +20,7 @@ def _room(seed: int):
     return voxelize_cloud(f"room{seed}", world.mesh.vertices, nyu40_to_scannet20(ids), None, 0.1)
 
 
+@pytest.mark.slow
 def test_segmentation_beats_the_majority_class_on_an_unseen_room(tmp_path):
     train, test = [_room(s) for s in (1, 2, 3)], [_room(9)]
     cfg = TrainConfig(features="none", iterations=30, batch_size=1, lr=0.02, voxel_size=0.1, checkpoint_every=1000)

@@ -11,13 +11,8 @@ from perfception.learn.sparse import (
     SparseTensor,
     kernel_offsets,
 )
-from perfception.learn.sparse.conv import conv_backward, conv_forward, load_kernel
+from perfception.learn.sparse.conv import conv_backward, conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
-
-needs_kernel = pytest.mark.skipif(
-    load_kernel() is None, reason="the C++ sparse-conv kernel could not be built here (no compiler)"
-)
-BACKENDS = ["torch", pytest.param("kernel", marks=needs_kernel)]
 
 D = 8
 
@@ -151,7 +146,7 @@ def test_transposed_returns_exactly_the_finer_sites_and_matches_dense():
     torch.testing.assert_close(up.weight.grad, wt.grad.permute(2, 3, 4, 0, 1).reshape(8, 3, 4), rtol=1e-10, atol=1e-10)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.slow
 def test_gradcheck_of_the_custom_function(backend):
     coords = random_sites(6, batch=1, p=0.15)[:40]
     m = CoordinateManager()
@@ -198,7 +193,7 @@ def every_map_kind():
     ]
 
 
-@needs_kernel
+@pytest.mark.kernel
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-11), (torch.float32, 2e-5)])
 @pytest.mark.parametrize("c_in,c_out", [(37, 19), (16, 64), (2, 33)])
 def test_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
@@ -216,7 +211,7 @@ def test_kernel_matches_the_torch_path(dtype, tol, c_in, c_out):
             assert (a - b).abs().max() <= tol * scale, f"{name}: {what} differs"
 
 
-@needs_kernel
+@pytest.mark.kernel
 def test_kernel_backend_refuses_what_it_cannot_run():
     kmap = every_map_kind()[0][1]
     with pytest.raises(ValueError, match="float32/float64"):

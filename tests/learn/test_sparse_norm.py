@@ -9,7 +9,7 @@ from perfception.learn.sparse import SparseBatchNorm, SparseTensor
 from perfception.learn.sparse.conv import load_kernel
 from perfception.learn.sparse.norm import NormActFunction
 
-pytestmark = pytest.mark.skipif(load_kernel() is None, reason="the C++ kernel could not be built here (no compiler)")
+pytestmark = pytest.mark.kernel
 
 
 def _tensors(n: int, c: int, dtype, offset: float = 0.0, seed: int = 0):

@@ -61,14 +61,6 @@ def test_rays_meet_the_shells_where_they_leave_them():
     torch.testing.assert_close(s.dinv.sum(1), 1 - 1 / torch.full((len(o),), float(radii[-1]), dtype=torch.float64))
 
 
-needs_kernel = pytest.mark.skipif(
-    __import__("perfception.radiance._kernel", fromlist=["load_kernel"]).load_kernel() is None,
-    reason="the fused C++ kernel could not be built here (no compiler)",
-)
-BACKENDS = ["torch", pytest.param("kernel", marks=needs_kernel)]
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("scale", [0.0, 50.0, 400.0, 5000.0])
 def test_both_background_renderers_match_the_reference(scale, backend):
     bg = random_background(density_scale=scale)
@@ -84,7 +76,6 @@ def test_both_background_renderers_match_the_reference(scale, backend):
         torch.testing.assert_close(out.rgb, torch.full_like(out.rgb, 0.5))
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_background_gradients_match_the_reference(backend):
     bg = random_background(layers=2, height=3, density_scale=600.0)
     o, d = random_rays(12, seed=4)
@@ -102,7 +93,6 @@ def test_background_gradients_match_the_reference(backend):
     assert grads[0][1].abs().sum() > 0 and grads[0][0].abs().sum() > 0
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 def test_gradcheck_on_a_tiny_background(backend):
     bg = random_background(layers=2, height=2, density_scale=300.0)
     bg.density.abs_().add_(10.0)  # keep ReLU away from its kink
@@ -134,7 +124,6 @@ def test_dropped_texels_read_zero_and_opaque_shells_hide_the_brightness():
     assert BACKGROUND_DELTA == pytest.approx(1 / 256)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("sparsity,beta", [(0.0, 0.0), (1e-4, 1e-1)])
 def test_the_training_step_over_the_background_matches_the_reference(backend, sparsity, beta):
     """Both fast paths (foreground kernel or PyTorch, background PyTorch)
@@ -201,7 +190,7 @@ def test_background_tv_gradient_is_the_gradient_of_its_loss():
     assert bool((gd[..., 0] != 0).any())
 
 
-@needs_kernel
+@pytest.mark.kernel
 def test_the_kernels_background_step_is_the_pytorch_one():
     """Three whole steps (render, backward, TV, RMSProp) of the kernel's
     sparse background step against the dense PyTorch one, on an MSI with

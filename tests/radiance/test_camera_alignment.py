@@ -115,6 +115,7 @@ def test_alignment_never_returns_a_worse_pose_and_keeps_to_its_bounds(textured_r
     )
 
 
+@pytest.mark.slow
 def test_aligned_poses_are_checkpointed_and_the_aligned_scores_never_lower(jittered_object, tmp_path):
     scene = open_scene(jittered_object)
     cfg = preset("quick", **TINY, align={"steps": (30,), "eval": True})

@@ -72,7 +72,7 @@ def test_a_mutated_state_file_is_read_or_refused_in_one_line(tmp_path_factory, d
 
 @pytest.fixture(scope="module")
 def release_folder(tmp_path_factory):
-    from tests.radiance.lightning_release import write_release
+    from testkit.lightning_release import write_release
 
     folder = tmp_path_factory.mktemp("release") / "plenoxel_co3d_1_2_3"
     write_release(folder, config=None, background_nlayers=2)

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from perfception.geometry.readers import open_scene
-from perfception.radiance._kernel import load_kernel
 from perfception.radiance.config import preset, with_overrides
 from perfception.radiance.evaluate.metrics import psnr, render_camera
 from perfception.radiance.grid.initialization import initial_grid, object_normalization
@@ -36,10 +35,6 @@ def test_holdout_splits():
     assert split_indices(4, "split", ["train", "test", "train", "val"]) == ([0, 2], [1, 3])
 
 
-@pytest.mark.parametrize(
-    "backend",
-    [pytest.param("kernel", marks=pytest.mark.skipif(load_kernel() is None, reason="no C++ kernel here")), "torch"],
-)
 def test_psnr_rises_well_above_the_start(object_scene, backend):
     torch.manual_seed(0)
     scene = open_scene(object_scene)
@@ -62,6 +57,7 @@ def test_psnr_rises_well_above_the_start(object_scene, backend):
     assert after > before + 4.0, (before, after)
 
 
+@pytest.mark.slow
 def test_resume_continues_the_same_run(object_scene, tmp_path):
     scene = open_scene(object_scene)
     cfg = preset("quick", **TINY)

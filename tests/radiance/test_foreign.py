@@ -12,7 +12,7 @@ from perfception.radiance.formats.foreign import detect_kind, read_downstream_np
 from perfception.radiance.formats.perfception_release import write_perfception_checkpoint
 from perfception.radiance.formats.scene_file import save_scene
 from perfception.radiance.formats.svox2 import write_svox2
-from tests.radiance.test_svox2_grid import _our_scene
+from testkit.svox2_oracle import our_scene
 
 
 def _quantized(n, rng):
@@ -72,7 +72,7 @@ def test_scannet_data_npz_labels_map_to_scannet20_and_far_ones_are_ignored(tmp_p
 
 
 def test_every_kind_is_told_apart_and_the_rest_refused(tmp_path):
-    scene = _our_scene(False)
+    scene = our_scene(False)
     write_svox2(scene, tmp_path / "grid.npz")
     write_perfception_checkpoint(scene, tmp_path / "ck")
     save_scene(tmp_path / "scene.npz", scene)
@@ -95,7 +95,7 @@ def test_every_kind_is_told_apart_and_the_rest_refused(tmp_path):
 
 
 def test_a_scannet_release_keeps_the_voxels_its_fit_started_from(tmp_path):
-    scene = _our_scene(False)
+    scene = our_scene(False)
     folder = tmp_path / "plenoxel_scannet_scene0001_00"
     write_perfception_checkpoint(scene, folder, "scannet")
     rng = np.random.default_rng(2)

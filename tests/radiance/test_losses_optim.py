@@ -20,12 +20,9 @@ def test_tv_gradient_is_the_gradient_of_tv_loss():
         torch.testing.assert_close(grad, v.grad, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.kernel
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_fused_tv_matches_the_pytorch_path(dtype):
-    from perfception.radiance._kernel import load_kernel
-
-    if load_kernel() is None:
-        pytest.skip("the fused C++ kernel could not be built here (no compiler)")
     grid = random_grid(r=12, fill=0.5, seed=5)
     grid = grid.with_data(grid.density.to(dtype), grid.sh.to(dtype))
     rows = torch.randint(
@@ -88,12 +85,9 @@ def test_rmsprop_updates_only_the_given_rows_and_matches_the_formula():
     torch.testing.assert_close(osh.avg_sq[:10], torch.full((10, 27), 0.25))
 
 
+@pytest.mark.kernel
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fused_rmsprop_matches_the_pytorch_path_on_the_same_rows(dtype):
-    from perfception.radiance._kernel import load_kernel
-
-    if load_kernel() is None:
-        pytest.skip("the fused C++ kernel could not be built here (no compiler)")
     g = torch.Generator().manual_seed(7)
     n = 3000
     rows = torch.randperm(n, generator=g)[:1200].sort().values

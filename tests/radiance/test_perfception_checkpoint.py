@@ -11,8 +11,8 @@ from perfception.errors import InputError
 from perfception.geometry.voxel_index import linear_index
 from perfception.radiance.formats.perfception_release import read_perfception_checkpoint, write_perfception_checkpoint
 from perfception.radiance.formats.scene_file import quantized_background
-from tests.radiance.lightning_release import voxels_of, write_release
-from tests.radiance.test_svox2_grid import _our_scene
+from testkit.lightning_release import voxels_of, write_release
+from testkit.svox2_oracle import our_scene
 
 
 @pytest.mark.parametrize("quantize", [True, False])
@@ -57,7 +57,7 @@ def test_a_scannet_release_keeps_the_scans_world_frame(tmp_path):
 @pytest.mark.parametrize("quantize", [True, False])
 @pytest.mark.parametrize("with_background", [False, True])
 def test_our_scene_round_trips_through_the_release_layout(tmp_path, layout, quantize, with_background):
-    scene = _our_scene(with_background)
+    scene = our_scene(with_background)
     ckpt = write_perfception_checkpoint(scene, tmp_path, layout, quantize=quantize)
     assert ckpt.name == ("last.ckpt" if layout == "co3d" else "data.ckpt")
     back = read_perfception_checkpoint(tmp_path)

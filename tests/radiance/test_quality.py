@@ -7,6 +7,7 @@ with every seed fixed (the fits are deterministic run to run)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from perfception.geometry.readers import open_scene
 from perfception.geometry.synthetic import ObjectConfig, generate_object
@@ -18,6 +19,7 @@ OBJECT_PSNR_DB = 28.39
 SLACK_DB = 1.5
 
 
+@pytest.mark.slow
 def test_a_small_object_fit_scores_what_it_scored(tmp_path):
     capture = generate_object(tmp_path / "obj", ObjectConfig(seed=4), views=30, width=64, height=64, distance=2.6)
     cfg = with_overrides(
@@ -29,6 +31,7 @@ def test_a_small_object_fit_scores_what_it_scored(tmp_path):
     assert m["psnr_mean"] >= OBJECT_PSNR_DB - SLACK_DB, f"held-out PSNR {m['psnr_mean']:.2f} dB, was {OBJECT_PSNR_DB}"
 
 
+@pytest.mark.slow
 def test_the_background_model_beats_a_constant_background_by_3_db(tmp_path):
     """An object in a textured room (every ray hits something): no constant
     colour can stand for what is behind it, the background model can."""

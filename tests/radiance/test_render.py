@@ -14,12 +14,7 @@ from perfception.radiance.render.torch_renderer import render_rays
 from perfception.radiance.train.step import TrainStep
 from tests.radiance.helpers import KernelRender, as_double, random_grid, random_rays
 
-needs_kernel = pytest.mark.skipif(
-    load_kernel() is None, reason="the fused C++ kernel could not be built here (no compiler)"
-)
 
-
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
 def test_forward_matches_the_reference(backend):
     grid = random_grid()
     rays, bg = random_rays(grid)
@@ -40,7 +35,6 @@ def reference_grads(grid, rays, bg, cot):
     return d.grad, s.grad
 
 
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
 def test_gradients_match_the_reference(backend):
     grid = random_grid(seed=3)
     rays, bg = random_rays(grid, seed=4, dtype=torch.float64)
@@ -59,7 +53,8 @@ def test_gradients_match_the_reference(backend):
     torch.testing.assert_close(s.grad, gs_ref, rtol=0, atol=1e-5 * gs_ref.abs().max())
 
 
-@needs_kernel
+@pytest.mark.slow
+@pytest.mark.kernel
 def test_gradcheck_kernel_and_torch_paths():
     # Tolerances tight enough that a 1 % error in the density gradient fails.
     grid = as_double(random_grid(r=4, fill=0.6, seed=7, density_range=(0.5, 30.0)))
@@ -73,7 +68,7 @@ def test_gradcheck_kernel_and_torch_paths():
     )
 
 
-@needs_kernel
+@pytest.mark.kernel
 @pytest.mark.parametrize("sparsity,beta", [(0.0, 0.0), (1e-2, 0.0), (0.0, 1e-1)])
 def test_training_step_gradients_agree(sparsity, beta):
     grid = random_grid(r=10, fill=0.3, seed=9, density_range=(0.0, 20.0))
@@ -86,7 +81,6 @@ def test_training_step_gradients_agree(sparsity, beta):
     torch.testing.assert_close(k.grad_sh, t.grad_sh, rtol=1e-3, atol=1e-6 * t.grad_sh.abs().max())
 
 
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
 @pytest.mark.parametrize("sparsity,beta", [(0.0, 0.0), (1e-4, 0.0), (0.0, 1e-1), (1e-4, 1e-1)])
 def test_training_loss_gradients_match_the_reference_up_to_opaque_densities(backend, sparsity, beta):
     # Densities up to 1e4 (optical depth up to 1,250 per sample at R = 8):
@@ -106,7 +100,6 @@ def test_training_loss_gradients_match_the_reference_up_to_opaque_densities(back
         torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-9 * float(want.abs().max()))
 
 
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
 def test_float32_step_stays_finite_on_opaque_rays(backend):
     # The co3d preset's beta loss on rays whose T underflows in float32.
     grid = random_grid(r=8, fill=0.6, seed=24, density_range=(2000.0, 1e4))
@@ -135,7 +128,7 @@ def test_rays_that_miss_see_the_background_and_opaque_rays_stop():
         assert out.transmittance[0] < 1e-6
 
 
-@needs_kernel
+@pytest.mark.kernel
 def test_empty_space_skipping_does_not_change_results():
     # A big grid with two small occupied blobs far apart: long empty runs to skip.
     r = 48
@@ -165,7 +158,7 @@ def test_empty_space_skipping_does_not_change_results():
     assert a.samples_used == b.samples_used and a.samples_used < 0.2 * a.samples_in_box
 
 
-@needs_kernel
+@pytest.mark.kernel
 def test_reused_training_step_buffers_stay_exact():
     grid = random_grid(r=10, fill=0.3, seed=13, density_range=(0.0, 20.0))
     step = TrainStep("kernel")
@@ -184,7 +177,7 @@ def test_reused_training_step_buffers_stay_exact():
         again.grad_density[again.rows[:5]] += 1.0
 
 
-@needs_kernel
+@pytest.mark.kernel
 @pytest.mark.parametrize("threads", [2, 5])
 def test_the_step_sums_every_threads_rows_like_one_thread(threads):
     # Thread 0 adds into the outputs, the others into compact buffers of their
@@ -211,7 +204,7 @@ def test_the_step_sums_every_threads_rows_like_one_thread(threads):
     torch.testing.assert_close(sn, s1, rtol=1e-5, atol=1e-6 * float(s1.abs().max()))
 
 
-@needs_kernel
+@pytest.mark.kernel
 def test_kernel_entry_points_check_shapes_dtypes_and_rows():
     from perfception.radiance.render.backend import grid_tensors, kernel_options, ray_tensors
 
@@ -256,7 +249,6 @@ def _set(t, **fields):
     return t
 
 
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
 def test_the_near_clip_is_the_same_in_every_renderer(backend):
     """Rays from inside the grid: with a near clip the samples start at that
     share of the origin's distance to the centre, in both fast paths as in
@@ -282,7 +274,6 @@ def test_the_near_clip_is_the_same_in_every_renderer(backend):
     assert float((unclipped.rgb - out.rgb).abs().max()) > 0.05
 
 
-@pytest.mark.parametrize("backend", ["torch", pytest.param("kernel", marks=needs_kernel)])
 def test_a_turned_cube_renders_the_same_world(backend):
     """The same voxels stored in a cube turned 90 degrees about z (object
     cubes are turned to the cameras' up) render the same image: rays are

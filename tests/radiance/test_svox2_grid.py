@@ -8,35 +8,23 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from perfception.errors import InputError
-from perfception.geometry.camera import Camera
-from perfception.geometry.conventions import look_at
-from perfception.geometry.normalization import Normalization
 from perfception.radiance.evaluate.metrics import psnr, render_camera
-from perfception.radiance.formats.scene_file import SceneFile
 from perfception.radiance.formats.svox2 import read_svox2, write_svox2
-from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
-from perfception.radiance.render.background import Background
 from perfception.radiance.render.rays import camera_rays, to_grid_space
 from perfception.radiance.render.reference import render_rays_reference
-from tests.radiance.svox2_oracle import import_svox2, svox2_render
+from testkit.svox2_oracle import (
+    FOCAL,
+    VIEW,
+    camera,
+    import_svox2,
+    our_scene,
+    svox2_background_grid,
+    svox2_grid,
+    svox2_render,
+)
 
-W = H = 24
-F = 28.0
-
-
-def _camera(eye, target) -> tuple[Camera, np.ndarray]:
-    """Our camera and its OpenCV camera-to-world (pixel centres: ours at
-    integers, svox2's at +0.5, so the principal point is W/2 - 0.5 here)."""
-    c2w = look_at(np.asarray(eye, np.float64), np.asarray(target, np.float64))
-    return Camera(W, H, F, F, W / 2 - 0.5, H / 2 - 0.5, c2w), c2w
-
-
-def _blob(r: int, center) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel coordinates and densities of a soft ball (peak 60 per unit length)."""
-    c = np.stack(np.meshgrid(*[np.arange(r)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    u = (c + 0.5) / r * 2 - 1
-    d = np.clip(60 * (0.7 - np.linalg.norm(u - center, axis=1)), 0, None)
-    return c, d
+W = H = VIEW
+F = FOCAL
 
 
 @pytest.fixture(scope="module")
@@ -44,40 +32,13 @@ def svox2():
     return import_svox2()
 
 
-def _fill(g, r: int, seed: int):
-    """A svox2 grid holding the soft ball and random SH."""
-    c, d = _blob(r, np.zeros(3))
-    links = g.links[c[:, 0], c[:, 1], c[:, 2]].long()
-    torch.manual_seed(seed)
-    g.density_data.data[links] = torch.tensor(d, dtype=torch.float32)[:, None]
-    g.sh_data.data[:] = torch.randn_like(g.sh_data) * 0.3
-    return g
-
-
-def _svox2_grid(svox2, basis_dim: int, r: int = 16):
-    g = svox2.SparseGrid(reso=r, radius=1.3, center=[0.2, -0.1, 0.05], basis_dim=basis_dim, device="cpu")
-    return _fill(g, r, 0)
-
-
-def svox2_background_grid(svox2, density: float = 1.0):
-    """A svox2 grid with an 8-layer MSI of a smooth colour ramp plus noise at ``density``."""
-    g = svox2.SparseGrid(
-        reso=16, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=8, background_reso=8, device="cpu"
-    )
-    _fill(g, 16, 2)
-    smooth = torch.linspace(-0.6, 0.6, g.background_data.shape[0])[:, None, None]
-    g.background_data.data[..., :3] = smooth + 0.1 * torch.randn_like(g.background_data[..., :3])
-    g.background_data.data[..., 3] = density
-    return g
-
-
 @pytest.mark.parametrize("basis_dim", [9, 4])
 def test_a_grid_svox2_saved_renders_in_our_three_renderers_as_in_svox2(svox2, tmp_path, basis_dim):
-    g = _svox2_grid(svox2, basis_dim)
+    g = svox2_grid(svox2, basis_dim)
     g.save(str(tmp_path / "grid.npz"))
     scene = read_svox2(tmp_path / "grid.npz")
     assert scene.background_model is None and scene.grid.num_voxels == int((g.links >= 0).sum())
-    cam, c2w = _camera([0.2, -3.0, 1.0], [0.2, -0.1, 0.05])  # svox2's world is the scene's
+    cam, c2w = camera([0.2, -3.0, 1.0], [0.2, -0.1, 0.05])  # svox2's world is the scene's
     ref = svox2_render(g, c2w, F, W, H, 1.0)
     assert ref.std() > 0.05  # the blob is in view, not a white image
     for backend in ("torch", "kernel"):
@@ -93,31 +54,14 @@ def test_a_grid_svox2_saved_renders_in_our_three_renderers_as_in_svox2(svox2, tm
     assert psnr(img.astype(np.float32), ref.reshape(-1, 3)[pick.numpy()]) >= 40.0
 
 
-def _our_scene(with_background: bool) -> SceneFile:
-    r = 16
-    rot = Rotation.from_euler("xyz", [20, -35, 60], degrees=True).as_matrix()
-    norm = Normalization(np.array([0.3, 0.1, -0.2]), 1.7, rot)
-    c, d = _blob(r, np.array([0.1, 0.0, 0.0]))
-    keep = d > 0
-    torch.manual_seed(1)
-    sh = torch.randn(int(keep.sum()), 27) * 0.3
-    grid = PlenoxelGrid.from_coords(r, c[keep], norm, dens=torch.tensor(d[keep] * 1.3, dtype=torch.float32), sh=sh)
-    if not with_background:
-        return SceneFile(grid, {"type": "constant", "color": [1.0, 1.0, 1.0]})
-    bg = Background.empty(8, 8, 0.0, 0.5)
-    bg.color[:] = torch.randn(8, 8, 16, 3) * 0.1 + torch.linspace(-1, 1, 16)[None, None, :, None]
-    bg.density[:] = 2.0
-    return SceneFile(grid, {"type": "msi", "layers": 8, "rows": 8, "brightness": 0.5}, background_model=bg)
-
-
 @pytest.mark.parametrize("with_background", [False, True])
 def test_our_scene_written_for_svox2_renders_in_svox2_as_in_ours(svox2, tmp_path, with_background):
-    scene = _our_scene(with_background)
+    scene = our_scene(with_background)
     world_to_svox2 = write_svox2(scene, tmp_path / "grid.npz")
     g = svox2.SparseGrid.load(str(tmp_path / "grid.npz"))
     brightness = 0.5 if with_background else 1.0
     for eye in ([0.3, -3.5, 1.0], [2.8, 1.5, -1.2]):
-        cam, c2w = _camera(eye, scene.grid.normalization.center)
+        cam, c2w = camera(eye, scene.grid.normalization.center)
         ref = svox2_render(g, world_to_svox2 @ c2w, F, W, H, brightness)
         ours = render_camera(scene.grid, cam, scene.background_model or "white", "kernel").rgb
         assert ref.std() > 0.05
@@ -137,14 +81,14 @@ def test_svox2_background_converts_within_the_samplers_difference(svox2, tmp_pat
     g.save(str(tmp_path / "grid.npz"))
     scene = read_svox2(tmp_path / "grid.npz")
     assert scene.background_model is not None and scene.background_model.nlayers == 8
-    cam, c2w = _camera([0.0, -2.5, 0.6], [0.0, 0.0, 0.0])
+    cam, c2w = camera([0.0, -2.5, 0.6], [0.0, 0.0, 0.0])
     ref = svox2_render(g, c2w, F, W, H, 0.5)
     ours = render_camera(scene.grid, cam, scene.background_model, "kernel").rgb
     assert psnr(ours, ref) >= 25.0
 
 
 def test_svox2_grids_we_cannot_hold_are_refused_with_the_reason(svox2, tmp_path):
-    _svox2_grid(svox2, 9).save(str(tmp_path / "deg2.npz"))
+    svox2_grid(svox2, 9).save(str(tmp_path / "deg2.npz"))
     data = dict(np.load(tmp_path / "deg2.npz"))
     data["sh_data"] = np.zeros((len(data["sh_data"]), 48), np.float16)  # degree 3 (svox2 itself stops at 10)
     np.savez(tmp_path / "deg3.npz", **data)

@@ -141,6 +141,7 @@ def test_components_agree_with_scipy_label():
     assert (np.diff(sizes) <= 0).all()  # 0 is the largest
 
 
+@pytest.mark.slow
 @needs_kitchen
 def test_kitchen_agrees_with_the_tsdf(tmp_path):
     out = tmp_path / "init"

@@ -739,7 +739,7 @@ def _first_test_name(s: Samples) -> str:
 
 
 def _rendered(w: Path, s: Samples) -> Path:
-    from tests.in_process import run_in_process
+    from testkit.in_process import run_in_process
 
     run = run_in_process("render", [s.scene_file, "--out", w / "renders", "--test-views", "--quiet"], w)
     assert run.returncode == 0, run.stderr
@@ -1365,7 +1365,7 @@ def run_case(case: Case, samples: Samples, work: Path, in_process: bool = True) 
 def _in_process(case: Case, argv: list, cwd: Path):
     import resource
 
-    from tests.in_process import run_in_process
+    from testkit.in_process import run_in_process
 
     old = resource.getrlimit(resource.RLIMIT_FSIZE)
     if case.file_size_limit is not None:

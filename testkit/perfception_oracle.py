@@ -26,7 +26,8 @@ import numpy as np
 import pytest
 import torch
 
-from tests.data_paths import PERFCEPTION_REFERENCE as REFERENCE
+from perfception.geometry.conventions import look_at
+from testkit.data_paths import PERFCEPTION_REFERENCE as REFERENCE
 
 MODEL = REFERENCE / "model" / "plenoxel_torch" / "model.py"
 GRID = REFERENCE / "model" / "plenoxel_torch" / "sparse_grid.py"
@@ -100,7 +101,7 @@ def release_module_class():
     hooks = _compiled(MODEL, "LitPlenoxel", HOOKS, "LightningModule", namespace)
     defaults = init_defaults()
 
-    from tests.radiance.lightning_release import OneStep
+    from testkit.lightning_release import OneStep
 
     class ReleaseModule(OneStep, hooks):
         def __init__(self, grid, reso_list, reso_idx: int, quantize: bool = True):
@@ -163,3 +164,93 @@ def tag_storages_cuda(path: Path) -> None:
                 assert b"cuda:0" in data
             z.writestr(info, data)
     path.write_bytes(out.getvalue())
+
+
+#: the side (pixels) and focal length of a test release's cameras
+RELEASE_VIEW = 24
+RELEASE_FOCAL = 26.0
+CO3D_RESO = [[128, 128, 128], [256, 256, 256]]
+
+
+def similarity_from_cameras(c2w: np.ndarray):
+    """The authors' ``similarity_from_cameras`` (``dataloader/data_util/co3d.py``), run from its source."""
+    path = REFERENCE / "dataloader" / "data_util" / "co3d.py"
+    tree = ast.parse(path.read_text())
+    fn = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "similarity_from_cameras")
+    ns = {"np": np}
+    exec(compile(ast.fix_missing_locations(ast.Module(body=[fn], type_ignores=[])), str(path), "exec"), ns)
+    return ns["similarity_from_cameras"](c2w)
+
+
+def sparse_grid(svox2, r: int, seed: int = 0):
+    """A svox2 grid of ``r``^3 holding a soft ball of random SH (only its voxels
+    allocated) and a 16-layer background whose dim cells the authors' sparsify drops."""
+    g = svox2.SparseGrid(
+        reso=8, radius=1.0, center=[0.0, 0.0, 0.0], basis_dim=9, background_nlayers=16, background_reso=8, device="cpu"
+    )
+    gen = torch.Generator().manual_seed(seed)
+    ax = (torch.arange(r) + 0.5) / r * 2 - 1
+    x, y, z = torch.meshgrid(ax, ax, ax, indexing="ij")
+    d = 60 * (0.45 - torch.sqrt((x - 0.1) ** 2 + y**2 + (z + 0.05) ** 2)) * r / 128
+    keep = d > 0
+    n = int(keep.sum())
+    links = torch.full((r, r, r), -1, dtype=torch.int32)
+    links[keep] = torch.arange(n, dtype=torch.int32)
+    g.links = links
+    g.density_data = torch.nn.Parameter(d[keep][:, None].float())
+    g.sh_data = torch.nn.Parameter(torch.randn(n, 27, generator=gen) * 0.3)
+    g.background_data.data[..., :3] = torch.randn(g.background_data.shape[:-1] + (3,), generator=gen) * 0.5
+    # dense on one half of the MSI's cells (data row k is cell (k // 8, k % 8)), empty on the other
+    lit = (torch.arange(g.background_data.shape[0]) // 8 < 8)[:, None]
+    g.background_data.data[..., 3] = (torch.rand(g.background_data.shape[:-1], generator=gen) * 40 + 2) * lit
+    return g
+
+
+def world_cameras(n: int = 12):
+    """Cameras on a ring around an object at a world point far from the origin (OpenCV c2w)."""
+    center = np.array([3.0, -2.0, 1.5])
+    out = []
+    for k in range(n):
+        a = 2 * np.pi * k / n
+        eye = center + 4.0 * np.array([np.cos(a), np.sin(a), 0.35])
+        out.append(look_at(eye, center, up=np.array([0.0, 0.0, 1.0])))
+    return np.stack(out)
+
+
+def release_folder(tmp_path, svox2, r: int, reso_idx: int):
+    """A CO3D release folder as the authors' hooks write it: ``(folder, checkpoint, world cameras, extrinsics)``."""
+    grid = sparse_grid(svox2, r)
+    module = release_module_class()(grid, CO3D_RESO, reso_idx)
+    sparsify_background(grid, sigma_thresh=1.0)
+    assert (grid.background_links < 0).any() and (grid.background_links >= 0).any()
+    folder = tmp_path / "plenoxel_co3d_106_12650_23736"  # a release's folder name: plenoxel_co3d_<sequence>
+    ckpt = save_release(module, folder)
+    tag_storages_cuda(ckpt)
+    world = world_cameras()
+    T, sscale = similarity_from_cameras(world)
+    sscale *= 2.2  # the loader's cam_scale_factor: cameras outside the cube
+    extr = T @ world
+    extr[:, :3, 3] *= sscale
+    f, w = RELEASE_FOCAL, RELEASE_VIEW
+    K = np.tile(np.array([[f, 0, w / 2, 0], [0, f, w / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), (len(world), 1, 1))
+    np.savez(
+        folder / "label_info.npz",
+        T=T,
+        sscale=sscale,
+        class_label="teddybear",
+        extrinsics=extr,
+        intrinsics=K,
+        image_sizes=np.tile([RELEASE_VIEW, RELEASE_VIEW], (len(world), 1)),
+    )
+    (folder / "class_info.txt").write_text("teddybear")
+    return folder, ckpt, world, extr
+
+
+def restored_grid(svox2, ckpt, r: int):
+    """The grid the authors' on_load_checkpoint restores from ``ckpt``, as svox2 renders it (white, no MSI)."""
+    shell = svox2.SparseGrid(reso=8, basis_dim=9, background_nlayers=16, background_reso=8, device="cpu")
+    module = release_module_class()(shell, CO3D_RESO, 0)
+    load_release(module, ckpt)
+    assert tuple(shell.links.shape) == (r, r, r)
+    shell.background_nlayers = 0  # svox2: use_background is background_nlayers > 0
+    return shell

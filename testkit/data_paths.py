@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]  # this file is tests/data_paths.py
+REPO = Path(__file__).resolve().parents[1]  # this file is testkit/data_paths.py
 SHARED_DATA = Path(os.environ.get("PERFCEPTION_SHARED_DATA", REPO.parent / "shared" / "data"))
 KITCHEN = SHARED_DATA / "7scenes-kitchen-tsdfpy" / "data"
 LEGO = SHARED_DATA / "nerf-synthetic-lego" / "lego"
