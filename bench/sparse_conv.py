@@ -198,7 +198,7 @@ def run_ours(P, repeats, unet_repeats):
 
     from perfception.learn.models import res16unet
     from perfception.learn.sparse import SparseConv3d, SparseTensor
-    from perfception.learn.sparse.conv import load_kernel
+    from perfception.learn.sparse._kernel import load_kernel
 
     if load_kernel() is None and "PERFCEPTION_NO_KERNEL" not in os.environ:
         raise RuntimeError("the C++ sparse-conv kernel did not build; see the warning above")

@@ -10,13 +10,15 @@ never try (every stage then uses its PyTorch path).
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
 import threading
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import Any, ClassVar
 
 #: How a fused op may run: ``auto`` (the kernel where it can), ``kernel``, ``torch``.
 BACKENDS = ("auto", "kernel", "torch")
@@ -143,3 +145,30 @@ class CppKernel:
         if self._module is not None:
             return "ready"
         return self._failed or "not built yet"
+
+
+class Backend(str):
+    """A resolved backend, ``"kernel"`` or ``"torch"`` (a ``str``, so it is
+    recorded and compared as its name), and the module of its ops.
+
+    A package with a compiled kernel has a backend seam: two modules with
+    the same functions (``_kernel``, every compiled call; ``_torch_impl``,
+    the PyTorch path) and a subclass of this naming them in
+    ``IMPLEMENTATIONS``. A run resolves its backend once (the package's
+    ``Backend.of``) and passes it down; a resolved one passes through."""
+
+    #: the seam's module for each resolved name (set by each package's subclass)
+    IMPLEMENTATIONS: ClassVar[dict[str, str]] = {}
+
+    @classmethod
+    def resolve(cls, kernel: CppKernel, backend: str, device="cpu", usable: bool = True, needs: str = "CPU tensors"):
+        """``backend`` (a name, or one already resolved: returned as it is) for
+        tensors on ``device``, by :meth:`CppKernel.for_backend`'s rule."""
+        if isinstance(backend, cls):
+            return backend
+        return cls("torch" if kernel.for_backend(backend, device, usable, needs) is None else "kernel")
+
+    @property
+    def ops(self) -> ModuleType:
+        """The seam module of this backend (the same functions on both)."""
+        return importlib.import_module(self.IMPLEMENTATIONS[str(self)])

@@ -45,7 +45,7 @@ def _kernel_for_test(item):
     """The compiled kernel a test's package needs (the sparse convolution's
     under tests/learn, the Plenoxel kernel elsewhere)."""
     if "learn" in Path(item.path).relative_to(REPO / "tests").parts[:1]:
-        from perfception.learn.sparse.conv import load_kernel
+        from perfception.learn.sparse._kernel import load_kernel
     else:
         from perfception.radiance._kernel import load_kernel
     return load_kernel()

@@ -83,9 +83,11 @@ def test_a_stage_imports_only_the_stages_before_it(sub):
 
 
 #: radiance's stages, in the order data flows; each may import the ones before it
-#: and radiance's shared modules (its config and its compiled kernel)
+#: and its config (which imports no stage)
 RADIANCE_STAGES = ("grid", "render", "formats", "evaluate", "train")
-RADIANCE_SHARED = ("config", "_kernel")
+#: the backend seam: every op twice (the compiled kernel's calls, the PyTorch
+#: path's), reached only through render/backend.py's Backend
+RADIANCE_SEAM = ("_kernel", "_torch_impl")
 
 
 @pytest.mark.parametrize("stage", RADIANCE_STAGES)
@@ -93,19 +95,39 @@ def test_a_radiance_stage_imports_only_the_stages_before_it_and_exports_its_entr
     import importlib
 
     own = RADIANCE_STAGES.index(stage)
-    allowed = (*RADIANCE_SHARED, *RADIANCE_STAGES[: own + 1])
-    bad = [
-        f"{name} (in {where})"
-        for name, where in imports_of(sorted((PACKAGE / "radiance" / stage).rglob("*.py"))).items()
-        if name.startswith("perfception.radiance.") and name.split(".")[2] not in allowed
-    ]
-    assert not bad, f"perfception/radiance/{stage} imports later stages: {', '.join(bad)}"
+    allowed = ("config", *RADIANCE_STAGES[: own + 1])
+    bad = []
+    for name, where in imports_of(sorted((PACKAGE / "radiance" / stage).rglob("*.py"))).items():
+        part = name.split(".")[2] if name.startswith("perfception.radiance.") else None
+        if part is None or part in allowed:
+            continue
+        if part in RADIANCE_SEAM and str(where) == "perfception/radiance/render/backend.py":
+            continue  # the one door to the seam
+        bad.append(f"{name} (in {where})")
+    assert not bad, f"perfception/radiance/{stage} imports later stages or the seam: {', '.join(bad)}"
     module = importlib.import_module(f"perfception.radiance.{stage}")
     assert module.__all__ and all(getattr(module, n) is not None for n in module.__all__)
     flat = sorted(p.name for p in (PACKAGE / "radiance").glob("*.py"))
-    assert flat == ["__init__.py", "_kernel.py", "config.py"], f"modules outside a stage: {flat}"
-    shared = imports_of([PACKAGE / "radiance" / f"{m}.py" for m in RADIANCE_SHARED])
-    assert not [n for n in shared if n.split(".")[:3] in [["perfception", "radiance", s] for s in RADIANCE_STAGES]]
+    assert flat == ["__init__.py", "_kernel.py", "_torch_impl.py", "config.py"], f"modules outside a stage: {flat}"
+    config = imports_of([PACKAGE / "radiance" / "config.py"])
+    assert not [n for n in config if n.startswith("perfception.radiance.")], "the config imports no stage"
+
+
+def test_every_compiled_call_is_in_a_seam_module():
+    """``mod.<op>(...)`` on a compiled kernel happens in _kernel.py only (one
+    per package), never in the code that picks a backend."""
+    import re
+
+    allowed = {PACKAGE / "radiance" / "_kernel.py", PACKAGE / "learn" / "sparse" / "_kernel.py"}
+    calls = re.compile(r"\bmod\.[a-z_]+\(")
+    bad = [
+        f"{p.relative_to(PACKAGE.parent)}:{i}"
+        for p in sorted(PACKAGE.rglob("*.py"))
+        if p not in allowed
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if calls.search(line)
+    ]
+    assert not bad, f"compiled calls outside the seam: {bad}"
 
 
 def test_the_core_imports_no_stage():

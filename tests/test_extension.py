@@ -9,14 +9,15 @@ import pytest
 import torch
 
 from perfception.extension import CppKernel
-from perfception.learn.sparse import conv as conv_module
+from perfception.learn.sparse import _kernel as sparse_kernel
+from perfception.learn.sparse import backend as sparse_backend
 from perfception.learn.sparse.conv import conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
 from perfception.learn.sparse.manager import CoordinateManager
 from perfception.radiance import _kernel as plenoxel_kernel
 
 
-@pytest.mark.parametrize("kernel", [plenoxel_kernel._KERNEL, conv_module._KERNEL], ids=["plenoxel", "sparse_conv"])
+@pytest.mark.parametrize("kernel", [plenoxel_kernel.KERNEL, sparse_kernel.KERNEL], ids=["plenoxel", "sparse_conv"])
 def test_each_kernel_builds_where_a_compiler_exists(kernel):
     # The product's fast paths: on a machine with g++ and ninja a kernel that
     # fails to build must fail the suite, not skip its tests and stay green.
@@ -74,7 +75,9 @@ def test_a_kernel_that_does_not_compile_warns_and_returns_none(monkeypatch, tmp_
 
 def test_sparse_conv_falls_back_to_torch_without_the_kernel(monkeypatch, tmp_path):
     monkeypatch.setenv("PERFCEPTION_NO_KERNEL", "1")
-    monkeypatch.setattr(conv_module, "_KERNEL", CppKernel("perfception_test_off", tmp_path / "x.cpp", "test kernel"))
+    off = CppKernel("perfception_test_off", tmp_path / "x.cpp", "test kernel")
+    monkeypatch.setattr(sparse_kernel, "KERNEL", off)
+    monkeypatch.setattr(sparse_backend, "KERNEL", off)
     coords = torch.nonzero(torch.rand(1, 6, 6, 6, generator=torch.Generator().manual_seed(0)) < 0.4).int()
     kmap = submanifold_map(CoordinateManager().add(coords))
     x, w = torch.randn(kmap.n_in, 3, dtype=torch.float64), torch.randn(27, 3, 4, dtype=torch.float64)

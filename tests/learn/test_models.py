@@ -130,7 +130,7 @@ def test_res16unet_on_the_kernel_matches_its_pytorch_path(monkeypatch):
     float32 the two orders of summation differ by rounding that the backward
     pass through 14 batch norms on a few hundred voxels amplifies to 1e-3
     in the first layer's weight gradient (the logits agree to 1e-6)."""
-    from perfception.learn.sparse import conv
+    from perfception.learn.sparse.backend import use_backend
 
     g = torch.Generator().manual_seed(3)
     occ = torch.rand(2, 24, 24, 24, generator=g) < 0.15
@@ -140,19 +140,17 @@ def test_res16unet_on_the_kernel_matches_its_pytorch_path(monkeypatch):
     net = res16unet("Res16UNet14A", 3, 7).double()
     target = torch.randint(0, 7, (len(coords),), generator=g)
 
-    def run():
+    def run_on(backend):
+        use_backend(net, backend)
         net.zero_grad(set_to_none=True)
         out = net(SparseTensor.from_coords(coords, feats)).feats
         F.cross_entropy(out, target).backward()
         return out.detach(), {n: p.grad.clone() for n, p in net.named_parameters()}
 
     state = {k: v.clone() for k, v in net.state_dict().items()}
-    out_k, grads_k = run()
+    out_k, grads_k = run_on("kernel")
     net.load_state_dict(state)  # the same running statistics for the second pass
-    kernel_for = conv._kernel_for
-    monkeypatch.setattr(conv, "_kernel_for", lambda t, backend: None)
-    out_t, grads_t = run()
-    monkeypatch.setattr(conv, "_kernel_for", kernel_for)
+    out_t, grads_t = run_on("torch")
     assert (out_k - out_t).abs().max() <= 1e-5 * out_t.abs().max()
     for name, gt in grads_t.items():
         assert (grads_k[name] - gt).abs().max() <= 1e-5 * gt.abs().max().clamp(min=1e-6), name

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from perfception.learn.sparse import SparseBatchNorm, SparseTensor
-from perfception.learn.sparse.conv import load_kernel
-from perfception.learn.sparse.norm import NormActFunction
+from perfception.learn.sparse._kernel import batch_norm_act as kernel_norm_act
 
 pytestmark = pytest.mark.kernel
 
@@ -75,15 +74,14 @@ def test_float32_features_far_from_zero_keep_their_precision():
 
 
 def test_the_kernels_gradients_pass_gradcheck():
-    mod = load_kernel()
     g = torch.Generator().manual_seed(2)
     x = torch.randn(13, 4, generator=g, dtype=torch.float64, requires_grad=True)
     w = torch.rand(4, generator=g, dtype=torch.float64).add(0.5).requires_grad_(True)
     b = torch.randn(4, generator=g, dtype=torch.float64, requires_grad=True)
     r = torch.randn(13, 4, generator=g, dtype=torch.float64, requires_grad=True)
     for relu in (True, False):
-        with_r = lambda *a, relu=relu: NormActFunction.apply(*a, relu, 1e-5, mod)[0]  # noqa: E731
-        without_r = lambda *a, relu=relu: NormActFunction.apply(*a, None, relu, 1e-5, mod)[0]  # noqa: E731
+        with_r = lambda *a, relu=relu: kernel_norm_act(*a, relu, 1e-5)[0]  # noqa: E731
+        without_r = lambda *a, relu=relu: kernel_norm_act(*a, None, relu, 1e-5)[0]  # noqa: E731
         assert torch.autograd.gradcheck(with_r, (x, w, b, r))
         assert torch.autograd.gradcheck(without_r, (x, w, b))
 

@@ -1,15 +1,13 @@
-"""Tiny grids and rays for the renderer tests, and the kernel's rendering as
+"""Tiny grids and rays for the renderer tests, and a backend's rendering as
 an autograd Function (for gradient checks; test-only, so not in the library)."""
 
 import numpy as np
 import torch
 
 from perfception.geometry.normalization import Normalization
-from perfception.radiance._kernel import load_kernel
 from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
-from perfception.radiance.render.backend import grid_tensors, kernel_options, ray_tensors
+from perfception.radiance.render.backend import Backend
 from perfception.radiance.render.rays import GridRays, RayBatch, to_grid_space
-from perfception.radiance.train.step import StepBuffers
 
 
 def random_grid(r=8, fill=0.4, seed=0, dtype=torch.float32, density_range=(-5.0, 40.0)) -> PlenoxelGrid:
@@ -38,34 +36,26 @@ def as_double(grid: PlenoxelGrid) -> PlenoxelGrid:
     return grid.with_data(grid.density.double(), grid.sh.double())
 
 
-class KernelRender(torch.autograd.Function):
-    """The kernel's rendering as an autograd Function (forward: ``render``;
-    backward: ``forward_backward`` with dL/dC given), for gradient checks."""
+class BackendRender(torch.autograd.Function):
+    """A backend's rendering as an autograd Function (forward: its ``render``;
+    backward: its ``color_gradients``, dL/dC given), for gradient checks of
+    the seam's two sides."""
 
     @staticmethod
-    def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background):
-        mod = load_kernel()
-        rgb, _, _, _ = mod.render(
-            *ray_tensors(rays, background, density.dtype),
-            grid_tensors(mod, grid, density, sh),
-            kernel_options(mod, grid, near_clip=rays.near_clip),
-        )
+    def forward(ctx, density, sh, grid: PlenoxelGrid, rays: GridRays, background, backend: str):
+        ops = Backend.of(backend, density.device).ops
+        out = ops.render(grid.with_data(density, sh), rays, background)
         ctx.save_for_backward(density, sh)
-        ctx.grid, ctx.rays, ctx.background = grid, rays, background
-        return rgb
+        ctx.grid, ctx.rays, ctx.background, ctx.ops = grid, rays, background, ops
+        return out.rgb
 
     @staticmethod
     def backward(ctx, grad_rgb):
         density, sh = ctx.saved_tensors
-        mod = load_kernel()
-        op = kernel_options(mod, ctx.grid, near_clip=ctx.rays.near_clip)
-        b = StepBuffers.zeros(len(density), density.dtype, op.threads)
-        mod.forward_backward(
-            *ray_tensors(ctx.rays, ctx.background, density.dtype),
-            grad_rgb.contiguous(),
-            mod.Target.GRAD_COLOR,
-            grid_tensors(mod, ctx.grid, density, sh),
-            b.for_kernel(mod),
-            op,
-        )
-        return b.grad_density, b.grad_sh, None, None, None
+        gd, gs = ctx.ops.color_gradients(ctx.grid, ctx.rays, ctx.background, grad_rgb, density, sh)
+        return gd, gs, None, None, None, None
+
+
+def kernel_render(density, sh, grid, rays, background):
+    """The kernel's rendering, differentiable in ``density`` and ``sh``."""
+    return BackendRender.apply(density, sh, grid, rays, background, "kernel")

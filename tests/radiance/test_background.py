@@ -197,7 +197,7 @@ def test_the_kernels_background_step_is_the_pytorch_one():
     dropped texels: same parameters and RMSProp state; on 1 and 2 threads
     the kernel gives the same bits; its gradients and marks are left
     zeroed, and dropped texels never move."""
-    from perfception.radiance.train.background_step import BackgroundStep
+    from perfception.radiance.render.backend import Backend
     from perfception.radiance.train.optim import RMSProp
 
     def dropped():
@@ -211,7 +211,7 @@ def test_the_kernels_background_step_is_the_pytorch_one():
             g = torch.Generator().manual_seed(13)
             tv_gen = torch.Generator().manual_seed(14)
             opt_c, opt_d = RMSProp(bg.color.reshape(-1, 3)), RMSProp(bg.density.reshape(-1))
-            step = BackgroundStep(backend)
+            step = Backend.of(backend).ops.BackgroundStep()  # the seam's own object: its buffers are checked below
             for _ in range(3):
                 o, d = random_rays(64, seed=int(torch.randint(0, 1000, (1,), generator=g)))
                 out = step.render(bg, o, d)

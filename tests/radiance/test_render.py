@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from perfception.geometry.normalization import Normalization
+from perfception.radiance import _kernel as plenoxel_kernel
 from perfception.radiance._kernel import load_kernel
 from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
 from perfception.radiance.render.backend import render
@@ -12,7 +13,7 @@ from perfception.radiance.render.rays import RayBatch, to_grid_space
 from perfception.radiance.render.reference import reference_loss, render_rays_reference
 from perfception.radiance.render.torch_renderer import render_rays
 from perfception.radiance.train.step import TrainStep
-from tests.radiance.helpers import KernelRender, as_double, random_grid, random_rays
+from tests.radiance.helpers import as_double, kernel_render, random_grid, random_rays
 
 
 def test_forward_matches_the_reference(backend):
@@ -44,7 +45,7 @@ def test_gradients_match_the_reference(backend):
     d = grid.density.double().requires_grad_(True)
     s = grid.sh.double().requires_grad_(True)
     if backend == "kernel":
-        rgb = KernelRender.apply(d, s, g64, rays, bg)
+        rgb = kernel_render(d, s, g64, rays, bg)
     else:
         rgb = render_rays(g64, rays, bg, d, s).rgb
     (rgb * cot).sum().backward()
@@ -61,7 +62,7 @@ def test_gradcheck_kernel_and_torch_paths():
     rays, bg = random_rays(grid, n=8, seed=8, dtype=torch.float64)
     inputs = (grid.density.clone().requires_grad_(True), grid.sh.clone().requires_grad_(True))
     assert torch.autograd.gradcheck(
-        lambda a, b: KernelRender.apply(a, b, grid, rays, bg), inputs, eps=1e-6, atol=1e-8, rtol=1e-4
+        lambda a, b: kernel_render(a, b, grid, rays, bg), inputs, eps=1e-6, atol=1e-8, rtol=1e-4
     )
     assert torch.autograd.gradcheck(
         lambda a, b: render_rays(grid, rays, bg, a, b).rgb, inputs, eps=1e-6, atol=1e-8, rtol=1e-4
@@ -189,7 +190,7 @@ def test_the_step_sums_every_threads_rows_like_one_thread(threads):
         results = {}
         for n in (1, threads):
             torch.set_num_threads(n)
-            step = TrainStep("kernel")
+            step = plenoxel_kernel.TrainStep()
             for seed in (22, 23):  # the second step reuses the buffers
                 rays, bg = random_rays(grid, n=200, seed=seed)
                 target = torch.rand(200, 3, generator=torch.Generator().manual_seed(seed))
@@ -206,7 +207,7 @@ def test_the_step_sums_every_threads_rows_like_one_thread(threads):
 
 @pytest.mark.kernel
 def test_kernel_entry_points_check_shapes_dtypes_and_rows():
-    from perfception.radiance.render.backend import grid_tensors, kernel_options, ray_tensors
+    from perfception.radiance._kernel import grid_tensors, kernel_options, ray_tensors
 
     mod = load_kernel()
     grid = random_grid(r=6, fill=0.5, seed=40)
@@ -234,7 +235,7 @@ def test_kernel_entry_points_check_shapes_dtypes_and_rows():
     short = grid_tensors(mod, grid, density=grid.density[:5].contiguous(), sh=grid.sh[:5].contiguous())
     with pytest.raises(RuntimeError, match="links hold rows outside"):
         mod.render(o, d, b, short, op)
-    step = TrainStep("kernel")
+    step = plenoxel_kernel.TrainStep()
     step(grid, rays, torch.rand(8, 3), bg)
     step._buffers.dirty_rows = torch.tensor([grid.num_voxels + 3])
     with pytest.raises(RuntimeError, match=r"dirty_rows must lie in \[0, N\)"):

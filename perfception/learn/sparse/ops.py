@@ -23,7 +23,7 @@ class SparseConv3d(nn.Module):
 
     The weight is (K, C_in, C_out) with offsets ordered as in
     :mod:`.kernel_map`; initialised like MinkowskiEngine (Kaiming normal on
-    fan-out).
+    fan-out). ``backend``: where it runs (:mod:`.backend`).
     """
 
     def __init__(
@@ -34,6 +34,7 @@ class SparseConv3d(nn.Module):
         stride: int = 1,
         bias: bool = False,
         transposed: bool = False,
+        backend: str = "auto",
     ):
         super().__init__()
         if stride not in (1, 2):
@@ -44,6 +45,8 @@ class SparseConv3d(nn.Module):
             raise ValueError("stride-1 convolutions are kernel 1 or 3 (submanifold)")
         self.in_channels, self.out_channels = in_channels, out_channels
         self.kernel_size, self.stride, self.transposed = kernel_size, stride, transposed
+        #: where the convolution runs (:mod:`.backend`; :func:`.backend.use_backend` sets a whole model's)
+        self.backend = backend
         volume = kernel_size**3
         self.weight = nn.Parameter(torch.empty(volume, in_channels, out_channels))
         nn.init.normal_(self.weight, std=math.sqrt(2.0 / (out_channels * volume)))
@@ -68,13 +71,17 @@ class SparseConv3d(nn.Module):
                     "a transposed convolution needs a tensor that was downsampled by a stride-2 convolution"
                 )
             out_coords = x.coords.parent
-            out_feats = sparse_conv(x.feats, self.weight, m.transposed_map(x.coords, out_coords, self.kernel_size))
+            out_feats = sparse_conv(
+                x.feats, self.weight, m.transposed_map(x.coords, out_coords, self.kernel_size), self.backend
+            )
         elif self.stride == 2:
             out_coords, _ = m.downsample(x.coords)
-            out_feats = sparse_conv(x.feats, self.weight, m.strided_map(x.coords, out_coords, self.kernel_size))
+            out_feats = sparse_conv(
+                x.feats, self.weight, m.strided_map(x.coords, out_coords, self.kernel_size), self.backend
+            )
         else:
             out_coords = x.coords
-            out_feats = sparse_conv(x.feats, self.weight, m.submanifold_map(x.coords, self.kernel_size))
+            out_feats = sparse_conv(x.feats, self.weight, m.submanifold_map(x.coords, self.kernel_size), self.backend)
         if self.bias is not None:
             out_feats = out_feats + self.bias
         return SparseTensor(out_feats, out_coords, m)

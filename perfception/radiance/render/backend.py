@@ -1,68 +1,45 @@
-"""Forward rendering, one interface over two implementations.
+"""The backend seam: which implementation every fused op of radiance runs.
 
-``backend="kernel"`` is the fused C++/OpenMP CPU kernel (:mod:`.._kernel`);
-``"torch"`` the vectorised PyTorch path (:mod:`.torch_renderer`, CPU or CUDA);
-``"auto"`` takes the kernel for CPU tensors when it builds, else PyTorch.
-Both give the same colours (to float rounding and the 1e-7
-early-termination threshold). The training step over the same kernel is
-:mod:`..train.step`; these helpers build the kernel's typed arguments for both.
+``"kernel"`` is the fused C++/OpenMP CPU kernel (:mod:`.._kernel`, every
+compiled call), ``"torch"`` the PyTorch path (:mod:`.._torch_impl`, CPU or
+CUDA); ``"auto"`` takes the kernel for CPU tensors when it builds, else
+PyTorch. Both give the same colours and gradients (to float rounding and
+the 1e-7 early-termination threshold).
+
+A run resolves its backend once (:meth:`Backend.of`) and passes the
+:class:`Backend` down; every op also takes the name and resolves it for
+its tensors' device.
 """
 
 from __future__ import annotations
 
 import torch
 
-from .._kernel import kernel_for
-from ..grid.plenoxel_grid import BLOCK, PlenoxelGrid
-from .rays import SIGMA_THRESH, STEP, STOP_THRESH, GridRays
-from .torch_renderer import RenderOutput, render_chunked
+from ... import extension
+from .._kernel import KERNEL
+from ..grid.plenoxel_grid import PlenoxelGrid
+from .rays import GridRays
+from .torch_renderer import RenderOutput
 
 
-def resolve_backend(backend: str, device: torch.device) -> str:
-    """``"kernel"`` or ``"torch"``: which path ``backend`` takes on ``device``
-    (:func:`.._kernel.kernel_for`'s rule)."""
-    return "torch" if kernel_for(backend, device) is None else "kernel"
+class Backend(extension.Backend):
+    """radiance's resolved backend: its ops are :mod:`.._kernel`'s or :mod:`.._torch_impl`'s."""
+
+    IMPLEMENTATIONS = {"kernel": "perfception.radiance._kernel", "torch": "perfception.radiance._torch_impl"}
+
+    @classmethod
+    def of(cls, backend: str, device="cpu") -> Backend:
+        """``backend`` resolved for tensors on ``device`` (a resolved one as it is)."""
+        return cls.resolve(KERNEL, backend, torch.device(device))
 
 
-def grid_tensors(mod, grid: PlenoxelGrid, density=None, sh=None):
-    """The kernel's view of a grid (``GridTensors``), optionally with other values."""
-    t = mod.GridTensors()
-    t.links = grid.links.contiguous()
-    t.density = (grid.density if density is None else density).contiguous()
-    t.sh = (grid.sh if sh is None else sh).contiguous()
-    t.cells = grid.cell_occupancy()
-    t.blocks = grid.block_occupancy()
-    return t
-
-
-def kernel_options(
-    mod, grid: PlenoxelGrid, lambda_sparsity: float = 0.0, lambda_beta: float = 0.0, near_clip: float = 0.0
-):
-    """The kernel's scalar ``Options`` for a call on ``grid``."""
-    op = mod.Options()
-    op.near_clip = float(near_clip)
-    op.delta, op.step, op.sigma_thresh, op.stop_thresh = STEP * grid.delta, STEP, SIGMA_THRESH, STOP_THRESH
-    op.block, op.threads = BLOCK, torch.get_num_threads()
-    op.lambda_sparsity, op.lambda_beta = float(lambda_sparsity), float(lambda_beta)
-    return op
-
-
-def ray_tensors(rays: GridRays, background: torch.Tensor, dtype) -> tuple:
-    """The rays' origins, directions and background as the kernel takes them."""
-    return rays.origins.to(dtype).contiguous(), rays.dirs.to(dtype).contiguous(), background.to(dtype).contiguous()
+def resolve_backend(backend: str, device: torch.device) -> Backend:
+    """``"kernel"`` or ``"torch"``: which path ``backend`` takes on ``device``."""
+    return Backend.of(backend, device)
 
 
 def render(
     grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384
 ) -> RenderOutput:
     """Forward rendering of grid-space rays (no gradients)."""
-    mod = kernel_for(backend, grid.device)
-    if mod is None:
-        return render_chunked(grid, rays, background, chunk)
-    rgb, log_t, depth, counts = mod.render(
-        *ray_tensors(rays, background, grid.density.dtype),
-        grid_tensors(mod, grid),
-        kernel_options(mod, grid, near_clip=rays.near_clip),
-    )
-    trans = torch.exp(log_t)
-    return RenderOutput(rgb, trans, depth, log_t, int(counts[0]), int(counts[1]))
+    return Backend.of(backend, grid.device).ops.render(grid, rays, background, chunk)

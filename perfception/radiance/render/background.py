@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..grid.sh import C0
-from .rays import MAX_OPTICAL_DEPTH, STEP, STOP_THRESH
+from .rays import MAX_OPTICAL_DEPTH, STEP
 from .torch_renderer import TrilinearGather
 
 #: Scale of the background's optical depth per unit of 1/r: svox2's world
@@ -209,72 +209,13 @@ def render_background(
     CUDA) or ``auto`` (the kernel for CPU tensors when it builds)."""
     color = bg.color if color is None else color
     density = bg.density if density is None else density
-    from .._kernel import kernel_for
+    from .backend import Backend
 
-    if kernel_for(backend, density.device) is not None:
-        rgb, log_t = _KernelBackground.apply(color, density, bg, origins, dirs)
-        return BackgroundOutput(rgb, log_t)
-    return _render_background_torch(bg, origins, dirs, color, density)
+    return Backend.of(backend, density.device).ops.render_background(bg, origins, dirs, color, density)
 
 
-def background_kernel_tensors(mod, bg: Background, color: torch.Tensor, density: torch.Tensor):
-    """The kernel's view of ``bg`` (``BackgroundTensors``) with these values."""
-    t = mod.BackgroundTensors()
-    t.color, t.density = color.detach().contiguous(), density.detach().contiguous()
-    t.active = bg.active.contiguous().view(torch.uint8)
-    t.brightness, t.delta = float(bg.brightness), float(BACKGROUND_DELTA)
-    return t
-
-
-def background_kernel_options(mod):
-    """The kernel's ``Options`` for a background call (step, early stop, threads)."""
-    op = mod.Options()
-    op.step, op.stop_thresh, op.threads = STEP, STOP_THRESH, torch.get_num_threads()
-    return op
-
-
-class _KernelBackground(torch.autograd.Function):
-    """The fused kernel's background: forward ``background_forward``,
-    backward ``background_backward`` (which re-marches the rays)."""
-
-    @staticmethod
-    def forward(ctx, color, density, bg: Background, origins, dirs):
-        from .._kernel import load_kernel
-
-        mod = load_kernel()
-        o, d = origins.to(density.dtype).contiguous(), dirs.to(density.dtype).contiguous()
-        t = background_kernel_tensors(mod, bg, color, density)
-        rgb, log_t = mod.background_forward(o, d, t, background_kernel_options(mod))
-        ctx.save_for_backward(color, density)
-        ctx.bg, ctx.rays = bg, (o, d)
-        return rgb, log_t
-
-    @staticmethod
-    def backward(ctx, grad_rgb, grad_log_t):
-        from .._kernel import load_kernel
-
-        mod = load_kernel()
-        color, density = ctx.saved_tensors
-        o, d = ctx.rays
-        gc, gd = torch.zeros_like(color), torch.zeros_like(density)
-        grad_rgb = torch.zeros_like(o) if grad_rgb is None else grad_rgb.contiguous()
-        grad_log_t = torch.zeros(len(o), dtype=o.dtype) if grad_log_t is None else grad_log_t.contiguous()
-        no_marks = torch.empty(0, dtype=torch.uint8)
-        mod.background_backward(
-            o,
-            d,
-            background_kernel_tensors(mod, ctx.bg, color, density),
-            grad_rgb,
-            grad_log_t,
-            gc,
-            gd,
-            no_marks,
-            background_kernel_options(mod),
-        )
-        return gc, gd, None, None, None
-
-
-def _render_background_torch(bg: Background, origins, dirs, color, density) -> BackgroundOutput:
+def render_background_torch(bg: Background, origins, dirs, color, density) -> BackgroundOutput:
+    """The PyTorch background renderer (CPU or CUDA; autograd through ``color`` and ``density``)."""
     s = background_samples(origins, dirs, bg)
     idx, w = _corners(s, bg)
     b, n = s.x.shape

@@ -10,48 +10,18 @@ On the kernel the MSI-sized gradients are kept between steps and are zero
 except on the texels a step wrote, which the kernel marks as it writes them
 (a byte per texel); RMSProp walks the marked texels in ascending order and
 clears them. Nothing the size of the MSI is allocated, zeroed or scanned in
-a step but its marks. On the fox's
-16 x 512 x 1024 MSI (8.4M texels, 134 MB of float32 gradients) the dense
-step took 226 ms of a 5,000-ray batch on 2 cores (61 ms zeroing fresh
-gradients, 49 ms of TV by tensor ops, 25 ms scanning for touched texels),
-more than the foreground's whole step. The PyTorch path keeps the dense
-form: autograd, tensor ops and a masked update.
+a step but its marks (a fox-sized MSI's dense gradients are 134 MB). The
+PyTorch path keeps the dense form: autograd, tensor ops and a masked
+update. Both are in the seam modules (:mod:`.._kernel`, :mod:`.._torch_impl`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
-from .._kernel import kernel_for
-from ..render.background import (
-    Background,
-    BackgroundOutput,
-    background_kernel_options,
-    background_kernel_tensors,
-    render_background,
-)
+from ..render.backend import Backend
+from ..render.background import Background, BackgroundOutput
 from .optim import RMSProp
-
-
-@dataclass
-class _KernelBuffers:
-    """Gradients (L, H, W, 3) and (L, H, W), zero except where ``marks``
-    (L, H, W) uint8 is 1."""
-
-    grad_color: torch.Tensor
-    grad_density: torch.Tensor
-    marks: torch.Tensor
-
-    @staticmethod
-    def zeros(bg: Background) -> _KernelBuffers:
-        return _KernelBuffers(
-            torch.zeros_like(bg.color), torch.zeros_like(bg.density), torch.zeros(bg.density.shape, dtype=torch.uint8)
-        )
-
-    def fits(self, bg: Background) -> bool:
-        return self.grad_color.shape == bg.color.shape and self.grad_color.dtype == bg.color.dtype
 
 
 class BackgroundStep:
@@ -64,62 +34,35 @@ class BackgroundStep:
     colour coefficients and density (on the kernel: buffers kept between
     steps, valid until :meth:`update` clears them).
 
-    ``backend``: ``kernel``, ``torch`` or ``auto`` (:func:`.kernel.kernel_for`).
+    ``backend``: a :class:`~..render.backend.Backend` or its name (``kernel``,
+    ``torch`` or ``auto``, resolved at the first render for the model's device).
     """
 
     def __init__(self, backend: str = "auto"):
         self.backend = backend
-        self.grad_color: torch.Tensor | None = None
-        self.grad_density: torch.Tensor | None = None
-        self._buffers: _KernelBuffers | None = None
-        self._cache = None
-        self._pending = None
+        self._impl = None
 
-    def _mod(self, bg: Background):
-        return kernel_for(self.backend, bg.density.device)
+    @property
+    def grad_color(self) -> torch.Tensor | None:
+        return None if self._impl is None else self._impl.grad_color
+
+    @property
+    def grad_density(self) -> torch.Tensor | None:
+        return None if self._impl is None else self._impl.grad_density
 
     def render(self, bg: Background, origins: torch.Tensor, dirs: torch.Tensor) -> BackgroundOutput:
         """The background (detached) of (B, 3) unit-cube rays (origins in the
         grid's unit-cube frame, unit directions)."""
-        mod = self._mod(bg)
-        if mod is None:
-            color = bg.color.detach().requires_grad_(True)
-            density = bg.density.detach().requires_grad_(True)
-            out = render_background(bg, origins, dirs, color, density, backend="torch")
-            self._pending = ("torch", out.rgb, color, density)
-            return BackgroundOutput(out.rgb.detach(), out.log_transmittance.detach())
-        o, d = origins.to(bg.density.dtype).contiguous(), dirs.to(bg.density.dtype).contiguous()
-        if self._cache is None:
-            self._cache = mod.BackgroundCache()
-        t = background_kernel_tensors(mod, bg, bg.color, bg.density)
-        rgb, log_t = mod.background_forward_train(o, d, t, self._cache, background_kernel_options(mod))
-        self._pending = ("kernel", bg, t)
-        return BackgroundOutput(rgb, log_t)
+        if self._impl is None:
+            self.backend = Backend.of(self.backend, bg.density.device)
+            self._impl = self.backend.ops.BackgroundStep()
+        return self._impl.render(bg, origins, dirs)
 
     def backward(self, grad_rgb: torch.Tensor) -> None:
         """Take ``dL/dB`` (B, 3) of the last :meth:`render` into the gradients."""
-        if self._pending is None:
+        if self._impl is None:
             raise RuntimeError("BackgroundStep.backward needs a render first")
-        (path, *pending), self._pending = self._pending, None
-        if path == "torch":
-            rgb, color, density = pending
-            rgb.backward(grad_rgb.to(rgb.dtype))
-            self.grad_color, self.grad_density = color.grad, density.grad
-            return
-        bg, t = pending
-        mod = self._mod(bg)
-        b = self._kernel_buffers(bg)
-        dtype = bg.density.dtype
-        mod.background_backward_cached(
-            self._cache,
-            t,
-            grad_rgb.to(dtype).contiguous(),
-            torch.zeros(len(grad_rgb), dtype=dtype),
-            b.grad_color,
-            b.grad_density,
-            b.marks,
-            background_kernel_options(mod),
-        )
+        self._impl.backward(grad_rgb)
 
     def add_tv(
         self,
@@ -131,20 +74,8 @@ class BackgroundStep:
     ) -> None:
         """Add the gradient of svox2's TV on a random ``fraction`` of the
         texels (:func:`add_background_tv_`, the same draw from ``generator``)."""
-        if lambda_color <= 0 and lambda_density <= 0:
-            return
-        mod = self._mod(bg)
-        if mod is None:
-            add_background_tv_(
-                bg, self.grad_color, self.grad_density, lambda_color, lambda_density, fraction, generator
-            )
-            return
-        b = self._kernel_buffers(bg)
-        # ascending, so the texels' reads and writes are prefetched (the sum
-        # is the same; only its order changes)
-        idx = torch.sort(tv_texels(bg, fraction, generator)).values
-        t = background_kernel_tensors(mod, bg, bg.color, bg.density)
-        mod.background_tv(idx, t, b.grad_color, b.grad_density, lambda_color, lambda_density, b.marks)
+        if lambda_color > 0 or lambda_density > 0:
+            self._impl.add_tv(bg, lambda_color, lambda_density, fraction, generator)
 
     def update(
         self,
@@ -157,36 +88,7 @@ class BackgroundStep:
     ) -> None:
         """One RMSProp step of both groups on the texels the step touched
         (active, with a non-zero gradient), as svox2 updates; ends the step."""
-        mod = self._mod(bg)
-        if mod is None:
-            background_rmsprop_step(
-                bg, self.grad_color, self.grad_density, opt_color, opt_density, lr_color=lr_color, lr_density=lr_density
-            )
-        else:
-            b = self._kernel_buffers(bg)
-            mod.background_rmsprop_marked(
-                bg.density,
-                b.grad_density,
-                opt_density.avg_sq,
-                bg.color,
-                b.grad_color,
-                opt_color.avg_sq,
-                bg.active.contiguous().view(torch.uint8),
-                b.marks,
-                lr_density,
-                lr_color,
-                opt_density.beta,
-                opt_density.eps,
-                torch.get_num_threads(),
-            )
-        self.grad_color = self.grad_density = None
-
-    def _kernel_buffers(self, bg: Background) -> _KernelBuffers:
-        if self._buffers is None or not self._buffers.fits(bg):
-            self._buffers = _KernelBuffers.zeros(bg)
-        b = self._buffers
-        self.grad_color, self.grad_density = b.grad_color, b.grad_density
-        return b
+        self._impl.update(bg, opt_color, opt_density, lr_color=lr_color, lr_density=lr_density)
 
 
 def tv_texels(bg: Background, fraction: float, generator: torch.Generator) -> torch.Tensor:

@@ -224,7 +224,7 @@ def _evaluate(
             targets,
             test.names,
             background=bg,
-            backend=config.run.backend,
+            backend=fitter.backend,
             near_clip=config.views.near_clip,
         )
         stored = quantized_grid(final, config.grid.density_dtype)
@@ -235,7 +235,7 @@ def _evaluate(
             targets,
             test.names,
             background=stored_bg,
-            backend=config.run.backend,
+            backend=fitter.backend,
             strips_dir=renders,
             lpips_fn=lpips_fn,
             masks=test.masks,
@@ -251,18 +251,24 @@ def _evaluate(
                 targets,
                 background=stored_bg,
                 config=config.align,
-                backend=config.run.backend,
+                backend=fitter.backend,
                 near_clip=config.views.near_clip,
             )
             refined["aligned"] = [a.camera for a in found]
             shifts = [a.correction for a in found]
-            metrics.update(_scored_at(stored, stored_bg, config, test, targets, refined["aligned"], shifts, "aligned"))
+            metrics.update(
+                _scored_at(
+                    stored, stored_bg, config, test, targets, refined["aligned"], shifts, "aligned", fitter.backend
+                )
+            )
             metrics["test_alignment"] = summarize(found)
         if config.align.interpolate:
             moved = interpolated_cameras(train.cameras, fitter.views.cameras, train.frames, test.cameras, test.frames)
             refined["interpolated"] = moved
             shifts = corrections_between(test.cameras, moved)
-            metrics.update(_scored_at(stored, stored_bg, config, test, targets, moved, shifts, "interpolated"))
+            metrics.update(
+                _scored_at(stored, stored_bg, config, test, targets, moved, shifts, "interpolated", fitter.backend)
+            )
             metrics["test_interpolation"] = {"cameras": len(moved), **motion_rms(shifts)}
     else:
         metrics.update(psnr_mean=None, ssim_mean=None, lpips_mean=None, per_view=[])
@@ -292,7 +298,15 @@ def _evaluate(
 
 
 def _scored_at(
-    grid, background, config: FitConfig, test: ViewSet, targets: list, cameras: list, shifts: list, prefix: str
+    grid,
+    background,
+    config: FitConfig,
+    test: ViewSet,
+    targets: list,
+    cameras: list,
+    shifts: list,
+    prefix: str,
+    backend: str,
 ) -> dict:
     """Held-out figures with the test views at ``cameras`` (each the recorded
     camera moved by its (4, 4) camera-frame motion in ``shifts``): the
@@ -304,7 +318,7 @@ def _scored_at(
         targets,
         test.names,
         background=background,
-        backend=config.run.backend,
+        backend=backend,
         near_clip=config.views.near_clip,
     )
     per_view = [

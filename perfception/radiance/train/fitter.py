@@ -2,7 +2,7 @@
 
 Each step draws a batch of training rays (:class:`~.views.RaySampler`), runs
 the fused training step (colour MSE, Cauchy sparsity and beta losses, both
-backends behind :class:`~.backend.TrainStep`), adds the sparse TV gradient,
+backends behind :class:`~.step.TrainStep`), adds the sparse TV gradient,
 and takes one RMSProp step per parameter group on the voxels the step
 touched. Upsampling, pruning and the alignment of the training cameras to
 the grid (:mod:`.camera_alignment`) happen at configured steps. The state
@@ -75,9 +75,10 @@ class Fitter:
         self.samples_in_box = 0
         self.samples_used = 0
         self.generator = torch.Generator().manual_seed(config.run.seed)
-        self.train_step = TrainStep(config.run.backend)
-        self.background_step = BackgroundStep(config.run.backend)
+        #: resolved once for the run and passed to every op (recorded in the metrics)
         self.backend = resolve_backend(config.run.backend, self.device)
+        self.train_step = TrainStep(self.backend)
+        self.background_step = BackgroundStep(self.backend)
         self._new_optimizers()
         #: the steps this run was resumed from (one entry per resume of a killed run)
         self.resumed_from: list = []
@@ -240,7 +241,7 @@ class Fitter:
     def _background_step(self, g, target: torch.Tensor, clock):
         """The background model's part of a step (:func:`composite_step`),
         its TV and its optimisers. Returns the foreground's
-        :class:`~.backend.StepResult`, or None while the foreground is delayed."""
+        :class:`~.step.StepResult`, or None while the foreground is delayed."""
         c, bg = self.config, self.background
         step = composite_step(
             self.train_step,

@@ -89,24 +89,17 @@ def add_tv_grads_(
     ``grad_sh`` (N, 27); returns the rows written (with repeats). On CPU the
     fused kernel does both in one loop: the PyTorch path's many small
     (M, 3, 27) broadcasts cost more than the arithmetic."""
-    from .._kernel import kernel_for
+    from ..render.backend import Backend
 
-    mod = kernel_for(backend, grad_density.device)
-    if mod is None:
-        t1 = add_tv_grad_(grid, grid.density[:, None], grad_density[:, None], weight_density, base_rows, norm)
-        t2 = add_tv_grad_(grid, grid.sh, grad_sh, weight_sh, base_rows, norm)
-        return torch.cat([t1, t2])
-    s = grid.resolution / 256.0 / norm
-    return mod.tv_grad(
-        grid.links.contiguous(),
-        grid.coords.contiguous(),
-        base_rows.contiguous(),
-        grid.density.contiguous(),
-        grid.sh.contiguous(),
+    ops = Backend.of(backend, grad_density.device).ops
+    return ops.add_tv_grads_(
+        grid,
         grad_density,
         grad_sh,
-        weight_density * s,
-        weight_sh * s,
+        weight_density=weight_density,
+        weight_sh=weight_sh,
+        base_rows=base_rows,
+        norm=norm,
     )
 
 

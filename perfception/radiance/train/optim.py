@@ -48,29 +48,12 @@ def rmsprop_step_rows(
     backend: str = "auto",
 ) -> None:
     """One RMSProp step of both groups on ``rows`` (int64, each once): the
-    voxels the step touched, as svox2 updates. ``backend`` ``auto`` fuses
-    both groups in one pass of the C++ kernel on CPU; ``torch`` (or no
-    kernel, or CUDA) runs :meth:`RMSProp.step` on each group."""
-    from .._kernel import kernel_for
+    voxels the step touched, as svox2 updates. The kernel fuses both groups
+    in one pass (and refuses non-contiguous values, which it cannot update in
+    place); ``torch`` runs :meth:`RMSProp.step` on each group."""
+    from ..render.backend import Backend
 
-    mod = kernel_for(backend, density.device)
-    if mod is not None and density.is_contiguous() and sh.is_contiguous():
-        mod.rmsprop_rows(
-            rows.contiguous(),
-            density,
-            grad_density.contiguous(),
-            opt_density.avg_sq,
-            sh,
-            grad_sh.contiguous(),
-            opt_sh.avg_sq,
-            lr_density,
-            lr_sh,
-            opt_density.beta,
-            opt_density.eps,
-            torch.get_num_threads(),
-        )
-        return
-    mask = torch.zeros(len(density), dtype=torch.bool, device=density.device)
-    mask[rows] = True
-    opt_density.step(density, grad_density, lr_density, mask)
-    opt_sh.step(sh, grad_sh, lr_sh, mask)
+    ops = Backend.of(backend, density.device).ops
+    ops.rmsprop_step_rows(
+        rows, density, grad_density, opt_density, sh, grad_sh, opt_sh, lr_density=lr_density, lr_sh=lr_sh
+    )
