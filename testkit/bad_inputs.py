@@ -642,7 +642,7 @@ CASES: list[Case] = [
         "fit",
         lambda w, s: [_capture(w, s), "--out", w / "out", *FIT, "--batch-size", "1e10"],
         2,
-        r"--batch-size: invalid int value",
+        r"--batch-size(/--optim\.batch-size)?: invalid int value",
     ),
     Case(
         "--batch-size 10000000000",
