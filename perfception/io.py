@@ -122,20 +122,16 @@ def _full_disk_named(path: Path) -> Iterator[None]:
 
 
 @contextmanager
-def atomic_file(path, durable: bool = True) -> Iterator[IO[bytes]]:
-    """A binary file object that becomes ``path`` when the block succeeds
-    (see the module docstring); on an exception ``path`` is untouched."""
-    path = Path(path)
+def _temporary_beside(path: Path, durable: bool) -> Iterator[tuple[int, Path]]:
+    """An open descriptor and the path of a fresh temporary file beside
+    ``path`` (mkstemp, so it is ours), renamed onto ``path`` when the block
+    succeeds and removed when it fails; a full disk is named."""
     check_write(path)
     with _full_disk_named(path):
         fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         tmp = Path(name)
         try:
-            with os.fdopen(fd, "wb") as f:
-                yield f
-                f.flush()
-                if durable:
-                    os.fsync(f.fileno())
+            yield fd, tmp
             _finish(tmp, path, durable)
         except BaseException:
             tmp.unlink(missing_ok=True)
@@ -143,25 +139,27 @@ def atomic_file(path, durable: bool = True) -> Iterator[IO[bytes]]:
 
 
 @contextmanager
+def atomic_file(path, durable: bool = True) -> Iterator[IO[bytes]]:
+    """A binary file object that becomes ``path`` when the block succeeds
+    (see the module docstring); on an exception ``path`` is untouched."""
+    with _temporary_beside(Path(path), durable) as (fd, _), os.fdopen(fd, "wb") as f:
+        yield f
+        f.flush()
+        if durable:
+            os.fsync(f.fileno())
+
+
+@contextmanager
 def atomic_path(path, durable: bool = True) -> Iterator[Path]:
     """A fresh temporary file's path (made by mkstemp, so it is ours) that is
     renamed onto ``path`` when the block succeeds; for writers that take only
     a file name (Open3D's). Prefer :func:`atomic_file`."""
-    path = Path(path)
-    check_write(path)
-    with _full_disk_named(path):
-        fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with _temporary_beside(Path(path), durable) as (fd, tmp):
         os.close(fd)
-        tmp = Path(name)
-        try:
-            yield tmp
-            if durable:
-                with open(tmp, "rb+") as f:
-                    os.fsync(f.fileno())
-            _finish(tmp, path, durable)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        yield tmp
+        if durable:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
 
 
 @contextmanager

@@ -95,19 +95,18 @@ class LitPlenoxel(OneStep, pl.LightningModule):
         sd["model.density_data"] = sd.pop("model.density_data")
 
 
+def one_step_trainer(folder: Path, **kw):
+    """A CPU Lightning ``Trainer`` that runs one training step, quietly, in ``folder``."""
+    quiet = {"logger": False, "enable_progress_bar": False, "enable_model_summary": False}
+    return pl.Trainer(
+        max_epochs=1, limit_train_batches=1, default_root_dir=str(folder), accelerator="cpu", **quiet, **kw
+    )
+
+
 def write_release(folder: Path, name: str = "last.ckpt", config: str | None = "gin", **kw) -> LitPlenoxel:
     """Fit nothing for one step and save the checkpoint as the releases do."""
     module = LitPlenoxel(**kw)
-    trainer = pl.Trainer(
-        max_epochs=1,
-        limit_train_batches=1,
-        logger=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=str(folder),
-        accelerator="cpu",
-        callbacks=[pl.callbacks.ModelCheckpoint(dirpath=str(folder), save_last=False)],
-    )
+    trainer = one_step_trainer(folder, callbacks=[pl.callbacks.ModelCheckpoint(dirpath=str(folder), save_last=False)])
     trainer.fit(module)
     folder.mkdir(parents=True, exist_ok=True)
     trainer.save_checkpoint(str(folder / name))

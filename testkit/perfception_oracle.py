@@ -127,17 +127,10 @@ def sparsify_background(grid, sigma_thresh: float = 1.0, dilate: int = 1) -> Non
 
 def save_release(module, folder: Path, name: str = "last.ckpt") -> Path:
     """``Trainer.save_checkpoint`` of ``module`` after one step (the hooks run inside it)."""
+    from .lightning_release import one_step_trainer
+
     folder.mkdir(parents=True, exist_ok=True)
-    trainer = pl.Trainer(
-        max_epochs=1,
-        limit_train_batches=1,
-        logger=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        default_root_dir=str(folder),
-        accelerator="cpu",
-        enable_checkpointing=False,
-    )
+    trainer = one_step_trainer(folder, enable_checkpointing=False)
     trainer.fit(module)
     trainer.save_checkpoint(str(folder / name))
     return folder / name

@@ -153,6 +153,14 @@ def test_a_dead_worker_is_named_by_its_signal():
     assert "status 3" in _death(3)
 
 
+def _builder_command(manifest, out, *flags) -> list:
+    """apps/build_dataset.py on ``manifest`` into ``out`` with the tiny flags,
+    ``flags`` and a checkpoint every 50 steps, as a fresh process runs it."""
+    script = str(REPO / "apps" / "build_dataset.py")
+    head = [sys.executable, script, "--manifest", str(manifest), "--out", str(out)]
+    return [*head, *tiny_flags(), "--fit.checkpoint-every", "50", *flags]
+
+
 def _records(out):
     p = out / "status.jsonl"
     return [json.loads(x) for x in p.read_text().splitlines()] if p.exists() else []
@@ -166,21 +174,7 @@ def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_t
     m.write_text(f"id,path,kind\nroom,{room_scene},scannet\ntoy,{small_object},nerf\n")
     out = tmp_path / "ds"
     # the room first, then the toy: slow the toy's fit down so the kill lands in it
-    cmd = [
-        sys.executable,
-        str(REPO / "apps" / "build_dataset.py"),
-        "--manifest",
-        str(m),
-        "--out",
-        str(out),
-        *tiny_flags(),
-        "--workers",
-        "1",
-        "--fit.steps",
-        "200",
-        "--fit.checkpoint-every",
-        "50",
-    ]
+    cmd = _builder_command(m, out, "--workers", "1", "--fit.steps", "200")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     deadline = time.monotonic() + 240
     while proc.poll() is None and time.monotonic() < deadline:
@@ -192,7 +186,7 @@ def test_a_builder_killed_mid_fit_resumes_from_the_checkpoint_and_fits_nothing_t
     time.sleep(0.5)
     assert [r["id"] for r in _records(out)] == ["room"]
     assert not (out / "scenes" / "toy").exists()
-    run_app("build_dataset.py", "--manifest", m, "--out", out, *cmd[7:], check=True)
+    run_app("build_dataset.py", "--manifest", m, "--out", out, *cmd[6:], check=True)
     recs = _records(out)
     assert [(r["id"], r["state"]) for r in recs] == [("room", "done"), ("toy", "done")]
     assert recs[1]["metrics"]["resumed_from"], "the toy's fit started again instead of resuming"
@@ -209,19 +203,7 @@ def test_ctrl_c_stops_the_builder_and_its_workers(small_object, tmp_path):
     m = tmp_path / "m.csv"
     m.write_text(f"id,path,kind\ntoy,{small_object},nerf\n")
     out = tmp_path / "ds"
-    cmd = [
-        sys.executable,
-        str(REPO / "apps" / "build_dataset.py"),
-        "--manifest",
-        str(m),
-        "--out",
-        str(out),
-        *tiny_flags(),
-        "--fit.steps",
-        "100000",
-        "--fit.checkpoint-every",
-        "50",
-    ]
+    cmd = _builder_command(m, out, "--fit.steps", "100000")
     # A shell without job control starts background commands with SIGINT
     # ignored, and Python keeps an inherited SIG_IGN, so under `make test &`
     # or nohup the builder would rightly not hear Ctrl-C: give it the

@@ -8,6 +8,7 @@ from perfception.geometry.classes import nyu40_id
 from perfception.geometry.ply import read_ply
 from perfception.geometry.readers import open_scene
 from perfception.geometry.synthetic import Raycaster, RoomConfig, make_room
+from perfception.geometry.synthetic.room import FURNITURE
 
 
 def test_same_seed_same_room_other_seed_other_room():
@@ -24,23 +25,7 @@ def test_room_has_the_required_parts():
     labels = {o.nyu40 for o in world.objects}
     for name in ("wall", "floor", "ceiling", "door", "window"):
         assert nyu40_id(name) in labels
-    furniture = [
-        o
-        for o in world.objects
-        if o.name.split("_")[0]
-        in (
-            "cabinet",
-            "table",
-            "chair",
-            "sofa",
-            "bed",
-            "bookshelf",
-            "desk",
-            "refrigerator",
-            "otherfurniture",
-            "counter",
-        )
-    ]
+    furniture = [o for o in world.objects if o.name.split("_")[0] in FURNITURE]
     assert len(furniture) >= 4
 
 
