@@ -6,13 +6,13 @@ ways, as PSNR (dB) of one against the other at the same cameras.
 
 svox2 (``../shared/reference/svox2-ee80e2c``, its pure-PyTorch CPU renderer)
 renders a grid it made and saved, and ours render that grid converted by
-``radiance/svox2_grid.py`` (the torch path and the fused kernel); then ours
-render a scene of ours and svox2 renders it written with ``--to svox2``.
-Foreground-only grids convert exactly (the samplers are the same); the
-background (MSI) figures measure where the two background samplers differ
-(``radiance/DESIGN.md``). The scenes are the tests' (tests/radiance/test_svox2_grid.py).
-The release rows put folders written by PeRFception's own checkpoint hooks
-(tests/radiance/test_release_oracle.py) through the converter, at the
+``radiance/formats/svox2.py`` (the torch path and the fused kernel); then
+ours render a scene of ours and svox2 renders it written with ``--to
+svox2``. Foreground-only grids convert exactly (the samplers are the same);
+the background (MSI) figures measure where the two background samplers
+differ (``radiance/DESIGN.md``). The scenes are the tests' (testkit/
+svox2_oracle.py). The release rows put folders written by PeRFception's own
+checkpoint hooks (testkit/perfception_oracle.py) through the converter, at the
 capture's held-out cameras (worst of those, not of the 3 views).
 """
 

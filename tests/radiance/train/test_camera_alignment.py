@@ -30,7 +30,7 @@ from perfception.radiance.train.camera_alignment import (
 from perfception.radiance.train.fit_job import run_fit
 from perfception.radiance.train.fitter import Fitter
 from perfception.radiance.train.views import ViewSet, split_indices
-from tests.radiance.test_fit import TINY
+from tests.radiance.train.test_fit import TINY
 
 R = 64
 
