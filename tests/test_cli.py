@@ -13,7 +13,7 @@ from perfception.geometry.depth_init import InitConfig
 from perfception.geometry.readers import SourceConfig
 from perfception.options import ConfigError, field_docs
 from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, preset, with_overrides
-from tests.conftest import run_app
+from tests.conftest import REPO
 
 
 def parse(options: ConfigOptions, base, argv):
@@ -148,25 +148,34 @@ def test_the_source_config_is_shared_and_positional():
         parse(src, SourceConfig(Path(".")), ["x", "--color-intrinsics", "1,2,3"])
 
 
+#: runs each launcher in apps/ with --help, in one fresh interpreter (the imports
+#: of a whole program cost seconds; once for all of them, not once each)
+_HELP_EVERY_APP = """
+import contextlib, io, runpy, sys
+for script in sys.argv[1:]:
+    sys.argv, out = [script, "--help"], io.StringIO()
+    with contextlib.redirect_stdout(out):
+        try:
+            runpy.run_path(script, run_name="__main__")
+        except SystemExit as e:
+            assert e.code in (0, None), (script, e.code)
+    assert "usage:" in out.getvalue(), script
+    print(script)
+"""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "app",
-    [
-        "fit",
-        "init_from_depth",
-        "make_synthetic",
-        "scene_info",
-        "segment",
-        "render",
-        "classify",
-        "export",
-        "build_dataset",
-        "demo",
-    ],
-)
-def test_every_app_builds_its_parser(app):
-    proc = run_app(f"{app}.py", "--help", check=True, in_process=False)  # the scripts themselves
-    assert "usage:" in proc.stdout
+def test_every_app_builds_its_parser():
+    import subprocess
+    import sys
+
+    scripts = sorted(str(p.relative_to(REPO)) for p in (REPO / "apps").glob("*.py"))
+    assert len(scripts) >= 10
+    proc = subprocess.run(
+        [sys.executable, "-c", _HELP_EVERY_APP, *scripts], cwd=REPO, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.split() == scripts  # the scripts themselves, each to its usage line
 
 
 def test_console_entry_points_resolve_to_the_programs():
