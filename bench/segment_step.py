@@ -3,7 +3,7 @@
 
     python bench/segment_step.py [--json] [--threads 1 2] [--iterations N] [--model Res16UNet34C]
 
-The step that ``apps/segment.py train`` runs (``Trainer.train_step``: batch
+The step that ``apps/segment.py train`` runs (``SegmentTrainer.train_step``: batch
 building with the training augmentations, voxelisation, the network forward
 and backward, cross-entropy, SGD), on one room of about 110k voxels at 2 cm
 (the surface voxels of ``bench/sparse_conv.py``'s scene: planes and sphere
@@ -54,11 +54,11 @@ def child(threads: int, iterations: int, model: str, keep: bool) -> dict:
     import torch
 
     torch.set_num_threads(threads)
-    from perfception.learn.segmentation.train import TrainConfig, Trainer
+    from perfception.learn.segmentation.train import SegmentConfig, SegmentTrainer
 
     scene = room()
-    cfg = TrainConfig(model=model, features="RGB", batch_size=1, iterations=1000, lr=0.02, keep_freed_memory=keep)
-    trainer = Trainer(cfg, [scene])
+    cfg = SegmentConfig(model=model, features="RGB", batch_size=1, iterations=1000, lr=0.02, keep_freed_memory=keep)
+    trainer = SegmentTrainer(cfg, [scene])
     for _ in range(2):
         trainer.train_step()
     times = []

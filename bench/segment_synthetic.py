@@ -50,7 +50,7 @@ from perfception.geometry.readers import open_scene
 from perfception.geometry.synthetic import RoomConfig, generate_room
 from perfception.learn.segmentation.data import scene_from_fit
 from perfception.learn.segmentation.metrics import confusion, scores
-from perfception.learn.segmentation.train import TrainConfig, evaluate, train_run
+from perfception.learn.segmentation.train import SegmentConfig, evaluate, train_run
 from perfception.radiance.config import preset
 from perfception.radiance.train.fit_job import run_fit
 
@@ -173,7 +173,7 @@ def main() -> None:
             runs = []
             for seed in args.seeds:
                 t = time.perf_counter()
-                cfg = TrainConfig(
+                cfg = SegmentConfig(
                     model="Res16UNet14A",
                     features=mode,
                     iterations=args.iterations,

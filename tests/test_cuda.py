@@ -91,13 +91,13 @@ def test_segmentation_and_classification_eval_are_device_clean():
     from perfception.learn.classification.train import ClassifyConfig, Sample, sample_scores
     from perfception.learn.classification.train import build_model as build_classifier
     from perfception.learn.segmentation.data import voxelize_cloud
-    from perfception.learn.segmentation.train import TrainConfig, evaluate, predict
+    from perfception.learn.segmentation.train import SegmentConfig, evaluate, predict
     from perfception.learn.segmentation.train import build_model as build_segmenter
 
     rng = np.random.default_rng(38)
     pts = rng.uniform(0, 2, (3000, 3))
     scene = voxelize_cloud("s", pts, (pts[:, 2] > 1).astype(np.int64), None, 0.1)
-    cfg = TrainConfig(features="none", iterations=1, voxel_size=0.1)
+    cfg = SegmentConfig(features="none", iterations=1, voxel_size=0.1)
     cpu = build_segmenter(cfg).eval()
     gpu = copy.deepcopy(cpu).to(CUDA)
     pred_cpu, prob_cpu = predict(cpu, cfg, scene)

@@ -31,7 +31,7 @@ from perfception.geometry.synthetic import RoomConfig, generate_room
 from perfception.io import write_json_atomic
 from perfception.learn.augment import SEGMENTATION_AUGMENT
 from perfception.learn.segmentation.data import scene_from_fit
-from perfception.learn.segmentation.train import TrainConfig, evaluate, predict, train_run
+from perfception.learn.segmentation.train import SegmentConfig, evaluate, predict, train_run
 from perfception.radiance.config import preset
 from perfception.radiance.train.fit_job import run_fit
 from perfception.run.folder import atomic_folder, claim, resolve
@@ -62,7 +62,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     log(f"room: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB")
     labels = label_scene_file(out / "fit" / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     log(f"room: {labels.labels.share_labelled * 100:.0f}% of voxels labelled")
-    train_cfg = TrainConfig(
+    train_cfg = SegmentConfig(
         model="Res16UNet14A",
         features="SH+D",
         iterations=40 if quick else 150,

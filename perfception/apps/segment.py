@@ -26,11 +26,11 @@ from perfception.geometry.ply import write_ply
 from perfception.io import savez_atomic, write_json_atomic
 from perfception.learn.models import parameter_count
 from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
-from perfception.learn.segmentation.train import TrainConfig, evaluate, load_model, predict, train_run
+from perfception.learn.segmentation.train import SegmentConfig, evaluate, load_model, predict, train_run
 from perfception.run.folder import claim, claim_file, stamp
 
 TRAIN = ConfigOptions(
-    TrainConfig,
+    SegmentConfig,
     exclude=("class_names", "augment.elastic"),
     flags={"augment.enabled": "--augment"},
     title="training options",
@@ -47,7 +47,7 @@ def cmd_label(args) -> int:
     return 0
 
 
-def _labelled_scenes(args, cfg: TrainConfig) -> list:
+def _labelled_scenes(args, cfg: SegmentConfig) -> list:
     """The dataset's labelled scenes as ``cfg`` voxelises them (a release through --scannet / --cache)."""
     return load_dataset(
         Path(args.dataset),
@@ -61,7 +61,7 @@ def _labelled_scenes(args, cfg: TrainConfig) -> list:
 
 
 def cmd_train(args) -> int:
-    cfg = TRAIN.build(args, TrainConfig())
+    cfg = TRAIN.build(args, SegmentConfig())
     scenes = _labelled_scenes(args, cfg)
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
     print(
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
         "predict": ("per-voxel classes of a fitted scene or a point cloud (INPUT)", cmd_predict),
     }
     return train_eval_predict(
-        __doc__.splitlines()[0], commands, argv, options=TRAIN, base=TrainConfig(), extra=_arguments
+        __doc__.splitlines()[0], commands, argv, options=TRAIN, base=SegmentConfig(), extra=_arguments
     )
 
 

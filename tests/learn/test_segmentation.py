@@ -17,7 +17,7 @@ from perfception.geometry.ply import write_labelled_ply
 from perfception.learn.augment import NO_AUGMENT
 from perfception.learn.segmentation.data import VoxelScene, voxelize_cloud
 from perfception.learn.segmentation.metrics import confusion, scores
-from perfception.learn.segmentation.train import TrainConfig, Trainer, make_batch, quantize
+from perfception.learn.segmentation.train import SegmentConfig, SegmentTrainer, make_batch, quantize
 
 
 def test_label_transfer_takes_labels_within_5cm_only():
@@ -100,8 +100,8 @@ def room_scene(seed=0):
 @pytest.mark.slow
 def test_a_few_training_steps_lower_the_loss():
     scene = room_scene()
-    cfg = TrainConfig(features="RGB", iterations=12, batch_size=1, augment=NO_AUGMENT, lr=0.05)
-    trainer = Trainer(cfg, [scene])
+    cfg = SegmentConfig(features="RGB", iterations=12, batch_size=1, augment=NO_AUGMENT, lr=0.05)
+    trainer = SegmentTrainer(cfg, [scene])
     losses = [trainer.advance()["loss"] for _ in range(12)]
     assert np.mean(losses[-3:]) < 0.6 * np.mean(losses[:3])
     batch = make_batch([scene, scene], "RGB", NO_AUGMENT, np.random.default_rng(0))

@@ -10,7 +10,7 @@ from perfception.geometry.classes import nyu40_to_scannet20
 from perfception.geometry.synthetic.room import RoomConfig, make_room
 from perfception.learn.segmentation.data import voxelize_cloud
 from perfception.learn.segmentation.metrics import confusion, scores
-from perfception.learn.segmentation.train import TrainConfig, evaluate, train_run
+from perfception.learn.segmentation.train import SegmentConfig, evaluate, train_run
 
 
 def _room(seed: int):
@@ -23,7 +23,7 @@ def _room(seed: int):
 @pytest.mark.slow
 def test_segmentation_beats_the_majority_class_on_an_unseen_room(tmp_path):
     train, test = [_room(s) for s in (1, 2, 3)], [_room(9)]
-    cfg = TrainConfig(features="none", iterations=30, batch_size=1, lr=0.02, voxel_size=0.1, checkpoint_every=1000)
+    cfg = SegmentConfig(features="none", iterations=30, batch_size=1, lr=0.02, voxel_size=0.1, checkpoint_every=1000)
     trainer = train_run(tmp_path / "run", cfg, train, show_progress=False)
     got = evaluate(trainer.model.eval(), cfg, test)
     seen = np.concatenate([s.labels for s in train])

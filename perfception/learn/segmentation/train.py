@@ -33,7 +33,7 @@ from .metrics import confusion, scores
 
 
 @dataclass(frozen=True)
-class TrainConfig(JsonConfig):
+class SegmentConfig(JsonConfig):
     """Every option of a training run (paper defaults where it gives them).
 
     Attributes:
@@ -126,7 +126,7 @@ def make_batch(
     return Batch(x, torch.cat(labels).to(device), inverse, sizes)
 
 
-def build_model(cfg: TrainConfig) -> torch.nn.Module:
+def build_model(cfg: SegmentConfig) -> torch.nn.Module:
     if cfg.features not in FEATURE_MODES:
         raise InputError(None, f"unknown feature mode {cfg.features!r}", f"choose one of {', '.join(FEATURE_MODES)}")
     torch.manual_seed(cfg.seed)
@@ -139,10 +139,10 @@ CHECKPOINT_FORMAT = "perfception-segmentation-checkpoint"
 MODEL_FORMAT = "perfception-segmentation-model"
 
 
-class Trainer(SgdTrainer):
+class SegmentTrainer(SgdTrainer):
     """One segmentation training run on ``scenes`` (see :mod:`..training`)."""
 
-    def __init__(self, cfg: TrainConfig, scenes: Sequence[VoxelScene]):
+    def __init__(self, cfg: SegmentConfig, scenes: Sequence[VoxelScene]):
         if not scenes:
             raise InputError(None, "no training scene", "pass a dataset folder with labelled scenes")
         self.scenes = list(scenes)
@@ -167,16 +167,16 @@ class Trainer(SgdTrainer):
 
 def train_run(
     run_dir: Path,
-    cfg: TrainConfig,
+    cfg: SegmentConfig,
     scenes: Sequence[VoxelScene],
     resume: bool = False,
     show_progress: bool = True,
     stop_after: int | None = None,
-) -> Trainer:
+) -> SegmentTrainer:
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
     return train_in_folder(
         run_dir,
-        Trainer(cfg, scenes),
+        SegmentTrainer(cfg, scenes),
         program="segment train",
         checkpoint_format=CHECKPOINT_FORMAT,
         model_format=MODEL_FORMAT,
@@ -191,10 +191,10 @@ def train_run(
 
 def load_model(run_or_file: Path):
     """(model, config) from a run folder (``model.pt``) or a model file."""
-    return load_trained(run_or_file, MODEL_FORMAT, TrainConfig, build_model, "apps/segment.py")
+    return load_trained(run_or_file, MODEL_FORMAT, SegmentConfig, build_model, "apps/segment.py")
 
 
-def predict(model, cfg: TrainConfig, scene: VoxelScene) -> tuple[np.ndarray, np.ndarray]:
+def predict(model, cfg: SegmentConfig, scene: VoxelScene) -> tuple[np.ndarray, np.ndarray]:
     """Per-voxel classes (N,) and class probabilities (N, C) of one scene (no augmentation)."""
     batch = make_batch([scene], cfg.features, NO_AUGMENT, np.random.default_rng(0), model_device(model))
     with torch.no_grad():
@@ -203,7 +203,7 @@ def predict(model, cfg: TrainConfig, scene: VoxelScene) -> tuple[np.ndarray, np.
     return prob.argmax(1).numpy(), prob.numpy()
 
 
-def evaluate(model, cfg: TrainConfig, scenes: Sequence[VoxelScene]) -> dict:
+def evaluate(model, cfg: SegmentConfig, scenes: Sequence[VoxelScene]) -> dict:
     """mIoU, mAcc, per-class IoU and accuracy and the confusion matrix over
     scenes, and each scene's scores and confusion matrix (``per_scene``)."""
     cm = np.zeros((len(cfg.class_names),) * 2, np.int64)
