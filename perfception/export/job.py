@@ -226,7 +226,7 @@ def _write_background(scene: SceneFile, out: Path, result: ExportResult) -> list
 
 
 def _write_views(scene: SceneFile, points: VoxelPoints, colors: dict, out: Path, config: ExportConfig) -> list[Path]:
-    from .views import inspection_cameras, render_views
+    from .inspection import inspection_cameras, render_views
 
     views = inspection_cameras(points, scene.train_cameras, config.view_size, config.views_per_kind)
     files = []

@@ -203,7 +203,7 @@ def test_a_dataset_gets_a_page_linking_every_scene(tmp_path, room_scene):
 
 
 def test_without_the_offscreen_renderer_views_are_ray_cast_and_it_is_said_once(scene_file, monkeypatch, capsys):
-    import perfception.export.views as views
+    import perfception.export.inspection as views
     from perfception.export.geometry import voxel_points
 
     def no_vulkan(*a, **k):
