@@ -38,7 +38,7 @@ class CppKernel:
     source's location and the torch it builds against: ninja rebuilds when
     the compile command changes, and two checkouts (or two virtual
     environments) sharing torch's cache under one name would rebuild each
-    other's kernel on every switch (35 s on 2 cores).
+    other's kernel on every switch.
     """
 
     name: str

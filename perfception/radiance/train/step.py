@@ -17,9 +17,9 @@ from .background_step import BackgroundStep
 
 def union_rows(n: int, *parts: torch.Tensor) -> torch.Tensor:
     """The rows (int64, ascending, each once) in any of ``parts``, rows of an
-    (n,) array. A mask over the n voxels, not a sort: for the ~150k rows of a
-    128^3 kitchen step ``torch.unique`` took 4-6.5 ms against 1.5-1.8 ms, and
-    the fitter takes this union twice a step."""
+    (n,) array. A mask over the n voxels, not a sort (``torch.unique`` sorts
+    the ~150k rows of a kitchen step, and the fitter takes this union twice
+    a step)."""
     mask = torch.zeros(n, dtype=torch.bool, device=parts[0].device if parts else None)
     for p in parts:
         mask[p.to(mask.device)] = True
