@@ -7,6 +7,7 @@ bundled in ``samples/``. Generated scenes are built once per test session.
 
 from __future__ import annotations
 
+import functools
 import inspect
 import os
 import re
@@ -60,9 +61,14 @@ def _reads_shared_data(item) -> bool:
     except (OSError, TypeError):
         source = ""
     module = getattr(item, "module", None)
-    head = Path(module.__file__).read_text() if module is not None and module.__file__ else ""
-    imports = "\n".join(line for line in head.splitlines() if line.startswith(("from ", "import ")))
+    imports = _module_imports(module.__file__) if module is not None and module.__file__ else ""
     return bool(SHARED_NAMES.search(source) or SHARED_NAMES.search(imports))
+
+
+@functools.cache
+def _module_imports(path: str) -> str:
+    """A test module's top-level import lines (read once per module, not once per test)."""
+    return "\n".join(line for line in Path(path).read_text().splitlines() if line.startswith(("from ", "import ")))
 
 
 def pytest_collection_modifyitems(config, items):

@@ -64,7 +64,7 @@ _WHERE = {
     "render_chunked": "render.torch_renderer",
     "render_rays": "render.torch_renderer",
     "render_rays_reference": "render.reference",
-    "resolve_backend": "render.backend",
+    "Backend": "render.backend",
     "rgb_to_sh_dc": "grid.sh",
     "rotate_sh": "grid.sh",
     "run_fit": "train.fit_job",

@@ -38,18 +38,9 @@ def load_kernel(verbose: bool = False):
     return KERNEL.load(verbose)
 
 
-def kernel_for(backend: str, device="cpu"):
-    """The module under ``backend`` for tensors on ``device``, or None for the
-    PyTorch path (:meth:`perfception.extension.CppKernel.for_backend`: the
-    one rule every fused op of the fitter and renderers follows)."""
-    return KERNEL.for_backend(backend, device)
-
-
 def _mod():
-    mod = load_kernel()
-    if mod is None:
-        raise RuntimeError(f"the fused CPU Plenoxel kernel is unavailable: {KERNEL.status()}")
-    return mod
+    """The compiled module, or the error saying why it cannot be built (the "kernel" backend's rule)."""
+    return KERNEL.for_backend("kernel")
 
 
 # --- the kernel's typed arguments -----------------------------------------------

@@ -38,18 +38,9 @@ def load_kernel(verbose: bool = False):
     return KERNEL.load(verbose)
 
 
-def kernel_for(backend: str, t: torch.Tensor):
-    """The module to run ``t`` under ``backend``, or None for the PyTorch path
-    (:meth:`perfception.extension.CppKernel.for_backend`; float32/float64 only)."""
-    usable = t.dtype in (torch.float32, torch.float64)
-    return KERNEL.for_backend(backend, t.device, usable, needs=f"CPU float32/float64 tensors ({t.dtype} given)")
-
-
 def _mod():
-    mod = load_kernel()
-    if mod is None:
-        raise RuntimeError(f"the fused CPU sparse-convolution kernel is unavailable: {KERNEL.status()}")
-    return mod
+    """The compiled module, or the error saying why it cannot be built (the "kernel" backend's rule)."""
+    return KERNEL.for_backend("kernel")
 
 
 def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap) -> torch.Tensor:

@@ -13,7 +13,7 @@ _WHERE = {
     "camera_rays": "rays",
     "to_grid_space": "rays",
     "render": "backend",
-    "resolve_backend": "backend",
+    "Backend": "backend",
     "RenderOutput": "torch_renderer",
     "render_rays": "torch_renderer",
     "render_chunked": "torch_renderer",

@@ -33,11 +33,6 @@ class Backend(extension.Backend):
         return cls.resolve(KERNEL, backend, torch.device(device))
 
 
-def resolve_backend(backend: str, device: torch.device) -> Backend:
-    """``"kernel"`` or ``"torch"``: which path ``backend`` takes on ``device``."""
-    return Backend.of(backend, device)
-
-
 def render(
     grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor, backend: str = "auto", chunk: int = 16384
 ) -> RenderOutput:

@@ -28,7 +28,7 @@ from ...resources import require_memory
 from ..config import FitConfig, background_color, background_value
 from ..grid.memory import grid_bytes
 from ..grid.plenoxel_grid import PlenoxelGrid
-from ..render.backend import resolve_backend
+from ..render.backend import Backend
 from ..render.background import Background
 from ..render.rays import to_grid_space
 from .background_step import BackgroundStep
@@ -76,7 +76,7 @@ class Fitter:
         self.samples_used = 0
         self.generator = torch.Generator().manual_seed(config.run.seed)
         #: resolved once for the run and passed to every op (recorded in the metrics)
-        self.backend = resolve_backend(config.run.backend, self.device)
+        self.backend = Backend.of(config.run.backend, self.device)
         self.train_step = TrainStep(self.backend)
         self.background_step = BackgroundStep(self.backend)
         self._new_optimizers()
