@@ -401,8 +401,6 @@ SHORT_NAMES = {
 }
 
 
-#: the dotted option each short name stands for
-_DOTTED = {short: dotted for short, dotted in SHORT_NAMES.items()}
 #: the short flag of each dotted option (for the command line)
 SHORT_FLAGS = {dotted: short for short, dotted in SHORT_NAMES.items()}
 
@@ -412,8 +410,8 @@ def _nested(data: dict) -> dict:
     an older perfception) moved into their groups; the nested form wins."""
     out: dict = {}
     for key, value in data.items():
-        if key in _DOTTED:
-            group, leaf = _DOTTED[key].split(".")
+        if key in SHORT_NAMES:
+            group, leaf = SHORT_NAMES[key].split(".")
             out.setdefault(group, {}).setdefault(leaf, value)
         elif isinstance(value, dict) and isinstance(out.get(key), dict):
             out[key] = {**out[key], **value}
