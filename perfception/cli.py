@@ -20,7 +20,7 @@ from types import UnionType
 from typing import Union, get_args, get_origin
 
 from .errors import InputError, PerfceptionError
-from .options import ConfigError, apply_overrides, config_types, field_docs, literal_choices
+from .options import ConfigError, apply_overrides, config_types, field_docs, field_ranges, literal_choices
 
 #: each config field's flag in the running program (``ConfigOptions.add_to`` fills it),
 #: so that an error naming a field (``${resume}``, ``${align.steps}``) names its flag
@@ -344,6 +344,7 @@ class ConfigOptions:
     def _add_fields(self, group, cls, base, parent: str) -> None:
         docs = field_docs(cls)
         types = config_types(cls)
+        ranges = field_ranges(cls)
         for f in dataclasses.fields(cls):
             dotted = f"{parent}{f.name}"
             if dotted in self.exclude or not f.init:
@@ -366,7 +367,8 @@ class ConfigOptions:
             _FLAGS[dotted] = flag
             _FLAGS.setdefault(f.name, flag)
             parse, is_bool = _value_parser(tp, flag)
-            shown = f"{help_text.rstrip('.')} (default: {_show(current)})".strip()
+            limits = f"; {ranges[f.name]}" if f.name in ranges else ""
+            shown = f"{help_text.rstrip('.')} (default: {_show(current)}{limits})".strip()
             if is_bool:
                 group.add_argument(
                     flag,

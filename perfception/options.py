@@ -10,15 +10,18 @@ codec writes every config as JSON and reads it back (:func:`config_to_json`,
 :func:`config_from_json`, and the :class:`JsonConfig` mixin that gives a
 config ``to_json`` / ``from_json``), nested configs and tuples included.
 
+A field's range is declared with its default (:func:`positive`,
+:func:`nonnegative`, :func:`fraction`, :func:`option`, as pydantic's
+``Field(gt=0)``) and checked by :class:`JsonConfig`'s ``__post_init__``: a
+config cannot exist with a value out of range, and ``--help`` shows the range.
+
 >>> from dataclasses import dataclass
 >>> @dataclass(frozen=True)
-... class Demo:
+... class Demo(JsonConfig):
 ...     '''Attributes:
 ...         size: edge length in voxels.
 ...     '''
-...     size: int = 4
-...     def __post_init__(self):
-...         check_fields(self, positive=("size",))
+...     size: int = positive(4)
 >>> field_docs(Demo)["size"]
 'edge length in voxels.'
 >>> apply_overrides(Demo(), {"size": 8})
@@ -36,7 +39,6 @@ import json
 import math
 import re
 import typing
-from collections.abc import Iterable
 from functools import cache
 from pathlib import Path
 from types import UnionType
@@ -118,18 +120,91 @@ def literal_choices(tp: Any) -> tuple | None:
     return None
 
 
-def check_fields(
-    cfg: Any,
-    positive: Iterable[str] = (),
-    nonnegative: Iterable[str] = (),
-    fraction: Iterable[str] = (),
-    at_least: dict[str, float] | None = None,
-) -> None:
-    """Raise :class:`ConfigError` for the first field out of its range; every
-    ``Literal`` field is checked against its choices. Call it from a config's
-    ``__post_init__``, so a config cannot exist with a bad value. Every
-    float field must be finite (NaN passes no comparison, so a range check
-    alone would let it through where no range is given)."""
+RANGE = "perfception.range"
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The values a numeric option may take: above ``above`` (exclusive), at
+    least ``at_least``, at most ``at_most``; ``None`` always passes (an option
+    that is off)."""
+
+    above: float | None = None
+    at_least: float | None = None
+    at_most: float | None = None
+
+    def check(self, name: str, value: Any) -> None:
+        if value is None or isinstance(value, tuple):
+            return
+        if self.at_least == 0 and self.at_most == 1:
+            if not 0 <= value <= 1:
+                raise ConfigError(name, value, "must lie in [0, 1]", "give a share between 0 and 1")
+            return
+        if self.above is not None and not value > self.above:
+            if self.above == 0:
+                raise ConfigError(name, value, "must be positive", "give a value above 0")
+            raise ConfigError(name, value, f"must be above {self.above:g}", f"give more than {self.above:g}")
+        if self.at_least is not None and not value >= self.at_least:
+            if self.at_least == 0:
+                raise ConfigError(name, value, "must not be negative", "give 0 or more")
+            raise ConfigError(name, value, f"must be at least {self.at_least:g}", f"give {self.at_least:g} or more")
+        if self.at_most is not None and not value <= self.at_most:
+            raise ConfigError(name, value, f"must be at most {self.at_most:g}", f"give {self.at_most:g} or less")
+
+    def __str__(self) -> str:
+        if self.at_least == 0 and self.at_most == 1:
+            return "0 to 1"
+        parts = [f"> {self.above:g}" if self.above is not None else ""]
+        parts += [f">= {self.at_least:g}" if self.at_least is not None else ""]
+        parts += [f"<= {self.at_most:g}" if self.at_most is not None else ""]
+        return ", ".join(p for p in parts if p)
+
+
+def option(
+    default: Any = dataclasses.MISSING,
+    *,
+    above: float | None = None,
+    at_least: float | None = None,
+    at_most: float | None = None,
+):
+    """A dataclass field with ``default`` (none: a required field) and its :class:`Range`."""
+    return dataclasses.field(default=default, metadata={RANGE: Range(above, at_least, at_most)})
+
+
+def positive(default: Any = dataclasses.MISSING):
+    """A field whose value must be above 0 (or None)."""
+    return option(default, above=0)
+
+
+def nonnegative(default: Any = dataclasses.MISSING):
+    """A field whose value must be 0 or more (or None)."""
+    return option(default, at_least=0)
+
+
+def fraction(default: Any = dataclasses.MISSING):
+    """A field whose value must lie in [0, 1] (or be None)."""
+    return option(default, at_least=0, at_most=1)
+
+
+@cache
+def field_ranges(cls: type) -> dict[str, Range]:
+    """``{field: Range}`` of a config class; a subclass that gives a field a
+    new default keeps the range its base declared."""
+    ranges: dict[str, Range] = {}
+    for base in reversed(cls.__mro__):
+        for f in base.__dict__.get("__dataclass_fields__", {}).values():
+            if RANGE in f.metadata:
+                ranges[f.name] = f.metadata[RANGE]
+    return ranges
+
+
+def check_fields(cfg: Any) -> None:
+    """Raise :class:`ConfigError` for the first field out of its declared
+    :class:`Range` or not one of its ``Literal`` choices. Every float field
+    must be finite (NaN passes no comparison, so a range check alone would let
+    it through where no range is given). :class:`JsonConfig` calls it after
+    ``__init__``; a config's own ``__post_init__`` calls
+    ``super().__post_init__()`` first."""
     for name, tp in config_types(type(cfg)).items():
         choices = literal_choices(tp)
         value = getattr(cfg, name)
@@ -137,22 +212,8 @@ def check_fields(
             raise ConfigError(name, value, "not an allowed value", f"use one of {', '.join(map(str, choices))}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(name, value, "is not a finite number", "give a number")
-    for name in positive:
-        v = getattr(cfg, name)
-        if v is not None and not v > 0:
-            raise ConfigError(name, v, "must be positive", "give a value above 0")
-    for name in nonnegative:
-        v = getattr(cfg, name)
-        if v is not None and not v >= 0:
-            raise ConfigError(name, v, "must not be negative", "give 0 or more")
-    for name in fraction:
-        v = getattr(cfg, name)
-        if v is not None and not 0 <= v <= 1:
-            raise ConfigError(name, v, "must lie in [0, 1]", "give a share between 0 and 1")
-    for name, lo in (at_least or {}).items():
-        v = getattr(cfg, name)
-        if v is not None and not v >= lo:
-            raise ConfigError(name, v, f"must be at least {lo:g}", f"give {lo:g} or more")
+    for name, r in field_ranges(type(cfg)).items():
+        r.check(name, getattr(cfg, name))
 
 
 def apply_overrides(cfg: Any, overrides: dict[str, Any]) -> Any:
@@ -236,7 +297,11 @@ def _frozen(value: Any) -> Any:
 
 
 class JsonConfig:
-    """Gives a config dataclass ``to_json`` and ``from_json`` (the codec above)."""
+    """The base of every config dataclass: ``to_json`` and ``from_json`` (the
+    codec above), and the range check (:func:`check_fields`) after ``__init__``."""
+
+    def __post_init__(self):
+        check_fields(self)
 
     def to_json(self) -> dict:
         return config_to_json(self)

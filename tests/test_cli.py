@@ -55,7 +55,7 @@ def test_every_field_becomes_an_option_with_its_docstring_as_help():
     assert "--optim.lr-density.lr-init" in text
     assert "--background.layers" in text and "--background.lr-color.lr-init" in text
     assert "--align.steps" in text and "--align.max-side" in text and "--align.interpolate" in text
-    assert "rays per step" in text and "(default: 4096)" in text
+    assert "rays per step" in text and "(default: 4096; > 0)" in text
 
 
 def test_short_and_dotted_flags_set_one_option_and_old_flat_files_read():

@@ -25,7 +25,7 @@ from multiprocessing.connection import wait
 from typing import Literal
 
 from ..io import check_write, make_folder, record_write
-from ..options import check_fields
+from ..options import JsonConfig, nonnegative, positive
 from .job import BuildConfig, SceneOutcome
 from .layout import DatasetLayout
 from .manifest import SceneEntry
@@ -37,7 +37,7 @@ OnResult = Callable[[SceneEntry, SceneOutcome], None]
 
 
 @dataclass(frozen=True)
-class EngineConfig:
+class EngineConfig(JsonConfig):
     """Where and how wide the scene jobs run.
 
     Attributes:
@@ -56,20 +56,13 @@ class EngineConfig:
     """
 
     engine: Literal["local", "ray"] = "local"
-    workers: int = 1
-    threads_per_worker: int | None = None
+    workers: int = positive(1)
+    threads_per_worker: int | None = positive(None)
     address: str | None = None
-    num_cpus: float | None = None
-    num_gpus: float = 0.0
-    max_retries: int = 2
-    max_pending: int | None = None
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            positive=("workers", "threads_per_worker", "num_cpus", "max_pending"),
-            nonnegative=("num_gpus", "max_retries"),
-        )
+    num_cpus: float | None = positive(None)
+    num_gpus: float = nonnegative(0.0)
+    max_retries: int = nonnegative(2)
+    max_pending: int | None = positive(None)
 
     @property
     def threads(self) -> int:

@@ -29,7 +29,7 @@ from ..errors import DefectiveSceneError, InputError
 from ..geometry.depth_init import InitConfig
 from ..geometry.poses import RandomPoseConfig
 from ..io import make_folder, write_json_atomic
-from ..options import ConfigError, check_fields
+from ..options import ConfigError, JsonConfig, nonnegative, positive
 from ..run.folder import atomic_folder, claim, is_ours, remove_ours, stale_temporaries
 from .layout import DatasetLayout
 from .manifest import SceneEntry
@@ -39,7 +39,7 @@ POSE_LAYERS = ("rgb", "fg", "bg", "mask")
 
 
 @dataclass(frozen=True)
-class BuildConfig:
+class BuildConfig(JsonConfig):
     """How every scene of a dataset is converted.
 
     Attributes:
@@ -66,20 +66,20 @@ class BuildConfig:
 
     min_psnr: float = 15.0
     max_lpips: float | None = None
-    min_frames: int = 10
+    min_frames: int = nonnegative(10)
     scannet_preset: str = "scannet"
     rgbd_preset: str = "scannet"
     co3d_preset: str = "co3d"
     nerf_preset: str = "object-quick"
     init: InitConfig = field(default_factory=InitConfig)
-    random_poses: int = 50
+    random_poses: int = nonnegative(50)
     poses: RandomPoseConfig = field(default_factory=RandomPoseConfig)
-    label_distance: float = 0.05
+    label_distance: float = positive(0.05)
     keep_work: bool = False
     fit_overrides: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        check_fields(self, nonnegative=("random_poses", "min_frames"), positive=("label_distance",))
+        super().__post_init__()
         from ..radiance.config import PRESETS
 
         for kind in ("scannet", "rgbd", "co3d", "nerf"):

@@ -25,7 +25,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.ply import write_ply
 from ..io import copy_file, make_folder, read_json, read_npz, write_image
-from ..options import ConfigError, check_fields
+from ..options import ConfigError, JsonConfig, nonnegative, positive
 from ..progress import Progress
 from ..radiance.formats.scene_file import SceneFile, load_scene
 from ..run.folder import claim, finish, remove_ours
@@ -35,7 +35,7 @@ WHAT = ("points", "mesh", "background", "views", "turntable", "report")
 
 
 @dataclass(frozen=True)
-class ExportConfig:
+class ExportConfig(JsonConfig):
     """What to export, and how.
 
     Attributes:
@@ -52,21 +52,17 @@ class ExportConfig:
     """
 
     what: tuple[str, ...] = WHAT
-    min_density: float = 0.0
-    view_min_density: float = 10.0
+    min_density: float = nonnegative(0.0)
+    view_min_density: float = nonnegative(10.0)
     mesh_level: float = 10.0
     view_size: tuple[int, int] = (320, 240)
-    views_per_kind: int = 3
-    frames: int = 36
-    turntable_side: int = 320
-    fps: int = 12
+    views_per_kind: int = positive(3)
+    frames: int = positive(36)
+    turntable_side: int = positive(320)
+    fps: int = positive(12)
 
     def __post_init__(self):
-        check_fields(
-            self,
-            nonnegative=("min_density", "view_min_density"),
-            positive=("views_per_kind", "frames", "turntable_side", "fps"),
-        )
+        super().__post_init__()
         bad = [w for w in self.what if w not in WHAT]
         if bad or not self.what:
             raise ConfigError("what", ",".join(self.what), "unknown or no exports", f"choose from {', '.join(WHAT)}")

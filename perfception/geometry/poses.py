@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..errors import InputError
-from ..options import ConfigError, check_fields
+from ..options import ConfigError, JsonConfig, nonnegative, positive
 from .camera import Camera
 from .conventions import look_at
 from .scene import SKIP_DUPLICATE_POSE, SKIP_FAR_CAMERA, SKIP_IMAGE_SIZE, Scene, SkippedFrame
@@ -39,7 +39,7 @@ MAX_CAMERAS = 100_000
 
 
 @dataclass(frozen=True)
-class RandomPoseConfig:
+class RandomPoseConfig(JsonConfig):
     """Attributes:
     count: poses per scene.
     max_rotation_deg: largest relative rotation of the two cameras drawn (degrees).
@@ -50,16 +50,14 @@ class RandomPoseConfig:
     seed: seeds every draw.
     """
 
-    count: int = 50
-    max_rotation_deg: float = 40.0
-    max_translation: float = 0.5
-    longest_side: int = 300
-    seed: int = 0
+    count: int = positive(50)
+    max_rotation_deg: float = positive(40.0)
+    max_translation: float = positive(0.5)
+    longest_side: int = positive(300)
+    seed: int = nonnegative(0)
 
     def __post_init__(self):
-        check_fields(
-            self, positive=("count", "max_rotation_deg", "max_translation", "longest_side"), nonnegative=("seed",)
-        )
+        super().__post_init__()
         if self.count > MAX_CAMERAS:
             raise ConfigError(
                 "count",

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from ..options import JsonConfig, check_fields
+from ..options import JsonConfig, fraction, nonnegative
 
 
 @dataclass(frozen=True)
@@ -58,25 +58,18 @@ class AugmentConfig(JsonConfig):
     """
 
     enabled: bool = True
-    dropout: float = 0.1
-    crop: float = 0.8
-    crop_probability: float = 0.3
+    dropout: float = fraction(0.1)
+    crop: float = fraction(0.8)
+    crop_probability: float = fraction(0.3)
     elastic: tuple = ((0.1, 0.2), (0.4, 0.8))
     rotate_z: bool = True
-    tilt_deg: float = 0.0
+    tilt_deg: float = nonnegative(0.0)
     scale: tuple[float, float] | None = (0.9, 1.1)
     flip: tuple[int, ...] = (0, 1)
-    translate: float = 0.2
-    jitter: float = 0.0
-    feature_jitter: float = 0.01
+    translate: float = nonnegative(0.2)
+    jitter: float = nonnegative(0.0)
+    feature_jitter: float = nonnegative(0.01)
     feature_jitter_on: Literal["all", "sh"] = "all"
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            nonnegative=("tilt_deg", "translate", "jitter", "feature_jitter"),
-            fraction=("dropout", "crop", "crop_probability"),
-        )
 
 
 #: segmentation (metres): the paper's augmentations with MinkowskiEngine's recipes
@@ -194,10 +187,7 @@ class Augment2dConfig(JsonConfig):
     crop_scale: tuple[float, float] = (0.35, 1.0)
     crop_ratio: tuple[float, float] = (0.75, 1.3333)
     flip: bool = True
-    color_jitter: float = 0.4
-
-    def __post_init__(self):
-        check_fields(self, nonnegative=("color_jitter",))
+    color_jitter: float = nonnegative(0.4)
 
 
 def augment_image(img: np.ndarray, size: int, cfg: Augment2dConfig, rng: np.random.Generator) -> np.ndarray:

@@ -18,14 +18,14 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 from ..errors import InputError
-from ..options import ConfigError, JsonConfig, apply_overrides, check_fields
+from ..options import ConfigError, JsonConfig, apply_overrides, fraction, nonnegative, option, positive
 
 Background = Literal["white", "black", "gray", "random"]
 _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
 
 
 @dataclass(frozen=True)
-class LRSchedule:
+class LRSchedule(JsonConfig):
     """A learning rate per step, svox2's ``get_expon_lr_func``: log-linear
     from ``lr_init`` to ``lr_final`` over ``decay_steps``, optionally after a
     delay in which it ramps up from ``lr_init * delay_mult`` along a quarter sine.
@@ -38,14 +38,14 @@ class LRSchedule:
     delay_mult: share of the rate at step 0 of the ramp.
     """
 
-    lr_init: float
-    lr_final: float
-    decay_steps: int
-    delay_steps: int = 0
-    delay_mult: float = 1.0
+    lr_init: float = nonnegative()
+    lr_final: float = nonnegative()
+    decay_steps: int = positive()
+    delay_steps: int = nonnegative(0)
+    delay_mult: float = nonnegative(1.0)
 
     def __post_init__(self):
-        check_fields(self, positive=("decay_steps",), nonnegative=("lr_init", "lr_final", "delay_steps", "delay_mult"))
+        super().__post_init__()
         if (self.lr_init == 0) != (self.lr_final == 0):
             raise ConfigError(
                 "lr_final" if self.lr_final == 0 else "lr_init",
@@ -92,25 +92,20 @@ class BackgroundConfig(JsonConfig):
 
     color: Background = "black"
     eval_color: Background = "black"
-    layers: int = 0
+    layers: int = nonnegative(0)
     resolution: int = 64
-    brightness: float = 0.5
-    init_density: float = 0.1
-    threshold: float = 1.0
+    brightness: float = nonnegative(0.5)
+    init_density: float = nonnegative(0.1)
+    threshold: float = nonnegative(1.0)
     lr_density: LRSchedule = LRSchedule(3.0, 3e-3, 250000)
     lr_color: LRSchedule = LRSchedule(0.1, 5e-6, 250000)
-    lambda_tv_density: float = 1e-3
-    lambda_tv_color: float = 1e-3
-    tv_fraction: float = 0.01
-    foreground_delay_steps: int = 0
+    lambda_tv_density: float = nonnegative(1e-3)
+    lambda_tv_color: float = nonnegative(1e-3)
+    tv_fraction: float = fraction(0.01)
+    foreground_delay_steps: int = nonnegative(0)
 
     def __post_init__(self):
-        check_fields(
-            self,
-            nonnegative=("layers", "brightness", "init_density", "threshold", "lambda_tv_density", "lambda_tv_color")
-            + ("foreground_delay_steps",),
-            fraction=("tv_fraction",),
-        )
+        super().__post_init__()
         if self.layers == 1 or (self.layers and self.resolution < 2):
             raise ConfigError(
                 "layers",
@@ -141,20 +136,13 @@ class AlignConfig(JsonConfig):
             and background).
     """
 
-    max_side: int = 320
-    rounds: int = 2
+    max_side: int = positive(320)
+    rounds: int = positive(2)
     iterations: tuple[int, ...] = (20, 10, 5)
-    max_rotation_deg: float = 5.0
-    max_translation: float = 0.1
-    depth_diff: float = 0.035
-    min_alpha: float = 0.5
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            positive=("max_side", "rounds", "max_rotation_deg", "max_translation", "depth_diff"),
-            fraction=("min_alpha",),
-        )
+    max_rotation_deg: float = positive(5.0)
+    max_translation: float = positive(0.1)
+    depth_diff: float = positive(0.035)
+    min_alpha: float = fraction(0.5)
 
 
 @dataclass(frozen=True)
@@ -212,23 +200,16 @@ class GridConfig(JsonConfig):
         density_dtype: ``float32`` or ``float16`` density in the scene file.
     """
 
-    resolution: int = 64
+    resolution: int = option(64, at_least=2)
     init: Literal["auto", "grid", "dense"] = "auto"
-    init_density: float = 0.1
-    object_margin: float = 1.05
+    init_density: float = nonnegative(0.1)
+    object_margin: float = option(1.05, at_least=0.1)
     upsample_steps: tuple[int, ...] = ()
-    upsample_threshold: float = 5.0
+    upsample_threshold: float = nonnegative(5.0)
     prune_steps: tuple[int, ...] = ()
-    prune_threshold: float = 5.0
-    prune_dilate: int = 2
+    prune_threshold: float = nonnegative(5.0)
+    prune_dilate: int = nonnegative(2)
     density_dtype: Literal["float32", "float16"] = "float32"
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            nonnegative=("upsample_threshold", "prune_threshold", "prune_dilate", "init_density"),
-            at_least={"resolution": 2, "object_margin": 0.1},
-        )
 
 
 @dataclass(frozen=True)
@@ -242,13 +223,10 @@ class OptimConfig(JsonConfig):
         rms_beta: RMSProp decay.
     """
 
-    batch_size: int = 4096
+    batch_size: int = positive(4096)
     lr_density: LRSchedule = LRSchedule(30.0, 0.05, 250000, 15000, 0.01)
     lr_sh: LRSchedule = LRSchedule(1e-2, 5e-6, 250000, 0, 0.01)
-    rms_beta: float = 0.95
-
-    def __post_init__(self):
-        check_fields(self, positive=("batch_size",), fraction=("rms_beta",))
+    rms_beta: float = fraction(0.95)
 
 
 @dataclass(frozen=True)
@@ -263,18 +241,11 @@ class LossConfig(JsonConfig):
         lambda_beta: beta loss weight on foreground transmittance (object scenes).
     """
 
-    lambda_tv_density: float = 5e-5
-    lambda_tv_sh: float = 5e-3
-    tv_fraction: float = 0.01
-    lambda_sparsity: float = 1e-10
-    lambda_beta: float = 0.0
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            nonnegative=("lambda_tv_density", "lambda_tv_sh", "lambda_sparsity", "lambda_beta"),
-            fraction=("tv_fraction",),
-        )
+    lambda_tv_density: float = nonnegative(5e-5)
+    lambda_tv_sh: float = nonnegative(5e-3)
+    tv_fraction: float = fraction(0.01)
+    lambda_sparsity: float = nonnegative(1e-10)
+    lambda_beta: float = nonnegative(0.0)
 
 
 @dataclass(frozen=True)
@@ -297,14 +268,14 @@ class ViewsConfig(JsonConfig):
     """
 
     image_size: tuple[int, int] | None = None
-    max_image_side: int | None = None
-    near_clip: float = 0.0
+    max_image_side: int | None = positive(None)
+    near_clip: float = fraction(0.0)
     holdout: str = "every:10"
-    max_frames: int = 1500
+    max_frames: int = positive(1500)
     object_frames: bool = False
 
     def __post_init__(self):
-        check_fields(self, positive=("max_frames", "max_image_side"), fraction=("near_clip",))
+        super().__post_init__()
         if not _HOLDOUT.fullmatch(self.holdout):
             raise ConfigError("holdout", self.holdout, "is not every:N, evenly:N or split", "write it like every:10")
         if self.image_size is not None and min(self.image_size) <= 0:
@@ -328,15 +299,12 @@ class RunConfig(JsonConfig):
         device: ``cpu`` or ``cuda``.
     """
 
-    checkpoint_every: int = 500
-    checkpoint_seconds: float = 60.0
-    eval_every: int = 0
-    seed: int = 0
+    checkpoint_every: int = positive(500)
+    checkpoint_seconds: float = nonnegative(60.0)
+    eval_every: int = nonnegative(0)
+    seed: int = nonnegative(0)
     backend: Literal["auto", "kernel", "torch"] = "auto"
     device: str = "cpu"
-
-    def __post_init__(self):
-        check_fields(self, positive=("checkpoint_every",), nonnegative=("checkpoint_seconds", "eval_every", "seed"))
 
 
 @dataclass(frozen=True)
@@ -356,7 +324,7 @@ class FitConfig(JsonConfig):
     """
 
     preset: str = "quick"
-    steps: int = 1500
+    steps: int = positive(1500)
     grid: GridConfig = GridConfig()
     optim: OptimConfig = OptimConfig()
     loss: LossConfig = LossConfig()
@@ -366,7 +334,7 @@ class FitConfig(JsonConfig):
     run: RunConfig = RunConfig()
 
     def __post_init__(self):
-        check_fields(self, positive=("steps",))
+        super().__post_init__()
         for name, steps in (
             ("grid.upsample_steps", self.grid.upsample_steps),
             ("grid.prune_steps", self.grid.prune_steps),

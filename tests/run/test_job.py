@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import pytest
 
 from perfception.errors import InputError
-from perfception.options import JsonConfig, check_fields
+from perfception.options import JsonConfig, positive
 from perfception.run.job import Checkpointer, RunFolder, keep_log_until, run_steps
 
 
@@ -36,11 +36,8 @@ class ToyConfig(JsonConfig):
     every: checkpoint interval.
     """
 
-    steps: int = 12
-    every: int = 2
-
-    def __post_init__(self):
-        check_fields(self, positive=("steps", "every"))
+    steps: int = positive(12)
+    every: int = positive(2)
 
 
 @pytest.mark.parametrize(

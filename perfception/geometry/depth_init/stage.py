@@ -31,7 +31,7 @@ import numpy as np
 
 from ...errors import DefectiveSceneError, InputError
 from ...io import write_json_atomic
-from ...options import ConfigError, check_fields
+from ...options import ConfigError, JsonConfig, fraction, nonnegative, option, positive
 from ...progress import Progress
 from ...resources import require_memory
 from ...run.folder import atomic_folder
@@ -46,7 +46,7 @@ from .voxels import connected_components, voxel_downsample
 
 
 @dataclass(frozen=True)
-class InitConfig:
+class InitConfig(JsonConfig):
     """Every option of the stage (defaults follow PeRFception's ScanNet recipe).
 
     Attributes:
@@ -70,48 +70,27 @@ class InitConfig:
         io_workers: threads that read frames ahead (results do not depend on it).
     """
 
-    max_frames: int = 1500
-    blur_threshold: float = 10.0
-    min_frames: int = 10
+    max_frames: int = positive(1500)
+    blur_threshold: float = nonnegative(10.0)
+    min_frames: int = nonnegative(10)
     image_size: tuple[int, int] | None = (640, 480)
-    max_depth: float = 6.0
-    min_depth: float = 0.0
-    points_per_frame: int = 5000
-    voxel_size: float = 0.05
-    keep_components_min: int = 0
-    grid_resolution: int = 256
-    dilate: int = 1
-    margin: float = 0.05
-    seed: int = 0
+    max_depth: float = positive(6.0)
+    min_depth: float = nonnegative(0.0)
+    points_per_frame: int = positive(5000)
+    voxel_size: float = positive(0.05)
+    keep_components_min: int = nonnegative(0)
+    grid_resolution: int = option(256, at_least=2)
+    dilate: int = nonnegative(1)
+    margin: float = nonnegative(0.05)
+    seed: int = nonnegative(0)
     tsdf_check: bool = False
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
-    agreement_threshold_m: float = 0.05
-    warn_below: float = 0.8
-    io_workers: int = 2
+    agreement_threshold_m: float = positive(0.05)
+    warn_below: float = fraction(0.8)
+    io_workers: int = positive(2)
 
     def __post_init__(self):
-        check_fields(
-            self,
-            positive=(
-                "max_frames",
-                "points_per_frame",
-                "voxel_size",
-                "max_depth",
-                "agreement_threshold_m",
-                "io_workers",
-            ),
-            nonnegative=(
-                "blur_threshold",
-                "min_frames",
-                "min_depth",
-                "keep_components_min",
-                "dilate",
-                "margin",
-                "seed",
-            ),
-            fraction=("warn_below",),
-            at_least={"grid_resolution": 2},
-        )
+        super().__post_init__()
         if self.min_depth >= self.max_depth:
             raise ConfigError("min_depth", self.min_depth, f"must be below max_depth={self.max_depth}", "lower it")
 

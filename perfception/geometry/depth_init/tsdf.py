@@ -10,12 +10,12 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from ...options import check_fields
+from ...options import JsonConfig, nonnegative, positive
 from ..frame import Frame
 
 
 @dataclass(frozen=True)
-class TsdfConfig:
+class TsdfConfig(JsonConfig):
     """Attributes:
     voxel_size: TSDF voxel edge (m).
     trunc_voxels: truncation distance in voxels.
@@ -26,19 +26,12 @@ class TsdfConfig:
     max_depth: depth beyond this (m) is not integrated.
     """
 
-    voxel_size: float = 0.02
-    trunc_voxels: float = 4.0
-    block_resolution: int = 8
-    block_count: int = 5000
-    weight_threshold: float = 2.0
-    max_depth: float = 6.0
-
-    def __post_init__(self):
-        check_fields(
-            self,
-            positive=("voxel_size", "trunc_voxels", "block_resolution", "block_count", "max_depth"),
-            nonnegative=("weight_threshold",),
-        )
+    voxel_size: float = positive(0.02)
+    trunc_voxels: float = positive(4.0)
+    block_resolution: int = positive(8)
+    block_count: int = positive(5000)
+    weight_threshold: float = nonnegative(2.0)
+    max_depth: float = positive(6.0)
 
 
 class TsdfIntegrator:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 from ...errors import InputError
-from ...options import check_fields
+from ...options import JsonConfig
 from ..scene import Scene
 from . import co3d, nerf, scannet, sens, sevenscenes, tum
 from .common import DepthEncoding, parse_depth_encoding
@@ -92,7 +92,7 @@ def open_scene(
 
 
 @dataclass(frozen=True)
-class SourceConfig:
+class SourceConfig(JsonConfig):
     """Where a capture is and how to read it: the options every app that reads
     a capture shares.
 
@@ -116,7 +116,7 @@ class SourceConfig:
     sequence: str | None = None
 
     def __post_init__(self):
-        check_fields(self)
+        super().__post_init__()
         if self.color_intrinsics is not None:
             _as_K(self.color_intrinsics)
 

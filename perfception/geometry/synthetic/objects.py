@@ -13,7 +13,7 @@ from typing import Literal
 
 import numpy as np
 
-from ...options import check_fields
+from ...options import JsonConfig, positive
 from ..camera import Camera
 from ..classes import nyu40_id
 from ..conventions import look_at
@@ -23,7 +23,7 @@ from .world import Material, World, WorldObject
 
 
 @dataclass(frozen=True)
-class ObjectConfig:
+class ObjectConfig(JsonConfig):
     """Attributes:
     seed: everything random derives from it.
     ground: put a textured ground plane under the object.
@@ -44,11 +44,8 @@ class ObjectConfig:
     environment: bool = False
     environment_seed: int | None = None
     family: Literal["toy", "table", "snowman", "tower", "mug", "lamp"] = "toy"
-    parts: int = 4
-    spacing: float = 0.03
-
-    def __post_init__(self):
-        check_fields(self, positive=("parts", "spacing"))
+    parts: int = positive(4)
+    spacing: float = positive(0.03)
 
 
 #: the shape families (classes) of :class:`ObjectConfig`

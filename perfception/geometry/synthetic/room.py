@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...options import check_fields
+from ...options import JsonConfig, nonnegative, positive
 from ..camera import Camera
 from ..classes import nyu40_id
 from ..conventions import look_at
@@ -41,7 +41,7 @@ FURNITURE = (
 
 
 @dataclass(frozen=True)
-class RoomConfig:
+class RoomConfig(JsonConfig):
     """What room to generate (every field has a sensible default).
 
     Attributes:
@@ -54,12 +54,9 @@ class RoomConfig:
 
     seed: int = 0
     size: tuple[float, float, float] | None = None
-    furniture: int = 6
+    furniture: int = nonnegative(6)
     ceiling: bool = True
-    spacing: float = 0.04
-
-    def __post_init__(self):
-        check_fields(self, positive=("spacing",), nonnegative=("furniture",))
+    spacing: float = positive(0.04)
 
 
 def random_material(rng: np.random.Generator, sat=(0.35, 0.8), val=(0.45, 0.9), patterns=PATTERNS[1:]) -> Material:

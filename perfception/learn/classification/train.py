@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from ...errors import InputError
-from ...options import ConfigError, JsonConfig, check_fields
+from ...options import ConfigError, JsonConfig, fraction, nonnegative, positive
 from ..augment import CLASSIFICATION_AUGMENT, NO_AUGMENT, Augment2dConfig, AugmentConfig, augment_image, center_crop
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
@@ -83,32 +83,27 @@ class ClassifyConfig(JsonConfig):
     task: Literal["3d", "2d"] = "3d"
     model: str | None = None
     features: Literal["none", "D", "SH", "SH+D"] = "SH+D"
-    stride: int = 1
-    min_density: float = 0.0
-    bg_aug: float = 0.5
-    image_size: int = 64
-    iterations: int = 1000
-    batch_size: int = 8
-    lr: float = 0.1
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    warmup: float = 0.05
-    label_smoothing: float = 0.005
+    stride: int = positive(1)
+    min_density: float = nonnegative(0.0)
+    bg_aug: float = fraction(0.5)
+    image_size: int = positive(64)
+    iterations: int = positive(1000)
+    batch_size: int = positive(8)
+    lr: float = positive(0.1)
+    momentum: float = nonnegative(0.9)
+    weight_decay: float = nonnegative(1e-4)
+    warmup: float = fraction(0.05)
+    label_smoothing: float = fraction(0.005)
     augment3d: AugmentConfig = CLASSIFICATION_AUGMENT
     augment2d: Augment2dConfig = Augment2dConfig()
-    seed: int = 0
-    checkpoint_every: int = 100
+    seed: int = nonnegative(0)
+    checkpoint_every: int = positive(100)
     device: str = "cpu"
     keep_freed_memory: bool = True
     class_names: tuple = ()
 
     def __post_init__(self):
-        check_fields(
-            self,
-            positive=("stride", "image_size", "iterations", "batch_size", "lr", "checkpoint_every"),
-            nonnegative=("min_density", "momentum", "weight_decay", "seed"),
-            fraction=("bg_aug", "warmup", "label_smoothing"),
-        )
+        super().__post_init__()
         known = CONFIGS_3D if self.task == "3d" else CONFIGS_2D
         if self.model is not None and self.model not in known:
             raise ConfigError("model", self.model, f"is not a {self.task} network", f"use one of {', '.join(known)}")

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...options import ConfigError, JsonConfig, check_fields
+from ...options import ConfigError, JsonConfig, fraction, nonnegative, positive
 from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_points
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
@@ -59,28 +59,23 @@ class SegmentConfig(JsonConfig):
 
     model: str = "Res16UNet14A"
     features: Literal["none", "D", "SH", "SH+D", "RGB"] = "SH+D"
-    iterations: int = 1000
-    batch_size: int = 2
-    lr: float = 0.1
-    momentum: float = 0.9
-    weight_decay: float = 1e-4
-    voxel_size: float = 0.05
-    min_density: float = 0.0
-    seed: int = 0
-    checkpoint_every: int = 100
+    iterations: int = positive(1000)
+    batch_size: int = positive(2)
+    lr: float = positive(0.1)
+    momentum: float = nonnegative(0.9)
+    weight_decay: float = nonnegative(1e-4)
+    voxel_size: float = positive(0.05)
+    min_density: float = nonnegative(0.0)
+    seed: int = nonnegative(0)
+    checkpoint_every: int = positive(100)
     augment: AugmentConfig = SEGMENTATION_AUGMENT
     class_names: tuple = SCANNET20_NAMES
-    bn_momentum: float = 0.02
+    bn_momentum: float = fraction(0.02)
     device: str = "cpu"
     keep_freed_memory: bool = True
 
     def __post_init__(self):
-        check_fields(
-            self,
-            positive=("iterations", "batch_size", "lr", "voxel_size", "checkpoint_every"),
-            nonnegative=("momentum", "weight_decay", "min_density", "seed"),
-            fraction=("bn_momentum",),
-        )
+        super().__post_init__()
         if self.model not in UNET_CONFIGS:
             raise ConfigError("model", self.model, "is not a known network", f"use one of {', '.join(UNET_CONFIGS)}")
 

@@ -28,7 +28,7 @@ from ...errors import InputError
 from ...geometry.camera import Camera
 from ...geometry.readers.nerf import write_transforms
 from ...io import check_writes, make_folder, to_uint8, write_image
-from ...options import ConfigError, check_fields
+from ...options import ConfigError, JsonConfig, positive
 from ...progress import Progress
 from ...run.folder import claim, finish, remove_ours
 from ..formats.scene_file import SceneFile
@@ -40,7 +40,7 @@ MASK_ALPHA = 0.1
 
 
 @dataclass(frozen=True)
-class RenderConfig:
+class RenderConfig(JsonConfig):
     """How to render a scene file.
 
     Attributes:
@@ -52,12 +52,12 @@ class RenderConfig:
     """
 
     layers: tuple[str, ...] = ("rgb",)
-    scale: float = 1.0
+    scale: float = positive(1.0)
     background: Literal["white", "black", "gray"] | None = None
     backend: Literal["auto", "kernel", "torch"] = "auto"
 
     def __post_init__(self):
-        check_fields(self, positive=("scale",))
+        super().__post_init__()
         unknown = [x for x in self.layers if x not in LAYERS]
         if unknown or not self.layers:
             raise ConfigError(
