@@ -57,7 +57,9 @@ def child(threads: int, iterations: int, model: str, keep: bool) -> dict:
     from perfception.learn.segmentation.train import SegmentConfig, SegmentTrainer
 
     scene = room()
-    cfg = SegmentConfig(model=model, features="RGB", batch_size=1, iterations=1000, lr=0.02, keep_freed_memory=keep)
+    cfg = SegmentConfig(model=model, features="RGB").with_options(
+        batch_size=1, steps=1000, lr=0.02, keep_freed_memory=keep
+    )
     trainer = SegmentTrainer(cfg, [scene])
     for _ in range(2):
         trainer.train_step()

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """3D semantic segmentation end to end on generated rooms, held-out mIoU.
 
-    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 25] [--iterations 600] [--batch-size 1]
+    python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 25] [--steps 600] [--batch-size 1]
                                       [--work DIR] [--features none SH+D] [--seeds 0 1 2] [--json]
 
 Each room (seeded generator, ScanNet layout, NYU40-labelled mesh) goes through
@@ -130,7 +130,7 @@ def main() -> None:
     ap.add_argument("--train-rooms", type=int, default=10)
     ap.add_argument("--test-rooms", type=int, default=25)
     ap.add_argument(
-        "--iterations",
+        "--steps",
         type=int,
         default=600,
         help="600 fits the 30-minute goal since the C++ sparse-conv kernel "
@@ -160,7 +160,7 @@ def main() -> None:
         result = {
             "train_rooms": len(train),
             "test_rooms": len(test),
-            "iterations": args.iterations,
+            "iterations": args.steps,
             "batch_size": args.batch_size,
             "train_voxels": int(sum(len(s) for s in train)),
             "test_voxels": int(sum(len(s) for s in test)),
@@ -173,14 +173,8 @@ def main() -> None:
             runs = []
             for seed in args.seeds:
                 t = time.perf_counter()
-                cfg = SegmentConfig(
-                    model="Res16UNet14A",
-                    features=mode,
-                    iterations=args.iterations,
-                    batch_size=args.batch_size,
-                    lr=args.lr,
-                    seed=seed,
-                    checkpoint_every=10**9,
+                cfg = SegmentConfig(model="Res16UNet14A", features=mode).with_options(
+                    steps=args.steps, batch_size=args.batch_size, lr=args.lr, seed=seed, checkpoint_every=10**9
                 )
                 run = work / "runs" / f"{mode}_seed{seed}"
                 trainer = train_run(run, cfg, train, resume=(run / "checkpoint.pt").exists(), show_progress=False)
@@ -208,7 +202,7 @@ def main() -> None:
         result["seconds"] = time.perf_counter() - t0
     lines = [
         f"segmentation on generated rooms: {result['train_rooms']} train / {result['test_rooms']} held-out rooms, "
-        f"Res16UNet14A, {args.iterations} iterations x batch {args.batch_size}, torch threads "
+        f"Res16UNet14A, {args.steps} steps x batch {args.batch_size}, torch threads "
         f"{torch.get_num_threads()}",
         f"  rooms: {result['train_voxels']} train / {result['test_voxels']} held-out voxels, fit PSNR "
         f"{result['fit_psnr_mean']:.1f} dB, prepared in {prep_seconds:.0f} s",

@@ -235,6 +235,28 @@ def apply_overrides(cfg: Any, overrides: dict[str, Any]) -> Any:
     return dataclasses.replace(cfg, **changes)
 
 
+def short_names(groups: dict[str, type]) -> dict[str, str]:
+    """``{leaf: "group.leaf"}`` for every field of each nested config in
+    ``groups`` (``{"optim": SgdConfig}``): the flat name an option had before
+    the options were nested, and its short flag."""
+    return {f.name: f"{group}.{f.name}" for group, cls in groups.items() for f in dataclasses.fields(cls)}
+
+
+def nest(data: dict, short: dict[str, str]) -> dict:
+    """``data`` with options given by their flat names (``short``, from
+    :func:`short_names`) moved into their groups; the nested form wins."""
+    out: dict = {}
+    for key, value in data.items():
+        if key in short:
+            group, leaf = short[key].split(".")
+            out.setdefault(group, {}).setdefault(leaf, value)
+        elif isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = {**out[key], **value}
+        else:
+            out[key] = value
+    return out
+
+
 # --- JSON codec ----------------------------------------------------------------
 
 
@@ -243,12 +265,14 @@ def config_to_json(cfg: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
-def config_from_json(cls: type, data: dict, where: str = "") -> Any:
+def config_from_json(cls: type, data: dict, where: str = "", base: Any = None) -> Any:
     """The ``cls`` config that :func:`config_to_json` wrote as ``data``.
 
     Types come from the annotations: nested configs, tuples (of any depth) and
     paths are rebuilt. A field ``data`` lacks (an option newer than the file)
-    takes its default; a key ``cls`` lacks (an option since removed) is
+    takes its value in ``base`` (default: the class's default), a nested
+    config's from its parent's default (a trainer's ``optim`` batch size, not
+    the SGD config's own); a key ``cls`` lacks (an option since removed) is
     ignored. A value of the wrong kind, or out of range, is a
     :class:`ConfigError` naming the dotted field."""
     if not isinstance(data, dict):
@@ -257,21 +281,31 @@ def config_from_json(cls: type, data: dict, where: str = "") -> Any:
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.init and f.name in data:
-            kwargs[f.name] = _decode(types[f.name], data[f.name], f"{where}{f.name}")
+            inner = getattr(base, f.name) if base is not None else _default_of(f)
+            kwargs[f.name] = _decode(types[f.name], data[f.name], f"{where}{f.name}", inner)
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError as e:
         raise (e.nested(where.rstrip(".")) if where else e) from None
 
 
-def _decode(tp: Any, value: Any, where: str) -> Any:
+def _default_of(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _decode(tp: Any, value: Any, where: str, default: Any = None) -> Any:
     if get_origin(tp) in (Union, UnionType):
         if value is None and type(None) in get_args(tp):
             return None
         rest = [a for a in get_args(tp) if a is not type(None)]
         tp = rest[0] if len(rest) == 1 else Any
     if dataclasses.is_dataclass(tp):
-        return config_from_json(tp, value, where + ".")
+        base = default if dataclasses.is_dataclass(default) and isinstance(default, tp) else None
+        return config_from_json(type(base) if base is not None else tp, value, where + ".", base)
     if tp is tuple or get_origin(tp) is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(where, value, "is not a list", "write a JSON list")

@@ -306,7 +306,7 @@ CASES: list[Case] = [
             _payload(
                 _marked(w / "run", "segment train") / "checkpoint.pt", w, "perfception-segmentation-checkpoint"
             ).parent,
-            "--iterations",
+            "--steps",
             "2",
             "--resume",
             "--quiet",
@@ -1063,7 +1063,7 @@ ROUND_TWO: list[Case] = [
             _dataset(w, s),
             "--out",
             _held(w / "run", "segment train"),
-            "--iterations",
+            "--steps",
             "2",
             "--quiet",
         ],
@@ -1078,7 +1078,7 @@ ROUND_TWO: list[Case] = [
             _six_scene_dataset(w, s),
             "--out",
             _held(w / "run", "classify train"),
-            "--iterations",
+            "--steps",
             "2",
             "--quiet",
         ],
@@ -1130,14 +1130,14 @@ ROUND_TWO: list[Case] = [
     Case(
         "segment train on a folder of fits, one killed mid-rewrite",
         "segment",
-        lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--iterations", "2", "--quiet"],
+        lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--steps", "2", "--quiet"],
         2,
         r"fit/scene\.npz: is in a folder that perfception fit left half-written",
     ),
     Case(
         "classify train on a folder of fits, one killed mid-rewrite",
         "classify",
-        lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--iterations", "2", "--quiet"],
+        lambda w, s: ["train", _dataset_of_half_written_fit(w, s), "--out", w / "run", "--steps", "2", "--quiet"],
         2,
         r"left half-written",
     ),

@@ -97,7 +97,7 @@ def test_segmentation_and_classification_eval_are_device_clean():
     rng = np.random.default_rng(38)
     pts = rng.uniform(0, 2, (3000, 3))
     scene = voxelize_cloud("s", pts, (pts[:, 2] > 1).astype(np.int64), None, 0.1)
-    cfg = SegmentConfig(features="none", iterations=1, voxel_size=0.1)
+    cfg = SegmentConfig(features="none", voxel_size=0.1).with_options(steps=1)
     cpu = build_segmenter(cfg).eval()
     gpu = copy.deepcopy(cpu).to(CUDA)
     pred_cpu, prob_cpu = predict(cpu, cfg, scene)

@@ -1,7 +1,7 @@
 """Classify fitted object scenes: 3D on their voxels, 2D on their renders (with background augmentation).
 
     python apps/classify.py train DATASET --out RUN [--task 3d|2d] [--model M] [--features none|D|SH|SH+D]
-                                  [--bg-aug P] [--iterations N] [--train-on renders|photos] [--resume]
+                                  [--bg-aug P] [--steps N] [--train-on renders|photos] [--resume]
     python apps/classify.py eval RUN DATASET [--split test] [--on renders|photos] [--out metrics.json]
     python apps/classify.py predict RUN INPUT --out predictions.json
 
@@ -38,10 +38,13 @@ from perfception.learn.classification import (
     train_run,
 )
 from perfception.learn.classification.samples import read_rgb, render_views
+from perfception.learn.config import SHORT_FLAGS
 from perfception.learn.models import parameter_count
 from perfception.run.folder import claim, claim_file, stamp
 
-CLASSIFY = ConfigOptions(ClassifyConfig, exclude=("class_names", "augment3d.elastic"), title="training options")
+CLASSIFY = ConfigOptions(
+    ClassifyConfig, exclude=("class_names", "augment3d.elastic"), title="training options", short=SHORT_FLAGS
+)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
@@ -50,7 +53,7 @@ def cmd_train(args) -> int:
     claim(
         args.out, "classify train", (args.dataset,)
     )  # before the dataset's splits are written: a refusal changes nothing
-    cset = open_classification(args.dataset, cfg.seed, cache=args.cache)
+    cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache)
     cfg = replace(cfg, class_names=cset.class_names)
     _check_split_classes(cset)
     train = load_samples(cset, "train", cfg, args.train_on, show_progress=not args.quiet)
@@ -65,9 +68,9 @@ def cmd_train(args) -> int:
     print(
         f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training "
         "scenes "
-        f"of {len(cfg.class_names)} classes, {trainer.step} iterations in {trainer.seconds:.0f} s"
+        f"of {len(cfg.class_names)} classes, {trainer.step} steps in {trainer.seconds:.0f} s"
     )
-    if trainer.step < cfg.iterations:
+    if trainer.step < cfg.optim.steps:
         return 0
     model, cfg = load_model(out)
     metrics = _evaluate(model, cfg, cset, "test", "renders", out / "metrics.json", out / "confusion.png", args.quiet)
@@ -110,7 +113,7 @@ def cmd_eval(args) -> int:
     out = claim_file(args.out or run / f"metrics_{args.split}_{args.on}.json", (args.dataset,))
     claim_file(out.with_suffix(".png"), (args.dataset,))
     model, cfg = load_model(run)
-    cset = open_classification(args.dataset, cfg.seed, cache=args.cache)
+    cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache)
     if cset.class_names != cfg.class_names:
         raise InputError(
             Path(args.dataset),

@@ -63,13 +63,8 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     labels = label_scene_file(out / "fit" / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     log(f"room: {labels.labels.share_labelled * 100:.0f}% of voxels labelled")
     train_cfg = SegmentConfig(
-        model="Res16UNet14A",
-        features="SH+D",
-        iterations=40 if quick else 150,
-        batch_size=1,
-        lr=0.02,
-        augment=replace(SEGMENTATION_AUGMENT, dropout=0.0, crop=1.0),
-    )
+        model="Res16UNet14A", features="SH+D", augment=replace(SEGMENTATION_AUGMENT, dropout=0.0, crop=1.0)
+    ).with_options(steps=40 if quick else 150, batch_size=1, lr=0.02)
     voxels = scene_from_fit(out / "fit")
     trainer = train_run(out / "run", train_cfg, [voxels], show_progress=False)
     metrics = evaluate(trainer.model.eval(), train_cfg, [voxels])
@@ -83,7 +78,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
         {"label": pred.astype(np.uint16), "confidence": prob.max(1).astype(np.float32)},
     )
     log(
-        f"room: Res16UNet14A trained {trainer.step} iterations ({trainer.seconds:.0f} s), mIoU on this room "
+        f"room: Res16UNet14A trained {trainer.step} steps ({trainer.seconds:.0f} s), mIoU on this room "
         f"{metrics['miou'] * 100:.1f}% (a fit, not a held-out score)"
     )
     return {

@@ -2,7 +2,7 @@
 
     python apps/segment.py label SCENE_FILE LABELLED_PLY [--out LABELS.npz] [--max-distance 0.05]
     python apps/segment.py train DATASET --out RUN [--model Res16UNet14A|18A|34C] [--features none|D|SH|SH+D|RGB]
-                                 [--iterations N] [--batch-size B] [--no-augment] [--resume]
+                                 [--steps N] [--batch-size B] [--no-augment] [--resume]
     python apps/segment.py eval RUN DATASET [--out metrics.json]
     python apps/segment.py predict RUN SCENE_FILE_OR_PLY --out DIR
 
@@ -24,6 +24,7 @@ from perfception.errors import InputError
 from perfception.geometry.classes import palette_colors
 from perfception.geometry.ply import write_ply
 from perfception.io import savez_atomic, write_json_atomic
+from perfception.learn.config import SHORT_FLAGS
 from perfception.learn.models import parameter_count
 from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
 from perfception.learn.segmentation.train import SegmentConfig, evaluate, load_model, predict, train_run
@@ -34,6 +35,7 @@ TRAIN = ConfigOptions(
     exclude=("class_names", "augment.elastic"),
     flags={"augment.enabled": "--augment"},
     title="training options",
+    short=SHORT_FLAGS,
 )
 
 
@@ -66,7 +68,7 @@ def cmd_train(args) -> int:
     trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
     print(
         f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.step} "
-        f"iterations in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
+        f"steps in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
     )
     return 0
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..run.job import Checkpointer, RunFolder, run_steps
+from ..run.job import RunFolder, run_steps
 from ..run.state import load_state, save_state
 from .allocator import keep_freed_memory
 
@@ -28,18 +28,24 @@ MODEL_FILE = "model.pt"
 
 
 class SgdTrainer:
-    """The state every trainer shares: ``cfg`` (with ``iterations``,
-    ``checkpoint_every``, ``seed``, ``keep_freed_memory``: see
-    :mod:`.allocator`), the model, its optimiser and schedule,
+    """The state every trainer shares: ``cfg`` (with ``optim``, a
+    :class:`~.config.SgdConfig`, and ``run``, a :class:`~.config.TrainRunConfig`),
+    the model, its SGD optimiser and schedule (:meth:`.SgdConfig.lr_factor`),
     the random generator, the step count and the training seconds."""
 
-    def __init__(self, cfg, model: torch.nn.Module, opt: torch.optim.Optimizer, sched):
-        if cfg.keep_freed_memory:
+    def __init__(self, cfg, model: torch.nn.Module):
+        if cfg.run.keep_freed_memory:
             keep_freed_memory()
-        self.cfg, self.model, self.opt, self.sched = cfg, model, opt, sched
-        self.rng = np.random.default_rng(cfg.seed)
+        self.cfg, self.model = cfg, model
+        self.opt = torch.optim.SGD(self.param_groups(), lr=cfg.optim.lr, momentum=cfg.optim.momentum)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, cfg.optim.lr_factor)
+        self.rng = np.random.default_rng(cfg.run.seed)
         self.step = 0
         self.seconds = 0.0
+
+    def param_groups(self) -> list:
+        """The optimiser's parameter groups: every parameter with the weight decay."""
+        return [{"params": list(self.model.parameters()), "weight_decay": self.cfg.optim.weight_decay}]
 
     def train_step(self) -> dict:
         raise NotImplementedError
@@ -120,19 +126,20 @@ def train_in_folder(
         return trainer
     if resume:
         folder.resume(trainer, cfg)
-    until = cfg.iterations if stop_after is None else min(cfg.iterations, trainer.step + stop_after)
+    steps = cfg.optim.steps
+    until = steps if stop_after is None else min(steps, trainer.step + stop_after)
     run_steps(
         trainer,
         until,
-        cfg.iterations,
+        steps,
         folder,
         cfg,
-        Checkpointer(cfg.checkpoint_every),
+        cfg.run.checkpointer(),
         desc=desc,
         show_progress=show_progress,
         postfix=postfix,
     )
-    if trainer.step >= cfg.iterations:
+    if trainer.step >= steps:
         save_state(folder.path / MODEL_FILE, trainer.model_state(), model_format)
         folder.finish(cfg, extra)
     return trainer
@@ -159,7 +166,7 @@ def load_trained(run_or_file: Path, fmt: str, config_cls, build: Callable, progr
     state = load_state(p, fmt, "trained model", f"point at a run folder of {program} train")
     try:
         cfg = config_cls.from_json(state["config"])
-        model = build(replace(cfg, device="cpu"))
+        model = build(replace(cfg, run=replace(cfg.run, device="cpu")))
         model.load_state_dict(state["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         if isinstance(e, InputError):

@@ -18,7 +18,18 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 from ..errors import InputError
-from ..options import ConfigError, JsonConfig, apply_overrides, fraction, nonnegative, option, positive
+from ..options import (
+    ConfigError,
+    JsonConfig,
+    apply_overrides,
+    fraction,
+    nest,
+    nonnegative,
+    option,
+    positive,
+    short_names,
+)
+from ..run.config import RunConfig
 
 Background = Literal["white", "black", "gray", "random"]
 _HOLDOUT = re.compile(r"(every|evenly):[1-9][0-9]*|split")
@@ -283,28 +294,20 @@ class ViewsConfig(JsonConfig):
 
 
 @dataclass(frozen=True)
-class RunConfig(JsonConfig):
+class FitRunConfig(RunConfig):
     """Where and how a fit runs, and what it leaves on the way.
 
     Attributes:
-        checkpoint_every: steps between checkpoints (resume points).
-        checkpoint_seconds: at least this many seconds (wall clock) between
-            checkpoints: the next is written at the first multiple of
-            ``checkpoint_every`` this long after the last (a run's first one,
-            and the one where it stops, always); 0: at every multiple.
         eval_every: steps between held-out PSNR probes on the first test view
             (``test_psnr`` in the run's log and progress line; 0: never).
         seed: seeds ray sampling and TV voxel choice.
         backend: ``auto``, ``kernel`` or ``torch``.
-        device: ``cpu`` or ``cuda``.
     """
 
-    checkpoint_every: int = positive(500)
-    checkpoint_seconds: float = nonnegative(60.0)
+    checkpoint_every: int = 500
+    checkpoint_seconds: float = 60.0
     eval_every: int = nonnegative(0)
-    seed: int = nonnegative(0)
     backend: Literal["auto", "kernel", "torch"] = "auto"
-    device: str = "cpu"
 
 
 @dataclass(frozen=True)
@@ -331,7 +334,7 @@ class FitConfig(JsonConfig):
     background: BackgroundConfig = BackgroundConfig()
     align: FitAlignConfig = FitAlignConfig()
     views: ViewsConfig = ViewsConfig()
-    run: RunConfig = RunConfig()
+    run: FitRunConfig = FitRunConfig()
 
     def __post_init__(self):
         super().__post_init__()
@@ -347,45 +350,22 @@ class FitConfig(JsonConfig):
     def from_json(cls, data: dict):
         """A config as :meth:`to_json` wrote it; one written before the options
         were nested (every option at the top) is read too."""
-        return super().from_json(_nested(data) if isinstance(data, dict) else data)
+        return super().from_json(nest(data, SHORT_NAMES) if isinstance(data, dict) else data)
 
 
 #: each nested option's short name (its own, and its name before the options
 #: were nested): ``--resolution`` for ``--grid.resolution``, and
 #: ``preset("quick", resolution=32)``
 SHORT_NAMES = {
-    **{
-        f: f"{group}.{f}"
-        for group, cls in (
-            ("grid", GridConfig),
-            ("optim", OptimConfig),
-            ("loss", LossConfig),
-            ("views", ViewsConfig),
-            ("run", RunConfig),
-        )
-        for f in cls.__dataclass_fields__
-    },
+    **short_names(
+        {"grid": GridConfig, "optim": OptimConfig, "loss": LossConfig, "views": ViewsConfig, "run": FitRunConfig}
+    ),
     "foreground_delay_steps": "background.foreground_delay_steps",
 }
 
 
 #: the short flag of each dotted option (for the command line)
 SHORT_FLAGS = {dotted: short for short, dotted in SHORT_NAMES.items()}
-
-
-def _nested(data: dict) -> dict:
-    """``data`` with options given by their short names (or written flat, by
-    an older perfception) moved into their groups; the nested form wins."""
-    out: dict = {}
-    for key, value in data.items():
-        if key in SHORT_NAMES:
-            group, leaf = SHORT_NAMES[key].split(".")
-            out.setdefault(group, {}).setdefault(leaf, value)
-        elif isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = {**out[key], **value}
-        else:
-            out[key] = value
-    return out
 
 
 def _scaled(cfg: FitConfig, steps: int) -> FitConfig:
@@ -496,7 +476,7 @@ def with_overrides(cfg: FitConfig, overrides: dict) -> FitConfig:
     """``cfg`` with ``overrides`` applied (nested options as dicts of their
     group, or by their :data:`SHORT_NAMES`); a new ``steps`` scales the
     event steps and schedules with it (unless they are given too)."""
-    overrides = _nested(overrides)
+    overrides = nest(overrides, SHORT_NAMES)
     steps = overrides.pop("steps", None)
     if steps is not None and steps != cfg.steps:
         cfg = _scaled(cfg, int(steps))

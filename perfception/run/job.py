@@ -3,8 +3,10 @@ the finished check, the same for a fit and for every training run.
 
 A job is anything with ``step`` (steps done), ``advance()`` (one step,
 returning its log entry: plain values), ``state_dict()`` and
-``load_state_dict(state)``; :func:`run_steps` advances it, logging each step
-and checkpointing when the :class:`Checkpointer` says. The folder
+``load_state_dict(state)``; :func:`run_steps` advances it, logging each step,
+running its :class:`Callback` s (what happens beside the steps at given
+steps: a fit's upsampling, pruning, camera alignment and probes) and
+checkpointing when the :class:`Checkpointer` says. The folder
 (:class:`RunFolder`) holds:
 
 * ``checkpoint.pt``: the resume point (a state file, :mod:`.state`), removed
@@ -21,7 +23,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -47,6 +49,23 @@ class Job(Protocol):
     def state_dict(self) -> dict: ...
 
     def load_state_dict(self, state: dict) -> None: ...
+
+
+@dataclass(frozen=True)
+class Callback:
+    """Something :func:`run_steps` does beside the steps (nerfstudio's
+    ``TrainingCallback``): ``func(step)`` at the step counts ``at`` and at
+    every multiple of ``every`` (0: none), before the step that starts there
+    (``before``: upsampling, pruning, camera alignment) or after the step that
+    ends there, its dict merged into that step's log entry (a probe)."""
+
+    func: Callable[[int], dict | None]
+    at: Collection[int] = ()
+    every: int = 0
+    before: bool = False
+
+    def due(self, step: int) -> bool:
+        return step in self.at or (self.every > 0 and step > 0 and step % self.every == 0)
 
 
 @dataclass
@@ -218,16 +237,26 @@ def run_steps(
     show_progress: bool = True,
     postfix: Callable[[dict], str] | None = None,
     on_checkpoint: Callable[[float], None] | None = None,
+    callbacks: Sequence[Callback] = (),
 ) -> None:
-    """Advance ``job`` to step ``until`` (of ``total``): each step's entry goes
-    to the folder's log, a checkpoint is written when ``checkpointer`` says
-    (``on_checkpoint`` gets the seconds it took)."""
+    """Advance ``job`` to step ``until`` (of ``total``), running the
+    ``callbacks`` due around each step: each step's entry goes to the folder's
+    log, a checkpoint is written when ``checkpointer`` says (``on_checkpoint``
+    gets the seconds it took)."""
+    before = [c for c in callbacks if c.before]
+    after = [c for c in callbacks if not c.before]
     bar = Progress(total, desc, enabled=show_progress, initial=job.step, log_every=5.0)
     log_ctx = append_file(folder.log_file) if folder is not None else None
     log = log_ctx.__enter__() if log_ctx is not None else None
     try:
         while job.step < until:
+            for c in before:
+                if c.due(job.step):
+                    c.func(job.step)
             entry = job.advance()
+            for c in after:
+                if c.due(job.step):
+                    entry.update(c.func(job.step) or {})
             bar.update(postfix=postfix(entry) if postfix else "")
             if log is not None:
                 log.write(json.dumps(entry, allow_nan=False) + "\n")

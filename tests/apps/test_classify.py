@@ -56,7 +56,7 @@ def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dat
         "SH+D",
         "--stride",
         "2",
-        "--iterations",
+        "--steps",
         "12",
         "--batch-size",
         "2",
@@ -95,7 +95,7 @@ def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, 
         run,
         "--task",
         "2d",
-        "--iterations",
+        "--steps",
         "3",
         "--batch-size",
         "4",
@@ -121,16 +121,16 @@ def test_clear_errors_for_missing_labels_small_classes_and_missing_renders(objec
     for sid in ("table0", "table1", "snowman0", "snowman1", "snowman2", "table2"):
         (plain / sid).mkdir(parents=True)
         shutil.copy2(object_dataset / "scenes" / sid / "scene.npz", plain / sid / "scene.npz")
-    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r1", "--iterations", "2")
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r1", "--steps", "2")
     assert proc.returncode == 2 and "have no label" in proc.stderr and "labels.csv" in proc.stderr
     (plain / "labels.csv").write_text(
         "scene,label\ntable0,table\ntable1,table\nsnowman0,s\nsnowman1,s\nsnowman2,s\ntable2,x\n"
     )
-    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r2", "--iterations", "2")
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r2", "--steps", "2")
     assert proc.returncode == 2 and "class 'table' has 2 scene(s)" in proc.stderr
     (plain / "labels.csv").write_text("scene,label\ntable0,t\ntable1,t\ntable2,t\nsnowman0,s\nsnowman1,s\nsnowman2,s\n")
-    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r3", "--task", "2d", "--iterations", "2")
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r3", "--task", "2d", "--steps", "2")
     assert proc.returncode == 2 and "no random-pose renders" in proc.stderr
-    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r4", "--min-density", "1e9", "--iterations", "2")
+    proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r4", "--min-density", "1e9", "--steps", "2")
     assert proc.returncode == 2 and "no voxels to classify" in proc.stderr
     assert np.load(plain / "table0" / "scene.npz")  # nothing was written over the inputs

@@ -64,7 +64,7 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
         root / "dataset",
         "--out",
         run,
-        "--iterations",
+        "--steps",
         "3",
         "--batch-size",
         "1",
@@ -75,7 +75,8 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
     )
     assert "M parameters" in out.stdout
     cfg = json.loads((run / "config.json").read_text())
-    assert cfg["features"] == "SH+D" and cfg["lr"] == 0.1 and cfg["momentum"] == 0.9 and cfg["weight_decay"] == 1e-4
+    assert cfg["features"] == "SH+D" and cfg["optim"]["steps"] == 3
+    assert cfg["optim"]["lr"] == 0.1 and cfg["optim"]["momentum"] == 0.9 and cfg["optim"]["weight_decay"] == 1e-4
     assert (run / "model.pt").exists() and len((run / "train_log.jsonl").read_text().splitlines()) == 3
     run_app("segment.py", "eval", run, root / "dataset", check=True)
     m = json.loads((run / "metrics.json").read_text())
@@ -101,7 +102,7 @@ def test_training_resumes_from_its_checkpoint(fitted_room, tmp_path):
     root, scene_dir, ply = fitted_room
     if not (scene_dir / "labels.npz").exists():
         run_app("segment.py", "label", scene_dir / "scene.npz", ply, check=True)
-    args = ["--iterations", "4", "--batch-size", "1", "--features", "D", "--checkpoint-every", "2", "--quiet"]
+    args = ["--steps", "4", "--batch-size", "1", "--features", "D", "--checkpoint-every", "2", "--quiet"]
     run_app("segment.py", "train", root / "dataset", "--out", tmp_path / "a", *args, check=True)
     proc = run_app("segment.py", "train", root / "dataset", "--out", tmp_path / "a", *args)
     assert proc.returncode == 2 and "--resume" in proc.stderr
@@ -117,7 +118,7 @@ def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path)
     args = [
         "train",
         str(root / "dataset"),
-        "--iterations",
+        "--steps",
         "8",
         "--batch-size",
         "1",
@@ -168,15 +169,13 @@ def test_class_table_mismatch_and_empty_scenes_are_refused(tmp_path):
         labels=rng.integers(0, 2, 500),
         class_names=np.array(["chair", "table"]),
     )
-    proc = run_app(
-        "segment.py", "train", ds, "--out", tmp_path / "r", "--features", "none", "--iterations", "1", "--quiet"
-    )
+    proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r", "--features", "none", "--steps", "1", "--quiet")
     assert proc.returncode == 2 and "class table" in proc.stderr and "a_labels.npz" in proc.stderr
     empty = tmp_path / "empty"
     empty.mkdir()
     write_labelled_ply(empty / "e.labels.ply", np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0))
     proc = run_app(
-        "segment.py", "train", empty, "--out", tmp_path / "r2", "--features", "none", "--iterations", "1", "--quiet"
+        "segment.py", "train", empty, "--out", tmp_path / "r2", "--features", "none", "--steps", "1", "--quiet"
     )
     assert proc.returncode == 2 and "e.labels.ply" in proc.stderr and "no points" in proc.stderr
     proc = run_app("segment.py", "train", tmp_path / "nothing", "--out", tmp_path / "r3", "--quiet")
@@ -197,14 +196,12 @@ def test_point_cloud_datasets_train_with_rgb(room_scene, tmp_path):
         "RGB",
         "--voxel-size",
         "0.1",
-        "--iterations",
+        "--steps",
         "2",
         "--batch-size",
         "1",
         "--quiet",
         check=True,
     )
-    proc = run_app(
-        "segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--iterations", "1", "--quiet"
-    )
+    proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--steps", "1", "--quiet")
     assert proc.returncode == 2 and "Plenoxel" in proc.stderr

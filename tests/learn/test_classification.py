@@ -1,6 +1,7 @@
 """Classification: splits, Acc@k, augmentations, torchvision-layout ResNets and short training runs."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from perfception.learn.classification import (
     voxel_batch,
 )
 from perfception.learn.classification.samples import ImageView
-from perfception.learn.classification.train import lr_factor
+from perfception.learn.config import SgdConfig
 from perfception.learn.models.resnet2d import CONFIGS_2D, resnet2d
 from perfception.learn.segmentation.data import VoxelScene
 from perfception.run.job import run_steps
@@ -99,19 +100,26 @@ def test_the_trainer_pastes_over_another_scenes_background_only():
         np.zeros((8, 8), np.float32),
         np.full((8, 8, 3), 0.9, np.float32),
     )
-    cfg = ClassifyConfig(task="2d", bg_aug=1.0, iterations=2, class_names=("a", "b"))
+    cfg = ClassifyConfig(task="2d", bg_aug=1.0, class_names=("a", "b")).with_options(steps=2)
     t = ClassifierTrainer(cfg, [Sample("a", 0, views=[a]), Sample("b", 1, views=[b])])
     for _ in range(5):
         np.testing.assert_allclose(t.image(0, 0), 0.9)  # alpha 0: all background, and b's
-    t0 = ClassifierTrainer(ClassifyConfig(task="2d", bg_aug=0.0, iterations=2, class_names=("a", "b")), t.samples)
+    t0 = ClassifierTrainer(replace(cfg, bg_aug=0.0), t.samples)
     np.testing.assert_allclose(t0.image(0, 0), 0.0)  # p = 0: the render itself
 
 
 def test_the_schedule_warms_up_linearly_then_follows_a_cosine():
-    cfg = ClassifyConfig(task="2d", iterations=100, warmup=0.1)
-    assert [round(lr_factor(i, cfg), 3) for i in (0, 4, 9)] == [0.1, 0.5, 1.0]
-    assert lr_factor(10, cfg) == pytest.approx(1.0) and lr_factor(55, cfg) == pytest.approx(0.5)
-    assert lr_factor(0, ClassifyConfig(task="3d", iterations=100, warmup=0.0)) == 1.0
+    sgd = SgdConfig(steps=100, warmup=0.1)
+    assert [round(sgd.lr_factor(i), 3) for i in (0, 4, 9)] == [0.1, 0.5, 1.0]
+    assert sgd.lr_factor(10) == pytest.approx(1.0) and sgd.lr_factor(55) == pytest.approx(0.5)
+    assert SgdConfig(steps=100, warmup=0.0).lr_factor(0) == 1.0
+    # without a warm-up, torch's cosine annealing to 0
+    opt = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0)
+    cosine = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=100)
+    for i in range(100):
+        assert SgdConfig(steps=100).lr_factor(i) == pytest.approx(cosine.get_last_lr()[0], abs=1e-9)
+        opt.step()
+        cosine.step()
 
 
 TORCHVISION_PARAMETERS = {  # torchvision.models.<name>(): sum(p.numel() for p in m.parameters())
@@ -216,11 +224,10 @@ def test_a_short_3d_run_learns_an_easy_set_well_above_chance():
     rng = np.random.default_rng(0)
     train = [Sample(f"t{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(12)]
     test = [Sample(f"v{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(9)]
-    cfg = ClassifyConfig(
-        task="3d", features="none", iterations=80, batch_size=12, lr=0.1, class_names=("ball", "pole", "plate")
-    )
+    cfg = ClassifyConfig(task="3d", features="none", class_names=("ball", "pole", "plate"))
+    cfg = cfg.with_options(steps=80, batch_size=12, lr=0.1)
     t = ClassifierTrainer(cfg, train)
-    run_steps(t, cfg.iterations, cfg.iterations, show_progress=False)
+    run_steps(t, cfg.optim.steps, cfg.optim.steps, show_progress=False)
     m = evaluate(t.model, cfg, test)
     assert m["acc1"] >= 0.75, m  # chance is 1/3
 
@@ -245,16 +252,13 @@ def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
     test = [Sample(f"v{c}", c, views=[ImageView(_shape_image(c, rng)) for _ in range(10)]) for c in range(3)]
     cfg = ClassifyConfig(
         task="2d",
-        iterations=30,
-        batch_size=12,
-        lr=0.05,
         image_size=32,
         bg_aug=0.0,
         augment2d=Augment2dConfig(crop_scale=(0.8, 1.0), color_jitter=0.1),
         class_names=("disk", "square", "bar"),
-    )
+    ).with_options(steps=30, batch_size=12, lr=0.05)
     t = ClassifierTrainer(cfg, train)
-    run_steps(t, cfg.iterations, cfg.iterations, show_progress=False)
+    run_steps(t, cfg.optim.steps, cfg.optim.steps, show_progress=False)
     m = evaluate(t.model, cfg, test)
     assert m["acc1"] >= 0.7, m  # chance is 1/3
 

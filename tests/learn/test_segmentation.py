@@ -100,7 +100,7 @@ def room_scene(seed=0):
 @pytest.mark.slow
 def test_a_few_training_steps_lower_the_loss():
     scene = room_scene()
-    cfg = SegmentConfig(features="RGB", iterations=12, batch_size=1, augment=NO_AUGMENT, lr=0.05)
+    cfg = SegmentConfig(features="RGB", augment=NO_AUGMENT).with_options(steps=12, batch_size=1, lr=0.05)
     trainer = SegmentTrainer(cfg, [scene])
     losses = [trainer.advance()["loss"] for _ in range(12)]
     assert np.mean(losses[-3:]) < 0.6 * np.mean(losses[:3])

@@ -23,7 +23,9 @@ def _room(seed: int):
 @pytest.mark.slow
 def test_segmentation_beats_the_majority_class_on_an_unseen_room(tmp_path):
     train, test = [_room(s) for s in (1, 2, 3)], [_room(9)]
-    cfg = SegmentConfig(features="none", iterations=30, batch_size=1, lr=0.02, voxel_size=0.1, checkpoint_every=1000)
+    cfg = SegmentConfig(features="none", voxel_size=0.1).with_options(
+        steps=30, batch_size=1, lr=0.02, checkpoint_every=1000
+    )
     trainer = train_run(tmp_path / "run", cfg, train, show_progress=False)
     got = evaluate(trainer.model.eval(), cfg, test)
     seen = np.concatenate([s.labels for s in train])

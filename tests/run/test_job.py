@@ -8,7 +8,7 @@ import pytest
 
 from perfception.errors import InputError
 from perfception.options import JsonConfig, positive
-from perfception.run.job import Checkpointer, RunFolder, keep_log_until, run_steps
+from perfception.run.job import Callback, Checkpointer, RunFolder, keep_log_until, run_steps
 
 
 class Counter:
@@ -98,3 +98,18 @@ def test_keep_log_until_reads_step_or_iteration(tmp_path):
     log.write_text('{"step": 1}\n{"iteration": 2}\n{"step": 3}\nnot json\n')
     keep_log_until(log, 2)
     assert log.read_text() == '{"step": 1}\n{"iteration": 2}\n'
+
+
+def test_callbacks_run_before_or_after_their_steps_and_probes_join_the_log(tmp_path):
+    job = Counter()
+    seen = []
+    callbacks = [
+        Callback(lambda step: seen.append(("before", step, job.step)), at={0, 3}, before=True),
+        Callback(lambda step: {"probe": 10 * step}, every=2),
+    ]
+    folder = RunFolder.open(tmp_path / "run", "test", "toy-checkpoint", "toy run")
+    run_steps(job, 5, 5, folder, ToyConfig(), None, show_progress=False, callbacks=callbacks)
+    assert seen == [("before", 0, 0), ("before", 3, 3)]  # before steps 1 and 4 are taken
+    log = [json.loads(line) for line in folder.log_file.read_text().splitlines()]
+    assert [e.get("probe") for e in log] == [None, 20, None, 40, None]
+    assert [e["total"] for e in log] == [1, 3, 6, 10, 15]

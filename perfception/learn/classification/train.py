@@ -13,13 +13,12 @@ resized crop, flip, colour jitter, and background augmentation with
 probability ``bg_aug``.
 
 A run folder holds ``config.json``, ``checkpoint.pt`` (every
-``checkpoint_every`` iterations; resume continues it), ``train_log.jsonl``,
+``run.checkpoint_every`` steps; resume continues it), ``train_log.jsonl``,
 ``splits.json`` (a copy of the dataset's) and, at the end, ``model.pt``.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +29,9 @@ import torch
 import torch.nn.functional as F
 
 from ...errors import InputError
-from ...options import ConfigError, JsonConfig, fraction, nonnegative, positive
+from ...options import ConfigError, fraction, nonnegative, positive
 from ..augment import CLASSIFICATION_AUGMENT, NO_AUGMENT, Augment2dConfig, AugmentConfig, augment_image, center_crop
+from ..config import SgdConfig, TrainerConfig, TrainRunConfig
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
@@ -46,7 +46,7 @@ MODEL_FORMAT = "perfception-classification-model"
 
 
 @dataclass(frozen=True)
-class ClassifyConfig(JsonConfig):
+class ClassifyConfig(TrainerConfig):
     """Every option of a classification run.
 
     Attributes:
@@ -60,24 +60,15 @@ class ClassifyConfig(JsonConfig):
         min_density: 3d: drop voxels below this density.
         bg_aug: 2d: probability of background augmentation.
         image_size: 2d: the network's input side (pixels).
-        iterations: optimisation steps.
-        batch_size: scenes (3d) or images (2d) per step.
-        lr: initial learning rate.
-        momentum: SGD momentum.
-        weight_decay: SGD weight decay (2d: not on biases and batch norms).
-        warmup: share of the iterations with a linear warm-up (the paper's 2D
-            recipe; 3D too: at 0.1 from the first step, 3D runs on the
-            synthetic bench jumped to a loss of 230 and never recovered).
         label_smoothing: 2d: cross-entropy label smoothing.
         augment3d: the 3d augmentations.
         augment2d: the 2d augmentations.
-        seed: seeds draws, augmentation and initialisation.
-        checkpoint_every: iterations between checkpoints.
-        device: cpu or cuda.
-        keep_freed_memory: keep the memory each step frees for the next
-            (glibc; see :mod:`perfception.learn.allocator`): fewer page
-            faults per step on the CPU, the peak staying reserved.
         class_names: the classes (set from the dataset when training).
+        optim: SGD and its schedule (2d: no weight decay on biases and batch
+            norms; the warm-up is the paper's 2D recipe, 3D too: at 0.1 from
+            the first step, 3D runs on the synthetic bench jumped to a loss
+            of 230 and never recovered).
+        run: checkpoints, seed and device.
     """
 
     task: Literal["3d", "2d"] = "3d"
@@ -87,20 +78,12 @@ class ClassifyConfig(JsonConfig):
     min_density: float = nonnegative(0.0)
     bg_aug: float = fraction(0.5)
     image_size: int = positive(64)
-    iterations: int = positive(1000)
-    batch_size: int = positive(8)
-    lr: float = positive(0.1)
-    momentum: float = nonnegative(0.9)
-    weight_decay: float = nonnegative(1e-4)
-    warmup: float = fraction(0.05)
     label_smoothing: float = fraction(0.005)
     augment3d: AugmentConfig = CLASSIFICATION_AUGMENT
     augment2d: Augment2dConfig = Augment2dConfig()
-    seed: int = nonnegative(0)
-    checkpoint_every: int = positive(100)
-    device: str = "cpu"
-    keep_freed_memory: bool = True
     class_names: tuple = ()
+    optim: SgdConfig = SgdConfig(batch_size=8, warmup=0.05)
+    run: TrainRunConfig = TrainRunConfig()
 
     def __post_init__(self):
         super().__post_init__()
@@ -127,34 +110,15 @@ class Sample:
 
 
 def build_model(cfg: ClassifyConfig) -> torch.nn.Module:
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.run.seed)
     n = len(cfg.class_names)
     if n < 2:
         raise InputError(None, f"{n} class(es) in the training scenes", "a classifier needs at least 2 classes")
     if cfg.task == "3d":
         return resnet3d(cfg.network, in_channels(cfg.features), n, pool="avg").to(
-            cfg.device
+            cfg.run.device
         )  # the reference: global average pooling
-    return resnet2d(cfg.network, n, zero_init_residual=True).to(cfg.device)
-
-
-def _param_groups(model: torch.nn.Module, cfg: ClassifyConfig) -> list:
-    if cfg.task == "3d":
-        return [{"params": list(model.parameters()), "weight_decay": cfg.weight_decay}]
-    decay, no_decay = [], []
-    for _, p in model.named_parameters():
-        (no_decay if p.ndim <= 1 else decay).append(p)  # biases and batch-norm scales/shifts
-    return [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def lr_factor(it: int, cfg: ClassifyConfig) -> float:
-    """The learning-rate multiplier at iteration ``it``: linear warm-up over
-    ``warmup`` of the run, then cosine to 0."""
-    warm = int(round(cfg.warmup * cfg.iterations))
-    if it < warm:
-        return (it + 1) / warm
-    t = (it - warm) / max(1, cfg.iterations - warm)
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+    return resnet2d(cfg.network, n, zero_init_residual=True).to(cfg.run.device)
 
 
 class ClassifierTrainer(SgdTrainer):
@@ -164,24 +128,34 @@ class ClassifierTrainer(SgdTrainer):
         if not samples:
             raise InputError(None, "no training scene", "the dataset's train split is empty")
         self.samples = list(samples)
-        model = build_model(cfg)
-        opt = torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
-        super().__init__(cfg, model, opt, torch.optim.lr_scheduler.LambdaLR(opt, lambda it: lr_factor(it, cfg)))
+        super().__init__(cfg, build_model(cfg))
         if cfg.task == "2d":
             self._views = [(i, j) for i, s in enumerate(self.samples) for j in range(len(s.views))]
+
+    def param_groups(self) -> list:
+        """2d: no weight decay on biases and batch-norm scales and shifts."""
+        if self.cfg.task == "3d":
+            return super().param_groups()
+        decay, no_decay = [], []
+        for p in self.model.parameters():
+            (no_decay if p.ndim <= 1 else decay).append(p)
+        return [
+            {"params": decay, "weight_decay": self.cfg.optim.weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
 
     def batch(self) -> tuple:
         c = self.cfg
         if c.task == "3d":
-            pick = self.rng.integers(0, len(self.samples), c.batch_size)
-            x = voxel_batch([self.samples[i].voxels for i in pick], c.features, c.augment3d, self.rng, c.device)
-            return x, torch.tensor([self.samples[i].label for i in pick], device=c.device)
+            pick = self.rng.integers(0, len(self.samples), c.optim.batch_size)
+            x = voxel_batch([self.samples[i].voxels for i in pick], c.features, c.augment3d, self.rng, c.run.device)
+            return x, torch.tensor([self.samples[i].label for i in pick], device=c.run.device)
         images, labels = [], []
-        for k in self.rng.integers(0, len(self._views), c.batch_size):
+        for k in self.rng.integers(0, len(self._views), c.optim.batch_size):
             i, j = self._views[k]
             images.append(augment_image(self.image(i, j), c.image_size, c.augment2d, self.rng))
             labels.append(self.samples[i].label)
-        return to_tensor(images, c.device), torch.tensor(labels, device=c.device)
+        return to_tensor(images, c.run.device), torch.tensor(labels, device=c.run.device)
 
     def image(self, i: int, j: int) -> np.ndarray:
         """View ``j`` of training scene ``i``, background-augmented with probability ``bg_aug``."""
@@ -290,7 +264,6 @@ __all__ = [
     "build_model",
     "evaluate",
     "load_model",
-    "lr_factor",
     "sample_scores",
     "top5",
     "topk_correct",

@@ -2,10 +2,10 @@
 
 Training follows the paper: SGD with momentum 0.9, learning rate 0.1 with
 cosine annealing to 0, weight decay 1e-4, cross-entropy ignoring
-:data:`IGNORE_LABEL`. Each iteration draws ``batch_size`` scenes (seeded),
+:data:`IGNORE_LABEL`. Each step draws ``batch_size`` scenes (seeded),
 augments them (:mod:`.augment`), quantises them at their voxel size and
 runs one step. A run folder holds ``config.json``, ``checkpoint.pt`` (every
-``checkpoint_every`` iterations; ``resume`` continues it), ``train_log.jsonl``
+``run.checkpoint_every`` steps; ``resume`` continues it), ``train_log.jsonl``
 and, at the end, ``model.pt``.
 """
 
@@ -22,8 +22,9 @@ import torch.nn.functional as F
 
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
-from ...options import ConfigError, JsonConfig, fraction, nonnegative, positive
+from ...options import ConfigError, fraction, nonnegative, positive
 from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_points
+from ..config import SgdConfig, TrainerConfig, TrainRunConfig
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
 from ..sparse import SparseTensor, voxelize
@@ -33,46 +34,31 @@ from .metrics import confusion, scores
 
 
 @dataclass(frozen=True)
-class SegmentConfig(JsonConfig):
+class SegmentConfig(TrainerConfig):
     """Every option of a training run (paper defaults where it gives them).
 
     Attributes:
         model: the network (Res16UNet14A, Res16UNet18A or Res16UNet34C).
         features: per-voxel input: none (ones), D (density), SH, SH+D, or RGB (point clouds).
-        iterations: optimisation steps.
-        batch_size: scenes per step.
-        lr: initial learning rate (paper: 0.1 at batch 8; scale it linearly for smaller batches).
-        momentum: SGD momentum.
-        weight_decay: SGD weight decay.
         voxel_size: voxel edge for point-cloud datasets (m).
         min_density: fitted scenes: drop voxels below this density.
-        seed: seeds the scene draws, augmentation and initialisation.
-        checkpoint_every: iterations between checkpoints (resume points).
         augment: the training augmentations.
         class_names: the label set (ScanNet-20).
         bn_momentum: batch-norm running-statistics momentum.
-        device: cpu or cuda.
-        keep_freed_memory: keep the memory each step frees for the next
-            (glibc; see :mod:`perfception.learn.allocator`): fewer page
-            faults per step on the CPU, the peak staying reserved.
+        optim: SGD and its schedule (paper: lr 0.1 at batch 8; scale it
+            linearly for smaller batches).
+        run: checkpoints, seed and device.
     """
 
     model: str = "Res16UNet14A"
     features: Literal["none", "D", "SH", "SH+D", "RGB"] = "SH+D"
-    iterations: int = positive(1000)
-    batch_size: int = positive(2)
-    lr: float = positive(0.1)
-    momentum: float = nonnegative(0.9)
-    weight_decay: float = nonnegative(1e-4)
     voxel_size: float = positive(0.05)
     min_density: float = nonnegative(0.0)
-    seed: int = nonnegative(0)
-    checkpoint_every: int = positive(100)
     augment: AugmentConfig = SEGMENTATION_AUGMENT
     class_names: tuple = SCANNET20_NAMES
     bn_momentum: float = fraction(0.02)
-    device: str = "cpu"
-    keep_freed_memory: bool = True
+    optim: SgdConfig = SgdConfig()
+    run: TrainRunConfig = TrainRunConfig()
 
     def __post_init__(self):
         super().__post_init__()
@@ -124,9 +110,9 @@ def make_batch(
 def build_model(cfg: SegmentConfig) -> torch.nn.Module:
     if cfg.features not in FEATURE_MODES:
         raise InputError(None, f"unknown feature mode {cfg.features!r}", f"choose one of {', '.join(FEATURE_MODES)}")
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.run.seed)
     return res16unet(cfg.model, FEATURE_MODES[cfg.features], len(cfg.class_names), bn_momentum=cfg.bn_momentum).to(
-        cfg.device
+        cfg.run.device
     )
 
 
@@ -143,15 +129,13 @@ class SegmentTrainer(SgdTrainer):
         self.scenes = list(scenes)
         for s in self.scenes:
             s.features(cfg.features)  # fail early on a feature mode the data cannot give
-        model = build_model(cfg)
-        opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
-        super().__init__(cfg, model, opt, torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg.iterations)))
+        super().__init__(cfg, build_model(cfg))
         self.running = np.zeros((len(cfg.class_names),) * 2, np.int64)
 
     def train_step(self) -> dict:
         c = self.cfg
-        pick = self.rng.integers(0, len(self.scenes), c.batch_size)
-        batch = make_batch([self.scenes[i] for i in pick], c.features, c.augment, self.rng, c.device)
+        pick = self.rng.integers(0, len(self.scenes), c.optim.batch_size)
+        batch = make_batch([self.scenes[i] for i in pick], c.features, c.augment, self.rng, c.run.device)
         logits = self.model(batch.x).feats
         loss = F.cross_entropy(logits, batch.labels, ignore_index=IGNORE_LABEL)
         self.optimise(loss)

@@ -34,7 +34,7 @@ from ...geometry.occupancy import OccupancyGrid
 from ...geometry.poses import object_frames
 from ...geometry.scene import Scene, evenly_spaced
 from ...io import make_folder, read_json, write_json_atomic
-from ...run.job import Checkpointer, RunFolder
+from ...run.job import RunFolder
 from ..config import FitConfig, background_value
 from ..evaluate.lpips import MIN_SIDE, default_lpips
 from ..evaluate.metrics import evaluate_views
@@ -131,7 +131,7 @@ def run_fit(
     if resume:
         folder.resume(fitter, config)
     until = config.steps if stop_after is None else min(config.steps, fitter.step + stop_after)
-    fitter.run(until, folder, Checkpointer(config.run.checkpoint_every, config.run.checkpoint_seconds), show_progress)
+    fitter.run(until, folder, config.run.checkpointer(), show_progress)
     if fitter.step < config.steps:
         return None
     done = _evaluate(fitter, config, train, test, folder.path / "renders", lpips_fn)

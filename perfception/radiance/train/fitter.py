@@ -118,31 +118,43 @@ class Fitter:
         self.grid = self.grid.prune(c.grid.prune_threshold, c.grid.prune_dilate)
         self._new_optimizers()
 
-    def _run_events(self, clock) -> None:
-        for event in self.schedule.get(self.step, ()):
+    def callbacks(self) -> list:
+        """What :func:`~perfception.run.job.run_steps` runs beside the steps:
+        the scheduled events (:attr:`schedule`, before their step) and the
+        held-out probe (after every ``eval_every``-th step)."""
+        from ...run.job import Callback
+
+        out = [Callback(self._run_events, at=frozenset(self.schedule), before=True)] if self.schedule else []
+        if self.probe is not None and self.config.run.eval_every:
+            out.append(Callback(lambda step: {"test_psnr": self.probe_psnr()}, every=self.config.run.eval_every))
+        return out
+
+    def _run_events(self, step: int) -> None:
+        """The events scheduled before ``step``, timed into the training
+        seconds (an alignment into its own too); refused when they leave no voxel."""
+        for event in self.schedule.get(step, ()):
+            start = time.perf_counter()
+            self.align_cameras() if event == "align" else getattr(self, event)()
+            seconds = time.perf_counter() - start
+            self.train_seconds += seconds
+            phase = "align" if event == "align" else "events"
+            self.phase_seconds[phase] = self.phase_seconds.get(phase, 0.0) + seconds
             if event == "align":
-                start = time.perf_counter()
-                self.align_cameras()
-                self.align_seconds += time.perf_counter() - start
-            else:
-                getattr(self, event)()
+                self.align_seconds += seconds
             if self.grid.num_voxels == 0:
                 raise InputError(
                     None,
-                    f"every voxel was pruned at step {self.step}",
+                    f"every voxel was pruned at step {step}",
                     "lower the prune/upsample threshold or check that the training views see the scene",
                 )
-            clock.lap("align" if event == "align" else "events")
 
     # -- one step --------------------------------------------------------------
     def advance(self) -> dict:
-        """One step (after the events scheduled at it); returns its log entry:
-        the step number after it, the batch's MSE, the voxel count, the
-        lattice samples in the box and used, and every ``eval_every`` steps
-        ``test_psnr`` on the probe view."""
+        """One step; returns its log entry: the step number after it, the
+        batch's MSE, the voxel count and the lattice samples in the box and
+        used. The scheduled events and probes are :meth:`callbacks`."""
         c = self.config
         clock = _PhaseClock(self.phase_seconds)
-        self._run_events(clock)
         bg = background_color(c.background.color, c.optim.batch_size, self.generator, self.device)
         rays, target = self.sampler.sample(c.optim.batch_size, self.generator, bg)
         grid = self.grid
@@ -224,9 +236,6 @@ class Fitter:
     def _log(self, mse: float, in_box: int, used: int) -> dict:
         entry = {"step": self.step + 1, "mse": mse, "voxels": self.grid.num_voxels, "samples": in_box, "used": used}
         self.step += 1
-        every = self.config.run.eval_every
-        if self.probe is not None and every and self.step % every == 0:
-            entry["test_psnr"] = self.probe_psnr()
         return entry
 
     def probe_psnr(self) -> float:
@@ -308,6 +317,7 @@ class Fitter:
             show_progress=show_progress,
             postfix=postfix,
             on_checkpoint=timed,
+            callbacks=self.callbacks(),
         )
 
     def state_dict(self) -> dict:
