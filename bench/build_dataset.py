@@ -42,39 +42,14 @@ from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_ob
 
 ROOMS, OBJECTS = 4, 4
 OPTIONS = [
-    "--workers",
-    "2",
-    "--quiet",
-    "--fit.steps",
-    "300",
-    "--fit.resolution",
-    "32",
-    "--fit.upsample-steps",
-    "150",
-    "--fit.image-size",
-    "native",
-    "--fit.holdout",
-    "every:8",
-    "--fit.checkpoint-every",
-    "100",
-    "--fit.background.layers",
-    "0",
-    "--fit.background.color",
-    "white",
-    "--fit.background.eval-color",
-    "white",
-    "--init.image-size",
-    "native",
-    "--init.grid-resolution",
-    "64",
-    "--random-poses",
-    "10",
-    "--poses.longest-side",
-    "64",
-    "--poses.max-translation",
-    "1",
-    "--min-frames",
-    "8",
+    *(
+        "--workers 2 --quiet --fit.steps 300 --fit.resolution 32 --fit.upsample-steps 150 "
+        "--fit.image-size native --fit.holdout every:8 --fit.checkpoint-every 100 "
+        "--fit.background.layers 0 --fit.background.color white "
+        "--fit.background.eval-color white --init.image-size native "
+        "--init.grid-resolution 64 --random-poses 10 --poses.longest-side 64 "
+        "--poses.max-translation 1 --min-frames 8"
+    ).split(),
 ]
 
 

@@ -56,37 +56,13 @@ from perfception.geometry.synthetic import ObjectConfig, generate_object
 
 CLASSES = ("table", "snowman", "tower", "mug", "lamp")
 BUILD = [
-    "--workers",
-    "2",
-    "--quiet",
-    "--min-psnr",
-    "10",
-    "--min-frames",
-    "8",
-    "--nerf-preset",
-    "object-quick",
-    "--fit.steps",
-    "400",
-    "--fit.resolution",
-    "32",
-    "--fit.upsample-steps",
-    "200",
-    "--fit.image-size",
-    "native",
-    "--fit.holdout",
-    "every:8",
-    "--fit.checkpoint-every",
-    "200",
-    "--fit.object-margin",
-    "0.6",
-    "--fit.foreground-delay-steps",
-    "150",
-    "--random-poses",
-    "20",
-    "--poses.longest-side",
-    "64",
-    "--poses.max-translation",
-    "1",
+    *(
+        "--workers 2 --quiet --min-psnr 10 --min-frames 8 --nerf-preset object-quick "
+        "--fit.steps 400 --fit.resolution 32 --fit.upsample-steps 200 --fit.image-size "
+        "native --fit.holdout every:8 --fit.checkpoint-every 200 --fit.object-margin 0.6 "
+        "--fit.foreground-delay-steps 150 --random-poses 20 --poses.longest-side 64 "
+        "--poses.max-translation 1"
+    ).split(),
 ]
 
 
@@ -203,11 +179,7 @@ def main() -> None:
                 p,
                 "--steps",
                 args.iterations_2d,
-                "--batch-size",
-                "32",
-                "--lr",
-                "0.05",
-                "--seed",
+                *"--batch-size 32 --lr 0.05 --seed".split(),
                 seed,
                 "--quiet",
             )

@@ -306,10 +306,7 @@ CASES: list[Case] = [
             _payload(
                 _marked(w / "run", "segment train") / "checkpoint.pt", w, "perfception-segmentation-checkpoint"
             ).parent,
-            "--steps",
-            "2",
-            "--resume",
-            "--quiet",
+            *"--steps 2 --resume --quiet".split(),
         ],
         2,
         r"checkpoint\.pt: holds pickled objects",
@@ -968,10 +965,7 @@ ROUND_TWO: list[Case] = [
             "object",
             "--out",
             _ours(w / "obj", "make-synthetic") if _user_file(w / "obj" / "keep.md") else None,
-            "--views",
-            "4",
-            "--size",
-            "16x16",
+            *"--views 4 --size 16x16".split(),
         ],
         2,
         r"keep\.md: was not written by perfception",

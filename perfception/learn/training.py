@@ -31,7 +31,12 @@ class SgdTrainer:
     """The state every trainer shares: ``cfg`` (with ``optim``, a
     :class:`~.config.SgdConfig`, and ``run``, a :class:`~.config.TrainRunConfig`),
     the model, its SGD optimiser and schedule (:meth:`.SgdConfig.lr_factor`),
-    the random generator, the step count and the training seconds."""
+    the random generator, the step count and the training seconds. A
+    subclass names its ``program`` and its files' format tags."""
+
+    program = "train"
+    checkpoint_format = "perfception-training-checkpoint"
+    model_format = "perfception-trained-model"
 
     def __init__(self, cfg, model: torch.nn.Module):
         if cfg.run.keep_freed_memory:
@@ -49,6 +54,10 @@ class SgdTrainer:
 
     def train_step(self) -> dict:
         raise NotImplementedError
+
+    def postfix(self, entry: dict) -> str:
+        """The progress line's figures after a step of log ``entry``."""
+        return f"loss {entry['loss']:.3f}"
 
     def advance(self) -> dict:
         """One step (``train_step``), timed and counted; its log entry."""
@@ -102,17 +111,11 @@ class SgdTrainer:
 def train_in_folder(
     out: Path,
     trainer: SgdTrainer,
-    *,
-    program: str,
-    checkpoint_format: str,
-    model_format: str,
     resume: bool = False,
     show_progress: bool = True,
     stop_after: int | None = None,
     extra: dict | None = None,
     inputs: Iterable = (),
-    desc: str = "train",
-    postfix: Callable[[dict], str] | None = None,
 ) -> SgdTrainer:
     """Train into the run folder ``out`` (see the module docstring):
     continue its checkpoint with ``resume`` (a finished run of the same
@@ -120,9 +123,10 @@ def train_in_folder(
     checkpoint, as a crash would), and at the end write ``model.pt`` and
     ``config.json`` (the options and ``extra``)."""
     cfg = trainer.cfg
-    folder = RunFolder.open(out, program, checkpoint_format, "training run", inputs, resume)
+    folder = RunFolder.open(out, trainer.program, trainer.checkpoint_format, "training run", inputs, resume)
     if folder.begin(cfg, (MODEL_FILE,), resume):
-        trainer.load_state_dict({**trainer.state_dict(), **_model_part(folder.path / MODEL_FILE, model_format)})
+        model = _model_part(folder.path / MODEL_FILE, trainer.model_format)
+        trainer.load_state_dict({**trainer.state_dict(), **model})
         return trainer
     if resume:
         folder.resume(trainer, cfg)
@@ -135,12 +139,12 @@ def train_in_folder(
         folder,
         cfg,
         cfg.run.checkpointer(),
-        desc=desc,
+        desc=trainer.program,
         show_progress=show_progress,
-        postfix=postfix,
+        postfix=trainer.postfix,
     )
     if trainer.step >= steps:
-        save_state(folder.path / MODEL_FILE, trainer.model_state(), model_format)
+        save_state(folder.path / MODEL_FILE, trainer.model_state(), trainer.model_format)
         folder.finish(cfg, extra)
     return trainer
 

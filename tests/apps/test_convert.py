@@ -79,11 +79,7 @@ def test_segment_trains_on_a_released_scannet_dataset_with_the_scannet_meshes(ro
         cache,
         "--out",
         run,
-        "--steps",
-        "2",
-        "--batch-size",
-        "1",
-        "--quiet",
+        *"--steps 2 --batch-size 1 --quiet".split(),
         check=True,
     )
     assert "1 scenes" in out.stdout and (run / "model.pt").is_file()
@@ -118,11 +114,7 @@ def test_convert_reads_svox2_and_release_scenes_that_segment_then_labels_and_tra
         scenes,
         "--out",
         tmp_path / "run",
-        "--steps",
-        "2",
-        "--batch-size",
-        "2",
-        "--quiet",
+        *"--steps 2 --batch-size 2 --quiet".split(),
         check=True,
     )
     # a scene that came without cameras renders on a ring about its cube
@@ -204,13 +196,7 @@ def test_classify_trains_on_a_released_co3d_dataset_with_its_categories(tmp_path
         tmp_path / "cache",
         "--out",
         run,
-        "--task",
-        "3d",
-        "--steps",
-        "3",
-        "--batch-size",
-        "3",
-        "--quiet",
+        *"--task 3d --steps 3 --batch-size 3 --quiet".split(),
         check=True,
     )
     m = json.loads((run / "metrics.json").read_text())

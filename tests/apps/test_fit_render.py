@@ -13,21 +13,10 @@ from perfception.run.folder import write_marker
 from tests.conftest import REPO, kill_when, run_app
 
 FIT_ARGS = [
-    "--preset",
-    "quick",
-    "--steps",
-    "40",
-    "--resolution",
-    "32",
-    "--batch-size",
-    "2048",
-    "--background.color",
-    "white",
-    "--background.eval-color",
-    "white",
-    "--holdout",
-    "every:5",
-    "--quiet",
+    *(
+        "--preset quick --steps 40 --resolution 32 --batch-size 2048 --background.color "
+        "white --background.eval-color white --holdout every:5 --quiet"
+    ).split(),
 ]
 
 
@@ -158,12 +147,7 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
         "--out",
         out,
         *FIT_ARGS,
-        "--steps",
-        "60",
-        "--align.steps",
-        "30",
-        "--align.eval",
-        "--align.interpolate",
+        *"--steps 60 --align.steps 30 --align.eval --align.interpolate".split(),
         check=True,
     )
     m = json.loads((out / "metrics.json").read_text())

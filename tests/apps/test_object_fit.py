@@ -17,25 +17,11 @@ from perfception.radiance.formats.scene_file import load_scene
 from tests.conftest import run_app
 
 OBJECT_ARGS = [
-    "--preset",
-    "object-quick",
-    "--steps",
-    "80",
-    "--resolution",
-    "16",
-    "--upsample-steps",
-    "40",
-    "--background.resolution",
-    "8",
-    "--batch-size",
-    "1024",
-    "--holdout",
-    "every:6",
-    "--max-image-side",
-    "64",
-    "--checkpoint-every",
-    "20",
-    "--quiet",
+    *(
+        "--preset object-quick --steps 80 --resolution 16 --upsample-steps 40 "
+        "--background.resolution 8 --batch-size 1024 --holdout every:6 --max-image-side "
+        "64 --checkpoint-every 20 --quiet"
+    ).split(),
 ]
 
 
@@ -89,17 +75,10 @@ def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):
         object_fit / "scene.npz",
         "--out",
         out,
-        "--random-poses",
-        "5",
-        "--layers",
-        "rgb,fg,bg,mask",
-        "--max-rotation-deg",
-        "90",
-        "--max-translation",
-        "3",
-        "--pose-longest-side",
-        "40",
-        "--quiet",
+        *(
+            "--random-poses 5 --layers rgb,fg,bg,mask --max-rotation-deg 90 --max-translation "
+            "3 --pose-longest-side 40 --quiet"
+        ).split(),
         check=True,
     )
     cams = read_cameras(out / "transforms.json")

@@ -23,11 +23,7 @@ def fitted_room(room_scene, tmp_path_factory):
         room_scene,
         "--out",
         root / "init",
-        "--image-size",
-        "native",
-        "--grid-resolution",
-        "48",
-        "--quiet",
+        *"--image-size native --grid-resolution 48 --quiet".split(),
         check=True,
     )
     scene_dir = root / "dataset" / "room"
@@ -38,13 +34,7 @@ def fitted_room(room_scene, tmp_path_factory):
         scene_dir,
         "--init",
         root / "init" / "grid.npz",
-        "--preset",
-        "quick",
-        "--steps",
-        "30",
-        "--resolution",
-        "48",
-        "--quiet",
+        *"--preset quick --steps 30 --resolution 48 --quiet".split(),
         check=True,
     )
     ply = next(room_scene.glob("*_vh_clean_2.labels.ply"))
@@ -64,13 +54,7 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
         root / "dataset",
         "--out",
         run,
-        "--steps",
-        "3",
-        "--batch-size",
-        "1",
-        "--features",
-        "SH+D",
-        "--quiet",
+        *"--steps 3 --batch-size 1 --features SH+D --quiet".split(),
         check=True,
     )
     assert "M parameters" in out.stdout
@@ -118,15 +102,7 @@ def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path)
     args = [
         "train",
         str(root / "dataset"),
-        "--steps",
-        "8",
-        "--batch-size",
-        "1",
-        "--features",
-        "D",
-        "--checkpoint-every",
-        "3",
-        "--quiet",
+        *"--steps 8 --batch-size 1 --features D --checkpoint-every 3 --quiet".split(),
     ]
     killed = tmp_path / "killed"
     kill_when(
@@ -192,15 +168,7 @@ def test_point_cloud_datasets_train_with_rgb(room_scene, tmp_path):
         ds,
         "--out",
         tmp_path / "r",
-        "--features",
-        "RGB",
-        "--voxel-size",
-        "0.1",
-        "--steps",
-        "2",
-        "--batch-size",
-        "1",
-        "--quiet",
+        *"--features RGB --voxel-size 0.1 --steps 2 --batch-size 1 --quiet".split(),
         check=True,
     )
     proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--steps", "1", "--quiet")

@@ -32,15 +32,7 @@ def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(objec
         str(object_scene),
         "--out",
         str(out),
-        "--steps",
-        "4000",
-        "--resolution",
-        "24",
-        "--batch-size",
-        "256",
-        "--checkpoint-every",
-        "5",
-        "--quiet",
+        *"--steps 4000 --resolution 24 --batch-size 256 --checkpoint-every 5 --quiet".split(),
     ]
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     try:
@@ -72,13 +64,7 @@ def test_a_killed_re_export_is_never_taken_for_a_finished_one(object_scene, tmp_
         object_scene,
         "--out",
         fit,
-        "--steps",
-        "20",
-        "--resolution",
-        "24",
-        "--batch-size",
-        "256",
-        "--quiet",
+        *"--steps 20 --resolution 24 --batch-size 256 --quiet".split(),
         check=True,
     )
     out = tmp_path / "report"

@@ -45,41 +45,16 @@ def small_object(tmp_path_factory) -> Path:
 def tiny_flags() -> list:
     """:data:`FIT` and :func:`tiny_config` as ``apps/build_dataset.py`` options."""
     return [
-        "--quiet",
-        "--min-psnr",
-        "10",
-        "--min-frames",
-        "5",
-        "--init.image-size",
-        "native",
-        "--init.grid-resolution",
-        "32",
-        "--init.min-frames",
-        "5",
-        "--random-poses",
-        "3",
-        "--poses.longest-side",
-        "32",
-        "--poses.max-translation",
-        "1",
-        "--fit.steps",
-        "60",
-        "--fit.resolution",
-        "24",
-        "--fit.upsample-steps",
+        *(
+            "--quiet --min-psnr 10 --min-frames 5 --init.image-size native "
+            "--init.grid-resolution 32 --init.min-frames 5 --random-poses 3 "
+            "--poses.longest-side 32 --poses.max-translation 1 --fit.steps 60 "
+            "--fit.resolution 24 --fit.upsample-steps"
+        ).split(),
         "",
-        "--fit.image-size",
-        "native",
-        "--fit.max-image-side",
-        "none",
-        "--fit.holdout",
-        "every:4",
-        "--fit.checkpoint-every",
-        "20",
-        "--fit.background.layers",
-        "0",
-        "--fit.background.color",
-        "white",
-        "--fit.background.eval-color",
-        "white",
+        *(
+            "--fit.image-size native --fit.max-image-side none --fit.holdout every:4 "
+            "--fit.checkpoint-every 20 --fit.background.layers 0 --fit.background.color white "
+            "--fit.background.eval-color white"
+        ).split(),
     ]

@@ -230,15 +230,7 @@ def test_the_app_exports_everything_and_exits_0(scene_file, tmp_path):
         scene_file,
         "--out",
         tmp_path / "all",
-        "--frames",
-        "4",
-        "--turntable-side",
-        "32",
-        "--view-size",
-        "64x48",
-        "--views-per-kind",
-        "1",
-        "--quiet",
+        *"--frames 4 --turntable-side 32 --view-size 64x48 --views-per-kind 1 --quiet".split(),
     )
     assert proc.returncode == 0, proc.stderr[-1000:]
     assert "Precondition" not in proc.stderr and (tmp_path / "all" / "turntable" / "turntable.mp4").is_file()

@@ -124,6 +124,16 @@ def build_model(cfg: ClassifyConfig) -> torch.nn.Module:
 class ClassifierTrainer(SgdTrainer):
     """One training run on ``samples`` (the training split; see :mod:`..training`)."""
 
+    program = "classify train"
+    checkpoint_format = CHECKPOINT_FORMAT
+    model_format = MODEL_FORMAT
+    _running_acc = None
+
+    def postfix(self, entry: dict) -> str:
+        acc = entry["acc"] if self._running_acc is None else 0.9 * self._running_acc + 0.1 * entry["acc"]
+        self._running_acc = acc
+        return f"loss {entry['loss']:.3f} acc {acc * 100:.0f}%"
+
     def __init__(self, cfg: ClassifyConfig, samples: Sequence[Sample]):
         if not samples:
             raise InputError(None, "no training scene", "the dataset's train split is empty")
@@ -188,26 +198,7 @@ def train_run(
 ) -> ClassifierTrainer:
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`); ``stop_after``
     ends early with a checkpoint, as a crash would."""
-    running = [None]
-
-    def postfix(e: dict) -> str:
-        running[0] = e["acc"] if running[0] is None else 0.9 * running[0] + 0.1 * e["acc"]
-        return f"loss {e['loss']:.3f} acc {running[0] * 100:.0f}%"
-
-    return train_in_folder(
-        run_dir,
-        ClassifierTrainer(cfg, samples),
-        program="classify train",
-        checkpoint_format=CHECKPOINT_FORMAT,
-        model_format=MODEL_FORMAT,
-        resume=resume,
-        show_progress=show_progress,
-        stop_after=stop_after,
-        extra=extra,
-        inputs=inputs,
-        desc=f"train {cfg.task}",
-        postfix=postfix,
-    )
+    return train_in_folder(run_dir, ClassifierTrainer(cfg, samples), resume, show_progress, stop_after, extra, inputs)
 
 
 def load_model(run_or_file: Path) -> tuple[torch.nn.Module, ClassifyConfig]:

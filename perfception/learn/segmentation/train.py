@@ -123,6 +123,10 @@ MODEL_FORMAT = "perfception-segmentation-model"
 class SegmentTrainer(SgdTrainer):
     """One segmentation training run on ``scenes`` (see :mod:`..training`)."""
 
+    program = "segment train"
+    checkpoint_format = CHECKPOINT_FORMAT
+    model_format = MODEL_FORMAT
+
     def __init__(self, cfg: SegmentConfig, scenes: Sequence[VoxelScene]):
         if not scenes:
             raise InputError(None, "no training scene", "pass a dataset folder with labelled scenes")
@@ -131,6 +135,9 @@ class SegmentTrainer(SgdTrainer):
             s.features(cfg.features)  # fail early on a feature mode the data cannot give
         super().__init__(cfg, build_model(cfg))
         self.running = np.zeros((len(cfg.class_names),) * 2, np.int64)
+
+    def postfix(self, entry: dict) -> str:
+        return f"loss {entry['loss']:.3f} mIoU {entry['running_miou'] * 100:.1f}%"
 
     def train_step(self) -> dict:
         c = self.cfg
@@ -153,19 +160,9 @@ def train_run(
     stop_after: int | None = None,
 ) -> SegmentTrainer:
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
-    return train_in_folder(
-        run_dir,
-        SegmentTrainer(cfg, scenes),
-        program="segment train",
-        checkpoint_format=CHECKPOINT_FORMAT,
-        model_format=MODEL_FORMAT,
-        resume=resume,
-        show_progress=show_progress,
-        stop_after=stop_after,
-        extra={"scenes": [str(s.source or s.name) for s in scenes]},
-        inputs=[s.source for s in scenes],
-        postfix=lambda e: f"loss {e['loss']:.3f} mIoU {e['running_miou'] * 100:.1f}%",
-    )
+    extra = {"scenes": [str(s.source or s.name) for s in scenes]}
+    trainer = SegmentTrainer(cfg, scenes)
+    return train_in_folder(run_dir, trainer, resume, show_progress, stop_after, extra, [s.source for s in scenes])
 
 
 def load_model(run_or_file: Path):

@@ -258,11 +258,7 @@ def test_app_some_infinite_poses_are_counted(room_scene, tmp_path):
         copy,
         "--out",
         out,
-        "--image-size",
-        "native",
-        "--grid-resolution",
-        "48",
-        "--quiet",
+        *"--image-size native --grid-resolution 48 --quiet".split(),
         check=True,
     )
     s = json.loads((out / "summary.json").read_text())
