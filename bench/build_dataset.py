@@ -31,14 +31,14 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-from _common import REPO, emit
+from _common import emit
 
 from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
+from testkit.data_paths import app_command
 
 ROOMS, OBJECTS = 4, 4
 OPTIONS = [
@@ -66,16 +66,7 @@ def make_captures(root: Path) -> Path:
 
 
 def command(manifest: Path, out: Path, *extra: str) -> list[str]:
-    return [
-        sys.executable,
-        str(REPO / "apps" / "build_dataset.py"),
-        "--manifest",
-        str(manifest),
-        "--out",
-        str(out),
-        *OPTIONS,
-        *extra,
-    ]
+    return app_command("build_dataset", "--manifest", manifest, "--out", out, *OPTIONS, *extra)
 
 
 def run(cmd: list[str]) -> float:

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
+from .data_paths import REPO, app_command
+
 #: the file a pickled payload would create (it must never appear)
 PAYLOAD = "PAYLOAD_RAN"
 
@@ -428,26 +429,14 @@ CASES: list[Case] = [
     Case(
         "segment eval --out a file of the user's",
         "segment",
-        lambda w, s: [
-            "eval",
-            _text(w / "run" / "model.pt", "x").parent,
-            s.dataset,
-            "--out",
-            _text(w / "thesis.json", "{}"),
-        ],
+        lambda w, s: _on_run(w, "eval", s.dataset, _text(w / "thesis.json", "{}")),
         2,
         r"thesis\.json: is a file \(or folder\) that perfception did not write",
     ),
     Case(
         "classify predict --out a file of the user's",
         "classify",
-        lambda w, s: [
-            "predict",
-            _text(w / "run" / "model.pt", "x").parent,
-            s.scene_file,
-            "--out",
-            _text(w / "top5.json", "[1]"),
-        ],
+        lambda w, s: _on_run(w, "predict", s.scene_file, _text(w / "top5.json", "[1]")),
         2,
         r"top5\.json: is a file \(or folder\) that perfception did not write",
     ),
@@ -1089,13 +1078,7 @@ ROUND_TWO: list[Case] = [
     Case(
         "segment predict --out a folder another predict is writing",
         "segment",
-        lambda w, s: [
-            "predict",
-            _text(w / "run" / "model.pt", "x").parent,
-            s.scene_file,
-            "--out",
-            _held(w / "p", "segment predict"),
-        ],
+        lambda w, s: _on_run(w, "predict", s.scene_file, _held(w / "p", "segment predict")),
         2,
         r"is being written by perfception segment predict \(process \d+\)",
     ),
@@ -1263,6 +1246,12 @@ ROUND_TWO: list[Case] = [
 CASES += ROUND_TWO
 
 
+def _on_run(w: Path, command: str, what: Path, out) -> list:
+    """``command`` (eval, predict) with a run folder whose model file is not
+    a model (never read: ``--out`` is refused first)."""
+    return [command, _text(w / "run" / "model.pt", "x").parent, what, "--out", out]
+
+
 def _text(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -1382,7 +1371,7 @@ def _subprocess(case: Case, argv: list, cwd: Path):
 
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(
-            [sys.executable, str(REPO / "apps" / f"{case.program}.py"), *argv],
+            app_command(case.program, *argv),
             stdout=out,
             stderr=err,
             text=True,

@@ -23,3 +23,10 @@ SVOX2_REFERENCE = Path(os.environ.get("PERFCEPTION_SVOX2", SHARED_DATA.parent / 
 PERFCEPTION_REFERENCE = Path(
     os.environ.get("PERFCEPTION_REFERENCE", SHARED_DATA.parent / "reference" / "perfception-a3c34d4")
 )
+
+
+def app_command(program: str, *args) -> list[str]:
+    """``apps/<program>.py`` with ``args`` as a fresh interpreter runs it (a user's command line)."""
+    import sys
+
+    return [sys.executable, str(REPO / "apps" / f"{program.removesuffix('.py')}.py"), *map(str, args)]

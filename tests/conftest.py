@@ -13,13 +13,12 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from testkit.data_paths import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA  # noqa: F401  (the tests import them from here)
+from testkit.data_paths import KITCHEN, LABELFUSION, LEGO, REPO, SHARED_DATA, app_command  # noqa: F401  (the tests import them from here)
 from testkit.in_process import run_in_process
 
 needs_kitchen = pytest.mark.skipif(not KITCHEN.is_dir(), reason=f"the 7-Scenes kitchen sample is not at {KITCHEN}")
@@ -97,7 +96,7 @@ def run_app(
         proc = subprocess.CompletedProcess([script, *argv], run.returncode, run.stdout, run.stderr)
     else:
         proc = subprocess.run(
-            [sys.executable, str(REPO / "apps" / script), *argv],
+            app_command(script, *argv),
             capture_output=True,
             text=True,
             timeout=timeout,

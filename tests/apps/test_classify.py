@@ -2,7 +2,6 @@
 
 import json
 import shutil
-import sys
 
 import numpy as np
 import pytest
@@ -11,8 +10,9 @@ from perfception.dataset import DatasetLayout, SceneEntry, StatusLog, StatusReco
 from perfception.dataset.index import write_index
 from perfception.geometry.readers import SourceConfig
 from perfception.geometry.synthetic import ObjectConfig, generate_object
+from testkit.data_paths import app_command
 
-from ..conftest import REPO, kill_when, run_app
+from ..conftest import kill_when, run_app
 from ..dataset.conftest import tiny_config
 
 FAMILIES = ("table", "snowman", "tower")
@@ -43,15 +43,8 @@ def object_dataset(tmp_path_factory):
 @pytest.mark.slow
 def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dataset, tmp_path):
     run = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        str(REPO / "apps" / "classify.py"),
-        "train",
-        str(object_dataset),
-        "--out",
-        str(run),
-        *("--task 3d --features SH+D --stride 2 --steps 12 --batch-size 2 --checkpoint-every 2").split(),
-    ]
+    flags = "--task 3d --features SH+D --stride 2 --steps 12 --batch-size 2 --checkpoint-every 2".split()
+    cmd = app_command("classify", "train", object_dataset, "--out", run, *flags)
     kill_when(run / "checkpoint.pt", cmd)
     splits = json.loads((object_dataset / "splits.json").read_text())["splits"]
     assert [len(splits[s]) for s in ("train", "val", "test")] == [3, 3, 3]  # 1/1/1 per class

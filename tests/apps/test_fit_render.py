@@ -1,7 +1,6 @@
 """apps/fit.py and apps/render.py as a user runs them."""
 
 import json
-import sys
 
 import cv2
 import numpy as np
@@ -10,7 +9,8 @@ import pytest
 from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
 from perfception.run.folder import write_marker
-from tests.conftest import REPO, kill_when, run_app
+from testkit.data_paths import app_command
+from tests.conftest import kill_when, run_app
 
 FIT_ARGS = [
     *(
@@ -108,7 +108,7 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
     out = tmp_path / "killed"
     kill_when(
         out / "checkpoint.pt",
-        [sys.executable, str(REPO / "apps" / "fit.py"), str(object_scene), "--out", str(out), *args],
+        app_command("fit", object_scene, "--out", out, *args),
     )
     step = torch.load(out / "checkpoint.pt", weights_only=True)["step"]
     assert 0 < step < 240 and not (out / "scene.npz").exists()

@@ -2,7 +2,6 @@
 
 import json
 import shutil
-import sys
 
 import numpy as np
 import pytest
@@ -11,7 +10,8 @@ import torch
 from perfception.geometry.classes import SCANNET20_NAMES
 from perfception.geometry.ply import read_ply, write_labelled_ply
 from perfception.learn.segmentation.metrics import confusion
-from tests.conftest import REPO, kill_when, run_app
+from testkit.data_paths import app_command
+from tests.conftest import kill_when, run_app
 
 
 @pytest.fixture(scope="module")
@@ -105,9 +105,7 @@ def test_training_killed_part_way_resumes_to_the_same_run(fitted_room, tmp_path)
         *"--steps 8 --batch-size 1 --features D --checkpoint-every 3 --quiet".split(),
     ]
     killed = tmp_path / "killed"
-    kill_when(
-        killed / "checkpoint.pt", [sys.executable, str(REPO / "apps" / "segment.py"), *args, "--out", str(killed)]
-    )
+    kill_when(killed / "checkpoint.pt", app_command("segment", *args, "--out", killed))
     resumed_at = torch.load(killed / "checkpoint.pt", weights_only=True)["step"]
     assert 0 < resumed_at < 8 and not (killed / "model.pt").exists()
     run_app("segment.py", *args, "--out", killed, "--resume", check=True)

@@ -7,12 +7,12 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
 from perfception.run import output
+from testkit.data_paths import app_command
 from tests.conftest import REPO, run_app
 
 
@@ -26,14 +26,8 @@ def _wait_for(cond, proc, timeout=240.0):
 @pytest.mark.slow
 def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(object_scene, tmp_path):
     out = tmp_path / "fit"
-    cmd = [
-        sys.executable,
-        str(REPO / "apps" / "fit.py"),
-        str(object_scene),
-        "--out",
-        str(out),
-        *"--steps 4000 --resolution 24 --batch-size 256 --checkpoint-every 5 --quiet".split(),
-    ]
+    flags = "--steps 4000 --resolution 24 --batch-size 256 --checkpoint-every 5 --quiet".split()
+    cmd = app_command("fit", object_scene, "--out", out, *flags)
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO)
     try:
         _wait_for(lambda: (out / "checkpoint.pt").exists(), first)
@@ -72,7 +66,7 @@ def test_a_killed_re_export_is_never_taken_for_a_finished_one(object_scene, tmp_
     run_app("export.py", *args, check=True)
     assert (out / "index.html").is_file() and output.read_marker(out)["state"] == "complete"
     proc = subprocess.Popen(
-        [sys.executable, str(REPO / "apps" / "export.py"), *args],
+        app_command("export", *args),
         cwd=REPO,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

@@ -4,7 +4,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
@@ -23,6 +22,7 @@ from perfception.errors import InputError
 from perfception.geometry.readers import SourceConfig
 from perfception.learn.segmentation.data import discover
 from perfception.run.folder import claim
+from testkit.data_paths import app_command
 
 from ..conftest import REPO, run_app
 from .conftest import tiny_config, tiny_flags
@@ -156,9 +156,8 @@ def test_a_dead_worker_is_named_by_its_signal():
 def _builder_command(manifest, out, *flags) -> list:
     """apps/build_dataset.py on ``manifest`` into ``out`` with the tiny flags,
     ``flags`` and a checkpoint every 50 steps, as a fresh process runs it."""
-    script = str(REPO / "apps" / "build_dataset.py")
-    head = [sys.executable, script, "--manifest", str(manifest), "--out", str(out)]
-    return [*head, *tiny_flags(), "--fit.checkpoint-every", "50", *flags]
+    every = ("--fit.checkpoint-every", "50")
+    return app_command("build_dataset", "--manifest", manifest, "--out", out, *tiny_flags(), *every, *flags)
 
 
 def _records(out):
