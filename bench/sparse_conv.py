@@ -105,7 +105,7 @@ def conv_roofline(step) -> dict:
     rate: no float32 engine doing this network's products runs it faster.
     ``by_shape``: the same per pass, kernel volume and channel counts.
     """
-    from perfception.learn.sparse import conv as conv_mod
+    from perfception.learn.sparse.functional import conv as conv_mod
 
     fwd, bwd = conv_mod.conv_forward, conv_mod.conv_backward
     shapes: dict = {}  # "pass K C_in->C_out" -> [GFLOP, ms, calls]

@@ -130,6 +130,22 @@ def test_every_compiled_call_is_in_a_seam_module():
     assert not bad, f"compiled calls outside the seam: {bad}"
 
 
+def test_the_sparse_functions_hold_no_module_and_the_modules_hold_no_op():
+    """torchsparse's split: ``learn/sparse/functional`` imports no ``nn.Module``
+    layer and defines none; ``modules.py`` reaches the ops only through it
+    (never the seam), so a layer is a wrapper and an op has one home."""
+    sparse = PACKAGE / "learn" / "sparse"
+    for p in sorted((sparse / "functional").glob("*.py")):
+        tree = ast.parse(p.read_text())
+        classes = [n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)]
+        modules = [c.name for c in classes if any(ast.unparse(b).endswith(("Module", "BatchNorm1d")) for b in c.bases)]
+        assert not modules, f"{p.name} defines layers: {modules}"
+        assert not any(n.endswith("sparse.modules") for n in imports_of([p])), f"{p.name} imports the layers"
+    layers = imports_of([sparse / "modules.py"])
+    assert not [n for n in layers if n.endswith(("_kernel", "_torch_impl", "backend"))], "modules.py calls the seam"
+    assert any(n.endswith("sparse.functional") for n in layers)
+
+
 def test_the_core_imports_no_stage():
     bad = [
         f"{n} (in {w})"

@@ -12,7 +12,7 @@ MODULES = [
     "perfception.cli",
     "perfception.radiance.render.rays",
     "perfception.radiance.render.torch_renderer",
-    "perfception.learn.sparse.conv",
+    "perfception.learn.sparse.functional.conv",
     "perfception.dataset.manifest",
 ]
 

@@ -11,7 +11,7 @@ import torch
 from perfception.extension import CppKernel
 from perfception.learn.sparse import _kernel as sparse_kernel
 from perfception.learn.sparse import backend as sparse_backend
-from perfception.learn.sparse.conv import conv_forward
+from perfception.learn.sparse.functional.conv import conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
 from perfception.learn.sparse.manager import CoordinateManager
 from perfception.radiance import _kernel as plenoxel_kernel

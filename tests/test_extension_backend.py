@@ -43,7 +43,7 @@ def test_a_torch_fit_runs_no_kernel_op(object_scene, no_kernel_may_run):
 
 def test_torch_sparse_convolution_runs_no_kernel_op(no_kernel_may_run):
     from perfception.learn.sparse import SparseTensor
-    from perfception.learn.sparse.conv import sparse_conv
+    from perfception.learn.sparse.functional.conv import sparse_conv
 
     coords = torch.tensor([[0, 0, 0, 0], [0, 1, 0, 0], [0, 1, 1, 0], [0, 2, 1, 1]])
     x = SparseTensor.from_coords(coords, torch.randn(4, 3))

@@ -11,7 +11,7 @@ from perfception.learn.sparse import (
     SparseTensor,
     kernel_offsets,
 )
-from perfception.learn.sparse.conv import conv_backward, conv_forward
+from perfception.learn.sparse.functional.conv import conv_backward, conv_forward
 from perfception.learn.sparse.kernel_map import submanifold_map
 
 D = 8

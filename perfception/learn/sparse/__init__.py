@@ -1,24 +1,24 @@
 """Coordinate-hash sparse convolution in PyTorch (MinkowskiEngine's design):
 coordinates hashed once, kernel maps built once per (coordinates, kernel,
 stride) and cached in a shared manager, features moved by gather - GEMM -
-scatter with a hand-written backward. Runs on CPU and CUDA; no extension."""
+scatter with a hand-written backward. Runs on CPU and CUDA (a fused C++
+kernel beside the PyTorch path on the CPU). The ops are functions in
+:mod:`.functional`, the layers :mod:`.modules` over them."""
 
-from .conv import SparseConvFunction, conv_backward, conv_forward, sparse_conv
 from .coords import CoordinateSet, pack, unique_coordinates, unpack
-from .kernel_map import KernelMap, kernel_offsets
-from .manager import CoordinateManager
-from .ops import (
-    GlobalPool,
-    SparseBatchNorm,
-    SparseConv3d,
-    SparseDropout,
-    SparseLinear,
-    SparseReLU,
+from .functional import (
+    SparseConvFunction,
     add,
     cat,
+    conv_backward,
+    conv_forward,
     global_avg_pool,
     global_max_pool,
+    sparse_conv,
 )
+from .kernel_map import KernelMap, kernel_offsets
+from .manager import CoordinateManager
+from .modules import GlobalPool, SparseBatchNorm, SparseConv3d, SparseDropout, SparseLinear, SparseReLU
 from .tensor import SparseTensor, batch_coordinates
 from .voxelize import Voxelization, devoxelize, majority_label, voxelize
 

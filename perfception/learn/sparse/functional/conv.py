@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import torch
 
-from ...shapes import check_shape
-from .backend import Backend
-from .kernel_map import KernelMap
+from ....shapes import check_shape
+from ..backend import Backend
+from ..kernel_map import KernelMap
 
 
 def conv_forward(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, backend: str = "auto") -> torch.Tensor:

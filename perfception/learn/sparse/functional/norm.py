@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .backend import Backend
+from ..backend import Backend
 
 
 def batch_norm_act(

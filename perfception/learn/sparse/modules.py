@@ -1,4 +1,5 @@
-"""Layers on sparse tensors (thin ``nn.Module`` wrappers over the functional core)."""
+"""Layers on sparse tensors: thin ``nn.Module`` wrappers over :mod:`.functional`
+(torchsparse's ``nn.modules`` beside its ``nn.functional``)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,7 @@ import math
 import torch
 from torch import nn
 
-from .conv import sparse_conv
-from .norm import batch_norm_act
+from .functional import batch_norm_act, global_avg_pool, global_max_pool, same_coordinates, sparse_conv
 from .tensor import SparseTensor
 
 
@@ -155,42 +155,6 @@ class SparseLinear(nn.Linear):
 
     def forward(self, x: SparseTensor) -> SparseTensor:  # type: ignore[override]
         return x.replace(super().forward(x.feats))
-
-
-def same_coordinates(what: str, first: SparseTensor, *others: SparseTensor) -> None:
-    """Raise ValueError unless every tensor is on ``first``'s coordinate set
-    (the same object: features row for row on the same voxels)."""
-    if any(t.coords is not first.coords for t in others):
-        raise ValueError(f"{what} needs tensors on the same coordinate set (row i of each on the same voxel)")
-
-
-def cat(*tensors: SparseTensor) -> SparseTensor:
-    """Concatenate features of tensors on the same voxels (skip connections)."""
-    same_coordinates("cat", *tensors)
-    return tensors[0].replace(torch.cat([t.feats for t in tensors], 1))
-
-
-def add(a: SparseTensor, b: SparseTensor) -> SparseTensor:
-    """Sum features of tensors on the same voxels (residual connections)."""
-    same_coordinates("add", a, b)
-    return a.replace(a.feats + b.feats)
-
-
-def global_avg_pool(x: SparseTensor) -> torch.Tensor:
-    """(B, C): mean of each batch element's voxel features."""
-    b = x.batch_index
-    n = x.batch_size
-    s = x.feats.new_zeros(n, x.feats.shape[1]).index_add_(0, b, x.feats)
-    cnt = torch.bincount(b, minlength=n).clamp_(min=1).to(x.feats.dtype)
-    return s / cnt[:, None]
-
-
-def global_max_pool(x: SparseTensor) -> torch.Tensor:
-    """(B, C): channel-wise max over each batch element's voxels."""
-    b = x.batch_index
-    n = x.batch_size
-    out = x.feats.new_full((n, x.feats.shape[1]), float("-inf"))
-    return out.scatter_reduce(0, b[:, None].expand_as(x.feats), x.feats, reduce="amax", include_self=True)
 
 
 class GlobalPool(nn.Module):
