@@ -31,7 +31,7 @@ import time
 import torch
 from _common import emit
 
-from perfception.radiance.config import preset
+from perfception.radiance.presets import preset
 from perfception.radiance.render.background import Background
 from perfception.radiance.train.background_step import BackgroundStep
 from perfception.radiance.train.optim import RMSProp

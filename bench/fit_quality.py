@@ -76,7 +76,7 @@ from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
 from perfception.geometry.synthetic import ObjectConfig, Raycaster, generate_object
 from perfception.geometry.synthetic.objects import make_object_world
-from perfception.radiance.config import preset
+from perfception.radiance.presets import preset
 from perfception.radiance.train.fit_job import run_fit
 
 #: where the fits run: ``--device`` sets it (each preset() call takes it)

@@ -29,8 +29,8 @@ from _common import KITCHEN, KITCHEN_COLOR_K, emit, median_time, require
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
-from perfception.radiance.config import preset
 from perfception.radiance.grid.initialization import initial_grid
+from perfception.radiance.presets import preset
 from perfception.radiance.train.fitter import Fitter
 from perfception.radiance.train.losses import add_tv_grad_, add_tv_grads_, sample_tv_rows, tv_norm
 from perfception.radiance.train.step import union_rows

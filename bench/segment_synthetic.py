@@ -51,7 +51,7 @@ from perfception.geometry.synthetic import RoomConfig, generate_room
 from perfception.learn.segmentation.data import scene_from_fit
 from perfception.learn.segmentation.metrics import confusion, scores
 from perfception.learn.segmentation.train import SegmentConfig, evaluate, train_run
-from perfception.radiance.config import preset
+from perfception.radiance.presets import preset
 from perfception.radiance.train.fit_job import run_fit
 
 RESOLUTION = 96

@@ -61,7 +61,7 @@ def make_samples(root: Path) -> Samples:
     from perfception.geometry.labels import write_voxel_labels
     from perfception.geometry.readers import open_scene
     from perfception.geometry.synthetic import ObjectConfig, RoomConfig, generate_object, generate_room
-    from perfception.radiance.config import preset
+    from perfception.radiance.presets import preset
     from perfception.radiance.train.fit_job import run_fit
 
     obj = generate_object(root / "object", ObjectConfig(seed=2), views=8, width=24, height=24)

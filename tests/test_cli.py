@@ -12,7 +12,8 @@ from perfception.errors import InputError
 from perfception.geometry.depth_init import InitConfig
 from perfception.geometry.readers import SourceConfig
 from perfception.options import ConfigError, field_docs
-from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, preset, with_overrides
+from perfception.radiance.config import SHORT_FLAGS, FitConfig
+from perfception.radiance.presets import PRESETS, preset, with_overrides
 from tests.conftest import REPO
 
 

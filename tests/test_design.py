@@ -82,8 +82,8 @@ def test_a_stage_imports_only_the_stages_before_it(sub):
     assert not bad, f"perfception/{sub} imports: {', '.join(bad)}"
 
 
-#: radiance's stages, in the order data flows; each may import the ones before it
-#: and its config (which imports no stage)
+#: radiance's stages, in the order data flows; each may import the ones before it,
+#: its config (which imports no stage) and the presets (which import only the config)
 RADIANCE_STAGES = ("grid", "render", "formats", "evaluate", "train")
 #: the backend seam: every op twice (the compiled kernel's calls, the PyTorch
 #: path's), reached only through render/backend.py's Backend
@@ -95,7 +95,7 @@ def test_a_radiance_stage_imports_only_the_stages_before_it_and_exports_its_entr
     import importlib
 
     own = RADIANCE_STAGES.index(stage)
-    allowed = ("config", *RADIANCE_STAGES[: own + 1])
+    allowed = ("config", "presets", *RADIANCE_STAGES[: own + 1])
     bad = []
     for name, where in imports_of(sorted((PACKAGE / "radiance" / stage).rglob("*.py"))).items():
         part = name.split(".")[2] if name.startswith("perfception.radiance.") else None
@@ -108,9 +108,12 @@ def test_a_radiance_stage_imports_only_the_stages_before_it_and_exports_its_entr
     module = importlib.import_module(f"perfception.radiance.{stage}")
     assert module.__all__ and all(getattr(module, n) is not None for n in module.__all__)
     flat = sorted(p.name for p in (PACKAGE / "radiance").glob("*.py"))
-    assert flat == ["__init__.py", "_kernel.py", "_torch_impl.py", "config.py"], f"modules outside a stage: {flat}"
+    shared = ["__init__.py", "_kernel.py", "_torch_impl.py", "config.py", "presets.py"]
+    assert flat == shared, f"modules outside a stage: {flat}"
     config = imports_of([PACKAGE / "radiance" / "config.py"])
     assert not [n for n in config if n.startswith("perfception.radiance.")], "the config imports no stage"
+    presets = imports_of([PACKAGE / "radiance" / "presets.py"])
+    assert [n for n in presets if n.startswith("perfception.radiance.")] == ["perfception.radiance.config"]
 
 
 def test_every_compiled_call_is_in_a_seam_module():

@@ -7,9 +7,9 @@ import torch
 
 from perfception.extension import CppKernel
 from perfception.geometry.readers import open_scene
-from perfception.radiance.config import preset
 from perfception.radiance.evaluate.metrics import render_camera
 from perfception.radiance.grid.initialization import initial_grid
+from perfception.radiance.presets import preset
 from perfception.radiance.train.fitter import Fitter
 from perfception.radiance.train.views import ViewSet
 

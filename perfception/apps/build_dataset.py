@@ -24,7 +24,8 @@ from pathlib import Path
 from perfception.cli import ConfigOptions, run_app
 from perfception.dataset import BuildConfig, EngineConfig, build_dataset, load_entries
 from perfception.dataset.manifest import parse_shard
-from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, with_overrides
+from perfception.radiance.config import SHORT_FLAGS, FitConfig
+from perfception.radiance.presets import PRESETS, with_overrides
 
 BUILD = ConfigOptions(
     BuildConfig, exclude=("fit_overrides", "init.tsdf.max_depth", "poses.count"), title="scene conversion"

@@ -32,7 +32,7 @@ from perfception.io import write_json_atomic
 from perfception.learn.augment import SEGMENTATION_AUGMENT
 from perfception.learn.segmentation.data import scene_from_fit
 from perfception.learn.segmentation.train import SegmentConfig, evaluate, predict, train_run
-from perfception.radiance.config import preset
+from perfception.radiance.presets import preset
 from perfception.radiance.train.fit_job import run_fit
 from perfception.run.folder import atomic_folder, claim, resolve
 

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from perfception.cli import ConfigOptions, name_flags, run_app
 from perfception.geometry.readers import SourceConfig, open_source
-from perfception.radiance.config import PRESETS, SHORT_FLAGS, FitConfig, with_overrides
+from perfception.radiance.config import SHORT_FLAGS, FitConfig
+from perfception.radiance.presets import PRESETS, with_overrides
 from perfception.radiance.train.fit_job import run_fit
 
 SOURCE = ConfigOptions(SourceConfig, positional=("path",), title="capture")

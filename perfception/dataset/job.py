@@ -80,7 +80,7 @@ class BuildConfig(JsonConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        from ..radiance.config import PRESETS
+        from ..radiance.presets import PRESETS
 
         for kind in ("scannet", "rgbd", "co3d", "nerf"):
             name = getattr(self, f"{kind}_preset")
@@ -89,7 +89,7 @@ class BuildConfig(JsonConfig):
 
     def fit_config(self, entry: SceneEntry):
         """The fit options of ``entry``: its preset, then the overrides."""
-        from ..radiance.config import PRESETS, with_overrides
+        from ..radiance.presets import PRESETS, with_overrides
 
         name = entry.preset or getattr(self, f"{entry.kind}_preset")
         return with_overrides(PRESETS[name], self.fit_overrides)

@@ -191,7 +191,7 @@ def entry_from_row(row: dict, where: str, base: Path, check_path: bool = True) -
     label = row.get("label")
     preset = row.get("preset")
     if preset is not None:
-        from ..radiance.config import PRESETS
+        from ..radiance.presets import PRESETS
 
         if preset not in PRESETS:
             raise bad(f"unknown preset {preset!r} (id {sid})", f"use one of {', '.join(sorted(PRESETS))}")

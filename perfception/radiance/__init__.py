@@ -3,7 +3,7 @@ images, store them as self-contained scene files, render and score them.
 
 The package is in stages, each a subpackage that imports only those
 before it (see DESIGN.md): :mod:`.grid`, :mod:`.render`, :mod:`.formats`,
-:mod:`.evaluate`, :mod:`.train`; :mod:`.config` (every option of a fit) and
+:mod:`.evaluate`, :mod:`.train`; :mod:`.config` (every option of a fit), :mod:`.presets` and
 :mod:`._kernel` (the compiled kernel) are shared by all. The names below
 are their entry points, each imported on first use."""
 
@@ -22,7 +22,7 @@ _WHERE = {
     "ForeignScene": "formats.foreign",
     "GridRays": "render.rays",
     "LRSchedule": "config",
-    "PRESETS": "config",
+    "PRESETS": "presets",
     "PlenoxelGrid": "grid.plenoxel_grid",
     "RMSProp": "train.optim",
     "RayBatch": "render.rays",
@@ -53,7 +53,7 @@ _WHERE = {
     "load_scene": "formats.scene_file",
     "look_at_point": "grid.initialization",
     "object_normalization": "grid.initialization",
-    "preset": "config",
+    "preset": "presets",
     "psnr": "evaluate.metrics",
     "read_foreign": "formats.foreign",
     "read_perfception_checkpoint": "formats.perfception_release",
@@ -75,7 +75,7 @@ _WHERE = {
     "ssim": "evaluate.metrics",
     "to_grid_space": "render.rays",
     "tv_loss": "train.losses",
-    "with_overrides": "config",
+    "with_overrides": "presets",
     "write_perfception_checkpoint": "formats.perfception_release",
     "write_scene_folder": "formats.foreign",
     "write_svox2": "formats.svox2",

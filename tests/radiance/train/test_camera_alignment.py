@@ -14,10 +14,11 @@ from perfception.geometry.camera import Camera
 from perfception.geometry.normalization import Normalization
 from perfception.geometry.readers import open_scene
 from perfception.options import ConfigError
-from perfception.radiance.config import BackgroundConfig, FitAlignConfig, FitConfig, preset
+from perfception.radiance.config import BackgroundConfig, FitAlignConfig, FitConfig
 from perfception.radiance.evaluate.metrics import render_camera
 from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
 from perfception.radiance.grid.sh import rgb_to_sh_dc
+from perfception.radiance.presets import preset
 from perfception.radiance.train.camera_alignment import (
     AlignConfig,
     align_camera,

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from perfception.geometry.readers import open_scene
-from perfception.radiance.config import preset, with_overrides
 from perfception.radiance.evaluate.metrics import psnr, render_camera
 from perfception.radiance.grid.initialization import initial_grid, object_normalization
+from perfception.radiance.presets import preset, with_overrides
 from perfception.radiance.train.fit_job import run_fit
 from perfception.radiance.train.fitter import Fitter
 from perfception.radiance.train.views import ViewSet, split_indices

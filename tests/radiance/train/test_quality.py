@@ -11,7 +11,7 @@ import pytest
 
 from perfception.geometry.readers import open_scene
 from perfception.geometry.synthetic import ObjectConfig, generate_object
-from perfception.radiance.config import PRESETS, with_overrides
+from perfception.radiance.presets import PRESETS, with_overrides
 from perfception.radiance.train.fit_job import run_fit
 
 #: held-out PSNR of the guard fit below when it was written (commit of this file), and the slack allowed
