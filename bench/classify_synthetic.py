@@ -141,25 +141,9 @@ def main() -> None:
         for feats in ("none", "SH+D"):
             run = root / f"run3d_{feats}_seed{seed}"
             shutil.rmtree(run, ignore_errors=True)
+            flags = f"--task 3d --features {feats} --stride 2 --steps {args.iterations_3d} --batch-size 8 --seed {seed}"
             parts[f"3d.{feats}"] = parts.get(f"3d.{feats}", 0.0) + app(
-                classify,
-                "train",
-                ds,
-                "--out",
-                run,
-                "--task",
-                "3d",
-                "--features",
-                feats,
-                "--stride",
-                "2",
-                "--steps",
-                args.iterations_3d,
-                "--batch-size",
-                "8",
-                "--seed",
-                seed,
-                "--quiet",
+                classify, "train", ds, "--out", run, *flags.split(), "--quiet"
             )
             m = json.loads((run / "metrics.json").read_text())
             runs.setdefault(f"3d.{feats}", []).append({"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"]})
@@ -167,22 +151,8 @@ def main() -> None:
             run = root / f"run2d_p{p}_seed{seed}"
             shutil.rmtree(run, ignore_errors=True)
             t = time.perf_counter()
-            app(
-                classify,
-                "train",
-                ds,
-                "--out",
-                run,
-                "--task",
-                "2d",
-                "--bg-aug",
-                p,
-                "--steps",
-                args.iterations_2d,
-                *"--batch-size 32 --lr 0.05 --seed".split(),
-                seed,
-                "--quiet",
-            )
+            flags = f"--task 2d --bg-aug {p} --steps {args.iterations_2d} --batch-size 32 --lr 0.05 --seed {seed}"
+            app(classify, "train", ds, "--out", run, *flags.split(), "--quiet")
             m = json.loads((run / "metrics.json").read_text())
             app(classify, "eval", run, ds, "--on", "photos", "--quiet")
             parts[f"2d.p{p}"] = parts.get(f"2d.p{p}", 0.0) + time.perf_counter() - t

@@ -69,15 +69,8 @@ def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dat
 @pytest.mark.slow
 def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, tmp_path):
     run = tmp_path / "run2d"
-    run_app(
-        "classify.py",
-        "train",
-        object_dataset,
-        "--out",
-        run,
-        *"--task 2d --steps 3 --batch-size 4 --image-size 32 --bg-aug 0.5 --quiet".split(),
-        check=True,
-    )
+    flags = "--task 2d --steps 3 --batch-size 4 --image-size 32 --bg-aug 0.5 --quiet".split()
+    run_app("classify.py", "train", object_dataset, "--out", run, *flags, check=True)
     m = json.loads((run / "metrics.json").read_text())
     assert m["count"] == 9 and m["source"] == "renders"  # 3 test scenes x 3 renders
     run_app("classify.py", "eval", run, object_dataset, "--on", "photos", "--quiet", check=True)

@@ -108,15 +108,8 @@ def test_convert_reads_svox2_and_release_scenes_that_segment_then_labels_and_tra
         src = json.loads((scenes / name / "source.json").read_text())
         assert src["voxels"] == scene.grid.num_voxels
         run_app("segment.py", "label", scenes / name / "scene.npz", ply, check=True)
-    run_app(
-        "segment.py",
-        "train",
-        scenes,
-        "--out",
-        tmp_path / "run",
-        *"--steps 2 --batch-size 2 --quiet".split(),
-        check=True,
-    )
+    flags = "--steps 2 --batch-size 2 --quiet".split()
+    run_app("segment.py", "train", scenes, "--out", tmp_path / "run", *flags, check=True)
     # a scene that came without cameras renders on a ring about its cube
     run_app(
         "render.py",
@@ -188,17 +181,8 @@ def test_classify_trains_on_a_released_co3d_dataset_with_its_categories(tmp_path
     ds = open_dataset(release, cache=tmp_path / "cache")
     assert ds.class_names == ("ball", "box", "rod") and len(ds) == 9 and {s.kind for s in ds.scenes} == {"co3d"}
     run = tmp_path / "run"
-    run_app(
-        "classify.py",
-        "train",
-        release,
-        "--cache",
-        tmp_path / "cache",
-        "--out",
-        run,
-        *"--task 3d --steps 3 --batch-size 3 --quiet".split(),
-        check=True,
-    )
+    flags = "--task 3d --steps 3 --batch-size 3 --quiet".split()
+    run_app("classify.py", "train", release, "--cache", tmp_path / "cache", "--out", run, *flags, check=True)
     m = json.loads((run / "metrics.json").read_text())
     assert m["count"] == 3 and set(m["per_class"]) == {"ball", "box", "rod"}
     assert _listing(release) == before  # the splits and the conversions went to the cache

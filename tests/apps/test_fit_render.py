@@ -141,15 +141,8 @@ def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jitt
     from perfception.radiance.train.views import split_indices
 
     out = tmp_path / "aligned"
-    proc = run_app(
-        "fit.py",
-        jittered_object,
-        "--out",
-        out,
-        *FIT_ARGS,
-        *"--steps 60 --align.steps 30 --align.eval --align.interpolate".split(),
-        check=True,
-    )
+    align = "--steps 60 --align.steps 30 --align.eval --align.interpolate".split()
+    proc = run_app("fit.py", jittered_object, "--out", out, *FIT_ARGS, *align, check=True)
     m = json.loads((out / "metrics.json").read_text())
     (entry,) = m["camera_alignment"]
     assert f"{entry['moved']} of {entry['cameras']} training cameras aligned" in proc.stdout

@@ -18,25 +18,11 @@ from tests.conftest import kill_when, run_app
 def fitted_room(room_scene, tmp_path_factory):
     """The session room, initialised from depth and fitted briefly, as a one-scene dataset."""
     root = tmp_path_factory.mktemp("seg")
-    run_app(
-        "init_from_depth.py",
-        room_scene,
-        "--out",
-        root / "init",
-        *"--image-size native --grid-resolution 48 --quiet".split(),
-        check=True,
-    )
+    flags = "--image-size native --grid-resolution 48 --quiet".split()
+    run_app("init_from_depth.py", room_scene, "--out", root / "init", *flags, check=True)
     scene_dir = root / "dataset" / "room"
-    run_app(
-        "fit.py",
-        room_scene,
-        "--out",
-        scene_dir,
-        "--init",
-        root / "init" / "grid.npz",
-        *"--preset quick --steps 30 --resolution 48 --quiet".split(),
-        check=True,
-    )
+    flags = "--preset quick --steps 30 --resolution 48 --quiet".split()
+    run_app("fit.py", room_scene, "--out", scene_dir, "--init", root / "init" / "grid.npz", *flags, check=True)
     ply = next(room_scene.glob("*_vh_clean_2.labels.ply"))
     return root, scene_dir, ply
 
@@ -48,15 +34,8 @@ def test_label_train_eval_predict(fitted_room, tmp_path):
     labels = np.load(scene_dir / "labels.npz")["labels"]
     assert (labels != 255).mean() > 0.5
     run = tmp_path / "run"
-    out = run_app(
-        "segment.py",
-        "train",
-        root / "dataset",
-        "--out",
-        run,
-        *"--steps 3 --batch-size 1 --features SH+D --quiet".split(),
-        check=True,
-    )
+    flags = "--steps 3 --batch-size 1 --features SH+D --quiet".split()
+    out = run_app("segment.py", "train", root / "dataset", "--out", run, *flags, check=True)
     assert "M parameters" in out.stdout
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["features"] == "SH+D" and cfg["optim"]["steps"] == 3
@@ -160,14 +139,7 @@ def test_point_cloud_datasets_train_with_rgb(room_scene, tmp_path):
     ds = tmp_path / "clouds"
     ds.mkdir()
     shutil.copy(next(room_scene.glob("*_vh_clean_2.labels.ply")), ds / "room.labels.ply")
-    run_app(
-        "segment.py",
-        "train",
-        ds,
-        "--out",
-        tmp_path / "r",
-        *"--features RGB --voxel-size 0.1 --steps 2 --batch-size 1 --quiet".split(),
-        check=True,
-    )
+    flags = "--features RGB --voxel-size 0.1 --steps 2 --batch-size 1 --quiet".split()
+    run_app("segment.py", "train", ds, "--out", tmp_path / "r", *flags, check=True)
     proc = run_app("segment.py", "train", ds, "--out", tmp_path / "r2", "--features", "SH+D", "--steps", "1", "--quiet")
     assert proc.returncode == 2 and "Plenoxel" in proc.stderr

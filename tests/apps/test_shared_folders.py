@@ -53,14 +53,8 @@ def test_a_second_fit_on_a_running_fits_folder_is_refused_naming_the_first(objec
 @pytest.mark.slow
 def test_a_killed_re_export_is_never_taken_for_a_finished_one(object_scene, tmp_path):
     fit = tmp_path / "fit"
-    run_app(
-        "fit.py",
-        object_scene,
-        "--out",
-        fit,
-        *"--steps 20 --resolution 24 --batch-size 256 --quiet".split(),
-        check=True,
-    )
+    flags = "--steps 20 --resolution 24 --batch-size 256 --quiet".split()
+    run_app("fit.py", object_scene, "--out", fit, *flags, check=True)
     out = tmp_path / "report"
     args = [str(fit / "scene.npz"), "--out", str(out), "--what", "points,views,report", "--quiet"]
     run_app("export.py", *args, check=True)

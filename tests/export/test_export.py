@@ -225,13 +225,8 @@ def test_without_the_offscreen_renderer_views_are_ray_cast_and_it_is_said_once(s
 
 def test_the_app_exports_everything_and_exits_0(scene_file, tmp_path):
     # Filament once aborted the process at exit (code 134) after writing every file
-    proc = run_app(
-        "export.py",
-        scene_file,
-        "--out",
-        tmp_path / "all",
-        *"--frames 4 --turntable-side 32 --view-size 64x48 --views-per-kind 1 --quiet".split(),
-    )
+    flags = "--frames 4 --turntable-side 32 --view-size 64x48 --views-per-kind 1 --quiet".split()
+    proc = run_app("export.py", scene_file, "--out", tmp_path / "all", *flags)
     assert proc.returncode == 0, proc.stderr[-1000:]
     assert "Precondition" not in proc.stderr and (tmp_path / "all" / "turntable" / "turntable.mp4").is_file()
     assert len(list((tmp_path / "all" / "views").rglob("*.png"))) >= 6

@@ -253,14 +253,8 @@ def test_app_some_infinite_poses_are_counted(room_scene, tmp_path):
     for i in (0, 7, 8):
         np.savetxt(copy / "pose" / f"{i}.txt", np.full((4, 4), -np.inf))
     out = tmp_path / "out"
-    run_app(
-        "init_from_depth.py",
-        copy,
-        "--out",
-        out,
-        *"--image-size native --grid-resolution 48 --quiet".split(),
-        check=True,
-    )
+    flags = "--image-size native --grid-resolution 48 --quiet".split()
+    run_app("init_from_depth.py", copy, "--out", out, *flags, check=True)
     s = json.loads((out / "summary.json").read_text())
     assert s["frames_bad_pose"] == 3 and s["frames_total"] == 24 and s["frames_used"] == 21
 
