@@ -24,47 +24,45 @@ def shortcut(c_in: int, c_out: int, bn_momentum: float) -> nn.Module | None:
     return nn.Sequential(SparseConv3d(c_in, c_out, 1), SparseBatchNorm(c_out, momentum=bn_momentum))
 
 
-class BasicBlock(nn.Module):
-    """Two 3^3 submanifold convolutions with batch norm, and a residual
-    connection (a 1^3 convolution + batch norm where channels change)."""
+class ResidualBlock(nn.Module):
+    """Convolutions of ``kernels`` (each with batch norm and ReLU; the last's
+    ReLU after the residual's sum) and a residual connection (a 1^3
+    convolution + batch norm where channels change). The layers are
+    ``conv1, norm1, conv2, ...``, MinkowskiEngine's names."""
 
+    kernels: tuple[int, ...] = ()
     expansion = 1
 
     def __init__(self, c_in: int, planes: int, bn_momentum: float = 0.1):
         super().__init__()
         c_out = planes * self.expansion
-        self.conv1 = SparseConv3d(c_in, planes, 3)
-        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum, relu=True)
-        self.conv2 = SparseConv3d(planes, c_out, 3)
-        self.norm2 = SparseBatchNorm(c_out, momentum=bn_momentum, relu=True)
+        widths = [c_in, *[planes] * (len(self.kernels) - 1), c_out]
+        for i, k in enumerate(self.kernels, 1):
+            self.add_module(f"conv{i}", SparseConv3d(widths[i - 1], widths[i], k))
+            self.add_module(f"norm{i}", SparseBatchNorm(widths[i], momentum=bn_momentum, relu=True))
         self.downsample = shortcut(c_in, c_out, bn_momentum)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.norm1(self.conv1(x))
+        last = len(self.kernels)
+        out = x
+        for i in range(1, last):
+            out = self.get_submodule(f"norm{i}")(self.get_submodule(f"conv{i}")(out))
         res = x if self.downsample is None else self.downsample(x)
-        return self.norm2(self.conv2(out), residual=res)  # relu(bn(conv2) + res)
+        conv, norm = self.get_submodule(f"conv{last}"), self.get_submodule(f"norm{last}")
+        return norm(conv(out), residual=res)  # relu(bn(conv) + res)
 
 
-class Bottleneck(nn.Module):
-    """1^3 reduce, 3^3, 1^3 expand (x4), with a residual connection."""
+class BasicBlock(ResidualBlock):
+    """Two 3^3 submanifold convolutions."""
 
+    kernels = (3, 3)
+
+
+class Bottleneck(ResidualBlock):
+    """1^3 reduce, 3^3, 1^3 expand (x4)."""
+
+    kernels = (1, 3, 1)
     expansion = 4
-
-    def __init__(self, c_in: int, planes: int, bn_momentum: float = 0.1):
-        super().__init__()
-        c_out = planes * self.expansion
-        self.conv1 = SparseConv3d(c_in, planes, 1)
-        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum, relu=True)
-        self.conv2 = SparseConv3d(planes, planes, 3)
-        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum, relu=True)
-        self.conv3 = SparseConv3d(planes, c_out, 1)
-        self.norm3 = SparseBatchNorm(c_out, momentum=bn_momentum, relu=True)
-        self.downsample = shortcut(c_in, c_out, bn_momentum)
-
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.norm2(self.conv2(self.norm1(self.conv1(x))))
-        res = x if self.downsample is None else self.downsample(x)
-        return self.norm3(self.conv3(out), residual=res)  # relu(bn(conv3) + res)
 
 
 def make_layer(block, c_in: int, planes: int, blocks: int, bn_momentum: float = 0.1) -> tuple[nn.Sequential, int]:
