@@ -83,21 +83,16 @@ def main(argv=None) -> int:
             f"held-out PSNR {m['psnr_mean']:.2f} dB, SSIM {m['ssim_mean']:.3f} over {m['test_views']} views "
             f"(quantisation cost {m['quantization_loss_db']:.3f} dB)"
         )
-    if m.get("aligned_psnr_mean") is not None:
-        a = m["test_alignment"]
-        print(
-            f"held-out PSNR with each test camera aligned to the scene {m['aligned_psnr_mean']:.2f} dB, SSIM "
-            f"{m['aligned_ssim_mean']:.3f} "
-            f"(cameras moved {a['translation_rms']:.3g} world units and {a['rotation_rms_deg']:.2f} deg RMS)"
-        )
-    if m.get("interpolated_psnr_mean") is not None:
-        a = m["test_interpolation"]
-        print(
-            f"held-out PSNR at poses interpolated from the aligned training cameras {m['interpolated_psnr_mean']:.2f} "
-            "dB, "
-            f"SSIM {m['interpolated_ssim_mean']:.3f} (cameras moved {a['translation_rms']:.3g} world units and "
-            f"{a['rotation_rms_deg']:.2f} deg RMS)"
-        )
+    for kind, poses in (
+        ("aligned", "with each test camera aligned to the scene"),
+        ("interpolated", "at poses interpolated from the aligned training cameras"),
+    ):
+        if m.get(f"{kind}_psnr_mean") is not None:
+            a = m["test_alignment" if kind == "aligned" else "test_interpolation"]
+            print(
+                f"held-out PSNR {poses} {m[f'{kind}_psnr_mean']:.2f} dB, SSIM {m[f'{kind}_ssim_mean']:.3f} "
+                f"(cameras moved {a['translation_rms']:.3g} world units and {a['rotation_rms_deg']:.2f} deg RMS)"
+            )
     for a in m.get("camera_alignment", []):
         print(
             f"step {a['step']}: {a['moved']} of {a['cameras']} training cameras aligned "

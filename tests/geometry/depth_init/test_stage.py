@@ -214,36 +214,34 @@ def assert_untouched(out):
     assert not any(p.name.startswith(".") for p in out.parent.iterdir() if p.name.startswith(".out"))
 
 
-def test_app_all_zero_depth(room_scene, tmp_path):
-    def zero(copy):
-        for p in (copy / "depth").glob("*.png"):
-            cv2.imwrite(str(p), np.zeros((72, 96), np.uint16))
+def _zero_depth(copy):
+    for p in (copy / "depth").glob("*.png"):
+        cv2.imwrite(str(p), np.zeros((72, 96), np.uint16))
 
-    copy, out = bad_copy(room_scene, tmp_path, zero)
+
+def _depth_in_metres(copy):
+    for p in (copy / "depth").glob("*.png"):
+        cv2.imwrite(str(p), np.round(cv2.imread(str(p), -1) / 1000.0).astype(np.uint16))
+
+
+def _infinite_poses(copy):
+    for p in (copy / "pose").glob("*.txt"):
+        np.savetxt(p, np.full((4, 4), -np.inf))
+
+
+@pytest.mark.parametrize(
+    "spoil, said",
+    [
+        (_zero_depth, ("all depth maps are zero", "depth")),
+        (_depth_in_metres, ("0.png", "unit")),
+        (_infinite_poses, ("no usable frame", "not finite")),
+    ],
+    ids=["all-zero depth", "depth in the wrong unit", "infinite poses"],
+)
+def test_app_refuses_a_capture_it_cannot_use_and_leaves_the_output_as_it_was(room_scene, tmp_path, spoil, said):
+    copy, out = bad_copy(room_scene, tmp_path, spoil)
     proc = run_app("init_from_depth.py", copy, "--out", out, "--quiet")
-    assert proc.returncode == 2 and "all depth maps are zero" in proc.stderr and "depth" in proc.stderr
-    assert_untouched(out)
-
-
-def test_app_depth_in_the_wrong_unit(room_scene, tmp_path):
-    def metres(copy):
-        for p in (copy / "depth").glob("*.png"):
-            cv2.imwrite(str(p), np.round(cv2.imread(str(p), -1) / 1000.0).astype(np.uint16))
-
-    copy, out = bad_copy(room_scene, tmp_path, metres)
-    proc = run_app("init_from_depth.py", copy, "--out", out, "--quiet")
-    assert proc.returncode == 2 and "0.png" in proc.stderr and "unit" in proc.stderr
-    assert_untouched(out)
-
-
-def test_app_infinite_poses(room_scene, tmp_path):
-    def lose(copy):
-        for p in (copy / "pose").glob("*.txt"):
-            np.savetxt(p, np.full((4, 4), -np.inf))
-
-    copy, out = bad_copy(room_scene, tmp_path, lose)
-    proc = run_app("init_from_depth.py", copy, "--out", out, "--quiet")
-    assert proc.returncode == 2 and "no usable frame" in proc.stderr and "not finite" in proc.stderr
+    assert proc.returncode == 2 and all(s in proc.stderr for s in said), proc.stderr
     assert_untouched(out)
 
 
