@@ -69,24 +69,16 @@ def main() -> None:
     norm = tv_norm(grid, cfg.loss.tv_fraction)
     gd, gs = torch.zeros_like(grid.density), torch.zeros_like(grid.sh)
 
-    def tv_torch():
-        add_tv_grad_(grid, grid.density[:, None], gd[:, None], cfg.loss.lambda_tv_density, base, norm)
-        add_tv_grad_(grid, grid.sh, gs, cfg.loss.lambda_tv_sh, base, norm)
+    wd, ws = cfg.loss.lambda_tv_density, cfg.loss.lambda_tv_sh
 
-    tv = {
-        "fused_ms": median_ms(
-            lambda: add_tv_grads_(
-                grid,
-                gd,
-                gs,
-                weight_density=cfg.loss.lambda_tv_density,
-                weight_sh=cfg.loss.lambda_tv_sh,
-                base_rows=base,
-                norm=norm,
-            )
-        ),
-        "torch_ms": median_ms(tv_torch),
-    }
+    def tv_torch():
+        add_tv_grad_(grid, grid.density[:, None], gd[:, None], wd, base, norm)
+        add_tv_grad_(grid, grid.sh, gs, ws, base, norm)
+
+    def tv_fused():
+        add_tv_grads_(grid, gd, gs, weight_density=wd, weight_sh=ws, base_rows=base, norm=norm)
+
+    tv = {"fused_ms": median_ms(tv_fused), "torch_ms": median_ms(tv_torch)}
     touched = torch.randint(0, grid.num_voxels, (150_000,), generator=gen)
     union = {
         "mask_ms": median_ms(lambda: union_rows(grid.num_voxels, touched, base)),

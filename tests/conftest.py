@@ -84,6 +84,14 @@ def pytest_runtest_setup(item):
         pytest.skip("the C++ kernel could not be built here (no compiler)")
 
 
+def fit_app(capture, out: Path, *args) -> Path:
+    """``apps/fit.py`` on ``capture`` into ``out`` with ``args``: it must
+    succeed and print its held-out PSNR."""
+    proc = run_app("fit.py", capture, "--out", out, *args, check=True)
+    assert "held-out PSNR" in proc.stdout
+    return out
+
+
 def run_app(
     script: str, *args, check: bool = False, timeout: float = 600, in_process: bool = True
 ) -> subprocess.CompletedProcess:

@@ -10,7 +10,7 @@ from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
 from perfception.run.folder import write_marker
 from testkit.data_paths import app_command
-from tests.conftest import kill_when, run_app
+from tests.conftest import fit_app, kill_when, run_app
 
 FIT_ARGS = [
     *(
@@ -22,10 +22,7 @@ FIT_ARGS = [
 
 @pytest.fixture(scope="module")
 def fitted(object_scene, tmp_path_factory):
-    out = tmp_path_factory.mktemp("fit") / "out"
-    proc = run_app("fit.py", object_scene, "--out", out, *FIT_ARGS, check=True)
-    assert "held-out PSNR" in proc.stdout
-    return out
+    return fit_app(object_scene, tmp_path_factory.mktemp("fit") / "out", *FIT_ARGS)
 
 
 def test_fit_writes_the_documented_files(fitted):

@@ -14,7 +14,7 @@ from perfception.geometry.readers.nerf import read_cameras
 from perfception.geometry.synthetic import ObjectConfig, make_object_world, sphere_cameras
 from perfception.geometry.synthetic.export import render_views, write_co3d_sequence
 from perfception.radiance.formats.scene_file import load_scene
-from tests.conftest import run_app
+from tests.conftest import fit_app, run_app
 
 OBJECT_ARGS = [
     *(
@@ -36,10 +36,7 @@ def co3d_object(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def object_fit(co3d_object, tmp_path_factory):
-    out = tmp_path_factory.mktemp("object_fit") / "fit"
-    proc = run_app("fit.py", co3d_object, "--out", out, *OBJECT_ARGS, check=True)
-    assert "held-out PSNR" in proc.stdout
-    return out
+    return fit_app(co3d_object, tmp_path_factory.mktemp("object_fit") / "fit", *OBJECT_ARGS)
 
 
 def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3d_object):

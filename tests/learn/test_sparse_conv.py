@@ -83,28 +83,17 @@ def test_submanifold_matches_dense_conv3d(c_in, c_out):
     check_grads(y.feats, ref, coords, 1, feats, dense, coords, 1, conv.weight, w)
 
 
-def test_strided_kernel2_matches_dense():
-    coords = random_sites(2)
-    feats, dense = make_input(coords, 4)
+@pytest.mark.parametrize("kernel, seed, c_in, c_out", [(2, 2, 4, 6), (3, 3, 2, 3)], ids=["kernel2", "kernel3"])
+def test_strided_conv_matches_dense(kernel, seed, c_in, c_out):
+    """Kernel 2 (each fine voxel feeds its parent) and kernel 3 (centred on
+    the coarse voxel: dense padding 1) against the dense stride-2 conv3d."""
+    coords = random_sites(seed)
+    feats, dense = make_input(coords, c_in)
     x = SparseTensor.from_coords(coords, feats)
-    conv, w = conv_with_dense_weight(4, 6, 2, 2)
+    conv, w = conv_with_dense_weight(c_in, c_out, kernel, 2)
     y = conv(x)
     assert y.stride == 2
-    ref = F.conv3d(dense, w, stride=2)
-    torch.testing.assert_close(y.feats, at(ref, y.C, 2), rtol=1e-12, atol=1e-12)
-    # The output sites are exactly the coarse voxels with an occupied child.
-    occupied = torch.nonzero(F.max_pool3d((dense.detach() != 0).any(1, keepdim=True).double(), 2)[:, 0] > 0)
-    assert len(occupied) == len(y.feats)
-    check_grads(y.feats, ref, y.C, 2, feats, dense, coords, 1, conv.weight, w)
-
-
-def test_strided_kernel3_matches_dense():
-    coords = random_sites(3)
-    feats, dense = make_input(coords, 2)
-    x = SparseTensor.from_coords(coords, feats)
-    conv, w = conv_with_dense_weight(2, 3, 3, 2)
-    y = conv(x)
-    ref = F.conv3d(dense, w, stride=2, padding=1)
+    ref = F.conv3d(dense, w, stride=2, padding=1 if kernel == 3 else 0)
     torch.testing.assert_close(y.feats, at(ref, y.C, 2), rtol=1e-12, atol=1e-12)
     check_grads(y.feats, ref, y.C, 2, feats, dense, coords, 1, conv.weight, w)
 

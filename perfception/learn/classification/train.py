@@ -192,13 +192,12 @@ def train_run(
     samples: Sequence[Sample],
     resume: bool = False,
     show_progress: bool = True,
-    stop_after: int | None = None,
     extra: dict | None = None,
     inputs=(),
 ) -> ClassifierTrainer:
-    """Train into ``run_dir`` (see :func:`..training.train_in_folder`); ``stop_after``
-    ends early with a checkpoint, as a crash would."""
-    return train_in_folder(run_dir, ClassifierTrainer(cfg, samples), resume, show_progress, stop_after, extra, inputs)
+    """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
+    trainer = ClassifierTrainer(cfg, samples)
+    return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=inputs)
 
 
 def load_model(run_or_file: Path) -> tuple[torch.nn.Module, ClassifyConfig]:

@@ -157,12 +157,11 @@ def train_run(
     scenes: Sequence[VoxelScene],
     resume: bool = False,
     show_progress: bool = True,
-    stop_after: int | None = None,
 ) -> SegmentTrainer:
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
     extra = {"scenes": [str(s.source or s.name) for s in scenes]}
     trainer = SegmentTrainer(cfg, scenes)
-    return train_in_folder(run_dir, trainer, resume, show_progress, stop_after, extra, [s.source for s in scenes])
+    return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=[s.source for s in scenes])
 
 
 def load_model(run_or_file: Path):
