@@ -164,6 +164,15 @@ def scratch() -> Path:
         yield Path(d)
 
 
+@contextmanager
+def scratch_copy(folder: Path) -> Path:
+    """A fresh copy of ``folder`` (same name) for one example to mutate, removed after it."""
+    import shutil
+
+    with scratch() as d:
+        yield shutil.copytree(folder, d / folder.name)
+
+
 def copy_zip_members(src: Path) -> dict:
     with zipfile.ZipFile(src) as z:
         return {i.filename: z.read(i) for i in z.infolist()}

@@ -113,15 +113,14 @@ def train_in_folder(
     trainer: SgdTrainer,
     resume: bool = False,
     show_progress: bool = True,
-    stop_after: int | None = None,
     extra: dict | None = None,
     inputs: Iterable = (),
 ) -> SgdTrainer:
     """Train into the run folder ``out`` (see the module docstring):
     continue its checkpoint with ``resume`` (a finished run of the same
-    options is left as it is), stop after ``stop_after`` more steps (with a
-    checkpoint, as a crash would), and at the end write ``model.pt`` and
-    ``config.json`` (the options and ``extra``)."""
+    options is left as it is), and at the end write ``model.pt`` and
+    ``config.json`` (the options and ``extra``). ``inputs``: the files the
+    run reads (the folder may not hold them)."""
     cfg = trainer.cfg
     folder = RunFolder.open(out, trainer.program, trainer.checkpoint_format, "training run", inputs, resume)
     if folder.begin(cfg, (MODEL_FILE,), resume):
@@ -131,10 +130,9 @@ def train_in_folder(
     if resume:
         folder.resume(trainer, cfg)
     steps = cfg.optim.steps
-    until = steps if stop_after is None else min(steps, trainer.step + stop_after)
     run_steps(
         trainer,
-        until,
+        steps,
         steps,
         folder,
         cfg,

@@ -4,7 +4,6 @@ status log's bytes mutated, and a voxel-label file's members replaced, are
 read or refused in one line, within the memory bound."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -15,7 +14,7 @@ from perfception.dataset.index import open_dataset
 from perfception.dataset.manifest import read_manifest
 from perfception.dataset.status import StatusLog
 from perfception.geometry.labels import read_voxel_labels, write_voxel_labels
-from tests.mutations import FUZZ, mutated_bytes, mutated_json, mutated_npz, reads_or_refuses, scratch
+from tests.mutations import FUZZ, mutated_bytes, mutated_json, mutated_npz, reads_or_refuses, scratch, scratch_copy
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +29,7 @@ def dataset(tmp_path_factory):
 @given(data=st.data())
 def test_a_mutated_dataset_index_is_read_or_refused_in_one_line(dataset, data):
     index = json.loads((dataset / "dataset.json").read_text())
-    with scratch() as d:
-        ds = shutil.copytree(dataset, d / "ds")
+    with scratch_copy(dataset) as ds:
         (ds / "dataset.json").write_text(json.dumps(data.draw(mutated_json(index))))
         reads_or_refuses(lambda: [s.scene_file for s in open_dataset(ds).scenes])
 

@@ -4,7 +4,6 @@ mutated), and a labelled PLY with its header's counts and types or its
 bytes mutated, are read or refused in one line, within the memory bound."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from hypothesis import strategies as st
 
 from perfception.geometry.ply import read_ply, write_ply
 from perfception.geometry.readers import open_scene
-from tests.mutations import FUZZ, mutated_bytes, mutated_json, reads_or_refuses, scratch
+from tests.mutations import FUZZ, mutated_bytes, mutated_json, reads_or_refuses, scratch, scratch_copy
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +48,7 @@ def _read_capture(cap):
 @given(data=st.data())
 def test_a_mutated_transforms_json_is_read_or_refused_in_one_line(capture, data):
     meta = json.loads((capture / "transforms.json").read_text())
-    with scratch() as d:
-        cap = shutil.copytree(capture, d / "cap")
+    with scratch_copy(capture) as cap:
         if data.draw(st.booleans()):
             (cap / "transforms.json").write_text(json.dumps(data.draw(mutated_json(meta))))
         else:

@@ -151,14 +151,9 @@ class SegmentTrainer(SgdTrainer):
         return {"loss": float(loss.detach()), "running_miou": scores(self.running, c.class_names)["miou"] or 0.0}
 
 
-def train_run(
-    run_dir: Path,
-    cfg: SegmentConfig,
-    scenes: Sequence[VoxelScene],
-    resume: bool = False,
-    show_progress: bool = True,
-) -> SegmentTrainer:
-    """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
+def train_run(run_dir: Path, cfg: SegmentConfig, scenes: Sequence[VoxelScene], resume=False, show_progress=True):
+    """Train into ``run_dir`` (see :func:`..training.train_in_folder`); the
+    :class:`SegmentTrainer`, trained. ``config.json`` records the scenes."""
     extra = {"scenes": [str(s.source or s.name) for s in scenes]}
     trainer = SegmentTrainer(cfg, scenes)
     return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=[s.source for s in scenes])

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from perfception.geometry.camera import Camera
 from perfception.radiance.formats.scene_file import SceneFile, load_scene, save_scene
-from tests.mutations import FUZZ, mutated_bytes, mutated_npz, reads_or_refuses, scratch
+from tests.mutations import FUZZ, mutated_bytes, mutated_npz, reads_or_refuses, scratch, scratch_copy
 from tests.radiance.helpers import random_grid
 
 
@@ -94,12 +94,10 @@ def release_folder(tmp_path_factory):
 @FUZZ
 @given(data=st.data())
 def test_a_release_folder_with_a_mutated_label_info_or_checkpoint_is_read_or_refused_in_one_line(release_folder, data):
-    import shutil
 
     from perfception.radiance.formats.perfception_release import read_perfception_checkpoint
 
-    with scratch() as d:
-        folder = shutil.copytree(release_folder, d / release_folder.name)
+    with scratch_copy(release_folder) as folder:
         if data.draw(st.booleans()):
             (folder / "label_info.npz").write_bytes(data.draw(mutated_npz(folder / "label_info.npz")))
         else:
