@@ -1,6 +1,6 @@
 """The README's first command: the whole pipeline on the embedded samples.
 
-    python apps/demo.py --out outputs/demo [--quick]
+    python apps/demo.py --out outputs/demo [--quick] [--quiet]
 
 1. A generated room (ScanNet layout, exact depth and NYU40-labelled mesh):
    init from depth -> Plenoxel fit -> voxel labels -> a Res16UNet14A trained
@@ -42,7 +42,7 @@ REPO = Path(__file__).resolve().parents[2]
 LABELFUSION = REPO / "samples" / "labelfusion"
 
 
-def room_pipeline(out: Path, quick: bool, log) -> dict:
+def room_pipeline(out: Path, quick: bool, log, progress: bool = True) -> dict:
     res = 64 if quick else 96
     scan = generate_room(
         out / "scan",
@@ -54,11 +54,11 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     log(f"room: generated {scan}")
     scene = open_scene(scan)
     init_cfg = InitConfig(image_size=None, grid_resolution=res)
-    init = run_init(scene, init_cfg, show_progress=False)
+    init = run_init(scene, init_cfg, show_progress=progress)
     write_outputs(out / "init", init, config_to_json(init_cfg, scene))
     log(f"room: init from depth, {init.summary['occupied_voxels']} voxels occupied")
     fit_cfg = preset("quick", resolution=res, steps=300 if quick else 1000, holdout="every:6")
-    fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=False)
+    fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=progress)
     log(f"room: fitted, held-out PSNR {fit.metrics['psnr_mean']:.2f} dB")
     labels = label_scene_file(out / "fit" / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     log(f"room: {labels.labels.share_labelled * 100:.0f}% of voxels labelled")
@@ -66,7 +66,7 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
         model="Res16UNet14A", features="SH+D", augment=replace(SEGMENTATION_AUGMENT, dropout=0.0, crop=1.0)
     ).with_options(steps=40 if quick else 150, batch_size=1, lr=0.02)
     voxels = scene_from_fit(out / "fit")
-    trainer = train_run(out / "run", train_cfg, [voxels], show_progress=False)
+    trainer = train_run(out / "run", train_cfg, [voxels], show_progress=progress)
     metrics = evaluate(trainer.model.eval(), train_cfg, [voxels])
     write_json_atomic(out / "run" / "metrics.json", metrics)
     pred, prob = predict(trainer.model, train_cfg, voxels)
@@ -89,12 +89,12 @@ def room_pipeline(out: Path, quick: bool, log) -> dict:
     }
 
 
-def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
+def labelfusion_pipeline(out: Path, quick: bool, log, progress: bool = True) -> dict:
     scene = open_scene(LABELFUSION, depth_encoding="sun3d")
     init_cfg = InitConfig(
         image_size=(320, 240), grid_resolution=96 if quick else 128, min_depth=0.3, max_depth=1.0, min_frames=5
     )
-    init = run_init(scene, init_cfg, show_progress=False)
+    init = run_init(scene, init_cfg, show_progress=progress)
     write_outputs(out / "init", init, config_to_json(init_cfg, scene))
     log(
         f"label-fusion: init from depth, {init.summary['points_kept']} 5 cm voxels kept, "
@@ -108,7 +108,7 @@ def labelfusion_pipeline(out: Path, quick: bool, log) -> dict:
         holdout="every:5",
         background={"layers": 16, "resolution": 64},
     )
-    fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=False)
+    fit = run_fit(scene, out / "fit", fit_cfg, init_grid=out / "init" / "grid.npz", show_progress=progress)
     # The sensor gives depth on ~28 % of the pixels: the shelf frame (nearer
     # than its 0.3 m range) lies outside the depth-initialised grid; the
     # background model (16 shells around the grid) paints what the grid does not hold.
@@ -128,6 +128,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="outputs/demo", help="output folder")
     ap.add_argument("--quick", action="store_true", help="smaller and faster")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines, only each stage's result")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     log = lambda msg: print(f"[{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
@@ -135,8 +136,8 @@ def main(argv=None) -> int:
     # an earlier demo (ours) at once, and an interrupted one leaves the earlier as it was
     with atomic_folder(args.out, "demo") as out:
         report = {
-            "room": room_pipeline(out / "room", args.quick, log),
-            "labelfusion": labelfusion_pipeline(out / "labelfusion", args.quick, log),
+            "room": room_pipeline(out / "room", args.quick, log, not args.quiet),
+            "labelfusion": labelfusion_pipeline(out / "labelfusion", args.quick, log, not args.quiet),
         }
         report["seconds"] = time.perf_counter() - t0
         write_json_atomic(out / "demo.json", report)

@@ -81,6 +81,7 @@ def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, 
     assert len(json.loads(out.read_text())["predictions"]) == 3
 
 
+@pytest.mark.slow  # builds a dataset of fitted objects (about 100 s)
 def test_clear_errors_for_missing_labels_small_classes_and_missing_renders(object_dataset, tmp_path):
     plain = tmp_path / "plain"
     for sid in ("table0", "table1", "snowman0", "snowman1", "snowman2", "table2"):

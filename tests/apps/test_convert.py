@@ -95,6 +95,7 @@ def test_segment_trains_on_a_released_scannet_dataset_with_the_scannet_meshes(ro
     assert (converted / "scene.npz").stat().st_mtime_ns == stamp  # converted once, reused
 
 
+@pytest.mark.slow  # converts, labels and trains (about 60 s)
 def test_convert_reads_svox2_and_release_scenes_that_segment_then_labels_and_trains_on(room_release, tmp_path):
     release, _, scene, ply = room_release
     scenes = tmp_path / "converted"

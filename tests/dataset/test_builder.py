@@ -62,6 +62,7 @@ def test_the_local_engine_builds_every_scene_and_records_one_line_each(built):
         assert (out / "logs" / f"{sid}.log").stat().st_size > 0
 
 
+@pytest.mark.slow  # builds a small dataset (about 15 s)
 def test_the_index_lists_done_scenes_only_and_the_stats_add_up(built):
     out, _ = built
     index = json.loads((out / "dataset.json").read_text())
@@ -79,6 +80,7 @@ def test_the_index_lists_done_scenes_only_and_the_stats_add_up(built):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow  # the built dataset
 def test_the_loader_reads_a_builder_dataset_and_segmentation_takes_its_labelled_scenes(built):
     out, _ = built
     ds = open_dataset(out)
@@ -89,6 +91,7 @@ def test_the_loader_reads_a_builder_dataset_and_segmentation_takes_its_labelled_
     assert discover(out) == [("fit", out / "scenes" / "room")]
 
 
+@pytest.mark.slow  # the built dataset
 def test_a_plain_folder_with_labels_csv_loads_too(built, tmp_path):
     out, _ = built
     for sid in ("room", "toy"):
