@@ -16,9 +16,9 @@ lint: setup
 test: lint
 	$(PY) -m pytest tests
 
-# the quick loop: every test but the slow ones (about 145 fits, trainings and whole programs)
+# the quick loop: every test but the slow ones (fits, trainings, whole programs), two at a time
 quick: lint
-	$(PY) -m pytest tests -m "not slow"
+	$(PY) -m pytest tests -m "not slow" -n 2
 
 bench: setup
 	PERFCEPTION_EXTRAS=test,ray,bench scripts/setup.sh

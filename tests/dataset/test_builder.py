@@ -259,6 +259,7 @@ def test_the_ray_engine_builds_the_same_dataset_as_the_local_one(manifest, built
     assert ray == pytest.approx(local, abs=1e-6)
 
 
+@pytest.mark.slow  # the built dataset
 def test_list_prints_each_scene_and_its_state(manifest, built):
     out, _ = built
     proc = run_app("build_dataset.py", "--manifest", manifest, "--out", out, "--list", check=True)
