@@ -70,19 +70,6 @@ def _module_imports(path: str) -> str:
     return "\n".join(line for line in Path(path).read_text().splitlines() if line.startswith(("from ", "import ")))
 
 
-def pytest_configure(config):
-    """Under pytest-xdist (``make quick``: ``-n 2``) each worker takes its
-    share of the cores (torch's threads, and the OpenMP threads of the
-    programs it starts), so the workers do not oversubscribe them."""
-    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
-    if workers > 1:
-        import torch
-
-        share = max(1, (os.cpu_count() or 1) // workers)
-        torch.set_num_threads(share)
-        os.environ["OMP_NUM_THREADS"] = str(share)
-
-
 def pytest_collection_modifyitems(config, items):
     """``data`` on every test that reads ../shared (found from its source,
     so the marker cannot be forgotten); ``kernel`` comes from the tests."""
