@@ -127,6 +127,7 @@ def test_a_killed_fit_resumes_from_its_checkpoint_and_a_finished_one_is_left_alo
     assert (out / "scene.npz").stat().st_mtime_ns == before
 
 
+@pytest.mark.slow  # a fit with two alignment passes
 def test_fit_aligns_cameras_and_reports_the_aligned_and_interpolated_scores(jittered_object, tmp_path):
     from perfception.radiance.formats.scene_file import load_scene
     from perfception.radiance.train.camera_alignment import (

@@ -98,6 +98,7 @@ def test_random_poses_and_orbits_render_separable_layers(object_fit, tmp_path):
     assert len(read_cameras(orbit / "transforms.json")) == 4
 
 
+@pytest.mark.slow  # two fits
 def test_a_background_fit_resumes_exactly(co3d_object, tmp_path):
     from perfception.radiance.presets import preset
     from perfception.radiance.train.fit_job import run_fit

@@ -27,6 +27,7 @@ def fitted_room(room_scene, tmp_path_factory):
     return root, scene_dir, ply
 
 
+@pytest.mark.slow  # a training and three programs
 def test_label_train_eval_predict(fitted_room, tmp_path):
     root, scene_dir, ply = fitted_room
     out = run_app("segment.py", "label", scene_dir / "scene.npz", ply, check=True)

@@ -38,6 +38,7 @@ def test_a_room_becomes_a_complete_scene_folder_with_voxel_labels(room_scene, tm
     assert not (tmp_path / "work" / "room").exists()  # the work folder goes once the scene is done
 
 
+@pytest.mark.slow  # a whole scene's conversion
 def test_an_object_gets_random_pose_layers(small_object, tmp_path):
     out = build_scene(SceneEntry("toy", "nerf", SourceConfig(small_object), label="toy"), tmp_path, tiny_config())
     assert out.state == "done", out.reason

@@ -122,6 +122,7 @@ def test_other_resnets_run(name):
     assert resnet3d(name, 1, 5)(x).shape == (2, 5)
 
 
+@pytest.mark.slow  # a whole network twice, forward and backward
 @pytest.mark.kernel
 def test_res16unet_on_the_kernel_matches_its_pytorch_path(monkeypatch):
     """The whole network (every map kind, the mirrored input-gradient tables,

@@ -173,6 +173,7 @@ def test_one_writer_per_folder_and_a_killed_writer_leaves_it_half_written(tmp_pa
     output.require_complete(folder / "checkpoint.pt")
 
 
+@pytest.mark.slow  # a fresh interpreter under a file-size limit
 def test_a_file_size_limit_is_reported_like_a_full_disk(tmp_path):
     code = textwrap.dedent(f"""
         import resource, sys
