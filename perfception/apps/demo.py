@@ -8,8 +8,11 @@
 2. The bundled label-fusion RGB-D frames (real sensor data, SUN3D depth):
    init from depth -> Plenoxel fit -> held-out renders and metrics.
 
-Everything lands under --out; the last lines say where. About 8 minutes on
-2 CPU cores (--quick: about 1 minute, smaller everything).
+Everything lands under --out; the last lines say where. About 12 minutes
+on 2 CPU cores, most of it the segmentation training's 150 steps (fewer
+leave the network near chance on the room: 40 steps scored 7.7 % mIoU
+against 56.9 % for 150); --quick: smaller everything. Each stage shows its
+progress (--quiet: only the results).
 """
 
 from __future__ import annotations
