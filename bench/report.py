@@ -235,6 +235,20 @@ BENCHES = {
             ),
             Figure("ours -> svox2", "psnr_db_worst_of_3_views.ours -> svox2", "dB", "{:.1f}", readme=True),
             Figure(
+                "svox2 grid with a per-axis radius (a box) -> ours, kernel",
+                "psnr_db_worst_of_3_views.svox2 -> ours, per-axis radius [1.3, 0.7, 1.0], kernel",
+                "dB",
+                "{:.1f}",
+                readme=True,
+            ),
+            Figure(
+                "ours, a box -> svox2",
+                "psnr_db_worst_of_3_views.ours -> svox2, a box (per-axis radius)",
+                "dB",
+                "{:.1f}",
+                readme=True,
+            ),
+            Figure(
                 "ours -> svox2, with MSI background",
                 "psnr_db_worst_of_3_views.ours -> svox2, with MSI background",
                 "dB",

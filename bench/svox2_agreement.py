@@ -8,7 +8,8 @@ svox2 (``../shared/reference/svox2-ee80e2c``, its pure-PyTorch CPU renderer)
 renders a grid it made and saved, and ours render that grid converted by
 ``radiance/formats/svox2.py`` (the torch path and the fused kernel); then
 ours render a scene of ours and svox2 renders it written with ``--to
-svox2``. Foreground-only grids convert exactly (the samplers are the same);
+svox2``, cubes and boxes (svox2's per-axis radius). Foreground-only grids
+convert exactly (the samplers are the same);
 the background (MSI) figures measure where the two background samplers
 differ (``radiance/DESIGN.md``). The scenes are the tests' (testkit/
 svox2_oracle.py). The release rows put folders written by PeRFception's own
@@ -58,6 +59,16 @@ def main() -> None:
                     )
                 )
             rows[f"svox2 -> ours, SH basis {basis}, {backend}"] = min(vals)
+    g = t.svox2_grid(svox2, 9, radius=t.BOX_RADIUS)  # a per-axis radius: a box
+    g.save(str(tmp / "g.npz"))
+    scene = read_svox2(tmp / "g.npz")
+    for backend in ("torch", "kernel"):
+        vals = []
+        for eye in EYES:
+            cam, c2w = t.camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
+            ref = svox2_render(g, c2w, t.FOCAL, t.VIEW, t.VIEW, 1.0)
+            vals.append(psnr(render_camera(scene.grid, cam, "white", backend).rgb, ref))
+        rows[f"svox2 -> ours, per-axis radius {t.BOX_RADIUS}, {backend}"] = min(vals)
     for density in (0.3, 1.0, 3.0):
         g = t.svox2_background_grid(svox2, density)
         g.save(str(tmp / "g.npz"))
@@ -72,8 +83,8 @@ def main() -> None:
                 )
             )
         rows[f"svox2 -> ours, with MSI background (layer density {density})"] = min(vals)
-    for with_bg in (False, True):
-        scene = t.our_scene(with_bg)
+    for with_bg, box in ((False, False), (True, False), (False, True)):
+        scene = t.our_scene(with_bg, box)
         a = write_svox2(scene, tmp / "o.npz")
         g = svox2.SparseGrid.load(str(tmp / "o.npz"))
         vals = []
@@ -81,7 +92,8 @@ def main() -> None:
             cam, c2w = t.camera(eye, scene.grid.normalization.center)
             ours = render_camera(scene.grid, cam, scene.background_model or "white", "kernel").rgb
             vals.append(psnr(ours, svox2_render(g, a @ c2w, t.FOCAL, t.VIEW, t.VIEW, 0.5 if with_bg else 1.0)))
-        rows[f"ours -> svox2{', with MSI background' if with_bg else ''}"] = min(vals)
+        what = ", with MSI background" if with_bg else ", a box (per-axis radius)" if box else ""
+        rows[f"ours -> svox2{what}"] = min(vals)
     rows.update(release_rows(svox2, tmp))
     table = {k: round(v, 1) for k, v in rows.items()}
     lines = ["PSNR (dB) of one renderer against the other, worst of 3 views:"] + [

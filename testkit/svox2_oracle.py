@@ -77,9 +77,14 @@ def fill(g, r: int, seed: int):
     return g
 
 
-def svox2_grid(svox2, basis_dim: int, r: int = 16):
-    """A svox2 grid off the origin holding the soft ball, SH of ``basis_dim``."""
-    g = svox2.SparseGrid(reso=r, radius=1.3, center=[0.2, -0.1, 0.05], basis_dim=basis_dim, device="cpu")
+#: a per-axis radius (svox2's box): every axis's voxel a different length
+BOX_RADIUS = [1.3, 0.7, 1.0]
+
+
+def svox2_grid(svox2, basis_dim: int, r: int = 16, radius=1.3):
+    """A svox2 grid off the origin holding the soft ball, SH of ``basis_dim``
+    (``radius``: one number, or one per axis as :data:`BOX_RADIUS`)."""
+    g = svox2.SparseGrid(reso=r, radius=radius, center=[0.2, -0.1, 0.05], basis_dim=basis_dim, device="cpu")
     return fill(g, r, 0)
 
 
@@ -95,11 +100,13 @@ def svox2_background_grid(svox2, density: float = 1.0):
     return g
 
 
-def our_scene(with_background: bool) -> SceneFile:
-    """Our scene of the soft ball in a turned, shifted cube (and an 8-layer background)."""
+def our_scene(with_background: bool, box: bool = False) -> SceneFile:
+    """Our scene of the soft ball in a turned, shifted cube (or ``box``, of
+    half extents 1.7, 0.9 and 1.2) and an 8-layer background."""
     r = 16
     rot = Rotation.from_euler("xyz", [20, -35, 60], degrees=True).as_matrix()
-    norm = Normalization(np.array([0.3, 0.1, -0.2]), 1.7, rot)
+    center = np.array([0.3, 0.1, -0.2])
+    norm = Normalization.box(center, [1.7, 0.9, 1.2], rot) if box else Normalization(center, 1.7, rot)
     c, d = blob(r, np.array([0.1, 0.0, 0.0]))
     keep = d > 0
     torch.manual_seed(1)

@@ -70,8 +70,14 @@ def kernel_options(mod, grid, lambda_sparsity: float = 0.0, lambda_beta: float =
     return op
 
 
-def ray_tensors(rays, background: torch.Tensor, dtype) -> tuple:
-    """The rays' origins, directions and background as the kernel takes them."""
+def ray_tensors(rays, background: torch.Tensor, dtype, box: bool = False) -> tuple:
+    """The rays' origins, directions and background as the kernel takes them
+    (``box``: the caller passes a box grid's per-ray terms itself)."""
+    if (rays.step_scale is not None or rays.view_dirs is not None) and not box:
+        raise ValueError(
+            "the fused kernel trains cube grids only: this grid is a box (svox2's per-axis radius); "
+            "render it, or train it on the PyTorch path (backend 'torch')"
+        )
     return rays.origins.to(dtype).contiguous(), rays.dirs.to(dtype).contiguous(), background.to(dtype).contiguous()
 
 
@@ -105,8 +111,15 @@ def render(grid, rays, background: torch.Tensor, chunk: int = 16384):
     from .render.torch_renderer import RenderOutput
 
     mod = _mod()
+    dtype = grid.density.dtype
+    none = torch.empty(0, dtype=dtype)
+    box = [none, none]
+    if rays.step_scale is not None or rays.view_dirs is not None:
+        scale = torch.ones(len(rays)) if rays.step_scale is None else rays.step_scale
+        box = [x.to(dtype).contiguous() for x in (rays.sh_dirs, scale)]
     rgb, log_t, depth, counts = mod.render(
-        *ray_tensors(rays, background, grid.density.dtype),
+        *ray_tensors(rays, background, dtype, box=True),
+        *box,
         grid_tensors(mod, grid),
         kernel_options(mod, grid, near_clip=rays.near_clip),
     )

@@ -46,6 +46,8 @@ class RenderedImage:
 
 def background_colors(bg: Background, rays, resolution: int, backend: str = "auto", chunk: int = 16384) -> torch.Tensor:
     """The background model's colour (B, 3) of grid-space rays, in chunks (no gradients)."""
+    if rays.step_scale is not None:
+        raise ValueError("a background model over a box grid (a per-axis radius) is not supported")
     out = []
     with torch.no_grad():
         for s in range(0, len(rays.origins), chunk):
@@ -83,6 +85,8 @@ def render_camera(
     alpha = (1 - out.transmittance).cpu().numpy().reshape(h, w)
     # t is in voxels along the unit ray: world length = t * voxel size; z = length * cos.
     voxel_m = grid.normalization.voxel_size(grid.resolution)
+    if g.step_scale is not None:  # a box: a voxel step is a different length on each ray
+        voxel_m = voxel_m * g.step_scale.cpu().numpy()
     dirs = rays.dirs.cpu().numpy()
     cos = dirs @ camera.forward
     with np.errstate(invalid="ignore", divide="ignore"):

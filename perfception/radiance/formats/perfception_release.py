@@ -405,6 +405,13 @@ def write_perfception_checkpoint(scene: SceneFile, out: Path, layout: str = "co3
     checkpoint's path."""
     if layout not in ("co3d", "scannet"):
         raise ValueError(f"layout is 'co3d' or 'scannet', not {layout!r}")
+    if not scene.grid.normalization.is_cube:
+        raise InputError(
+            out,
+            f"cannot hold this scene's box grid (half extents {scene.grid.normalization.radii.tolist()}): "
+            "PeRFception's checkpoints are cubes of radius 1",
+            "convert it --to svox2, which keeps a per-axis radius",
+        )
     a, world_to_svox2 = svox2_from_scene(scene)
     # the authors' cube has radius 1: our density per unit of the cube, and the
     # world -> cube map is the scene's turned frame scaled by 1 / radius

@@ -12,6 +12,8 @@ format_version        int              2 (version 1, the same without a backgrou
 resolution            int              R: voxels per axis of the grid over [-1, 1]^3
 world_to_unit         f8 (4, 4)        similarity world -> [-1, 1]^3 (unit = (x - c) / r)
 world_to_grid         f8 (4, 4)        world -> grid coordinates, voxel centres at integers
+                                       (world_to_unit then a per-axis scale: R/2 for a cube,
+                                       R/2 / aspect for a box)
 voxel_index           int32 (N,)       occupied voxels as ``x * R^2 + y * R + z``, ascending
 density               f4 or f2 (N,)    raw density per unit length of [-1, 1]^3 (ReLU when rendering)
 sh_quantized          uint8 (N, 27)    SH coefficients, channel-major (R0..R8, G0..G8, B0..B8)
@@ -374,7 +376,8 @@ def load_scene(path, device="cpu") -> SceneFile:
 
 def _scene_from_arrays(path: Path, data: dict, r: int, idx, dens, q, lo, sc, device) -> SceneFile:
     coords = grid_coords(idx, r)
-    norm = Normalization.from_matrix(data["world_to_unit"])
+    # a box grid (svox2's per-axis radius) stretches the grid, not the unit frame
+    norm = Normalization.from_matrix(data["world_to_unit"]).with_grid(data["world_to_grid"], r)
     grid = PlenoxelGrid.from_coords(
         r, coords, norm, dens=torch.from_numpy(dens), sh=torch.from_numpy(dequantize_sh(q, lo, sc))
     ).to(device)

@@ -8,7 +8,7 @@ svox2's ``.npz``:
 =================== ========================= ================================================
 key                 dtype / shape             meaning
 =================== ========================= ================================================
-radius, center      f4 (3,)                   the cube: ``unit = (world - center) / radius``
+radius, center      f4 (3,)                   the box: ``unit = (world - center) / radius`` per axis
 links               int32 (Rx, Ry, Rz)        the data row of each voxel, -1 where empty
 density_data        f4 (N, 1)                 density per world unit of length
 sh_data             f2 (N, 3 B)               coefficients, R block, G block, B block of B each
@@ -23,8 +23,12 @@ trilinearly and colour with ``max(0, SH . Y(d) + 0.5)``, so the foreground
 converts exactly: rows are reordered into our row-major order, the density
 is scaled from svox2's per world unit to ours per unit of the cube
 (``ours = svox2 x radius``), a basis of degree 0 or 1 is padded to degree 2.
-Cubic grids with one radius are read; other bases (degree 3 and 4, learned
-textures, MLPs) and non-cubic grids are refused with the reason.
+Cubic grids are read, with one radius or one per axis (a box: ours keeps
+the largest as its radius and the ratios as the normalisation's ``aspect``;
+see :mod:`perfception.geometry.normalization`); other bases (degree 3 and 4,
+learned textures, MLPs), grids of unequal voxel counts per axis, and a box
+with a background model (whose MSI svox2's CPU code cannot check) are
+refused with the reason.
 
 svox2 has no rotation between its world and its cube, and its MSI's poles
 lie along its y axis (longitude ``atan2(x, z)``) where ours lie along z
@@ -141,7 +145,10 @@ def scene_from_svox2(a: Svox2Arrays, path: Path, fix: str, config: dict | None =
         sh = rotate_sh(sh.double(), SVOX2_TO_OURS).float()
         rotation = SVOX2_TO_OURS @ rotation
     identity = np.allclose(rotation, np.eye(3), atol=1e-12)
-    norm = Normalization(a.frame.center, a.frame.radius, None if identity else rotation)
+    aspect = a.frame.aspect
+    if turned and aspect is not None:
+        aspect = np.asarray(aspect)[[2, 0, 1]]
+    norm = Normalization(a.frame.center, a.frame.radius, None if identity else rotation, aspect)
     grid = PlenoxelGrid.from_coords(a.resolution, coords, norm, dens=dens, sh=sh)
     model = background_from_svox2(a, path, fix) if turned else None
     background = {"type": "constant", "color": [float(a.brightness)] * 3}
@@ -172,12 +179,19 @@ def svox2_from_scene(scene: SceneFile) -> tuple[Svox2Arrays, np.ndarray]:
         voxel_index=linear_index(coords, r),
         density=(g.density.detach().cpu().numpy() / norm.radius).astype(np.float32),
         sh=sh.numpy().astype(np.float32),
-        frame=Normalization(np.zeros(3), norm.radius),
+        frame=Normalization(np.zeros(3), norm.radius, None, _svox2_aspect(norm.aspect, bg is not None)),
         brightness=float(scene.background.get("color", [1.0])[0]) if bg is None else bg.brightness,
     )
     if bg is not None:
         arrays.background_links, arrays.background_data = background_to_svox2(bg, norm.radius)
     return arrays, world_to_svox2
+
+
+def _svox2_aspect(aspect, turned: bool):
+    """A box's aspect in svox2's axes (ours turned by :data:`SVOX2_TO_OURS` when ``turned``)."""
+    if aspect is None or not turned:
+        return aspect
+    return np.asarray(aspect)[[1, 2, 0]]
 
 
 # --- the svox2 file -----------------------------------------------------------------------
@@ -220,8 +234,9 @@ def read_svox2(path) -> SceneFile:
         )
     radius = data.get("radius", np.ones(3)).astype(np.float64).reshape(-1)
     center = data.get("center", np.zeros(3)).astype(np.float64).reshape(-1)
-    if radius.shape != (3,) or center.shape != (3,) or np.ptp(radius) > 1e-6 * radius.max() or radius.min() <= 0:
-        raise InputError(path, f"has radius {radius.tolist()}: perfception's cubes have one positive radius", SVOX2_FIX)
+    if radius.shape != (3,) or center.shape != (3,) or not np.all(np.isfinite(radius)) or radius.min() <= 0:
+        raise InputError(path, f"has radius {radius.tolist()}: a grid's radius is 3 positive numbers", SVOX2_FIX)
+    box = np.ptp(radius) > 1e-6 * radius.max()
     flat = np.flatnonzero(links.reshape(-1) >= 0)
     rows = links.reshape(-1)[flat].astype(np.int64)
     n = len(data["density_data"])
@@ -230,12 +245,19 @@ def read_svox2(path) -> SceneFile:
     voxel_index = np.empty(n, np.int64)
     voxel_index[rows] = flat
     has_bg = "background_data" in data and data["background_data"].size > 0
+    if box and has_bg:
+        raise InputError(
+            path,
+            f"has a per-axis radius {radius.tolist()} and a background model; perfception reads a box "
+            "without a background only (svox2's CPU renderer, which checks the conversion, draws no background)",
+            "save the grid without its background (grid.background_data = None) or with one radius",
+        )
     arrays = Svox2Arrays(
         resolution=int(links.shape[0]),
         voxel_index=voxel_index,
         density=data["density_data"].astype(np.float32).reshape(n, -1)[:, 0],
         sh=data["sh_data"].astype(np.float32),
-        frame=_file_frame(center, float(radius[0]), data.get(WORLD_KEY), path),
+        frame=_file_frame(center, radius if box else float(radius[0]), data.get(WORLD_KEY), path),
         background_links=data["background_links"] if has_bg else None,
         background_data=data["background_data"].astype(np.float32) if has_bg else None,
         brightness=float(data["background_brightness"])
@@ -245,10 +267,14 @@ def read_svox2(path) -> SceneFile:
     return scene_from_svox2(arrays, path, SVOX2_FIX, {"source": "svox2", "file": str(path)})
 
 
-def _file_frame(center: np.ndarray, radius: float, world_to_svox2, path: Path) -> Normalization:
-    """world -> svox2's cube: svox2's world, or, for a file we wrote, the
-    world of the scene it came from (``unit = (A x - center) / radius`` with
-    ``A`` = :data:`WORLD_KEY`, rigid: ``Q (x - Q^T (center - t)) / radius``)."""
+def _file_frame(center: np.ndarray, radius, world_to_svox2, path: Path) -> Normalization:
+    """world -> svox2's cube (``radius`` one number) or box (``radius`` (3,)):
+    svox2's world, or, for a file we wrote, the world of the scene it came
+    from (``unit = (A x - center) / radius`` with ``A`` = :data:`WORLD_KEY`,
+    rigid: ``Q (x - Q^T (center - t)) / radius``)."""
+    if np.ndim(radius):
+        cube = _file_frame(center, float(np.max(radius)), world_to_svox2, path)
+        return Normalization.box(cube.center, radius, cube.rotation)
     if world_to_svox2 is None:
         return Normalization(center, radius)
     a = np.asarray(world_to_svox2, np.float64)
@@ -272,7 +298,7 @@ def write_svox2(scene: SceneFile, path) -> np.ndarray:
     links = np.full(r**3, -1, np.int32)
     links[a.voxel_index] = np.arange(len(a.voxel_index), dtype=np.int32)
     data = {
-        "radius": np.full(3, a.frame.radius, np.float32),
+        "radius": a.frame.radii.astype(np.float32),
         "center": np.zeros(3, np.float32),
         "links": links.reshape(r, r, r),
         "density_data": a.density[:, None],

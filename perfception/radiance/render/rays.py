@@ -7,6 +7,13 @@ are turned with it and renormalised) the ray is clipped to the box
 ``[-0.5, R - 0.5]^3`` (svox2's bounds) and to ``t >= 0``, and sampled at
 ``t_k = t_min + k * step`` with ``step`` in voxels (0.5). Every renderer
 (reference, PyTorch, fused kernel) uses exactly this lattice.
+
+A box grid (svox2's per-axis radius) has an affine ``world_to_grid``: a
+voxel step is then a different length on each ray, and the grid direction
+is not the view direction. :class:`GridRays` carries both per ray
+(``step_scale``, ``view_dirs``), as svox2's ``delta_scale`` and
+``viewdirs`` do; for a cube they are None and every renderer takes the
+grid direction and one length per step.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ...geometry.normalization import grid_axes
 from ...shapes import check_shape
 
 STEP = 0.5  #: sample spacing in voxels
@@ -56,6 +64,43 @@ class GridRays:
     tmin: torch.Tensor
     tmax: torch.Tensor
     near_clip: float = 0.0
+    #: (B, 3) unit directions the SH are read at, in the cube's turned axes (None: ``dirs``)
+    view_dirs: torch.Tensor | None = None
+    #: (B,) length of one voxel step along the ray over the cube's voxel (None: 1)
+    step_scale: torch.Tensor | None = None
+
+    @property
+    def sh_dirs(self) -> torch.Tensor:
+        """(B, 3): the directions the SH colour is evaluated at."""
+        return self.dirs if self.view_dirs is None else self.view_dirs
+
+    def __len__(self) -> int:
+        return len(self.origins)
+
+    def __getitem__(self, sl) -> GridRays:
+        def part(x):
+            return None if x is None else x[sl]
+
+        return GridRays(
+            self.origins[sl],
+            self.dirs[sl],
+            self.tmin[sl],
+            self.tmax[sl],
+            self.near_clip,
+            part(self.view_dirs),
+            part(self.step_scale),
+        )
+
+    def to(self, device) -> GridRays:
+        def move(x):
+            return None if x is None else x.to(device)
+
+        return GridRays(
+            *(x.to(device) for x in (self.origins, self.dirs, self.tmin, self.tmax)),
+            self.near_clip,
+            move(self.view_dirs),
+            move(self.step_scale),
+        )
 
 
 def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int, near_clip: float = 0.0) -> GridRays:
@@ -63,7 +108,10 @@ def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int, ne
 
     Args:
         rays: (B, 3) world origins and (B, 3) directions (any length).
-        world_to_grid: 4x4 similarity (``PlenoxelGrid.world_to_grid``).
+        world_to_grid: 4x4 (``PlenoxelGrid.world_to_grid``): a similarity,
+            or for a box grid ``diag(scale) @ rotation`` (the box's voxels
+            per world unit along each turned axis, largest voxel smallest
+            scale) and a shift.
         resolution: R.
         near_clip: samples start at ``near_clip`` x the origin's distance to the
             grid's centre (0: at the camera; CO3D's reference uses 0.35 of
@@ -80,12 +128,22 @@ def to_grid_space(rays: RayBatch, world_to_grid: np.ndarray, resolution: int, ne
     check_shape("to_grid_space", "world_to_grid", np.asarray(world_to_grid), (4, 4))
     m = torch.as_tensor(world_to_grid, dtype=rays.origins.dtype, device=rays.origins.device)
     o = rays.origins @ m[:3, :3].T + m[:3, 3]
-    d = rays.dirs @ m[:3, :3].T  # a similarity: turns (object cubes) and scales the directions
-    d = d / d.norm(dim=1, keepdim=True)
+    d = rays.dirs @ m[:3, :3].T  # turns (object cubes) and scales the directions
+    grid_per_world = d.norm(dim=1, keepdim=True)
+    d = d / grid_per_world
     tmin, tmax = box_bounds(o, d, resolution)
     if near_clip > 0:
         tmin = torch.maximum(tmin, near_clip * (o - 0.5 * (resolution - 1)).norm(dim=1))
-    return GridRays(o.contiguous(), d.contiguous(), tmin, tmax, float(near_clip))
+    view_dirs = step_scale = None
+    rotation, scale = grid_axes(world_to_grid)
+    if np.ptp(scale) > 1e-9 * scale.max():
+        world = rays.dirs.norm(dim=1, keepdim=True)
+        turn = torch.as_tensor(rotation, dtype=d.dtype, device=d.device)
+        view_dirs = (rays.dirs @ turn.T / world).contiguous()
+        # one grid unit is world/grid_per_world long; the cube's voxel (the
+        # box's longest) is 1/min(scale)
+        step_scale = (float(scale.min()) * world / grid_per_world)[:, 0].contiguous()
+    return GridRays(o.contiguous(), d.contiguous(), tmin, tmax, float(near_clip), view_dirs, step_scale)
 
 
 def box_bounds(o: torch.Tensor, d: torch.Tensor, resolution: int) -> tuple[torch.Tensor, torch.Tensor]:

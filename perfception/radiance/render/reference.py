@@ -61,11 +61,15 @@ def render_ray(
     tmax: float,
     background,
     step: float = STEP,
+    view_dir=None,
+    step_scale: float = 1.0,
 ):
-    """One ray: returns (rgb (3,), log transmittance (), sparsity sum ()) as float64 tensors."""
+    """One ray: returns (rgb (3,), log transmittance (), sparsity sum ()) as
+    float64 tensors. ``view_dir`` and ``step_scale``: a box grid's
+    (:class:`~.rays.GridRays`); by default the grid direction and 1."""
     r = grid.resolution
-    delta = step * grid.delta
-    d = torch.as_tensor(direction, dtype=torch.float64)
+    delta = step * grid.delta * step_scale
+    d = torch.as_tensor(direction if view_dir is None else view_dir, dtype=torch.float64)
     basis = sh_basis(d[None])[0]
     rgb = torch.zeros(3, dtype=torch.float64)
     log_t = torch.zeros((), dtype=torch.float64)
@@ -108,6 +112,8 @@ def render_rays_reference(
             float(rays.tmax[i]),
             background[i],
             step,
+            None if rays.view_dirs is None else rays.view_dirs[i].double().tolist(),
+            1.0 if rays.step_scale is None else float(rays.step_scale[i]),
         )
         out.append(c)
         log_t.append(lt)

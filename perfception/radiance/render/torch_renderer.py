@@ -77,6 +77,8 @@ def _check_inputs(grid: PlenoxelGrid, rays: GridRays, background, density, sh) -
         ("rays.dirs", rays.dirs, ("B", 3)),
         ("rays.tmin", rays.tmin, ("B",)),
         ("rays.tmax", rays.tmax, ("B",)),
+        *((("rays.view_dirs", rays.view_dirs, ("B", 3)),) if rays.view_dirs is not None else ()),
+        *((("rays.step_scale", rays.step_scale, ("B",)),) if rays.step_scale is not None else ()),
         ("background", background, ("B", 3)),
         ("density", density, ("N",)),
         ("sh", sh, ("N", SH_DIM * 3)),
@@ -144,7 +146,7 @@ def render_rays(
     ray, t, rows, w, sig = ray[live], t[live], rows[live], w[live], sig_raw[live]
 
     delta = step * grid.delta
-    a = sig * delta
+    a = sig * (delta if rays.step_scale is None else delta * rays.step_scale[ray])
     excl = _exclusive_optical_depth(a, ray, b)
     # Early termination, as svox2, the kernel and the reference: a sample
     # counts while the transmittance before it is at least STOP_THRESH. Beyond
@@ -154,7 +156,7 @@ def render_rays(
     if not bool(keep.all()):
         ray, t, rows, w, sig, a, excl = ray[keep], t[keep], rows[keep], w[keep], sig[keep], a[keep], excl[keep]
     shv = TrilinearGather.apply(sh, rows, w)
-    basis = sh_basis(rays.dirs)[ray]
+    basis = sh_basis(rays.sh_dirs)[ray]
     color = torch.clamp_min((shv.view(-1, 3, SH_DIM) * basis[:, None, :]).sum(-1) + 0.5, 0.0)
 
     trans = torch.exp(-excl).to(a.dtype)
@@ -191,14 +193,7 @@ def render_chunked(grid: PlenoxelGrid, rays: GridRays, background: torch.Tensor,
     outs = []
     with torch.no_grad():
         for s in range(0, len(rays.origins), chunk):
-            sub = GridRays(
-                rays.origins[s : s + chunk],
-                rays.dirs[s : s + chunk],
-                rays.tmin[s : s + chunk],
-                rays.tmax[s : s + chunk],
-                rays.near_clip,
-            )
-            outs.append(render_rays(grid, sub, background[s : s + chunk]))
+            outs.append(render_rays(grid, rays[s : s + chunk], background[s : s + chunk]))
     return RenderOutput(
         torch.cat([o.rgb for o in outs]),
         torch.cat([o.transmittance for o in outs]),

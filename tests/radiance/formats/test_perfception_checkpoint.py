@@ -134,3 +134,12 @@ def test_bad_release_checkpoints_are_refused_in_one_line_naming_the_file(tmp_pat
         InputError, match=r"noconf: cannot tell the grid's resolution: no reso_idx .* fit 128\^3, 256\^3"
     ):
         read_perfception_checkpoint(tmp_path / "noconf" / "grid.ckpt")
+
+
+def test_a_box_scene_is_refused_by_the_release_writer_in_one_line(tmp_path):
+    """PeRFception's checkpoints are cubes: a box (from a svox2 grid with a
+    per-axis radius) is refused, pointing at --to svox2, and nothing is written."""
+    out = tmp_path / "release"
+    with pytest.raises(InputError, match=r"release.*box grid \(half extents \[1.7, 0.9, 1.2\]\).*--to svox2"):
+        write_perfception_checkpoint(our_scene(False, box=True), out, "co3d")
+    assert not out.exists() or not any(out.iterdir())

@@ -163,3 +163,34 @@ def test_the_test_cameras_at_other_evaluation_poses_round_trip_and_are_checked(s
     np.savez(tmp_path / "bad.npz", **data)
     with pytest.raises(InputError, match="bad.npz.*2 aligned test cameras for 1"):
         load_scene(tmp_path / "bad.npz")
+
+
+def test_a_box_grid_round_trips_and_renders_the_same(tmp_path):
+    """A box (svox2's per-axis radius) is kept in world_to_grid; loaded, it
+    renders as before, on both backends."""
+    from perfception.geometry.normalization import Normalization
+    from perfception.radiance.grid.plenoxel_grid import PlenoxelGrid
+    from testkit.svox2_oracle import camera, our_scene
+
+    scene = our_scene(False, box=True)
+    path = tmp_path / "scene.npz"
+    save_scene(path, scene)
+    back = load_scene(path)
+    np.testing.assert_allclose(back.grid.normalization.radii, [1.7, 0.9, 1.2], rtol=1e-12)
+    cam, _ = camera([0.3, -3.5, 1.0], scene.grid.normalization.center)
+    before = render_camera(quantized_grid(scene.grid), cam, "white", "torch").rgb
+    for backend in ("torch", "kernel"):
+        np.testing.assert_allclose(render_camera(back.grid, cam, "white", backend).rgb, before, atol=2e-5)
+    # read as a cube, the same voxels would render elsewhere: the box is what the file keeps
+    g = back.grid
+    norm = g.normalization
+    cube = PlenoxelGrid.from_coords(
+        g.resolution, g.coords, Normalization(norm.center, 1.7, norm.rotation), sh=g.sh, dens=g.density
+    )
+    assert np.abs(render_camera(cube, cam, "white", "torch").rgb - before).max() > 0.1
+    # and a world_to_grid that is not world_to_unit then a per-axis scale is refused
+    data = dict(np.load(path))
+    data["world_to_grid"][0, 1] += 0.5
+    np.savez(tmp_path / "sheared.npz", **data)
+    with pytest.raises(InputError, match="sheared.npz.*do not fit together"):
+        load_scene(tmp_path / "sheared.npz")

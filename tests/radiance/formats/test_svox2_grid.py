@@ -13,6 +13,7 @@ from perfception.radiance.formats.svox2 import read_svox2, write_svox2
 from perfception.radiance.render.rays import camera_rays, to_grid_space
 from perfception.radiance.render.reference import render_rays_reference
 from testkit.svox2_oracle import (
+    BOX_RADIUS,
     FOCAL,
     VIEW,
     camera,
@@ -32,18 +33,23 @@ def svox2():
     return import_svox2()
 
 
-@pytest.mark.parametrize("basis_dim", [9, 4])
-def test_a_grid_svox2_saved_renders_in_our_three_renderers_as_in_svox2(svox2, tmp_path, basis_dim):
-    g = svox2_grid(svox2, basis_dim)
+@pytest.mark.parametrize(("basis_dim", "radius"), [(9, 1.3), (4, 1.3), (9, BOX_RADIUS)])
+def test_a_grid_svox2_saved_renders_in_our_three_renderers_as_in_svox2(svox2, tmp_path, basis_dim, radius):
+    g = svox2_grid(svox2, basis_dim, radius=radius)
     g.save(str(tmp_path / "grid.npz"))
     scene = read_svox2(tmp_path / "grid.npz")
     assert scene.background_model is None and scene.grid.num_voxels == int((g.links >= 0).sum())
+    assert np.allclose(scene.grid.normalization.radii, np.broadcast_to(radius, 3), rtol=1e-6)
+    # The conversion is exact, so the renders agree to float32 rounding (100 dB
+    # here); 60 dB is asked. On the box, a renderer that stepped every ray one
+    # voxel length gives 30.4 dB, one that read the SH at the grid direction
+    # 44.6 dB (both tried).
     cam, c2w = camera([0.2, -3.0, 1.0], [0.2, -0.1, 0.05])  # svox2's world is the scene's
     ref = svox2_render(g, c2w, F, W, H, 1.0)
     assert ref.std() > 0.05  # the blob is in view, not a white image
     for backend in ("torch", "kernel"):
         img = render_camera(scene.grid, cam, "white", backend).rgb
-        assert psnr(img, ref) >= 40.0, backend
+        assert psnr(img, ref) >= 60.0, backend
     # the float64 one-ray-at-a-time reference, on every 3rd pixel
     rays = camera_rays(cam, "cpu")
     pick = torch.arange(0, W * H, 3)
@@ -51,12 +57,12 @@ def test_a_grid_svox2_saved_renders_in_our_three_renderers_as_in_svox2(svox2, tm
     gr = to_grid_space(sub, scene.grid.world_to_grid, scene.grid.resolution)
     out = render_rays_reference(scene.grid, gr, torch.ones(len(pick), 3, dtype=torch.float64))
     img = out.rgb.clamp(0, 1).numpy()
-    assert psnr(img.astype(np.float32), ref.reshape(-1, 3)[pick.numpy()]) >= 40.0
+    assert psnr(img.astype(np.float32), ref.reshape(-1, 3)[pick.numpy()]) >= 60.0
 
 
-@pytest.mark.parametrize("with_background", [False, True])
-def test_our_scene_written_for_svox2_renders_in_svox2_as_in_ours(svox2, tmp_path, with_background):
-    scene = our_scene(with_background)
+@pytest.mark.parametrize(("with_background", "box"), [(False, False), (True, False), (False, True)])
+def test_our_scene_written_for_svox2_renders_in_svox2_as_in_ours(svox2, tmp_path, with_background, box):
+    scene = our_scene(with_background, box)
     world_to_svox2 = write_svox2(scene, tmp_path / "grid.npz")
     g = svox2.SparseGrid.load(str(tmp_path / "grid.npz"))
     brightness = 0.5 if with_background else 1.0
@@ -69,6 +75,11 @@ def test_our_scene_written_for_svox2_renders_in_svox2_as_in_ours(svox2, tmp_path
     # and read back, the scene is where it was (the file keeps our world frame)
     back = read_svox2(tmp_path / "grid.npz")
     assert np.allclose(back.grid.normalization.world_to_unit, scene.grid.normalization.world_to_unit, atol=1e-6)
+    assert np.allclose(back.grid.world_to_grid, scene.grid.world_to_grid, atol=1e-5)
+    assert (
+        np.allclose(g.radius.numpy(), scene.grid.normalization.radii, rtol=1e-6)
+        and (np.ptp(g.radius.numpy()) > 0) == box
+    )
     assert torch.equal(back.grid.coords, scene.grid.coords)
     assert torch.allclose(back.grid.sh, scene.grid.sh, atol=2e-3)  # svox2 stores SH in float16
 
@@ -98,6 +109,11 @@ def test_svox2_grids_we_cannot_hold_are_refused_with_the_reason(svox2, tmp_path)
     box.save(str(tmp_path / "box.npz"))
     with pytest.raises(InputError, match=r"box.npz.*8x8x12 grid; perfception's grids are cubes"):
         read_svox2(tmp_path / "box.npz")
+    g = svox2_background_grid(svox2)
+    g.radius = torch.tensor(BOX_RADIUS)
+    g.save(str(tmp_path / "box_bg.npz"))
+    with pytest.raises(InputError, match=r"box_bg.npz.*per-axis radius \[.*\] and a background model"):
+        read_svox2(tmp_path / "box_bg.npz")
     data = dict(np.load(tmp_path / "deg2.npz"))
     data["basis_type"] = np.array(255)
     np.savez(tmp_path / "mlp.npz", **data)

@@ -1,5 +1,7 @@
 """Both fast renderers against the per-ray float64 reference, values and gradients."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -214,19 +216,27 @@ def test_kernel_entry_points_check_shapes_dtypes_and_rows():
     rays, bg = random_rays(grid, n=8, seed=41)
     o, d, b = ray_tensors(rays, bg, torch.float32)
     op = kernel_options(mod, grid)
-    mod.render(o, d, b, grid_tensors(mod, grid), op)  # well formed
+    cube = torch.empty(0)
+
+    def render(o, d, b, t, op, box=(cube, cube)):  # a cube grid's rays pass no per-ray terms
+        return mod.render(o, d, b, *box, t, op)
+
+    render(o, d, b, grid_tensors(mod, grid), op)  # well formed
     cases = {
-        "origins must be": lambda: mod.render(o[:, :2].contiguous(), d, b, grid_tensors(mod, grid), op),
-        "background must be": lambda: mod.render(o, d, b[:4].contiguous(), grid_tensors(mod, grid), op),
-        "dtype": lambda: mod.render(o.double(), d, b, grid_tensors(mod, grid), op),
-        "sh must be": lambda: mod.render(o, d, b, grid_tensors(mod, grid, sh=grid.sh[:, :9].contiguous()), op),
-        "cells must be": lambda: mod.render(
+        "origins must be": lambda: render(o[:, :2].contiguous(), d, b, grid_tensors(mod, grid), op),
+        "background must be": lambda: render(o, d, b[:4].contiguous(), grid_tensors(mod, grid), op),
+        "dtype": lambda: render(o.double(), d, b, grid_tensors(mod, grid), op),
+        "sh must be": lambda: render(o, d, b, grid_tensors(mod, grid, sh=grid.sh[:, :9].contiguous()), op),
+        "cells must be": lambda: render(
             o, d, b, _set(grid_tensors(mod, grid), cells=torch.zeros(2, 2, 2, dtype=torch.uint8)), op
         ),
-        "blocks must be": lambda: mod.render(
+        "blocks must be": lambda: render(
             o, d, b, _set(grid_tensors(mod, grid), blocks=torch.zeros(3, 3, 3, dtype=torch.uint8)), op
         ),
-        "links must be": lambda: mod.render(o, d, b, _set(grid_tensors(mod, grid), links=grid.links.long()), op),
+        "given together": lambda: render(o, d, b, grid_tensors(mod, grid), op, (d, cube)),
+        "view_dirs must be": lambda: render(o, d, b, grid_tensors(mod, grid), op, (d[:4].contiguous(), torch.ones(4))),
+        "step_scale must be": lambda: render(o, d, b, grid_tensors(mod, grid), op, (d, torch.ones(8).double())),
+        "links must be": lambda: render(o, d, b, _set(grid_tensors(mod, grid), links=grid.links.long()), op),
     }
     for message, call in cases.items():
         with pytest.raises(RuntimeError, match=message):
@@ -234,7 +244,7 @@ def test_kernel_entry_points_check_shapes_dtypes_and_rows():
     # links that point past the data arrays: refused where they are read, not read.
     short = grid_tensors(mod, grid, density=grid.density[:5].contiguous(), sh=grid.sh[:5].contiguous())
     with pytest.raises(RuntimeError, match="links hold rows outside"):
-        mod.render(o, d, b, short, op)
+        render(o, d, b, short, op)
     step = plenoxel_kernel.TrainStep()
     step(grid, rays, torch.rand(8, 3), bg)
     step._buffers.dirty_rows = torch.tensor([grid.num_voxels + 3])
@@ -279,8 +289,6 @@ def test_a_turned_cube_renders_the_same_world(backend):
     """The same voxels stored in a cube turned 90 degrees about z (object
     cubes are turned to the cameras' up) render the same image: rays are
     turned into the cube's frame with their origins."""
-    import dataclasses
-
     from perfception.radiance.evaluate.metrics import render_camera
 
     r = 8
@@ -302,3 +310,34 @@ def test_a_turned_cube_renders_the_same_world(backend):
     img_b = render_camera(dataclasses.replace(b, _cache={}), cam, "white", backend).rgb
     assert img_a.std() > 0.05
     np.testing.assert_allclose(img_b, img_a, atol=2e-5)
+
+
+def test_a_box_grid_renders_as_the_reference_and_trains_on_the_pytorch_path(backend):
+    """A box (svox2's per-axis radius): each ray steps its own length per
+    voxel and reads the SH at its view direction, in every renderer; the
+    PyTorch path's gradients are the reference's, and the kernel, which
+    trains cubes only, says so."""
+    from perfception.radiance.render.backend import Backend
+
+    a = random_grid(seed=61)
+    norm = Normalization.box(np.zeros(3), [1.0, 0.45, 0.8])
+    box = PlenoxelGrid.from_coords(a.resolution, a.coords.numpy(), norm, dens=a.density, sh=a.sh)
+    rays, bg = random_rays(box, seed=62, dtype=torch.float64)
+    assert rays.step_scale is not None and float(rays.step_scale.max() - rays.step_scale.min()) > 0.05
+    ref = render_rays_reference(box, rays, bg)
+    out = render(as_double(box), rays, bg, backend)
+    torch.testing.assert_close(out.rgb, ref.rgb, rtol=0, atol=1e-9)
+    as_cube = render_rays_reference(box, dataclasses.replace(rays, view_dirs=None, step_scale=None), bg)
+    assert float((as_cube.rgb - ref.rgb).abs().max()) > 0.05  # the per-ray terms matter here
+    target = torch.rand(len(bg), 3, dtype=torch.float64, generator=torch.Generator().manual_seed(63))
+    if backend == "kernel":
+        with pytest.raises(ValueError, match="trains cube grids only"):
+            Backend.of("kernel").ops.TrainStep()(as_double(box), rays, target, bg)
+        return
+    cot = torch.randn(len(bg), 3, dtype=torch.float64, generator=torch.Generator().manual_seed(64))
+    gd_ref, gs_ref = reference_grads(box, rays, bg, cot)
+    d = box.density.double().requires_grad_(True)
+    s = box.sh.double().requires_grad_(True)
+    (render_rays(as_double(box), rays, bg, d, s).rgb * cot).sum().backward()
+    torch.testing.assert_close(d.grad, gd_ref, rtol=0, atol=1e-9 * gd_ref.abs().max())
+    torch.testing.assert_close(s.grad, gs_ref, rtol=0, atol=1e-9 * gs_ref.abs().max())

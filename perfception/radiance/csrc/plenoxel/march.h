@@ -220,11 +220,13 @@ inline void weights(const Sample<T>& s, T* w) {
 
 template <typename T>
 inline RayResult<T> march_forward(const Grid<T>& g, const Options& op, const T* o, const T* d, const T* bg, T tmin, T tmax,
-                                  std::vector<CachedSample<T>>* cache = nullptr) {
+                                  std::vector<CachedSample<T>>* cache = nullptr, const T* view_dir = nullptr, T step_scale = T(1)) {
+    // view_dir and step_scale: a box grid's (GridRays.view_dirs, .step_scale);
+    // a cube reads the SH at the grid direction and steps op.delta long.
     RayResult<T> r{{0, 0, 0}, 0, 0, false, 0};
     T Y[SH_DIM];
-    sh_basis(d, Y);
-    const T step = T(op.step), delta = T(op.delta);
+    sh_basis(view_dir != nullptr ? view_dir : d, Y);
+    const T step = T(op.step), delta = T(op.delta) * step_scale;
     T w[8];
     T trans = 1;
     Sample<T> s;

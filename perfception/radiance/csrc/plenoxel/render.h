@@ -6,11 +6,14 @@
 namespace plenoxel {
 
 template <typename T>
-void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& background, const Grid<T>& g, const Options& op,
-                 torch::Tensor& rgb, torch::Tensor& log_t, torch::Tensor& depth, torch::Tensor& counts, int64_t n_threads) {
+void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const torch::Tensor& background, const torch::Tensor& view_dirs,
+                 const torch::Tensor& step_scale, const Grid<T>& g, const Options& op, torch::Tensor& rgb, torch::Tensor& log_t, torch::Tensor& depth,
+                 torch::Tensor& counts, int64_t n_threads) {
     const int64_t B = origins.size(0);
     const T* o = origins.data_ptr<T>();
     const T* d = dirs.data_ptr<T>();
+    const T* vd = view_dirs.numel() ? view_dirs.data_ptr<T>() : nullptr;
+    const T* sc = step_scale.numel() ? step_scale.data_ptr<T>() : nullptr;
     const T* bg = background.data_ptr<T>();
     T* out = rgb.data_ptr<T>();
     T* lt = log_t.data_ptr<T>();
@@ -29,7 +32,8 @@ void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const 
             continue;
         }
         in_box += static_cast<int64_t>(std::floor((tmax - tmin) / step)) + 1;
-        const RayResult<T> r = march_forward(g, op, o + 3 * i, d + 3 * i, bg + 3 * i, tmin, tmax);
+        const RayResult<T> r = march_forward<T>(g, op, o + 3 * i, d + 3 * i, bg + 3 * i, tmin, tmax, nullptr, vd != nullptr ? vd + 3 * i : nullptr,
+                                             sc != nullptr ? sc[i] : T(1));
         for (int c = 0; c < 3; ++c) out[3 * i + c] = r.rgb[c];
         lt[i] = r.log_t;
         dp[i] = r.depth;
@@ -41,11 +45,19 @@ void render_impl(const torch::Tensor& origins, const torch::Tensor& dirs, const 
 
 
 // rgb (B, 3), log transmittance (B,), expected t (B,), counts [in_box, evaluated].
-inline std::vector<torch::Tensor> render(torch::Tensor origins, torch::Tensor dirs, torch::Tensor background, const GridTensors& grid,
-                                         const Options& op) {
+// view_dirs (B, 3) and step_scale (B,): a box grid's, or empty for a cube.
+inline std::vector<torch::Tensor> render(torch::Tensor origins, torch::Tensor dirs, torch::Tensor background, torch::Tensor view_dirs,
+                                         torch::Tensor step_scale, const GridTensors& grid, const Options& op) {
     check_grid(grid, op);
     check_rays(origins, dirs, background, grid);
     const int64_t B = origins.size(0);
+    TORCH_CHECK(view_dirs.numel() == step_scale.numel() * 3, "view_dirs and step_scale are given together");
+    if (view_dirs.numel()) {
+        check_rows3(view_dirs, B, grid.density, "view_dirs");
+        TORCH_CHECK(step_scale.dim() == 1 && step_scale.size(0) == B && step_scale.scalar_type() == grid.density.scalar_type() &&
+                        step_scale.is_contiguous() && step_scale.device().is_cpu(),
+                    "step_scale must be a contiguous (B,) CPU tensor of density's dtype");
+    }
     auto rgb = torch::empty({B, 3}, origins.options());
     auto log_t = torch::empty({B}, origins.options());
     auto depth = torch::empty({B}, origins.options());
@@ -53,7 +65,7 @@ inline std::vector<torch::Tensor> render(torch::Tensor origins, torch::Tensor di
     int bad = 0;
     AT_DISPATCH_FLOATING_TYPES(origins.scalar_type(), "plenoxel_render", [&] {
         const Grid<scalar_t> g = make_grid<scalar_t>(grid, op, &bad);
-        render_impl<scalar_t>(origins, dirs, background, g, op, rgb, log_t, depth, counts, op.threads);
+        render_impl<scalar_t>(origins, dirs, background, view_dirs, step_scale, g, op, rgb, log_t, depth, counts, op.threads);
     });
     check_links_read(bad);
     return {rgb, log_t, depth, counts};
