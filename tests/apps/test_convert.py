@@ -197,3 +197,20 @@ def test_a_cache_inside_the_release_is_refused(tmp_path):
     _object_release(release, {"ball": lambda u: np.linalg.norm(u, axis=1) < 0.6})
     proc = run_app("classify.py", "train", release, "--cache", release / "cache", "--out", tmp_path / "run")
     assert proc.returncode == 2 and "inside the release it would cache" in proc.stderr
+
+
+def test_convert_reads_a_svox2_box_writes_it_back_and_refuses_it_as_a_release(tmp_path):
+    """svox2's per-axis radius through the program: read as a box, written
+    back with its radius, and refused by --to perfception-ckpt in one line."""
+    from testkit.svox2_oracle import BOX_RADIUS, import_svox2, svox2_grid
+
+    svox2_grid(import_svox2(), 9, radius=BOX_RADIUS).save(str(tmp_path / "box.npz"))
+    run_app("convert.py", tmp_path / "box.npz", "--out", tmp_path / "scene", check=True)
+    scene = load_scene(tmp_path / "scene" / "scene.npz")
+    np.testing.assert_allclose(scene.grid.normalization.radii, BOX_RADIUS, rtol=1e-6)
+    scene_file = tmp_path / "scene" / "scene.npz"
+    run_app("convert.py", scene_file, "--to", "svox2", "--out", tmp_path / "back.npz", check=True)
+    np.testing.assert_allclose(np.load(tmp_path / "back.npz")["radius"], BOX_RADIUS, rtol=1e-6)
+    proc = run_app("convert.py", scene_file, "--to", "perfception-ckpt", "--out", tmp_path / "ckpt")
+    assert proc.returncode == 2 and "box grid" in proc.stderr and "--to svox2" in proc.stderr
+    assert proc.stderr.count("\n") <= 2 and "Traceback" not in proc.stderr
