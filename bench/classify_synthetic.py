@@ -145,7 +145,8 @@ def main() -> None:
             parts[f"3d.{feats}"] = parts.get(f"3d.{feats}", 0.0) + app(
                 classify, "train", ds, "--out", run, *flags.split(), "--quiet"
             )
-            m = json.loads((run / "metrics.json").read_text())
+            app(classify, "eval", run, ds, "--split", "test", "--quiet")  # train scored val; test once, here
+            m = json.loads((run / "metrics_test_renders.json").read_text())
             runs.setdefault(f"3d.{feats}", []).append({"seed": seed, "acc1": m["acc1"], "acc5": m["acc5"]})
         for p in ("0", "0.5", "1"):
             run = root / f"run2d_p{p}_seed{seed}"
@@ -153,8 +154,9 @@ def main() -> None:
             t = time.perf_counter()
             flags = f"--task 2d --bg-aug {p} --steps {args.iterations_2d} --batch-size 32 --lr 0.05 --seed {seed}"
             app(classify, "train", ds, "--out", run, *flags.split(), "--quiet")
-            m = json.loads((run / "metrics.json").read_text())
-            app(classify, "eval", run, ds, "--on", "photos", "--quiet")
+            app(classify, "eval", run, ds, "--split", "test", "--quiet")
+            m = json.loads((run / "metrics_test_renders.json").read_text())
+            app(classify, "eval", run, ds, "--split", "test", "--on", "photos", "--quiet")
             parts[f"2d.p{p}"] = parts.get(f"2d.p{p}", 0.0) + time.perf_counter() - t
             photos = json.loads((run / "metrics_test_photos.json").read_text())["acc1"]
             runs.setdefault(f"2d.p{p}", []).append(

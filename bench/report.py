@@ -222,6 +222,20 @@ BENCHES = {
             ),
         ),
     ),
+    "segment_loading": Bench(
+        "segment_loading.py",
+        "segmentation training with scenes read on demand (--cache-gb 0.05, --workers 1): peak memory and step rate "
+        "on 20 and 200 generated rooms (medians of 2 interleaved runs)",
+        figures=(
+            Figure("peak memory, 20 rooms", "scenes.20.peak_mib_median", "MiB", "{:.0f}", readme=True),
+            Figure("peak memory, 200 rooms", "scenes.200.peak_mib_median", "MiB", "{:.0f}", readme=True),
+            Figure("all 200 rooms' voxels (what eager loading held)", "scenes.200.all_voxels_mib", "MiB", "{:.0f}"),
+            Figure("steps per second, 20 rooms", "scenes.20.steps_per_second_median", "", "{:.2f}", readme=True),
+            Figure("steps per second, 200 rooms", "scenes.200.steps_per_second_median", "", "{:.2f}", readme=True),
+            Figure("200 / 20 rooms: peak memory", "peak_ratio", "x", "{:.2f}"),
+            Figure("200 / 20 rooms: step rate", "rate_ratio", "x", "{:.2f}"),
+        ),
+    ),
     "svox2_agreement": Bench(
         "svox2_agreement.py",
         "our renderers against svox2's on converted scenes, both ways (worst of 3 views)",

@@ -1,18 +1,20 @@
 """Classify fitted object scenes: 3D on their voxels, 2D on their renders (with background augmentation).
 
     python apps/classify.py train DATASET --out RUN [--task 3d|2d] [--model M] [--features none|D|SH|SH+D]
-                                  [--bg-aug P] [--steps N] [--train-on renders|photos] [--resume]
-    python apps/classify.py eval RUN DATASET [--split test] [--on renders|photos] [--out metrics.json]
+                                  [--bg-aug P] [--steps N] [--train-on renders|photos] [--resume] [--preset paper]
+    python apps/classify.py eval RUN DATASET [--split val|test] [--on renders|photos] [--out metrics.json]
     python apps/classify.py predict RUN INPUT --out predictions.json
+    python apps/classify.py explain RUN IMAGES --out DIR
 
 DATASET is a folder built by apps/build_dataset.py (the scenes' labels and
 random-pose renders), or a folder of scene folders with a labels.csv of
 scene,label rows. The splits (80/10/10 per class, or the manifest's) are
 written once to DATASET/splits.json and shared by every run. train ends by
-evaluating the test split: RUN/metrics.json (acc1, acc5, per-class
-accuracy, confusion matrix) and RUN/confusion.png. predict takes a scene
-file or folder (3d, or 2d on its renders), an image, or a folder of images,
-and writes the top-5 classes with scores of each.
+evaluating the val split: RUN/metrics.json (acc1, acc5, per-class
+accuracy, confusion matrix) and RUN/confusion.png; score test once with
+eval --split test. predict takes a scene file or folder (3d, or 2d on its
+renders), an image, or a folder of images, and writes the top-5 classes
+with scores of each; explain writes GradCAM++ heat maps of a 2D run.
 """
 
 from __future__ import annotations
@@ -21,9 +23,13 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from perfception.cli import ConfigOptions, run_app, train_eval_predict
+from perfception.dataset.splits import add_split_arguments, refuse_training_scenes
 from perfception.errors import InputError
-from perfception.io import copy_file, write_json_atomic
+from perfception.io import copy_file, savez_atomic, write_image, write_json_atomic
+from perfception.learn.augment import center_crop
 from perfception.learn.classification import (
     ClassifyConfig,
     Sample,
@@ -37,9 +43,13 @@ from perfception.learn.classification import (
     top5,
     train_run,
 )
-from perfception.learn.classification.samples import read_rgb, render_views
+from perfception.learn.classification.explain import default_layer, gradcam_plus_plus, overlay
+from perfception.learn.classification.samples import read_rgb, render_views, to_tensor
 from perfception.learn.config import SHORT_FLAGS
+from perfception.learn.distributed import from_env, rank_device
 from perfception.learn.models import parameter_count
+from perfception.learn.presets import PAPER, add_preset_argument, paper_2d_steps
+from perfception.learn.training import trained_scenes
 from perfception.run.folder import claim, claim_file, stamp
 
 CLASSIFY = ConfigOptions(
@@ -50,20 +60,35 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 def cmd_train(args) -> int:
     cfg = CLASSIFY.build(args, ClassifyConfig())
-    claim(
-        args.out, "classify train", (args.dataset,)
-    )  # before the dataset's splits are written: a refusal changes nothing
-    cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache)
+    if args.preset == "paper":  # the paper's schedule for the task; options given still override it
+        cfg = CLASSIFY.build(args, replace(ClassifyConfig(), optim=PAPER[f"classify-{cfg.task}"]))
+    ranks = from_env(cfg.run.device)  # several under torchrun (perfception/learn/distributed.py)
+    cfg = replace(cfg, run=replace(cfg.run, device=rank_device(cfg.run.device, ranks)))
+    if ranks.main:  # before the dataset's splits are written: a refusal changes nothing
+        claim(args.out, "classify train", (args.dataset,))
+        cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache, user_splits=args.split_file)
+    ranks.barrier()  # the splits are made once, by rank 0, before the others read them
+    if not ranks.main:
+        cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache, user_splits=args.split_file)
     cfg = replace(cfg, class_names=cset.class_names)
-    _check_split_classes(cset)
-    train = load_samples(cset, "train", cfg, args.train_on, show_progress=not args.quiet)
+    _check_split_classes(cset, args.split)
+    train = load_samples(cset, args.split, cfg, args.train_on, show_progress=not args.quiet and ranks.main)
+    if args.preset == "paper" and cfg.task == "2d" and "steps" not in CLASSIFY.overrides(args).get("optim", {}):
+        images = sum(len(s.views or ()) for s in train)
+        cfg = replace(cfg, optim=replace(cfg.optim, steps=paper_2d_steps(images, cfg.optim.batch_size)))
     out = Path(args.out)
     extra = {
         "dataset": str(Path(args.dataset).resolve()),
         "train_on": args.train_on,
-        "train_scenes": [s.id for s in train],
+        "split": args.split,
+        "train_scenes": sorted({s.id for s in train}),
     }
-    trainer = train_run(out, cfg, train, args.resume, not args.quiet, extra=extra, inputs=(args.dataset,))
+    if ranks.active:
+        extra["ranks"] = ranks.world
+    show = not args.quiet and ranks.main
+    trainer = train_run(out, cfg, train, args.resume, show, extra=extra, inputs=(args.dataset,), ranks=ranks)
+    if not ranks.main:
+        return 0
     copy_file(cset.splits_file, out / "splits.json", durable=True)
     print(
         f"{cfg.task} {cfg.network}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(train)} training "
@@ -73,21 +98,22 @@ def cmd_train(args) -> int:
     if trainer.step < cfg.optim.steps:
         return 0
     model, cfg = load_model(out)
-    metrics = _evaluate(model, cfg, cset, "test", "renders", out / "metrics.json", out / "confusion.png", args.quiet)
+    # scored on val: test is scored once, when asked (eval --split test), after every choice
+    metrics = _evaluate(model, cfg, cset, "val", "renders", out / "metrics.json", out / "confusion.png", args.quiet)
     print(
-        f"test split ({metrics['count']} {'scenes' if cfg.task == '3d' else 'images'}): Acc@1 "
+        f"val split ({metrics['count']} {'scenes' if cfg.task == '3d' else 'images'}): Acc@1 "
         f"{metrics['acc1'] * 100:.1f}%, Acc@5 {metrics['acc5'] * 100:.1f}%; wrote {out}/model.pt metrics.json "
         "confusion.png"
     )
     return 0
 
 
-def _check_split_classes(cset) -> None:
-    missing = sorted(set(cset.class_names) - {s.label for s in cset.scenes("train")})
+def _check_split_classes(cset, split: str) -> None:
+    missing = sorted(set(cset.class_names) - {s.label for s in cset.scenes(split)})
     if missing:
         raise InputError(
-            cset.dataset.root / "splits.json",
-            f"the train split has no scene of class {', '.join(missing)}",
+            cset.splits_file or cset.dataset.root / "splits.json",
+            f"the {split} split has no scene of class {', '.join(missing)}",
             "add scenes of that class to the train split, or delete splits.json to split again",
         )
 
@@ -113,7 +139,10 @@ def cmd_eval(args) -> int:
     out = claim_file(args.out or run / f"metrics_{args.split}_{args.on}.json", (args.dataset,))
     claim_file(out.with_suffix(".png"), (args.dataset,))
     model, cfg = load_model(run)
-    cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache)
+    cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache, user_splits=args.split_file)
+    if not args.allow_training_scenes:
+        scored = [s.id for s in cset.scenes(args.split)]
+        refuse_training_scenes(scored, trained_scenes(run), run, args.split)
     if cset.class_names != cfg.class_names:
         raise InputError(
             Path(args.dataset),
@@ -150,13 +179,7 @@ def cmd_predict(args) -> int:
                 for i, q in enumerate(p)
             ]
     else:
-        files = (
-            sorted(f for f in src.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not _is_layer(f))
-            if src.is_dir()
-            else [src]
-        )
-        if not files:
-            raise InputError(src, "holds no image (png/jpg)", "pass an image, a folder of images or a scene")
+        files = _image_files(src)
         p = sample_scores(model, cfg, Sample(src.name, -1, views=[]), images=[read_rgb(f) for f in files])
         results += [{"input": str(f), "top5": top5(q, cfg.class_names)} for f, q in zip(files, p)]
     write_json_atomic(
@@ -171,18 +194,62 @@ def cmd_predict(args) -> int:
     return 0
 
 
+def cmd_explain(args) -> int:
+    """GradCAM++ heat maps of a 2D run over images (``learn/classification/explain.py``)."""
+    src = Path(args.images)
+    model, cfg = load_model(Path(args.run))
+    if cfg.task != "2d":
+        raise InputError(
+            Path(args.run), "is a 3d run; class-activation maps are of the 2D classifiers", "pass a 2d run"
+        )
+    files = _image_files(src)
+    out = claim(args.out, "classify explain", (args.run, src))
+    summary = []
+    for k in range(0, len(files), 16):
+        chunk = files[k : k + 16]
+        crops = [center_crop(read_rgb(f), cfg.image_size) for f in chunk]
+        maps = gradcam_plus_plus(model, to_tensor(crops), default_layer(model))
+        for f, crop, m in zip(chunk, crops, maps):
+            write_image(out / f"{f.stem}_cam.png", overlay(crop, m.heat))
+            savez_atomic(out / f"{f.stem}_cam.npz", heat=m.heat, image=crop.astype(np.float32))
+            summary.append({"image": str(f), "class": cfg.class_names[m.class_index], "probability": m.probability})
+    write_json_atomic(
+        out / "explain.json", stamp({"layer": "layer4", "method": "GradCAM++", "maps": summary}, "explain")
+    )
+    print(f"{len(summary)} heat map(s) (GradCAM++ at layer4); wrote {out}/*_cam.png, *_cam.npz and explain.json")
+    return 0
+
+
+def _image_files(src: Path) -> list[Path]:
+    """An image, or a folder's images (not a render's extra layers)."""
+    files = (
+        sorted(f for f in src.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and not _is_layer(f))
+        if src.is_dir()
+        else [src]
+    )
+    if not files or not src.exists():
+        raise InputError(src, "holds no image (png/jpg)", "pass an image or a folder of images")
+    return files
+
+
 def _is_layer(f: Path) -> bool:
     """A render's extra layer (``_fg``, ``_bg``, ``_mask``, ``_depth``), not an image to classify."""
     return f.stem.rsplit("_", 1)[-1] in ("fg", "bg", "mask", "depth")
 
 
 def _arguments(name: str, p: argparse.ArgumentParser) -> None:
+    if name in ("train", "eval"):
+        add_split_arguments(p, name)
     if name == "train":
+        add_preset_argument(p)
         p.add_argument(
             "--train-on", choices=("renders", "photos"), default="renders", help="2d: train images (default renders)"
         )
+    elif name == "explain":
+        p.add_argument("run")
+        p.add_argument("images", help="an image or a folder of images")
+        p.add_argument("--out", required=True, help="folder of heat maps (NAME_cam.png, NAME_cam.npz, explain.json)")
     elif name == "eval":
-        p.add_argument("--split", choices=("train", "val", "test"), default="test")
         p.add_argument(
             "--on", choices=("renders", "photos"), default="renders", help="2d: test images (default renders)"
         )
@@ -199,6 +266,7 @@ def main(argv=None) -> int:
             "top-5 classes of scenes or images (INPUT: a scene file or folder, an image or a folder of them)",
             cmd_predict,
         ),
+        "explain": ("GradCAM++ heat maps of a 2D run over images (IMAGES: an image or a folder)", cmd_explain),
     }
     return train_eval_predict(
         __doc__.splitlines()[0], commands, argv, options=CLASSIFY, base=ClassifyConfig(), extra=_arguments

@@ -71,6 +71,7 @@ def room_pipeline(out: Path, quick: bool, log, progress: bool = True) -> dict:
     voxels = scene_from_fit(out / "fit")
     trainer = train_run(out / "run", train_cfg, [voxels], show_progress=progress)
     metrics = evaluate(trainer.model.eval(), train_cfg, [voxels])
+    metrics["split"] = "train (the demo's one room: no held-out scene to score)"
     write_json_atomic(out / "run" / "metrics.json", metrics)
     pred, prob = predict(trainer.model, train_cfg, voxels)
     claim(out / "prediction", "demo")

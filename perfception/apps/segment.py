@@ -2,32 +2,47 @@
 
     python apps/segment.py label SCENE_FILE LABELLED_PLY [--out LABELS.npz] [--max-distance 0.05]
     python apps/segment.py train DATASET --out RUN [--model Res16UNet14A|18A|34C] [--features none|D|SH|SH+D|RGB]
-                                 [--steps N] [--batch-size B] [--no-augment] [--resume]
-    python apps/segment.py eval RUN DATASET [--out metrics.json]
+                                 [--steps N] [--batch-size B] [--no-augment] [--resume] [--split train]
+                                 [--preset paper]
+    python apps/segment.py eval RUN DATASET [--split val] [--out metrics.json]
     python apps/segment.py predict RUN SCENE_FILE_OR_PLY --out DIR
 
 Labels are the ScanNet 20 benchmark classes (from NYU40 ids); unlabelled voxels
 carry the ignore label 255. A DATASET is a folder of fitted scenes (each a
 folder with scene.npz and labels.npz) or of labelled clouds (*.labels.ply).
+train takes the train split, eval the val split (--split; where the splits
+come from: perfception/dataset/splits.py), and eval refuses scenes the
+model was trained on unless --allow-training-scenes.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from perfception.cli import ConfigOptions, run_app, scale_type, train_eval_predict
+from perfception.cli import ConfigOptions, count_type, run_app, scale_type, train_eval_predict
 from perfception.dataset.labels import label_scene_file
+from perfception.dataset.splits import add_split_arguments, refuse_training_scenes, scene_key
 from perfception.errors import InputError
 from perfception.geometry.classes import palette_colors
 from perfception.geometry.ply import write_ply
 from perfception.io import savez_atomic, write_json_atomic
 from perfception.learn.config import SHORT_FLAGS
+from perfception.learn.distributed import from_env, rank_device
 from perfception.learn.models import parameter_count
-from perfception.learn.segmentation.data import load_dataset, scene_from_cloud, scene_from_fit
+from perfception.learn.presets import PAPER, add_preset_argument
+from perfception.learn.segmentation.data import (
+    SplitSelection,
+    lazy_entries,
+    scene_from_cloud,
+    scene_from_fit,
+    select_split,
+)
 from perfception.learn.segmentation.train import SegmentConfig, evaluate, load_model, predict, train_run
+from perfception.learn.training import trained_scenes
 from perfception.run.folder import claim, claim_file, stamp
 
 TRAIN = ConfigOptions(
@@ -49,26 +64,38 @@ def cmd_label(args) -> int:
     return 0
 
 
-def _labelled_scenes(args, cfg: SegmentConfig) -> list:
-    """The dataset's labelled scenes as ``cfg`` voxelises them (a release through --scannet / --cache)."""
-    return load_dataset(
-        Path(args.dataset),
-        cfg.voxel_size,
-        cfg.class_names,
-        need_labels=True,
-        min_density=cfg.min_density,
-        scannet=args.scannet,
-        cache=args.cache,
-    )
+def _split_scenes(args, cfg: SegmentConfig, trained: list | None = None) -> tuple[list, SplitSelection]:
+    """The labelled scenes of ``--split`` as ``cfg`` voxelises them (a
+    release through --scannet / --cache); with ``trained``, the scenes a
+    model was trained on are refused before any is read."""
+    sel = select_split(Path(args.dataset), args.split, args.split_file, args.scannet, args.cache, cfg.run.seed)
+    if trained is not None and not args.allow_training_scenes:
+        refuse_training_scenes([e.name for e in sel.entries], trained, Path(args.run), sel.split)
+    budget = int(args.cache_gb * 2**30)
+    scenes = lazy_entries(sel.entries, budget, cfg.voxel_size, cfg.class_names, cfg.min_density)
+    return scenes, sel
 
 
 def cmd_train(args) -> int:
-    cfg = TRAIN.build(args, SegmentConfig())
-    scenes = _labelled_scenes(args, cfg)
-    trainer = train_run(Path(args.out), cfg, scenes, args.resume, not args.quiet)
+    base = SegmentConfig()
+    if args.preset == "paper":  # the paper's schedule; options given still override it
+        base = replace(base, optim=PAPER["segment"])
+    cfg = TRAIN.build(args, base)
+    ranks = from_env(cfg.run.device)  # several under torchrun (perfception/learn/distributed.py)
+    cfg = replace(cfg, run=replace(cfg.run, device=rank_device(cfg.run.device, ranks)))
+    scenes, sel = _split_scenes(args, cfg)
+    names = [scene_key(e.name) for e in scenes.entries]
+    record = {"split": sel.split, "splits": sel.splits.to_json(), "train_scenes": names}
+    if ranks.active:
+        record["ranks"] = ranks.world
+    show = not args.quiet and ranks.main
+    trainer = train_run(Path(args.out), cfg, scenes, args.resume, show, extra=record, ranks=ranks, workers=args.workers)
+    if not ranks.main:
+        return 0
     print(
-        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes, {trainer.step} "
-        f"steps in {trainer.seconds:.0f} s; wrote {args.out}/model.pt"
+        f"{cfg.model}: {parameter_count(trainer.model) / 1e6:.2f} M parameters, {len(scenes)} scenes of the "
+        f"{sel.split} split ({sel.splits.source}), {trainer.step} steps in {trainer.seconds:.0f} s; "
+        f"wrote {args.out}/model.pt"
     )
     return 0
 
@@ -76,13 +103,15 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     out = claim_file(args.out or Path(args.run) / "metrics.json", (args.dataset,))
     model, cfg = load_model(Path(args.run))
-    scenes = _labelled_scenes(args, cfg)
+    scenes, sel = _split_scenes(args, cfg, trained_scenes(Path(args.run)))
     metrics = evaluate(model, cfg, scenes)
+    metrics.update(split=sel.split, splits_source=sel.splits.source)
     write_json_atomic(out, stamp(metrics, "segment eval"))
     present = ", ".join(f"{n} {metrics['per_class'][n]['iou'] * 100:.0f}" for n in metrics["classes_present"])
     print(
-        f"mIoU {metrics['miou'] * 100:.2f}%  mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} "
-        f"classes present ({present}); wrote {out}"
+        f"{sel.split} split, {len(scenes)} scenes: mIoU {metrics['miou'] * 100:.2f}%  "
+        f"mAcc {metrics['macc'] * 100:.2f}% over {len(metrics['classes_present'])} classes present ({present}); "
+        f"wrote {out}"
     )
     return 0
 
@@ -136,6 +165,22 @@ def _plain_cloud(path: Path, cfg):
 
 
 def _arguments(name: str, p: argparse.ArgumentParser) -> None:
+    if name in ("train", "eval"):
+        add_split_arguments(p, name)
+        p.add_argument(
+            "--cache-gb",
+            type=scale_type("--cache-gb", 0.0, 1e6),
+            default=2.0,
+            help="scenes are read when a batch needs them and kept while they fit this many GiB (default 2)",
+        )
+    if name == "train":
+        add_preset_argument(p)
+        p.add_argument(
+            "--workers",
+            type=count_type("--workers", 0, 64),
+            default=0,
+            help="processes that read, augment and voxelise the next batches while this one trains (default 0)",
+        )
     if name == "label":
         p.add_argument("scene_file")
         p.add_argument("labelled_ply")

@@ -23,6 +23,7 @@ from ..errors import InputError
 from ..geometry.readers import SourceConfig, detect_format
 from ..geometry.readers.co3d import ANNOTATIONS as CO3D_ANNOTATIONS
 from ..io import read_text
+from .splits import SPLITS, read_scannet_lists
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,6 @@ KINDS = {
 }
 #: reader format -> kind (for discovery)
 KIND_OF_FORMAT = {fmt: k.name for k in KINDS.values() for fmt in k.formats}
-SPLITS = ("train", "val", "test")
 COLUMNS = (
     "id",
     "path",
@@ -262,11 +262,8 @@ def discover_scannet(root) -> list[SceneEntry]:
     root = _root(root, "ScanNet")
     base = root / "scans" if (root / "scans").is_dir() else root
     found = sorted(p for p in base.glob("scene*") if p.is_dir() or p.suffix == ".sens")
-    splits = {}
-    for s in SPLITS:
-        for f in (root / f"scannetv2_{s}.txt", root / "Tasks" / "Benchmark" / f"scannetv2_{s}.txt"):
-            if f.is_file():
-                splits.update({ln.strip(): s for ln in f.read_text().split() if ln.strip()})
+    lists, _ = read_scannet_lists(root, deep=True)
+    splits = {name: s for s, names in lists.items() for name in names}
     entries = [
         SceneEntry(p.stem if p.suffix == ".sens" else p.name, "scannet", SourceConfig(p), split=splits.get(p.stem))
         for p in found

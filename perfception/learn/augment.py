@@ -254,3 +254,14 @@ def background_augment(
     fg = cv2.warpAffine(foreground.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
     a = cv2.warpAffine(alpha.astype(np.float32), m, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)[..., None]
     return np.clip(fg * a + bg * (1 - a), 0, 1).astype(np.float32)
+
+
+def per_sample(rng, n: int) -> list:
+    """``n`` generators: one per sample of a batch when ``rng`` is a list of
+    them (a distributed step's, see :mod:`.distributed`), else ``rng`` for all."""
+    if isinstance(rng, np.random.Generator):
+        return [rng] * n
+    rngs = list(rng)
+    if len(rngs) != n:
+        raise ValueError(f"{len(rngs)} generators for {n} samples")
+    return rngs

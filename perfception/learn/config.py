@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
+
+import torch
 
 from ..options import JsonConfig, apply_overrides, fraction, nest, nonnegative, positive, short_names
 from ..run.config import RunConfig
@@ -51,9 +54,16 @@ class TrainRunConfig(RunConfig):
         keep_freed_memory: keep the memory each step frees for the next
             (glibc; see :mod:`perfception.learn.allocator`): fewer page
             faults per step on the CPU, the peak staying reserved.
+        dtype: the network's and the batches' floats (float64 for checks
+            against a reference).
     """
 
     keep_freed_memory: bool = True
+    dtype: Literal["float32", "float64"] = "float32"
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return torch.float64 if self.dtype == "float64" else torch.float32
 
 
 #: each nested option's flat name: its short flag, and the name a config

@@ -20,9 +20,15 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..run.job import RunFolder, run_steps
+from ..io import read_json
+from ..run.job import Callback, RunFolder, run_steps
 from ..run.state import load_state, save_state
 from .allocator import keep_freed_memory
+from .distributed import Ranks, convert_sync_batch_norm, sample_rng
+from .presets import projected_line
+
+#: steps timed before and for a run's projected time
+WARMUP_STEPS, MEASURED_STEPS = 3, 5
 
 MODEL_FILE = "model.pt"
 
@@ -38,10 +44,16 @@ class SgdTrainer:
     checkpoint_format = "perfception-training-checkpoint"
     model_format = "perfception-trained-model"
 
-    def __init__(self, cfg, model: torch.nn.Module):
+    def __init__(self, cfg, model: torch.nn.Module, ranks: Ranks = Ranks()):
         if cfg.run.keep_freed_memory:
             keep_freed_memory()
-        self.cfg, self.model = cfg, model
+        if cfg.optim.batch_size < ranks.world:
+            raise InputError(
+                None,
+                f"batch size {cfg.optim.batch_size} is smaller than the {ranks.world} ranks",
+                "give each rank at least one sample: --batch-size of at least the number of ranks",
+            )
+        self.cfg, self.model, self.ranks = cfg, convert_sync_batch_norm(model, ranks), ranks
         self.opt = torch.optim.SGD(self.param_groups(), lr=cfg.optim.lr, momentum=cfg.optim.momentum)
         self.sched = torch.optim.lr_scheduler.LambdaLR(self.opt, cfg.optim.lr_factor)
         self.rng = np.random.default_rng(cfg.run.seed)
@@ -72,8 +84,16 @@ class SgdTrainer:
         """Back-propagate ``loss`` and take one optimiser and schedule step."""
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
+        self.ranks.sum_gradients(self.model)
         self.opt.step()
         self.sched.step()
+
+    def share(self, picks, step: int | None = None) -> list:
+        """This rank's part of the global batch ``picks`` of ``step`` (default:
+        the next): ``[(generator, item)]``, each position with its own
+        generator (:func:`..distributed.sample_rng`)."""
+        step = self.step if step is None else step
+        return [(sample_rng(self.cfg.run.seed, step, k), x) for k, x in self.ranks.share(list(picks))]
 
     def state_dict(self) -> dict:
         return {
@@ -122,14 +142,20 @@ def train_in_folder(
     ``config.json`` (the options and ``extra``). ``inputs``: the files the
     run reads (the folder may not hold them)."""
     cfg = trainer.cfg
+    if not trainer.ranks.main:
+        return _train_beside(Path(out), trainer, resume)
     folder = RunFolder.open(out, trainer.program, trainer.checkpoint_format, "training run", inputs, resume)
-    if folder.begin(cfg, (MODEL_FILE,), resume):
+    finished = folder.begin(cfg, (MODEL_FILE,), resume)
+    if resume and not finished:
+        folder.resume(trainer, cfg)
+    trainer.ranks.barrier()  # the others may read the checkpoint now
+    if finished:
         model = _model_part(folder.path / MODEL_FILE, trainer.model_format)
         trainer.load_state_dict({**trainer.state_dict(), **model})
+        trainer.ranks.barrier()
         return trainer
-    if resume:
-        folder.resume(trainer, cfg)
     steps = cfg.optim.steps
+    projection = ProjectedTime(trainer.step, steps, print if show_progress else None)
     run_steps(
         trainer,
         steps,
@@ -140,11 +166,63 @@ def train_in_folder(
         desc=trainer.program,
         show_progress=show_progress,
         postfix=trainer.postfix,
+        callbacks=(Callback(projection, every=1),),
     )
     if trainer.step >= steps:
         save_state(folder.path / MODEL_FILE, trainer.model_state(), trainer.model_format)
         folder.finish(cfg, extra)
+    trainer.ranks.barrier()
     return trainer
+
+
+def _train_beside(out: Path, trainer: SgdTrainer, resume: bool) -> SgdTrainer:
+    """A rank other than 0: the same steps, nothing written; on ``resume``
+    it starts from rank 0's checkpoint in ``out`` (read after rank 0 has
+    opened the folder)."""
+    trainer.ranks.barrier()  # rank 0 has claimed and checked the folder
+    checkpoint = out / "checkpoint.pt"
+    if resume and checkpoint.exists():
+        trainer.load_state_dict(load_state(checkpoint, trainer.checkpoint_format, "training checkpoint", "train again"))
+    elif resume and (out / MODEL_FILE).exists():  # finished: rank 0 does nothing either
+        trainer.ranks.barrier()
+        return trainer
+    steps = trainer.cfg.optim.steps
+    run_steps(trainer, steps, steps, None, trainer.cfg, None, show_progress=False)
+    trainer.ranks.barrier()
+    return trainer
+
+
+class ProjectedTime:
+    """After each step (a :class:`~perfception.run.job.Callback`): once
+    :data:`WARMUP_STEPS` + :data:`MEASURED_STEPS` steps have run, the median
+    of the measured steps' seconds times the run's steps, printed once
+    (``report``, if given) and logged with that step (``projected_seconds``).
+    A run with fewer steps left is not projected."""
+
+    def __init__(
+        self,
+        start: int,
+        total: int,
+        report: Callable[[str], None] | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ):
+        self.total, self.report, self.clock = total, report, clock
+        self.enabled = total - start > WARMUP_STEPS + MEASURED_STEPS
+        self.times: list[float] = []
+        self.last = clock()
+
+    def __call__(self, step: int) -> dict | None:
+        if not self.enabled:
+            return None
+        now = self.clock()
+        self.times.append(now - self.last)
+        self.last = now
+        if len(self.times) != WARMUP_STEPS + MEASURED_STEPS:
+            return None
+        per_step = float(np.median(self.times[WARMUP_STEPS:]))
+        if self.report is not None:
+            self.report(projected_line(self.total, per_step, torch.get_num_threads(), MEASURED_STEPS))
+        return {"projected_seconds": round(per_step * self.total, 1), "seconds_per_step": round(per_step, 4)}
 
 
 def _model_part(path: Path, fmt: str) -> dict:
@@ -175,3 +253,16 @@ def load_trained(run_or_file: Path, fmt: str, config_cls, build: Callable, progr
             raise
         raise InputError(p, f"the model file does not fit its network ({type(e).__name__})", "train again") from None
     return model.eval(), cfg
+
+
+def trained_scenes(run_or_file: Path) -> list[str]:
+    """The scenes a finished run trained on, as its ``config.json`` records
+    them (``train_scenes``; [] for a bare model file or a run that kept no
+    record)."""
+    p = Path(run_or_file)
+    config = (p if p.is_dir() else p.parent) / "config.json"
+    if not config.is_file():
+        return []
+    data = read_json(config, "training run's options", "train again")
+    scenes = data.get("train_scenes", [])
+    return [s for s in scenes if isinstance(s, str)] if isinstance(scenes, list) else []

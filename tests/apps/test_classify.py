@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from perfception.dataset import DatasetLayout, SceneEntry, StatusLog, StatusReco
 from perfception.dataset.index import write_index
 from perfception.geometry.readers import SourceConfig
 from perfception.geometry.synthetic import ObjectConfig, generate_object
-from testkit.data_paths import app_command
+from testkit.data_paths import REPO, app_command
 
 from ..conftest import kill_when, run_app
 from ..dataset.conftest import tiny_config
@@ -59,6 +60,8 @@ def test_splits_are_written_once_and_3d_training_resumes_after_a_kill(object_dat
     assert (run / "confusion.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((run / "splits.json").read_text())["splits"] == splits
 
+    proc = run_app("classify.py", "explain", run, object_dataset / "scenes" / "table0", "--out", tmp_path / "cam")
+    assert proc.returncode == 2 and "3d run" in proc.stderr and not (tmp_path / "cam").exists()
     pred = run_app(
         "classify.py", "predict", run, object_dataset / "scenes" / "table0", "--out", tmp_path / "p.json", check=True
     )
@@ -72,13 +75,31 @@ def test_2d_training_on_renders_evaluates_on_renders_and_photos(object_dataset, 
     flags = "--task 2d --steps 3 --batch-size 4 --image-size 32 --bg-aug 0.5 --quiet".split()
     run_app("classify.py", "train", object_dataset, "--out", run, *flags, check=True)
     m = json.loads((run / "metrics.json").read_text())
-    assert m["count"] == 9 and m["source"] == "renders"  # 3 test scenes x 3 renders
-    run_app("classify.py", "eval", run, object_dataset, "--on", "photos", "--quiet", check=True)
+    assert m["count"] == 9 and m["source"] == "renders" and m["split"] == "val"  # 3 val scenes x 3 renders
+    run_app("classify.py", "eval", run, object_dataset, "--on", "photos", "--split", "test", "--quiet", check=True)
     photos = json.loads((run / "metrics_test_photos.json").read_text())
-    assert photos["count"] == 3 * 40 and photos["source"] == "photos"
+    assert photos["count"] == 3 * 40 and photos["source"] == "photos" and photos["split"] == "test"
+    # the scenes it trained on are not scored unless asked
+    proc = run_app("classify.py", "eval", run, object_dataset, "--split", "train", "--quiet")
+    assert proc.returncode == 2 and "trained on 3 of the scenes in the train split" in proc.stderr
+    assert not (run / "metrics_train_renders.json").exists()
+    every = "--split train --allow-training-scenes --quiet".split()
+    run_app("classify.py", "eval", run, object_dataset, *every, check=True)
     out = tmp_path / "img.json"
-    run_app("classify.py", "predict", run, object_dataset / "scenes" / "tower1" / "poses", "--out", out, check=True)
+    poses = object_dataset / "scenes" / "tower1" / "poses"
+    run_app("classify.py", "predict", run, poses, "--out", out, check=True)
     assert len(json.loads(out.read_text())["predictions"]) == 3
+    # GradCAM++ over the same renders: a heat map per image, at the network's input size
+    cams = tmp_path / "cams"
+    run_app("classify.py", "explain", run, poses, "--out", cams, check=True)
+    summary = json.loads((cams / "explain.json").read_text())["maps"]
+    predicted = [p["top5"][0]["class"] for p in json.loads(out.read_text())["predictions"]]
+    assert [m["class"] for m in summary] == predicted  # the map is of the class predict names
+    for m in summary:
+        stem = Path(m["image"]).stem
+        heat = np.load(cams / f"{stem}_cam.npz")["heat"]
+        assert heat.shape == (32, 32) and heat.min() >= 0 and heat.max() == pytest.approx(1.0)
+        assert (cams / f"{stem}_cam.png").read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.slow  # builds a dataset of fitted objects (about 100 s)
@@ -100,3 +121,29 @@ def test_clear_errors_for_missing_labels_small_classes_and_missing_renders(objec
     proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r4", "--min-density", "1e9", "--steps", "2")
     assert proc.returncode == 2 and "no voxels to classify" in proc.stderr
     assert np.load(plain / "table0" / "scene.npz")  # nothing was written over the inputs
+
+
+@pytest.mark.slow  # three trainings, two of them under torchrun
+@pytest.mark.parametrize("task", ["3d", "2d"])
+def test_two_ranks_train_as_one_process_on_the_global_batch(object_dataset, tmp_path, task):
+    import subprocess
+    import sys
+
+    import torch
+
+    flags = f"--task {task} --steps 2 --batch-size 4 --dtype float64 --quiet".split()
+    flags += "--features SH+D --stride 2".split() if task == "3d" else "--image-size 32 --bg-aug 0.5".split()
+    run_app("classify.py", "train", object_dataset, "--out", tmp_path / "one", *flags, check=True)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    cmd += [str(REPO / "apps" / "classify.py"), "train", str(object_dataset), "--out", str(tmp_path / "two"), *flags]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    one = torch.load(tmp_path / "one" / "model.pt", weights_only=True)["model"]
+    two = torch.load(tmp_path / "two" / "model.pt", weights_only=True)["model"]
+    for k in one:
+        torch.testing.assert_close(two[k], one[k], rtol=0, atol=1e-6, msg=k)
+    logs = [
+        [json.loads(x)["loss"] for x in (tmp_path / r / "train_log.jsonl").read_text().splitlines()]
+        for r in ("one", "two")
+    ]
+    assert logs[1] == pytest.approx(logs[0], rel=1e-9) and len(logs[0]) == 2

@@ -79,10 +79,10 @@ def test_segment_trains_on_a_released_scannet_dataset_with_the_scannet_meshes(ro
         cache,
         "--out",
         run,
-        *"--steps 2 --batch-size 1 --quiet".split(),
+        *"--steps 2 --batch-size 1 --split all --quiet".split(),
         check=True,
     )
-    assert "1 scenes" in out.stdout and (run / "model.pt").is_file()
+    assert "1 scenes of the all split" in out.stdout and (run / "model.pt").is_file()
     assert _listing(release) == before  # never written in place
     converted = next(cache.glob("releases/*/scene0000_00"))
     back = load_scene(converted / "scene.npz")
@@ -91,7 +91,8 @@ def test_segment_trains_on_a_released_scannet_dataset_with_the_scannet_meshes(ro
     labels = np.load(converted / "labels.npz")["labels"]
     assert len(labels) == back.grid.num_voxels and (labels != 255).mean() > 0.5
     stamp = (converted / "scene.npz").stat().st_mtime_ns
-    run_app("segment.py", "eval", run, release, "--scannet", scannet, "--cache", cache, "--quiet", check=True)
+    every = "--split all --allow-training-scenes --quiet".split()
+    run_app("segment.py", "eval", run, release, "--scannet", scannet, "--cache", cache, *every, check=True)
     assert (converted / "scene.npz").stat().st_mtime_ns == stamp  # converted once, reused
 
 
@@ -109,7 +110,7 @@ def test_convert_reads_svox2_and_release_scenes_that_segment_then_labels_and_tra
         src = json.loads((scenes / name / "source.json").read_text())
         assert src["voxels"] == scene.grid.num_voxels
         run_app("segment.py", "label", scenes / name / "scene.npz", ply, check=True)
-    flags = "--steps 2 --batch-size 2 --quiet".split()
+    flags = "--steps 2 --batch-size 2 --split all --quiet".split()
     run_app("segment.py", "train", scenes, "--out", tmp_path / "run", *flags, check=True)
     # a scene that came without cameras renders on a ring about its cube
     run_app(

@@ -20,7 +20,7 @@ from perfception.dataset import (
 from perfception.dataset.engine import _death, run_logged
 from perfception.errors import InputError
 from perfception.geometry.readers import SourceConfig
-from perfception.learn.segmentation.data import discover
+from perfception.learn.segmentation.data import discover, load_entries
 from perfception.run.folder import claim
 from testkit.data_paths import app_command
 
@@ -88,7 +88,11 @@ def test_the_loader_reads_a_builder_dataset_and_segmentation_takes_its_labelled_
     room, toy = ds.scenes
     assert room.labels_file is not None and toy.labels_file is None and toy.poses_folder is not None
     assert ds.label_index(toy) == 1 and room.metrics["psnr"] > 10
-    assert discover(out) == [("fit", out / "scenes" / "room")]
+    entries = discover(out)
+    assert [(e.kind, e.name, e.location()) for e in entries] == [
+        ("fit", n, out / "scenes" / n) for n in ("room", "toy")
+    ]
+    assert [s.name for s in load_entries(entries)] == ["room"]  # segmentation takes the labelled scenes
 
 
 @pytest.mark.slow  # the built dataset

@@ -103,9 +103,9 @@ def test_the_trainer_pastes_over_another_scenes_background_only():
     cfg = ClassifyConfig(task="2d", bg_aug=1.0, class_names=("a", "b")).with_options(steps=2)
     t = ClassifierTrainer(cfg, [Sample("a", 0, views=[a]), Sample("b", 1, views=[b])])
     for _ in range(5):
-        np.testing.assert_allclose(t.image(0, 0), 0.9)  # alpha 0: all background, and b's
+        np.testing.assert_allclose(t.image(0, 0, t.rng), 0.9)  # alpha 0: all background, and b's
     t0 = ClassifierTrainer(replace(cfg, bg_aug=0.0), t.samples)
-    np.testing.assert_allclose(t0.image(0, 0), 0.0)  # p = 0: the render itself
+    np.testing.assert_allclose(t0.image(0, 0, t0.rng), 0.0)  # p = 0: the render itself
 
 
 def test_the_schedule_warms_up_linearly_then_follows_a_cosine():

@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 
 from ...dataset.index import Dataset, DatasetScene, open_dataset
+from ...dataset.splits import ALL, SPLITS, read_split_file, scene_key
 from ...errors import InputError
 from ...progress import Progress
 from .samples import ImageView, object_voxels, render_views
@@ -36,17 +37,24 @@ class ClassificationSet:
     splits_file: Path | None = None
 
     def scenes(self, split: str) -> list[DatasetScene]:
-        ids = set(self.splits[split])
+        """The scenes of ``split`` (``all``: of every split)."""
+        ids = {i for s in SPLITS for i in self.splits.get(s, ())} if split == ALL else set(self.splits[split])
         return [s for s in self.dataset.scenes if s.id in ids]
 
 
 def open_classification(
-    path, seed: int = 0, labels_csv=None, splits_file: Path | None = None, cache=None
+    path, seed: int = 0, labels_csv=None, splits_file: Path | None = None, cache=None, user_splits=None
 ) -> ClassificationSet:
     """The dataset in ``path`` with its ``splits.json`` (made on first use:
     the manifest's splits when every scene has one, else 80/10/10 per class;
-    a released dataset's goes in its cache, never into the release)."""
+    a released dataset's goes in its cache, never into the release), or the
+    splits of the user's file ``user_splits``
+    (:func:`perfception.dataset.splits.read_split_file`, nothing written)."""
     ds = open_dataset(path, labels_csv, cache=cache)
+    if user_splits is not None:
+        given = read_split_file(Path(user_splits))
+        members = {s: sorted(x.id for x in ds.scenes if scene_key(x.id) in given.names(s)) for s in SPLITS}
+        return ClassificationSet(ds, tuple(sorted({s.label for s in ds.scenes})), members, Path(user_splits))
     release = ds.info.get("source") == "release"
     if release:
         Path(ds.info["cache"]).mkdir(parents=True, exist_ok=True)

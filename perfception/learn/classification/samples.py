@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ...errors import InputError
-from ..augment import AugmentConfig, augment_points, background_augment, shorter_side
+from ..augment import AugmentConfig, augment_points, background_augment, per_sample, shorter_side
 from ..models.resnet2d import IMAGENET_MEAN, IMAGENET_STD
 from ..segmentation.data import FEATURE_MODES, VoxelScene
 from ..sparse import SparseTensor, voxelize
@@ -63,13 +63,19 @@ def object_voxels(scene_file: Path, stride: int = 1, min_density: float = 0.0, n
 
 
 def voxel_batch(
-    scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng: np.random.Generator, device="cpu"
+    scenes: Sequence[VoxelScene],
+    features: str,
+    augment: AugmentConfig,
+    rng,
+    device="cpu",
+    dtype: torch.dtype = torch.float32,
 ) -> SparseTensor:
     """The scenes, augmented (:func:`..augment.augment_points`, in voxels) and
-    quantised, as one sparse tensor (batch index = position)."""
+    quantised, as one sparse tensor (batch index = position); ``rng`` a
+    generator, or one per scene (:func:`..augment.per_sample`)."""
     pts, feats, batch = [], [], []
-    for b, s in enumerate(scenes):
-        p, f, _ = augment_points(s.centers, s.features(features), None, augment, rng)
+    for b, (s, g) in enumerate(zip(scenes, per_sample(rng, len(scenes)), strict=True)):
+        p, f, _ = augment_points(s.centers, s.features(features), None, augment, g)
         pts.append(p - p.min(0))  # non-negative voxel coordinates, as the segmentation batches have
         feats.append(f)
         batch.append(np.full(len(p), b, np.int64))
@@ -80,7 +86,7 @@ def voxel_batch(
         None,
         torch.from_numpy(np.concatenate(batch)),
     )
-    return SparseTensor.from_coords(v.coords.to(device), v.feats.to(device))
+    return SparseTensor.from_coords(v.coords.to(device), v.feats.to(device, dtype))
 
 
 def in_channels(features: str) -> int:
@@ -146,9 +152,9 @@ def background_swap(view: ImageView, other: ImageView, rng: np.random.Generator)
     return background_augment(view.fg, view.alpha, other.bg, rng)
 
 
-def to_tensor(images: Sequence[np.ndarray], device="cpu") -> torch.Tensor:
+def to_tensor(images: Sequence[np.ndarray], device="cpu", dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(B, 3, S, S) normalised float tensor from (S, S, 3) images in [0, 1]."""
     x = torch.from_numpy(np.stack(images).astype(np.float32)).permute(0, 3, 1, 2)
     mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
     std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    return ((x - mean) / std).to(device)
+    return ((x - mean) / std).to(device, dtype)

@@ -15,11 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ...dataset.splits import FRACTIONS, SPLITS
 from ...errors import InputError
 from ...io import read_json, write_json_atomic
-
-SPLITS = ("train", "val", "test")
-FRACTIONS = (0.8, 0.1, 0.1)
 
 
 def make_splits(

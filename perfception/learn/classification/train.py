@@ -32,6 +32,7 @@ from ...errors import InputError
 from ...options import ConfigError, fraction, nonnegative, positive
 from ..augment import CLASSIFICATION_AUGMENT, NO_AUGMENT, Augment2dConfig, AugmentConfig, augment_image, center_crop
 from ..config import SgdConfig, TrainerConfig, TrainRunConfig
+from ..distributed import Ranks
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
@@ -114,11 +115,11 @@ def build_model(cfg: ClassifyConfig) -> torch.nn.Module:
     n = len(cfg.class_names)
     if n < 2:
         raise InputError(None, f"{n} class(es) in the training scenes", "a classifier needs at least 2 classes")
-    if cfg.task == "3d":
-        return resnet3d(cfg.network, in_channels(cfg.features), n, pool="avg").to(
-            cfg.run.device
-        )  # the reference: global average pooling
-    return resnet2d(cfg.network, n, zero_init_residual=True).to(cfg.run.device)
+    if cfg.task == "3d":  # the reference: global average pooling
+        net = resnet3d(cfg.network, in_channels(cfg.features), n, pool="avg")
+    else:
+        net = resnet2d(cfg.network, n, zero_init_residual=True)
+    return net.to(cfg.run.device, cfg.run.torch_dtype)
 
 
 class ClassifierTrainer(SgdTrainer):
@@ -134,11 +135,11 @@ class ClassifierTrainer(SgdTrainer):
         self._running_acc = acc
         return f"loss {entry['loss']:.3f} acc {acc * 100:.0f}%"
 
-    def __init__(self, cfg: ClassifyConfig, samples: Sequence[Sample]):
+    def __init__(self, cfg: ClassifyConfig, samples: Sequence[Sample], ranks: Ranks = Ranks()):
         if not samples:
             raise InputError(None, "no training scene", "the dataset's train split is empty")
         self.samples = list(samples)
-        super().__init__(cfg, build_model(cfg))
+        super().__init__(cfg, build_model(cfg), ranks)
         if cfg.task == "2d":
             self._views = [(i, j) for i, s in enumerate(self.samples) for j in range(len(s.views))]
 
@@ -155,35 +156,43 @@ class ClassifierTrainer(SgdTrainer):
         ]
 
     def batch(self) -> tuple:
+        """This rank's share of a step's global batch (all of it on one rank): inputs and labels."""
         c = self.cfg
+        dev, dtype = c.run.device, c.run.torch_dtype
         if c.task == "3d":
-            pick = self.rng.integers(0, len(self.samples), c.optim.batch_size)
-            x = voxel_batch([self.samples[i].voxels for i in pick], c.features, c.augment3d, self.rng, c.run.device)
-            return x, torch.tensor([self.samples[i].label for i in pick], device=c.run.device)
+            mine = self.share(self.rng.integers(0, len(self.samples), c.optim.batch_size))
+            # the head's dropout, like the augmentation, drawn per batch position
+            self.model.dropout.seeds = [int(g.integers(2**62)) for g, _ in mine]
+            scenes = [self.samples[i].voxels for _, i in mine]
+            x = voxel_batch(scenes, c.features, c.augment3d, [g for g, _ in mine], dev, dtype)
+            return x, torch.tensor([self.samples[i].label for _, i in mine], device=dev)
         images, labels = [], []
-        for k in self.rng.integers(0, len(self._views), c.optim.batch_size):
+        for g, k in self.share(self.rng.integers(0, len(self._views), c.optim.batch_size)):
             i, j = self._views[k]
-            images.append(augment_image(self.image(i, j), c.image_size, c.augment2d, self.rng))
+            images.append(augment_image(self.image(i, j, g), c.image_size, c.augment2d, g))
             labels.append(self.samples[i].label)
-        return to_tensor(images, c.run.device), torch.tensor(labels, device=c.run.device)
+        return to_tensor(images, dev, dtype), torch.tensor(labels, device=dev)
 
-    def image(self, i: int, j: int) -> np.ndarray:
+    def image(self, i: int, j: int, rng: np.random.Generator) -> np.ndarray:
         """View ``j`` of training scene ``i``, background-augmented with probability ``bg_aug``."""
         view = self.samples[i].views[j]
-        if len(self.samples) > 1 and self.rng.uniform() < self.cfg.bg_aug:
-            k = int(self.rng.integers(0, len(self.samples) - 1))
+        if len(self.samples) > 1 and rng.uniform() < self.cfg.bg_aug:
+            k = int(rng.integers(0, len(self.samples) - 1))
             k += k >= i  # another scene
-            other = self.samples[k].views[int(self.rng.integers(0, len(self.samples[k].views)))]
-            return background_swap(view, other, self.rng)
+            other = self.samples[k].views[int(rng.integers(0, len(self.samples[k].views)))]
+            return background_swap(view, other, rng)
         return view.rgb
 
     def train_step(self) -> dict:
         x, y = self.batch()
         logits = self.model(x)
         smoothing = self.cfg.label_smoothing if self.cfg.task == "2d" else 0.0
-        loss = F.cross_entropy(logits, y, label_smoothing=smoothing)
+        # the mean over the global batch, whichever rank holds each sample
+        local = F.cross_entropy(logits, y, label_smoothing=smoothing, reduction="sum")
+        loss, logged = self.ranks.global_mean(local, len(y))
         self.optimise(loss)
-        return {"loss": float(loss.detach()), "acc": float((logits.argmax(1) == y).float().mean())}
+        correct = self.ranks.all_sum(torch.tensor(float((logits.argmax(1) == y).sum())))
+        return {"loss": logged, "acc": float(correct) / self.cfg.optim.batch_size}
 
 
 def train_run(
@@ -194,9 +203,10 @@ def train_run(
     show_progress: bool = True,
     extra: dict | None = None,
     inputs=(),
+    ranks: Ranks = Ranks(),
 ) -> ClassifierTrainer:
-    """Train into ``run_dir`` (see :func:`..training.train_in_folder`)."""
-    trainer = ClassifierTrainer(cfg, samples)
+    """Train into ``run_dir`` (see :func:`..training.train_in_folder`); this rank's trainer, of ``ranks``."""
+    trainer = ClassifierTrainer(cfg, samples, ranks)
     return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=inputs)
 
 
@@ -211,9 +221,10 @@ def sample_scores(model, cfg: ClassifyConfig, sample: Sample, images: Sequence[n
     sample's views (or ``images``), centre-cropped, no augmentation."""
     model.eval()
     device = model_device(model)
+    dtype = next(model.parameters()).dtype
     with torch.no_grad():
         if cfg.task == "3d":
-            x = voxel_batch([sample.voxels], cfg.features, NO_AUGMENT, np.random.default_rng(0), device)
+            x = voxel_batch([sample.voxels], cfg.features, NO_AUGMENT, np.random.default_rng(0), device, dtype)
             return torch.softmax(model(x), 1).cpu().numpy()
         imgs = (
             [center_crop(v.rgb, cfg.image_size) for v in sample.views]
@@ -221,7 +232,8 @@ def sample_scores(model, cfg: ClassifyConfig, sample: Sample, images: Sequence[n
             else [center_crop(i, cfg.image_size) for i in images]
         )
         out = [
-            torch.softmax(model(to_tensor(imgs[k : k + 32], device)), 1).cpu().numpy() for k in range(0, len(imgs), 32)
+            torch.softmax(model(to_tensor(imgs[k : k + 32], device, dtype)), 1).cpu().numpy()
+            for k in range(0, len(imgs), 32)
         ]
     return np.concatenate(out)
 

@@ -24,6 +24,30 @@ PLANES = (64, 128, 256, 512)
 INIT_DIM = 64
 
 
+class SampleDropout(nn.Dropout):
+    """Dropout of (B, C) rows whose masks may be drawn per sample: with
+    ``seeds`` set (one int per row, for the next forward only), row ``i``'s
+    mask comes from its own generator, so a sample is dropped alike in
+    whichever process or batch it is (:mod:`..distributed`); without, it is
+    ``nn.Dropout``."""
+
+    seeds: list | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        seeds, self.seeds = self.seeds, None
+        if not self.training or self.p == 0 or seeds is None:
+            return super().forward(x)
+        if len(seeds) != len(x):
+            raise ValueError(f"{len(seeds)} dropout seeds for {len(x)} rows")
+        keep = torch.stack(
+            [
+                torch.rand(x.shape[1], generator=torch.Generator().manual_seed(int(s)), dtype=torch.float64)
+                for s in seeds
+            ]
+        )
+        return x * (keep >= self.p).to(device=x.device, dtype=x.dtype) / (1 - self.p)
+
+
 class ResNet3d(nn.Module):
     """A sparse 3D ResNet classifier: SparseTensor in, (B, num_classes) logits out."""
 
@@ -41,7 +65,7 @@ class ResNet3d(nn.Module):
             c = c_out
         self.stages = nn.Sequential(*stages)
         self.pool = GlobalPool(pool)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = SampleDropout(dropout)
         self.head = nn.Linear(c * (2 if pool == "avg+max" else 1), num_classes)
 
     def forward(self, x: SparseTensor) -> torch.Tensor:

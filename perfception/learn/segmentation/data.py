@@ -25,11 +25,13 @@ mode       channels  values
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from ...dataset.index import DatasetScene
+from ...dataset.splits import ALL, Splits, resolve_splits
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
 from ...geometry.labels import read_labelled_cloud, read_voxel_labels, train_labels
@@ -158,13 +160,35 @@ def voxelize_cloud(name, points, labels, colors, voxel_size, source=None) -> Vox
     return VoxelScene(name, centers, float(voxel_size), lab, None, None, rgb, source)
 
 
-def discover(dataset: Path, scannet=None, cache=None) -> list:
-    """The scene entries of a dataset folder: ('fit', folder) or ('cloud', file).
-    A builder's dataset (``dataset.json``) and a released PeRFception dataset
-    are read through :func:`perfception.dataset.index.open_dataset` (a
-    release's scenes converted into ``cache``, labelled from the ScanNet
-    meshes under ``scannet``): its scenes with voxel labels (all of them
-    when none has labels, so that a missing label is reported by name)."""
+@dataclass(frozen=True)
+class DatasetEntry:
+    """One scene of a segmentation dataset, not read yet: ``kind`` ``fit`` (a
+    fitted scene's folder) or ``cloud`` (a labelled cloud's file), its
+    ``name`` and its own ``split`` (a builder dataset's), or None."""
+
+    kind: str
+    name: str
+    split: str | None = None
+    path: Path | None = None
+    #: a dataset index's scene (a release's is converted when :meth:`location` is first read)
+    scene: DatasetScene | None = field(default=None, compare=False, repr=False)
+
+    def location(self) -> Path:
+        """The scene's folder or cloud file (a released scene converted first)."""
+        return self.scene.folder if self.scene is not None else self.path
+
+    def where(self) -> Path:
+        """Where the scene is or will be, converting nothing."""
+        return self.scene.path.parent if self.scene is not None else self.path
+
+
+def discover(dataset: Path, scannet=None, cache=None) -> list[DatasetEntry]:
+    """The scene entries of a dataset folder. A builder's dataset
+    (``dataset.json``) and a released PeRFception dataset are read through
+    :func:`perfception.dataset.index.open_dataset` (a release's scenes
+    converted into ``cache`` when first opened, labelled from the ScanNet
+    meshes under ``scannet``); a plain folder holds fitted scenes
+    (``*/scene.npz``) or labelled clouds."""
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise InputError(dataset, "the dataset folder is missing", "pass a folder of fitted scenes or labelled clouds")
@@ -174,20 +198,19 @@ def discover(dataset: Path, scannet=None, cache=None) -> list:
         from ...dataset.index import open_dataset
 
         scenes = open_dataset(dataset, scannet=scannet, cache=cache).scenes
-        labelled = [s for s in scenes if s.labels_file is not None]
-        return [("fit", s.folder) for s in (labelled or scenes)]
+        return [DatasetEntry("fit", s.id, s.split, scene=s) for s in scenes]
     entries = []
     for p in sorted(dataset.iterdir()):
         if p.name.startswith("."):
             continue
         if p.is_dir() and (p / "scene.npz").is_file():
-            entries.append(("fit", p))
+            entries.append(DatasetEntry("fit", p.name, path=p))
         elif p.is_dir():
             clouds = sorted(list(p.glob("*.labels.ply")) + list(p.glob("*labels*.npz")))
             if clouds:
-                entries.append(("cloud", clouds[0]))
+                entries.append(DatasetEntry("cloud", p.name, path=clouds[0]))
         elif p.suffix.lower() in (".ply", ".npz") and "labels" in p.name:
-            entries.append(("cloud", p))
+            entries.append(DatasetEntry("cloud", p.name.split(".")[0], path=p))
     if not entries:
         raise InputError(
             dataset,
@@ -195,6 +218,117 @@ def discover(dataset: Path, scannet=None, cache=None) -> list:
             "fit and label scenes into it, or copy labelled clouds there",
         )
     return entries
+
+
+@dataclass(frozen=True)
+class SplitSelection:
+    """The entries of one split of a dataset (``split``: a name of
+    :data:`~perfception.dataset.splits.SPLITS` or ``all``) and the dataset's
+    :class:`~perfception.dataset.splits.Splits`."""
+
+    entries: tuple[DatasetEntry, ...]
+    splits: Splits
+    split: str
+
+
+def select_split(
+    dataset: Path, split: str = ALL, split_file=None, scannet=None, cache=None, seed: int = 0
+) -> SplitSelection:
+    """The scenes of ``split`` (see :mod:`perfception.dataset.splits` for
+    where the splits come from); an empty split is refused, saying why."""
+    entries = discover(dataset, scannet, cache)
+    names = [e.name for e in entries]
+    splits = resolve_splits(
+        names,
+        [e.split for e in entries],
+        Path(split_file) if split_file else None,
+        Path(scannet) if scannet else None,
+        seed,
+        Path(dataset) / "dataset.json",
+    )
+    chosen = tuple(entries[i] for i in splits.pick(names, split))
+    if not chosen:
+        raise InputError(
+            Path(dataset),
+            f"has no scene in the {split} split ({len(entries)} scene(s); the splits are {splits.source})",
+            "choose another --split, give a --split-file, or pass --split all (a dataset too small to split)",
+        )
+    return SplitSelection(chosen, splits, split)
+
+
+def labelled_entries(entries: Sequence[DatasetEntry]) -> list[DatasetEntry]:
+    """Of a dataset index's scenes, those with voxel labels, when some have
+    them (a builder's object scenes sit beside its rooms); a released scene
+    not converted yet counts as labelled (its labels come with it)."""
+    entries = list(entries)
+    if not any(e.scene is not None for e in entries):
+        return entries
+
+    def labelled(e: DatasetEntry) -> bool:
+        if e.scene is None:
+            return True
+        if e.scene.prepare is not None and not e.scene.path.is_file():
+            return True
+        return e.scene.labels_file is not None
+
+    return [e for e in entries if labelled(e)] or entries  # none labelled: each is reported by name
+
+
+def read_entry(
+    entry: DatasetEntry,
+    voxel_size: float = 0.05,
+    class_names: Sequence[str] = SCANNET20_NAMES,
+    need_labels: bool = True,
+    min_density: float = 0.0,
+) -> VoxelScene:
+    """One entry's scene as a :class:`VoxelScene`, checked (labels, voxels)."""
+    p = entry.location()
+    s = (
+        scene_from_fit(p, min_density=min_density)
+        if entry.kind == "fit"
+        else scene_from_cloud(p, voxel_size, class_names)
+    )
+    if need_labels and s.labels is None:
+        raise InputError(p, "has no voxel labels", "run apps/segment.py label SCENE_FILE LABELLED_PLY first")
+    if len(s) == 0:
+        raise InputError(p, "is an empty scene (no voxels)", "refit it or remove it from the dataset")
+    if need_labels and not np.any(s.labels != IGNORE_LABEL):
+        raise InputError(
+            p,
+            "has no labelled voxel (every label is ignored)",
+            "check the label transfer (segment.py label prints the share labelled)",
+        )
+    return replace(s, name=entry.name)
+
+
+def load_entries(
+    entries: Sequence[DatasetEntry],
+    voxel_size: float = 0.05,
+    class_names: Sequence[str] = SCANNET20_NAMES,
+    need_labels: bool = True,
+    min_density: float = 0.0,
+) -> list:
+    """The entries' scenes as :class:`VoxelScene`, all read now (see
+    :func:`read_entry`; with ``need_labels`` only :func:`labelled_entries`)."""
+    chosen = labelled_entries(entries) if need_labels else list(entries)
+    return [read_entry(e, voxel_size, class_names, need_labels, min_density) for e in chosen]
+
+
+def lazy_entries(
+    entries: Sequence[DatasetEntry],
+    budget_bytes: int,
+    voxel_size: float = 0.05,
+    class_names: Sequence[str] = SCANNET20_NAMES,
+    min_density: float = 0.0,
+):
+    """The labelled entries' scenes as a :class:`~..loading.SceneCache`: each
+    read (and checked) when a batch first needs it, kept within ``budget_bytes``."""
+    from functools import partial
+
+    from ..loading import SceneCache
+
+    read = partial(read_entry, voxel_size=voxel_size, class_names=class_names, min_density=min_density)
+    return SceneCache(labelled_entries(entries), read, budget_bytes)
 
 
 def load_dataset(
@@ -206,24 +340,6 @@ def load_dataset(
     scannet=None,
     cache=None,
 ) -> list:
-    """All scenes of a dataset folder as :class:`VoxelScene` (see the module
-    docstring; ``scannet`` and ``cache`` as :func:`discover` takes them)."""
-    scenes = []
-    for kind, p in discover(dataset, scannet, cache):
-        s = (
-            scene_from_fit(p, min_density=min_density)
-            if kind == "fit"
-            else scene_from_cloud(p, voxel_size, class_names)
-        )
-        if need_labels and s.labels is None:
-            raise InputError(p, "has no voxel labels", "run apps/segment.py label SCENE_FILE LABELLED_PLY first")
-        if len(s) == 0:
-            raise InputError(p, "is an empty scene (no voxels)", "refit it or remove it from the dataset")
-        if need_labels and not np.any(s.labels != IGNORE_LABEL):
-            raise InputError(
-                p,
-                "has no labelled voxel (every label is ignored)",
-                "check the label transfer (segment.py label prints the share labelled)",
-            )
-        scenes.append(s)
-    return scenes
+    """Every scene of a dataset folder, whatever its split, as
+    :class:`VoxelScene` (``scannet`` and ``cache`` as :func:`discover` takes them)."""
+    return load_entries(discover(dataset, scannet, cache), voxel_size, class_names, need_labels, min_density)

@@ -23,8 +23,10 @@ import torch.nn.functional as F
 from ...errors import InputError
 from ...geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
 from ...options import ConfigError, fraction, nonnegative, positive
-from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_points
+from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_points, per_sample
 from ..config import SgdConfig, TrainerConfig, TrainRunConfig
+from ..distributed import Ranks
+from ..loading import SceneCache, draw, step_batches
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
 from ..sparse import SparseTensor, voxelize
@@ -74,6 +76,23 @@ class Batch:
     sizes: list
 
 
+@dataclass
+class VoxelBatch:
+    """A batch as CPU arrays, before its sparse tensor is built (what a
+    DataLoader worker hands over): ``coords`` (N, 4) int64 (batch, x, y, z),
+    ``feats`` (N, C), ``labels`` (N,), and per scene its ``inverse`` rows and size."""
+
+    coords: torch.Tensor
+    feats: torch.Tensor
+    labels: torch.Tensor
+    inverse: list
+    sizes: list
+
+    def to_batch(self, device="cpu", dtype: torch.dtype = torch.float32) -> Batch:
+        x = SparseTensor.from_coords(self.coords.to(device), self.feats.to(device, dtype))
+        return Batch(x, self.labels.to(device), self.inverse, self.sizes)
+
+
 def quantize(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """Integer voxel coordinates of points; exactly one per voxel for the
     centres of a regular grid of that size."""
@@ -81,14 +100,26 @@ def quantize(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 def make_batch(
-    scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng: np.random.Generator, device="cpu"
+    scenes: Sequence[VoxelScene],
+    features: str,
+    augment: AugmentConfig,
+    rng,
+    device="cpu",
+    dtype: torch.dtype = torch.float32,
 ) -> Batch:
+    """The scenes augmented and voxelised as one sparse tensor (batch index =
+    position); ``rng`` a generator, or one per scene (:func:`..augment.per_sample`)."""
+    return voxel_batch(scenes, features, augment, rng).to_batch(device, dtype)
+
+
+def voxel_batch(scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng) -> VoxelBatch:
+    """:func:`make_batch`'s arrays, on the CPU."""
     coords, feats, labels, inverse, sizes = [], [], [], [], []
     offset = 0
-    for b, s in enumerate(scenes):
+    for b, (s, g) in enumerate(zip(scenes, per_sample(rng, len(scenes)), strict=True)):
         f = s.features(features)
         lab = s.labels if s.labels is not None else np.full(len(s), IGNORE_LABEL, np.int64)
-        p, f, lab = augment_points(s.centers, f, lab, augment, rng)
+        p, f, lab = augment_points(s.centers, f, lab, augment, g)
         q = quantize(p, s.voxel_size)
         v = voxelize(
             torch.from_numpy(q.astype(np.float64) + 0.5),
@@ -103,17 +134,15 @@ def make_batch(
         inverse.append(v.inverse + offset)
         sizes.append(len(v.coords))
         offset += len(v.coords)
-    x = SparseTensor.from_coords(torch.cat(coords).to(device), torch.cat(feats).to(device))
-    return Batch(x, torch.cat(labels).to(device), inverse, sizes)
+    return VoxelBatch(torch.cat(coords), torch.cat(feats), torch.cat(labels), inverse, sizes)
 
 
 def build_model(cfg: SegmentConfig) -> torch.nn.Module:
     if cfg.features not in FEATURE_MODES:
         raise InputError(None, f"unknown feature mode {cfg.features!r}", f"choose one of {', '.join(FEATURE_MODES)}")
     torch.manual_seed(cfg.run.seed)
-    return res16unet(cfg.model, FEATURE_MODES[cfg.features], len(cfg.class_names), bn_momentum=cfg.bn_momentum).to(
-        cfg.run.device
-    )
+    net = res16unet(cfg.model, FEATURE_MODES[cfg.features], len(cfg.class_names), bn_momentum=cfg.bn_momentum)
+    return net.to(cfg.run.device, cfg.run.torch_dtype)
 
 
 CHECKPOINT_FORMAT = "perfception-segmentation-checkpoint"
@@ -127,36 +156,66 @@ class SegmentTrainer(SgdTrainer):
     checkpoint_format = CHECKPOINT_FORMAT
     model_format = MODEL_FORMAT
 
-    def __init__(self, cfg: SegmentConfig, scenes: Sequence[VoxelScene]):
-        if not scenes:
+    def __init__(self, cfg: SegmentConfig, scenes: Sequence[VoxelScene], ranks: Ranks = Ranks(), workers: int = 0):
+        """``scenes``: a list, or a :class:`..loading.SceneCache` (read as
+        batches need them); ``workers``: DataLoader processes making the
+        batches ahead (0: this process)."""
+        if not len(scenes):
             raise InputError(None, "no training scene", "pass a dataset folder with labelled scenes")
-        self.scenes = list(scenes)
-        for s in self.scenes:
-            s.features(cfg.features)  # fail early on a feature mode the data cannot give
-        super().__init__(cfg, build_model(cfg))
+        self.scenes = scenes if isinstance(scenes, SceneCache) else list(scenes)
+        if not isinstance(scenes, SceneCache):
+            for s in self.scenes:
+                s.features(cfg.features)  # fail early on a feature mode the data cannot give
+        elif workers > 0:  # each worker keeps its own scenes: the budget is shared out
+            self.scenes.budget_bytes = max(1, self.scenes.budget_bytes // workers)
+        self.workers = workers
+        self._batches = None
+        super().__init__(cfg, build_model(cfg), ranks)
         self.running = np.zeros((len(cfg.class_names),) * 2, np.int64)
 
     def postfix(self, entry: dict) -> str:
         return f"loss {entry['loss']:.3f} mIoU {entry['running_miou'] * 100:.1f}%"
 
+    def batch_arrays(self, step: int) -> VoxelBatch:
+        """This rank's share of step ``step``'s global batch, from the step alone (:mod:`..loading`)."""
+        c = self.cfg
+        mine = self.share(draw(c.run.seed, step, len(self.scenes), c.optim.batch_size), step)
+        return voxel_batch([self.scenes[i] for _, i in mine], c.features, c.augment, [g for g, _ in mine])
+
     def train_step(self) -> dict:
         c = self.cfg
-        pick = self.rng.integers(0, len(self.scenes), c.optim.batch_size)
-        batch = make_batch([self.scenes[i] for i in pick], c.features, c.augment, self.rng, c.run.device)
+        if self._batches is None:  # from the step a run starts at (a resumed one's too)
+            self._batches = step_batches(self.batch_arrays, self.step, c.optim.steps, self.workers)
+        batch = next(self._batches).to_batch(c.run.device, c.run.torch_dtype)
         logits = self.model(batch.x).feats
-        loss = F.cross_entropy(logits, batch.labels, ignore_index=IGNORE_LABEL)
+        # the mean over the global batch's labelled voxels, whichever rank holds them
+        local = F.cross_entropy(logits, batch.labels, ignore_index=IGNORE_LABEL, reduction="sum")
+        loss, logged = self.ranks.global_mean(local, int((batch.labels != IGNORE_LABEL).sum()))
         self.optimise(loss)
         cm = confusion(logits.argmax(1).cpu().numpy(), batch.labels.cpu().numpy(), len(c.class_names))
+        cm = self.ranks.all_sum(torch.from_numpy(cm)).numpy()
         self.running = (self.running * 0.9).astype(np.int64) + cm
-        return {"loss": float(loss.detach()), "running_miou": scores(self.running, c.class_names)["miou"] or 0.0}
+        return {"loss": logged, "running_miou": scores(self.running, c.class_names)["miou"] or 0.0}
 
 
-def train_run(run_dir: Path, cfg: SegmentConfig, scenes: Sequence[VoxelScene], resume=False, show_progress=True):
+def train_run(
+    run_dir: Path,
+    cfg: SegmentConfig,
+    scenes: Sequence[VoxelScene],
+    resume=False,
+    show_progress=True,
+    extra: dict | None = None,
+    ranks: Ranks = Ranks(),
+    workers: int = 0,
+):
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`); the
-    :class:`SegmentTrainer`, trained. ``config.json`` records the scenes."""
-    extra = {"scenes": [str(s.source or s.name) for s in scenes]}
-    trainer = SegmentTrainer(cfg, scenes)
-    return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=[s.source for s in scenes])
+    :class:`SegmentTrainer`, trained (this rank's, of ``ranks``).
+    ``config.json`` records the scenes (and ``extra``: the split, for one)."""
+    sources = [e.where() for e in scenes.entries] if isinstance(scenes, SceneCache) else [s.source for s in scenes]
+    names = [str(p) for p in sources] if isinstance(scenes, SceneCache) else [str(s.source or s.name) for s in scenes]
+    extra = {"scenes": names, **(extra or {})}
+    trainer = SegmentTrainer(cfg, scenes, ranks, workers)
+    return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=sources)
 
 
 def load_model(run_or_file: Path):
@@ -166,7 +225,8 @@ def load_model(run_or_file: Path):
 
 def predict(model, cfg: SegmentConfig, scene: VoxelScene) -> tuple[np.ndarray, np.ndarray]:
     """Per-voxel classes (N,) and class probabilities (N, C) of one scene (no augmentation)."""
-    batch = make_batch([scene], cfg.features, NO_AUGMENT, np.random.default_rng(0), model_device(model))
+    dtype = next(model.parameters()).dtype
+    batch = make_batch([scene], cfg.features, NO_AUGMENT, np.random.default_rng(0), model_device(model), dtype)
     with torch.no_grad():
         logits = model(batch.x).feats
     prob = torch.softmax(logits, 1)[batch.inverse[0].to(logits.device)].cpu()

@@ -105,6 +105,8 @@ class SparseBatchNorm(nn.BatchNorm1d):
     ):
         super().__init__(num_features, eps, momentum, **kw)
         self.relu, self.backend = relu, backend
+        #: the ranks whose voxels the training statistics span (:func:`..distributed.convert_sync_batch_norm`)
+        self.ranks = None
 
     def extra_repr(self) -> str:
         return super().extra_repr() + (", relu=True" if self.relu else "")
@@ -120,6 +122,8 @@ class SparseBatchNorm(nn.BatchNorm1d):
                 factor = 1.0 / float(self.num_batches_tracked)
         batch_stats = self.training or self.running_mean is None
         keep = not self.training or self.track_running_stats
+        if self.training and self.ranks is not None and self.ranks.active:
+            return x.replace(self._synced(x.feats, factor, keep, residual))
         feats = batch_norm_act(
             x.feats,
             self.weight,
@@ -134,6 +138,24 @@ class SparseBatchNorm(nn.BatchNorm1d):
             self.backend,
         )
         return x.replace(feats)
+
+    def _synced(self, feats, factor: float, keep: bool, residual: SparseTensor | None):
+        """Training with the statistics of every rank's voxels (:mod:`..distributed`)."""
+        from ..distributed import synced_batch_norm
+
+        y = synced_batch_norm(
+            feats,
+            self.weight,
+            self.bias,
+            self.running_mean if keep else None,
+            self.running_var if keep else None,
+            factor,
+            self.eps,
+            self.ranks,
+        )
+        if residual is not None:
+            y = y + residual.feats
+        return torch.relu(y) if self.relu else y
 
 
 class SparseReLU(nn.Module):
