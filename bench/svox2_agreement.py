@@ -44,31 +44,19 @@ def main() -> None:
     svox2 = import_svox2()
     tmp = Path(tempfile.mkdtemp())
     rows = {}
-    for basis in (9, 4, 1):
-        g = t.svox2_grid(svox2, basis)
+    # cubes of SH degree 2, 1 and 0, and a box (a per-axis radius) of degree 2
+    for basis, radius in ((9, 1.3), (4, 1.3), (1, 1.3), (9, t.BOX_RADIUS)):
+        g = t.svox2_grid(svox2, basis, radius=radius)
         g.save(str(tmp / "g.npz"))
         scene = read_svox2(tmp / "g.npz")
         for backend in ("torch", "kernel"):
             vals = []
             for eye in EYES:
                 cam, c2w = t.camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
-                vals.append(
-                    psnr(
-                        render_camera(scene.grid, cam, "white", backend).rgb,
-                        svox2_render(g, c2w, t.FOCAL, t.VIEW, t.VIEW, 1.0),
-                    )
-                )
-            rows[f"svox2 -> ours, SH basis {basis}, {backend}"] = min(vals)
-    g = t.svox2_grid(svox2, 9, radius=t.BOX_RADIUS)  # a per-axis radius: a box
-    g.save(str(tmp / "g.npz"))
-    scene = read_svox2(tmp / "g.npz")
-    for backend in ("torch", "kernel"):
-        vals = []
-        for eye in EYES:
-            cam, c2w = t.camera(np.asarray(eye) + [0.2, -0.1, 0.05], [0.2, -0.1, 0.05])
-            ref = svox2_render(g, c2w, t.FOCAL, t.VIEW, t.VIEW, 1.0)
-            vals.append(psnr(render_camera(scene.grid, cam, "white", backend).rgb, ref))
-        rows[f"svox2 -> ours, per-axis radius {t.BOX_RADIUS}, {backend}"] = min(vals)
+                ref = svox2_render(g, c2w, t.FOCAL, t.VIEW, t.VIEW, 1.0)
+                vals.append(psnr(render_camera(scene.grid, cam, "white", backend).rgb, ref))
+            what = f"SH basis {basis}" if np.ndim(radius) == 0 else f"per-axis radius {radius}"
+            rows[f"svox2 -> ours, {what}, {backend}"] = min(vals)
     for density in (0.3, 1.0, 3.0):
         g = t.svox2_background_grid(svox2, density)
         g.save(str(tmp / "g.npz"))

@@ -108,6 +108,7 @@ def test_clear_errors_for_missing_labels_small_classes_and_missing_renders(objec
     for sid in ("table0", "table1", "snowman0", "snowman1", "snowman2", "table2"):
         (plain / sid).mkdir(parents=True)
         shutil.copy2(object_dataset / "scenes" / sid / "scene.npz", plain / sid / "scene.npz")
+    before = _digests(plain)
     proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r1", "--steps", "2")
     assert proc.returncode == 2 and "have no label" in proc.stderr and "labels.csv" in proc.stderr
     (plain / "labels.csv").write_text(
@@ -120,7 +121,23 @@ def test_clear_errors_for_missing_labels_small_classes_and_missing_renders(objec
     assert proc.returncode == 2 and "no random-pose renders" in proc.stderr
     proc = run_app("classify.py", "train", plain, "--out", tmp_path / "r4", "--min-density", "1e9", "--steps", "2")
     assert proc.returncode == 2 and "no voxels to classify" in proc.stderr
-    assert np.load(plain / "table0" / "scene.npz")  # nothing was written over the inputs
+    # nothing was written over the inputs (the scene files; labels.csv is the test's own), and the
+    # refused runs' splits.json, made before each refusal, is the only file added
+    after = _digests(plain)
+    assert {k: v for k, v in after.items() if k != "labels.csv"} == {
+        k: v for k, v in before.items() if k != "labels.csv"
+    } | ({"splits.json": after["splits.json"]} if "splits.json" in after else {})
+
+
+def _digests(root) -> dict:
+    """Every file under ``root`` and the SHA-256 of its bytes."""
+    import hashlib
+
+    return {
+        str(f.relative_to(root)): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(root.rglob("*"))
+        if f.is_file()
+    }
 
 
 @pytest.mark.slow  # three trainings, two of them under torchrun

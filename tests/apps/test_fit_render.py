@@ -8,6 +8,8 @@ import pytest
 
 from perfception.geometry.readers import open_scene
 from perfception.geometry.readers.nerf import write_transforms
+from perfception.radiance.evaluate.metrics import render_camera
+from perfception.radiance.formats.scene_file import load_scene
 from perfception.run.folder import write_marker
 from testkit.data_paths import app_command
 from tests.conftest import fit_app, kill_when, run_app
@@ -80,6 +82,13 @@ def test_render_takes_a_transforms_json(fitted, object_scene, tmp_path):
         assert img is not None and img.shape == (30, 40, 3)
     depth = cv2.imread(str(out / "views/a_depth.png"), -1)
     assert depth.dtype == np.uint16 and depth.max() > 0
+    # the pixels are the library's render of those cameras in the data's world frame, to 8-bit rounding
+    grid = load_scene(fitted / "scene.npz").grid
+    for cam, name in zip(cams, ("views/a.png", "views/b.png")):
+        want = render_camera(grid, cam, "white").rgb
+        got = cv2.imread(str(out / name))[..., ::-1].astype(np.float32) / 255.0
+        assert want.std() > 0.02  # the object is in view
+        assert np.abs(got - want).max() <= 0.5 / 255 + 1e-4, name
 
 
 def test_bad_scene_file_exits_with_a_message(tmp_path):

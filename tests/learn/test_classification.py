@@ -241,7 +241,9 @@ def _shape_image(kind: int, rng, size=32) -> np.ndarray:
         1: (np.abs(yy - cy) < 6) & (np.abs(xx - cx) < 6),
         2: np.abs(yy - cy) < 2,
     }[kind]
-    img[mask] = [(0.9, 0.1, 0.1), (0.1, 0.9, 0.1), (0.1, 0.1, 0.9)][kind]  # shape and colour both tell the class
+    # the colour is drawn apart from the class: only the shape tells it (a network that keyed on
+    # colour alone would stay near chance)
+    img[mask] = [(0.9, 0.1, 0.1), (0.1, 0.9, 0.1), (0.1, 0.1, 0.9)][int(rng.integers(3))]
     return img
 
 
