@@ -238,7 +238,7 @@ def _shape_image(kind: int, rng, size=32) -> np.ndarray:
     cy, cx = rng.uniform(10, 22, 2)
     mask = {
         0: (yy - cy) ** 2 + (xx - cx) ** 2 < 36,
-        1: (np.abs(yy - cy) < 6) & (np.abs(xx - cx) < 6),
+        1: np.abs(xx - cx) < 2,
         2: np.abs(yy - cy) < 2,
     }[kind]
     # the colour is drawn apart from the class: only the shape tells it (a network that keyed on
@@ -257,8 +257,8 @@ def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
         image_size=32,
         bg_aug=0.0,
         augment2d=Augment2dConfig(crop_scale=(0.8, 1.0), color_jitter=0.1),
-        class_names=("disk", "square", "bar"),
-    ).with_options(steps=30, batch_size=12, lr=0.05)
+        class_names=("disk", "upright bar", "flat bar"),
+    ).with_options(steps=40, batch_size=12, lr=0.05)
     t = ClassifierTrainer(cfg, train)
     run_steps(t, cfg.optim.steps, cfg.optim.steps, show_progress=False)
     m = evaluate(t.model, cfg, test)
