@@ -39,6 +39,8 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from .sparse.modules import update_weight
+
 
 @dataclass(frozen=True)
 class Ranks:
@@ -189,11 +191,7 @@ class SyncBatchNorm2d(nn.BatchNorm2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training:
             return super().forward(x)
-        factor = 0.0 if self.momentum is None else self.momentum
-        if self.num_batches_tracked is not None:
-            self.num_batches_tracked.add_(1)
-            if self.momentum is None:
-                factor = 1.0 / float(self.num_batches_tracked)
+        factor = update_weight(self)
         b, c, h, w = x.shape
         flat = x.permute(0, 2, 3, 1).reshape(-1, c)
         y = synced_batch_norm(

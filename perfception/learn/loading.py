@@ -11,8 +11,9 @@ ahead in ``torch.utils.data.DataLoader`` worker processes.
   step, position)), so worker processes can make them out of order, a
   resumed run makes the same ones, and each rank of a distributed run makes
   its share (:mod:`.distributed`). With ``workers`` > 0 the batches are made
-  by that many processes, each with its own cache (the budget split between
-  them), ``prefetch`` batches ahead of the step that trains.
+  by that many processes, each with its own copy of the cache (a trainer
+  gives each its share of the budget), ``prefetch`` batches ahead of the
+  step that trains.
 """
 
 from __future__ import annotations
@@ -71,10 +72,6 @@ class SceneCache(Sequence):
             self.stats.held_bytes -= dropped
         self.stats.peak_bytes = max(self.stats.peak_bytes, self.stats.held_bytes)
         return scene
-
-    def split(self, parts: int) -> SceneCache:
-        """A fresh cache over the same entries with 1/``parts`` of the budget (one per worker)."""
-        return SceneCache(self.entries, self.read, max(1, self.budget_bytes // max(1, parts)))
 
 
 def _as_is(x):

@@ -72,4 +72,3 @@ def test_a_resnet_is_explained_at_its_last_stage_and_the_overlay_is_an_image():
     assert len(maps) == 2 and maps[0].heat.shape == (64, 64) and 0 <= maps[0].probability <= 1
     img = overlay(np.full((64, 64, 3), 0.5, np.float32), maps[0].heat)
     assert img.shape == (64, 64, 3) and img.dtype == np.uint8
-    assert not any(p.grad is not None and p.grad.abs().sum() > 0 for p in [])  # nothing left to clear

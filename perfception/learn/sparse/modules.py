@@ -87,6 +87,18 @@ class SparseConv3d(nn.Module):
         return SparseTensor(out_feats, out_coords, m)
 
 
+def update_weight(bn: nn.modules.batchnorm._BatchNorm) -> float:
+    """The running statistics' update weight of this forward, counting the
+    batch as ``nn.BatchNorm*.forward`` does (``momentum``, or 1/batches
+    seen when it is None)."""
+    factor = 0.0 if bn.momentum is None else bn.momentum
+    if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
+        bn.num_batches_tracked.add_(1)
+        if bn.momentum is None:
+            factor = 1.0 / float(bn.num_batches_tracked)
+    return factor
+
+
 class SparseBatchNorm(nn.BatchNorm1d):
     """Batch norm over all voxels of the batch, per channel; with
     ``relu=True`` a ReLU follows, after the ``residual`` given to
@@ -114,12 +126,7 @@ class SparseBatchNorm(nn.BatchNorm1d):
     def forward(self, x: SparseTensor, residual: SparseTensor | None = None) -> SparseTensor:  # type: ignore[override]
         if residual is not None:
             same_coordinates("a batch norm's residual", x, residual)
-        # nn.BatchNorm1d.forward's bookkeeping of the update weight
-        factor = 0.0 if self.momentum is None else self.momentum
-        if self.training and self.track_running_stats and self.num_batches_tracked is not None:
-            self.num_batches_tracked.add_(1)
-            if self.momentum is None:
-                factor = 1.0 / float(self.num_batches_tracked)
+        factor = update_weight(self)
         batch_stats = self.training or self.running_mean is None
         keep = not self.training or self.track_running_stats
         if self.training and self.ranks is not None and self.ranks.active:
