@@ -211,8 +211,12 @@ def train_run(
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`); the
     :class:`SegmentTrainer`, trained (this rank's, of ``ranks``).
     ``config.json`` records the scenes (and ``extra``: the split, for one)."""
-    sources = [e.where() for e in scenes.entries] if isinstance(scenes, SceneCache) else [s.source for s in scenes]
-    names = [str(p) for p in sources] if isinstance(scenes, SceneCache) else [str(s.source or s.name) for s in scenes]
+    if isinstance(scenes, SceneCache):  # where the scenes are, none of them read
+        sources = [e.where() for e in scenes.entries]
+        names = [str(p) for p in sources]
+    else:
+        sources = [s.source for s in scenes]
+        names = [str(s.source or s.name) for s in scenes]
     extra = {"scenes": names, **(extra or {})}
     trainer = SegmentTrainer(cfg, scenes, ranks, workers)
     return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=sources)
