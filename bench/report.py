@@ -236,6 +236,55 @@ BENCHES = {
             Figure("200 / 20 rooms: step rate", "rate_ratio", "x", "{:.2f}"),
         ),
     ),
+    "segment_split": Bench(
+        "segment_split.py",
+        "apps/segment.py train on the train split of 30 generated rooms and eval on the val split (its own seeded "
+        "80/10/10 split; Res16UNet14A at 5 cm, features none, 300 steps at batch 2)",
+        figures=(
+            Figure("val mIoU", "val_miou", "", "{:.1%}", readme=True),
+            Figure("val IoU, wall", "val_per_class_iou.wall", "", "{:.1%}"),
+            Figure("val IoU, floor", "val_per_class_iou.floor", "", "{:.1%}"),
+            Figure("val IoU, chair", "val_per_class_iou.chair", "", "{:.1%}"),
+            Figure("val IoU, table", "val_per_class_iou.table", "", "{:.1%}"),
+            Figure("val mIoU of the majority class everywhere", "majority_miou", "", "{:.1%}", readme=True),
+        ),
+    ),
+    "train_scale": Bench(
+        "train_scale.py",
+        "segmentation training throughput at 1 and 2 threads and 2 ranks of 1 thread (Res16UNet14A, batch 2 of "
+        "generated rooms at 5 cm; medians of 10 steps after 3 warm-up, 3 interleaved runs, with ranges), and each "
+        "task's --preset paper schedule at this machine's measured step",
+        figures=(
+            Figure("voxels/s, 1 thread", "ways.1 thread.voxels_per_second.median", "", "{:,.0f}", readme=True),
+            Figure("voxels/s, 2 threads", "ways.2 threads.voxels_per_second.median", "", "{:,.0f}", readme=True),
+            Figure(
+                "voxels/s, 2 ranks of 1 thread",
+                "ways.2 ranks x 1 thread.voxels_per_second.median",
+                "",
+                "{:,.0f}",
+                readme=True,
+            ),
+            Figure("2 threads / 1 thread", "ways.2 threads.vs_1_thread.median", "x"),
+            Figure("2 ranks / 1 thread", "ways.2 ranks x 1 thread.vs_1_thread.median", "x"),
+            Figure(
+                "paper segmentation schedule, projected", "paper.segment.projected_days", "days", "{:,.1f}", readme=True
+            ),
+            Figure(
+                "paper 3D classification schedule, projected",
+                "paper.classify-3d.projected_days",
+                "days",
+                "{:,.1f}",
+                readme=True,
+            ),
+            Figure(
+                "paper 2D classification schedule, projected",
+                "paper.classify-2d.projected_days",
+                "days",
+                "{:,.1f}",
+                readme=True,
+            ),
+        ),
+    ),
     "svox2_agreement": Bench(
         "svox2_agreement.py",
         "our renderers against svox2's on converted scenes, both ways (worst of 3 views)",

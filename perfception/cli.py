@@ -183,6 +183,23 @@ def train_eval_predict(
     return commands[args.cmd][1](args)
 
 
+def add_loading_arguments(parser, command: str) -> None:
+    """``--cache-gb`` (train and eval) and, for train, ``--workers`` on a training program's ``parser``."""
+    parser.add_argument(
+        "--cache-gb",
+        type=scale_type("--cache-gb", 0.0, 1e6),
+        default=2.0,
+        help="scenes are read when a batch needs them and kept while they fit this many GiB (default 2)",
+    )
+    if command == "train":
+        parser.add_argument(
+            "--workers",
+            type=count_type("--workers", 0, 64),
+            default=0,
+            help="processes that read and augment the next batches while this one trains (default 0)",
+        )
+
+
 # --- Options generated from config dataclasses -------------------------------
 
 

@@ -5,6 +5,7 @@
     python apps/classify.py eval RUN DATASET [--split val|test] [--on renders|photos] [--out metrics.json]
     python apps/classify.py predict RUN INPUT --out predictions.json
     python apps/classify.py explain RUN IMAGES --out DIR
+    python apps/classify.py prepare DATASET [--views N] [--engine local|ray --workers W] [--cache DIR]
 
 DATASET is a folder built by apps/build_dataset.py (the scenes' labels and
 random-pose renders), or a folder of scene folders with a labels.csv of
@@ -15,6 +16,10 @@ accuracy, confusion matrix) and RUN/confusion.png; score test once with
 eval --split test. predict takes a scene file or folder (3d, or 2d on its
 renders), an image, or a folder of images, and writes the top-5 classes
 with scores of each; explain writes GradCAM++ heat maps of a 2D run.
+prepare renders each scene's random poses (the paper's Algorithm 1, between
+the scene's own cameras) with fg/bg/mask layers into its poses/ folder
+once, for 2D training on a release (which ships scenes, not images):
+resumable, on the builder's engines.
 """
 
 from __future__ import annotations
@@ -25,9 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-from perfception.cli import ConfigOptions, run_app, train_eval_predict
-from perfception.dataset.splits import add_split_arguments, refuse_training_scenes
+from perfception.cli import ConfigOptions, add_loading_arguments, run_app, train_eval_predict
+from perfception.dataset.engine import EngineConfig
+from perfception.dataset.renders import prepare_renders
+from perfception.dataset.splits import ALL, SPLITS, add_split_arguments, refuse_training_scenes
 from perfception.errors import InputError
+from perfception.geometry.poses import RandomPoseConfig
 from perfception.io import copy_file, savez_atomic, write_image, write_json_atomic
 from perfception.learn.augment import center_crop
 from perfception.learn.classification import (
@@ -35,8 +43,8 @@ from perfception.learn.classification import (
     Sample,
     confusion_png,
     evaluate,
+    lazy_samples,
     load_model,
-    load_samples,
     object_voxels,
     open_classification,
     sample_scores,
@@ -55,6 +63,8 @@ from perfception.run.folder import claim, claim_file, stamp
 CLASSIFY = ConfigOptions(
     ClassifyConfig, exclude=("class_names", "augment3d.elastic"), title="training options", short=SHORT_FLAGS
 )
+ENGINE = ConfigOptions(EngineConfig, title="engine (where the scenes render: as apps/build_dataset.py)")
+POSES = ConfigOptions(RandomPoseConfig, title="random poses (the paper's Algorithm 1)", flags={"count": "--views"})
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
@@ -72,21 +82,24 @@ def cmd_train(args) -> int:
         cset = open_classification(args.dataset, cfg.run.seed, cache=args.cache, user_splits=args.split_file)
     cfg = replace(cfg, class_names=cset.class_names)
     _check_split_classes(cset, args.split)
-    train = load_samples(cset, args.split, cfg, args.train_on, show_progress=not args.quiet and ranks.main)
+    # read as batches need them, within --cache-gb (perfception/learn/loading.py)
+    train = lazy_samples(cset, args.split, cfg, args.train_on, int(args.cache_gb * 2**30))
     if args.preset == "paper" and cfg.task == "2d" and "steps" not in CLASSIFY.overrides(args).get("optim", {}):
-        images = sum(len(s.views or ()) for s in train)
+        images = sum(e.view_count() for e in train.entries)
         cfg = replace(cfg, optim=replace(cfg.optim, steps=paper_2d_steps(images, cfg.optim.batch_size)))
     out = Path(args.out)
     extra = {
         "dataset": str(Path(args.dataset).resolve()),
         "train_on": args.train_on,
         "split": args.split,
-        "train_scenes": sorted({s.id for s in train}),
+        "train_scenes": sorted({e.scene.id for e in train.entries}),
     }
     if ranks.active:
         extra["ranks"] = ranks.world
     show = not args.quiet and ranks.main
-    trainer = train_run(out, cfg, train, args.resume, show, extra=extra, inputs=(args.dataset,), ranks=ranks)
+    trainer = train_run(
+        out, cfg, train, args.resume, show, extra=extra, inputs=(args.dataset,), ranks=ranks, workers=args.workers
+    )
     if not ranks.main:
         return 0
     copy_file(cset.splits_file, out / "splits.json", durable=True)
@@ -99,7 +112,7 @@ def cmd_train(args) -> int:
         return 0
     model, cfg = load_model(out)
     # scored on val: test is scored once, when asked (eval --split test), after every choice
-    metrics = _evaluate(model, cfg, cset, "val", "renders", out / "metrics.json", out / "confusion.png", args.quiet)
+    metrics = _evaluate(model, cfg, cset, "val", "renders", out / "metrics.json", out / "confusion.png", args.cache_gb)
     print(
         f"val split ({metrics['count']} {'scenes' if cfg.task == '3d' else 'images'}): Acc@1 "
         f"{metrics['acc1'] * 100:.1f}%, Acc@5 {metrics['acc5'] * 100:.1f}%; wrote {out}/model.pt metrics.json "
@@ -118,9 +131,9 @@ def _check_split_classes(cset, split: str) -> None:
         )
 
 
-def _evaluate(model, cfg, cset, split: str, source: str, out: Path, png: Path, quiet: bool) -> dict:
-    samples = load_samples(cset, split, cfg, source, show_progress=not quiet)
-    if not samples:
+def _evaluate(model, cfg, cset, split: str, source: str, out: Path, png: Path, cache_gb: float) -> dict:
+    samples = lazy_samples(cset, split, cfg, source, int(cache_gb * 2**30))
+    if not len(samples):
         raise InputError(cset.dataset.root / "splits.json", f"the {split} split is empty", "choose another --split")
     metrics = evaluate(model, cfg, samples)
     metrics.update(task=cfg.task, model=cfg.network, split=split, source=source if cfg.task == "2d" else "voxels")
@@ -149,7 +162,7 @@ def cmd_eval(args) -> int:
             f"has classes {', '.join(cset.class_names)}, the model {', '.join(cfg.class_names)}",
             "evaluate on the dataset the model was trained on",
         )
-    m = _evaluate(model, cfg, cset, args.split, args.on, out, out.with_suffix(".png"), args.quiet)
+    m = _evaluate(model, cfg, cset, args.split, args.on, out, out.with_suffix(".png"), args.cache_gb)
     worst = sorted((v, k) for k, v in m["per_class"].items() if v is not None)[:3]
     print(
         f"{args.split} ({args.on}): Acc@1 {m['acc1'] * 100:.1f}%, Acc@5 {m['acc5'] * 100:.1f}% over {m['count']}; "
@@ -220,6 +233,32 @@ def cmd_explain(args) -> int:
     return 0
 
 
+def cmd_prepare(args) -> int:
+    """Render the random poses 2D training reads (``dataset/renders.py``)."""
+    from perfception.errors import EXIT_DEFECTIVE
+    from perfception.progress import Progress
+
+    cset = open_classification(args.dataset, 0, cache=args.cache, user_splits=args.split_file)
+    scenes = cset.scenes(args.split)
+    if not scenes:
+        raise InputError(Path(args.dataset), f"the {args.split} split has no scene", "choose another --split")
+    ds = cset.dataset
+    root = Path(ds.info["cache"]) if ds.info.get("source") == "release" else ds.root
+    bar = Progress(len(scenes), "prepare", enabled=not args.quiet)
+    bar.update(sum(1 for s in scenes if (s.path.parent / "poses").is_dir()))
+    summary = prepare_renders(
+        scenes, root, POSES.build(args, RandomPoseConfig()), ENGINE.build(args, EngineConfig()), lambda *_: bar.update()
+    )
+    bar.close()
+    print(
+        f"{len(summary.rendered)} scene(s) rendered ({summary.views} views) in {summary.seconds:.0f} s, "
+        f"{len(summary.found)} rendered before, of the {len(scenes)} of the {args.split} split; logs in {root}/logs"
+    )
+    for sid, reason in summary.refused.items():
+        print(f"  {sid}: {reason}")
+    return EXIT_DEFECTIVE if summary.refused else 0
+
+
 def _image_files(src: Path) -> list[Path]:
     """An image, or a folder's images (not a render's extra layers)."""
     files = (
@@ -240,6 +279,15 @@ def _is_layer(f: Path) -> bool:
 def _arguments(name: str, p: argparse.ArgumentParser) -> None:
     if name in ("train", "eval"):
         add_split_arguments(p, name)
+        add_loading_arguments(p, name)
+    if name == "prepare":
+        p.add_argument("dataset")
+        p.add_argument("--split", choices=(*SPLITS, ALL), default=ALL, help="the scenes to render (default: all)")
+        p.add_argument("--split-file", default=None, help="a split file of scene names (as train's)")
+        p.add_argument("--cache", default=None, metavar="DIR", help="where a released dataset's scenes are converted")
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+        POSES.add_to(p, RandomPoseConfig())
+        ENGINE.add_to(p, EngineConfig())
     if name == "train":
         add_preset_argument(p)
         p.add_argument(
@@ -267,6 +315,7 @@ def main(argv=None) -> int:
             cmd_predict,
         ),
         "explain": ("GradCAM++ heat maps of a 2D run over images (IMAGES: an image or a folder)", cmd_explain),
+        "prepare": ("render each scene's random poses for 2D training (a release ships scenes only)", cmd_prepare),
     }
     return train_eval_predict(
         __doc__.splitlines()[0], commands, argv, options=CLASSIFY, base=ClassifyConfig(), extra=_arguments

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from perfception.cli import ConfigOptions, count_type, run_app, scale_type, train_eval_predict
+from perfception.cli import ConfigOptions, add_loading_arguments, run_app, scale_type, train_eval_predict
 from perfception.dataset.labels import label_scene_file
 from perfception.dataset.splits import add_split_arguments, refuse_training_scenes, scene_key
 from perfception.errors import InputError
@@ -167,20 +167,9 @@ def _plain_cloud(path: Path, cfg):
 def _arguments(name: str, p: argparse.ArgumentParser) -> None:
     if name in ("train", "eval"):
         add_split_arguments(p, name)
-        p.add_argument(
-            "--cache-gb",
-            type=scale_type("--cache-gb", 0.0, 1e6),
-            default=2.0,
-            help="scenes are read when a batch needs them and kept while they fit this many GiB (default 2)",
-        )
+        add_loading_arguments(p, name)
     if name == "train":
         add_preset_argument(p)
-        p.add_argument(
-            "--workers",
-            type=count_type("--workers", 0, 64),
-            default=0,
-            help="processes that read, augment and voxelise the next batches while this one trains (default 0)",
-        )
     if name == "label":
         p.add_argument("scene_file")
         p.add_argument("labelled_ply")

@@ -31,6 +31,7 @@ _WHERE = {
     "label_scene_file": "labels",
     "load_entries": "builder",
     "open_dataset": "index",
+    "prepare_renders": "renders",
     "read_manifest": "manifest",
 }
 

@@ -69,15 +69,23 @@ class EngineConfig(JsonConfig):
         return self.threads_per_worker or max(1, (os.cpu_count() or 1) // self.workers)
 
 
-def run_logged(entry: SceneEntry, dataset: str, config: BuildConfig, threads: int) -> SceneOutcome:
-    """:func:`~.job.build_scene` in this process with stdout and stderr
-    appended to the scene's log and ``threads`` torch threads; an exception
-    is returned as a ``failed`` outcome (its traceback in the log)."""
+#: one scene's job: ``work(entry, dataset, config, show_progress) -> SceneOutcome``
+#: (a module-level function, so a spawned process or a Ray task can take it)
+Work = Callable[..., SceneOutcome]
+
+
+def run_logged(entry, dataset: str, config, threads: int, work: Work | None = None) -> SceneOutcome:
+    """``work`` (default :func:`~.job.build_scene`) on one entry (anything
+    with an ``id``) in this process, with stdout and stderr appended to the
+    scene's log (``DatasetLayout(dataset).log(id)``) and ``threads`` torch
+    threads; an exception is returned as a ``failed`` outcome (its
+    traceback in the log)."""
     os.environ["OMP_NUM_THREADS"] = str(threads)
     import torch
 
     from .job import SceneBusy, build_scene
 
+    work = work or build_scene
     torch.set_num_threads(threads)
     log = DatasetLayout(dataset).log(entry.id)
     make_folder(log.parent)
@@ -94,7 +102,7 @@ def run_logged(entry: SceneEntry, dataset: str, config: BuildConfig, threads: in
     sys.stdout = sys.stderr = stream
     start = time.perf_counter()
     try:
-        return build_scene(entry, dataset, config, show_progress=True)
+        return work(entry, dataset, config, show_progress=True)
     except SceneBusy as e:
         return SceneOutcome(entry.id, BUSY, str(e))
     except Exception as e:  # one scene's error must not stop the others
@@ -111,25 +119,31 @@ def run_logged(entry: SceneEntry, dataset: str, config: BuildConfig, threads: in
 
 
 def run_jobs(
-    jobs: Sequence[SceneEntry], dataset, config: BuildConfig, engine: EngineConfig, on_result: OnResult
+    jobs: Sequence[SceneEntry],
+    dataset,
+    config: BuildConfig,
+    engine: EngineConfig,
+    on_result: OnResult,
+    work: Work | None = None,
 ) -> None:
-    """Run every job on ``engine``; ``on_result`` is called in this process
-    as each scene finishes. Ctrl-C stops the running jobs (their checkpoints
-    stay) and is raised again."""
+    """Run ``work`` (default: the builder's :func:`~.job.build_scene`) on
+    every job on ``engine``; ``on_result`` is called in this process as each
+    scene finishes. Ctrl-C stops the running jobs (their checkpoints stay)
+    and is raised again."""
     if engine.engine == "ray":
-        _run_ray(jobs, str(dataset), config, engine, on_result)
+        _run_ray(jobs, str(dataset), config, engine, on_result, work)
     else:
-        _run_local(jobs, str(dataset), config, engine, on_result)
+        _run_local(jobs, str(dataset), config, engine, on_result, work)
 
 
-def _child(entry: SceneEntry, dataset: str, config: BuildConfig, threads: int, conn) -> None:
+def _child(entry, dataset: str, config, threads: int, work: Work | None, conn) -> None:
     _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver stops its workers
-    conn.send(run_logged(entry, dataset, config, threads))
+    conn.send(run_logged(entry, dataset, config, threads, work))
     conn.close()
 
 
-def _run_local(jobs, dataset: str, config: BuildConfig, engine: EngineConfig, on_result: OnResult) -> None:
+def _run_local(jobs, dataset: str, config, engine: EngineConfig, on_result: OnResult, work: Work | None) -> None:
     # A fresh process per scene: its memory goes back when it ends, and an
     # out-of-memory kill takes only that scene.
     ctx = mp.get_context("spawn")
@@ -141,7 +155,7 @@ def _run_local(jobs, dataset: str, config: BuildConfig, engine: EngineConfig, on
                 entry = pending.pop(0)
                 recv, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(
-                    target=_child, args=(entry, dataset, config, engine.threads, send), name=f"scene-{entry.id}"
+                    target=_child, args=(entry, dataset, config, engine.threads, work, send), name=f"scene-{entry.id}"
                 )
                 proc.start()
                 send.close()
@@ -220,11 +234,11 @@ def _start_ray(ray, engine: EngineConfig, threads: int) -> None:
         ) from None
 
 
-def _ray_task(entry: SceneEntry, dataset: str, config: BuildConfig, threads: int) -> SceneOutcome:
-    return run_logged(entry, dataset, config, threads)
+def _ray_task(entry, dataset: str, config, threads: int, work: Work | None) -> SceneOutcome:
+    return run_logged(entry, dataset, config, threads, work)
 
 
-def _run_ray(jobs, dataset: str, config: BuildConfig, engine: EngineConfig, on_result: OnResult) -> None:
+def _run_ray(jobs, dataset: str, config, engine: EngineConfig, on_result: OnResult, work: Work | None) -> None:
     try:
         import ray
     except ImportError:
@@ -249,7 +263,7 @@ def _run_ray(jobs, dataset: str, config: BuildConfig, engine: EngineConfig, on_r
         while queue or pending:
             while queue and len(pending) < cap:
                 entry = queue.pop(0)
-                pending[task.remote(entry, dataset, config, threads)] = (entry, time.perf_counter())
+                pending[task.remote(entry, dataset, config, threads, work)] = (entry, time.perf_counter())
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
                 entry, start = pending.pop(ref)

@@ -34,9 +34,6 @@ from ..run.folder import atomic_folder, claim, is_ours, remove_ours, stale_tempo
 from .layout import DatasetLayout
 from .manifest import SceneEntry
 
-#: the renders written per random pose of an object scene
-POSE_LAYERS = ("rgb", "fg", "bg", "mask")
-
 
 @dataclass(frozen=True)
 class BuildConfig(JsonConfig):
@@ -251,20 +248,13 @@ def _assemble(entry: SceneEntry, layout: DatasetLayout, config: BuildConfig, wor
 
 
 def _random_pose_renders(scene_path: Path, out: Path, config: BuildConfig) -> int:
-    from ..geometry.poses import pose_unit, random_poses
-    from ..radiance.evaluate.render_job import RenderConfig, render_cameras
-    from ..radiance.formats.scene_file import load_scene
+    from .renders import render_random_poses
 
-    scene = load_scene(scene_path)
-    unit = pose_unit(scene.train_cameras, scene.grid.normalization.center)
     try:
-        cams = random_poses(scene.train_cameras, replace(config.poses, count=config.random_poses), unit)
+        return render_random_poses(scene_path, out, replace(config.poses, count=config.random_poses))
     except InputError as e:  # the fit is fine; the scene is kept without renders, and says why
         _log(f"no random-pose renders: {e}")
         return 0
-    names = [f"random_{i:04d}" for i in range(len(cams))]
-    render_cameras(scene, cams, names, out, RenderConfig(layers=POSE_LAYERS), show_progress=False)
-    return len(cams)
 
 
 def _labelled_mesh(entry: SceneEntry) -> Path | None:

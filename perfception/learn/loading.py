@@ -26,9 +26,20 @@ import numpy as np
 import torch
 
 
-def scene_bytes(scene) -> int:
-    """The memory a scene's arrays hold."""
-    return sum(int(getattr(v, "nbytes", 0)) for v in vars(scene).values() if isinstance(v, np.ndarray))
+def scene_bytes(scene, _depth: int = 0) -> int:
+    """The memory a scene's arrays and tensors hold (through its fields, lists
+    and nested dataclasses: a classification sample's views, say)."""
+    if isinstance(scene, np.ndarray):
+        return int(scene.nbytes)
+    if isinstance(scene, torch.Tensor):
+        return scene.element_size() * scene.nelement()
+    if _depth > 4:
+        return 0
+    if isinstance(scene, (list, tuple)):
+        return sum(scene_bytes(x, _depth + 1) for x in scene)
+    if hasattr(scene, "__dict__"):
+        return sum(scene_bytes(v, _depth + 1) for v in vars(scene).values())
+    return 0
 
 
 @dataclass

@@ -149,7 +149,9 @@ def test_two_ranks_train_as_one_process_on_the_global_batch(object_dataset, tmp_
     import torch
 
     flags = f"--task {task} --steps 2 --batch-size 4 --dtype float64 --quiet".split()
-    flags += "--features SH+D --stride 2".split() if task == "3d" else "--image-size 32 --bg-aug 0.5".split()
+    # 2d at 64 px: at 32 px layer4 is 1 x 1, and its batch norm over 4 values can sit at a degenerate point
+    # (the downsample's input equal across the batch) where only rounding noise carries a gradient
+    flags += "--features SH+D --stride 2".split() if task == "3d" else "--image-size 64 --bg-aug 0.5".split()
     run_app("classify.py", "train", object_dataset, "--out", tmp_path / "one", *flags, check=True)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     cmd += [str(REPO / "apps" / "classify.py"), "train", str(object_dataset), "--out", str(tmp_path / "two"), *flags]

@@ -144,9 +144,29 @@ def test_convert_names_what_it_cannot_read(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def _object_release(root, shapes: dict) -> None:
+def _label_info(folder, n: int = 12, size: int = 24) -> None:
+    """The capture's cameras as the authors' loader saves them in ``label_info.npz``:
+    a ring at 2.5 looking at the object (OpenCV camera-to-world, the unit frame: T = I, sscale = 1)."""
+    from perfception.geometry.conventions import look_at
+
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    extr = np.stack([look_at(np.array([2.5 * np.cos(t), 2.5 * np.sin(t), 0.8]), np.zeros(3)) for t in a])
+    f = 1.2 * size
+    K = np.tile(np.array([[f, 0, size / 2, 0], [0, f, size / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]), (n, 1, 1))
+    np.savez(
+        folder / "label_info.npz",
+        T=np.eye(4),
+        sscale=1.0,
+        extrinsics=extr,
+        intrinsics=K,
+        image_sizes=np.tile([size, size], (n, 1)),
+    )
+
+
+def _object_release(root, shapes: dict, cameras: bool = False) -> None:
     """A PeRFception-CO3D-style release: one plenoxel_co3d_<sequence> per
-    scene (last.ckpt + config.gin) and the authors' co3d_list.json."""
+    scene (last.ckpt + config.gin) and the authors' co3d_list.json; with
+    ``cameras``, each scene's capture cameras in its ``label_info.npz``."""
     table = {}
     for k, (category, fn) in enumerate(shapes.items()):
         for i in range(3):
@@ -165,6 +185,8 @@ def _object_release(root, shapes: dict) -> None:
             folder = root / f"plenoxel_co3d_{seq}"
             folder.mkdir(parents=True)
             _strip_ours(write_perfception_checkpoint(SceneFile(grid, {"type": "constant", "color": [1.0] * 3}), folder))
+            if cameras:
+                _label_info(folder)
             table[seq] = category
     (root / "co3d_list.json").write_text(json.dumps(table))
 
@@ -191,6 +213,56 @@ def test_classify_trains_on_a_released_co3d_dataset_with_its_categories(tmp_path
     # converted lazily: the train and test scenes, not the val split's, which nothing read
     assert len(list((tmp_path / "cache").glob("releases/*/*/scene.npz"))) == 6
     assert next((tmp_path / "cache").glob("releases/*/splits.json")).is_file()
+
+
+@pytest.mark.slow  # 9 scenes rendered twice over, and a 2D training
+def test_prepare_renders_a_releases_random_poses_into_the_cache_once_and_2d_trains_on_them(tmp_path):
+    release = tmp_path / "PeRFception-CO3D"
+    _object_release(
+        release,
+        {"ball": lambda u: np.linalg.norm(u, axis=1) < 0.6, "box": lambda u: np.abs(u).max(1) < 0.5},
+        cameras=True,
+    )
+    before = _listing(release)
+    cache = tmp_path / "cache"
+    prep = ["classify.py", "prepare", release, "--cache", cache, "--views", "4", "--longest-side", "16", "--quiet"]
+    proc = run_app(*prep, "--workers", "2", check=True)
+    assert "6 scene(s) rendered (24 views)" in proc.stdout and "0 rendered before" in proc.stdout
+    poses = sorted(cache.glob("releases/*/*/poses"))
+    assert len(poses) == 6 and _listing(release) == before  # into the cache, never the release
+    for p in poses:
+        assert sorted(f.name for f in p.glob("random_0000*.png")) == [
+            "random_0000.png",
+            "random_0000_bg.png",
+            "random_0000_fg.png",
+            "random_0000_mask.png",
+        ]
+        frames = json.loads((p / "transforms.json").read_text())["frames"]
+        assert len(frames) == 4
+        # between the capture's cameras (a ring of radius 2.5 at height 0.8), not the cube's ring
+        centres = np.array([f["transform_matrix"] for f in frames])[:, :3, 3]
+        assert np.allclose(np.linalg.norm(centres, axis=1), np.hypot(2.5, 0.8), rtol=0.1)
+    first = {p: p.stat().st_mtime_ns for p in cache.glob("releases/*/*/poses/random_0000.png")}
+    shutil.rmtree(poses[0])  # as a run killed before that scene: run again, only it is rendered
+    proc = run_app(*prep, check=True)
+    assert "1 scene(s) rendered (4 views)" in proc.stdout and "5 rendered before" in proc.stdout
+    again = {p: p.stat().st_mtime_ns for p in cache.glob("releases/*/*/poses/random_0000.png")}
+    assert {p for p in first if first[p] != again.get(p)} == {poses[0] / "random_0000.png"}
+    run = tmp_path / "run"
+    flags = "--task 2d --image-size 16 --steps 2 --batch-size 4 --quiet".split()
+    run_app("classify.py", "train", release, "--cache", cache, "--out", run, *flags, check=True)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["source"] == "renders" and m["count"] == 2 * 4  # the val split's 2 scenes, 4 views each
+
+
+def test_prepare_refuses_a_release_scene_without_cameras_naming_it(tmp_path):
+    release = tmp_path / "rel"
+    _object_release(release, {"ball": lambda u: np.linalg.norm(u, axis=1) < 0.6})
+    proc = run_app("classify.py", "prepare", release, "--cache", tmp_path / "cache", "--views", "2", "--quiet")
+    assert proc.returncode == 3, proc.stderr
+    assert "0 scene(s) rendered" in proc.stdout and "plenoxel_co3d_100_0_7" not in proc.stdout
+    assert "100_0_7: " in proc.stdout and "records 0 training camera(s)" in proc.stdout
+    assert not list((tmp_path / "cache").glob("releases/*/*/poses"))
 
 
 def test_a_cache_inside_the_release_is_refused(tmp_path):

@@ -23,6 +23,7 @@ from perfception.learn.classification import (
 )
 from perfception.learn.classification.samples import ImageView
 from perfception.learn.config import SgdConfig
+from perfception.learn.loading import SceneCache
 from perfception.learn.models.resnet2d import CONFIGS_2D, resnet2d
 from perfception.learn.segmentation.data import VoxelScene
 from perfception.run.job import run_steps
@@ -263,6 +264,35 @@ def test_a_short_2d_run_learns_an_easy_set_well_above_chance():
     run_steps(t, cfg.optim.steps, cfg.optim.steps, show_progress=False)
     m = evaluate(t.model, cfg, test)
     assert m["acc1"] >= 0.7, m  # chance is 1/3
+
+
+@pytest.mark.parametrize("task", ["3d", "2d"])
+def test_training_from_a_tiny_cache_in_worker_processes_takes_the_steps_of_training_from_a_list(task):
+    rng = np.random.default_rng(2)
+    if task == "3d":
+        samples = [Sample(f"t{i}", i % 3, voxels=_shape_scene(i % 3, rng)) for i in range(6)]
+    else:
+        samples = [
+            Sample(f"t{i}", i % 3, views=[ImageView(_shape_image(i % 3, rng)) for _ in range(3)]) for i in range(6)
+        ]
+    cfg = ClassifyConfig(task=task, features="none", image_size=32, class_names=("a", "b", "c"))
+    cfg = cfg.with_options(steps=3, batch_size=3, lr=0.05)
+    plain = ClassifierTrainer(cfg, samples)
+    reads: list = []
+
+    def read(i):
+        reads.append(i)
+        return samples[i]
+
+    cache = SceneCache(list(range(6)), read, budget_bytes=1)  # under one sample: each drawn one is read again
+    lazy = ClassifierTrainer(cfg, cache, workers=2)
+    run_steps(plain, 3, 3, show_progress=False)
+    run_steps(lazy, 3, 3, show_progress=False)
+    assert reads == []  # the workers read, each with its own cache; this process read nothing
+    a, b = plain.model.state_dict(), lazy.model.state_dict()
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], rtol=0, atol=1e-6, msg=k)
+    assert any(not torch.equal(v, ClassifierTrainer(cfg, samples).model.state_dict()[k]) for k, v in a.items())
 
 
 def test_a_voxel_batch_is_one_sparse_tensor_with_a_batch_index_per_scene():

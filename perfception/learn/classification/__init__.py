@@ -2,7 +2,16 @@
 on the Plenoxel voxels with sparse ResNets, 2D on random-pose renders with
 background augmentation."""
 
-from .data import ClassificationSet, load_samples, open_classification, photo_views
+from .data import (
+    ClassificationSet,
+    SampleEntry,
+    lazy_samples,
+    load_samples,
+    open_classification,
+    photo_views,
+    read_sample,
+    sample_entries,
+)
 from .metrics import classification_metrics, confusion_png, topk_correct
 from .samples import background_swap, object_voxels, voxel_batch
 from .splits import load_or_make_splits, make_splits
@@ -13,10 +22,12 @@ __all__ = [
     "ClassifierTrainer",
     "ClassifyConfig",
     "Sample",
+    "SampleEntry",
     "background_swap",
     "classification_metrics",
     "confusion_png",
     "evaluate",
+    "lazy_samples",
     "load_model",
     "load_or_make_splits",
     "load_samples",
@@ -24,6 +35,8 @@ __all__ = [
     "object_voxels",
     "open_classification",
     "photo_views",
+    "read_sample",
+    "sample_entries",
     "sample_scores",
     "top5",
     "topk_correct",

@@ -19,6 +19,7 @@ from ...dataset.index import Dataset, DatasetScene, open_dataset
 from ...dataset.splits import ALL, SPLITS, read_split_file, scene_key
 from ...errors import InputError
 from ...progress import Progress
+from ..loading import SceneCache
 from .samples import ImageView, object_voxels, render_views
 from .splits import load_or_make_splits
 from .train import ClassifyConfig, Sample
@@ -76,21 +77,75 @@ def open_classification(
     return ClassificationSet(ds, tuple(sorted({s.label for s in ds.scenes})), splits, splits_file)
 
 
+@dataclass(frozen=True)
+class SampleEntry:
+    """A scene of a split as its task reads it, not read yet (what
+    :func:`lazy_samples`' cache holds; :func:`read_sample` reads it).
+
+    Attributes:
+        scene: the dataset's scene.
+        label: its class number.
+        task: 3d (voxels) or 2d (images).
+        source: 2d: renders (its random-pose renders) or photos (its capture).
+        stride, min_density: 3d: the voxels kept (:func:`.samples.object_voxels`).
+        image_size: 2d photos: their shorter side (pixels).
+    """
+
+    scene: DatasetScene
+    label: int
+    task: str = "3d"
+    source: Source = "renders"
+    stride: int = 1
+    min_density: float = 0.0
+    image_size: int = 64
+
+    def where(self) -> Path:
+        """Where the scene comes from (the released folder, or its scene file), not reading it."""
+        return Path(self.scene.source) if self.scene.source is not None else self.scene.path
+
+    def view_count(self) -> int:
+        """2d: the images the scene gives (its renders are counted, not read)."""
+        if self.source == "renders":
+            poses = self.scene.poses_folder
+            return len(list(poses.glob("random_[0-9][0-9][0-9][0-9].png"))) if poses is not None else 0
+        return len(read_sample(self).views or ())
+
+
+def read_sample(entry: SampleEntry) -> Sample:
+    """The scene of ``entry`` as its task's :class:`.train.Sample` (3d: voxels; 2d: views)."""
+    s = entry.scene
+    if entry.task == "3d":
+        return Sample(s.id, entry.label, voxels=object_voxels(s.scene_file, entry.stride, entry.min_density, s.id))
+    if entry.source == "photos":
+        return Sample(s.id, entry.label, views=photo_views(s, entry.image_size))
+    return Sample(s.id, entry.label, views=render_views(s.poses_folder, s.scene_file))
+
+
+def sample_entries(cset: ClassificationSet, split: str, cfg: ClassifyConfig, source: Source = "renders") -> list:
+    """The split's scenes as :class:`SampleEntry`, none of them read."""
+    return [
+        SampleEntry(s, cset.class_names.index(s.label), cfg.task, source, cfg.stride, cfg.min_density, cfg.image_size)
+        for s in cset.scenes(split)
+    ]
+
+
+def lazy_samples(
+    cset: ClassificationSet, split: str, cfg: ClassifyConfig, source: Source = "renders", budget_bytes: int = 2 << 30
+) -> SceneCache:
+    """The split's samples as a :class:`~..loading.SceneCache`: each read when
+    first needed, kept while they fit ``budget_bytes``."""
+    return SceneCache(sample_entries(cset, split, cfg, source), read_sample, budget_bytes)
+
+
 def load_samples(
     cset: ClassificationSet, split: str, cfg: ClassifyConfig, source: Source = "renders", show_progress: bool = False
 ) -> list[Sample]:
-    """The split's scenes as samples of ``cfg.task`` (3d: voxels; 2d: ``source`` images)."""
-    scenes = cset.scenes(split)
+    """The split's scenes as samples of ``cfg.task``, all read now (3d: voxels; 2d: ``source`` images)."""
+    entries = sample_entries(cset, split, cfg, source)
+    bar = Progress(len(entries), f"loading {split} scenes", enabled=show_progress)
     out = []
-    bar = Progress(len(scenes), f"loading {split} scenes", enabled=show_progress)
-    for s in scenes:
-        label = cset.class_names.index(s.label)
-        if cfg.task == "3d":
-            out.append(Sample(s.id, label, voxels=object_voxels(s.scene_file, cfg.stride, cfg.min_density, s.id)))
-        elif source == "photos":
-            out.append(Sample(s.id, label, views=photo_views(s, cfg.image_size)))
-        else:
-            out.append(Sample(s.id, label, views=render_views(s.poses_folder, s.scene_file)))
+    for e in entries:
+        out.append(read_sample(e))
         bar.update()
     bar.close()
     return out

@@ -73,6 +73,15 @@ def voxel_batch(
     """The scenes, augmented (:func:`..augment.augment_points`, in voxels) and
     quantised, as one sparse tensor (batch index = position); ``rng`` a
     generator, or one per scene (:func:`..augment.per_sample`)."""
+    coords, feats = voxel_arrays(scenes, features, augment, rng)
+    return SparseTensor.from_coords(coords.to(device), feats.to(device, dtype))
+
+
+def voxel_arrays(
+    scenes: Sequence[VoxelScene], features: str, augment: AugmentConfig, rng
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`voxel_batch`'s (N, 4) integer coordinates (batch index first)
+    and (N, C) float32 features, on the CPU (what a DataLoader worker hands back)."""
     pts, feats, batch = [], [], []
     for b, (s, g) in enumerate(zip(scenes, per_sample(rng, len(scenes)), strict=True)):
         p, f, _ = augment_points(s.centers, s.features(features), None, augment, g)
@@ -86,7 +95,7 @@ def voxel_batch(
         None,
         torch.from_numpy(np.concatenate(batch)),
     )
-    return SparseTensor.from_coords(v.coords.to(device), v.feats.to(device, dtype))
+    return v.coords, v.feats
 
 
 def in_channels(features: str) -> int:

@@ -33,13 +33,15 @@ from ...options import ConfigError, fraction, nonnegative, positive
 from ..augment import CLASSIFICATION_AUGMENT, NO_AUGMENT, Augment2dConfig, AugmentConfig, augment_image, center_crop
 from ..config import SgdConfig, TrainerConfig, TrainRunConfig
 from ..distributed import Ranks
+from ..loading import SceneCache, draw, step_batches
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
 from ..segmentation.data import VoxelScene
+from ..sparse import SparseTensor
 from ..training import SgdTrainer, load_trained, model_device, train_in_folder
 from .metrics import classification_metrics, topk_correct
-from .samples import FEATURES_3D, ImageView, background_swap, in_channels, to_tensor, voxel_batch
+from .samples import FEATURES_3D, ImageView, background_swap, in_channels, to_tensor, voxel_arrays, voxel_batch
 
 DEFAULT_MODEL = {"3d": "ResNet14", "2d": "resnet18"}
 CHECKPOINT_FORMAT = "perfception-classification-checkpoint"
@@ -122,8 +124,32 @@ def build_model(cfg: ClassifyConfig) -> torch.nn.Module:
     return net.to(cfg.run.device, cfg.run.torch_dtype)
 
 
+@dataclass
+class ClassBatch:
+    """One step's inputs as arrays (made in a DataLoader worker, or here):
+    3d: ``coords`` (N, 4) and ``feats`` (N, C) of the sparse batch, and the
+    head's dropout seeds per position; 2d: ``images`` (B, S, S, 3) in [0, 1]."""
+
+    labels: np.ndarray
+    coords: torch.Tensor | None = None
+    feats: torch.Tensor | None = None
+    seeds: list | None = None
+    images: np.ndarray | None = None
+
+    def inputs(self, device, dtype: torch.dtype):
+        if self.images is not None:
+            return to_tensor(list(self.images), device, dtype)
+        return SparseTensor.from_coords(self.coords.to(device), self.feats.to(device, dtype))
+
+
 class ClassifierTrainer(SgdTrainer):
-    """One training run on ``samples`` (the training split; see :mod:`..training`)."""
+    """One training run on ``samples`` (the training split; see :mod:`..training`).
+
+    A step draws ``batch_size`` scenes uniformly (:func:`..loading.draw`, from
+    the step alone, so workers and ranks make it alike and a resumed run
+    makes the same batch); 2d then draws one view of each scene (the paper's
+    uniform draw over images when every scene has as many views, as built
+    and prepared scenes have)."""
 
     program = "classify train"
     checkpoint_format = CHECKPOINT_FORMAT
@@ -135,13 +161,18 @@ class ClassifierTrainer(SgdTrainer):
         self._running_acc = acc
         return f"loss {entry['loss']:.3f} acc {acc * 100:.0f}%"
 
-    def __init__(self, cfg: ClassifyConfig, samples: Sequence[Sample], ranks: Ranks = Ranks()):
-        if not samples:
+    def __init__(self, cfg: ClassifyConfig, samples: Sequence[Sample], ranks: Ranks = Ranks(), workers: int = 0):
+        """``samples``: a list, or a :class:`..loading.SceneCache` of them
+        (read as batches need them); ``workers``: DataLoader processes making
+        the batches ahead (0: this process)."""
+        if not len(samples):
             raise InputError(None, "no training scene", "the dataset's train split is empty")
-        self.samples = list(samples)
+        self.samples = samples if isinstance(samples, SceneCache) else list(samples)
+        if isinstance(samples, SceneCache) and workers > 0:  # each worker keeps its own: the budget is shared out
+            self.samples.budget_bytes = max(1, self.samples.budget_bytes // workers)
+        self.workers = workers
+        self._batches = None
         super().__init__(cfg, build_model(cfg), ranks)
-        if cfg.task == "2d":
-            self._views = [(i, j) for i, s in enumerate(self.samples) for j in range(len(s.views))]
 
     def param_groups(self) -> list:
         """2d: no weight decay on biases and batch-norm scales and shifts."""
@@ -155,23 +186,24 @@ class ClassifierTrainer(SgdTrainer):
             {"params": no_decay, "weight_decay": 0.0},
         ]
 
-    def batch(self) -> tuple:
-        """This rank's share of a step's global batch (all of it on one rank): inputs and labels."""
+    def batch_arrays(self, step: int) -> ClassBatch:
+        """This rank's share of step ``step``'s global batch (all of it on one rank), from the step alone."""
         c = self.cfg
-        dev, dtype = c.run.device, c.run.torch_dtype
+        mine = self.share(draw(c.run.seed, step, len(self.samples), c.optim.batch_size), step)
+        samples = [(g, self.samples[i], i) for g, i in mine]
+        labels = np.array([s.label for _, s, _ in samples], np.int64)
         if c.task == "3d":
-            mine = self.share(self.rng.integers(0, len(self.samples), c.optim.batch_size))
             # the head's dropout, like the augmentation, drawn per batch position
-            self.model.dropout.seeds = [int(g.integers(2**62)) for g, _ in mine]
-            scenes = [self.samples[i].voxels for _, i in mine]
-            x = voxel_batch(scenes, c.features, c.augment3d, [g for g, _ in mine], dev, dtype)
-            return x, torch.tensor([self.samples[i].label for _, i in mine], device=dev)
-        images, labels = [], []
-        for g, k in self.share(self.rng.integers(0, len(self._views), c.optim.batch_size)):
-            i, j = self._views[k]
-            images.append(augment_image(self.image(i, j, g), c.image_size, c.augment2d, g))
-            labels.append(self.samples[i].label)
-        return to_tensor(images, dev, dtype), torch.tensor(labels, device=dev)
+            seeds = [int(g.integers(2**62)) for g, _, _ in samples]
+            coords, feats = voxel_arrays(
+                [s.voxels for _, s, _ in samples], c.features, c.augment3d, [g for g, *_ in samples]
+            )
+            return ClassBatch(labels, coords, feats, seeds)
+        images = [
+            augment_image(self.image(i, int(g.integers(len(s.views))), g), c.image_size, c.augment2d, g)
+            for g, s, i in samples
+        ]
+        return ClassBatch(labels, images=np.stack(images))
 
     def image(self, i: int, j: int, rng: np.random.Generator) -> np.ndarray:
         """View ``j`` of training scene ``i``, background-augmented with probability ``bg_aug``."""
@@ -179,20 +211,26 @@ class ClassifierTrainer(SgdTrainer):
         if len(self.samples) > 1 and rng.uniform() < self.cfg.bg_aug:
             k = int(rng.integers(0, len(self.samples) - 1))
             k += k >= i  # another scene
-            other = self.samples[k].views[int(rng.integers(0, len(self.samples[k].views)))]
-            return background_swap(view, other, rng)
+            views = self.samples[k].views
+            return background_swap(view, views[int(rng.integers(0, len(views)))], rng)
         return view.rgb
 
     def train_step(self) -> dict:
-        x, y = self.batch()
-        logits = self.model(x)
-        smoothing = self.cfg.label_smoothing if self.cfg.task == "2d" else 0.0
+        c = self.cfg
+        if self._batches is None:  # from the step a run starts at (a resumed one's too)
+            self._batches = step_batches(self.batch_arrays, self.step, c.optim.steps, self.workers)
+        batch = next(self._batches)
+        if batch.seeds is not None:
+            self.model.dropout.seeds = batch.seeds
+        logits = self.model(batch.inputs(c.run.device, c.run.torch_dtype))
+        y = torch.from_numpy(batch.labels).to(logits.device)
+        smoothing = c.label_smoothing if c.task == "2d" else 0.0
         # the mean over the global batch, whichever rank holds each sample
         local = F.cross_entropy(logits, y, label_smoothing=smoothing, reduction="sum")
         loss, logged = self.ranks.global_mean(local, len(y))
         self.optimise(loss)
         correct = self.ranks.all_sum(torch.tensor(float((logits.argmax(1) == y).sum())))
-        return {"loss": logged, "acc": float(correct) / self.cfg.optim.batch_size}
+        return {"loss": logged, "acc": float(correct) / c.optim.batch_size}
 
 
 def train_run(
@@ -204,9 +242,10 @@ def train_run(
     extra: dict | None = None,
     inputs=(),
     ranks: Ranks = Ranks(),
+    workers: int = 0,
 ) -> ClassifierTrainer:
     """Train into ``run_dir`` (see :func:`..training.train_in_folder`); this rank's trainer, of ``ranks``."""
-    trainer = ClassifierTrainer(cfg, samples, ranks)
+    trainer = ClassifierTrainer(cfg, samples, ranks, workers)
     return train_in_folder(run_dir, trainer, resume, show_progress, extra=extra, inputs=inputs)
 
 
@@ -261,6 +300,7 @@ def top5(probabilities: np.ndarray, class_names: Sequence[str]) -> list[dict]:
 
 __all__ = [
     "ClassifyConfig",
+    "ClassBatch",
     "ClassifierTrainer",
     "Sample",
     "build_model",
