@@ -13,11 +13,18 @@ from every result kept there (each table says which commit and machine its
 figures come from), and the table between the README's
 ``<!-- results:begin -->`` and ``<!-- results:end -->`` markers is
 rewritten from the same figures. No figure is typed by hand.
+
+Each record also keeps the hash of every repository file its run used (the
+modules its processes loaded, the C++ sources of the kernels they built, the
+bench script: :mod:`perfception._code_log`); a record whose files differ in
+the tree now is marked stale, naming them, on the page and in the README's
+``code`` column, until it is run again.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -489,14 +496,59 @@ def machine(args: tuple = ()) -> dict:
     }
 
 
+def file_hash(path: Path) -> str | None:
+    """The first 16 hex digits of a file's SHA-256, or None when it is gone."""
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    except OSError:
+        return None
+
+
+def code_files(script: str, log: Path) -> dict:
+    """The repository files a bench ran (its processes' ``PERFCEPTION_CODE_LOG``,
+    :mod:`perfception._code_log`, and the bench script with ``bench/_common.py``), each with its hash."""
+    names = set(log.read_text().split()) if log.is_file() else set()
+    names |= {f"bench/{script}", "bench/_common.py"}
+    return {n: file_hash(REPO / n) for n in sorted(names)}
+
+
+def stale_files(rec: dict, root: Path | None = None) -> list | None:
+    """The files a record depends on that differ in the tree (``root``,
+    default the repository) now, changed or gone; None for a record made
+    before records kept their code's hashes."""
+    code = rec.get("code")
+    if code is None:
+        return None
+    root = REPO if root is None else root
+    return [n for n, h in code.items() if file_hash(root / n) != h]
+
+
+def freshness(rec: dict) -> str:
+    """``current``, or why the record no longer describes this tree."""
+    changed = stale_files(rec)
+    if changed is None:
+        return "stale: recorded before records kept their code's hashes"
+    if not changed:
+        return "current"
+    more = f" and {len(changed) - 2} more" if len(changed) > 2 else ""
+    return f"stale: {', '.join(f'`{c}`' for c in changed[:2])}{more} changed since"
+
+
 def run(name: str, extra: tuple = ()) -> dict:
     """Run one bench with its own arguments and ``extra`` after them; write its record."""
     bench = BENCHES[name]
     args = (*bench.args, *extra)
     print(f"running bench/{bench.script} {' '.join(args)} ...", file=sys.stderr, flush=True)
     t = time.perf_counter()
+    log = RESULTS / f".{name}.code.tmp"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    log.unlink(missing_ok=True)
     proc = subprocess.run(
-        [sys.executable, str(REPO / "bench" / bench.script), "--json", *args], cwd=REPO, capture_output=True, text=True
+        [sys.executable, str(REPO / "bench" / bench.script), "--json", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PERFCEPTION_CODE_LOG": str(log)},
     )
     seconds = time.perf_counter() - t
     if proc.returncode != 0:
@@ -509,8 +561,9 @@ def run(name: str, extra: tuple = ()) -> dict:
         "machine": machine(args),
         "seconds": round(seconds, 1),
         "result": result,
+        "code": code_files(bench.script, log),
     }
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    log.unlink(missing_ok=True)
     tmp = RESULTS / f".{name}.json.tmp"
     tmp.write_text(json.dumps(record, indent=1) + "\n")
     tmp.replace(RESULTS / f"{name}.json")
@@ -571,6 +624,7 @@ def page(records: dict) -> str:
             continue
         given = f" with `{' '.join(rec['args'])}`" if rec.get("args") else ""
         lines += [f"Measured at {_stamp(rec['machine'])}{given}; the bench took {rec['seconds']:.0f} s.", ""]
+        lines += [f"Against this tree: {freshness(rec)}.", ""]
         rows = [(f.label, formatted(f, lookup(rec["result"], f.path))) for f in bench.figures]
         rows = [r for r in rows if r[1] is not None]
         if rows:
@@ -591,8 +645,10 @@ def readme_table(records: dict) -> str:
         for f in bench.figures:
             v = formatted(f, lookup(rec["result"], f.path)) if f.readme else None
             if v is not None:
-                rows.append(f"| {f.label} | {v} | `bench/{bench.script}` | `{rec['machine']['commit']}` |")
-    head = ["| result | value | measured by | commit |", "| --- | --- | --- | --- |"]
+                rows.append(
+                    f"| {f.label} | {v} | `bench/{bench.script}` | `{rec['machine']['commit']}` | {freshness(rec)} |"
+                )
+    head = ["| result | value | measured by | commit | code |", "| --- | --- | --- | --- | --- |"]
     return "\n".join(head + rows)
 
 

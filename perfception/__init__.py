@@ -8,3 +8,10 @@ convolution and networks).
 """
 
 __version__ = "0.1.0"
+
+import os as _os
+
+if _os.environ.get("PERFCEPTION_CODE_LOG"):  # a benchmark's record asks which files ran (bench/report.py)
+    from ._code_log import start as _start
+
+    _start(_os.environ["PERFCEPTION_CODE_LOG"])

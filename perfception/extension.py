@@ -25,6 +25,9 @@ BACKENDS = ("auto", "kernel", "torch")
 #: A build lock older than this (seconds) is a killed build's, not a live one.
 STALE_LOCK_S = 600.0
 
+#: the C++ files of every kernel built in this process (what a benchmark record hashes, :mod:`._code_log`)
+LOADED_SOURCES: set = set()
+
 FLAGS = ["-O3", "-fopenmp", "-march=native", "-ffp-contract=fast", "-fno-math-errno", "-fno-trapping-math"]
 
 
@@ -71,6 +74,7 @@ class CppKernel:
                     extra_ldflags=["-fopenmp"],
                     verbose=verbose,
                 )
+                LOADED_SOURCES.update(str(p) for p in (self.source, *self.headers))
             except Exception as e:  # a missing compiler, headers or ninja
                 msg = str(e).strip()
                 self._failed = f"{type(e).__name__}: {msg.splitlines()[-1] if msg else ''}"

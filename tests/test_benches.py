@@ -40,3 +40,33 @@ def test_the_bench_runs_at_its_smoke_size_with_every_figure_the_report_reads(nam
     bench = report.BENCHES[name]
     missing = [f.path for f in bench.figures if report.lookup(result, f.path) is None]
     assert bench.figures and not missing, missing
+
+
+def test_a_record_is_current_until_a_file_it_ran_changes(tmp_path, monkeypatch):
+    report = _report()
+    (tmp_path / "bench").mkdir()
+    (tmp_path / "bench" / "x.py").write_text("print(1)\n")
+    (tmp_path / "bench" / "_common.py").write_text("")
+    (tmp_path / "lib.py").write_text("A = 1\n")
+    log = tmp_path / "log"
+    log.write_text("lib.py\nbench/x.py\n")
+    monkeypatch.setattr(report, "REPO", tmp_path)
+    rec = {"code": report.code_files("x.py", log)}
+    assert sorted(rec["code"]) == ["bench/_common.py", "bench/x.py", "lib.py"]
+    assert report.stale_files(rec, tmp_path) == [] and report.freshness(rec) == "current"
+    (tmp_path / "lib.py").write_text("A = 2\n")
+    assert report.stale_files(rec, tmp_path) == ["lib.py"]
+    assert report.freshness(rec) == "stale: `lib.py` changed since"
+    (tmp_path / "bench" / "x.py").unlink()
+    assert report.stale_files(rec, tmp_path) == ["bench/x.py", "lib.py"]
+    assert report.freshness({}).startswith("stale: recorded before")
+
+
+def test_a_process_under_the_code_log_names_the_repository_files_it_ran(tmp_path):
+    log = tmp_path / "log"
+    code = "import perfception.geometry.camera, perfception.io"
+    env = {**__import__("os").environ, "PERFCEPTION_CODE_LOG": str(log), "PYTHONPATH": str(REPO)}
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=tmp_path)
+    names = set(log.read_text().split())
+    assert {"perfception/__init__.py", "perfception/geometry/camera.py", "perfception/io.py"} <= names
+    assert not any(n.startswith(("/", "..")) for n in names)  # the repository's files only, relative
