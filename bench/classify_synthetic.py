@@ -2,7 +2,7 @@
 """The paper's classification claims on a generated object dataset with a
 background bias built in.
 
-    python bench/classify_synthetic.py [--json] [--keep DIR] [--per-class N] [--seeds 0 1 2]
+    python bench/classify_synthetic.py [--json] [--keep DIR] [--per-class N] [--seeds 0 1 2 3 4]
 
 Five classes (the shape families table, snowman, tower, mug, lamp of
 ``perfception.geometry.synthetic``), each object inside one of five textured
@@ -27,13 +27,13 @@ coordinate) with features ``none`` and ``SH+D``; 2D classification
 (resnet18 at 64x64) on the renders with background augmentation p = 0,
 0.5 and 1, tested on the held-out scenes' renders (and, for each p, on
 their original photos). Chance is 1/5. Every training runs once per seed
-(``--seeds``, three by default) and each figure is the mean with its standard
+(``--seeds``, five by default) and each figure is the mean with its standard
 deviation over them (``..._std``), as the paper's tables give them; 34 scenes
 per class hold out 10 each, so one of the 50 test scenes moves a figure by
-2 %. The two questions get a yes, a no or "within noise" from the numbers
-(``verdicts``: the difference of the means against twice its standard error):
-does SH+D beat none in 3D, does background augmentation help 2D. About
-170 fits (20-25 min on 2 cores) and 15 trainings. JSON keys: ``chance``,
+2 %. The two questions get "yes" only where Welch's t-test over the seeds
+gives p < 0.05 (``verdicts``, with t, its degrees of freedom and p): does
+SH+D beat none in 3D, does background augmentation help 2D. About 170 fits
+and 25 trainings. JSON keys: ``chance``,
 ``seconds``, ``seconds_parts``, ``3d.none.acc1`` ... ``2d.p1.acc1``,
 ``2d.pP.photos.acc1`` (each with ``_std``), ``runs``, ``verdicts``.
 """
@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 from _common import REPO, emit
+from _common import verdict as common_verdict
 
 from perfception.geometry.synthetic import ObjectConfig, generate_object
 
@@ -99,14 +100,8 @@ def app(*args) -> float:
 
 
 def verdict(result: dict, a: str, b: str, n: int) -> str:
-    """Does score ``b`` beat ``a``: "yes", "no" or "within noise" (the
-    difference of the means over ``n`` seeds against twice its standard error)."""
-    if n < 2:
-        return "within noise (one seed: no spread to judge by)"
-    se = float(np.sqrt((result[a + "_std"] ** 2 + result[b + "_std"] ** 2) / n))
-    diff = result[b] - result[a]
-    word = "yes" if diff > 2 * se else "no" if diff < -2 * se else "within noise"
-    return f"{word} ({100 * diff:+.1f} points, twice the standard error {200 * se:.1f})"
+    """Does score ``b`` beat ``a`` over ``n`` seeds (Welch's t-test, p < 0.05: :func:`_common.verdict`)."""
+    return common_verdict(result[a], result[a + "_std"] or 0.0, result[b], result[b + "_std"] or 0.0, n)
 
 
 def main() -> None:
@@ -121,7 +116,9 @@ def main() -> None:
     )
     ap.add_argument("--iterations-3d", type=int, default=300)
     ap.add_argument("--iterations-2d", type=int, default=300)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds: mean and std over them")
+    ap.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds: mean and std over them"
+    )
     args = ap.parse_args()
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="perfception_classify_"))
     start = time.perf_counter()

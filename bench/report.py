@@ -83,7 +83,12 @@ BENCHES = {
             Figure("kitchen (320x240, 128^3, 6,000 steps) PSNR", "kitchen.psnr_mean", "dB", readme=True),
             Figure("kitchen SSIM", "kitchen.ssim_mean", "", "{:.3f}"),
             Figure("kitchen seconds", "kitchen.seconds", "s", "{:.0f}", readme=True),
-            Figure("lego (200x200, 128^3, 2,000 steps) PSNR", "lego.psnr_mean", "dB", readme=True),
+            Figure(
+                "lego (200x200, 128^3, 2,000 steps) PSNR on held-out training views (the sample has no test split)",
+                "lego.psnr_mean",
+                "dB",
+                readme=True,
+            ),
             Figure("lego seconds", "lego.seconds", "s", "{:.0f}", readme=True),
             Figure("object with the background model PSNR", "object.psnr_background", "dB", readme=True),
             Figure("object with a constant background PSNR", "object.psnr_constant", "dB", readme=True),
@@ -151,8 +156,13 @@ BENCHES = {
         "the depth-init stage against Open3D's VoxelBlockGrid TSDF on the kitchen's 100 frames at 640x480",
         figures=(
             Figure("TSDF time / init time, end to end", "ratio", "x", readme=True),
-            Figure("like for like (every pixel)", "like_for_like.ratio", "x"),
-            Figure("like for like at the stage's budget", "like_for_like_strided.ratio", "x"),
+            Figure("TSDF time / init time, like for like (every pixel)", "like_for_like.ratio", "x", readme=True),
+            Figure(
+                "TSDF time / init time, like for like at the stage's budget",
+                "like_for_like_strided.ratio",
+                "x",
+                readme=True,
+            ),
         ),
     ),
     "sparse_conv": Bench(

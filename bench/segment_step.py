@@ -9,11 +9,11 @@ and backward, cross-entropy, SGD), on one room of about 110k voxels at 2 cm
 (the surface voxels of ``bench/sparse_conv.py``'s scene: planes and sphere
 shells in a 5 m cube, the size of a ScanNet scan at that voxel size), batch
 1, colour features, labels from the room's parts. Each thread count runs in
-its own child process: the median of ``--iterations`` steps after two
-warm-up steps, with the trainer's default ``keep_freed_memory``
-(:mod:`perfception.learn.allocator`) and again without it (the same steps:
-``freed_memory_returned``, and the ratio of the two runs' total seconds,
-page faults per step in each). The same script run from another checkout
+its own child process: the median of ``--iterations`` steps (10 by default,
+with their range) after 3 warm-up steps, with the trainer's default
+``keep_freed_memory`` (:mod:`perfception.learn.allocator`) and again without
+it (the same steps: ``freed_memory_returned``, and the ratio of the two
+runs' medians, page faults per step in each). The same script run from another checkout
 times that tree's code (``_common`` puts its own repository first), which
 is how a change is reported before and after.
 """
@@ -31,6 +31,7 @@ import time
 from _common import emit
 
 VOXEL = 0.02  # m
+WARMUP = 3
 
 
 def room():
@@ -61,7 +62,7 @@ def child(threads: int, iterations: int, model: str, keep: bool) -> dict:
         batch_size=1, steps=1000, lr=0.02, keep_freed_memory=keep
     )
     trainer = SegmentTrainer(cfg, [scene])
-    for _ in range(2):
+    for _ in range(WARMUP):  # page faults, first-touch allocations, the allocator settling: not counted
         trainer.train_step()
     times = []
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -74,6 +75,7 @@ def child(threads: int, iterations: int, model: str, keep: bool) -> dict:
         "threads": threads,
         "voxels": len(scene),
         "s_per_iteration": statistics.median(times),
+        "s_range": [min(times), max(times)],
         "all_s": times,
         "total_s": sum(times),
         "minor_faults_per_iteration": faults / iterations,
@@ -84,7 +86,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--threads", type=int, nargs="*", default=[1, 2])
-    ap.add_argument("--iterations", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=10, help="measured steps, after 3 warm-up")
     ap.add_argument("--model", default="Res16UNet34C")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--return-freed-memory", action="store_true", help=argparse.SUPPRESS)
@@ -104,7 +106,7 @@ def main() -> None:
             runs[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
         r = runs["kept"]
         r["freed_memory_returned"] = runs["returned"]
-        r["freed_memory_returned_over_kept"] = runs["returned"]["total_s"] / r["total_s"]
+        r["freed_memory_returned_over_kept"] = runs["returned"]["s_per_iteration"] / r["s_per_iteration"]
         result[f"threads_{t}"] = r
         lines.append(
             f"{args.model}, {r['voxels']} voxels, {t} thread(s): {r['s_per_iteration']:.2f} s per iteration "

@@ -2,7 +2,7 @@
 """3D semantic segmentation end to end on generated rooms, held-out mIoU.
 
     python bench/segment_synthetic.py [--train-rooms 10] [--test-rooms 25] [--steps 600] [--batch-size 1]
-                                      [--work DIR] [--features none SH+D] [--seeds 0 1 2] [--json]
+                                      [--work DIR] [--features none SH+D] [--seeds 0 1 2 3 4] [--json]
 
 Each room (seeded generator, ScanNet layout, NYU40-labelled mesh) goes through
 the whole pipeline: init from depth (96^3 grid) -> Plenoxel fit (quick preset,
@@ -18,10 +18,11 @@ with 0.1).
 Two baselines put the scores in scale, computed on the same held-out voxels:
 a uniform random classifier over the 20 classes, and the majority class of
 the training labels for every voxel. Each feature mode is trained once per
-training seed (``--seeds``, three by default) and reported as mean and
+training seed (``--seeds``, five by default) and reported as mean and
 standard deviation over them, as the paper's tables are; with two modes the
-bench answers "does the second beat the first" with yes, no or "within
-noise" (the difference of the means against twice its standard error).
+bench answers "does the second beat the first" with "yes" only where
+Welch's t-test over the seeds gives p < 0.05 (printed with t, its degrees of
+freedom and p).
 The held-out rooms are many enough that one room moves the figure little:
 ``one_room_shift`` is the largest change of a run's held-out mIoU when one
 room is left out (its voxels pooled out of the confusion matrix), the mean
@@ -42,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from _common import emit
+from _common import verdict as common_verdict
 
 from perfception.dataset.labels import label_scene_file
 from perfception.geometry.classes import IGNORE_LABEL, SCANNET20_NAMES
@@ -113,16 +115,16 @@ def mean_std(runs: list) -> dict:
 
 
 def verdict(modes: dict, a: str, b: str) -> str:
-    """Does ``b`` beat ``a`` in held-out mIoU: "yes", "no" or "within noise"
-    (the difference of the means against twice its standard error over the seeds)."""
+    """Does ``b`` beat ``a`` in held-out mIoU over the seeds (Welch's t-test, p < 0.05: :func:`_common.verdict`)."""
     ma, mb = modes[a], modes[b]
-    n = len(ma["runs"])
-    if n < 2:
-        return "within noise (one seed: no spread to judge by)"
-    se = float(np.sqrt((ma["heldout_miou_std"] ** 2 + mb["heldout_miou_std"] ** 2) / n))
-    diff = mb["heldout_miou"] - ma["heldout_miou"]
-    word = "yes" if diff > 2 * se else "no" if diff < -2 * se else "within noise"
-    return f"{word}: {b} - {a} = {100 * diff:+.1f} points of mIoU, twice the standard error {200 * se:.1f}"
+    text = common_verdict(
+        ma["heldout_miou"],
+        ma["heldout_miou_std"] or 0.0,
+        mb["heldout_miou"],
+        mb["heldout_miou_std"] or 0.0,
+        len(ma["runs"]),
+    )
+    return f"{b} - {a}: {text}"
 
 
 def main() -> None:
@@ -139,7 +141,9 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--lr", type=float, default=0.02, help="0.1 x batch / 8: the paper's 0.1 is for batch 8")
     ap.add_argument("--features", nargs="+", default=["none", "SH+D"])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds: mean and std over them")
+    ap.add_argument(
+        "--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds: mean and std over them"
+    )
     ap.add_argument("--work", default=None, help="keep rooms and runs here (default: a temporary folder)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()

@@ -70,3 +70,22 @@ def test_a_process_under_the_code_log_names_the_repository_files_it_ran(tmp_path
     names = set(log.read_text().split())
     assert {"perfception/__init__.py", "perfception/geometry/camera.py", "perfception/io.py"} <= names
     assert not any(n.startswith(("/", "..")) for n in names)  # the repository's files only, relative
+
+
+def test_verdicts_are_welchs_test_at_p_below_0_05():
+    import numpy as np
+    from scipy import stats
+
+    sys.path.insert(0, str(REPO / "bench"))
+    from _common import verdict, welch
+
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(0.30, 0.05, 5), rng.normal(0.36, 0.02, 5)
+    w = welch(a.mean(), a.std(ddof=1), b.mean(), b.std(ddof=1), 5)
+    ref = stats.ttest_ind(b, a, equal_var=False)
+    assert w["t"] == pytest.approx(ref.statistic) and w["p"] == pytest.approx(ref.pvalue)
+    va, vb = a.var(ddof=1) / 5, b.var(ddof=1) / 5
+    assert w["dof"] == pytest.approx((va + vb) ** 2 / (va**2 / 4 + vb**2 / 4))
+    assert verdict(0.287, 0.05, 0.40, 0.05, 3).startswith("not shown")  # twice the standard error, p = 0.050
+    assert verdict(0.30, 0.02, 0.40, 0.02, 5).startswith("yes")
+    assert verdict(0.40, 0.02, 0.30, 0.02, 5).startswith("no, it is lower")
