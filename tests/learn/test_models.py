@@ -115,11 +115,90 @@ def test_resnet14_separates_shape_classes():
     assert acc >= 0.7  # chance is 1/3
 
 
+def _expected_resnet_parameters(name: str, c_in: int, classes: int) -> int:
+    """The count the design gives, from the architecture alone: a 3^3 stem to
+    64, four stages of a 2^3 stride-2 convolution and residual blocks (basic:
+    two 3^3; bottleneck: 1^3, 3^3, 1^3 x4; a 1^3 projection where channels
+    change), batch norms (2 per channel), global avg+max pooling, a linear head."""
+    bottleneck, layers = {
+        "ResNet14": (False, (1, 1, 1, 1)),
+        "ResNet18": (False, (2, 2, 2, 2)),
+        "ResNet50": (True, (3, 4, 6, 3)),
+    }[name]
+    total, c = 27 * c_in * 64 + 2 * 64, 64
+    for planes, n in zip((64, 128, 256, 512), layers):
+        total += 8 * c * c + 2 * c
+        for _ in range(n):
+            out = planes * (4 if bottleneck else 1)
+            if bottleneck:
+                total += c * planes + 27 * planes * planes + planes * out + 2 * (2 * planes + out)
+            else:
+                total += 27 * c * planes + 27 * planes * planes + 2 * (2 * planes)
+            if c != out:
+                total += c * out + 2 * out
+            c = out
+    return total + 2 * c * classes + classes
+
+
+def _dense_forward(m, x):
+    """A sparse network's forward on a fully occupied grid, in dense ops: a
+    submanifold convolution is ``conv3d`` with zero padding, a 2^3 stride-2
+    one ``conv3d`` of stride 2, the batch norm ``F.batch_norm`` over every voxel."""
+    from perfception.learn.models.blocks import ResidualBlock
+    from perfception.learn.sparse.modules import SparseBatchNorm
+
+    if isinstance(m, torch.nn.Sequential):
+        for sub in m:
+            x = _dense_forward(sub, x)
+        return x
+    if isinstance(m, SparseConv3d):
+        k = m.kernel_size
+        w = m.weight.reshape(k, k, k, m.in_channels, m.out_channels).permute(4, 3, 0, 1, 2)
+        if m.stride == 2:  # an odd side's last coarse voxel has one child on each axis: pad with empty sites
+            return F.conv3d(F.pad(x, [0, x.shape[-1] % 2] * 3), w, stride=2)
+        return F.conv3d(x, w, padding=k // 2)
+    if isinstance(m, SparseBatchNorm):
+        y = F.batch_norm(x, None, None, m.weight, m.bias, training=True, eps=m.eps)
+        return F.relu(y) if m.relu else y
+    if isinstance(m, ResidualBlock):
+        last = len(m.kernels)
+        out = x
+        for i in range(1, last):
+            out = _dense_forward(m.get_submodule(f"norm{i}"), _dense_forward(m.get_submodule(f"conv{i}"), out))
+        res = x if m.downsample is None else _dense_forward(m.downsample, x)
+        norm = m.get_submodule(f"norm{last}")
+        y = F.batch_norm(
+            _dense_forward(m.get_submodule(f"conv{last}"), out), None, None, norm.weight, norm.bias, True, 0.0, norm.eps
+        )
+        return F.relu(y + res)
+    raise TypeError(type(m))
+
+
 @pytest.mark.parametrize("name", ["ResNet18", "ResNet50"])
-def test_other_resnets_run(name):
-    rng = np.random.default_rng(1)
-    x, _ = shape_batch(2, rng)
-    assert resnet3d(name, 1, 5)(x).shape == (2, 5)
+def test_the_3d_resnets_have_the_designs_parameters_and_the_output_of_dense_convolutions(name):
+    net = resnet3d(name, 4, 5, pool="avg", dropout=0.0).double()
+    head = 2 * 512 * (4 if name == "ResNet50" else 1) * 5
+    # avg pooling halves the head's inputs against the default avg+max the count is written for
+    assert parameter_count(net) == _expected_resnet_parameters(name, 4, 5) - head // 2
+    assert parameter_count(resnet3d(name, 28, 10)) == _expected_resnet_parameters(name, 28, 10)
+    g = torch.Generator().manual_seed(3)
+    for p in net.parameters():  # batch norms away from 1 and 0, so a swapped scale or shift shows
+        if p.ndim == 1:
+            p.data.uniform_(0.5, 1.5, generator=g)
+    side = 24  # four stride-2 stages: 24, 12, 6, 3, 2 (the last batch norm over 16 voxels, not 2: well conditioned)
+    coords = (
+        torch.stack(torch.meshgrid(torch.arange(2), *[torch.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 4).int()
+    )
+    feats = torch.randn(len(coords), 4, generator=g, dtype=torch.float64)
+    dense = torch.zeros(2, 4, side, side, side, dtype=torch.float64)
+    c = coords.long()
+    dense[c[:, 0], :, c[:, 1], c[:, 2], c[:, 3]] = feats
+    net.train()  # batch statistics, as in training
+    ours = net(SparseTensor.from_coords(coords, feats))
+    x = _dense_forward(net.stages, _dense_forward(net.stem, dense))
+    ref = net.head(x.mean((2, 3, 4)))
+    assert ours.shape == (2, 5) and ref.std() > 1e-3
+    torch.testing.assert_close(ours, ref, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.slow  # a whole network twice, forward and backward

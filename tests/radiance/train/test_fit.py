@@ -48,12 +48,13 @@ def test_psnr_rises_well_above_the_start(object_scene, backend):
         },
     )
     views = ViewSet.from_scene(scene, list(range(1, 20)))
+    held_out = ViewSet.from_scene(scene, [0])  # frame 0 is no training view: the rise is the fit's, not memory
     grid = initial_grid(views.cameras, cfg.grid.resolution, "dense", None)
     fitter = Fitter(cfg, views, grid)
-    gt = views.target(0, [1.0, 1.0, 1.0])
-    before = psnr(render_camera(fitter.grid, views.cameras[0], "white", backend).rgb, gt)
+    gt = held_out.target(0, [1.0, 1.0, 1.0])
+    before = psnr(render_camera(fitter.grid, held_out.cameras[0], "white", backend).rgb, gt)
     fitter.run(show_progress=False)
-    after = psnr(render_camera(fitter.grid, views.cameras[0], "white", backend).rgb, gt)
+    after = psnr(render_camera(fitter.grid, held_out.cameras[0], "white", backend).rgb, gt)
     assert after > before + 4.0, (before, after)
 
 
@@ -88,13 +89,26 @@ def test_a_leftover_checkpoint_is_not_silently_overwritten(object_scene, tmp_pat
         run_fit(scene, tmp_path / "x", other, resume=True, show_progress=False)
 
 
-def test_a_fit_reports_the_time_its_checkpoints_took(object_scene, tmp_path):
+def test_a_fit_reports_the_time_its_checkpoints_took(object_scene, tmp_path, monkeypatch):
+    import time
+
+    import perfception.run.state as state
+
+    saved = state.save_state
+    writes = []
+
+    def slow_save(*args, **kw):  # each checkpoint takes at least 0.2 s more than its write
+        writes.append(1)
+        time.sleep(0.2)
+        return saved(*args, **kw)
+
+    monkeypatch.setattr(state, "save_state", slow_save)
     cfg = preset("quick", **{**TINY, "steps": 4, "batch_size": 256, "checkpoint_every": 2, "checkpoint_seconds": 0.0})
     result = run_fit(open_scene(object_scene), tmp_path / "fit", cfg, show_progress=False, keep_checkpoint=True)
     assert (tmp_path / "fit" / "checkpoint.pt").is_file()  # kept, as asked
-    assert (
-        result.metrics["phase_seconds"]["checkpoint"] > 0.0
-    )  # two written (steps 2 and 4), timed apart from the steps
+    seconds = result.metrics["phase_seconds"]
+    assert len(writes) == 2  # steps 2 and 4
+    assert 0.4 <= seconds["checkpoint"] < 0.4 + 5.0  # both writes counted as checkpoint time
 
 
 def test_checkpoint_seconds_must_not_be_negative():
@@ -137,5 +151,7 @@ def test_events_are_scheduled_by_step_and_eval_every_probes_a_held_out_view(obje
     assert [e["step"] for e in log] == list(range(1, 21))
     probed = [e for e in log if "test_psnr" in e]
     assert [e["step"] for e in probed] == [5, 10, 15, 20] and all(8 < e["test_psnr"] < 60 for e in probed)
+    # the probe is the fit's held-out view at the grid of that step: it rises as the fit goes on
+    assert probed[-1]["test_psnr"] > probed[0]["test_psnr"] + 1.0, probed
     assert log[9]["voxels"] == cfg.grid.resolution**3 != log[10]["voxels"]  # the dense cube, then upsampled and pruned
     assert result.metrics["resolution"] == 2 * cfg.grid.resolution
