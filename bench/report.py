@@ -519,7 +519,8 @@ def code_files(script: str, log: Path) -> dict:
     :mod:`perfception._code_log`, and the bench script with ``bench/_common.py``), each with its hash."""
     names = set(log.read_text().split()) if log.is_file() else set()
     names |= {f"bench/{script}", "bench/_common.py"}
-    return {n: file_hash(REPO / n) for n in sorted(names)}
+    # a module whose __file__ is relative (some of torch's) resolves into the repository without being there
+    return {n: h for n in sorted(names) if (h := file_hash(REPO / n)) is not None}
 
 
 def stale_files(rec: dict, root: Path | None = None) -> list | None:

@@ -34,6 +34,8 @@ def files_used() -> set[str]:
         paths |= {Path(p) for p in getattr(ext, "LOADED_SOURCES", ())}
     out = set()
     for p in paths:
+        if not p.is_absolute():  # some extension modules name a bare file; it is not the repository's
+            continue
         try:
             rel = p.resolve().relative_to(REPO)
         except (ValueError, OSError):
