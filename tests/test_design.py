@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "perfception"
 #: the stages, in the order data flows; each may import the core and the stages before it
 ORDER = ("geometry", "radiance", "dataset", "learn", "export", "apps")
 #: the core: modules every stage may use (errors, options, files, the run layer, ...)
-CORE = ("errors", "options", "io", "resources", "progress", "shapes", "extension", "exports", "run")
+CORE = ("errors", "options", "io", "resources", "progress", "shapes", "extension", "exports", "run", "_code_log")
 
 
 def allowed_third_party(design: Path) -> list:
