@@ -70,10 +70,13 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--smoke", action="store_true", help="one measured step per backend and thread count, in seconds")
     args = ap.parse_args()
+    if args.smoke:
+        args.repeats = 1
     conf = preset("co3d")
     g = torch.Generator().manual_seed(0)
-    n = conf.batch_size
+    n = conf.optim.batch_size
     origins = (torch.rand(n, 3, generator=g) - 0.5) * 1.0
     dirs = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=1)
     result = {"layers": conf.background.layers, "rows": conf.background.resolution, "rays": n, "threads": {}}

@@ -45,7 +45,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--smoke", action="store_true", help="2 measured steps, in seconds")
     args = ap.parse_args()
+    if args.smoke:
+        args.steps = 2
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"), color_intrinsics=KITCHEN_COLOR_K)
     init = run_init(scene, InitConfig(image_size=(640, 480), grid_resolution=256), show_progress=False)
     train, _ = split_indices(len(scene), "every:10")
