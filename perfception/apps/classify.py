@@ -32,7 +32,7 @@ import numpy as np
 
 from perfception.cli import ConfigOptions, add_loading_arguments, run_app, train_eval_predict
 from perfception.dataset.engine import EngineConfig
-from perfception.dataset.renders import prepare_renders
+from perfception.dataset.renders import is_prepared, prepare_renders
 from perfception.dataset.splits import ALL, SPLITS, add_split_arguments, refuse_training_scenes
 from perfception.errors import InputError
 from perfception.geometry.poses import RandomPoseConfig
@@ -245,7 +245,7 @@ def cmd_prepare(args) -> int:
     ds = cset.dataset
     root = Path(ds.info["cache"]) if ds.info.get("source") == "release" else ds.root
     bar = Progress(len(scenes), "prepare", enabled=not args.quiet)
-    bar.update(sum(1 for s in scenes if (s.path.parent / "poses").is_dir()))
+    bar.update(sum(map(is_prepared, scenes)))
     summary = prepare_renders(
         scenes, root, POSES.build(args, RandomPoseConfig()), ENGINE.build(args, EngineConfig()), lambda *_: bar.update()
     )

@@ -68,40 +68,31 @@ def render_random_poses(scene_file: Path, out: Path, poses: RandomPoseConfig = R
     return len(cams)
 
 
-@dataclass(frozen=True)
-class PoseJob:
-    """One scene to render (a released scene is converted first, by its ``prepare``)."""
-
-    scene: DatasetScene
-
-    @property
-    def id(self) -> str:
-        return self.scene.id
-
-
 def is_prepared(scene: DatasetScene) -> bool:
     """Whether the scene has its random-pose renders already (without converting it)."""
     return (scene.path.parent / "poses").is_dir()
 
 
-def render_scene_poses(job: PoseJob, root, config: RandomPoseConfig, show_progress: bool = False) -> SceneOutcome:
+def render_scene_poses(
+    scene: DatasetScene, root, config: RandomPoseConfig, show_progress: bool = False
+) -> SceneOutcome:
     """One scene's ``poses/`` (an engine's work function, :data:`.engine.Work`):
     ``done`` with the number of views, or ``defective`` with the reason."""
     from ..run.folder import atomic_folder
 
     start = time.perf_counter()
-    if is_prepared(job.scene):
-        return SceneOutcome(job.id, "done", "rendered before", 0.0, {"views": 0})
+    if is_prepared(scene):
+        return SceneOutcome(scene.id, "done", "rendered before", 0.0, {"views": 0})
     try:
-        scene_file = job.scene.scene_file  # a released scene is converted here
-        with atomic_folder(scene_file.parent / "poses", FOLDER_PROGRAM, (job.scene.source,)) as tmp:
+        scene_file = scene.scene_file  # a released scene is converted here
+        with atomic_folder(scene_file.parent / "poses", FOLDER_PROGRAM, (scene.source,)) as tmp:
             n = render_random_poses(scene_file, tmp, config)
             write_json_atomic(tmp / STAMP, {"program": PROGRAM, **config.to_json()})
     except InputError as e:
-        return SceneOutcome(job.id, "defective", " ".join(str(e).split()), time.perf_counter() - start)
+        return SceneOutcome(scene.id, "defective", " ".join(str(e).split()), time.perf_counter() - start)
     seconds = time.perf_counter() - start
-    print(f"scene {job.id}: {n} random poses in {seconds:.1f} s", flush=True)
-    return SceneOutcome(job.id, "done", "", seconds, {"views": n})
+    print(f"scene {scene.id}: {n} random poses in {seconds:.1f} s", flush=True)
+    return SceneOutcome(scene.id, "done", "", seconds, {"views": n})
 
 
 @dataclass(frozen=True)
@@ -127,18 +118,18 @@ def prepare_renders(
     is told of each finished scene (in this process)."""
     start = time.perf_counter()
     found = tuple(s.id for s in scenes if is_prepared(s))
-    todo = [PoseJob(s) for s in scenes if not is_prepared(s)]
+    todo = [s for s in scenes if not is_prepared(s)]  # a scene is its own job: the engines need only its id
     rendered, refused, views = [], {}, 0
 
-    def finished(job: PoseJob, outcome: SceneOutcome) -> None:
+    def finished(scene: DatasetScene, outcome: SceneOutcome) -> None:
         nonlocal views
         if outcome.state == "done":
-            rendered.append(job.id)
+            rendered.append(scene.id)
             views += int(outcome.metrics.get("views", 0))
         else:
-            refused[job.id] = outcome.reason
+            refused[scene.id] = outcome.reason
         if on_scene is not None:
-            on_scene(job.id, outcome)
+            on_scene(scene.id, outcome)
 
     if todo:
         run_jobs(todo, root, config, engine, finished, work=render_scene_poses)
@@ -147,7 +138,6 @@ def prepare_renders(
 
 __all__ = [
     "POSE_LAYERS",
-    "PoseJob",
     "PrepareSummary",
     "is_prepared",
     "prepare_renders",
