@@ -12,7 +12,7 @@ number); the run layer does the rest. A run folder holds ``checkpoint.pt``
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,6 +25,7 @@ from ..run.job import Callback, RunFolder, run_steps
 from ..run.state import load_state, save_state
 from .allocator import keep_freed_memory
 from .distributed import Ranks, convert_sync_batch_norm, sample_rng
+from .loading import SceneCache, step_batches
 from .presets import projected_line
 
 #: steps timed before and for a run's projected time
@@ -43,6 +44,9 @@ class SgdTrainer:
     program = "train"
     checkpoint_format = "perfception-training-checkpoint"
     model_format = "perfception-trained-model"
+    #: DataLoader processes that make the next batches (0: this process; see :meth:`hold`)
+    workers = 0
+    _batches = None
 
     def __init__(self, cfg, model: torch.nn.Module, ranks: Ranks = Ranks()):
         if cfg.run.keep_freed_memory:
@@ -59,6 +63,26 @@ class SgdTrainer:
         self.rng = np.random.default_rng(cfg.run.seed)
         self.step = 0
         self.seconds = 0.0
+
+    def hold(self, scenes: Sequence, workers: int = 0) -> Sequence:
+        """``scenes`` as the trainer keeps them (a list, or the
+        :class:`.loading.SceneCache` itself, its byte budget shared out among
+        ``workers`` processes, each of which keeps its own), and the workers
+        :meth:`next_batch` makes batches in."""
+        self.workers = workers
+        if not isinstance(scenes, SceneCache):
+            return list(scenes)
+        if workers > 0:
+            scenes.budget_bytes = max(1, scenes.budget_bytes // workers)
+        return scenes
+
+    def next_batch(self):
+        """The next step's batch: the subclass's ``batch_arrays(step)``, from
+        the step a run starts at (a resumed one's too), made ahead in
+        :attr:`workers` processes (:func:`.loading.step_batches`)."""
+        if self._batches is None:
+            self._batches = step_batches(self.batch_arrays, self.step, self.cfg.optim.steps, self.workers)
+        return next(self._batches)
 
     def param_groups(self) -> list:
         """The optimiser's parameter groups: every parameter with the weight decay."""

@@ -33,7 +33,7 @@ from ...options import ConfigError, fraction, nonnegative, positive
 from ..augment import CLASSIFICATION_AUGMENT, NO_AUGMENT, Augment2dConfig, AugmentConfig, augment_image, center_crop
 from ..config import SgdConfig, TrainerConfig, TrainRunConfig
 from ..distributed import Ranks
-from ..loading import SceneCache, draw, step_batches
+from ..loading import draw
 from ..models.resnet2d import CONFIGS_2D, resnet2d
 from ..models.resnet3d import CONFIGS as CONFIGS_3D
 from ..models.resnet3d import resnet3d
@@ -138,7 +138,7 @@ class ClassBatch:
 
     def inputs(self, device, dtype: torch.dtype):
         if self.images is not None:
-            return to_tensor(list(self.images), device, dtype)
+            return to_tensor(self.images, device, dtype)
         return SparseTensor.from_coords(self.coords.to(device), self.feats.to(device, dtype))
 
 
@@ -167,11 +167,7 @@ class ClassifierTrainer(SgdTrainer):
         the batches ahead (0: this process)."""
         if not len(samples):
             raise InputError(None, "no training scene", "the dataset's train split is empty")
-        self.samples = samples if isinstance(samples, SceneCache) else list(samples)
-        if isinstance(samples, SceneCache) and workers > 0:  # each worker keeps its own: the budget is shared out
-            self.samples.budget_bytes = max(1, self.samples.budget_bytes // workers)
-        self.workers = workers
-        self._batches = None
+        self.samples = self.hold(samples, workers)
         super().__init__(cfg, build_model(cfg), ranks)
 
     def param_groups(self) -> list:
@@ -217,9 +213,7 @@ class ClassifierTrainer(SgdTrainer):
 
     def train_step(self) -> dict:
         c = self.cfg
-        if self._batches is None:  # from the step a run starts at (a resumed one's too)
-            self._batches = step_batches(self.batch_arrays, self.step, c.optim.steps, self.workers)
-        batch = next(self._batches)
+        batch = self.next_batch()
         if batch.seeds is not None:
             self.model.dropout.seeds = batch.seeds
         logits = self.model(batch.inputs(c.run.device, c.run.torch_dtype))

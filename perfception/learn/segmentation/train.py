@@ -26,7 +26,7 @@ from ...options import ConfigError, fraction, nonnegative, positive
 from ..augment import NO_AUGMENT, SEGMENTATION_AUGMENT, AugmentConfig, augment_points, per_sample
 from ..config import SgdConfig, TrainerConfig, TrainRunConfig
 from ..distributed import Ranks
-from ..loading import SceneCache, draw, step_batches
+from ..loading import SceneCache, draw
 from ..models import res16unet
 from ..models.res16unet import CONFIGS as UNET_CONFIGS
 from ..sparse import SparseTensor, voxelize
@@ -162,14 +162,10 @@ class SegmentTrainer(SgdTrainer):
         batches ahead (0: this process)."""
         if not len(scenes):
             raise InputError(None, "no training scene", "pass a dataset folder with labelled scenes")
-        self.scenes = scenes if isinstance(scenes, SceneCache) else list(scenes)
+        self.scenes = self.hold(scenes, workers)
         if not isinstance(scenes, SceneCache):
             for s in self.scenes:
                 s.features(cfg.features)  # fail early on a feature mode the data cannot give
-        elif workers > 0:  # each worker keeps its own scenes: the budget is shared out
-            self.scenes.budget_bytes = max(1, self.scenes.budget_bytes // workers)
-        self.workers = workers
-        self._batches = None
         super().__init__(cfg, build_model(cfg), ranks)
         self.running = np.zeros((len(cfg.class_names),) * 2, np.int64)
 
@@ -184,9 +180,7 @@ class SegmentTrainer(SgdTrainer):
 
     def train_step(self) -> dict:
         c = self.cfg
-        if self._batches is None:  # from the step a run starts at (a resumed one's too)
-            self._batches = step_batches(self.batch_arrays, self.step, c.optim.steps, self.workers)
-        batch = next(self._batches).to_batch(c.run.device, c.run.torch_dtype)
+        batch = self.next_batch().to_batch(c.run.device, c.run.torch_dtype)
         logits = self.model(batch.x).feats
         # the mean over the global batch's labelled voxels, whichever rank holds them
         local = F.cross_entropy(logits, batch.labels, ignore_index=IGNORE_LABEL, reduction="sum")
