@@ -8,8 +8,8 @@ One :class:`~perfception.radiance.train.background_step.BackgroundStep` on the
 8.4M texels, 134 MB per float32 array) and its batch of 5,000 rays, from
 random origins inside the object cube in random directions (a batch of the
 fox capture draws pixels of every photo, so its rays point everywhere).
-Per phase, the median of ``--repeats`` steps after 3 warm-up steps
-(milliseconds): ``render`` (the forward), ``backward`` (``dL/dB`` into the
+The two paths take turns, step by step; per phase, the median of
+``--repeats`` steps after 3 warm-up steps (milliseconds): ``render`` (the forward), ``backward`` (``dL/dB`` into the
 gradients), ``tv`` (svox2's TV on 1 % of the texels), ``update`` (RMSProp
 on the touched texels, which also clears the gradients on the kernel).
 
@@ -19,7 +19,7 @@ for the backward, atomic-free adds, the update over marked texels) and
 ``torch`` (the PyTorch path: autograd into fresh dense gradients, TV by
 tensor ops, a masked update over a scan of the MSI), which is also what the
 kernel path did before it kept sparse gradients. ``speedup`` is torch's
-total over the kernel's.
+step over the kernel's next to it, the median over the steps with its range.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import time
 
 import torch
 from _common import emit
+from _timing import spread
 
 from perfception.radiance.presets import preset
 from perfception.radiance.render.background import Background
@@ -39,29 +40,51 @@ from perfception.radiance.train.optim import RMSProp
 PHASES = ("render", "backward", "tv", "update")
 
 
-def phase_ms(backend: str, bg: Background, origins, dirs, repeats: int) -> dict:
-    """Median milliseconds of each phase over ``repeats`` steps (3 warm-up)."""
-    conf = preset("co3d").background
-    step = BackgroundStep(backend)
-    opt_c, opt_d = RMSProp(bg.color.reshape(-1, 3)), RMSProp(bg.density.reshape(-1))
-    gen = torch.Generator().manual_seed(1)
-    grad = torch.full((len(origins), 3), 1e-4)
-    times = {p: [] for p in PHASES}
-    for i in range(3 + repeats):
+class Stepper:
+    """One backend's training steps on its own MSI and optimisers, phase by phase."""
+
+    def __init__(self, backend: str, layers: int, rows: int, init_density: float, origins, dirs):
+        self.conf = preset("co3d").background
+        self.step = BackgroundStep(backend)
+        self.bg = Background.empty(layers, rows, init_density)
+        self.opt_c, self.opt_d = RMSProp(self.bg.color.reshape(-1, 3)), RMSProp(self.bg.density.reshape(-1))
+        self.gen = torch.Generator().manual_seed(1)
+        self.origins, self.dirs = origins, dirs
+        self.grad = torch.full((len(origins), 3), 1e-4)
+
+    def once(self) -> dict:
+        """One step: milliseconds of each phase."""
+        conf, bg = self.conf, self.bg
         t = [time.perf_counter()]
-        step.render(bg, origins, dirs)
+        self.step.render(bg, self.origins, self.dirs)
         t.append(time.perf_counter())
-        step.backward(grad)
+        self.step.backward(self.grad)
         t.append(time.perf_counter())
-        step.add_tv(bg, conf.lambda_tv_color, conf.lambda_tv_density, conf.tv_fraction, gen)
+        self.step.add_tv(bg, conf.lambda_tv_color, conf.lambda_tv_density, conf.tv_fraction, self.gen)
         t.append(time.perf_counter())
-        step.update(bg, opt_c, opt_d, lr_color=conf.lr_color(0), lr_density=conf.lr_density(0))
+        self.step.update(bg, self.opt_c, self.opt_d, lr_color=conf.lr_color(0), lr_density=conf.lr_density(0))
         t.append(time.perf_counter())
-        if i >= 3:
-            for k, p in enumerate(PHASES):
-                times[p].append(1e3 * (t[k + 1] - t[k]))
-    out = {p: statistics.median(v) for p, v in times.items()}
-    out["total"] = sum(out.values())
+        return {p: 1e3 * (t[k + 1] - t[k]) for k, p in enumerate(PHASES)}
+
+
+def interleaved_steps(steppers: dict, repeats: int, warmup: int = 3) -> dict:
+    """Each backend's step in turn, ``warmup`` + ``repeats`` times: per
+    backend the median of each phase and of the step's total (ms) over the
+    counted steps, and ``speedup``, torch's total over the kernel's step by
+    step (median and range)."""
+    steps: dict = {name: [] for name in steppers}
+    for i in range(warmup + repeats):
+        for name, s in steppers.items():
+            row = s.once()
+            if i >= warmup:
+                steps[name].append(row)
+    out: dict = {}
+    for name, rows in steps.items():
+        out[name] = {p: statistics.median(r[p] for r in rows) for p in PHASES}
+        out[name]["total"] = statistics.median(sum(r.values()) for r in rows)
+    out["speedup"] = spread(
+        [sum(t.values()) / sum(k.values()) for t, k in zip(steps["torch"], steps["kernel"], strict=True)]
+    )
     return out
 
 
@@ -73,7 +96,7 @@ def main() -> None:
     ap.add_argument("--smoke", action="store_true", help="one measured step per backend and thread count, in seconds")
     args = ap.parse_args()
     if args.smoke:
-        args.repeats = 1
+        args.repeats = 2
     conf = preset("co3d")
     g = torch.Generator().manual_seed(0)
     n = conf.optim.batch_size
@@ -86,16 +109,17 @@ def main() -> None:
     ]
     for threads in args.threads:
         torch.set_num_threads(threads)
-        r = {}
-        for backend in ("kernel", "torch"):
-            bg = Background.empty(conf.background.layers, conf.background.resolution, conf.background.init_density)
-            r[backend] = phase_ms(backend, bg, origins, dirs, args.repeats)
-        r["speedup"] = r["torch"]["total"] / r["kernel"]["total"]
+        size = (conf.background.layers, conf.background.resolution, conf.background.init_density)
+        r = interleaved_steps({b: Stepper(b, *size, origins, dirs) for b in ("kernel", "torch")}, args.repeats)
         result["threads"][str(threads)] = r
         for backend in ("kernel", "torch"):
             parts = ", ".join(f"{p} {r[backend][p]:.1f}" for p in PHASES)
             lines.append(f"  {threads} thread(s), {backend}: {r[backend]['total']:.1f} ms ({parts})")
-        lines.append(f"  {threads} thread(s): the kernel's step is {r['speedup']:.2f}x the PyTorch path's")
+        sp = r["speedup"]
+        lines.append(
+            f"  {threads} thread(s): the kernel's step is {sp['median']:.2f}x the PyTorch path's "
+            f"({sp['range'][0]:.2f}-{sp['range'][1]:.2f} over {args.repeats} steps)"
+        )
     emit(result, args.json, lines)
 
 

@@ -25,7 +25,9 @@ none of them), on all the process's threads:
 * ``torch_path_ratio``: PyTorch-path step time over the kernel's: the fair
   baseline (the same sparse grid, empty-space skipping and early stop, in
   plain PyTorch, on the same threads); ``ratio`` the same against the naive
-  dense baseline.
+  dense baseline. The three take turns for ``--rounds`` rounds (one more
+  uncounted first); each ratio is the median of the rounds' ratios, with
+  their range, and each step time the median over the rounds.
 
 * ours (kernel): the fused C++/OpenMP step (empty-space skipping, early
   termination, per-thread gradient buffers);
@@ -45,6 +47,7 @@ import time
 import torch
 import torch.nn.functional as F
 from _common import KITCHEN, emit, median_time, require
+from _timing import interleaved, ratio_spread, spread
 
 from perfception.geometry.depth_init import InitConfig, run_init
 from perfception.geometry.readers import open_scene
@@ -56,12 +59,15 @@ from perfception.radiance.train.step import TrainStep
 from perfception.radiance.train.views import RaySampler, ViewSet
 
 
-def build(seed: int = 0):
+def build(seed: int = 0, resolution: int = 128, n_rays: int = 4096, view_step: int = 2):
+    """The bench's grid (``resolution``^3, about 15 % occupied, random
+    densities and SH), ``n_rays`` training rays of the kitchen's every
+    ``view_step``-th frame at 320x240 in grid space, and their colours."""
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"))
-    init = run_init(scene, InitConfig(image_size=(320, 240), grid_resolution=128), show_progress=False)
+    init = run_init(scene, InitConfig(image_size=(320, 240), grid_resolution=resolution), show_progress=False)
     occ = init.grid
     steps = 0
-    while len(occ) < 0.15 * 128**3:
+    while len(occ) < 0.15 * resolution**3:
         occ = occ.dilated(1)
         steps += 1
     g = torch.Generator().manual_seed(seed)
@@ -69,9 +75,9 @@ def build(seed: int = 0):
     grid = grid.with_data(
         torch.rand(grid.num_voxels, generator=g) * 40, torch.randn(grid.num_voxels, 27, generator=g) * 0.3
     )
-    views = ViewSet.from_scene(scene, list(range(0, 100, 2)), (320, 240))
-    rays, target = RaySampler(views).sample(4096, g, torch.zeros(4096, 3))
-    return grid, to_grid_space(rays, grid.world_to_grid, 128), target
+    views = ViewSet.from_scene(scene, list(range(0, 100, view_step)), (320, 240))
+    rays, target = RaySampler(views).sample(n_rays, g, torch.zeros(n_rays, 3))
+    return grid, to_grid_space(rays, grid.world_to_grid, resolution), target
 
 
 def _sample_all_cores(dense: torch.Tensor, coords: torch.Tensor, threads: int) -> torch.Tensor:
@@ -140,21 +146,27 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
+def _x(s: dict) -> str:
+    return f"{s['median']:.1f}x ({s['range'][0]:.1f}-{s['range'][1]:.1f} over the rounds)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=20, help="kernel steps in all (spread over the rounds)")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the three implementations")
+    ap.add_argument("--smoke", action="store_true", help="a 32^3 grid, 256 rays, 2 rounds: seconds, for the tests")
     args = ap.parse_args()
-    grid, rays, target = build()
+    if args.smoke:
+        args.steps, args.rounds = 2, 2
+    grid, rays, target = build(**(dict(resolution=32, n_rays=256, view_step=25) if args.smoke else {}))
     r = grid.resolution
     bg = torch.zeros(len(target), 3)
     occupancy = grid.num_voxels / r**3
     kernel = TrainStep("kernel")
     res = kernel(grid, rays, target, bg)
     samples = res.samples_in_box
-    t_kernel = median_time(lambda: kernel(grid, rays, target, bg), args.steps)
     torch_path = TrainStep("torch")
-    t_torch = median_time(lambda: torch_path(grid, rays, target, bg), max(2, args.steps // 4), warmup=1)
     dense_d = torch.zeros(1, 1, r, r, r)
     dense_sh = torch.zeros(1, 27, r, r, r)
     c = grid.coords
@@ -172,7 +184,17 @@ def main() -> None:
 
         return run
 
-    t_naive = median_time(naive_with(threads), max(3, args.steps // 4), warmup=1)
+    times = interleaved(
+        {
+            "kernel": lambda: kernel(grid, rays, target, bg),
+            "torch": lambda: torch_path(grid, rays, target, bg),
+            "naive": naive_with(threads),
+        },
+        args.rounds,
+        calls={"kernel": max(1, args.steps // args.rounds)},
+    )
+    steps = {k: spread(v) for k, v in times.items()}
+    t_kernel, t_torch, t_naive = (steps[k]["median"] for k in ("kernel", "torch", "naive"))
     t_naive_1 = median_time(naive_with(1), 2, warmup=1)  # the old, one-batch baseline, for the record
     cells = cells_visited(grid, rays)
     bandwidth = copy_bandwidth()
@@ -189,9 +211,10 @@ def main() -> None:
         "rays_per_s": len(target) / t_kernel,
         "occupied_samples_per_s": occupied / t_kernel,
         # the fair baseline: the same sparse grid, empty-space skipping and early stop in plain PyTorch
-        "torch_path_ratio": t_torch / t_kernel,
+        "rounds": args.rounds,
+        "torch_path_ratio": ratio_spread(times, "torch", "kernel"),
         # the dense baseline: grid_sample at every lattice sample (no skipping)
-        "ratio": t_naive / t_kernel,
+        "ratio": ratio_spread(times, "naive", "kernel"),
         "box_samples_per_s": samples / t_kernel,
         "torch_path_box_samples_per_s": samples / t_torch,
         "naive_box_samples_per_s": samples / t_naive,
@@ -200,9 +223,7 @@ def main() -> None:
         "copy_bandwidth_bytes_per_s": bandwidth,
         "one_batch_baseline_ratio": t_naive_1 / t_kernel,
         "step_ms": {
-            "kernel": t_kernel * 1e3,
-            "torch": t_torch * 1e3,
-            "naive": t_naive * 1e3,
+            **{k: spread([1e3 * t for t in v]) for k, v in times.items()},
             "naive_one_batch": t_naive_1 * 1e3,
         },
     }
@@ -210,16 +231,16 @@ def main() -> None:
         out,
         args.json,
         [
-            f"128^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every "
+            f"{r}^3 grid, {occupancy * 100:.1f}% occupied, {len(target)} rays/step, {threads} threads for every "
             "implementation",
             f"  per step: {samples} lattice samples in the box, {occupied} in occupied cells "
             f"({occupied / samples * 100:.0f}%), {cells} cell visits",
             f"  ours (fused kernel): {t_kernel * 1e3:7.1f} ms/step  {out['rays_per_s'] / 1e3:6.1f} k rays/s  "
             f"{out['occupied_samples_per_s'] / 1e6:6.2f} M occupied samples/s",
             "  ours (PyTorch path, the fair baseline: same sparse grid, skipping and early stop): "
-            f"{t_torch * 1e3:7.1f} ms/step  -> kernel {out['torch_path_ratio']:.1f}x faster",
+            f"{t_torch * 1e3:7.1f} ms/step  -> kernel {_x(out['torch_path_ratio'])} faster",
             f"  naive dense grid_sample + autograd, {threads} batches (no skipping): {t_naive * 1e3:7.1f} ms/step  -> "
-            f"kernel {out['ratio']:.1f}x faster (one batch: {t_naive_1 * 1e3:.1f} ms)",
+            f"kernel {_x(out['ratio'])} faster (one batch: {t_naive_1 * 1e3:.1f} ms)",
             f"  box samples/s (counting the ones the kernel skips): kernel {out['box_samples_per_s'] / 1e6:.2f} M, "
             f"PyTorch path {out['torch_path_box_samples_per_s'] / 1e6:.2f} M, naive "
             f"{out['naive_box_samples_per_s'] / 1e6:.2f} M",

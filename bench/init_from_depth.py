@@ -19,7 +19,7 @@ On the 100 frames of the 7-Scenes kitchen sample (640x480), in one process.
   init stage's strided unprojection against a TSDF integrating the depth
   maps subsampled by the same stride (nearest neighbour, intrinsics scaled),
   about the same number of pixels per frame.
-* ``split``: seconds of each part, best of N: reading (2 threads and 1),
+* ``split``: seconds of each part, the median of the rounds: reading (2 threads and 1),
   blur check, unprojection (strided and full), downsample + components,
   grid; TSDF integration and extraction.
 """
@@ -27,10 +27,12 @@ On the 100 frames of the 7-Scenes kitchen sample (640x480), in one process.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import numpy as np
 from _common import KITCHEN, emit, require
+from _timing import spread
 
 from perfception.geometry.depth_init import InitConfig, occupancy_from_points, remove_outliers, run_init
 from perfception.geometry.depth_init.blur import laplacian_variance
@@ -78,13 +80,18 @@ def tsdf_parts(frames) -> dict:
 
 
 def best(runs: list, key: str) -> float:
-    return min(r[key] for r in runs)
+    """The median over the rounds of one part's seconds."""
+    return statistics.median(r[key] for r in runs)
+
+
+def _x(s: dict) -> str:
+    return f"{s['median']:.2f}x ({s['range'][0]:.2f}-{s['range'][1]:.2f})"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5, help="rounds, every side once a round")
     args = ap.parse_args()
     scene = open_scene(require(KITCHEN, "the 7-Scenes kitchen sample"))
     n = len(scene)
@@ -97,35 +104,52 @@ def main() -> None:
             tsdf.integrate(frame)
         tsdf.surface_points()
 
-    init_s = min(timed(lambda: run_init(scene, cfg, show_progress=False))[0] for _ in range(args.repeats))
-    tsdf_s = min(timed(end_to_end_tsdf)[0] for _ in range(args.repeats))
-    read2 = min(timed(lambda: read_frames(scene, 2))[0] for _ in range(args.repeats))
-    read1 = min(timed(lambda: read_frames(scene, 1))[0] for _ in range(args.repeats))
     frames = read_frames(scene, 2)
     pixels = int(sum(np.count_nonzero((f.depth > 0) & (f.depth <= cfg.max_depth)) for f in frames))
-    strided = [init_parts(frames, cfg, cfg.points_per_frame) for _ in range(args.repeats)]
-    full = [init_parts(frames, cfg, 0) for _ in range(args.repeats)]
-    tsdf = [tsdf_parts(frames) for _ in range(args.repeats)]
     stride = stride_for(frames, cfg)
     small = [f.resized(f.camera.width // stride, f.camera.height // stride) for f in frames]
     small_pixels = int(sum(np.count_nonzero((f.depth > 0) & (f.depth <= cfg.max_depth)) for f in small))
-    tsdf_small = [tsdf_parts(small) for _ in range(args.repeats)]
+    # Every side once a round, in turn: each ratio is taken within a round.
+    runs: dict = {k: [] for k in ("init", "tsdf", "read2", "read1", "strided", "full", "tsdf_full", "tsdf_small")}
+    for _ in range(args.repeats):
+        runs["init"].append(timed(lambda: run_init(scene, cfg, show_progress=False))[0])
+        runs["tsdf"].append(timed(end_to_end_tsdf)[0])
+        runs["read2"].append(timed(lambda: read_frames(scene, 2))[0])
+        runs["read1"].append(timed(lambda: read_frames(scene, 1))[0])
+        runs["strided"].append(init_parts(frames, cfg, cfg.points_per_frame))
+        runs["full"].append(init_parts(frames, cfg, 0))
+        runs["tsdf_full"].append(tsdf_parts(frames))
+        runs["tsdf_small"].append(tsdf_parts(small))
+    strided, full, tsdf = runs["strided"], runs["full"], runs["tsdf_full"]
 
-    def total(runs):
-        return best(runs, "unproject") + best(runs, "voxels_components") + best(runs, "grid")
+    def init_total(r: dict) -> float:
+        return r["unproject"] + r["voxels_components"] + r["grid"] + r["blur"]
 
-    init_full_s = total(full) + best(full, "blur")
-    tsdf_compute_s = best(tsdf, "integrate") + best(tsdf, "extract")
-    init_strided_s = total(strided) + best(strided, "blur")
-    tsdf_small_s = best(tsdf_small, "integrate") + best(tsdf_small, "extract")
+    def tsdf_total(r: dict) -> float:
+        return r["integrate"] + r["extract"]
+
+    def ratios(num: list, den: list) -> dict:
+        return spread([a / b for a, b in zip(num, den, strict=True)])
+
+    end_to_end = ratios(runs["tsdf"], runs["init"])
+    like = ratios([tsdf_total(r) for r in tsdf], [init_total(r) for r in full])
+    like_strided = ratios([tsdf_total(r) for r in runs["tsdf_small"]], [init_total(r) for r in strided])
+    init_s, tsdf_s = statistics.median(runs["init"]), statistics.median(runs["tsdf"])
+    init_full_s = statistics.median(init_total(r) for r in full)
+    tsdf_compute_s = statistics.median(tsdf_total(r) for r in tsdf)
+    init_strided_s = statistics.median(init_total(r) for r in strided)
+    tsdf_small_s = statistics.median(tsdf_total(r) for r in runs["tsdf_small"])
+    read2, read1 = statistics.median(runs["read2"]), statistics.median(runs["read1"])
+    tsdf_small = runs["tsdf_small"]
     result = {
         "frames": n,
         "valid_pixels": pixels,
-        "end_to_end": {"init_fps": n / init_s, "tsdf_fps": n / tsdf_s, "ratio": tsdf_s / init_s},
+        "rounds": args.repeats,
+        "end_to_end": {"init_fps": n / init_s, "tsdf_fps": n / tsdf_s, "ratio": end_to_end},
         "like_for_like": {
             "init_fps": n / init_full_s,
             "tsdf_fps": n / tsdf_compute_s,
-            "ratio": tsdf_compute_s / init_full_s,
+            "ratio": like,
             "init_points": full[0]["points"],
             "tsdf_surface_points": tsdf[0]["surface_points"],
         },
@@ -135,7 +159,7 @@ def main() -> None:
             "tsdf_pixels": small_pixels,
             "init_fps": n / init_strided_s,
             "tsdf_fps": n / tsdf_small_s,
-            "ratio": tsdf_small_s / init_strided_s,
+            "ratio": like_strided,
         },
         "split_seconds": {
             "read_2_threads": read2,
@@ -153,26 +177,26 @@ def main() -> None:
             "tsdf_extract_strided": best(tsdf_small, "extract"),
         },
         # The figure earlier READMEs quoted (init stage / TSDF side, each end to end).
-        "ratio": tsdf_s / init_s,
+        "ratio": end_to_end,
     }
     sp = result["split_seconds"]
     emit(
         result,
         args.json,
         [
-            f"kitchen, {n} frames at 640x480 ({pixels / n:.0f} valid depth pixels per frame), best of {args.repeats}, "
-            "seconds:",
+            f"kitchen, {n} frames at 640x480 ({pixels / n:.0f} valid depth pixels per frame), medians of "
+            f"{args.repeats} rounds, seconds (ratios: median, range over the rounds):",
             f"  end to end (as users run them; not like for like: {cfg.points_per_frame} points/frame against every "
             "pixel):",
             f"    init stage {init_s:6.2f} s ({n / init_s:6.1f} frames/s)   read + TSDF + extract {tsdf_s:6.2f} s "
-            f"({n / tsdf_s:6.1f} frames/s)   ratio {result['ratio']:.2f}x",
+            f"({n / tsdf_s:6.1f} frames/s)   ratio {_x(end_to_end)}",
             "  like for like (same frames in memory, every valid pixel):",
             f"    init (blur + unproject + voxels + components + grid) {init_full_s:6.2f} s   TSDF (integrate + "
-            f"extract) {tsdf_compute_s:6.2f} s   ratio {result['like_for_like']['ratio']:.2f}x",
+            f"extract) {tsdf_compute_s:6.2f} s   ratio {_x(like)}",
             f"  like for like at the stage's budget (frames in memory; {strided[0]['points'] / n:.0f} points/frame "
             f"against depth maps at stride {stride}, {small_pixels / n:.0f} valid pixels/frame):",
             f"    init {init_strided_s:6.2f} s   TSDF (integrate + extract) {tsdf_small_s:6.2f} s   ratio "
-            f"{result['like_for_like_strided']['ratio']:.2f}x",
+            f"{_x(like_strided)}",
             "  split:",
             f"    reading: {sp['read_2_threads']:.2f} s on 2 threads, {sp['read_1_thread']:.2f} s on 1",
             f"    init, strided / full: blur {sp['blur']:.2f}, unproject {sp['unproject_strided']:.2f} / "

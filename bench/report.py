@@ -53,6 +53,15 @@ class Figure:
     unit: str = ""
     fmt: str = "{:.2f}"
     readme: bool = False
+    #: where a figure's range lies when the bench keeps it beside the median (``[lo, hi]``)
+    range_path: str = ""
+
+    def text(self, result: dict) -> str | None:
+        """This figure of a bench's ``result``, formatted, with its range where it has one."""
+        value = lookup(result, self.path)
+        if self.range_path and isinstance(value, (int, float)):
+            value = {"median": value, "range": lookup(result, self.range_path)}
+        return formatted(self, value)
 
 
 @dataclass(frozen=True)
@@ -168,7 +177,8 @@ BENCHES = {
     "sparse_conv": Bench(
         "sparse_conv.py",
         "our sparse convolution against spconv 2.3.8 and Open3D-ML, every engine on one thread (spconv's CPU build is "
-        "only correct there; needs the bench extra)",
+        "only correct there; needs the bench extra); ratios and rates from 5 rounds of the engines taking turns in one "
+        "process (median, range)",
         args=("--threads", "1"),
         figures=(
             Figure("spconv / ours, conv forward (1 thread each)", "ratios.spconv_over_ours_conv_fwd", "x", readme=True),
@@ -179,24 +189,38 @@ BENCHES = {
                 "x",
                 readme=True,
             ),
-            Figure("ours, Res16UNet34C forward + backward", "ours.unet34c_fwd_bwd_ms", "ms", "{:.0f}"),
-            Figure("spconv, Res16UNet34C forward + backward", "spconv.unet34c_fwd_bwd_ms", "ms", "{:.0f}"),
-            Figure("our kernel / our PyTorch path, Res16UNet34C", "ratios.ours_torch_over_ours_unet34c_fwd_bwd", "x"),
+            Figure("ours, Res16UNet34C forward + backward", "pair.times_ms.ours.unet34c_fwd_bwd", "ms", "{:.0f}"),
+            Figure("spconv, Res16UNet34C forward + backward", "pair.times_ms.spconv.unet34c_fwd_bwd", "ms", "{:.0f}"),
+            Figure("our PyTorch path / our kernel, Res16UNet34C", "ratios.ours_torch_over_ours_unet34c_fwd_bwd", "x"),
             Figure(
-                "Res16UNet34C's convolutions, forward + backward", "ours.unet34c_roofline.conv_gflop", "GFLOP", "{:.0f}"
+                "Res16UNet34C's 3^3 and 2^3 convolutions, forward + backward",
+                "pair.roofline.conv_gflop",
+                "GFLOP",
+                "{:.0f}",
             ),
-            Figure("our convolutions' rate", "ours.unet34c_roofline.conv_gflop_per_s", "GFLOP/s", "{:.0f}"),
+            Figure("its 1^3 convolutions (shortcuts, classifier)", "pair.roofline.pointwise_gflop", "GFLOP", "{:.1f}"),
+            Figure("our convolutions' rate", "pair.roofline.conv_gflop_per_s", "GFLOP/s", "{:.0f}"),
             Figure(
-                "a float32 sgemm's rate (2048^2, same thread)",
-                "ours.unet34c_roofline.sgemm_gflop_per_s",
+                "a float32 sgemm's rate (2048^2, same thread)", "pair.roofline.sgemm_gflop_per_s", "GFLOP/s", "{:.0f}"
+            ),
+            Figure(
+                "the core's FMA peak (register-blocked loop, same thread)",
+                "pair.roofline.fma_gflop_per_s",
                 "GFLOP/s",
                 "{:.0f}",
             ),
-            Figure("ours with every convolution at the sgemm rate", "ours.unet34c_roofline.floor_ms", "ms", "{:.0f}"),
+            Figure("ours with every convolution at the sgemm rate", "pair.roofline.floor_ms", "ms", "{:.0f}"),
             Figure("spconv / that floor (1 thread each)", "ratios.spconv_over_floor_unet34c_fwd_bwd", "x", readme=True),
             Figure(
-                "spconv / the convolutions' arithmetic alone at the sgemm rate (no float32 engine passes it)",
+                "spconv / every product of the network at the sgemm rate (an estimate of the most any float32 engine "
+                "could lead by)",
                 "ratios.spconv_over_arithmetic_unet34c_fwd_bwd",
+                "x",
+                readme=True,
+            ),
+            Figure(
+                "spconv / every product at the FMA peak (the same estimate against the core's peak)",
+                "ratios.spconv_over_fma_peak_unet34c_fwd_bwd",
                 "x",
                 readme=True,
             ),
@@ -223,8 +247,20 @@ BENCHES = {
         "seconds per segmentation training iteration (Res16UNet34C) on a ScanNet-sized room of 110k voxels",
         args=("--threads", "1", "2"),
         figures=(
-            Figure("training iteration, 1 thread", "threads_1.s_per_iteration", "s", readme=True),
-            Figure("training iteration, 2 threads", "threads_2.s_per_iteration", "s", readme=True),
+            Figure(
+                "training iteration, 1 thread",
+                "threads_1.s_per_iteration",
+                "s",
+                readme=True,
+                range_path="threads_1.s_range",
+            ),
+            Figure(
+                "training iteration, 2 threads",
+                "threads_2.s_per_iteration",
+                "s",
+                readme=True,
+                range_path="threads_2.s_range",
+            ),
             Figure(
                 "freed memory returned to the system / kept, 1 thread (total time of the same steps)",
                 "threads_1.freed_memory_returned_over_kept",
@@ -242,13 +278,13 @@ BENCHES = {
     "segment_loading": Bench(
         "segment_loading.py",
         "segmentation training with scenes read on demand (--cache-gb 0.05, --workers 1): peak memory and step rate "
-        "on 20 and 200 generated rooms (medians of 2 interleaved runs)",
+        "on 20 and 200 generated rooms (medians of 5 interleaved runs of 12 steps, with ranges)",
         figures=(
-            Figure("peak memory, 20 rooms", "scenes.20.peak_mib_median", "MiB", "{:.0f}", readme=True),
-            Figure("peak memory, 200 rooms", "scenes.200.peak_mib_median", "MiB", "{:.0f}", readme=True),
+            Figure("peak memory, 20 rooms", "scenes.20.peak_mib", "MiB", "{:.0f}", readme=True),
+            Figure("peak memory, 200 rooms", "scenes.200.peak_mib", "MiB", "{:.0f}", readme=True),
             Figure("all 200 rooms' voxels (what eager loading held)", "scenes.200.all_voxels_mib", "MiB", "{:.0f}"),
-            Figure("steps per second, 20 rooms", "scenes.20.steps_per_second_median", "", "{:.2f}", readme=True),
-            Figure("steps per second, 200 rooms", "scenes.200.steps_per_second_median", "", "{:.2f}", readme=True),
+            Figure("steps per second, 20 rooms", "scenes.20.steps_per_second", "", "{:.2f}", readme=True),
+            Figure("steps per second, 200 rooms", "scenes.200.steps_per_second", "", "{:.2f}", readme=True),
             Figure("200 / 20 rooms: peak memory", "peak_ratio", "x", "{:.2f}"),
             Figure("200 / 20 rooms: step rate", "rate_ratio", "x", "{:.2f}"),
         ),
@@ -272,17 +308,17 @@ BENCHES = {
         "generated rooms at 5 cm; medians of 10 steps after 3 warm-up, 3 interleaved runs, with ranges), and each "
         "task's --preset paper schedule at this machine's measured step",
         figures=(
-            Figure("voxels/s, 1 thread", "ways.1 thread.voxels_per_second.median", "", "{:,.0f}", readme=True),
-            Figure("voxels/s, 2 threads", "ways.2 threads.voxels_per_second.median", "", "{:,.0f}", readme=True),
+            Figure("voxels/s, 1 thread", "ways.1 thread.voxels_per_second", "", "{:,.0f}", readme=True),
+            Figure("voxels/s, 2 threads", "ways.2 threads.voxels_per_second", "", "{:,.0f}", readme=True),
             Figure(
                 "voxels/s, 2 ranks of 1 thread",
-                "ways.2 ranks x 1 thread.voxels_per_second.median",
+                "ways.2 ranks x 1 thread.voxels_per_second",
                 "",
                 "{:,.0f}",
                 readme=True,
             ),
-            Figure("2 threads / 1 thread", "ways.2 threads.vs_1_thread.median", "x"),
-            Figure("2 ranks / 1 thread", "ways.2 ranks x 1 thread.vs_1_thread.median", "x"),
+            Figure("2 threads / 1 thread", "ways.2 threads.vs_1_thread", "x"),
+            Figure("2 ranks / 1 thread", "ways.2 ranks x 1 thread.vs_1_thread", "x"),
             Figure(
                 "paper segmentation schedule, projected", "paper.segment.projected_days", "days", "{:,.1f}", readme=True
             ),
@@ -594,13 +630,23 @@ def lookup(data, path: str):
 
 
 def formatted(fig: Figure, value) -> str | None:
+    """``value`` in the figure's format and unit; a repeated figure (a
+    ``{"median", "range"}`` dict, ``bench/_timing.spread``) as its median
+    with the range after it."""
+    if isinstance(value, dict) and set(value) == {"median", "range"}:
+        median, (lo, hi) = formatted(fig, value["median"]), value["range"]
+        return None if median is None else f"{median} (range {_number(fig, lo)}-{_number(fig, hi)})"
     if value is None or isinstance(value, (dict, list)):
         return None
-    try:
-        text = fig.fmt.format(value)
-    except (ValueError, TypeError):
-        text = str(value)
+    text = _number(fig, value)
     return f"{text} {fig.unit}".strip() if fig.unit not in ("x",) else f"{text}x"
+
+
+def _number(fig: Figure, value) -> str:
+    try:
+        return fig.fmt.format(value)
+    except (ValueError, TypeError):
+        return str(value)
 
 
 def flat(data, prefix: str = "") -> list:
@@ -636,7 +682,7 @@ def page(records: dict) -> str:
         given = f" with `{' '.join(rec['args'])}`" if rec.get("args") else ""
         lines += [f"Measured at {_stamp(rec['machine'])}{given}; the bench took {rec['seconds']:.0f} s.", ""]
         lines += [f"Against this tree: {freshness(rec)}.", ""]
-        rows = [(f.label, formatted(f, lookup(rec["result"], f.path))) for f in bench.figures]
+        rows = [(f.label, f.text(rec["result"])) for f in bench.figures]
         rows = [r for r in rows if r[1] is not None]
         if rows:
             lines += ["| figure | value |", "| --- | --- |"] + [f"| {a} | {b} |" for a, b in rows] + [""]
@@ -654,7 +700,7 @@ def readme_table(records: dict) -> str:
         if rec is None:
             continue
         for f in bench.figures:
-            v = formatted(f, lookup(rec["result"], f.path)) if f.readme else None
+            v = f.text(rec["result"]) if f.readme else None
             if v is not None:
                 rows.append(
                     f"| {f.label} | {v} | `bench/{bench.script}` | `{rec['machine']['commit']}` | {freshness(rec)} |"

@@ -2,7 +2,7 @@
 """Memory-bounded segmentation training: peak memory and step rate of
 ``apps/segment.py train`` on datasets of 20 and 200 generated rooms.
 
-    python bench/segment_loading.py [--scenes 20 200] [--steps 30] [--repeats 2] [--json]
+    python bench/segment_loading.py [--scenes 20 200] [--steps 12] [--repeats 5] [--json]
 
 Each room is a labelled cloud (floor, walls and a few boxes, NYU40 ids,
 100,000 points, ``.npz``), voxelised at 3 cm. Each run trains
@@ -12,7 +12,8 @@ sum of the resident sizes of the program and its worker processes, sampled
 every 0.1 s from /proc, and its rate the median seconds per step that the
 run logged (5 steps after 3 warm-up, :mod:`perfception.learn.training`).
 The two sizes run interleaved, ``--repeats`` times each, on the same cores;
-medians are reported with their range. Eager loading (every scene read
+medians are reported with their range, and the ratios of the larger
+dataset to the smaller are taken run pair by run pair. Eager loading (every scene read
 before the first step, as the program did before) would hold all the
 scenes; the figure for that is each dataset's total voxel bytes, given
 beside.
@@ -31,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from _common import REPO, emit
+from _timing import spread
 
 POINTS = 100_000
 VOXEL = 0.03  #: metres
@@ -108,11 +110,15 @@ def run(dataset: Path, out: Path, steps: int, workers: int, cache_gb: float) -> 
     return {"peak_mib": peak / 2**20, "seconds_per_step": per_step, "wall_s": time.perf_counter() - start}
 
 
+def _range(s: dict, fmt: str) -> str:
+    return f"{fmt.format(s['median'])} ({fmt.format(s['range'][0])}-{fmt.format(s['range'][1])})"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, nargs="+", default=[20, 200])
-    ap.add_argument("--steps", type=int, default=30)
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=12, help="steps per run (the rate is taken over steps 4-8)")
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--cache-gb", type=float, default=0.05)
     ap.add_argument("--json", action="store_true")
@@ -129,26 +135,24 @@ def main() -> None:
         peaks = [x["peak_mib"] for x in runs[n]]
         rates = [1.0 / x["seconds_per_step"] for x in runs[n]]
         result["scenes"][str(n)] = {
-            "peak_mib_median": round(float(np.median(peaks)), 1),
-            "peak_mib_range": [round(min(peaks), 1), round(max(peaks), 1)],
-            "steps_per_second_median": round(float(np.median(rates)), 3),
-            "steps_per_second_range": [round(min(rates), 3), round(max(rates), 3)],
+            "peak_mib": spread(peaks),
+            "steps_per_second": spread(rates),
             "all_voxels_mib": round(sizes[n] / 2**20, 1),
         }
         s = result["scenes"][str(n)]
         lines.append(
-            f"  {n:4d} scenes: peak {s['peak_mib_median']:.0f} MiB ({s['peak_mib_range'][0]:.0f}-"
-            f"{s['peak_mib_range'][1]:.0f}), {s['steps_per_second_median']:.2f} steps/s "
-            f"({s['steps_per_second_range'][0]:.2f}-{s['steps_per_second_range'][1]:.2f}); "
-            f"all their voxels: {s['all_voxels_mib']:.0f} MiB"
+            f"  {n:4d} scenes: peak {_range(s['peak_mib'], '{:.0f}')} MiB, "
+            f"{_range(s['steps_per_second'], '{:.2f}')} steps/s; all their voxels: {s['all_voxels_mib']:.0f} MiB"
         )
     if len(args.scenes) == 2:
-        a, b = (result["scenes"][str(n)] for n in args.scenes)
-        result["peak_ratio"] = round(b["peak_mib_median"] / a["peak_mib_median"], 3)
-        result["rate_ratio"] = round(b["steps_per_second_median"] / a["steps_per_second_median"], 3)
+        small, large = (runs[n] for n in args.scenes)
+        result["peak_ratio"] = spread([b["peak_mib"] / a["peak_mib"] for a, b in zip(small, large, strict=True)])
+        result["rate_ratio"] = spread(
+            [a["seconds_per_step"] / b["seconds_per_step"] for a, b in zip(small, large, strict=True)]
+        )
         lines.append(
-            f"  {args.scenes[1]} / {args.scenes[0]} scenes: peak x{result['peak_ratio']:.2f}, "
-            f"rate x{result['rate_ratio']:.2f}"
+            f"  {args.scenes[1]} / {args.scenes[0]} scenes: peak x{_range(result['peak_ratio'], '{:.2f}')}, "
+            f"rate x{_range(result['rate_ratio'], '{:.2f}')}"
         )
     emit(result, args.json, lines)
 

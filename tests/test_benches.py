@@ -16,6 +16,7 @@ from testkit.data_paths import REPO
 SMOKE = [
     pytest.param("background_step", marks=pytest.mark.kernel),  # it times the kernel
     pytest.param("fit_step_profile", marks=pytest.mark.data),  # on the kitchen sample
+    pytest.param("fit_throughput", marks=[pytest.mark.data, pytest.mark.kernel]),
     "segment_split",
     "train_scale",
 ]
@@ -94,3 +95,25 @@ def test_verdicts_are_welchs_test_at_p_below_0_05():
     assert verdict(0.287, 0.05, 0.40, 0.05, 3).startswith("not shown")  # twice the standard error, p = 0.050
     assert verdict(0.30, 0.02, 0.40, 0.02, 5).startswith("yes")
     assert verdict(0.40, 0.02, 0.30, 0.02, 5).startswith("no, it is lower")
+
+
+def test_a_repeated_figure_is_shown_with_its_range_and_one_kept_beside_it_too():
+    report = _report()
+    fig = report.Figure("r", "a.ratio", "x")
+    assert fig.text({"a": {"ratio": {"median": 1.5, "range": [1.25, 1.875]}}}) == "1.50x (range 1.25-1.88)"
+    beside = report.Figure("t", "a.s", "s", "{:.1f}", range_path="a.s_range")
+    assert beside.text({"a": {"s": 8.28, "s_range": [4.9, 9.2]}}) == "8.3 s (range 4.9-9.2)"
+    assert report.Figure("n", "a.n", "", "{:d}").text({"a": {"n": 3}}) == "3"
+
+
+def test_interleaved_timing_takes_turns_and_ratios_pair_rounds(monkeypatch):
+    spec = importlib.util.spec_from_file_location("bench_timing", REPO / "bench" / "_timing.py")
+    timing = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(timing)
+    calls, clock = [], iter(range(1000))
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: float(next(clock)))
+    times = timing.interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, 3, warmup=1)
+    assert calls == ["a", "b"] * 4  # turns, the warm-up round first
+    assert times == {"a": [1.0] * 3, "b": [1.0] * 3}
+    got = timing.ratio_spread({"a": [2.0, 4.0, 3.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
+    assert got == {"median": 2.0, "range": [1.5, 4.0]}
