@@ -67,7 +67,14 @@ BUILD = [
 ]
 
 
-def make_dataset(root: Path, per_class: int, seed: int = 0) -> Path:
+#: --smoke: fits and renders cut to seconds (later flags win)
+SMOKE_BUILD = (
+    "--fit.steps 20 --fit.upsample-steps 10 --fit.checkpoint-every 10 --fit.foreground-delay-steps 5 "
+    "--random-poses 2 --fit.resolution 16"
+).split()
+
+
+def make_dataset(root: Path, per_class: int, seed: int = 0, views: int = 40) -> Path:
     """Captures and a manifest whose splits carry the background bias."""
     rng = np.random.default_rng(seed)
     n_env = len(CLASSES)
@@ -84,7 +91,7 @@ def make_dataset(root: Path, per_class: int, seed: int = 0) -> Path:
                 env = c if rng.uniform() < 0.8 else int((c + 1 + rng.integers(0, n_env - 1)) % n_env)
             sid = f"{name}{i:02d}_env{env}"
             cfg = ObjectConfig(seed=1000 + k, family=name, environment=True, environment_seed=env)
-            generate_object(root / sid, cfg, views=40, width=64, height=64, distance=2.6)
+            generate_object(root / sid, cfg, views=views, width=64, height=64, distance=2.6)
             rows.append(f"{sid},{sid},nerf,{name},{split}")
             k += 1
     (root / "manifest.csv").write_text("\n".join(rows) + "\n")
@@ -119,15 +126,19 @@ def main() -> None:
     ap.add_argument(
         "--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="training seeds: mean and std over them"
     )
+    ap.add_argument("--smoke", action="store_true", help="3 scenes a class, 20-step fits, 2 seeds of 2 steps: minutes")
     args = ap.parse_args()
+    if args.smoke:
+        args.per_class, args.iterations_3d, args.iterations_2d, args.seeds = 3, 2, 2, [0, 1]
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="perfception_classify_"))
     start = time.perf_counter()
     parts: dict = {}
     t = time.perf_counter()
-    manifest = make_dataset(root / "captures", args.per_class)
+    manifest = make_dataset(root / "captures", args.per_class, views=24 if args.smoke else 40)
+    build = [*BUILD, *(SMOKE_BUILD if args.smoke else ())]
     parts["generate"] = time.perf_counter() - t
     ds = root / "dataset"
-    parts["build"] = app(REPO / "apps" / "build_dataset.py", "--manifest", manifest, "--out", ds, *BUILD)
+    parts["build"] = app(REPO / "apps" / "build_dataset.py", "--manifest", manifest, "--out", ds, *build)
     index = json.loads((ds / "dataset.json").read_text())
     result: dict = {"chance": 1 / len(CLASSES), "scenes": len(index["scenes"]), "excluded": index["excluded"]}
     stats = json.loads((ds / "stats.json").read_text())["all"]

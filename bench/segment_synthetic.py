@@ -60,9 +60,9 @@ RESOLUTION = 96
 FRAMES, WIDTH, HEIGHT = 30, 128, 96
 
 
-def prepare_room(work: Path, seed: int) -> tuple[Path, float]:
-    """Generate, init, fit and label one room; returns (fit folder, held-out PSNR).
-    A room whose labels already exist is reused."""
+def prepare_room(work: Path, seed: int, fit_steps: int = 800) -> tuple[Path, float]:
+    """Generate, init, fit (``fit_steps``) and label one room; returns (fit
+    folder, held-out PSNR). A room whose labels already exist is reused."""
     fit_dir = work / "fit" / f"room{seed}"
     if (fit_dir / "labels.npz").exists():
         return fit_dir, json.loads((fit_dir / "metrics.json").read_text())["psnr_mean"]
@@ -73,7 +73,7 @@ def prepare_room(work: Path, seed: int) -> tuple[Path, float]:
     init_cfg = InitConfig(image_size=None, grid_resolution=RESOLUTION)
     init = run_init(scene, init_cfg, show_progress=False)
     write_outputs(work / "init" / f"room{seed}", init, config_to_json(init_cfg, scene))
-    fit_cfg = preset("quick", resolution=RESOLUTION, steps=800, holdout="every:10")
+    fit_cfg = preset("quick", resolution=RESOLUTION, steps=fit_steps, holdout="every:10")
     fit = run_fit(scene, fit_dir, fit_cfg, init_grid=work / "init" / f"room{seed}" / "grid.npz", show_progress=False)
     label_scene_file(fit_dir / "scene.npz", next(scan.glob("*_vh_clean_2.labels.ply")))
     return fit_dir, fit.metrics["psnr_mean"]
@@ -146,7 +146,10 @@ def main() -> None:
     )
     ap.add_argument("--work", default=None, help="keep rooms and runs here (default: a temporary folder)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--smoke", action="store_true", help="1 + 1 rooms fitted 20 steps, 2 seeds of 2 steps: a minute")
     args = ap.parse_args()
+    if args.smoke:
+        args.train_rooms, args.test_rooms, args.steps, args.seeds = 1, 1, 2, [0, 1]
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.work) if args.work else Path(tmp)
@@ -154,7 +157,7 @@ def main() -> None:
         test_seeds = list(range(100, 100 + args.test_rooms))
         psnr = {}
         for seed in train_seeds + test_seeds:
-            _, psnr[seed] = prepare_room(work, seed)
+            _, psnr[seed] = prepare_room(work, seed, 20 if args.smoke else 800)
             print(
                 f"[{time.perf_counter() - t0:6.0f} s] room {seed} ready, held-out PSNR {psnr[seed]:.1f} dB", flush=True
             )

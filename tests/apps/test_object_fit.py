@@ -16,11 +16,17 @@ from perfception.geometry.synthetic.export import render_views, write_co3d_seque
 from perfception.radiance.formats.scene_file import load_scene
 from tests.conftest import fit_app, run_app
 
+#: held-out views of the 36 (every 6th), and what the fit must beat a fit that learned nothing by
+#: (measured: 16.0 dB against 15.2 dB, IoU 0.33 against 0.13; with the optimiser's update
+#: switched off, both fail)
+TEST_VIEWS, PSNR_OVER_FLAT, IOU_OVER_ALL = 6, 0.4, 0.15
+# A cube tighter than object-quick's (margin 0.6 of the narrowest view) and 50 steps of the
+# background alone: the grid then holds the object, not the environment (bench/classify_synthetic.py)
 OBJECT_ARGS = [
     *(
-        "--preset object-quick --steps 80 --resolution 16 --upsample-steps 40 "
-        "--background.resolution 8 --batch-size 1024 --holdout every:6 --max-image-side "
-        "64 --checkpoint-every 20 --quiet"
+        "--preset object-quick --steps 200 --resolution 16 --upsample-steps 100 "
+        "--background.resolution 16 --object-margin 0.6 --foreground-delay-steps 50 --batch-size 1024 "
+        "--holdout every:6 --max-image-side 64 --checkpoint-every 50 --quiet"
     ).split(),
 ]
 
@@ -28,7 +34,7 @@ OBJECT_ARGS = [
 @pytest.fixture(scope="module")
 def co3d_object(tmp_path_factory):
     world = make_object_world(ObjectConfig(seed=2, ground=True, environment=True))
-    cams = sphere_cameras(18, 64, 48, upper_only=True, seed=2)
+    cams = sphere_cameras(36, 64, 48, upper_only=True, seed=2)
     not_object = tuple(i for i, o in enumerate(world.objects) if o.name != "object")
     views = render_views(world, cams, supersample=1, exclude_from_coverage=not_object)
     return write_co3d_sequence(tmp_path_factory.mktemp("co3d"), "toy", "seq1", cams, views)
@@ -39,12 +45,34 @@ def object_fit(co3d_object, tmp_path_factory):
     return fit_app(co3d_object, tmp_path_factory.mktemp("object_fit") / "fit", *OBJECT_ARGS)
 
 
+def _baselines(capture, scene, names) -> tuple[float, float]:
+    """What a fit that learned nothing scores on the held-out views: the PSNR
+    of a flat image of the training views' mean colour, and the mask IoU of
+    calling every pixel foreground (the mask's share of the image)."""
+    from perfception.radiance.evaluate.metrics import psnr
+
+    index = {r.name: i for i, r in enumerate(capture.records)}
+    cam = scene.test_cameras[0]
+    held = [capture[index[n]].resized(cam.width, cam.height) for n in names]
+    train = [capture[i].resized(cam.width, cam.height) for n, i in index.items() if n not in names]
+    mean = np.mean([f.color.reshape(-1, 3).mean(0) for f in train], 0) / 255.0
+    flat = np.broadcast_to(mean, held[0].color.shape)
+    return (
+        float(np.mean([psnr(flat, f.color / 255.0) for f in held])),
+        float(np.mean([f.mask.mean() for f in held])),
+    )
+
+
 def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3d_object):
     m = json.loads((object_fit / "metrics.json").read_text())
-    assert m["test_views"] == 3 and m["psnr_mean"] > 10
+    assert m["test_views"] == TEST_VIEWS
     assert all("psnr_fg" in v and "mask_iou" in v for v in m["per_view"])
-    assert m["mask_iou_mean"] == pytest.approx(np.mean([v["mask_iou"] for v in m["per_view"]]))
     scene = load_scene(object_fit / "scene.npz")
+    flat_psnr, all_fg_iou = _baselines(open_scene(co3d_object), scene, [v["name"] for v in m["per_view"]])
+    # the fit learned the held-out views and the object's extent, not the mean colour or the whole image
+    assert m["psnr_mean"] > flat_psnr + PSNR_OVER_FLAT, (m["psnr_mean"], flat_psnr)
+    assert m["mask_iou_mean"] > all_fg_iou + IOU_OVER_ALL, (m["mask_iou_mean"], all_fg_iou)
+    assert m["mask_iou_mean"] == pytest.approx(np.mean([v["mask_iou"] for v in m["per_view"]]))
     # each view's mask IoU again, from the scene file and the capture's own masks
     from perfception.radiance.evaluate.metrics import render_camera
 
@@ -58,7 +86,7 @@ def test_the_fit_keeps_its_background_model_and_scores_the_masks(object_fit, co3
         iou = np.logical_and(alpha, mask).sum() / np.logical_or(alpha, mask).sum()
         assert view["mask_iou"] == pytest.approx(iou, abs=0.02), view["name"]
     bg = scene.background_model
-    assert bg is not None and (bg.nlayers, bg.height, bg.width) == (16, 8, 16)
+    assert bg is not None and (bg.nlayers, bg.height, bg.width) == (16, 16, 32)
     assert scene.background["type"] == "msi" and float(bg.density.abs().max()) > 0
     assert scene.grid.normalization.rotation is not None  # turned so the cameras' up is +z
     cfg = json.loads((object_fit / "config.json").read_text())
