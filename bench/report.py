@@ -432,8 +432,8 @@ BENCHES = {
     "fit_step_profile": Bench("fit_step_profile.py", "where a 256^3 training step's time goes"),
     "classify_synthetic": Bench(
         "classify_synthetic.py",
-        "classification on generated objects with a background bias (the paper's claims), mean and std over 3 "
-        "training seeds",
+        "classification on generated objects with a background bias (the paper's claims), mean and std over 5 "
+        "training seeds, verdicts by Welch's t-test",
         figures=(
             Figure("test scenes (classes of 5; chance 20 %)", "test_scenes", "", "{:d}"),
             *(
@@ -463,7 +463,8 @@ BENCHES = {
     ),
     "segment_synthetic": Bench(
         "segment_synthetic.py",
-        "3D segmentation end to end on generated rooms, held-out mIoU, mean and std over 3 training seeds",
+        "3D segmentation end to end on generated rooms, held-out mIoU, mean and std over 5 training seeds, verdicts "
+        "by Welch's t-test",
         figures=(
             Figure("held-out rooms", "test_rooms", "", "{:d}"),
             Figure("majority-class baseline: held-out mIoU", "majority_miou", "", "{:.1%}"),
@@ -550,13 +551,17 @@ def file_hash(path: Path) -> str | None:
         return None
 
 
+#: files that run in every bench but compute nothing it measures (the code log itself): never a reason to re-record
+INSTRUMENTS = frozenset({"perfception/_code_log.py"})
+
+
 def code_files(script: str, log: Path) -> dict:
     """The repository files a bench ran (its processes' ``PERFCEPTION_CODE_LOG``,
     :mod:`perfception._code_log`, and the bench script with ``bench/_common.py``), each with its hash."""
     names = set(log.read_text().split()) if log.is_file() else set()
     names |= {f"bench/{script}", "bench/_common.py"}
     # a module whose __file__ is relative (some of torch's) resolves into the repository without being there
-    return {n: h for n in sorted(names) if (h := file_hash(REPO / n)) is not None}
+    return {n: h for n in sorted(names - INSTRUMENTS) if (h := file_hash(REPO / n)) is not None}
 
 
 def stale_files(rec: dict, root: Path | None = None) -> list | None:
@@ -567,7 +572,7 @@ def stale_files(rec: dict, root: Path | None = None) -> list | None:
     if code is None:
         return None
     root = REPO if root is None else root
-    return [n for n, h in code.items() if file_hash(root / n) != h]
+    return [n for n, h in code.items() if n not in INSTRUMENTS and file_hash(root / n) != h]
 
 
 def freshness(rec: dict) -> str:

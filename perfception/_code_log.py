@@ -47,11 +47,18 @@ def files_used() -> set[str]:
 
 def _write(log: str) -> None:
     text = "".join(f"{p}\n" for p in sorted(files_used()))
-    fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        os.write(fd, text.encode())
-    finally:
-        os.close(fd)
+        fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, text.encode())
+        finally:
+            os.close(fd)
+    except OSError:
+        # A process under a file-size limit (ulimit -f: a bad-input case), on a
+        # full disk or a read-only log must end as it would without the log:
+        # an error here printed a traceback at exit. The other processes of
+        # the bench log the same files.
+        pass
 
 
 def start(log: str) -> None:

@@ -117,3 +117,28 @@ def test_interleaved_timing_takes_turns_and_ratios_pair_rounds(monkeypatch):
     assert times == {"a": [1.0] * 3, "b": [1.0] * 3}
     got = timing.ratio_spread({"a": [2.0, 4.0, 3.0], "b": [1.0, 1.0, 2.0]}, "a", "b")
     assert got == {"median": 2.0, "range": [1.5, 4.0]}
+
+
+def test_the_code_log_never_fails_a_process_under_a_file_size_limit(tmp_path):
+    """A bad-input case runs under ``ulimit -f``; with the bench's code log
+    already past that size, the process must still end as it would without it."""
+    import os
+    import resource
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (65536, resource.RLIM_INFINITY))
+
+    log = tmp_path / "code.log"
+    log.write_text("bench/x.py\n" * 8000)  # 88 KB: past the limit
+    run = lambda **kw: subprocess.run(
+        [sys.executable, "-c", "import perfception"],
+        env={**os.environ, "PERFCEPTION_CODE_LOG": str(log)},
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        **kw,
+    )
+    limited = run(preexec_fn=limit)
+    assert limited.returncode == 0 and "Traceback" not in limited.stderr, limited.stderr
+    assert "perfception/__init__.py" not in log.read_text()  # nothing could be written
+    assert run().returncode == 0 and "perfception/__init__.py" in log.read_text()  # without a limit it logs
